@@ -1,0 +1,160 @@
+"""Device interfaces: what normal_align, control and acquisition may rely on.
+
+Both the real backends (OpenIGTLink robot bridge, ATI Net F/T over UDP, an
+ultrasound machine over OpenIGTLink) and the simulator implement these
+protocols, so one code path runs on hardware and on the simulator.
+
+Motion commands *block* until the motion has finished (or failed).  On hardware
+that takes real time while the streams are collected in the background; on the
+simulator it advances simulated time.  Measurements are *drained*: each call to
+``drain()`` returns every sample received since the previous call, in order, so
+nothing is lost between calls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "DeviceError",
+    "ForceSensor",
+    "PoseBatch",
+    "Robot",
+    "WrenchBatch",
+]
+
+
+class DeviceError(RuntimeError):
+    """A device refused a command, lost its connection, or hit a safety limit."""
+
+
+@dataclass(frozen=True)
+class PoseBatch:
+    """Robot poses in arrival order.
+
+    Attributes
+    ----------
+    times : (n,) float, s, robot clock
+    tcp2base : (n, 4, 4) float
+    """
+
+    times: NDArray[np.float64]
+    tcp2base: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.times.shape[0])
+
+    @staticmethod
+    def concatenate(batches: list[PoseBatch]) -> PoseBatch:
+        if not batches:
+            return PoseBatch(np.zeros(0), np.zeros((0, 4, 4)))
+        return PoseBatch(
+            np.concatenate([b.times for b in batches]),
+            np.concatenate([b.tcp2base for b in batches]),
+        )
+
+
+@dataclass(frozen=True)
+class WrenchBatch:
+    """F/T samples in arrival order.
+
+    Attributes
+    ----------
+    times : (m,) float, s, sensor clock
+    wrench : (m, 6) float, ``[Fx, Fy, Fz, Tx, Ty, Tz]`` in the sensor frame, N and N m
+    """
+
+    times: NDArray[np.float64]
+    wrench: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.times.shape[0])
+
+    @staticmethod
+    def concatenate(batches: list[WrenchBatch]) -> WrenchBatch:
+        if not batches:
+            return WrenchBatch(np.zeros(0), np.zeros((0, 6)))
+        return WrenchBatch(
+            np.concatenate([b.times for b in batches]),
+            np.concatenate([b.wrench for b in batches]),
+        )
+
+
+@runtime_checkable
+class ForceSensor(Protocol):
+    """A 6-axis force/torque sensor streaming on its own clock."""
+
+    def drain(self) -> WrenchBatch:
+        """All samples since the previous call, oldest first."""
+        ...
+
+    def bias(self) -> None:
+        """Zero the sensor at its current reading (hardware bias / tare)."""
+        ...
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """A 7-DOF arm holding the probe, commanded in the TCP frame.
+
+    Angles are radians, lengths metres, forces newtons.
+    """
+
+    def current_pose(self) -> NDArray[np.float64]:
+        """Latest measured ``tcp2base``, (4, 4)."""
+        ...
+
+    def drain_poses(self) -> PoseBatch:
+        """All pose samples since the previous call, oldest first."""
+        ...
+
+    def now(self) -> float:
+        """Current time on the robot clock, s."""
+        ...
+
+    def move_to(self, tcp2base: NDArray[np.float64], speed: float = 0.02) -> None:
+        """Position-controlled Cartesian move to ``tcp2base`` (linear speed, m/s). Blocks."""
+        ...
+
+    def enter_force_mode(self, force: float, stiffness: float = 500.0) -> None:
+        """1-DOF compliant control along ``z_tcp`` holding ``force`` (N), eq. (15).
+
+        The other five degrees of freedom stay position-controlled.  Blocks until the
+        contact force has settled.
+        """
+        ...
+
+    def exit_force_mode(self) -> None:
+        """Back to pure position control at the current pose."""
+        ...
+
+    def rotate(
+        self,
+        axis: Literal["x", "y", "z"],
+        angle: float,
+        angular_velocity: float,
+    ) -> None:
+        """Fan rotation about a TCP axis through the TCP (the contact point). Blocks.
+
+        ``angle`` is relative to the current orientation; under force mode the contact
+        force is held during the rotation.
+        """
+        ...
+
+    def move_linear(self, displacement_tcp: NDArray[np.float64], speed: float) -> None:
+        """Straight-line move of the TCP by ``displacement_tcp`` (m, in the TCP frame at
+        the start of the move), orientation held; force mode, if active, stays active. Blocks.
+        """
+        ...
+
+    def wait(self, duration: float) -> None:
+        """Hold the current command for ``duration`` seconds (streams keep flowing)."""
+        ...
+
+    def stop(self) -> None:
+        """Stop all motion now."""
+        ...

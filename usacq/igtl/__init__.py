@@ -1,0 +1,1 @@
+"""OpenIGTLink: lossless transport over pyigtl codecs."""
