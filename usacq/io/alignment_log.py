@@ -138,6 +138,8 @@ class RotationCommand:
         Commanded speed, > 0.
     force_setpoint : float, N
         Contact force held along ``z_tcp`` (0 for a free-air rotation).
+    back_and_forth : bool
+        The rotation went from start to end and back to start in one record.
     """
 
     kind: str
@@ -146,6 +148,7 @@ class RotationCommand:
     end_angle: float
     angular_velocity: float
     force_setpoint: float
+    back_and_forth: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
@@ -159,6 +162,7 @@ class RotationCommand:
             object.__setattr__(self, key, v)
         if self.angular_velocity <= 0:
             raise _fail("command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}")
+        object.__setattr__(self, "back_and_forth", bool(self.back_and_forth))
         if self.force_setpoint < 0:
             raise _fail("command.force_setpoint", f"expected >= 0 N, got {self.force_setpoint}")
 
@@ -322,7 +326,9 @@ class AlignmentLog:
 # --------------------------------------------------------------------------- files
 
 _PROBE_FIELDS = ("name", "kind", "face_length", "face_width", "face_radius", "edge_radius", "length")
-_CMD_FIELDS = ("kind", "axis", "start_angle", "end_angle", "angular_velocity", "force_setpoint")
+_CMD_FIELDS = (
+    "kind", "axis", "start_angle", "end_angle", "angular_velocity", "force_setpoint", "back_and_forth"
+)
 
 
 def write_alignment_log(path: str | os.PathLike[str], log: AlignmentLog) -> Path:
@@ -367,6 +373,9 @@ def write_alignment_log(path: str | os.PathLike[str], log: AlignmentLog) -> Path
                 _dataset(g, "tcp2base", r.tcp2base, "m")
                 _dataset(g, "wrench_time", r.wrench_time, "s (sensor clock)")
                 _dataset(g, "wrench", r.wrench, "N, N m (sensor frame)")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_name, 0o666 & ~umask)
         os.replace(tmp_name, dest)
     except BaseException:
         if os.path.exists(tmp_name):
