@@ -385,7 +385,9 @@ def write_alignment_log(path: str | os.PathLike[str], log: AlignmentLog) -> Path
 
 
 def _dataset(group: Any, name: str, data: NDArray[np.float64], unit: str) -> None:
-    ds = group.create_dataset(name, data=np.asarray(data, dtype=np.float64))
+    arr = np.asarray(data, dtype=np.float64)
+    opts: dict[str, Any] = {"compression": "gzip", "shuffle": True} if arr.size > 256 else {}
+    ds = group.create_dataset(name, data=arr, **opts)
     ds.attrs["unit"] = unit
 
 

@@ -1,0 +1,274 @@
+"""Normal estimation from an alignment log: calibration, both rotations, composition.
+
+``estimate_normal(log, method=...)`` runs one of
+
+``"paper"``          the faithful chain of Jiang et al. 2021 (PSO load identification,
+                     Kalman, FIR + group delay, eq. 19, FCRF, sine fit, eq. 14);
+``"improved"``       ours (``normal_align.improved``);
+``"reaction-force"`` N = F / |F| (Table II baseline);
+``"min-force"``      the pose of minimum lateral force (the earlier force-deviation
+                     approach).
+
+and composes the out-of-plane and in-plane results into the surface normal.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from normal_align.baselines import estimate_rotation_min_force, estimate_rotation_reaction_force
+from normal_align.calibration import LoadModel, identify_load_lstsq, identify_load_pso
+from normal_align.calibration import free_air_samples
+from normal_align.improved import (
+    ImprovedConfig,
+    calibrate_load_and_latency,
+    estimate_rotation_improved,
+)
+from normal_align.paper import PaperConfig, estimate_rotation_paper
+from normal_align.result import NormalEstimate, RotationEstimate
+from usacq.geometry import angle_between, as_transform, as_unit_vector, make_transform
+from usacq.io.alignment_log import AlignmentLog, RotationRecord
+
+__all__ = [
+    "METHODS",
+    "Calibration",
+    "aligned_pose",
+    "calibrate",
+    "compose_normal",
+    "estimate_normal",
+    "estimate_rotation",
+    "partial_normal_error",
+    "true_zero_crossing_angle",
+]
+
+METHODS = ("paper", "improved", "reaction-force", "min-force")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a contact rotation needs from the free-air calibration.
+
+    Attributes
+    ----------
+    load : LoadModel
+    latency : float, s
+        Force-stream lag behind the pose stream (0 for methods that do not model it).
+    method : str
+        ``"lstsq+latency"``, ``"pso"`` or ``"lstsq"``.
+    fitness : float, N
+        The eq. (17) fitness (or RMS residual) of the identification.
+    """
+
+    load: LoadModel
+    latency: float
+    method: str
+    fitness: float
+
+
+def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Calibration:
+    """Identify the load (and latency) from the log's free-air rotations.
+
+    The paper's method uses PSO (as published); every other method uses the
+    closed-form least squares, ``"improved"`` with the latency search.
+    """
+    records = [r for r in log.rotations if r.command.kind == "free_air"]
+    if not records:
+        raise ValueError(
+            "log has no free_air rotation: pass a Calibration from a free-air log instead"
+        )
+    if method == "improved":
+        cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
+        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.rms_residual)
+    poses, forces = free_air_samples(records, log.sensor_clock_offset)
+    if method == "paper":
+        res = identify_load_pso(poses, forces, log.sensor2tcp, seed=seed)
+        return Calibration(res.load, 0.0, "pso", res.fitness)
+    res_l = identify_load_lstsq(poses, forces, log.sensor2tcp)
+    return Calibration(res_l.load, 0.0, "lstsq", res_l.fitness)
+
+
+def estimate_rotation(
+    record: RotationRecord,
+    log: AlignmentLog,
+    calibration: Calibration,
+    method: str = "improved",
+) -> RotationEstimate:
+    """One contact rotation with the chosen method."""
+    if method == "improved":
+        return estimate_rotation_improved(
+            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset,
+            calibration.latency, ImprovedConfig(),
+        )
+    if method == "paper":
+        return estimate_rotation_paper(
+            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset, PaperConfig()
+        )
+    if method == "reaction-force":
+        return estimate_rotation_reaction_force(
+            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset
+        )
+    if method == "min-force":
+        return estimate_rotation_min_force(
+            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset
+        )
+    raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+
+
+def compose_normal(
+    out_of_plane: RotationEstimate | None, in_plane: RotationEstimate | None, method: str
+) -> NDArray[np.float64]:
+    """Surface normal from the two rotations, (3,) unit, in {base}.
+
+    The paper (eq. 14 applied twice) takes the probe axis at the in-plane zero
+    crossing.  The improved method intersects both constraints instead: ``N`` is
+    orthogonal to ``y_tcp`` at the out-of-plane crossing and to ``x_tcp`` at the
+    in-plane crossing, so ``N ~ y_o x x_i``; this stays right when the in-plane
+    rotation did not start exactly on the out-of-plane estimate.
+    """
+    if out_of_plane is None and in_plane is None:
+        raise ValueError("compose_normal: need at least one rotation estimate")
+    if in_plane is None:
+        assert out_of_plane is not None
+        return out_of_plane.normal_base
+    if out_of_plane is None or method != "improved":
+        return in_plane.normal_base
+    y_o = out_of_plane.tcp2base[:3, 1]
+    x_i = in_plane.tcp2base[:3, 0]
+    n = np.cross(y_o, x_i)
+    norm = float(np.linalg.norm(n))
+    if norm < 1e-6:  # degenerate: axes parallel; fall back on the paper's rule
+        return in_plane.normal_base
+    n /= norm
+    if float(n @ in_plane.normal_base) < 0:
+        n = -n
+    return n
+
+
+def aligned_pose(
+    tcp2base: ArrayLike,
+    normal_base: ArrayLike,
+    tilt: float = 0.0,
+    tilt_axis: str = "x",
+) -> NDArray[np.float64]:
+    """Pose with the probe axis on ``-normal`` (optionally tilted), about the TCP.
+
+    Parameters
+    ----------
+    tcp2base : (4, 4) array_like
+        Current pose; the TCP (the contact point) stays where it is and the probe
+        turns by the smallest rotation, so its x axis keeps its heading.
+    normal_base : (3,) array_like
+        Outward surface normal.
+    tilt : float, rad
+        Requested tilt ``theta_t`` from the normal.
+    tilt_axis : {"x", "y"}
+        TCP axis of the tilt: ``"x"`` tilts out of the image plane, ``"y"`` in it.
+    """
+    pose = as_transform(tcp2base, "tcp2base")
+    n = as_unit_vector(normal_base, "normal_base")
+    if tilt_axis not in ("x", "y"):
+        raise ValueError(f"tilt_axis: expected 'x' or 'y', got {tilt_axis!r}")
+    if not math.isfinite(tilt) or abs(tilt) > math.radians(45.0):
+        raise ValueError(f"tilt: expected |tilt| <= 45 deg, got {math.degrees(tilt):.1f} deg")
+    z_now = pose[:3, 2]
+    target = -n
+    axis = np.cross(z_now, target)
+    s = float(np.linalg.norm(axis))
+    ang = float(angle_between(z_now, target))
+    turn = Rotation.from_rotvec(axis / s * ang) if s > 1e-12 else Rotation.identity()
+    rot = turn.as_matrix() @ pose[:3, :3]
+    unit = [1.0, 0.0, 0.0] if tilt_axis == "x" else [0.0, 1.0, 0.0]
+    rot = rot @ Rotation.from_rotvec(tilt * np.asarray(unit)).as_matrix()
+    return make_transform(rot, pose[:3, 3])
+
+
+def partial_normal_error(estimate: RotationEstimate, true_normal_base: ArrayLike) -> float:
+    """Error of one rotation against its own target, rad.
+
+    The out-of-plane rotation (about ``x_tcp``) can only find ``N_o``, the
+    projection of ``N`` onto the plane orthogonal to the rotation axis; the error
+    is the angle between the estimated probe axis and ``N_o`` (the paper's e_out),
+    and likewise ``N_i`` for the in-plane rotation (e_in).
+    """
+    n = as_unit_vector(true_normal_base, "true_normal_base")
+    col = 0 if estimate.kind == "out_of_plane" else 1
+    a = estimate.tcp2base[:3, col]
+    proj = n - (n @ a) * a
+    return float(angle_between(estimate.normal_base, proj))
+
+
+def true_zero_crossing_angle(
+    first_pose: ArrayLike, axis: str, true_normal_base: ArrayLike
+) -> float:
+    """Rotation angle (rad, from ``first_pose``) at which the true lateral force vanishes.
+
+    For a rotation about ``x_tcp`` the normal in {tcp} is ``Rx(phi)^T v`` with
+    ``v = R_0^T N``; its y component vanishes at ``tan(phi) = -v_y / v_z``; about
+    ``y_tcp`` the x component vanishes at ``tan(phi) = v_x / v_z``.
+    """
+    pose = as_transform(first_pose, "first_pose")
+    v = pose[:3, :3].T @ as_unit_vector(true_normal_base, "true_normal_base")
+    if axis == "x":
+        return float(math.atan(-v[1] / v[2]))
+    if axis == "y":
+        return float(math.atan(v[0] / v[2]))
+    raise ValueError(f"axis: expected 'x' or 'y', got {axis!r}")
+
+
+def estimate_normal(
+    log: AlignmentLog,
+    method: str = "improved",
+    calibration: Calibration | None = None,
+    tilt: float = 0.0,
+    tilt_axis: str = "x",
+    seed: int = 0,
+    on_progress: Callable[[str], None] | None = None,
+) -> NormalEstimate:
+    """Estimate the surface normal from a log's rotations.
+
+    Parameters
+    ----------
+    log : AlignmentLog
+        Must hold an ``out_of_plane`` and/or an ``in_plane`` rotation, and either
+        free-air rotations or an explicit ``calibration``.
+    method : {"paper", "improved", "reaction-force", "min-force"}
+    calibration : Calibration, optional
+        Overrides the log's free-air rotations.
+    tilt, tilt_axis
+        Requested tilt of the target pose, see :func:`aligned_pose`.
+    seed : int
+        Seeds the PSO of the paper's method.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    say = on_progress or (lambda _msg: None)
+    cal = calibration
+    if cal is None:
+        say("calibrating load from free-air rotations")
+        cal = calibrate(log, method, seed)
+    estimates: dict[str, RotationEstimate] = {}
+    for kind in ("out_of_plane", "in_plane"):
+        if log.has(kind):
+            say(f"estimating {kind} rotation")
+            estimates[kind] = estimate_rotation(log.rotation(kind), log, cal, method)
+    if not estimates:
+        raise ValueError("log has no out_of_plane or in_plane rotation to estimate from")
+    normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), method)
+    last = estimates.get("in_plane") or estimates["out_of_plane"]
+    target = aligned_pose(last.tcp2base, normal, tilt, tilt_axis)
+    err = None
+    if log.true_normal_base is not None:
+        err = float(angle_between(normal, log.true_normal_base))
+    return NormalEstimate(
+        normal_base=normal,
+        method=method,
+        rotations=tuple(estimates.values()),
+        target_tcp2base=target,
+        error=err,
+    )

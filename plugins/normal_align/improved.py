@@ -1,0 +1,386 @@
+"""Our estimator: fit against the measured rotation angle, with latency calibrated.
+
+What it changes relative to the paper's chain (``normal_align.paper``) and why:
+
+1. **Latency calibrated in free air.**  The force and pose streams come from
+   different devices; a lag ``tau`` of the forces behind the poses shifts the
+   zero crossing by ``omega * tau`` (the paper's error grows about linearly with
+   speed, METHOD_NOTES).  During the free-air rotation the weight vector rotates
+   in the sensor frame with the pose, so ``tau`` is identifiable there: we solve
+   the eq. (16) least squares for each candidate ``tau`` and keep the ``tau``
+   with the smallest residual (:func:`calibrate_load_and_latency`).
+2. **No causal filters.**  The Kalman/FIR chain only adds lag that must then be
+   undone; a least-squares fit over ~1,500 samples already averages the noise.
+3. **Fit against the measured angle, not time.**  The robot reports its pose at
+   100 Hz; the rotation angle ``phi`` about the commanded axis is read off the
+   poses (Slerp-interpolated to each force sample), so acceleration phases,
+   pauses and speed errors do not bias the fit.
+4. **Force ratio instead of FCRF.**  For frictionless contact the reaction is
+   along ``N``; with the axial force held at ``F_c`` the lateral-to-axial ratio
+   is ``tan(phi - phi_0)`` exactly (eqs. 9-11).  Dividing by the measured axial
+   force removes the force fluctuations that eq. (20) scales away.
+5. **Robust tangent model.**  ``r = a tan(phi - phi_0) + b d`` with a soft-L1
+   loss; ``a`` absorbs the effective lateral stiffness (``F_a / F_c`` < 1 when
+   the tissue sticks), ``d = +-1`` is the direction of rotation and ``b`` a
+   direction-dependent bias (friction, residual latency), fitted only when the
+   rotation goes forth *and back* so that it is identifiable.  A constant bias
+   is not fitted: with a single direction it is confounded with ``phi_0``.
+6. **Both constraints composed.**  The out-of-plane rotation says ``N`` is
+   orthogonal to ``y_tcp`` at its zero crossing, the in-plane rotation that
+   ``N`` is orthogonal to ``x_tcp`` at its zero crossing; the normal is their
+   cross product (see ``normal_align.estimate``), whichever pose the second
+   rotation started from.
+
+Every estimate carries a :class:`~normal_align.result.FitQuality` with a verdict.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares, minimize_scalar
+from scipy.spatial.transform import Rotation
+
+from normal_align.calibration import LoadModel, identify_load_lstsq
+from normal_align.result import FitQuality, RotationEstimate
+from usacq.geometry import PoseTrajectory, make_transform
+from usacq.io.alignment_log import RotationRecord
+
+__all__ = [
+    "ImprovedConfig",
+    "LatencyCalibration",
+    "RotationSamples",
+    "calibrate_load_and_latency",
+    "estimate_rotation_improved",
+    "rotation_samples",
+]
+
+_AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+#: Lateral force component that crosses zero for a rotation about each TCP axis.
+_LATERAL_INDEX = {"x": 1, "y": 0}
+
+
+@dataclass(frozen=True)
+class ImprovedConfig:
+    """Settings of the improved estimator (SI units).
+
+    Attributes
+    ----------
+    f_scale : float
+        Soft-L1 scale of the ratio residual (dimensionless, ~ noise / F_c).
+    fit_direction_bias : {"auto", "never", "always"}
+        Fit the direction-dependent bias ``b``; ``"auto"`` when both directions
+        were swept.
+    min_axial_force : float, N
+        Samples with less axial force are dropped (contact lost).
+    min_speed_fraction : float
+        Samples where the measured angular speed is below this fraction of the
+        commanded one are dropped when fitting the direction bias (the friction
+        state is undefined while the probe stands still).
+    min_samples : int
+    max_zero_crossing_std : float, rad
+    min_r_squared : float
+    edge_margin : float, rad
+        The zero crossing must lie at least this far inside the swept range.
+    """
+
+    f_scale: float = 0.01
+    fit_direction_bias: str = "auto"
+    min_axial_force: float = 0.5
+    min_speed_fraction: float = 0.3
+    min_samples: int = 50
+    max_zero_crossing_std: float = math.radians(0.3)
+    min_r_squared: float = 0.9
+    edge_margin: float = math.radians(1.0)
+
+    def __post_init__(self) -> None:
+        if self.fit_direction_bias not in ("auto", "never", "always"):
+            raise ValueError(
+                "fit_direction_bias: expected 'auto', 'never' or 'always', "
+                f"got {self.fit_direction_bias!r}"
+            )
+        if not self.f_scale > 0:
+            raise ValueError(f"f_scale: expected > 0, got {self.f_scale}")
+
+
+@dataclass(frozen=True)
+class LatencyCalibration:
+    """Load model and force-stream latency from free-air rotations.
+
+    Attributes
+    ----------
+    load : LoadModel
+    latency : float, s
+        Forces lag the poses by this much: the sample stamped ``t`` (robot clock)
+        reports the state at ``t - latency``.
+    rms_residual : float, N
+        RMS of the eq. (16) residual at the chosen latency.
+    samples_used : int
+    seconds : float
+        Wall time of the calibration.
+    """
+
+    load: LoadModel
+    latency: float
+    rms_residual: float
+    samples_used: int
+    seconds: float
+
+
+def _free_air_arrays(
+    records: list[RotationRecord], sensor_clock_offset: float, latency: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    poses, forces = [], []
+    for rec in records:
+        traj = PoseTrajectory(rec.pose_time, rec.tcp2base, name="free_air poses")
+        t = rec.wrench_time + sensor_clock_offset - latency
+        keep = (t >= rec.pose_time[0]) & (t <= rec.pose_time[-1])
+        poses.append(traj.interpolate(t[keep]))
+        forces.append(rec.wrench[keep, :3])
+    return np.concatenate(poses), np.concatenate(forces)
+
+
+def calibrate_load_and_latency(
+    records: list[RotationRecord],
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float = 0.0,
+    max_latency: float = 0.5,
+) -> LatencyCalibration:
+    """Identify probe weight, sensor offset and stream latency (eq. 16 + latency).
+
+    Parameters
+    ----------
+    records : list of RotationRecord
+        Free-air rotations (no contact), ideally about two axes.
+    sensor2tcp : (4, 4) float
+    sensor_clock_offset : float, s
+        ``robot_time = sensor_time + offset``.
+    max_latency : float, s
+        Search interval ``[-max_latency, max_latency]``.
+    """
+    if not records:
+        raise ValueError("records: need at least one free-air rotation")
+    t0 = time.perf_counter()
+
+    def cost(tau: float) -> float:
+        poses, forces = _free_air_arrays(records, sensor_clock_offset, tau)
+        fit = identify_load_lstsq(poses, forces, sensor2tcp)
+        pred = fit.load.predict_sensor(poses, sensor2tcp)
+        return float(np.mean((forces - pred) ** 2))
+
+    grid = np.linspace(-max_latency, max_latency, 41)
+    costs = np.array([cost(float(g)) for g in grid])
+    k = int(np.argmin(costs))
+    step = grid[1] - grid[0]
+    lo, hi = max(grid[0], grid[k] - step), min(grid[-1], grid[k] + step)
+    res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
+    tau = float(res.x)
+    poses, forces = _free_air_arrays(records, sensor_clock_offset, tau)
+    fit = identify_load_lstsq(poses, forces, sensor2tcp)
+    pred = fit.load.predict_sensor(poses, sensor2tcp)
+    rms = float(np.sqrt(np.mean(np.sum((forces - pred) ** 2, axis=1))))
+    return LatencyCalibration(
+        load=fit.load,
+        latency=tau,
+        rms_residual=rms,
+        samples_used=int(forces.shape[0]),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+@dataclass(frozen=True)
+class RotationSamples:
+    """One rotation's force samples, aligned to the robot clock and compensated.
+
+    Attributes
+    ----------
+    time : (m,) float, s, robot clock (latency removed)
+    angle : (m,) float, rad, rotation about the commanded axis from the first pose
+    speed : (m,) float, rad/s, d angle / dt
+    reaction_tcp : (m, 3) float, N, eq. (19)
+    tcp2base : (m, 4, 4) float, interpolated poses
+    first_pose : (4, 4) float
+    """
+
+    time: NDArray[np.float64]
+    angle: NDArray[np.float64]
+    speed: NDArray[np.float64]
+    reaction_tcp: NDArray[np.float64]
+    tcp2base: NDArray[np.float64]
+    first_pose: NDArray[np.float64]
+
+
+def rotation_samples(
+    record: RotationRecord,
+    load: LoadModel,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float = 0.0,
+    latency: float = 0.0,
+) -> RotationSamples:
+    """Put a rotation's wrench samples on the robot clock and into {tcp}.
+
+    Samples outside the pose time span are dropped.
+    """
+    axis = record.command.axis
+    traj = PoseTrajectory(record.pose_time, record.tcp2base, name=f"{record.command.kind} poses")
+    t = record.wrench_time + sensor_clock_offset - latency
+    keep = (t >= record.pose_time[0]) & (t <= record.pose_time[-1])
+    t = t[keep]
+    if t.shape[0] < 2:
+        raise ValueError(
+            f"{record.command.kind}: only {t.shape[0]} force samples overlap the pose stream "
+            "(check sensor_clock_offset)"
+        )
+    poses = traj.interpolate(t)
+    reaction = load.compensate(poses, record.wrench[keep, :3], sensor2tcp)
+    first = record.tcp2base[0]
+    rel = np.einsum("ji,njk->nik", first[:3, :3], poses[:, :3, :3])
+    angle = Rotation.from_matrix(rel).as_rotvec()[:, _AXIS_INDEX[axis]]
+    # Pose-stream speed (smooth, 100 Hz) evaluated at the sample times.
+    pose_rel = np.einsum("ji,njk->nik", first[:3, :3], record.tcp2base[:, :3, :3])
+    pose_angle = Rotation.from_matrix(pose_rel).as_rotvec()[:, _AXIS_INDEX[axis]]
+    pose_speed = np.gradient(pose_angle, record.pose_time)
+    speed = np.interp(t, record.pose_time, pose_speed)
+    return RotationSamples(t, angle, speed, reaction, poses, first.copy())
+
+
+def _model(params: NDArray[np.float64], angle: NDArray[np.float64], d: NDArray[np.float64]):
+    a, phi0, b = params
+    return a * np.tan(angle - phi0) + b * d
+
+
+def estimate_rotation_improved(
+    record: RotationRecord,
+    load: LoadModel,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float = 0.0,
+    latency: float = 0.0,
+    config: ImprovedConfig | None = None,
+) -> RotationEstimate:
+    """Estimate the zero crossing of one contact rotation (see module docstring).
+
+    Parameters
+    ----------
+    record : RotationRecord
+        An ``out_of_plane`` (about ``x_tcp``) or ``in_plane`` (about ``y_tcp``) rotation.
+    load : LoadModel
+        From :func:`calibrate_load_and_latency` or ``normal_align.calibration``.
+    sensor2tcp : (4, 4) float
+    sensor_clock_offset : float, s
+    latency : float, s
+    config : ImprovedConfig, optional
+
+    Returns
+    -------
+    RotationEstimate
+        ``method="improved"``; ``details`` holds ``a``, ``b``, the latency used and
+        whether the direction bias was fitted.
+    """
+    cfg = config or ImprovedConfig()
+    axis = record.command.axis
+    if axis not in _LATERAL_INDEX:
+        raise ValueError(f"{record.command.kind}: rotation axis must be 'x' or 'y', got {axis!r}")
+    s = rotation_samples(record, load, sensor2tcp, sensor_clock_offset, latency)
+    axial = -s.reaction_tcp[:, 2]
+    lateral = s.reaction_tcp[:, _LATERAL_INDEX[axis]]
+    use = axial > cfg.min_axial_force
+    reasons: list[str] = []
+    if np.count_nonzero(use) < cfg.min_samples:
+        reasons.append(
+            f"only {int(np.count_nonzero(use))} samples in contact (need {cfg.min_samples})"
+        )
+        use = axial > 1e-3
+    ratio = lateral[use] / axial[use]
+    angle = s.angle[use]
+    speed = s.speed[use]
+    moving = np.abs(speed) >= cfg.min_speed_fraction * record.command.angular_velocity
+    direction = np.sign(speed) * moving
+    both_ways = bool(np.any(direction > 0) and np.any(direction < 0))
+    fit_bias = cfg.fit_direction_bias == "always" or (
+        cfg.fit_direction_bias == "auto" and both_ways
+    )
+    if fit_bias:
+        # Stationary samples carry an undefined friction state: leave them out.
+        angle, ratio, direction = angle[moving], ratio[moving], direction[moving]
+    else:
+        direction = np.zeros_like(angle)
+
+    # Initial guess from a straight line r = a (phi - phi0).
+    slope, icpt = np.polyfit(angle, ratio, 1)
+    a0 = slope if abs(slope) > 1e-6 else 1.0
+    phi0 = float(np.clip(-icpt / a0, angle.min(), angle.max()))
+    x0 = np.array([a0, phi0, 0.0])
+    mask = np.array([True, True, fit_bias])
+
+    def resid(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        full = x0.copy()
+        full[mask] = p
+        return _model(full, angle, direction) - ratio
+
+    sol = least_squares(resid, x0[mask], loss="soft_l1", f_scale=cfg.f_scale, method="trf")
+    params = x0.copy()
+    params[mask] = sol.x
+    a, phi_f, b = (float(v) for v in params)
+    r = resid(sol.x)
+    dof = max(1, r.shape[0] - int(mask.sum()))
+    sigma2 = float(np.sum(r**2) / dof)
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2
+        phi_std = float(math.sqrt(max(cov[1, 1], 0.0)))
+    except np.linalg.LinAlgError:
+        phi_std = math.inf
+    ss_tot = float(np.sum((ratio - ratio.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else 0.0
+
+    lo, hi = float(s.angle.min()), float(s.angle.max())
+    if not sol.success:
+        reasons.append(f"fit did not converge ({sol.message})")
+    if not (lo + cfg.edge_margin <= phi_f <= hi - cfg.edge_margin):
+        reasons.append(
+            f"zero crossing at {math.degrees(phi_f):.2f} deg is not inside the swept range "
+            f"[{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg by {math.degrees(cfg.edge_margin):.1f} deg"
+        )
+    if phi_std > cfg.max_zero_crossing_std:
+        reasons.append(
+            f"zero-crossing uncertainty {math.degrees(phi_std):.2f} deg exceeds "
+            f"{math.degrees(cfg.max_zero_crossing_std):.2f} deg"
+        )
+    if r2 < cfg.min_r_squared:
+        reasons.append(f"R^2 = {r2:.3f} below {cfg.min_r_squared}")
+    if abs(a) < 0.1:
+        reasons.append(f"lateral gain a = {a:.3f}: the contact barely responds to the rotation")
+
+    # Pose at the zero crossing: rotate the first pose about its own axis (exact for a
+    # fan rotation about the TCP); position: where the TCP was at that angle.
+    unit = np.zeros(3)
+    unit[_AXIS_INDEX[axis]] = 1.0
+    rot = s.first_pose[:3, :3] @ Rotation.from_rotvec(phi_f * unit).as_matrix()
+    k = int(np.argmin(np.abs(s.angle - phi_f)))
+    pose = make_transform(rot, s.tcp2base[k, :3, 3])
+    t_f = float(s.time[k])
+    quality = FitQuality(
+        residual_rms=float(np.sqrt(np.mean(r**2)) * np.mean(axial[use])),
+        r_squared=r2,
+        zero_crossing_std=phi_std,
+        samples_used=int(ratio.shape[0]),
+        verdict="repeat" if reasons else "ok",
+        reasons=tuple(reasons),
+    )
+    return RotationEstimate(
+        kind=record.command.kind,
+        method="improved",
+        tcp2base=pose,
+        t_f=t_f,
+        angle=phi_f,
+        quality=quality,
+        details={
+            "lateral_gain_a": a,
+            "direction_bias_b": b,
+            "direction_bias_fitted": fit_bias,
+            "latency_s": latency,
+        },
+    )

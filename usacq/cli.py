@@ -1,0 +1,153 @@
+"""The ``usacq`` command line: a face over the library, holding no logic of its own."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main"]
+
+EXIT_USAGE = 2
+
+
+def _deg(x: float | None) -> float | None:
+    return None if x is None else math.degrees(x)
+
+
+def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
+    from normal_align.estimate import partial_normal_error
+
+    out: dict[str, Any] = {
+        "method": est.method,
+        "normal_base": [float(v) for v in est.normal_base],
+        "error_deg": _deg(est.error),
+        "verdict": est.verdict,
+        "calibration": {
+            "method": calibration.method,
+            "latency_s": calibration.latency,
+            "fitness_N": calibration.fitness,
+            "weight_base_N": [float(v) for v in calibration.load.weight_base],
+            "offset_sensor_N": [float(v) for v in calibration.load.offset_sensor],
+        },
+        "rotations": [],
+    }
+    for r in est.rotations:
+        item: dict[str, Any] = {
+            "kind": r.kind,
+            "t_f_s": r.t_f,
+            "angle_deg": math.degrees(r.angle),
+            "probe_axis_base": [float(v) for v in r.probe_axis_base],
+            "quality": r.quality.as_dict(),
+            "details": r.details,
+        }
+        out["rotations"].append(item)
+    return out
+
+
+def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
+    from normal_align.estimate import partial_normal_error
+
+    n = d["normal_base"]
+    print(f"method        {d['method']}")
+    print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
+    if d["error_deg"] is not None:
+        print(f"error         {d['error_deg']:.3f} deg to the ground truth")
+    cal = d["calibration"]
+    print(
+        f"calibration   {cal['method']}: latency {cal['latency_s'] * 1e3:.1f} ms, "
+        f"fitness {cal['fitness_N']:.4f} N"
+    )
+    for r in d["rotations"]:
+        q = r["quality"]
+        line = (
+            f"{r['kind']:<13} zero crossing {r['angle_deg']: .3f} deg  "
+            f"R^2 {q['r_squared']:.4f}  +-{q['zero_crossing_std_deg']:.3f} deg  "
+            f"n={q['samples_used']}  {q['verdict']}"
+        )
+        print(line)
+        for reason in q["reasons"]:
+            print(f"{'':14}- {reason}")
+    print(f"verdict       {d['verdict']}")
+
+
+def _cmd_align_offline(args: argparse.Namespace) -> int:
+    from normal_align.estimate import calibrate, estimate_normal, partial_normal_error
+    from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
+
+    try:
+        log = read_alignment_log(args.log)
+    except AlignmentLogError as exc:
+        print(f"usacq align-offline: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        cal = calibrate(log, args.method, seed=args.seed)
+        est = estimate_normal(
+            log, args.method, calibration=cal, tilt=math.radians(args.tilt),
+            tilt_axis=args.tilt_axis, seed=args.seed,
+        )
+    except ValueError as exc:
+        print(f"usacq align-offline: {args.log}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    d = _estimate_to_dict(est, cal)
+    if log.true_normal_base is not None:
+        for item, r in zip(d["rotations"], est.rotations, strict=True):
+            item["partial_error_deg"] = math.degrees(partial_normal_error(r, log.true_normal_base))
+    if args.plot:
+        from normal_align.plots import plot_fit
+
+        plot_fit(args.plot, log, cal, [est])
+        d["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(d, indent=2))
+    else:
+        _print_human(d, log.true_normal_base, log)
+        if args.plot:
+            print(f"plot          {args.plot}")
+    return 0
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from usacq import __version__
+
+    p = argparse.ArgumentParser(
+        prog="usacq",
+        description="Robotic ultrasound acquisition: force-based normal alignment, sweeps, "
+        "recording, evaluation.",
+    )
+    p.add_argument("--version", action="version", version=f"usacq {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    a = sub.add_parser(
+        "align-offline",
+        help="estimate the surface normal from a recorded alignment log",
+        description="Estimate the surface normal from an alignment log (HDF5, docs/formats.md).",
+    )
+    a.add_argument("log", help="alignment log file (.h5)")
+    a.add_argument(
+        "--method", choices=["paper", "improved", "reaction-force", "min-force"],
+        default="improved",
+    )
+    a.add_argument("--tilt", type=float, default=0.0, help="requested tilt from the normal, deg")
+    a.add_argument("--tilt-axis", choices=["x", "y"], default="x")
+    a.add_argument("--seed", type=int, default=0, help="seed of the paper's PSO")
+    a.add_argument("--json", action="store_true", help="print JSON")
+    a.add_argument("--plot", metavar="FILE", help="write a PNG of the fit (cf. the paper's Fig. 5)")
+    a.set_defaults(func=_cmd_align_offline)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``usacq`` console script."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
