@@ -23,8 +23,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from normal_align.baselines import estimate_rotation_min_force, estimate_rotation_reaction_force
-from normal_align.calibration import LoadModel, identify_load_lstsq, identify_load_pso
-from normal_align.calibration import free_air_samples
+from normal_align.calibration import (
+    LoadModel,
+    calibration_data,
+    identify_load_lstsq,
+    identify_load_pso,
+)
 from normal_align.improved import (
     ImprovedConfig,
     calibrate_load_and_latency,
@@ -85,11 +89,11 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
         return Calibration(cal.load, cal.latency, "lstsq+latency", cal.rms_residual)
-    poses, forces = free_air_samples(records, log.sensor_clock_offset)
+    data = calibration_data(records, log.sensor_clock_offset)
     if method == "paper":
-        res = identify_load_pso(poses, forces, log.sensor2tcp, seed=seed)
+        res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)
         return Calibration(res.load, 0.0, "pso", res.fitness)
-    res_l = identify_load_lstsq(poses, forces, log.sensor2tcp)
+    res_l = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
     return Calibration(res_l.load, 0.0, "lstsq", res_l.fitness)
 
 

@@ -45,7 +45,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares, minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from normal_align.calibration import LoadModel, identify_load_lstsq
+from normal_align.calibration import LoadModel, calibration_data, identify_load_lstsq
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import PoseTrajectory, make_transform
 from usacq.io.alignment_log import RotationRecord
@@ -118,7 +118,7 @@ class LatencyCalibration:
         Forces lag the poses by this much: the sample stamped ``t`` (robot clock)
         reports the state at ``t - latency``.
     rms_residual : float, N
-        RMS of the eq. (16) residual at the chosen latency.
+        RMS of the eq. (16) residual components at the chosen latency.
     samples_used : int
     seconds : float
         Wall time of the calibration.
@@ -129,19 +129,6 @@ class LatencyCalibration:
     rms_residual: float
     samples_used: int
     seconds: float
-
-
-def _free_air_arrays(
-    records: list[RotationRecord], sensor_clock_offset: float, latency: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    poses, forces = [], []
-    for rec in records:
-        traj = PoseTrajectory(rec.pose_time, rec.tcp2base, name="free_air poses")
-        t = rec.wrench_time + sensor_clock_offset - latency
-        keep = (t >= rec.pose_time[0]) & (t <= rec.pose_time[-1])
-        poses.append(traj.interpolate(t[keep]))
-        forces.append(rec.wrench[keep, :3])
-    return np.concatenate(poses), np.concatenate(forces)
 
 
 def calibrate_load_and_latency(
@@ -167,27 +154,25 @@ def calibrate_load_and_latency(
     t0 = time.perf_counter()
 
     def cost(tau: float) -> float:
-        poses, forces = _free_air_arrays(records, sensor_clock_offset, tau)
-        fit = identify_load_lstsq(poses, forces, sensor2tcp)
-        pred = fit.load.predict_sensor(poses, sensor2tcp)
-        return float(np.mean((forces - pred) ** 2))
+        # A sample stamped t reports the state at t - tau: shift the clock by -tau.
+        data = calibration_data(records, sensor_clock_offset - tau)
+        fit = identify_load_lstsq(data.tcp2base, data.forces_sensor, sensor2tcp)
+        return fit.rms
 
-    grid = np.linspace(-max_latency, max_latency, 41)
+    grid = np.linspace(-max_latency, max_latency, 21)
     costs = np.array([cost(float(g)) for g in grid])
     k = int(np.argmin(costs))
     step = grid[1] - grid[0]
     lo, hi = max(grid[0], grid[k] - step), min(grid[-1], grid[k] + step)
     res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
     tau = float(res.x)
-    poses, forces = _free_air_arrays(records, sensor_clock_offset, tau)
-    fit = identify_load_lstsq(poses, forces, sensor2tcp)
-    pred = fit.load.predict_sensor(poses, sensor2tcp)
-    rms = float(np.sqrt(np.mean(np.sum((forces - pred) ** 2, axis=1))))
+    data = calibration_data(records, sensor_clock_offset - tau)
+    fit = identify_load_lstsq(data.tcp2base, data.forces_sensor, sensor2tcp)
     return LatencyCalibration(
         load=fit.load,
         latency=tau,
-        rms_residual=rms,
-        samples_used=int(forces.shape[0]),
+        rms_residual=fit.rms,
+        samples_used=fit.n_samples,
         seconds=time.perf_counter() - t0,
     )
 
@@ -236,7 +221,7 @@ def rotation_samples(
             "(check sensor_clock_offset)"
         )
     poses = traj.interpolate(t)
-    reaction = load.compensate(poses, record.wrench[keep, :3], sensor2tcp)
+    reaction = load.compensate(record.wrench[keep, :3], poses, sensor2tcp)
     first = record.tcp2base[0]
     rel = np.einsum("ji,njk->nik", first[:3, :3], poses[:, :3, :3])
     angle = Rotation.from_matrix(rel).as_rotvec()[:, _AXIS_INDEX[axis]]

@@ -1,0 +1,135 @@
+"""The improved estimator against logs synthesised from the paper's force model."""
+
+import math
+
+import numpy as np
+import pytest
+
+from normal_align.improved import (
+    ImprovedConfig,
+    calibrate_load_and_latency,
+    estimate_rotation_improved,
+    rotation_samples,
+)
+from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
+
+DEG = math.pi / 180
+
+
+def partial_error(est, normal):
+    col = 0 if est.kind == "out_of_plane" else 1
+    a = est.tcp2base[:3, col]
+    proj = normal - (normal @ a) * a
+    proj /= np.linalg.norm(proj)
+    return math.acos(np.clip(-est.tcp2base[:3, 2] @ proj, -1, 1))
+
+
+def run(cfg, seed):
+    log = synthesize_log(cfg, seed=seed)
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
+    ests = [
+        estimate_rotation_improved(
+            log.rotation(k), cal.load, log.sensor2tcp, log.sensor_clock_offset, cal.latency
+        )
+        for k in ("out_of_plane", "in_plane")
+    ]
+    return log, cal, ests
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.12])
+def test_latency_and_load_recovered_in_free_air(latency):
+    cfg = SyntheticLogConfig(latency=latency, rotations=("free_air",))
+    log = synthesize_log(cfg, seed=2)
+    cal = calibrate_load_and_latency(list(log.rotations), log.sensor2tcp, log.sensor_clock_offset)
+    assert cal.latency == pytest.approx(latency, abs=0.008)
+    np.testing.assert_allclose(cal.load.weight_base, cfg.weight_base, atol=0.02)
+    np.testing.assert_allclose(cal.load.offset_sensor, cfg.offset_sensor, atol=0.02)
+    assert cal.rms_residual < 0.08  # noise 0.05 N + vibration 0.04 N amplitude
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},  # the paper's Fig. 5 case, 50 ms latency below
+        {"theta_in": 10 * DEG, "out_of_plane_range": (-5 * DEG, 10 * DEG)},
+        {"angular_velocity": 0.075, "latency": 0.2},
+        {"lateral_gain": 0.6},  # tissue shear: F_a < F_c
+        {"probe": "convex", "normal_base": (0.0, -math.sin(15 * DEG), math.cos(15 * DEG))},
+    ],
+)
+def test_improved_within_0p2_deg_of_truth(changes):
+    cfg = SyntheticLogConfig(latency=0.05).with_(**changes)
+    for seed in (0, 1):
+        log, _, ests = run(cfg, seed)
+        for est in ests:
+            assert est.quality.verdict == "ok", est.quality.reasons
+            assert partial_error(est, log.true_normal_base) < 0.2 * DEG
+
+
+def test_back_and_forth_cancels_friction_bias():
+    fast = {
+        "angular_velocity": 0.1,
+        "out_of_plane_range": (-8 * DEG, 8 * DEG),
+        "in_plane_range": (-8 * DEG, 8 * DEG),
+        "friction_bias": 0.1,
+    }
+    one_way = SyntheticLogConfig(**fast)
+    both = one_way.with_(back_and_forth=True)
+    log1, _, est1 = run(one_way, 4)
+    log2, _, est2 = run(both, 4)
+    # One way: the friction bias shifts the crossing by about bias / F_c = 0.02 rad.
+    assert partial_error(est1[0], log1.true_normal_base) > 0.6 * DEG
+    assert est2[0].details["direction_bias_fitted"] is True
+    assert est2[0].details["direction_bias_b"] == pytest.approx(-0.1 / 5.0, rel=0.2)
+    for est in est2:
+        assert partial_error(est, log2.true_normal_base) < 0.2 * DEG
+
+
+def test_zero_crossing_outside_the_range_asks_for_a_repeat():
+    cfg = SyntheticLogConfig(out_of_plane_range=(4 * DEG, 15 * DEG), rotations=("free_air", "out_of_plane"))
+    log = synthesize_log(cfg, seed=0)
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
+    est = estimate_rotation_improved(
+        log.rotation("out_of_plane"), cal.load, log.sensor2tcp, log.sensor_clock_offset
+    )
+    assert est.quality.verdict == "repeat"
+    assert any("not inside the swept range" in r for r in est.quality.reasons)
+
+
+def test_lost_contact_asks_for_a_repeat():
+    cfg = SyntheticLogConfig(force_setpoint=0.3, force_fluctuation=0.0)
+    log, _, ests = run(cfg, 0)
+    assert ests[0].quality.verdict == "repeat"
+    assert any("in contact" in r for r in ests[0].quality.reasons)
+
+
+def test_angle_is_read_from_poses():
+    cfg = SyntheticLogConfig(rotations=("free_air", "out_of_plane"))
+    log, cal, _ = synthesize_log(cfg, seed=0), None, None
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
+    s = rotation_samples(log.rotation("out_of_plane"), cal.load, log.sensor2tcp,
+                         log.sensor_clock_offset, cal.latency)
+    span = cfg.out_of_plane_range[1] - cfg.out_of_plane_range[0]
+    assert s.angle.max() - s.angle.min() == pytest.approx(span, abs=0.5 * DEG)
+    assert np.median(s.speed[len(s.speed) // 3: 2 * len(s.speed) // 3]) == pytest.approx(0.025, rel=0.02)
+    assert np.all(np.diff(s.time) > 0)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="fit_direction_bias: expected"):
+        ImprovedConfig(fit_direction_bias="sometimes")
+    with pytest.raises(ValueError, match="f_scale: expected > 0"):
+        ImprovedConfig(f_scale=0.0)
+    with pytest.raises(ValueError, match="need at least one free-air rotation"):
+        calibrate_load_and_latency([], np.eye(4))
+
+
+def test_clock_offset_error_is_reported():
+    log = synthesize_log(SyntheticLogConfig(rotations=("free_air", "out_of_plane")), seed=0)
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
+    with pytest.raises(ValueError, match="overlap the pose stream"):
+        estimate_rotation_improved(log.rotation("out_of_plane"), cal.load, log.sensor2tcp, 0.0)
