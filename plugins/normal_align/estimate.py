@@ -99,28 +99,31 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
 
 def estimate_rotation(
     record: RotationRecord,
-    log: AlignmentLog,
     calibration: Calibration,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float = 0.0,
     method: str = "improved",
 ) -> RotationEstimate:
-    """One contact rotation with the chosen method."""
+    """One contact rotation with the chosen method.
+
+    Parameters
+    ----------
+    record : RotationRecord
+    calibration : Calibration
+    sensor2tcp : (4, 4) float
+    sensor_clock_offset : float, s
+        ``robot_time = sensor_time + offset``.
+    method : {"paper", "improved", "reaction-force", "min-force"}
+    """
+    args = (record, calibration.load, sensor2tcp, sensor_clock_offset)
     if method == "improved":
-        return estimate_rotation_improved(
-            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset,
-            calibration.latency, ImprovedConfig(),
-        )
+        return estimate_rotation_improved(*args, calibration.latency, ImprovedConfig())
     if method == "paper":
-        return estimate_rotation_paper(
-            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset, PaperConfig()
-        )
+        return estimate_rotation_paper(*args, PaperConfig())
     if method == "reaction-force":
-        return estimate_rotation_reaction_force(
-            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset
-        )
+        return estimate_rotation_reaction_force(*args)
     if method == "min-force":
-        return estimate_rotation_min_force(
-            record, calibration.load, log.sensor2tcp, log.sensor_clock_offset
-        )
+        return estimate_rotation_min_force(*args)
     raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
 
 
@@ -260,7 +263,9 @@ def estimate_normal(
     for kind in ("out_of_plane", "in_plane"):
         if log.has(kind):
             say(f"estimating {kind} rotation")
-            estimates[kind] = estimate_rotation(log.rotation(kind), log, cal, method)
+            estimates[kind] = estimate_rotation(
+                log.rotation(kind), cal, log.sensor2tcp, log.sensor_clock_offset, method
+            )
     if not estimates:
         raise ValueError("log has no out_of_plane or in_plane rotation to estimate from")
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), method)

@@ -1,0 +1,101 @@
+"""normal_align as a usacq plugin: align the probe before every sweep.
+
+Registered in ``pyproject.toml`` under the ``usacq.plugins`` entry-point group.
+Settings (``[plugins.normal_align]`` in the session configuration)::
+
+    method = "improved"       # or "paper", "reaction-force", "min-force"
+    protocol = "fast"         # "fast" (ours), "paper" (published), "default"
+    force = 5.0               # N
+    tilt_deg = 0.0            # requested tilt theta_t from the normal
+    tilt_axis = "x"           # "x": out of the image plane, "y": in it
+    lift = 0.03               # m, lift for the free-air calibration when none is stored
+
+The free-air calibration is done once per session (lifting the probe off the
+tissue along ``-z_tcp``) and reused; the session may also provide one in
+``context.extras["normal_align.calibration"]``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+from normal_align.procedure import AlignmentProtocol, align, calibrate_in_free_air
+from usacq.io.alignment_log import write_alignment_log
+
+__all__ = ["NormalAlignPlugin"]
+
+_SETTINGS = {"method", "protocol", "force", "tilt_deg", "tilt_axis", "lift", "max_repeats"}
+
+
+class NormalAlignPlugin:
+    """Plugin object; hooks are called by :class:`usacq.plugins.PluginHost`."""
+
+    name = "normal_align"
+
+    def __init__(self) -> None:
+        self._calibration: Any = None
+        self._free_air: tuple[Any, ...] = ()
+        self.alignments = 0
+
+    @staticmethod
+    def protocol_from_settings(settings: dict[str, Any]) -> AlignmentProtocol:
+        unknown = set(settings) - _SETTINGS
+        if unknown:
+            raise ValueError(
+                f"plugins.normal_align: unknown setting(s) {sorted(unknown)}; "
+                f"known: {sorted(_SETTINGS)}"
+            )
+        kind = settings.get("protocol", "fast")
+        makers = {"fast": AlignmentProtocol.fast, "paper": AlignmentProtocol.paper,
+                  "default": AlignmentProtocol}
+        if kind not in makers:
+            raise ValueError(f"plugins.normal_align.protocol: expected one of {sorted(makers)}, got {kind!r}")
+        changes: dict[str, Any] = {}
+        if "method" in settings:
+            changes["method"] = str(settings["method"])
+        if "force" in settings:
+            changes["force"] = float(settings["force"])
+        if "tilt_deg" in settings:
+            changes["tilt"] = math.radians(float(settings["tilt_deg"]))
+        if "tilt_axis" in settings:
+            changes["tilt_axis"] = str(settings["tilt_axis"])
+        if "max_repeats" in settings:
+            changes["max_repeats"] = int(settings["max_repeats"])
+        return makers[kind](**changes)
+
+    def before_sweep(self, context: Any) -> None:
+        settings = dict(context.settings.get(self.name, {}))
+        proto = self.protocol_from_settings(settings)
+        ex = context.extras
+        probe, s2t, t2f = ex["probe"], ex["sensor2tcp"], ex["tcp2flange"]
+        offset = float(ex.get("sensor_clock_offset", 0.0))
+        robot, sensor = context.robot, context.sensor
+        if "normal_align.calibration" in ex:
+            self._calibration = ex["normal_align.calibration"]
+        if self._calibration is None:
+            lift = float(settings.get("lift", 0.03))
+            robot.exit_force_mode()
+            robot.move_linear(np.array([0.0, 0.0, -lift]), 0.02)
+            self._calibration, self._free_air = calibrate_in_free_air(
+                robot, sensor, ex["probe"], s2t, t2f, offset,
+                method="improved" if proto.method == "improved" else "lstsq",
+            )
+            robot.move_linear(np.array([0.0, 0.0, lift * 0.9]), 0.02)
+        outcome = align(
+            robot, sensor, self._calibration, probe, s2t, t2f, proto, offset,
+            free_air_records=self._free_air,
+            true_normal_base=ex.get("true_normal_base"),
+            source=str(ex.get("source", "session")),
+            on_progress=ex.get("progress"),
+        )
+        self.alignments += 1
+        result: dict[str, Any] = {"outcome": outcome}
+        if context.output_dir:
+            path = os.path.join(context.output_dir, f"alignment_{self.alignments:03d}.h5")
+            write_alignment_log(path, outcome.log)
+            result["log_path"] = path
+        context.results[self.name] = result

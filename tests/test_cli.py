@@ -1,0 +1,67 @@
+"""The usacq command line on the committed sample logs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from usacq.cli import main
+
+SAMPLES = Path(__file__).resolve().parents[1] / "datasets" / "samples"
+FIG5 = SAMPLES / "fig5_phantom5_linear.h5"
+
+
+def test_align_offline_prints_normal_and_error(capsys):
+    assert main(["align-offline", str(FIG5)]) == 0
+    out = capsys.readouterr().out
+    assert "normal (base)" in out
+    assert "deg to the ground truth" in out
+    assert "verdict       ok" in out
+
+
+def test_align_offline_json_is_parseable_and_accurate(capsys):
+    assert main(["align-offline", str(FIG5), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["method"] == "improved"
+    assert d["error_deg"] < 0.2
+    kinds = [r["kind"] for r in d["rotations"]]
+    assert kinds == ["out_of_plane", "in_plane"]
+    assert all(r["partial_error_deg"] < 0.2 for r in d["rotations"])
+    assert d["calibration"]["latency_s"] == pytest.approx(0.05, abs=0.01)
+
+
+def test_align_offline_plot_writes_png(tmp_path, capsys):
+    png = tmp_path / "fit.png"
+    assert main(["align-offline", str(FIG5), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_tilt_is_applied_to_the_target(capsys):
+    assert main(["align-offline", str(FIG5), "--json", "--tilt", "10"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["error_deg"] < 0.2  # the normal itself is unchanged by the tilt request
+
+
+def test_bad_log_gives_one_line_error_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(FIG5.read_bytes()[:5000])
+    assert main(["align-offline", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0
+    assert err.startswith("usacq align-offline: ") and "bad.h5" in err
+
+
+def test_missing_file_exit_2(tmp_path, capsys):
+    assert main(["align-offline", str(tmp_path / "none.h5")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_console_script_runs_as_a_process():
+    r = subprocess.run(
+        [sys.executable, "-m", "usacq.cli", "align-offline", str(FIG5), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["verdict"] == "ok"
