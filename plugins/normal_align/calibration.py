@@ -317,7 +317,7 @@ def identify_load_lstsq(
             f"(singular values of the eq. 16 system {sv[0]:.3g} .. {sv[-1]:.3g}); "
             "rotate about at least two axes"
         )
-    load = LoadModel(x[:3], x[3:])
+    load = LoadModel(np.asarray(x[:3], dtype=np.float64), np.asarray(x[3:], dtype=np.float64))
     fit, rms = _summary(r_sb, f, load)
     return LoadIdentification(
         load=load,

@@ -295,7 +295,7 @@ def kalman_filter(
     n, m = z2.shape
     x = z2[0].copy() if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1).copy()
     if x.shape != (m,) or not np.all(np.isfinite(x)):
-        raise ValueError(f"x0: expected {m} finite value(s), got shape {np.shape(x0)}")
+        raise ValueError(f"x0: expected {m} finite value(s), got shape {x.shape}")
     gains = kalman_gains(n, q, r, p0)
     out = np.empty_like(z2)
     # Transient: the gain still changes (a few samples when q >> r).
@@ -327,7 +327,7 @@ def kalman_filter_reference(
     q, r = _check_noise(q, r)
     x = z2[0].copy() if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1)
     if x.shape != (m,):
-        raise ValueError(f"x0: expected {m} value(s), got shape {np.shape(x0)}")
+        raise ValueError(f"x0: expected {m} value(s), got shape {x.shape}")
     kf = KalmanFilter(dim_x=m, dim_z=m)
     kf.F = np.eye(m)
     kf.H = np.eye(m)
@@ -408,10 +408,15 @@ def psd_cutoff(
     the one-sided spectrum 0 .. ``fs/2``.  The result is a frequency bin of that
     spectrum (resolution ``fs / n`` for the periodogram).
 
-    Note that the answer depends strongly on the detrending: for a slow fan rotation
-    plus white sensor noise, removing only the mean leaves the force ramp, which puts
-    almost all the energy in the first bins (cut-off ~0.1 Hz); removing a line leaves
-    mostly white noise (cut-off near ``0.86 fs/2``).
+    The answer is fragile on a fan rotation.  The slow part of the force (a ramp)
+    is not periodic over the record, so its boxcar periodogram leaks as ``1/f^2``: a
+    clean 17.5 s ramp at 83 Hz reaches 86 % only at 0.23 Hz, four bins up.  White
+    noise spreads evenly to ``fs/2``, so once its variance is more than a few percent
+    of the slow part's, the 86 % point jumps to tens of Hz; removing a line
+    (``detrend="linear"``) leaves mostly noise and gives ~0.86 ``fs/2``.  On the
+    measured (uncompensated) lateral force, where weight and contact force partly
+    cancel, the rule gave anything from 1 to 28 Hz across noise seeds in our tests.
+    :class:`normal_align.paper.PaperConfig` therefore clamps it.
 
     Parameters
     ----------
