@@ -1,0 +1,1025 @@
+"""Lossless OpenIGTLink transport over TCP: :class:`Client` and :class:`Server`.
+
+Why not pyigtl's ``OpenIGTLinkClient`` / ``OpenIGTLinkServer``: they keep only the
+latest message per device (a dictionary), their outgoing ``deque(maxlen=100)``
+silently drops the oldest message, they never check the CRC, the server installs
+SIGINT/SIGTERM handlers and starts threads in its constructor, and both poll with
+``sleep``.  This module keeps every message instead.
+
+Guarantees
+----------
+* Every message read from a connection is delivered to ``receive()`` in the order
+  it was sent, or its loss is counted in :class:`LinkStats` (and logged): a CRC
+  mismatch (``rx_crc_errors``), content that does not decode
+  (``rx_decode_errors``), or a full receive queue under a dropping policy
+  (``rx_dropped``).  ``ReceivedMessage.sequence`` numbers every message read on a
+  connection, so a gap shows where one was lost.
+* With the default receive policy ``"block"`` nothing is dropped: when the queue is
+  full the connection stops reading, TCP's window fills, and the peer's sender
+  blocks (back-pressure).
+* ``send()`` blocks while the connection's bounded send queue is full and raises
+  :class:`SendTimeoutError` after its timeout.  Messages still queued when a
+  connection closes are counted in ``tx_dropped`` (never resent: a stale robot
+  command or image is worse than none).  TCP gives no acknowledgement: bytes
+  written but not yet read by the peer when a connection breaks are lost
+  unnoticed; OpenIGTLink has no message-level acknowledgement to detect that.
+* The CRC64 of every body is checked.  A header that is malformed, announces a
+  body above ``max_body_size`` (never allocated) or a stream that ends or stalls
+  mid-message closes that one connection with a :class:`~usacq.igtl.framing.ProtocolError`;
+  a server keeps serving its other clients and accepting new ones.
+* Nothing starts on construction: threads start in ``start()`` (or ``with``) and
+  stop in ``close()``; no signal handlers are installed.
+
+Threads: each connection has one reader and one writer thread on a blocking
+socket; a client has one supervisor thread that connects and reconnects with
+exponential backoff; a server has one accept thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields
+from typing import Generic, Literal, TypeVar
+
+from usacq.igtl.codec import Content, Message, decode_body, encode_message
+from usacq.igtl.framing import (
+    DEFAULT_PORT,
+    HEADER_SIZE,
+    CrcMismatchError,
+    DecodeError,
+    ProtocolError,
+    TruncatedMessageError,
+    unpack_header,
+)
+
+__all__ = [
+    "DEFAULT_MAX_BODY_SIZE",
+    "Client",
+    "ConnectionClosedError",
+    "LinkStats",
+    "NotConnectedError",
+    "ReceivePolicy",
+    "ReceivedMessage",
+    "SendTimeoutError",
+    "Server",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Default largest body accepted: 64 MiB (a 512 x 512 x 128 int16 volume).
+DEFAULT_MAX_BODY_SIZE = 64 * 1024 * 1024
+
+#: What a full receive queue does with the next message: ``"block"`` stops reading
+#: (lossless, back-pressure to the sender), ``"drop_oldest"`` / ``"drop_newest"``
+#: discard one and count it in ``rx_dropped``.
+ReceivePolicy = Literal["block", "drop_oldest", "drop_newest"]
+_POLICIES = ("block", "drop_oldest", "drop_newest")
+
+Peer = tuple[str, int]
+T = TypeVar("T")
+
+
+class ConnectionClosedError(ConnectionError):
+    """The connection (or the client/server) is closed and nothing is left to receive.
+
+    Attributes
+    ----------
+    reason : BaseException or None
+        What closed it (a :class:`~usacq.igtl.framing.ProtocolError`, an ``OSError``),
+        or None for an orderly close.
+    """
+
+    def __init__(self, text: str, reason: BaseException | None = None) -> None:
+        super().__init__(text if reason is None else f"{text}: {reason}")
+        self.reason = reason
+
+
+class NotConnectedError(ConnectionError):
+    """A client had no connection within the send timeout."""
+
+
+class SendTimeoutError(TimeoutError):
+    """The send queue stayed full for the whole timeout (the peer is not reading)."""
+
+
+@dataclass(frozen=True)
+class ReceivedMessage:
+    """One message as received.
+
+    Attributes
+    ----------
+    type : str
+        Message type (``"IMAGE"``, ``"TRANSFORM"``, ...).
+    device_name : str
+    timestamp : float
+        Seconds since 1970 on the sender's clock (0.0 = the sender left it unused).
+    content : Image | Transform | String | Points | Sensor | RawContent
+        Decoded content; image pixels are read-only views of the receive buffer.
+    metadata : mapping of str to str
+        Header version 2 metadata (empty for version 1).
+    header_version : int
+    message_id : int
+    body_size : int
+        Bytes of body on the wire.
+    crc : int
+        CRC64 from the header (it matched the body).
+    receive_time : float
+        ``time.time()`` when the last byte of the message was read.
+    sequence : int
+        0-based index of this message among all messages read on its connection
+        (lost ones included, so gaps reveal losses).
+    peer : (str, int)
+        Address of the sender.
+    """
+
+    type: str
+    device_name: str
+    timestamp: float
+    content: Content
+    metadata: Mapping[str, str]
+    header_version: int
+    message_id: int
+    body_size: int
+    crc: int
+    receive_time: float
+    sequence: int
+    peer: Peer
+
+    @property
+    def message(self) -> Message:
+        """The same message, ready to be sent on (e.g. forwarded to Slicer)."""
+        return Message(
+            self.device_name,
+            self.content,
+            self.timestamp,
+            self.metadata,
+            self.header_version,
+            self.message_id,
+        )
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters of a connection, client or server (a snapshot).
+
+    Attributes
+    ----------
+    rx_messages, rx_bytes : int
+        Messages put in the receive queue, and their bytes (header included).
+    rx_dropped : int
+        Discarded by a dropping receive policy, or pending when it closed.
+    rx_crc_errors, rx_decode_errors : int
+        Discarded because the CRC did not match / the content did not decode.
+    tx_messages, tx_bytes : int
+        Messages written to the socket, and their bytes.
+    tx_dropped : int
+        Queued for sending but not written when the connection closed.
+    connects, disconnects : int
+    protocol_errors : int
+        Connections closed because the stream was malformed, oversize or truncated.
+    last_error : str or None
+        Text of the most recent error of any kind.
+    """
+
+    rx_messages: int = 0
+    rx_bytes: int = 0
+    rx_dropped: int = 0
+    rx_crc_errors: int = 0
+    rx_decode_errors: int = 0
+    tx_messages: int = 0
+    tx_bytes: int = 0
+    tx_dropped: int = 0
+    connects: int = 0
+    disconnects: int = 0
+    protocol_errors: int = 0
+    last_error: str | None = None
+
+    @property
+    def rx_lost(self) -> int:
+        """Messages read from the wire but not delivered."""
+        return self.rx_dropped + self.rx_crc_errors + self.rx_decode_errors
+
+
+_COUNTER_NAMES = tuple(f.name for f in fields(LinkStats) if f.name != "last_error")
+
+
+class _Counters:
+    """Thread-safe mutable counters; each update also goes to the parent's."""
+
+    def __init__(self, parent: _Counters | None = None) -> None:
+        self._lock = threading.Lock()
+        self._values = dict.fromkeys(_COUNTER_NAMES, 0)
+        self._last_error: str | None = None
+        self._parent = parent
+
+    def add(self, name: str, amount: int = 1) -> None:
+        with self._lock:
+            self._values[name] += amount
+        if self._parent is not None:
+            self._parent.add(name, amount)
+
+    def error(self, text: str, name: str | None = None) -> None:
+        with self._lock:
+            self._last_error = text
+            if name is not None:
+                self._values[name] += 1
+        if self._parent is not None:
+            self._parent.error(text, name)
+
+    def snapshot(self) -> LinkStats:
+        with self._lock:
+            return LinkStats(**self._values, last_error=self._last_error)
+
+
+class _Closed(Exception):
+    """Internal: the queue was closed."""
+
+
+class _BoundedQueue(Generic[T]):
+    """A deque with a bound, a full-queue policy, ``join`` and ``close``."""
+
+    def __init__(self, maxsize: int, policy: str) -> None:
+        if maxsize < 1:
+            raise ValueError(f"queue size: expected >= 1, got {maxsize!r}")
+        if policy not in _POLICIES:
+            raise ValueError(f"queue policy: expected one of {_POLICIES}, got {policy!r}")
+        self._maxsize = maxsize
+        self._policy = policy
+        self._items: deque[T] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self._unfinished = 0
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def put(
+        self,
+        item: T,
+        timeout: float | None = None,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> int:
+        """Append; return how many items the policy dropped (0 or 1).
+
+        Raises ``TimeoutError`` (policy "block", still full after ``timeout``) or
+        ``_Closed`` (closed, or ``cancelled()`` turned true while waiting; see
+        :meth:`wake`).
+        """
+        with self._cond:
+            if self._closed:
+                raise _Closed
+            if len(self._items) >= self._maxsize:
+                if self._policy == "drop_newest":
+                    return 1
+                if self._policy == "drop_oldest":
+                    self._items.popleft()
+                    self._items.append(item)
+                    self._cond.notify_all()
+                    return 1
+
+                def done() -> bool:
+                    stop = self._closed or (cancelled is not None and cancelled())
+                    return stop or len(self._items) < self._maxsize
+
+                if not self._cond.wait_for(done, timeout):
+                    raise TimeoutError
+                if self._closed or (cancelled is not None and cancelled()):
+                    raise _Closed
+            self._items.append(item)
+            self._unfinished += 1
+            self._cond.notify_all()
+            return 0
+
+    def get(self, timeout: float | None = None) -> T:
+        """Pop the oldest; ``TimeoutError`` if none in time, ``_Closed`` if closed and empty."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items or self._closed, timeout):
+                raise TimeoutError
+            if not self._items:
+                raise _Closed
+            item = self._items.popleft()
+            self._cond.notify_all()
+            return item
+
+    def drain(self) -> list[T]:
+        """Pop everything queued now."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            self._unfinished -= len(items)
+            self._cond.notify_all()
+            return items
+
+    def task_done(self) -> None:
+        with self._cond:
+            self._unfinished -= 1
+            self._cond.notify_all()
+
+    def join(self, timeout: float | None) -> bool:
+        """Wait until every put item was taken and marked done (or the queue closed)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._unfinished <= 0 or self._closed, timeout)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def wake(self) -> None:
+        """Make waiting ``put`` calls re-check their ``cancelled`` predicate."""
+        with self._cond:
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        with self._cond:
+            return self._closed
+
+
+def _wait_readable(sock: socket.socket, timeout: float) -> bool:
+    """True when ``sock`` has data (or EOF) within ``timeout`` s."""
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        poller.register(sock, select.POLLIN)
+        return bool(poller.poll(timeout * 1000.0))
+    ready, _, _ = select.select([sock], [], [], timeout)
+    return bool(ready)
+
+
+def _configure(sock: socket.socket) -> None:
+    sock.settimeout(None)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (("TCP_KEEPIDLE", 5), ("TCP_KEEPINTVL", 2), ("TCP_KEEPCNT", 3)):
+        if hasattr(socket, name):
+            sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+
+
+def _check_options(
+    max_body_size: int, receive_queue_size: int, receive_policy: str, send_queue_size: int
+) -> None:
+    if max_body_size < 0:
+        raise ValueError(f"max_body_size: expected >= 0 bytes, got {max_body_size!r}")
+    if receive_queue_size < 1 or send_queue_size < 1:
+        raise ValueError(
+            f"queue sizes: expected >= 1, got receive {receive_queue_size!r}, "
+            f"send {send_queue_size!r}"
+        )
+    if receive_policy not in _POLICIES:
+        raise ValueError(f"receive_policy: expected one of {_POLICIES}, got {receive_policy!r}")
+
+
+class _Connection:
+    """One connected socket: a reader thread, a writer thread, a bounded send queue."""
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        peer: Peer,
+        receive_queue: _BoundedQueue[ReceivedMessage],
+        counters: _Counters,
+        *,
+        max_body_size: int,
+        send_queue_size: int,
+        stall_timeout: float | None,
+        on_closed: Callable[[_Connection], None] | None = None,
+    ) -> None:
+        self.sock = sock
+        self.peer = peer
+        self.counters = counters
+        self.error: BaseException | None = None
+        self.closed = threading.Event()
+        self._rx = receive_queue
+        self._tx: _BoundedQueue[bytes | bytearray] = _BoundedQueue(send_queue_size, "block")
+        self._max_body_size = max_body_size
+        self._stall_timeout = stall_timeout
+        self._on_closed = on_closed
+        self._lock = threading.Lock()
+        self._finishing = False
+        self._threads_left = 2
+        self._threads = [
+            threading.Thread(target=self._read_loop, name=f"igtl-read-{peer}", daemon=True),
+            threading.Thread(target=self._write_loop, name=f"igtl-write-{peer}", daemon=True),
+        ]
+
+    def start(self) -> None:
+        for thread in self._threads:
+            thread.start()
+
+    # ------------------------------------------------------------------ sending
+    def send_frame(self, frame: bytes | bytearray, timeout: float | None) -> None:
+        try:
+            self._tx.put(frame, timeout)
+        except TimeoutError:
+            raise SendTimeoutError(
+                f"send queue to {self.peer} still full after {timeout} s (peer not reading)"
+            ) from None
+        except _Closed:
+            raise ConnectionClosedError(
+                f"connection to {self.peer} is closed", self.error
+            ) from None
+
+    def flush(self, timeout: float | None) -> bool:
+        return self._tx.join(timeout)
+
+    def _write_loop(self) -> None:
+        try:
+            while True:
+                try:
+                    frame = self._tx.get()
+                except _Closed:
+                    break
+                try:
+                    self.sock.sendall(frame)
+                except OSError as exc:
+                    self.counters.add("tx_dropped")
+                    self._finish(None if self._finishing else exc)
+                    break
+                finally:
+                    self._tx.task_done()
+                self.counters.add("tx_messages")
+                self.counters.add("tx_bytes", len(frame))
+        finally:
+            self._thread_exited()
+
+    # ---------------------------------------------------------------- receiving
+    def _read_exact(self, view: memoryview, at_boundary: bool, what: str) -> bool:
+        """Fill ``view``; False on a clean end of stream before its first byte."""
+        got = 0
+        while got < len(view):
+            if (got or not at_boundary) and self._stall_timeout is not None:
+                if not _wait_readable(self.sock, self._stall_timeout):
+                    raise TruncatedMessageError(
+                        f"stream from {self.peer} stalled for {self._stall_timeout} s after "
+                        f"{got} of {len(view)} bytes of {what}"
+                    )
+            n = self.sock.recv_into(view[got:])
+            if n == 0:
+                if got == 0 and at_boundary:
+                    return False
+                raise TruncatedMessageError(
+                    f"{self.peer} closed the connection after {got} of {len(view)} bytes of {what}"
+                )
+            got += n
+        return True
+
+    def _read_loop(self) -> None:
+        error: BaseException | None = None
+        sequence = 0
+        try:
+            while True:
+                head = bytearray(HEADER_SIZE)
+                if not self._read_exact(memoryview(head), True, "a header"):
+                    break
+                header = unpack_header(head, self._max_body_size)
+                body = bytearray(header.body_size)
+                what = f"the {header.type} body from device {header.device_name!r}"
+                self._read_exact(memoryview(body), False, what)
+                receive_time = time.time()
+                index, sequence = sequence, sequence + 1
+                try:
+                    message = decode_body(header, body)
+                except CrcMismatchError as exc:
+                    logger.warning("dropped message #%d from %s: %s", index, self.peer, exc)
+                    self.counters.error(str(exc), "rx_crc_errors")
+                    continue
+                except DecodeError as exc:
+                    logger.warning("dropped message #%d from %s: %s", index, self.peer, exc)
+                    self.counters.error(str(exc), "rx_decode_errors")
+                    continue
+                record = ReceivedMessage(
+                    type=header.type,
+                    device_name=header.device_name,
+                    timestamp=header.timestamp,
+                    content=message.content,
+                    metadata=message.metadata,
+                    header_version=header.version,
+                    message_id=message.message_id,
+                    body_size=header.body_size,
+                    crc=header.crc,
+                    receive_time=receive_time,
+                    sequence=index,
+                    peer=self.peer,
+                )
+                try:
+                    dropped = self._rx.put(record, cancelled=lambda: self._finishing)
+                except _Closed:
+                    self.counters.add("rx_dropped")
+                    break
+                if dropped:
+                    self.counters.error(
+                        f"receive queue full, policy dropped a message from {self.peer}",
+                        "rx_dropped",
+                    )
+                self.counters.add("rx_messages")
+                self.counters.add("rx_bytes", HEADER_SIZE + header.body_size)
+        except ProtocolError as exc:
+            error = exc
+        except OSError as exc:
+            error = exc
+        finally:
+            self._finish(None if self._finishing else error)
+            self._thread_exited()
+
+    # ------------------------------------------------------------------ closing
+    def _finish(self, error: BaseException | None) -> None:
+        """First call wins: record why, wake both threads."""
+        with self._lock:
+            if self._finishing:
+                return
+            self._finishing = True
+            self.error = error
+        if error is not None:
+            name = "protocol_errors" if isinstance(error, ProtocolError) else None
+            self.counters.error(f"connection {self.peer}: {error}", name)
+            logger.warning("closing connection %s: %s", self.peer, error)
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self._tx.close()
+        self._rx.wake()
+        pending = self._tx.drain()
+        if pending:
+            self.counters.add("tx_dropped", len(pending))
+
+    def _thread_exited(self) -> None:
+        with self._lock:
+            self._threads_left -= 1
+            last = self._threads_left == 0
+        if not last:
+            return
+        self.sock.close()
+        self.counters.add("disconnects")
+        if self._on_closed is not None:
+            self._on_closed(self)
+        self.closed.set()
+
+    def close(self, timeout: float | None = 2.0) -> None:
+        """Flush what is queued (up to ``timeout``), then close."""
+        if not self._finishing:
+            self.flush(timeout)
+        self._finish(None)
+        if threading.current_thread() not in self._threads:
+            self.closed.wait(timeout)
+
+
+def _deadline_left(deadline: float | None) -> float | None:
+    return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+
+class _Endpoint:
+    """What Client and Server share: the receive queue and the counters."""
+
+    def __init__(self, receive_queue_size: int, receive_policy: str) -> None:
+        self._rx: _BoundedQueue[ReceivedMessage] = _BoundedQueue(receive_queue_size, receive_policy)
+        self._counters = _Counters()
+        self._end_reason: BaseException | None = None
+        self._end_text = "closed"
+
+    def receive(self, timeout: float | None = None) -> ReceivedMessage:
+        """The next message, oldest first.
+
+        Parameters
+        ----------
+        timeout : float, s, optional
+            Wait at most this long; None waits until a message arrives or the
+            endpoint closes.
+
+        Raises
+        ------
+        TimeoutError
+            Nothing arrived within ``timeout``.
+        ConnectionClosedError
+            Closed and everything received before has been returned; ``reason``
+            says why (e.g. a truncated message).
+        """
+        try:
+            return self._rx.get(timeout)
+        except TimeoutError:
+            raise TimeoutError(f"no message within {timeout} s") from None
+        except _Closed:
+            raise ConnectionClosedError(self._end_text, self._end_reason) from None
+
+    def drain(self) -> list[ReceivedMessage]:
+        """Every message received so far and not yet returned, oldest first (no waiting)."""
+        return self._rx.drain()
+
+    def pending(self) -> int:
+        """Number of received messages waiting in the queue."""
+        return len(self._rx)
+
+    def stats(self) -> LinkStats:
+        """Counters summed over all connections so far."""
+        return self._counters.snapshot()
+
+
+class Client(_Endpoint):
+    """OpenIGTLink client with reconnection and exponential backoff.
+
+    Parameters
+    ----------
+    host : str
+    port : int
+        18944 by default (Slicer, PLUS).
+    reconnect : bool
+        Reconnect after a failed connect or a lost connection, waiting
+        ``backoff_initial`` s, then twice as long each failure up to
+        ``backoff_max`` s.  When False, the first disconnect ends the client:
+        ``receive()`` returns what arrived, then raises ConnectionClosedError.
+    connect_timeout : float, s
+    backoff_initial, backoff_max : float, s
+    max_body_size : int, bytes
+        Larger bodies close the connection with BodyTooLargeError, unallocated.
+    receive_queue_size : int
+        Messages held for ``receive()``; kept across reconnections.
+    receive_policy : {"block", "drop_oldest", "drop_newest"}
+    send_queue_size : int
+        Frames queued per connection before ``send()`` blocks.
+    stall_timeout : float or None, s
+        A message whose bytes stop arriving for this long closes the connection.
+
+    Examples
+    --------
+    >>> with Client("127.0.0.1", 18944) as client:  # doctest: +SKIP
+    ...     client.wait_connected(5.0)
+    ...     frame = client.receive(timeout=1.0)
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        *,
+        reconnect: bool = True,
+        connect_timeout: float = 2.0,
+        backoff_initial: float = 0.05,
+        backoff_max: float = 2.0,
+        max_body_size: int = DEFAULT_MAX_BODY_SIZE,
+        receive_queue_size: int = 128,
+        receive_policy: ReceivePolicy = "block",
+        send_queue_size: int = 32,
+        stall_timeout: float | None = 10.0,
+    ) -> None:
+        _check_options(max_body_size, receive_queue_size, receive_policy, send_queue_size)
+        if not 0 < backoff_initial <= backoff_max:
+            raise ValueError(
+                f"backoff: expected 0 < initial <= max, got {backoff_initial!r}, {backoff_max!r}"
+            )
+        super().__init__(receive_queue_size, receive_policy)
+        self.host = host
+        self.port = int(port)
+        self._reconnect = reconnect
+        self._connect_timeout = connect_timeout
+        self._backoff = (backoff_initial, backoff_max)
+        self._max_body_size = max_body_size
+        self._send_queue_size = send_queue_size
+        self._stall_timeout = stall_timeout
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._conn: _Connection | None = None
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._end_text = f"client of {host}:{port} closed"
+
+    def __enter__(self) -> Client:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> Client:
+        """Start connecting in the background (returns at once; see :meth:`wait_connected`)."""
+        with self._lock:
+            if self._thread is not None:
+                raise RuntimeError("client already started")
+            self._thread = threading.Thread(
+                target=self._run, name=f"igtl-client-{self.host}:{self.port}", daemon=True
+            )
+        self._thread.start()
+        return self
+
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    def wait_connected(self, timeout: float | None = None) -> bool:
+        """True once connected (False if ``timeout`` s passed first)."""
+        return self._connected.wait(timeout)
+
+    def _run(self) -> None:
+        delay = self._backoff[0]
+        reason: BaseException | None = None
+        while not self._stop.is_set():
+            try:
+                sock = socket.create_connection((self.host, self.port), self._connect_timeout)
+            except OSError as exc:
+                reason = exc
+                self._counters.error(f"connect to {self.host}:{self.port} failed: {exc}")
+                if not self._reconnect or self._stop.wait(delay):
+                    break
+                delay = min(2 * delay, self._backoff[1])
+                continue
+            _configure(sock)
+            conn = _Connection(
+                sock,
+                (self.host, self.port),
+                self._rx,
+                _Counters(self._counters),
+                max_body_size=self._max_body_size,
+                send_queue_size=self._send_queue_size,
+                stall_timeout=self._stall_timeout,
+                on_closed=self._lost,
+            )
+            with self._lock:
+                if self._stop.is_set():
+                    sock.close()
+                    break
+                self._conn = conn
+                conn.counters.add("connects")
+                conn.start()
+            self._connected.set()
+            delay = self._backoff[0]
+            conn.closed.wait()
+            reason = conn.error
+            if not self._reconnect:
+                break
+        self._end_reason = reason
+        if not self._stop.is_set():
+            self._end_text = f"connection to {self.host}:{self.port} closed"
+        self._rx.close()
+
+    def _lost(self, conn: _Connection) -> None:
+        self._connected.clear()
+        with self._lock:
+            if self._conn is conn:
+                self._conn = None
+        logger.info("disconnected from %s:%d (%s)", self.host, self.port, conn.error or "orderly")
+
+    def send(self, message: Message, timeout: float | None = None) -> None:
+        """Queue a message for sending, blocking while the send queue is full.
+
+        Parameters
+        ----------
+        message : Message
+        timeout : float, s, optional
+            Longest wait, for a connection and then for room in the queue.
+
+        Raises
+        ------
+        NotConnectedError
+            No connection within ``timeout``.
+        SendTimeoutError
+            The queue stayed full.
+        ConnectionClosedError
+            The connection closed while waiting, or the client is closed.
+        """
+        frame = encode_message(message)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if self._stop.is_set() or self._rx.closed:
+                raise ConnectionClosedError(self._end_text, self._end_reason)
+            if not self._connected.wait(_deadline_left(deadline)):
+                raise NotConnectedError(
+                    f"not connected to {self.host}:{self.port} within {timeout} s "
+                    f"(last error: {self._counters.snapshot().last_error})"
+                )
+            with self._lock:
+                conn = self._conn
+            if conn is None:
+                continue
+            try:
+                conn.send_frame(frame, _deadline_left(deadline))
+                return
+            except ConnectionClosedError:
+                if not self._reconnect:
+                    raise
+                conn.closed.wait(_deadline_left(deadline))  # then wait for the next one
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every queued message has been written to the socket."""
+        with self._lock:
+            conn = self._conn
+        return True if conn is None else conn.flush(timeout)
+
+    def close(self, timeout: float | None = 2.0) -> None:
+        """Flush (up to ``timeout`` s), disconnect and stop; idempotent."""
+        self._stop.set()
+        with self._lock:
+            conn = self._conn
+        if conn is not None:
+            conn.close(timeout)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+        self._rx.close()
+
+
+class Server(_Endpoint):
+    """OpenIGTLink server for several clients at once.
+
+    ``broadcast()`` sends to every connected client (encoded once), ``send_to()``
+    to one; ``receive()`` returns messages from all clients, each tagged with its
+    ``peer``, in order per client.  A client that sends garbage is disconnected
+    and counted; the others are not affected.
+
+    Parameters
+    ----------
+    host : str
+        Interface to listen on; 127.0.0.1 by default (use "0.0.0.0" for all).
+    port : int
+        0 picks a free port (read it back from :attr:`port`).
+    max_clients : int
+        Further connections are accepted and closed at once.
+    max_body_size, receive_queue_size, receive_policy, send_queue_size, stall_timeout
+        As for :class:`Client`; the receive queue is shared by all clients.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        *,
+        max_clients: int = 16,
+        max_body_size: int = DEFAULT_MAX_BODY_SIZE,
+        receive_queue_size: int = 128,
+        receive_policy: ReceivePolicy = "block",
+        send_queue_size: int = 32,
+        stall_timeout: float | None = 10.0,
+    ) -> None:
+        _check_options(max_body_size, receive_queue_size, receive_policy, send_queue_size)
+        if max_clients < 1:
+            raise ValueError(f"max_clients: expected >= 1, got {max_clients!r}")
+        super().__init__(receive_queue_size, receive_policy)
+        self.host = host
+        self._requested_port = int(port)
+        self._max_clients = max_clients
+        self._max_body_size = max_body_size
+        self._send_queue_size = send_queue_size
+        self._stall_timeout = stall_timeout
+        self._listener: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._conns: dict[Peer, _Connection] = {}
+        self._cond = threading.Condition()
+        self._closing = False
+        self._end_text = "server closed"
+
+    def __enter__(self) -> Server:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def port(self) -> int:
+        """The port listened on (the real one when constructed with port 0)."""
+        if self._listener is None:
+            return self._requested_port
+        return int(self._listener.getsockname()[1])
+
+    def start(self) -> Server:
+        """Bind, listen and start accepting clients."""
+        if self._listener is not None:
+            raise RuntimeError("server already started")
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((self.host, self._requested_port))
+            listener.listen(self._max_clients)
+        except OSError:
+            listener.close()
+            raise
+        self._listener = listener
+        self._thread = threading.Thread(
+            target=self._accept_loop, name=f"igtl-server-{self.port}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def _accept_loop(self) -> None:
+        assert self._listener is not None
+        while True:
+            try:
+                sock, address = self._listener.accept()
+            except OSError:
+                break  # closed
+            peer: Peer = (str(address[0]), int(address[1]))
+            with self._cond:
+                if self._closing or len(self._conns) >= self._max_clients:
+                    full = not self._closing
+                    sock.close()
+                    if full:
+                        self._counters.error(f"refused {peer}: {self._max_clients} clients already")
+                    continue
+                _configure(sock)
+                conn = _Connection(
+                    sock,
+                    peer,
+                    self._rx,
+                    _Counters(self._counters),
+                    max_body_size=self._max_body_size,
+                    send_queue_size=self._send_queue_size,
+                    stall_timeout=self._stall_timeout,
+                    on_closed=self._forget,
+                )
+                self._conns[peer] = conn
+                conn.counters.add("connects")
+                conn.start()
+                self._cond.notify_all()
+            logger.info("client %s connected", peer)
+
+    def _forget(self, conn: _Connection) -> None:
+        with self._cond:
+            self._conns.pop(conn.peer, None)
+            self._cond.notify_all()
+        logger.info("client %s disconnected (%s)", conn.peer, conn.error or "orderly")
+
+    @property
+    def clients(self) -> list[Peer]:
+        """Addresses of the connected clients."""
+        with self._cond:
+            return list(self._conns)
+
+    def wait_for_clients(self, count: int = 1, timeout: float | None = None) -> bool:
+        """True once at least ``count`` clients are connected."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._conns) >= count, timeout)
+
+    def client_stats(self, peer: Peer) -> LinkStats:
+        """Counters of one connected client."""
+        with self._cond:
+            conn = self._conns.get(peer)
+        if conn is None:
+            raise KeyError(f"no client {peer} connected")
+        return conn.counters.snapshot()
+
+    def broadcast(self, message: Message, timeout: float | None = None) -> int:
+        """Send to every connected client; return how many it was queued for.
+
+        The message is encoded (and its CRC computed) once.  Blocks while a client's
+        send queue is full; clients that disconnect meanwhile are skipped.
+
+        Raises
+        ------
+        SendTimeoutError
+            A client's queue stayed full until ``timeout`` (clients before it in
+            the list have the message queued).
+        """
+        frame = encode_message(message)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            conns = list(self._conns.values())
+        sent = 0
+        for conn in conns:
+            try:
+                conn.send_frame(frame, _deadline_left(deadline))
+            except ConnectionClosedError:
+                continue
+            sent += 1
+        return sent
+
+    def send_to(self, peer: Peer, message: Message, timeout: float | None = None) -> None:
+        """Send to one client (e.g. a reply to a command it sent)."""
+        with self._cond:
+            conn = self._conns.get(peer)
+        if conn is None:
+            raise ConnectionClosedError(f"no client {peer} connected")
+        conn.send_frame(encode_message(message), timeout)
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every queued message has been written to every client."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            conns = list(self._conns.values())
+        return all(conn.flush(_deadline_left(deadline)) for conn in conns)
+
+    def disconnect(self, peer: Peer, timeout: float | None = 2.0) -> None:
+        """Close one client's connection (after flushing it)."""
+        with self._cond:
+            conn = self._conns.get(peer)
+        if conn is not None:
+            conn.close(timeout)
+
+    def close(self, timeout: float | None = 2.0) -> None:
+        """Stop accepting, flush and close every client (up to ``timeout`` s); idempotent."""
+        with self._cond:
+            self._closing = True
+            conns = list(self._conns.values())
+        if self._listener is not None:
+            try:
+                self._listener.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._listener.close()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for conn in conns:
+            conn.close(_deadline_left(deadline))
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(_deadline_left(deadline))
+        self._rx.close()
