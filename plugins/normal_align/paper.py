@@ -258,7 +258,7 @@ def _first_leg(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pose times and poses, cut at the turnaround of a back-and-forth record."""
     t, poses = record.pose_time, record.tcp2base
-    if getattr(record.command, "back_and_forth", False):
+    if record.command.back_and_forth:
         ang = rotation_angles(poses, poses[0], axis)
         turn = int(np.argmax(np.abs(ang)))
         if turn >= 1:

@@ -82,6 +82,7 @@ def synth_rotation(
     jitter: float = 0.5e-3,
     hold: float = 0.0,
     axial_ripple: float = 0.0,
+    back_and_forth: bool = False,
     seed: int = 0,
 ) -> SynthRotation:
     """A fan rotation through the normal.
@@ -89,7 +90,8 @@ def synth_rotation(
     ``start_deg``/``end_deg`` are the offsets from the normal about the rotation axis
     (``x_tcp`` for ``out_of_plane``, ``y_tcp`` for ``in_plane``); ``other_deg`` is the
     constant offset about the other axis.  ``hold`` seconds of standstill at both ends;
-    ``axial_ripple`` a relative sinusoidal fluctuation of the contact force (0.3 Hz).
+    ``axial_ripple`` a relative sinusoidal fluctuation of the contact force (0.3 Hz);
+    ``back_and_forth`` returns to the start angle after reaching the end.
     """
     rng = np.random.default_rng(seed)
     axis, other = ("x", "y") if kind == "out_of_plane" else ("y", "x")
@@ -99,13 +101,16 @@ def synth_rotation(
     span = math.radians(end_deg - start_deg)
     duration = abs(span) / omega
     direction = math.copysign(1.0, span)
-    total = duration + 2 * hold
+    legs = 2 if back_and_forth else 1
+    total = legs * duration + 2 * hold
 
     # out_of_plane: R = aligned Ry(other) Rx(theta); in_plane: R = aligned Rx(other) Ry(theta)
     r_fixed = base_rot * _axis_rot(other, math.radians(other_deg))[0]
 
     def theta(t: NDArray[np.float64]) -> NDArray[np.float64]:
-        return start + direction * omega * np.clip(t - hold, 0.0, duration)
+        u = np.clip(t - hold, 0.0, legs * duration)
+        travelled = np.where(u <= duration, u, 2 * duration - u)
+        return start + direction * omega * travelled
 
     def rotation(t: NDArray[np.float64]) -> Rotation:
         return r_fixed * _axis_rot(axis, theta(t))
@@ -131,7 +136,7 @@ def synth_rotation(
     f_sensor = f_sensor + rng.normal(0.0, noise, f_sensor.shape)
     wrench = np.concatenate([f_sensor, np.zeros_like(f_sensor)], axis=1)
 
-    cmd = RotationCommand(kind, axis, 0.0, span, omega, force)
+    cmd = RotationCommand(kind, axis, 0.0, span, omega, force, back_and_forth=back_and_forth)
     record = RotationRecord(cmd, pose_time, poses, sensor_time, wrench)
 
     # Truth: angle from the first pose where the lateral component of N in {tcp} vanishes.
