@@ -24,7 +24,7 @@ def free_port() -> Callable[[], int]:
 
 @pytest.fixture
 def eventually() -> Callable[..., None]:
-    """``eventually(predicate, timeout=5.0, what="...")``: poll until true or fail at the deadline."""
+    """``eventually(predicate, timeout=5.0, what="...")``: poll until true, fail at the deadline."""
 
     def wait(predicate: Callable[[], bool], timeout: float = 5.0, what: str = "condition") -> None:
         deadline = time.monotonic() + timeout

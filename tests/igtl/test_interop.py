@@ -66,7 +66,9 @@ def _peer(args: list[str | Path], tmp_path: Path, name: str) -> Iterator[subproc
 def _printed_matrices(text: str) -> list[np.ndarray]:
     """Matrices printed by ``igtl::PrintMatrix`` (4 comma-separated rows between ``=====``)."""
     blocks = re.findall(r"=+\n((?:[^=\n]+\n){4})=+", text)
-    return [np.array([[float(v) for v in row.split(",")] for row in b.splitlines()]) for b in blocks]
+    return [
+        np.array([[float(v) for v in row.split(",")] for row in b.splitlines()]) for b in blocks
+    ]
 
 
 def _test_images() -> list[np.ndarray]:
