@@ -23,8 +23,6 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
-
 from normal_align.calibration import calibration_data, identify_load_lstsq, identify_load_pso
 from normal_align.estimate import (
     METHODS,
@@ -34,6 +32,8 @@ from normal_align.estimate import (
     estimate_rotation,
     partial_normal_error,
 )
+from tqdm import tqdm
+
 from usacq.geometry import angle_between
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
@@ -58,7 +58,10 @@ def speed(repeats: int) -> dict[str, object]:
     cals = {m: calibrate(log, "improved" if m == "improved" else "lstsq") for m in METHODS}
     per_method = {}
     for m in METHODS:
-        per_method[m] = _timeit(lambda m=m: estimate_rotation(rec, cals[m], log.sensor2tcp, log.sensor_clock_offset, m), repeats)
+        per_method[m] = _timeit(
+            lambda m=m: estimate_rotation(rec, cals[m], log.sensor2tcp, log.sensor_clock_offset, m),
+            repeats,
+        )
     out["seconds_per_rotation"] = per_method
     out["ratio_to_paper"] = {m: per_method[m] / per_method["paper"] for m in METHODS}
     out["targets_s"] = {"improved": 0.020, "paper": 0.200}
@@ -75,7 +78,9 @@ def speed(repeats: int) -> dict[str, object]:
         "samples": int(data.forces_sensor.shape[0]),
         "lstsq": {"seconds": t_lsq, "fitness_N": lsq.fitness, "rms_N": lsq.rms},
         "pso": {
-            "seconds": t_pso, "fitness_N": pso.fitness, "rms_N": pso.rms,
+            "seconds": t_pso,
+            "fitness_N": pso.fitness,
+            "rms_N": pso.rms,
             "iterations": pso.iterations,
         },
         "time_ratio_pso_to_lstsq": t_pso / t_lsq,
@@ -88,15 +93,21 @@ def speed(repeats: int) -> dict[str, object]:
 
 
 def accuracy(seeds: int) -> dict[str, object]:
-    cases = [(noise, th, s) for noise in NOISE_LEVELS for th in THETA_IN[: max(1, seeds // 2)]
-             for s in range(2)]
+    cases = [
+        (noise, th, s)
+        for noise in NOISE_LEVELS
+        for th in THETA_IN[: max(1, seeds // 2)]
+        for s in range(2)
+    ]
     errors: dict[str, dict[float, dict[str, list[float]]]] = {
         m: {n: {"out": [], "in": [], "total": [], "repeat": []} for n in NOISE_LEVELS}
         for m in METHODS
     }
     for k, (noise, theta_in, s) in enumerate(tqdm(cases, desc="accuracy", file=sys.stderr)):
         cfg = SyntheticLogConfig(
-            noise_std=noise, theta_in=theta_in * DEG, latency=0.05,
+            noise_std=noise,
+            theta_in=theta_in * DEG,
+            latency=0.05,
             theta_out_residual=(s - 0.5) * 2 * DEG,
         )
         log = synthesize_log(cfg, seed=1000 + k)
@@ -115,17 +126,36 @@ def accuracy(seeds: int) -> dict[str, object]:
             bucket["out"].append(partial_normal_error(e_o, log.true_normal_base) / DEG)
             bucket["in"].append(partial_normal_error(e_i, log.true_normal_base) / DEG)
             bucket["total"].append(float(angle_between(n, log.true_normal_base)) / DEG)
-            bucket["repeat"].append(float(e_o.quality.verdict == "repeat" or e_i.quality.verdict == "repeat"))
+            bucket["repeat"].append(
+                float(e_o.quality.verdict == "repeat" or e_i.quality.verdict == "repeat")
+            )
     summary: dict[str, object] = {}
     for m in METHODS:
         summary[m] = {
             str(n): {
                 key: {"mean": float(np.mean(v)), "sd": float(np.std(v)), "max": float(np.max(v))}
-                for key, v in errors[m][n].items() if key != "repeat"
-            } | {"repeat_fraction": float(np.mean(errors[m][n]["repeat"])), "runs": len(errors[m][n]["out"])}
+                for key, v in errors[m][n].items()
+                if key != "repeat"
+            }
+            | {
+                "repeat_fraction": float(np.mean(errors[m][n]["repeat"])),
+                "runs": len(errors[m][n]["out"]),
+            }
             for n in NOISE_LEVELS
         }
     return summary
+
+
+def _calibration_row(name: str, r: dict, weight_error: float) -> str:
+    return (
+        f"| {name} | {r['seconds']:.4f} | {r['fitness_N']:.5f} | {r['rms_N']:.5f} | "
+        f"{weight_error:.4f} |"
+    )
+
+
+def _stat(row: dict, key: str) -> str:
+    s = row[key]
+    return f"{s['mean']:.2f} +- {s['sd']:.2f} ({s['max']:.2f})"
 
 
 def markdown(result: dict) -> str:
@@ -150,7 +180,8 @@ def markdown(result: dict) -> str:
         tgt = sp["targets_s"].get(m)
         lines.append(
             f"| {m} | {sp['seconds_per_rotation'][m] * 1e3:.2f} | {sp['ratio_to_paper'][m]:.3f} | "
-            + (f"<= {tgt * 1e3:.0f} ms" if tgt else "") + " |"
+            + (f"<= {tgt * 1e3:.0f} ms" if tgt else "")
+            + " |"
         )
     c = sp["calibration"]
     lines += [
@@ -161,8 +192,10 @@ def markdown(result: dict) -> str:
         "",
         "| method | seconds | eq. 17 fitness (N) | RMS residual (N) | weight error (N) |",
         "|---|---|---|---|---|",
-        f"| least squares | {c['lstsq']['seconds']:.4f} | {c['lstsq']['fitness_N']:.5f} | {c['lstsq']['rms_N']:.5f} | {c['weight_error_N']['lstsq']:.4f} |",
-        f"| PSO ({c['pso']['iterations']} iterations) | {c['pso']['seconds']:.3f} | {c['pso']['fitness_N']:.5f} | {c['pso']['rms_N']:.5f} | {c['weight_error_N']['pso']:.4f} |",
+        _calibration_row("least squares", c["lstsq"], c["weight_error_N"]["lstsq"]),
+        _calibration_row(
+            f"PSO ({c['pso']['iterations']} iterations)", c["pso"], c["weight_error_N"]["pso"]
+        ),
         "",
         f"PSO takes {c['time_ratio_pso_to_lstsq']:.0f}x the time of least squares.",
         "",
@@ -173,11 +206,9 @@ def markdown(result: dict) -> str:
     ]
     for m in METHODS:
         for n, row in result["accuracy"][m].items():
-            def f(k: str) -> str:
-                return f"{row[k]['mean']:.2f} +- {row[k]['sd']:.2f} ({row[k]['max']:.2f})"
             lines.append(
-                f"| {m} | {n} | {f('out')} | {f('in')} | {f('total')} | {row['runs']} | "
-                f"{row['repeat_fraction'] * 100:.0f} % |"
+                f"| {m} | {n} | {_stat(row, 'out')} | {_stat(row, 'in')} | "
+                f"{_stat(row, 'total')} | {row['runs']} | {row['repeat_fraction'] * 100:.0f} % |"
             )
     lines += [
         "",

@@ -29,7 +29,9 @@ def main() -> None:
         friction_bias=0.05,
         extra={"card": "datasets/samples/README.md", "case": "fast forth-and-back, friction"},
     )
-    path = write_alignment_log(HERE / "fast_back_and_forth_friction.h5", synthesize_log(cfg_bf, seed=6))
+    path = write_alignment_log(
+        HERE / "fast_back_and_forth_friction.h5", synthesize_log(cfg_bf, seed=6)
+    )
     print(path)
 
 

@@ -12,7 +12,9 @@ import pytest
 
 
 @pytest.fixture
-def register_plugins(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Callable[[dict[str, str]], None]:
+def register_plugins(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> Callable[[dict[str, str]], None]:
     """Register temporary ``usacq.plugins`` entry points.
 
     Call with ``{entry_point_name: module_source}``; each module defines ``Plugin``
@@ -24,7 +26,9 @@ def register_plugins(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Callabl
     def register(plugins: dict[str, str]) -> None:
         dist = tmp_path / "usacq_test_plugins-0.0.dist-info"
         dist.mkdir(exist_ok=True)
-        (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: usacq-test-plugins\nVersion: 0.0\n")
+        (dist / "METADATA").write_text(
+            "Metadata-Version: 2.1\nName: usacq-test-plugins\nVersion: 0.0\n"
+        )
         lines = ["[usacq.plugins]"]
         for name, source in plugins.items():
             module = f"usacq_test_plugin_{name}"

@@ -61,7 +61,9 @@ def test_missing_file_exit_2(tmp_path, capsys):
 def test_console_script_runs_as_a_process():
     r = subprocess.run(
         [sys.executable, "-m", "usacq.cli", "align-offline", str(FIG5), "--json"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["verdict"] == "ok"

@@ -116,8 +116,12 @@ def test_validators_name_the_field():
 
 @pytest.mark.parametrize(
     ("times", "match"),
-    [([0.0], "at least 2"), ([0.0, 0.0], "not strictly increasing at index 1"),
-     ([[0.0, 1.0]], r"expected shape \(n,\)"), ([0.0, np.inf], "non-finite")],
+    [
+        ([0.0], "at least 2"),
+        ([0.0, 0.0], "not strictly increasing at index 1"),
+        ([[0.0, 1.0]], r"expected shape \(n,\)"),
+        ([0.0, np.inf], "non-finite"),
+    ],
 )
 def test_pose_trajectory_rejects_bad_times(times, match):
     n = np.asarray(times).size

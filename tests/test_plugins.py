@@ -12,8 +12,9 @@ def test_in_tree_normal_align_is_registered_like_any_plugin():
 
 
 def test_temporary_plugins_are_discovered_and_called(register_plugins):
-    register_plugins({
-        "recorder": """
+    register_plugins(
+        {
+            "recorder": """
             class Plugin:
                 name = "recorder"
                 calls = []
@@ -22,7 +23,8 @@ def test_temporary_plugins_are_discovered_and_called(register_plugins):
                 def after_sweep(self, ctx):
                     ctx.results["recorder"] += "+after"
         """,
-    })
+        }
+    )
     host = PluginHost(enabled=["recorder"])
     assert host.names == ["recorder"]
     ctx = SweepContext(robot=None, sensor=None)
@@ -33,11 +35,13 @@ def test_temporary_plugins_are_discovered_and_called(register_plugins):
 
 
 def test_broken_plugins_are_reported_and_skipped(register_plugins):
-    register_plugins({
-        "raises_on_import": "raise ImportError('missing dependency foo')\n",
-        "no_name": "class Plugin:\n    pass\n",
-        "good": "class Plugin:\n    name = 'good'\n",
-    })
+    register_plugins(
+        {
+            "raises_on_import": "raise ImportError('missing dependency foo')\n",
+            "no_name": "class Plugin:\n    pass\n",
+            "good": "class Plugin:\n    name = 'good'\n",
+        }
+    )
     host = PluginHost()
     assert "good" in host.names
     errors = {e.name: e.error for e in host.errors}
@@ -46,14 +50,16 @@ def test_broken_plugins_are_reported_and_skipped(register_plugins):
 
 
 def test_hook_failure_names_plugin_and_hook(register_plugins):
-    register_plugins({
-        "bad": """
+    register_plugins(
+        {
+            "bad": """
             class Plugin:
                 name = "bad"
                 def before_sweep(self, ctx):
                     raise RuntimeError("robot not ready")
         """,
-    })
+        }
+    )
     host = PluginHost(enabled=["bad"])
     with pytest.raises(PluginError, match="plugin 'bad' failed in before_sweep: robot not ready"):
         host.call("before_sweep", SweepContext(robot=None, sensor=None))

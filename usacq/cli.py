@@ -21,7 +21,6 @@ def _deg(x: float | None) -> float | None:
 
 
 def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
-    from normal_align.estimate import partial_normal_error
 
     out: dict[str, Any] = {
         "method": est.method,
@@ -51,7 +50,6 @@ def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
 
 
 def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
-    from normal_align.estimate import partial_normal_error
 
     n = d["normal_base"]
     print(f"method        {d['method']}")
@@ -78,6 +76,7 @@ def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
 
 def _cmd_align_offline(args: argparse.Namespace) -> int:
     from normal_align.estimate import calibrate, estimate_normal, partial_normal_error
+
     from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
 
     try:
@@ -88,8 +87,12 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
     try:
         cal = calibrate(log, args.method, seed=args.seed)
         est = estimate_normal(
-            log, args.method, calibration=cal, tilt=math.radians(args.tilt),
-            tilt_axis=args.tilt_axis, seed=args.seed,
+            log,
+            args.method,
+            calibration=cal,
+            tilt=math.radians(args.tilt),
+            tilt_axis=args.tilt_axis,
+            seed=args.seed,
         )
     except ValueError as exc:
         print(f"usacq align-offline: {args.log}: {exc}", file=sys.stderr)
@@ -130,7 +133,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("log", help="alignment log file (.h5)")
     a.add_argument(
-        "--method", choices=["paper", "improved", "reaction-force", "min-force"],
+        "--method",
+        choices=["paper", "improved", "reaction-force", "min-force"],
         default="improved",
     )
     a.add_argument("--tilt", type=float, default=0.0, help="requested tilt from the normal, deg")

@@ -307,9 +307,7 @@ class PoseTrajectory:
         _check_finite(t, f"{name}.times")
         poses = as_transforms(a2b, f"{name}.transforms")
         if poses.shape[0] != t.shape[0]:
-            raise ValueError(
-                f"{name}: {t.shape[0]} timestamps but {poses.shape[0]} transforms"
-            )
+            raise ValueError(f"{name}: {t.shape[0]} timestamps but {poses.shape[0]} transforms")
         if t.shape[0] < 2:
             raise ValueError(f"{name}: need at least 2 poses to interpolate, got {t.shape[0]}")
         steps = np.diff(t)

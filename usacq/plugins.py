@@ -107,7 +107,9 @@ class PluginHost:
                 if not isinstance(getattr(plugin, "name", None), str):
                     raise TypeError("plugin has no string attribute 'name'")
             except Exception as exc:  # noqa: BLE001 - a broken plugin must not stop start-up
-                self.errors.append(PluginLoadError(ep.name, ep.value, f"{type(exc).__name__}: {exc}"))
+                self.errors.append(
+                    PluginLoadError(ep.name, ep.value, f"{type(exc).__name__}: {exc}")
+                )
                 continue
             found.append(plugin)
         return found

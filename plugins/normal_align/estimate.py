@@ -66,7 +66,7 @@ class Calibration:
     method : str
         ``"lstsq+latency"``, ``"pso"`` or ``"lstsq"``.
     fitness : float, N
-        The eq. (17) fitness (or RMS residual) of the identification.
+        The eq. (17) fitness of the identification.
     """
 
     load: LoadModel
@@ -88,7 +88,7 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
         )
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
-        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.rms_residual)
+        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness)
     data = calibration_data(records, log.sensor_clock_offset)
     if method == "paper":
         res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)

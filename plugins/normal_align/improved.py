@@ -119,6 +119,8 @@ class LatencyCalibration:
         reports the state at ``t - latency``.
     rms_residual : float, N
         RMS of the eq. (16) residual components at the chosen latency.
+    fitness : float, N
+        The eq. (17) fitness at the chosen latency.
     samples_used : int
     seconds : float
         Wall time of the calibration.
@@ -127,6 +129,7 @@ class LatencyCalibration:
     load: LoadModel
     latency: float
     rms_residual: float
+    fitness: float
     samples_used: int
     seconds: float
 
@@ -172,6 +175,7 @@ def calibrate_load_and_latency(
         load=fit.load,
         latency=tau,
         rms_residual=fit.rms,
+        fitness=fit.fitness,
         samples_used=fit.n_samples,
         seconds=time.perf_counter() - t0,
     )
@@ -327,7 +331,8 @@ def estimate_rotation_improved(
     if not (lo + cfg.edge_margin <= phi_f <= hi - cfg.edge_margin):
         reasons.append(
             f"zero crossing at {math.degrees(phi_f):.2f} deg is not inside the swept range "
-            f"[{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg by {math.degrees(cfg.edge_margin):.1f} deg"
+            f"[{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg "
+            f"by {math.degrees(cfg.edge_margin):.1f} deg"
         )
     if phi_std > cfg.max_zero_crossing_std:
         reasons.append(

@@ -56,11 +56,16 @@ def plot_fit(
                     fz = float(np.mean(-s.reaction_tcp[:, 2]))
                     grid = np.linspace(s.angle.min(), s.angle.max(), 200)
                     ax.plot(
-                        np.degrees(grid), a * np.tan(grid - r.angle) * fz,
-                        color=line.get_color(), lw=1.5, label="improved model",
+                        np.degrees(grid),
+                        a * np.tan(grid - r.angle) * fz,
+                        color=line.get_color(),
+                        lw=1.5,
+                        label="improved model",
                     )
         if log.true_normal_base is not None:
-            phi_true = true_zero_crossing_angle(rec.tcp2base[0], rec.command.axis, log.true_normal_base)
+            phi_true = true_zero_crossing_angle(
+                rec.tcp2base[0], rec.command.axis, log.true_normal_base
+            )
             ax.axvline(math.degrees(phi_true), color="k", lw=1.5, label="ground truth")
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_xlabel(f"rotation about {rec.command.axis}_tcp from first pose (deg)")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -50,10 +51,15 @@ class NormalAlignPlugin:
                 f"known: {sorted(_SETTINGS)}"
             )
         kind = settings.get("protocol", "fast")
-        makers = {"fast": AlignmentProtocol.fast, "paper": AlignmentProtocol.paper,
-                  "default": AlignmentProtocol}
+        makers: dict[str, Callable[..., AlignmentProtocol]] = {
+            "fast": AlignmentProtocol.fast,
+            "paper": AlignmentProtocol.paper,
+            "default": AlignmentProtocol,
+        }
         if kind not in makers:
-            raise ValueError(f"plugins.normal_align.protocol: expected one of {sorted(makers)}, got {kind!r}")
+            raise ValueError(
+                f"plugins.normal_align.protocol: expected one of {sorted(makers)}, got {kind!r}"
+            )
         changes: dict[str, Any] = {}
         if "method" in settings:
             changes["method"] = str(settings["method"])
@@ -81,12 +87,24 @@ class NormalAlignPlugin:
             robot.exit_force_mode()
             robot.move_linear(np.array([0.0, 0.0, -lift]), 0.02)
             self._calibration, self._free_air = calibrate_in_free_air(
-                robot, sensor, ex["probe"], s2t, t2f, offset,
+                robot,
+                sensor,
+                ex["probe"],
+                s2t,
+                t2f,
+                offset,
                 method="improved" if proto.method == "improved" else "lstsq",
             )
             robot.move_linear(np.array([0.0, 0.0, lift * 0.9]), 0.02)
         outcome = align(
-            robot, sensor, self._calibration, probe, s2t, t2f, proto, offset,
+            robot,
+            sensor,
+            self._calibration,
+            probe,
+            s2t,
+            t2f,
+            proto,
+            offset,
             free_air_records=self._free_air,
             true_normal_base=ex.get("true_normal_base"),
             source=str(ex.get("source", "session")),

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,11 +76,17 @@ class AlignmentProtocol:
         for name in ("out_of_plane_range", "in_plane_range"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"{name}: expected (start, end) with start < end, got ({lo}, {hi})")
+                raise ValueError(
+                    f"{name}: expected (start, end) with start < end, got ({lo}, {hi})"
+                )
             if max(abs(lo), abs(hi)) > 30 * DEG:
-                raise ValueError(f"{name}: rotations beyond +-30 deg are not allowed, got ({lo}, {hi}) rad")
+                raise ValueError(
+                    f"{name}: rotations beyond +-30 deg are not allowed, got ({lo}, {hi}) rad"
+                )
         if not 0 < self.angular_velocity <= 0.5:
-            raise ValueError(f"angular_velocity: expected 0 < w <= 0.5 rad/s, got {self.angular_velocity}")
+            raise ValueError(
+                f"angular_velocity: expected 0 < w <= 0.5 rad/s, got {self.angular_velocity}"
+            )
         if not 0 < self.force <= 20:
             raise ValueError(f"force: expected 0 < F <= 20 N, got {self.force}")
         if self.max_repeats < 0:
@@ -133,7 +139,8 @@ def _rotate_to(robot: Robot, target_rot: NDArray[np.float64], velocity: float) -
     """
     cur = robot.current_pose()[:3, :3]
     a, b, c = Rotation.from_matrix(cur.T @ target_rot).as_euler("XYZ")
-    for axis, ang in (("x", a), ("y", b), ("z", c)):
+    steps: tuple[tuple[Literal["x", "y", "z"], float], ...] = (("x", a), ("y", b), ("z", c))
+    for axis, ang in steps:
         if abs(ang) > 1e-5:
             robot.rotate(axis, float(ang), velocity)
 
@@ -251,11 +258,23 @@ def align(
         ("in_plane", "y", proto.in_plane_range),
     ):
         for attempt in range(proto.max_repeats + 1):
-            say(f"{kind} rotation about {axis}_tcp [{rng[0] / DEG:.1f}, {rng[1] / DEG:.1f}] deg"
-                + (" (repeat)" if attempt else ""))
+            say(
+                f"{kind} rotation about {axis}_tcp [{rng[0] / DEG:.1f}, {rng[1] / DEG:.1f}] deg"
+                + (" (repeat)" if attempt else "")
+            )
             rec = record_rotation(
-                robot, sensor, kind, axis, rng[0], rng[1], proto.angular_velocity, proto.force,
-                proto.back_and_forth, proto.reposition_velocity, proto.settle_time, proto.tail_time,
+                robot,
+                sensor,
+                kind,
+                axis,
+                rng[0],
+                rng[1],
+                proto.angular_velocity,
+                proto.force,
+                proto.back_and_forth,
+                proto.reposition_velocity,
+                proto.settle_time,
+                proto.tail_time,
             )
             records.append(rec)
             est = estimate_rotation(rec, calibration, sensor2tcp, sensor_clock_offset, proto.method)
@@ -282,8 +301,13 @@ def align(
     err = None if true_normal_base is None else float(angle_between(normal, true_normal_base))
     estimate = NormalEstimate(normal, proto.method, tuple(estimates.values()), target, err)
     log = AlignmentLog(
-        probe, sensor2tcp, tcp2flange, tuple(free_air_records) + tuple(records),
-        sensor_clock_offset, true_normal_base=true_normal_base, source=source,
+        probe,
+        sensor2tcp,
+        tcp2flange,
+        tuple(free_air_records) + tuple(records),
+        sensor_clock_offset,
+        true_normal_base=true_normal_base,
+        source=source,
         attributes={
             "method": proto.method,
             "protocol": repr(proto),

@@ -126,7 +126,9 @@ def test_non_monotonic_time_names_the_field(path):
         t = f["rotations/002/pose_time"][()]
     t[40] = t[39]
     _edit(path, "rotations/002/pose_time", t)
-    with pytest.raises(AlignmentLogError, match="rotations/002/pose_time: .*not strictly increasing at sample 40"):
+    with pytest.raises(
+        AlignmentLogError, match="rotations/002/pose_time: .*not strictly increasing at sample 40"
+    ):
         read_alignment_log(path)
 
 
@@ -150,7 +152,9 @@ def test_bad_pose_rejected(path):
         p = f["rotations/001/tcp2base"][()]
     p[5, :3, :3] *= 2.0
     _edit(path, "rotations/001/tcp2base", p)
-    with pytest.raises(AlignmentLogError, match="rotations/001/tcp2base: rotation part not orthonormal"):
+    with pytest.raises(
+        AlignmentLogError, match="rotations/001/tcp2base: rotation part not orthonormal"
+    ):
         read_alignment_log(path)
 
 
@@ -171,15 +175,17 @@ def test_records_validate_on_construction():
         ProbeGeometry("p", "phased", 0.05, 0.01, math.inf, 0.001, 0.2)
     with pytest.raises(AlignmentLogError, match="at least 2 samples"):
         RotationRecord(cmd, np.zeros(1), np.eye(4)[None], np.arange(3.0), np.zeros((3, 6)))
-    rec = RotationRecord(cmd, np.arange(3.0), np.tile(np.eye(4), (3, 1, 1)), np.arange(3.0),
-                         np.zeros((3, 6)))
+    rec = RotationRecord(
+        cmd, np.arange(3.0), np.tile(np.eye(4), (3, 1, 1)), np.arange(3.0), np.zeros((3, 6))
+    )
     with pytest.raises(ValueError):
         rec.wrench[0, 0] = 1.0  # records are immutable
     with pytest.raises(AlignmentLogError, match="at least one rotation"):
         AlignmentLog(ProbeGeometry.linear_l14_5(), np.eye(4), np.eye(4), ())
     with pytest.raises(AlignmentLogError, match="true_normal_base: zero-length"):
-        AlignmentLog(ProbeGeometry.linear_l14_5(), np.eye(4), np.eye(4), (rec,),
-                     true_normal_base=[0, 0, 0])
+        AlignmentLog(
+            ProbeGeometry.linear_l14_5(), np.eye(4), np.eye(4), (rec,), true_normal_base=[0, 0, 0]
+        )
 
 
 def test_rotation_lookup(log):

@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 import pytest
-
 from normal_align.improved import (
     ImprovedConfig,
     calibrate_load_and_latency,
     estimate_rotation_improved,
     rotation_samples,
 )
+
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
 DEG = math.pi / 180
@@ -87,7 +87,9 @@ def test_back_and_forth_cancels_friction_bias():
 
 
 def test_zero_crossing_outside_the_range_asks_for_a_repeat():
-    cfg = SyntheticLogConfig(out_of_plane_range=(4 * DEG, 15 * DEG), rotations=("free_air", "out_of_plane"))
+    cfg = SyntheticLogConfig(
+        out_of_plane_range=(4 * DEG, 15 * DEG), rotations=("free_air", "out_of_plane")
+    )
     log = synthesize_log(cfg, seed=0)
     free = [r for r in log.rotations if r.command.kind == "free_air"]
     cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
@@ -110,11 +112,14 @@ def test_angle_is_read_from_poses():
     log, cal, _ = synthesize_log(cfg, seed=0), None, None
     free = [r for r in log.rotations if r.command.kind == "free_air"]
     cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
-    s = rotation_samples(log.rotation("out_of_plane"), cal.load, log.sensor2tcp,
-                         log.sensor_clock_offset, cal.latency)
+    s = rotation_samples(
+        log.rotation("out_of_plane"), cal.load, log.sensor2tcp, log.sensor_clock_offset, cal.latency
+    )
     span = cfg.out_of_plane_range[1] - cfg.out_of_plane_range[0]
     assert s.angle.max() - s.angle.min() == pytest.approx(span, abs=0.5 * DEG)
-    assert np.median(s.speed[len(s.speed) // 3: 2 * len(s.speed) // 3]) == pytest.approx(0.025, rel=0.02)
+    assert np.median(s.speed[len(s.speed) // 3 : 2 * len(s.speed) // 3]) == pytest.approx(
+        0.025, rel=0.02
+    )
     assert np.all(np.diff(s.time) > 0)
 
 

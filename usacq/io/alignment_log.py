@@ -161,7 +161,9 @@ class RotationCommand:
                 raise _fail(f"command.{key}", f"not finite: {v}")
             object.__setattr__(self, key, v)
         if self.angular_velocity <= 0:
-            raise _fail("command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}")
+            raise _fail(
+                "command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}"
+            )
         object.__setattr__(self, "back_and_forth", bool(self.back_and_forth))
         if self.force_setpoint < 0:
             raise _fail("command.force_setpoint", f"expected >= 0 N, got {self.force_setpoint}")
@@ -217,13 +219,17 @@ class RotationRecord:
         except ValueError as exc:
             raise AlignmentLogError(str(exc)) from None
         if poses.shape[0] != pt.shape[0]:
-            raise _fail(f"{w}/tcp2base", f"{poses.shape[0]} poses but {pt.shape[0]} pose_time samples")
+            raise _fail(
+                f"{w}/tcp2base", f"{poses.shape[0]} poses but {pt.shape[0]} pose_time samples"
+            )
         wt = _times(self.wrench_time, f"{w}/wrench_time", 2)
         wr = np.asarray(self.wrench, dtype=np.float64)
         if wr.ndim != 2 or wr.shape[1] != 6:
             raise _fail(f"{w}/wrench", f"expected shape (m, 6), got {wr.shape}")
         if wr.shape[0] != wt.shape[0]:
-            raise _fail(f"{w}/wrench", f"{wr.shape[0]} samples but {wt.shape[0]} wrench_time samples")
+            raise _fail(
+                f"{w}/wrench", f"{wr.shape[0]} samples but {wt.shape[0]} wrench_time samples"
+            )
         if not np.all(np.isfinite(wr)):
             bad = np.argwhere(~np.isfinite(wr))[0]
             raise _fail(f"{w}/wrench", f"non-finite value at sample {bad[0]}, column {bad[1]}")
@@ -308,7 +314,7 @@ class AlignmentLog:
             import datetime as _dt
 
             object.__setattr__(
-                self, "created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+                self, "created", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             )
         object.__setattr__(self, "attributes", dict(self.attributes))
 
@@ -317,7 +323,9 @@ class AlignmentLog:
         for r in reversed(self.rotations):
             if r.command.kind == kind:
                 return r
-        raise KeyError(f"log has no {kind!r} rotation (has {[r.command.kind for r in self.rotations]})")
+        raise KeyError(
+            f"log has no {kind!r} rotation (has {[r.command.kind for r in self.rotations]})"
+        )
 
     def has(self, kind: str) -> bool:
         return any(r.command.kind == kind for r in self.rotations)
@@ -325,9 +333,23 @@ class AlignmentLog:
 
 # --------------------------------------------------------------------------- files
 
-_PROBE_FIELDS = ("name", "kind", "face_length", "face_width", "face_radius", "edge_radius", "length")
+_PROBE_FIELDS = (
+    "name",
+    "kind",
+    "face_length",
+    "face_width",
+    "face_radius",
+    "edge_radius",
+    "length",
+)
 _CMD_FIELDS = (
-    "kind", "axis", "start_angle", "end_angle", "angular_velocity", "force_setpoint", "back_and_forth"
+    "kind",
+    "axis",
+    "start_angle",
+    "end_angle",
+    "angular_velocity",
+    "force_setpoint",
+    "back_and_forth",
 )
 
 
@@ -429,7 +451,9 @@ def read_alignment_log(path: str | os.PathLike[str]) -> AlignmentLog:
     try:
         f = h5py.File(p, "r")
     except OSError as exc:
-        raise AlignmentLogError(f"{p}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+        raise AlignmentLogError(
+            f"{p}: not a readable HDF5 file (truncated or corrupt?): {exc}"
+        ) from None
     try:
         with f:
             return _read(f, str(p))
@@ -448,7 +472,9 @@ def _read(f: Any, name: str) -> AlignmentLog:
         raise _fail("format", f"not a usacq alignment log (format attribute is {fmt!r})")
     ver = int(_attr(f, "format_version", "format_version"))
     if ver > FORMAT_VERSION or ver < 1:
-        raise _fail("format_version", f"unsupported version {ver} (this reader knows 1..{FORMAT_VERSION})")
+        raise _fail(
+            "format_version", f"unsupported version {ver} (this reader knows 1..{FORMAT_VERSION})"
+        )
     if "probe" not in f:
         raise _fail("probe", "missing group")
     probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
@@ -474,7 +500,11 @@ def _read(f: Any, name: str) -> AlignmentLog:
             )
         )
     gt = f.get("ground_truth")
-    normal = _array(gt, "normal_base", "ground_truth") if gt is not None and "normal_base" in gt else None
+    normal = (
+        _array(gt, "normal_base", "ground_truth")
+        if gt is not None and "normal_base" in gt
+        else None
+    )
     contact = (
         _array(gt, "contact_point_base", "ground_truth")
         if gt is not None and "contact_point_base" in gt

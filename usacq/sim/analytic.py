@@ -159,9 +159,7 @@ def _angle_profile(
     return t, start + sign * np.clip(s, 0.0, dist)
 
 
-def _segments(
-    lo: float, hi: float, back_and_forth: bool
-) -> list[tuple[float, float]]:
+def _segments(lo: float, hi: float, back_and_forth: bool) -> list[tuple[float, float]]:
     return [(lo, hi), (hi, lo)] if back_and_forth else [(lo, hi)]
 
 
@@ -196,28 +194,60 @@ def synthesize_log(config: SyntheticLogConfig | None = None, seed: int = 0) -> A
             for axis in ("x", "y"):
                 a = cfg.free_air_range
                 rec, t_cursor = _record(
-                    cfg, rng, probe, sensor2tcp, normal, base_rot, position, axis,
-                    [(-a, a)], cfg.free_air_velocity, t_cursor, "free_air", contact=False,
+                    cfg,
+                    rng,
+                    probe,
+                    sensor2tcp,
+                    normal,
+                    base_rot,
+                    position,
+                    axis,
+                    [(-a, a)],
+                    cfg.free_air_velocity,
+                    t_cursor,
+                    "free_air",
+                    contact=False,
                 )
                 records.append(rec)
         elif kind == "out_of_plane":
             base_rot = probe_orientation(normal, cfg.theta_in, cfg.theta_out_initial)
             lo, hi = (a - cfg.theta_out_initial for a in cfg.out_of_plane_range)
             rec, t_cursor = _record(
-                cfg, rng, probe, sensor2tcp, normal, base_rot, contact, "x",
-                _segments(lo, hi, cfg.back_and_forth), cfg.angular_velocity, t_cursor,
-                "out_of_plane", contact=True,
+                cfg,
+                rng,
+                probe,
+                sensor2tcp,
+                normal,
+                base_rot,
+                contact,
+                "x",
+                _segments(lo, hi, cfg.back_and_forth),
+                cfg.angular_velocity,
+                t_cursor,
+                "out_of_plane",
+                contact=True,
             )
             records.append(rec)
         elif kind == "in_plane":
-            base_rot = probe_orientation(normal, 0.0, 0.0) @ Rotation.from_euler(
-                "x", cfg.theta_out_residual
-            ).as_matrix()
+            base_rot = (
+                probe_orientation(normal, 0.0, 0.0)
+                @ Rotation.from_euler("x", cfg.theta_out_residual).as_matrix()
+            )
             lo, hi = cfg.in_plane_range
             rec, t_cursor = _record(
-                cfg, rng, probe, sensor2tcp, normal, base_rot, contact, "y",
-                _segments(lo, hi, cfg.back_and_forth), cfg.angular_velocity, t_cursor,
-                "in_plane", contact=True,
+                cfg,
+                rng,
+                probe,
+                sensor2tcp,
+                normal,
+                base_rot,
+                contact,
+                "y",
+                _segments(lo, hi, cfg.back_and_forth),
+                cfg.angular_velocity,
+                t_cursor,
+                "in_plane",
+                contact=True,
             )
             records.append(rec)
         else:  # pragma: no cover - guarded by the Literal type
