@@ -255,6 +255,44 @@ def _fitness(
     return np.sqrt(np.einsum("pni,pni->pn", resid, resid)).sum(axis=1) / (3.0 * resid.shape[1])
 
 
+_TRIU = np.triu_indices(7)
+
+
+def _quadratic_terms(
+    design: NDArray[np.float64], f_flat: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Per-sample coefficients of ``||A_i x - F_i||^2`` as a quadratic form in ``[x, 1]``.
+
+    Returns (n, 28): the upper triangle of ``M_i = [[A_i^T A_i, -A_i^T F_i],
+    [-F_i^T A_i, F_i^T F_i]]`` with off-diagonal entries doubled, so that the squared
+    residual norms of ``p`` particles are one (p, 28) x (28, n) product.
+    """
+    n = f_flat.shape[0] // 3
+    a = design.reshape(n, 3, 6)
+    f = f_flat.reshape(n, 3)
+    m = np.empty((n, 7, 7))
+    m[:, :6, :6] = np.einsum("nij,nik->njk", a, a)
+    m[:, :6, 6] = -np.einsum("nij,ni->nj", a, f)
+    m[:, 6, :6] = m[:, :6, 6]
+    m[:, 6, 6] = np.einsum("ni,ni->n", f, f)
+    weight = np.where(_TRIU[0] == _TRIU[1], 1.0, 2.0)
+    return m[:, _TRIU[0], _TRIU[1]] * weight
+
+
+def _fitness_quadratic(
+    terms: NDArray[np.float64], params: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Eq. (17) for (p, 6) parameter vectors from :func:`_quadratic_terms` (fast path).
+
+    Equal to :func:`_fitness` up to rounding (the squared norm is formed by expansion,
+    which loses a few digits when the residual is tiny against the forces; clipped at 0).
+    """
+    x = np.concatenate([params, np.ones((params.shape[0], 1))], axis=1)
+    q = x[:, _TRIU[0]] * x[:, _TRIU[1]]
+    sq = np.maximum(q @ terms.T, 0.0)
+    return np.sqrt(sq).sum(axis=1) / (3.0 * terms.shape[0])
+
+
 def _summary(
     r_sb: NDArray[np.float64], f: NDArray[np.float64], load: LoadModel
 ) -> tuple[float, float]:
@@ -412,8 +450,8 @@ def identify_load_pso(
     v_max = velocity_fraction * (hi - lo)
     x = rng.uniform(lo, hi, size=(particles, dim))
     v = rng.uniform(-v_max, v_max, size=(particles, dim))
-    design, f_flat = _design(r_sb), f.reshape(-1)
-    fit = _fitness(design, f_flat, x)
+    terms = _quadratic_terms(_design(r_sb), f.reshape(-1))
+    fit = _fitness_quadratic(terms, x)
     p_best, p_fit = x.copy(), fit.copy()
     g = int(np.argmin(p_fit))
     g_best, g_fit = p_best[g].copy(), float(p_fit[g])
@@ -427,7 +465,7 @@ def identify_load_pso(
         v = w * v + c1 * r1 * (p_best - x) + c2 * r2 * (g_best - x)
         np.clip(v, -v_max, v_max, out=v)
         x = np.clip(x + v, lo, hi)
-        fit = _fitness(design, f_flat, x)
+        fit = _fitness_quadratic(terms, x)
         better = fit < p_fit
         p_best[better] = x[better]
         p_fit[better] = fit[better]

@@ -29,6 +29,7 @@ from usacq.io.alignment_log import RotationCommand, RotationRecord
 #: The paper's convex-probe load (Sec. V-B), eq. (16) sign.
 TRUE_LOAD = LoadModel(np.array([0.0, 0.0, -4.33]), np.array([-0.01, 0.04, -4.31]))
 SENSOR2TCP = make_transform(SENSOR2TCP_ROTATION_PAPER, [0.0, 0.0, -0.2])
+SENSOR2TCP.setflags(write=False)
 CONTACT_POINT = np.array([0.55, 0.05, 0.12])
 CLOCK_OFFSET = 12.345
 
@@ -187,34 +188,43 @@ def angle_error_deg(estimate_normal: NDArray[np.float64], truth: NDArray[np.floa
     return math.degrees(math.atan2(c, float(estimate_normal @ truth)))
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def make_rotation():
     """Factory fixture: :func:`synth_rotation`."""
     return synth_rotation
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def make_free_air():
     """Factory fixture: :func:`synth_free_air`."""
     return synth_free_air
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
+def lstsq_load(make_free_air) -> LoadModel:
+    """Load identified by least squares from the default free-air rotations."""
+    from normal_align.calibration import calibration_data, identify_load_lstsq
+
+    data = calibration_data(make_free_air(), CLOCK_OFFSET)
+    return identify_load_lstsq(data.tcp2base, data.forces_sensor, SENSOR2TCP).load
+
+
+@pytest.fixture(scope="session")
 def sensor2tcp() -> NDArray[np.float64]:
-    return SENSOR2TCP.copy()
+    return SENSOR2TCP
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def true_load() -> LoadModel:
     return TRUE_LOAD
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def clock_offset() -> float:
     return CLOCK_OFFSET
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def angle_error():
     """``angle_error_deg(a, b)``: angle between two directions, degrees."""
     return angle_error_deg
