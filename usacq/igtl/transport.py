@@ -171,9 +171,10 @@ class LinkStats:
     Attributes
     ----------
     rx_messages, rx_bytes : int
-        Messages put in the receive queue, and their bytes (header included).
+        Messages read whole with a correct CRC and decoded, and their bytes (header
+        included).  ``rx_messages - rx_dropped`` of them reached the receive queue.
     rx_dropped : int
-        Discarded by a dropping receive policy, or pending when it closed.
+        Of those, discarded by a dropping receive policy (or read while closing).
     rx_crc_errors, rx_decode_errors : int
         Discarded because the CRC did not match / the content did not decode.
     tx_messages, tx_bytes : int
@@ -419,7 +420,7 @@ class _Connection:
             self._tx.put(frame, timeout)
         except TimeoutError:
             raise SendTimeoutError(
-                f"send queue to {self.peer} still full after {timeout} s (peer not reading)"
+                f"send queue to {self.peer} still full after {timeout:.3g} s (peer not reading)"
             ) from None
         except _Closed:
             raise ConnectionClosedError(
@@ -508,6 +509,8 @@ class _Connection:
                     sequence=index,
                     peer=self.peer,
                 )
+                self.counters.add("rx_messages")
+                self.counters.add("rx_bytes", HEADER_SIZE + header.body_size)
                 try:
                     dropped = self._rx.put(record, cancelled=lambda: self._finishing)
                 except _Closed:
@@ -518,8 +521,6 @@ class _Connection:
                         f"receive queue full, policy dropped a message from {self.peer}",
                         "rx_dropped",
                     )
-                self.counters.add("rx_messages")
-                self.counters.add("rx_bytes", HEADER_SIZE + header.body_size)
         except ProtocolError as exc:
             error = exc
         except OSError as exc:
