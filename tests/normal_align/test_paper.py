@@ -103,8 +103,9 @@ def test_phase_zero_reading_is_reported_and_biased(
     assert force.details["t_phase_zero_s"] == pytest.approx(phase.t_f)
 
 
-def test_group_delay_correction_matters(make_rotation, true_load, sensor2tcp, clock_offset):
-    # Undoing the eq. (18) shift moves t_f by the group delay: the correction is applied.
+def test_group_delay_is_corrected(make_rotation, true_load, sensor2tcp, clock_offset):
+    # Without the eq. (18) shift t_f would lag by the group delay (0.30 s, i.e. 0.43 deg
+    # at 0.025 rad/s); with it the residual is a small fraction of that.
     s = make_rotation(noise=0.0)
     est = estimate_rotation_paper(s.record, true_load, sensor2tcp, clock_offset)
     delay = est.details["group_delay_s"]
