@@ -23,6 +23,8 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
+
 from normal_align.calibration import calibration_data, identify_load_lstsq, identify_load_pso
 from normal_align.estimate import (
     METHODS,
@@ -32,8 +34,6 @@ from normal_align.estimate import (
     estimate_rotation,
     partial_normal_error,
 )
-from tqdm import tqdm
-
 from usacq.geometry import angle_between
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
@@ -115,7 +115,11 @@ def accuracy(seeds: int) -> dict[str, object]:
         cal_paper = calibrate(log, "paper", seed=k)
         cal_lsq = calibrate(log, "lstsq")
         for m in METHODS:
-            cal: Calibration = {"improved": cal_improved, "paper": cal_paper}.get(m, cal_lsq)
+            cal: Calibration = {
+                "improved": cal_improved,
+                "paper": cal_paper,
+                "paper-phase": cal_paper,
+            }.get(m, cal_lsq)
             e_o, e_i = (
                 estimate_rotation(log.rotation(k), cal, log.sensor2tcp, log.sensor_clock_offset, m)
                 for k in ("out_of_plane", "in_plane")

@@ -76,7 +76,6 @@ def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
 
 def _cmd_align_offline(args: argparse.Namespace) -> int:
     from normal_align.estimate import calibrate, estimate_normal, partial_normal_error
-
     from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
 
     try:
@@ -134,7 +133,7 @@ def _build_parser() -> argparse.ArgumentParser:
     a.add_argument("log", help="alignment log file (.h5)")
     a.add_argument(
         "--method",
-        choices=["paper", "improved", "reaction-force", "min-force"],
+        choices=["paper", "paper-phase", "improved", "reaction-force", "min-force"],
         default="improved",
     )
     a.add_argument("--tilt", type=float, default=0.0, help="requested tilt from the normal, deg")

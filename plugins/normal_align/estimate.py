@@ -3,7 +3,11 @@
 ``estimate_normal(log, method=...)`` runs one of
 
 ``"paper"``          the faithful chain of Jiang et al. 2021 (PSO load identification,
-                     Kalman, FIR + group delay, eq. 19, FCRF, sine fit, eq. 14);
+                     Kalman, FIR + group delay, eq. 19, FCRF, sine fit, eq. 14), with
+                     ``t_f`` at the zero of the fitted force curve;
+``"paper-phase"``    the same with eq. 14 read literally: ``t_f`` where the sine's phase
+                     is zero (biased by several degrees on asymmetric ranges, see
+                     docs/normal_align.md);
 ``"improved"``       ours (``normal_align.improved``);
 ``"reaction-force"`` N = F / |F| (Table II baseline);
 ``"min-force"``      the pose of minimum lateral force (the earlier force-deviation
@@ -16,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -51,7 +55,7 @@ __all__ = [
     "true_zero_crossing_angle",
 ]
 
-METHODS = ("paper", "improved", "reaction-force", "min-force")
+METHODS = ("paper", "paper-phase", "improved", "reaction-force", "min-force")
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,7 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
         return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness)
     data = calibration_data(records, log.sensor_clock_offset)
-    if method == "paper":
+    if method in ("paper", "paper-phase"):
         res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)
         return Calibration(res.load, 0.0, "pso", res.fitness)
     res_l = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
@@ -113,13 +117,16 @@ def estimate_rotation(
     sensor2tcp : (4, 4) float
     sensor_clock_offset : float, s
         ``robot_time = sensor_time + offset``.
-    method : {"paper", "improved", "reaction-force", "min-force"}
+    method : {"paper", "paper-phase", "improved", "reaction-force", "min-force"}
     """
     args = (record, calibration.load, sensor2tcp, sensor_clock_offset)
     if method == "improved":
         return estimate_rotation_improved(*args, calibration.latency, ImprovedConfig())
     if method == "paper":
         return estimate_rotation_paper(*args, PaperConfig())
+    if method == "paper-phase":
+        est = estimate_rotation_paper(*args, PaperConfig(zero_crossing="phase"))
+        return replace(est, method="paper-phase")
     if method == "reaction-force":
         return estimate_rotation_reaction_force(*args)
     if method == "min-force":

@@ -84,6 +84,8 @@ class ImprovedConfig:
     min_samples : int
     max_zero_crossing_std : float, rad
     min_r_squared : float
+        Only gross failures: R^2 depends on the swept range and the noise, the
+        zero-crossing uncertainty is what decides.
     edge_margin : float, rad
         The zero crossing must lie at least this far inside the swept range.
     """
@@ -94,7 +96,7 @@ class ImprovedConfig:
     min_speed_fraction: float = 0.3
     min_samples: int = 50
     max_zero_crossing_std: float = math.radians(0.3)
-    min_r_squared: float = 0.9
+    min_r_squared: float = 0.5
     edge_margin: float = math.radians(1.0)
 
     def __post_init__(self) -> None:

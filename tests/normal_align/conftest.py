@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from normal_align.calibration import LoadModel
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from normal_align.calibration import LoadModel
 from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, make_transform
 from usacq.io.alignment_log import RotationCommand, RotationRecord
 

@@ -4,12 +4,13 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from normal_align.baselines import (
     estimate_rotation_min_force,
     estimate_rotation_reaction_force,
     reaction_force_normal,
 )
-from scipy.spatial.transform import Rotation
 
 
 def test_reaction_force_normal_of_forces_along_a_known_direction():

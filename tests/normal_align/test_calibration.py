@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from normal_align.calibration import (
     LoadModel,
     base2sensor_rotations,
@@ -12,8 +14,6 @@ from normal_align.calibration import (
     identify_load_pso,
     load_fitness,
 )
-from scipy.spatial.transform import Rotation
-
 from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, make_transform
 
 LOAD = LoadModel(np.array([0.05, -0.03, -4.33]), np.array([-0.01, 0.04, -4.31]))

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+
 from normal_align.calibration import LoadModel, base2sensor_rotations
 from normal_align.compensation import FCRF_THRESHOLD, compensate_load, fcrf, fcrf_scale
-
 from usacq.geometry import PoseTrajectory
 
 

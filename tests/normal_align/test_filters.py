@@ -5,6 +5,8 @@ import time
 
 import numpy as np
 import pytest
+from scipy import signal as sps
+
 from normal_align.filters import (
     KALMAN_Q,
     KALMAN_R,
@@ -21,7 +23,6 @@ from normal_align.filters import (
     resample_uniform,
     zero_phase_lowpass,
 )
-from scipy import signal as sps
 
 FS = 83.0
 

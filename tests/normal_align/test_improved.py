@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 import pytest
+
 from normal_align.improved import (
     ImprovedConfig,
     calibrate_load_and_latency,
     estimate_rotation_improved,
     rotation_samples,
 )
-
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
 DEG = math.pi / 180

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+
 from normal_align.model import (
     ETA_BOUNDS,
     fit_sine,

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+
 from normal_align.calibration import LoadModel, calibration_data, identify_load_pso
 from normal_align.paper import (
     PaperConfig,
