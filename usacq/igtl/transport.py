@@ -521,9 +521,10 @@ class _Connection:
                         f"receive queue full, policy dropped a message from {self.peer}",
                         "rx_dropped",
                     )
-        except ProtocolError as exc:
+        except (ProtocolError, OSError) as exc:
             error = exc
-        except OSError as exc:
+        except Exception as exc:  # a bug here must close the connection loudly, not silently
+            logger.exception("reader of %s failed", self.peer)
             error = exc
         finally:
             self._finish(None if self._finishing else error)
