@@ -294,8 +294,11 @@ class ContactModel:
 
     Notes
     -----
-    State (per face element): the previous penetration (for the damping rate) and,
-    when tangential forces are on, the stick anchor on the tissue.  Call
+    State (per face element): the previous penetration (for the damping rate), the
+    horizontal offset to the foot of its normal on the skin (where the next step looks
+    the skin up; repeated evaluation at one pose is a fixed-point iteration that
+    converges to the exact foot) and, when tangential forces are on, the stick anchor
+    on the tissue.  Call
     :meth:`evaluate` once per servo step with ``commit=True`` (the default); use
     ``commit=False`` for queries that must not change the state.
 
@@ -313,12 +316,14 @@ class ContactModel:
         self._nrm = np.ascontiguousarray(face.normals.T)  # (3, n)
         self._area = np.ascontiguousarray(face.areas)
         self._d_prev = np.zeros(n)
+        self._foot = np.zeros((2, n))  # horizontal offset to the foot of the normal, m
         self._anchor = np.zeros((3, n))
         self._stuck = np.zeros(n, dtype=bool)  # element has a valid stick anchor
 
     def reset(self) -> None:
-        """Forget the contact history (penetration rates, stick anchors)."""
+        """Forget the contact history (penetration rates, feet, stick anchors)."""
         self._d_prev[:] = 0.0
+        self._foot[:] = 0.0
         self._stuck[:] = False
 
     def evaluate(
@@ -349,16 +354,22 @@ class ContactModel:
         prm = self.params
         r = rot @ self._pts  # face points relative to the TCP, scene axes (3, n)
         q = r + tr[:, None]
-        vals = grid.interpolate(*grid.locate(q[0], q[1]))
+        # Look the skin up at the foot of each element's normal, estimated from the
+        # previous step (quasi-static motion), not at its vertical projection: on a
+        # curved skin the two differ by d tan(slope).
+        fx, fy = self._foot
+        vals = grid.interpolate(*grid.locate(q[0] + fx, q[1] + fy))
         nx, ny, nz = vals[:, 1], vals[:, 2], vals[:, 3]
-        # Penetration along the normal; every element is processed (zero pressure when
-        # out of contact): gathers and scatters would cost more than they save.
-        d = (vals[:, 0] - q[2]) * nz
+        # Penetration along the normal: distance of q below the tangent plane at the
+        # foot.  Every element is processed (zero pressure when out of contact):
+        # gathers and scatters would cost more than they save.
+        d = (vals[:, 0] - q[2]) * nz + (fx * nx + fy * ny)
         inside = d > 0.0
         count = int(np.count_nonzero(inside))
         if count == 0:
             if commit:
                 self._d_prev[:] = 0.0
+                self._foot[:] = 0.0
                 self._stuck[:] = False
             return ContactResult(np.zeros(6), 0.0, 0.0, 0, 0, 0.0)
         np.maximum(d, 0.0, out=d)
@@ -384,18 +395,20 @@ class ContactModel:
             u[2] -= un * nz
             ks = prm.shear_stiffness * kt
             tmag = ks * np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
-            limit = prm.friction * p  # Coulomb: |tau| <= mu p
-            slip = tmag > limit
-            # On slip the anchor follows so that the spring sits at the Coulomb limit.
-            scale = np.where(slip, limit / np.maximum(tmag, 1e-300), 1.0)
-            u *= scale
+            if math.isfinite(prm.friction):
+                limit = prm.friction * p  # Coulomb: |tau| <= mu p
+                slip = tmag > limit
+                # On slip the anchor follows so that the spring sits at the Coulomb limit.
+                u *= np.where(slip, limit / np.maximum(tmag, 1e-300), 1.0)
+                slipping = int(np.count_nonzero(slip & inside))
             f -= (ks * a) * u
-            slipping = int(np.count_nonzero(slip & inside))
             if commit:
                 np.copyto(self._stuck, inside)
                 np.subtract(q, u, out=self._anchor)
         if commit:
             np.copyto(self._d_prev, d)
+            np.multiply(d, nx, out=self._foot[0])
+            np.multiply(d, ny, out=self._foot[1])
         # Net force and moment about the TCP (scene axes), then into {tcp}.
         mm = r @ f.T  # sum_i r_i f_i^T
         out = np.empty(6)

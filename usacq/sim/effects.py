@@ -90,7 +90,7 @@ class SimEffects:
     pose_noise_position: float = 5e-5
     pose_noise_rotation: float = math.radians(0.01)
     servo_bandwidth: float = 6.0
-    friction: float = 0.05
+    friction: float = 0.03
     shear_stiffness: float = 0.3
     tissue_damping: float = 0.05
     breathing: bool = True
