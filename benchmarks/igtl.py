@@ -368,14 +368,14 @@ def write_markdown(result: dict[str, Any], path: Path, command: str) -> None:
     verdict = []
     if ours["msg_per_s"] < 1000:
         verdict.append(
-            f"- Throughput target **not reached**: {ours['msg_per_s']:.0f} msg/s. The CRC64 "
-            f"(crcmod's C table loop, {crc['mb_per_s']:.0f} MB/s here, "
-            f"{crc['ms_per_frame']:.2f} ms per frame) is computed by the sender and checked by "
-            "the receiver and holds the GIL; 1000 msg/s needs each end to spend under 1 ms per "
-            "frame, which this CRC alone does not allow on this machine."
+            f"- Throughput target **not reached**: {ours['msg_per_s']:.0f} msg/s (CRC64 "
+            f"{crc['mb_per_s']:.0f} MB/s here, {crc['ms_per_frame']:.3f} ms per frame)."
         )
     else:
-        verdict.append(f"- Throughput target reached: {ours['msg_per_s']:.0f} msg/s.")
+        verdict.append(
+            f"- Throughput target reached: {ours['msg_per_s']:.0f} msg/s (CRC64 by anycrc, "
+            f"{crc['mb_per_s']:.0f} MB/s here, {crc['ms_per_frame']:.3f} ms per frame)."
+        )
     p99 = lat_ours["latency_ms"]["p99"]
     reached = "reached" if p99 <= 5 else "**not reached**"
     verdict.append(f"- Latency p99 {p99:.2f} ms at 60 msg/s: target {reached}.")
@@ -415,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": date.today().isoformat(),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"Python {platform.python_version()}, pyigtl {version('pyigtl')}, "
-        f"crcmod-plus {version('crcmod-plus')}, numpy {np.__version__}",
+        f"anycrc {version('anycrc')}, numpy {np.__version__}",
         "crc64": crc_speed(),
         "throughput": [
             receive_ours(args.frames, None, "usacq.igtl burst"),

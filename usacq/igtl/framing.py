@@ -41,8 +41,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
-import crcmod
-import crcmod.crcmod
+import anycrc
 
 __all__ = [
     "DEFAULT_PORT",
@@ -82,13 +81,14 @@ _MIB_TO_CODEC = {3: "ascii", 4: "latin-1", 106: "utf-8"}
 _MIB_ASCII = 3
 _MIB_UTF8 = 106
 
-# ECMA-182 CRC64: polynomial 0x42F0E1EBA9EA3693 (the leading 1 is the x^64 term crcmod
-# wants), not reflected, initial value 0, no final xor.  crcmod compiles it to its C
-# extension (``_crcfunext``), about 300 MB/s; the pure-Python fallback is ~100x slower.
-_crc64 = crcmod.mkCrcFun(0x142F0E1EBA9EA3693, initCrc=0, rev=False, xorOut=0)
+# ECMA-182 CRC64: polynomial 0x42F0E1EBA9EA3693, not reflected, initial value 0, no
+# final xor.  anycrc computes it word-wise in C (about 20 GB/s here, 15 us for a
+# 640x480 frame); crcmod's byte-table loop managed ~300 MB/s (1 ms per frame, holding
+# the GIL), which capped the transport near 640 msg/s.
+_CRC64 = anycrc.CRC(width=64, poly=0x42F0E1EBA9EA3693, init=0, refin=False, refout=False, xorout=0)
 
-#: True when crcmod's C extension computes the CRC (it should; see crcmod-plus wheels).
-CRC_IS_C_BACKED: bool = bool(crcmod.crcmod._usingExtension)
+#: The CRC is computed in C (anycrc has no pure-Python fallback).
+CRC_IS_C_BACKED: bool = True
 
 
 class ProtocolError(ValueError):
@@ -134,7 +134,7 @@ def crc64(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     int
         Unsigned 64-bit CRC.  ``crc64(b"123456789") == 0x6C40DF5F0B497347``.
     """
-    return int(_crc64(data, crc))
+    return int(_CRC64.calc(data, crc))
 
 
 def timestamp_to_wire(seconds: float) -> int:
