@@ -62,12 +62,14 @@ __all__ = [
     "CMD_START_REALTIME",
     "CMD_STOP",
     "FORCE_UNITS",
+    "FORCE_UNIT_CODES",
     "RDT_HEADER",
     "RDT_PORT",
     "RECORD",
     "RECORD_SIZE",
     "REQUEST",
     "TORQUE_UNITS",
+    "TORQUE_UNIT_CODES",
     "NetFTCalibration",
     "NetFTSensor",
     "NetFTStats",
@@ -125,8 +127,17 @@ TORQUE_UNITS: dict[str, float] = {
 # Unit codes (cfgfu / cfgtu, and the TCP interface's calibration record), 1-based as
 # in the Net F/T manual: force 1 lbf, 2 N, 3 klbf, 4 kN, 5 kgf, 6 gf; torque
 # 1 lbf-in, 2 lbf-ft, 3 N-m, 4 N-mm, 5 kgf-cm, 6 kN-m.
-_FORCE_CODES = {1: "lbf", 2: "N", 3: "klbf", 4: "kN", 5: "kgf", 6: "gf"}
-_TORQUE_CODES = {1: "lbf-in", 2: "lbf-ft", 3: "N-m", 4: "N-mm", 5: "kgf-cm", 6: "kN-m"}
+#: Net F/T force unit codes (``cfgfu``) -> canonical names.
+FORCE_UNIT_CODES: dict[int, str] = {1: "lbf", 2: "N", 3: "klbf", 4: "kN", 5: "kgf", 6: "gf"}
+#: Net F/T torque unit codes (``cfgtu``) -> canonical names.
+TORQUE_UNIT_CODES: dict[int, str] = {
+    1: "lbf-in",
+    2: "lbf-ft",
+    3: "N-m",
+    4: "N-mm",
+    5: "kgf-cm",
+    6: "kN-m",
+}
 
 # Spellings seen in netftapi2.xml and calibration sheets, after _squash().
 _FORCE_ALIASES = {
@@ -185,7 +196,7 @@ def canonical_force_unit(unit: str | int) -> str:
     ValueError
         Naming the unit that was not recognised.
     """
-    return _canonical(unit, _FORCE_ALIASES, _FORCE_CODES, "force")
+    return _canonical(unit, _FORCE_ALIASES, FORCE_UNIT_CODES, "force")
 
 
 def canonical_torque_unit(unit: str | int) -> str:
@@ -197,7 +208,7 @@ def canonical_torque_unit(unit: str | int) -> str:
         A name (``"Nm"``, ``"N-mm"``, ``"lbf-in"``, ``"in-lb"`` ...) or a Net F/T unit
         code (1 lbf-in ... 6 kN-m).
     """
-    return _canonical(unit, _TORQUE_ALIASES, _TORQUE_CODES, "torque")
+    return _canonical(unit, _TORQUE_ALIASES, TORQUE_UNIT_CODES, "torque")
 
 
 @dataclass(frozen=True)
