@@ -236,7 +236,7 @@ def test_stiffness_z_is_the_derivative():
 
 
 def test_face_sampling():
-    lin = sample_probe_face(ProbeGeometry.linear_l14_5(), spacing=1e-3)
+    lin = sample_probe_face(ProbeGeometry.linear_l14_5(), spacing=1e-3, edge_samples=8)
     assert lin.footprint_area == pytest.approx(0.05 * 0.013 - (4 - math.pi) * 0.002**2, rel=2e-3)
     assert np.allclose(np.linalg.norm(lin.normals, axis=1), 1.0)
     assert np.all(lin.points[:, 2] <= 0) and lin.points[:, 2].min() > -0.002

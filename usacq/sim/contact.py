@@ -103,7 +103,7 @@ def _nodes(extent: float, edge: float, spacing: float, edge_samples: int) -> tup
 
 
 def sample_probe_face(
-    probe: ProbeGeometry, spacing: float = 1e-3, edge_samples: int = 4
+    probe: ProbeGeometry, spacing: float = 2e-3, edge_samples: int = 3
 ) -> ProbeFace:
     """Sample a probe face as a tensor grid of points with area weights.
 
@@ -197,10 +197,10 @@ def pressure_law(
     e = d / depth
     capped = bool(e.max(initial=0.0) > STRAIN_CAP)
     ec = np.minimum(e, STRAIN_CAP) if capped else e
-    one_m = 1.0 - ec
-    ge = 1.0 + gamma * ec
-    g = ec * ge / one_m
-    dg = (one_m * (ge + gamma * ec) + ec * ge) / (one_m * one_m)
+    inv = 1.0 / (1.0 - ec)
+    ge = gamma * ec
+    g = ec * (1.0 + ge) * inv  # p / (k0 D)
+    dg = (1.0 + 2.0 * ge + g) * inv  # d g / d e
     if capped:
         g = g + dg * (e - ec)
     return k0 * depth * g, k0 * dg
@@ -357,13 +357,13 @@ class ContactModel:
         # Look the skin up at the foot of each element's normal, estimated from the
         # previous step (quasi-static motion), not at its vertical projection: on a
         # curved skin the two differ by d tan(slope).
-        fx, fy = self._foot
-        vals = grid.interpolate(*grid.locate(q[0] + fx, q[1] + fy))
-        nx, ny, nz = vals[:, 1], vals[:, 2], vals[:, 3]
-        # Penetration along the normal: distance of q below the tangent plane at the
-        # foot.  Every element is processed (zero pressure when out of contact):
-        # gathers and scatters would cost more than they save.
-        d = (vals[:, 0] - q[2]) * nz + (fx * nx + fy * ny)
+        foot = self._foot
+        vals = grid.interpolate(*grid.locate(q[0] + foot[0], q[1] + foot[1]))
+        n3 = vals[:, 1:4].T  # outward normals (3, n)
+        # Penetration along the normal: depth of q below the tangent plane at the foot.
+        # Every element is processed (zero pressure when out of contact): gathers and
+        # scatters would cost more than they save.
+        d = (vals[:, 0] - q[2]) * n3[2] + (foot * n3[:2]).sum(axis=0)
         inside = d > 0.0
         count = int(np.count_nonzero(inside))
         if count == 0:
@@ -374,28 +374,21 @@ class ContactModel:
             return ContactResult(np.zeros(6), 0.0, 0.0, 0, 0, 0.0)
         np.maximum(d, 0.0, out=d)
         p, kt = pressure_law(d, vals[:, 4], vals[:, 5], prm.stiffening)
-        kt *= inside
-        m = rot @ self._nrm
-        a = self._area * np.abs(m[0] * nx + m[1] * ny + m[2] * nz)
+        # tissue area under each element: face area projected on the tangent plane
+        a = self._area * np.abs(((rot @ self._nrm) * n3).sum(axis=0))
+        a *= inside
         if prm.damping > 0 and dt > 0:
             p += (prm.damping / dt) * kt * (d - self._d_prev)
             np.maximum(p, 0.0, out=p)
-        pa = p * a
-        f = np.empty((3, d.shape[0]))
-        np.multiply(pa, nx, out=f[0])
-        np.multiply(pa, ny, out=f[1])
-        np.multiply(pa, nz, out=f[2])
+        f = (p * a) * n3
         slipping = 0
         if prm.tangential:
             # Stick anchors on the tissue; an element entering contact starts stuck in place.
             u = q - np.where(self._stuck, self._anchor, q)
-            un = u[0] * nx + u[1] * ny + u[2] * nz
-            u[0] -= un * nx
-            u[1] -= un * ny
-            u[2] -= un * nz
+            u -= (u * n3).sum(axis=0) * n3  # tangential part
             ks = prm.shear_stiffness * kt
-            tmag = ks * np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
             if math.isfinite(prm.friction):
+                tmag = ks * np.sqrt((u * u).sum(axis=0))
                 limit = prm.friction * p  # Coulomb: |tau| <= mu p
                 slip = tmag > limit
                 # On slip the anchor follows so that the spring sits at the Coulomb limit.
@@ -407,14 +400,12 @@ class ContactModel:
                 np.subtract(q, u, out=self._anchor)
         if commit:
             np.copyto(self._d_prev, d)
-            np.multiply(d, nx, out=self._foot[0])
-            np.multiply(d, ny, out=self._foot[1])
+            np.multiply(d, n3[:2], out=self._foot)
         # Net force and moment about the TCP (scene axes), then into {tcp}.
         mm = r @ f.T  # sum_i r_i f_i^T
         out = np.empty(6)
         out[:3] = f.sum(axis=1) @ rot
         out[3:] = np.array([mm[1, 2] - mm[2, 1], mm[2, 0] - mm[0, 2], mm[0, 1] - mm[1, 0]]) @ rot
-        zt = rot[:, 2]
-        nzt = nx * zt[0] + ny * zt[1] + nz * zt[2]
+        nzt = rot[:, 2] @ n3
         kz = float(np.dot(kt * a, nzt * nzt))
         return ContactResult(out, kz, kz * prm.damping, count, slipping, float(d.max()))

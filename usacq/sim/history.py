@@ -73,10 +73,10 @@ class StateHistory:
         if self._end == self._buf.shape[0]:
             self._grow()
         row = self._buf[self._end]
-        row[_T] = t
-        row[_P] = position
-        row[_R] = rotation.ravel()
-        row[_W] = wrench
+        row[0] = t
+        row[1:4] = position
+        row[4:13] = rotation.reshape(9)
+        row[13:19] = wrench
         self._end += 1
 
     def _grow(self) -> None:

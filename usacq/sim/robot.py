@@ -136,40 +136,36 @@ class RobotConfig:
             )
 
 
-@dataclass(frozen=True)
 class _Trapezoid:
-    """Trapezoidal (or triangular) velocity profile of ``u`` from 0 to 1."""
+    """Trapezoidal (or triangular) velocity profile of ``u`` from 0 to 1.
 
-    rate: float  # peak du/dt, 1/s
-    accel: float  # d2u/dt2, 1/s^2
+    Parameters
+    ----------
+    rate : float, 1/s
+        Peak ``du/dt`` (lower when the acceleration phases meet: a triangle).
+    accel : float, 1/s^2
+    """
 
-    @property
-    def t_acc(self) -> float:
-        return self.peak / self.accel
+    __slots__ = ("accel", "duration", "peak", "t_acc")
 
-    @property
-    def peak(self) -> float:
-        return min(self.rate, math.sqrt(self.accel))
-
-    @property
-    def duration(self) -> float:
-        v = self.peak
-        return 2.0 * v / self.accel + (1.0 - v * v / self.accel) / v
+    def __init__(self, rate: float, accel: float) -> None:
+        self.accel = accel
+        self.peak = min(rate, math.sqrt(accel))
+        self.t_acc = self.peak / accel
+        self.duration = 2.0 * self.t_acc + (1.0 - self.peak * self.t_acc) / self.peak
 
     def __call__(self, tau: float) -> float:
-        v, a = self.peak, self.accel
-        ta = v / a
-        total = self.duration
         if tau <= 0.0:
             return 0.0
-        if tau >= total:
+        if tau >= self.duration:
             return 1.0
+        ta = self.t_acc
         if tau < ta:
-            return 0.5 * a * tau * tau
-        if tau > total - ta:
-            r = total - tau
-            return 1.0 - 0.5 * a * r * r
-        return 0.5 * a * ta * ta + v * (tau - ta)
+            return 0.5 * self.accel * tau * tau
+        if tau > self.duration - ta:
+            r = self.duration - tau
+            return 1.0 - 0.5 * self.accel * r * r
+        return 0.5 * self.peak * ta + self.peak * (tau - ta)
 
 
 class _Motion:

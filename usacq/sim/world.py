@@ -197,7 +197,7 @@ class SimWorld:
         effects: SimEffects | None = None,
         robot_config: RobotConfig | None = None,
         sensor_config: FTSensorConfig | None = None,
-        face_spacing: float = 1.5e-3,
+        face_spacing: float = 2e-3,
         load: ProbeLoad | None = None,
     ) -> None:
         self.scene = scene
@@ -249,7 +249,7 @@ class SimWorld:
         clearance: float = 0.002,
         robot_config: RobotConfig | None = None,
         sensor_config: FTSensorConfig | None = None,
-        face_spacing: float = 1.5e-3,
+        face_spacing: float = 2e-3,
     ) -> SimWorld:
         """A world with the probe just above the scene's contact point.
 
