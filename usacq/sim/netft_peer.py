@@ -508,7 +508,9 @@ class NetFTPeer:
         if ticks > 200:  # far behind (descheduled): resynchronise rather than burst
             self._next_tick = now
             ticks = 1
-        samples = [] if self.muted else self._samples(ticks)
+        samples = self._samples(ticks)
+        if self.muted:
+            samples = []  # silent; a drain source's samples are discarded, not saved up
         self._next_tick += ticks / self.rate
         for raw in samples:
             with self._lock:
