@@ -328,7 +328,7 @@ def fetch_calibration(host: str, http_port: int = 80, timeout: float = 2.0) -> N
     """
     url = f"http://{_url_host(host)}:{int(http_port)}/netftapi2.xml"
     try:
-        with urllib.request.urlopen(url, timeout=timeout) as response:  # noqa: S310
+        with urllib.request.urlopen(url, timeout=timeout) as response:
             body = response.read(1 << 20)
     except (urllib.error.URLError, OSError, ValueError) as exc:
         raise DeviceError(f"Net F/T calibration: cannot fetch {url}: {exc}") from exc

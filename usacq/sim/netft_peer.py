@@ -282,7 +282,7 @@ class NetFTPeer:
             peer = self
 
             class Handler(BaseHTTPRequestHandler):
-                def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+                def do_GET(self) -> None:
                     peer._count("http_requests")
                     if self.path.split("?", 1)[0] != "/netftapi2.xml":
                         self.send_error(404)
@@ -294,7 +294,7 @@ class NetFTPeer:
                     self.end_headers()
                     self.wfile.write(body)
 
-                def log_message(self, format: str, *args: Any) -> None:  # noqa: A002
+                def log_message(self, format: str, *args: Any) -> None:
                     pass
 
             server_cls = type(
