@@ -114,6 +114,89 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_align_sim(args: argparse.Namespace) -> int:
+    from normal_align.procedure import AlignmentProtocol
+    from usacq.io.alignment_log import write_alignment_log
+    from usacq.sim.scenes import available_scenes
+    from usacq.sim.trials import TrialSpec, run_trial
+
+    scenes = available_scenes()
+    if args.sim not in scenes:
+        print(
+            f"usacq align: unknown scene {args.sim!r}; available: {', '.join(scenes)}",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    makers = {
+        "fast": AlignmentProtocol.fast,
+        "precise": AlignmentProtocol.precise,
+        "paper": AlignmentProtocol.paper,
+    }
+    try:
+        proto = makers[args.protocol](
+            **({"method": args.method} if args.method else {}),
+            tilt=math.radians(args.tilt),
+            tilt_axis=args.tilt_axis,
+        )
+        spec = TrialSpec(
+            scene=args.sim,
+            probe=args.probe,
+            seed=args.seed,
+            tilt_in=math.radians(args.tilt_in),
+            tilt_out=math.radians(args.tilt_out),
+            protocol=proto,
+        )
+    except ValueError as exc:
+        print(f"usacq align: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    say = None if args.json else (lambda m: print(m, file=sys.stderr))
+    result, outcome = run_trial(spec, on_progress=say, keep_log=True)
+    assert outcome is not None
+    out = {
+        "scene": args.sim,
+        "probe": args.probe,
+        "seed": args.seed,
+        "protocol": args.protocol,
+        **result.online,
+        "normal_base": [float(v) for v in outcome.estimate.normal_base],
+        "sim_time_s": result.sim_time,
+        "wall_time_s": result.wall_time,
+        "realtime_factor": result.realtime_factor,
+    }
+    if args.out:
+        write_alignment_log(args.out, outcome.log)
+        out["log"] = str(args.out)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        n = out["normal_base"]
+        print(
+            f"scene         {args.sim} ({args.probe} probe, seed {args.seed}, "
+            f"{args.protocol} protocol)"
+        )
+        print(f"method        {out['method']}")
+        print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
+        print(
+            f"true error    {out['e_normal']:.3f} deg"
+            + (
+                f" (out-of-plane {out['e_out']:.3f}, in-plane {out['e_in']:.3f})"
+                if out["e_out"] is not None and out["e_in"] is not None
+                else ""
+            )
+        )
+        print(
+            f"duration      {out['duration']:.1f} s robot time "
+            f"({result.realtime_factor:.0f}x real time)"
+        )
+        print(
+            f"verdict       {out['verdict']}"
+            + (f", {out['repeats']} repeat(s)" if out["repeats"] else "")
+        )
+        if args.out:
+            print(f"log           {args.out}")
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from usacq import __version__
 
@@ -142,6 +225,35 @@ def _build_parser() -> argparse.ArgumentParser:
     a.add_argument("--json", action="store_true", help="print JSON")
     a.add_argument("--plot", metavar="FILE", help="write a PNG of the fit (cf. the paper's Fig. 5)")
     a.set_defaults(func=_cmd_align_offline)
+
+    s = sub.add_parser(
+        "align",
+        help="run the closed-loop alignment (on the simulator with --sim)",
+        description="Calibrate the probe load in free air, approach the tissue under force "
+        "control, perform the fan rotations, estimate and move onto the surface normal.",
+    )
+    s.add_argument(
+        "--sim",
+        metavar="SCENE",
+        required=True,
+        help="simulated scene (phantom_0/5/10/15, forearm, upper_arm, leg, lower_back)",
+    )
+    s.add_argument("--probe", choices=["linear", "convex"], default="linear")
+    s.add_argument("--protocol", choices=["fast", "precise", "paper"], default="precise")
+    s.add_argument(
+        "--method",
+        choices=["paper", "paper-phase", "improved", "reaction-force", "min-force"],
+        default=None,
+        help="estimator (default: the protocol's own)",
+    )
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--tilt-in", type=float, default=-6.0, help="initial in-plane offset, deg")
+    s.add_argument("--tilt-out", type=float, default=4.0, help="initial out-of-plane offset, deg")
+    s.add_argument("--tilt", type=float, default=0.0, help="requested final tilt, deg")
+    s.add_argument("--tilt-axis", choices=["x", "y"], default="x")
+    s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_align_sim)
     return p
 
 

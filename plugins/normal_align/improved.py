@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, minimize_scalar
+from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from normal_align.calibration import LoadModel, calibration_data, identify_load_lstsq
@@ -234,7 +235,15 @@ def rotation_samples(
     # Pose-stream speed (smooth, 100 Hz) evaluated at the sample times.
     pose_rel = np.einsum("ji,njk->nik", first[:3, :3], record.tcp2base[:, :3, :3])
     pose_angle = Rotation.from_matrix(pose_rel).as_rotvec()[:, _AXIS_INDEX[axis]]
-    pose_speed = np.gradient(pose_angle, record.pose_time)
+    # Smoothed over ~0.25 s: pose noise (0.01 deg at 100 Hz) would otherwise make a
+    # standing probe look as if it moved both ways.
+    window = int(max(5, (0.25 / np.median(np.diff(record.pose_time))) // 2 * 2 + 1))
+    if pose_angle.shape[0] > window:
+        pose_speed = savgol_filter(pose_angle, window, 2, deriv=1) / np.median(
+            np.diff(record.pose_time)
+        )
+    else:
+        pose_speed = np.gradient(pose_angle, record.pose_time)
     speed = np.interp(t, record.pose_time, pose_speed)
     return RotationSamples(t, angle, speed, reaction, poses, first.copy())
 
@@ -290,7 +299,10 @@ def estimate_rotation_improved(
     speed = s.speed[use]
     moving = np.abs(speed) >= cfg.min_speed_fraction * record.command.angular_velocity
     direction = np.sign(speed) * moving
-    both_ways = bool(np.any(direction > 0) and np.any(direction < 0))
+    both_ways = bool(
+        np.count_nonzero(direction > 0) >= cfg.min_samples
+        and np.count_nonzero(direction < 0) >= cfg.min_samples
+    )
     fit_bias = cfg.fit_direction_bias == "always" or (
         cfg.fit_direction_bias == "auto" and both_ways
     )

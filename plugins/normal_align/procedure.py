@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from normal_align.calibration import LoadModel
 from normal_align.estimate import (
     Calibration,
     aligned_pose,
@@ -56,7 +57,38 @@ DEG = math.pi / 180
 class AlignmentProtocol:
     """How to run the alignment (SI units; ranges relative to the current pose).
 
-    Use :meth:`paper` for the published protocol and :meth:`fast` for ours.
+    Use :meth:`paper` for the published protocol, :meth:`fast` and :meth:`precise`
+    for ours.
+
+    Attributes
+    ----------
+    method : str
+        Estimator (see ``normal_align.estimate.METHODS``).
+    force : float, N
+        Contact force held along ``z_tcp`` (eq. 15).
+    out_of_plane_range, in_plane_range : (float, float), rad
+        Sweep of each rotation relative to the pose where it starts.
+    angular_velocity : float, rad/s
+    back_and_forth : bool
+        Sweep forth and back (centred on the current pose when the range contains it).
+    reposition_velocity : float, rad/s
+        Speed of the unrecorded moves (to a start angle, onto an estimate).
+    settle_time, tail_time : float, s
+        Pause before a one-way sweep; recording after the motion.
+    max_repeats : int
+        How often a rotation with a ``"repeat"`` verdict is performed again.
+    tilt : float, rad
+        Requested tilt ``theta_t`` from the normal at the end.
+    tilt_axis : {"x", "y"}
+    refresh_offset : bool
+        Re-estimate the sensor offset from a static free-air reading before touching.
+    refine : bool
+        After the first pass, lift off, turn onto the coarse normal, touch again and
+        sweep ``+-refine_range`` at ``refine_velocity``.
+    lift : float, m
+    rotations : tuple of {"out_of_plane", "in_plane"}
+        Which rotations to perform (both by default; one alone for experiments that
+        study a single rotation, like the paper's Table I).
     """
 
     method: str = "improved"
@@ -71,8 +103,20 @@ class AlignmentProtocol:
     max_repeats: int = 1
     tilt: float = 0.0
     tilt_axis: str = "x"
+    refresh_offset: bool = False
+    refine: bool = False
+    refine_range: float = 3 * DEG
+    refine_velocity: float = 0.1
+    lift: float = 0.003
+    rotations: tuple[str, ...] = ("out_of_plane", "in_plane")
 
     def __post_init__(self) -> None:
+        bad = [r for r in self.rotations if r not in ("out_of_plane", "in_plane")]
+        if not self.rotations or bad:
+            raise ValueError(
+                "rotations: expected a non-empty subset of ('out_of_plane', 'in_plane'), "
+                f"got {self.rotations!r}"
+            )
         for name in ("out_of_plane_range", "in_plane_range"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
@@ -99,14 +143,21 @@ class AlignmentProtocol:
 
     @classmethod
     def fast(cls, **changes: Any) -> AlignmentProtocol:
-        """Ours: +-7 deg forth and back at 0.1 rad/s (about 11 s in all)."""
+        """Ours, one pass: +-6 deg forth and back at 0.15 rad/s, offset refreshed in air."""
         base = {
-            "out_of_plane_range": (-7 * DEG, 7 * DEG),
-            "in_plane_range": (-7 * DEG, 7 * DEG),
-            "angular_velocity": 0.1,
+            "out_of_plane_range": (-6 * DEG, 6 * DEG),
+            "in_plane_range": (-6 * DEG, 6 * DEG),
+            "angular_velocity": 0.15,
             "back_and_forth": True,
+            "refresh_offset": True,
         }
         return cls(**{**base, **changes})
+
+    @classmethod
+    def precise(cls, **changes: Any) -> AlignmentProtocol:
+        """Ours, two passes: :meth:`fast`, then lift, re-contact on the coarse normal and
+        sweep +-3 deg forth and back at 0.1 rad/s."""
+        return cls.fast(**{"refine": True, **changes})
 
 
 @dataclass(frozen=True)
@@ -149,7 +200,7 @@ def record_rotation(
     robot: Robot,
     sensor: ForceSensor,
     kind: str,
-    axis: str,
+    axis: Literal["x", "y", "z"],
     start: float,
     end: float,
     angular_velocity: float,
@@ -159,23 +210,31 @@ def record_rotation(
     settle_time: float = 0.3,
     tail_time: float = 0.2,
 ) -> RotationRecord:
-    """Move to ``start`` (unrecorded), then rotate to ``end`` (and back) recording both streams.
+    """Rotate through ``[start, end]`` (rad, relative to the pose at the call), recording.
 
-    Angles are relative to the pose at the call. The tail keeps recording a moment
-    after the motion so that a lagging force stream is complete.
+    One way (``back_and_forth=False``): an unrecorded move to ``start``, a pause of
+    ``settle_time``, then the recorded sweep to ``end``.  Forth and back: when the
+    range contains the current pose the sweep is centred on it, ``0 -> end -> start
+    -> 0``, all recorded (no repositioning, and the probe ends where it began);
+    otherwise ``start -> end -> start``.  Recording continues ``tail_time`` after
+    the motion so that a lagging force stream is complete.
     """
-    if abs(start) > 1e-9:
-        robot.rotate(axis, start, reposition_velocity)  # type: ignore[arg-type]
-    robot.wait(settle_time)
+    centred = back_and_forth and start < 0.0 < end
+    if not centred:
+        if abs(start) > 1e-9:
+            robot.rotate(axis, start, reposition_velocity)
+        robot.wait(settle_time)
     robot.drain_poses()
     sensor.drain()
     poses: list[PoseBatch] = []
     wrenches: list[WrenchBatch] = []
-    robot.rotate(axis, end - start, angular_velocity)  # type: ignore[arg-type]
-    if back_and_forth:
+    legs = [end, start - end, -start] if centred else [end - start]
+    if back_and_forth and not centred:
+        legs.append(start - end)
+    for leg in legs:
+        robot.rotate(axis, leg, angular_velocity)
         poses.append(robot.drain_poses())
         wrenches.append(sensor.drain())
-        robot.rotate(axis, start - end, angular_velocity)  # type: ignore[arg-type]
     robot.wait(tail_time)
     poses.append(robot.drain_poses())
     wrenches.append(sensor.drain())
@@ -193,7 +252,7 @@ def calibrate_in_free_air(
     tcp2flange: NDArray[np.float64],
     sensor_clock_offset: float = 0.0,
     method: str = "improved",
-    angle: float = 30 * DEG,
+    angle: float = 20 * DEG,
     angular_velocity: float = 0.2,
 ) -> tuple[Calibration, tuple[RotationRecord, ...]]:
     """Rotate the probe in free air about x and y and identify the load (eq. 16/17).
@@ -202,13 +261,109 @@ def calibrate_in_free_air(
     (kept in every alignment log so that it can be re-estimated offline).
     """
     records = []
-    for axis in ("x", "y"):
+    axes: tuple[Literal["x", "y"], ...] = ("x", "y")
+    for axis in axes:
         records.append(
             record_rotation(robot, sensor, "free_air", axis, -angle, angle, angular_velocity, 0.0)
         )
-        robot.rotate(axis, -angle, angular_velocity)  # type: ignore[arg-type]  # back to start
+        robot.rotate(axis, -angle, angular_velocity)  # back to where it started
     log = AlignmentLog(probe, sensor2tcp, tcp2flange, tuple(records), sensor_clock_offset)
     return calibrate(log, method), tuple(records)
+
+
+def _refresh_offset_in_air(
+    robot: Robot,
+    sensor: ForceSensor,
+    calibration: Calibration,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float,
+    say: Callable[[str], None],
+    duration: float = 0.3,
+) -> Calibration:
+    """Re-estimate the sensor offset from a short static reading in free air.
+
+    F/T sensors drift; the paper re-biases with the probe pointing down.  Here,
+    with the weight known from the calibration, ``F_off = mean(F_m - s_bR W)``
+    (eq. 16 with ``F_r = 0``) at whatever orientation the probe has.  Skipped
+    (calibration returned unchanged) when the reading shows contact.
+    """
+    robot.drain_poses()
+    sensor.drain()
+    robot.wait(duration)
+    poses = robot.drain_poses()
+    w = sensor.drain()
+    if len(w) < 5 or len(poses) < 2:
+        return calibration
+    pose = poses.tcp2base[len(poses) // 2]
+    pred = calibration.load.predict_sensor(pose[None], sensor2tcp)[0]
+    resid = np.mean(w.wrench[:, :3], axis=0) - pred
+    if float(np.linalg.norm(resid)) > 0.5:
+        say(f"  offset refresh skipped: {np.linalg.norm(resid):.2f} N unexplained (contact?)")
+        return calibration
+    load = LoadModel(calibration.load.weight_base, calibration.load.offset_sensor + resid)
+    say(f"  sensor offset refreshed by {np.linalg.norm(resid) * 1e3:.0f} mN")
+    return replace(calibration, load=load)
+
+
+def _rotation_pass(
+    robot: Robot,
+    sensor: ForceSensor,
+    calibration: Calibration,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float,
+    proto: AlignmentProtocol,
+    ranges: tuple[tuple[float, float], tuple[float, float]],
+    velocity: float,
+    records: list[RotationRecord],
+    say: Callable[[str], None],
+) -> tuple[dict[str, RotationEstimate], int]:
+    """Out-of-plane then in-plane rotation, each followed by a move onto its estimate."""
+    estimates: dict[str, RotationEstimate] = {}
+    repeats = 0
+    plan: tuple[tuple[str, Literal["x", "y"], tuple[float, float]], ...] = (
+        ("out_of_plane", "x", ranges[0]),
+        ("in_plane", "y", ranges[1]),
+    )
+    for kind, axis, rng in plan:
+        if kind not in proto.rotations:
+            continue
+        for attempt in range(proto.max_repeats + 1):
+            say(
+                f"{kind} rotation about {axis}_tcp [{rng[0] / DEG:.1f}, {rng[1] / DEG:.1f}] deg"
+                + (" (repeat)" if attempt else "")
+            )
+            issued = robot.current_pose()
+            rec = record_rotation(
+                robot,
+                sensor,
+                kind,
+                axis,
+                rng[0],
+                rng[1],
+                velocity,
+                proto.force,
+                proto.back_and_forth,
+                proto.reposition_velocity,
+                proto.settle_time,
+                proto.tail_time,
+            )
+            records.append(rec)
+            est = estimate_rotation(rec, calibration, sensor2tcp, sensor_clock_offset, proto.method)
+            estimates[kind] = est
+            # Move onto the estimate, but never further than just beyond the swept range.
+            rel = Rotation.from_matrix(issued[:3, :3].T @ est.tcp2base[:3, :3]).as_rotvec()
+            offset = float(rel[0 if axis == "x" else 1])
+            if rng[0] - 5 * DEG <= offset <= rng[1] + 5 * DEG:
+                _rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
+            else:
+                say(f"  estimate {offset / DEG:.1f} deg is beyond the range; back to start")
+                _rotate_to(robot, issued[:3, :3], proto.reposition_velocity)
+            say(f"  zero crossing {est.angle / DEG:.2f} deg, verdict {est.quality.verdict}")
+            if est.quality.verdict == "ok":
+                break
+            if attempt < proto.max_repeats:
+                repeats += 1
+    return estimates, repeats
 
 
 def align(
@@ -248,50 +403,54 @@ def align(
     """
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
-    robot.enter_force_mode(proto.force)
     t_start = robot.now()
+    cal = calibration
+    if proto.refresh_offset:
+        cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, sensor_clock_offset, say)
+    robot.enter_force_mode(proto.force)
     records: list[RotationRecord] = []
-    estimates: dict[str, RotationEstimate] = {}
-    repeats = 0
-    for kind, axis, rng in (
-        ("out_of_plane", "x", proto.out_of_plane_range),
-        ("in_plane", "y", proto.in_plane_range),
-    ):
-        for attempt in range(proto.max_repeats + 1):
-            say(
-                f"{kind} rotation about {axis}_tcp [{rng[0] / DEG:.1f}, {rng[1] / DEG:.1f}] deg"
-                + (" (repeat)" if attempt else "")
-            )
-            rec = record_rotation(
-                robot,
-                sensor,
-                kind,
-                axis,
-                rng[0],
-                rng[1],
-                proto.angular_velocity,
-                proto.force,
-                proto.back_and_forth,
-                proto.reposition_velocity,
-                proto.settle_time,
-                proto.tail_time,
-            )
-            records.append(rec)
-            est = estimate_rotation(rec, calibration, sensor2tcp, sensor_clock_offset, proto.method)
-            estimates[kind] = est
-            # Move onto the estimate, but never further than the swept range allows.
-            limit = max(abs(rng[0]), abs(rng[1])) + 5 * DEG
-            rel = Rotation.from_matrix(rec.tcp2base[0][:3, :3].T @ est.tcp2base[:3, :3])
-            if angle_between(np.eye(3)[2], rel.apply([0, 0, 1.0])) > limit:
-                say(f"  estimate {est.angle / DEG:.1f} deg is beyond the range; not moving there")
-            else:
-                _rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
-            say(f"  zero crossing {est.angle / DEG:.2f} deg, verdict {est.quality.verdict}")
-            if est.quality.verdict == "ok":
-                break
-            if attempt < proto.max_repeats:
-                repeats += 1
+    estimates, repeats = _rotation_pass(
+        robot,
+        sensor,
+        cal,
+        sensor2tcp,
+        sensor_clock_offset,
+        proto,
+        (proto.out_of_plane_range, proto.in_plane_range),
+        proto.angular_velocity,
+        records,
+        say,
+    )
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), proto.method)
+    if proto.refine:
+        # Lift off (the tissue lets go of the shear it stored since the first touch),
+        # turn onto the coarse normal in the air, touch again along it, and sweep a
+        # narrow range: the stored shear, which biases the first pass, is now small.
+        say(f"refine: lift {proto.lift * 1e3:.0f} mm, re-contact on the coarse normal")
+        robot.exit_force_mode()
+        robot.move_linear(np.array([0.0, 0.0, -proto.lift]), 0.05)
+        _rotate_to(
+            robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity
+        )
+        if proto.refresh_offset:
+            cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, sensor_clock_offset, say)
+        robot.enter_force_mode(proto.force)
+        r = proto.refine_range
+        fine, more = _rotation_pass(
+            robot,
+            sensor,
+            cal,
+            sensor2tcp,
+            sensor_clock_offset,
+            proto,
+            ((-r, r), (-r, r)),
+            proto.refine_velocity,
+            records,
+            say,
+        )
+        repeats += more
+        estimates = fine
+        normal = compose_normal(fine.get("out_of_plane"), fine.get("in_plane"), proto.method)
     target = aligned_pose(robot.current_pose(), normal, proto.tilt, proto.tilt_axis)
     _rotate_to(robot, target[:3, :3], proto.reposition_velocity)
     robot.wait(proto.settle_time)
@@ -311,7 +470,7 @@ def align(
         attributes={
             "method": proto.method,
             "protocol": repr(proto),
-            "calibration_latency_s": f"{calibration.latency:.6f}",
+            "calibration_latency_s": f"{cal.latency:.6f}",
         },
     )
     final = robot.current_pose()

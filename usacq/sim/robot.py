@@ -115,8 +115,8 @@ class RobotConfig:
     settle_tolerance: float = 0.05
     settle_time: float = 0.2
     settle_timeout: float = 3.0
-    linear_acceleration: float = 0.1
-    angular_acceleration: float = 0.05
+    linear_acceleration: float = 0.25
+    angular_acceleration: float = 0.5
     max_linear_speed: float = 0.25
     max_angular_speed: float = 0.5
     path_check_angle: float = math.radians(3.0)
@@ -405,7 +405,9 @@ class SimRobot:
         try:
             return ik(t @ self._flange2tcp, seed, restarts=4).q
         except UnreachableError as exc:
-            raise DeviceError(f"{what}: {_describe_pose(rot, pos)} is unreachable ({exc})") from None
+            raise DeviceError(
+                f"{what}: {_describe_pose(rot, pos)} is unreachable ({exc})"
+            ) from None
 
     def _check_path(self, motion: _Motion) -> None:
         """IK along the path; slow the profile down for the joint speed limits."""
@@ -471,7 +473,7 @@ class SimRobot:
             spring = self._stiff * (self._s - self._s_spring0) if self._latched else 0.0
             kk = self._stiff if self._latched else 0.0
             fc = -f[2]
-            # implicit Euler with the contact linearised: F_c(s') ~ F_c + k_c (s' - s) + c_c (v' - v)
+            # implicit Euler, contact linearised: F_c(s') ~ F_c + k_c (s' - s) + c_c (v' - v)
             denom = m + dt * (b + contact.damping_z) + dt * dt * (kk + contact.stiffness_z)
             v = (m * self._v + dt * (self._fd - spring - fc + contact.damping_z * self._v)) / denom
             vmax = c.max_compliant_speed
@@ -531,7 +533,9 @@ class SimRobot:
             self._motion = None
             self._finish_block()
 
-    def _profile(self, angle: float, distance: float, omega: float, speed: float) -> _Trapezoid | None:
+    def _profile(
+        self, angle: float, distance: float, omega: float, speed: float
+    ) -> _Trapezoid | None:
         c = self.config
         rates, accels = [], []
         if angle > 1e-12:
@@ -564,7 +568,9 @@ class SimRobot:
         rot0, pos0 = self._rot_ref, self._pos_ref
         axis, angle = _rotvec_of(target[:3, :3] @ rot0.T)
         disp = target[:3, 3] - pos0
-        prof = self._profile(angle, float(np.linalg.norm(disp)), self.config.max_angular_speed, speed)
+        prof = self._profile(
+            angle, float(np.linalg.norm(disp)), self.config.max_angular_speed, speed
+        )
         label = f"move_to({_describe_pose(target[:3, :3], target[:3, 3])})"
         self._run_motion(_Motion(rot0, pos0, axis, angle, pos0, disp, prof, label))
 
@@ -579,7 +585,9 @@ class SimRobot:
         angle = float(angle)
         if not math.isfinite(angle) or abs(angle) > 2 * math.pi:
             raise ValueError(f"angle: expected a finite angle within +-2 pi rad, got {angle}")
-        omega = self._check_speed(angular_velocity, "angular_velocity", self.config.max_angular_speed, "rad/s")
+        omega = self._check_speed(
+            angular_velocity, "angular_velocity", self.config.max_angular_speed, "rad/s"
+        )
         self._rebase()
         rot0, pos0 = self._rot_ref, self._pos_ref
         a = rot0[:, _AXES[axis]] * (1.0 if angle >= 0 else -1.0)
@@ -597,7 +605,9 @@ class SimRobot:
         disp = rot0 @ d
         prof = self._profile(0.0, float(np.linalg.norm(disp)), 0.0, speed)
         label = f"move_linear({(d * 1000).round(1).tolist()} mm) from {_describe_pose(rot0, pos0)}"
-        self._run_motion(_Motion(rot0, pos0, np.array([0.0, 0.0, 1.0]), 0.0, pos0, disp, prof, label))
+        self._run_motion(
+            _Motion(rot0, pos0, np.array([0.0, 0.0, 1.0]), 0.0, pos0, disp, prof, label)
+        )
 
     def enter_force_mode(self, force: float, stiffness: float = 500.0) -> None:
         """1-DOF compliant control along ``z_tcp`` holding ``force`` (N), eq. (15).
@@ -685,4 +695,3 @@ class SimRobot:
         if not (math.isfinite(v) and 0 < v <= limit):
             raise ValueError(f"{name}: expected 0 < {name} <= {limit} {unit}, got {value!r}")
         return v
-

@@ -1,0 +1,229 @@
+"""Alignment trials on the simulator: the reference experiment of normal_align.
+
+One trial builds a :class:`~usacq.sim.world.SimWorld` with the probe above the
+scene's contact point at a given tilt, calibrates the load in free air, runs the
+closed-loop alignment (``normal_align.procedure.align``) on the simulated robot
+and F/T sensor through their device interfaces, and measures the result against
+the scene's true normal.  The recorded rotations are then re-estimated offline
+with every method, so methods are compared on identical data (the paper's
+Table II).
+
+This is the one simulator module that uses normal_align: it is the simulator's
+reference experiment, shared by ``usacq align --sim`` and ``benchmarks/alignment.py``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from normal_align.estimate import (
+    Calibration,
+    calibrate,
+    compose_normal,
+    estimate_rotation,
+    partial_normal_error,
+)
+from normal_align.procedure import AlignmentOutcome, AlignmentProtocol, align, calibrate_in_free_air
+from usacq.geometry import angle_between
+from usacq.io.alignment_log import AlignmentLog
+from usacq.sim.effects import SimEffects
+from usacq.sim.world import SimWorld
+
+__all__ = ["TrialResult", "TrialSpec", "reestimate", "run_trial"]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One simulated alignment.
+
+    Attributes
+    ----------
+    scene : str
+    probe : {"linear", "convex"}
+    seed : int
+    tilt_in, tilt_out : float, rad
+        Initial in-plane / out-of-plane offsets of the probe from the true normal.
+    protocol : AlignmentProtocol
+    effects : SimEffects or None
+        ``None``: all effects at their defaults.
+    offline_methods : tuple of str
+        Methods that re-estimate the recorded rotations (identical data).
+    clearance : float, m
+        Initial gap between the probe and the skin (the free-air calibration happens
+        there; the alignment approaches under force control).
+    tags : dict
+        Free-form labels carried into the result (experiment, row, column...).
+    """
+
+    scene: str = "phantom_5"
+    probe: str = "linear"
+    seed: int = 0
+    tilt_in: float = 0.0
+    tilt_out: float = 0.0
+    protocol: AlignmentProtocol = field(default_factory=AlignmentProtocol)
+    effects: SimEffects | None = None
+    offline_methods: tuple[str, ...] = ()
+    clearance: float = 0.03
+    tags: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """Errors (deg) and times (s) of one trial; JSON-friendly.
+
+    Attributes
+    ----------
+    spec : dict
+        The trial's parameters.
+    online : dict
+        ``method``, ``e_out``, ``e_in`` (per-rotation errors, deg, ``None`` when the
+        rotation was not performed), ``e_normal`` (deg), ``duration`` (simulated
+        robot time of the alignment, s), ``repeats``, ``verdict``.
+    offline : dict
+        Per method: ``e_out``, ``e_in``, ``e_normal`` on the same recorded data.
+    sim_time : float, s
+        Simulated time of the whole trial (calibration included).
+    wall_time : float, s
+    realtime_factor : float
+        ``sim_time / wall_time`` of the simulation itself (offline re-estimation
+        excluded).
+    """
+
+    spec: dict[str, Any]
+    online: dict[str, Any]
+    offline: dict[str, dict[str, float | None]]
+    sim_time: float
+    wall_time: float
+    realtime_factor: float
+
+
+def _deg(x: float | None) -> float | None:
+    return None if x is None else math.degrees(x)
+
+
+def reestimate(
+    log: AlignmentLog, methods: tuple[str, ...], true_normal: np.ndarray, seed: int = 0
+) -> dict[str, dict[str, float | None]]:
+    """Estimate the last out-of-plane and in-plane rotation of ``log`` with each method.
+
+    Each method gets the calibration it would use (PSO for the paper's, least
+    squares with latency for ours, least squares for the baselines), computed from
+    the log's free-air rotations.
+    """
+    cals: dict[str, Calibration] = {}
+    out: dict[str, dict[str, float | None]] = {}
+    for m in methods:
+        key = "improved" if m == "improved" else ("paper" if m.startswith("paper") else "lstsq")
+        if key not in cals:
+            cals[key] = calibrate(log, key, seed=seed)
+        ests = {
+            kind: estimate_rotation(
+                log.rotation(kind), cals[key], log.sensor2tcp, log.sensor_clock_offset, m
+            )
+            for kind in ("out_of_plane", "in_plane")
+            if log.has(kind)
+        }
+        o, i = ests.get("out_of_plane"), ests.get("in_plane")
+        normal = compose_normal(o, i, m)
+        out[m] = {
+            "e_out": _deg(partial_normal_error(o, true_normal)) if o else None,
+            "e_in": _deg(partial_normal_error(i, true_normal)) if i else None,
+            "e_normal": _deg(float(angle_between(normal, true_normal))),
+        }
+    return out
+
+
+def run_trial(
+    spec: TrialSpec,
+    on_progress: Callable[[str], None] | None = None,
+    keep_log: bool = False,
+) -> tuple[TrialResult, AlignmentOutcome | None]:
+    """Run one trial; returns the result and, with ``keep_log``, the outcome (log)."""
+    t0 = time.perf_counter()
+    world = SimWorld.create(
+        spec.scene,
+        spec.probe,
+        seed=spec.seed,
+        effects=spec.effects,
+        tilt_in=spec.tilt_in,
+        tilt_out=spec.tilt_out,
+        clearance=spec.clearance,
+    )
+    proto = spec.protocol
+    cal_method = (
+        "improved"
+        if proto.method == "improved"
+        else ("paper" if proto.method.startswith("paper") else "lstsq")
+    )
+    cal, free = calibrate_in_free_air(
+        world.robot,
+        world.sensor,
+        world.probe,
+        world.sensor2tcp,
+        world.tcp2flange,
+        0.0,
+        method=cal_method,
+    )
+    truth = world.scene.true_normal(world.contact_point_base)
+    outcome = align(
+        world.robot,
+        world.sensor,
+        cal,
+        world.probe,
+        world.sensor2tcp,
+        world.tcp2flange,
+        proto,
+        0.0,
+        free,
+        true_normal_base=truth,
+        source=f"sim:{spec.scene} probe={spec.probe} seed={spec.seed}",
+        on_progress=on_progress,
+    )
+    sim_time = world.now()
+    wall_sim = time.perf_counter() - t0
+    # Truth at the final contact (curved scenes: the contact may have crept).
+    truth = world.true_normal_base()
+    rot = {r.kind: r for r in outcome.estimate.rotations}
+    online = {
+        "method": proto.method,
+        "e_out": _deg(partial_normal_error(rot["out_of_plane"], truth))
+        if "out_of_plane" in rot
+        else None,
+        "e_in": _deg(partial_normal_error(rot["in_plane"], truth)) if "in_plane" in rot else None,
+        "e_normal": _deg(float(angle_between(outcome.estimate.normal_base, truth))),
+        "duration": outcome.duration,
+        "repeats": outcome.repeats,
+        "verdict": outcome.estimate.verdict,
+    }
+    offline = (
+        reestimate(outcome.log, spec.offline_methods, truth, seed=spec.seed)
+        if spec.offline_methods
+        else {}
+    )
+    result = TrialResult(
+        spec={
+            "scene": spec.scene,
+            "probe": spec.probe,
+            "seed": spec.seed,
+            "tilt_in_deg": math.degrees(spec.tilt_in),
+            "tilt_out_deg": math.degrees(spec.tilt_out),
+            "angular_velocity": proto.angular_velocity,
+            "out_of_plane_range_deg": [math.degrees(a) for a in proto.out_of_plane_range],
+            "in_plane_range_deg": [math.degrees(a) for a in proto.in_plane_range],
+            "rotations": list(proto.rotations),
+            "method": proto.method,
+            **spec.tags,
+        },
+        online=online,
+        offline=offline,
+        sim_time=sim_time,
+        wall_time=time.perf_counter() - t0,
+        realtime_factor=sim_time / wall_sim if wall_sim > 0 else math.inf,
+    )
+    return result, (outcome if keep_log else None)
