@@ -35,7 +35,9 @@ def _pose(rot: np.ndarray, pos) -> np.ndarray:
 
 
 def _plane_grid(modulus=150e3, gamma=1.0, tilt=0.0):
-    tissue = TissueProperties((TissueLayer("gel", math.inf, modulus),), stiffening=gamma, max_depth=0.05)
+    tissue = TissueProperties(
+        (TissueLayer("gel", math.inf, modulus),), stiffening=gamma, max_depth=0.05
+    )
     plane = PlaneSurface(0.0, tilt, (0.3, 0.3, 0.05))
     return SurfaceGrid.from_surface(plane, tissue, (-0.06, 0.06), (-0.06, 0.06), 1e-3)
 
@@ -46,7 +48,9 @@ def _plane_grid(modulus=150e3, gamma=1.0, tilt=0.0):
 def test_frictionless_plane_obeys_tan_law(probe, axis, deg):
     """Frictionless springs along N: lateral force = |F_z| tan(theta), eq. (11) with F_a = F_c."""
     grid = _plane_grid(modulus=2e6)  # stiff
-    cm = ContactModel(sample_probe_face(ProbeGeometry.by_name(probe)), grid, ContactParams(stiffening=1.0))
+    cm = ContactModel(
+        sample_probe_face(ProbeGeometry.by_name(probe)), grid, ContactParams(stiffening=1.0)
+    )
     th = math.radians(deg)
     rot = DOWN @ _rot(axis, th)
     r = cm.evaluate(_pose(rot, 0.0015 * rot[:, 2]))
@@ -82,7 +86,9 @@ def test_symmetric_contact_has_no_lateral_force_or_moment(probe):
 
 
 def _cylinder(radius=0.04, modulus=1e5):
-    tissue = TissueProperties((TissueLayer("m", math.inf, modulus),), stiffening=0.0, max_depth=0.03)
+    tissue = TissueProperties(
+        (TissueLayer("m", math.inf, modulus),), stiffening=0.0, max_depth=0.03
+    )
     surf = LimbSurface(radius, radius, 0.0, 0.4)
     grid = SurfaceGrid.from_surface(surf, tissue, (-0.05, 0.05), (-0.03, 0.03), 2.5e-4)
     return surf, grid, tissue
@@ -213,12 +219,16 @@ def test_pressure_law_stiffens_with_penetration_and_near_bone():
     shallow, _ = pressure_law(np.array([0.002]), np.array([0.01]), np.array([1e6]), 1.0)
     deep, _ = pressure_law(np.array([0.002]), np.array([0.04]), np.array([1e6]), 1.0)
     assert shallow[0] > deep[0]
-    assert np.all(np.isfinite(pressure_law(np.array([0.05]), np.array([0.01]), np.array([1e6]), 1.0)))
+    assert np.all(
+        np.isfinite(pressure_law(np.array([0.05]), np.array([0.01]), np.array([1e6]), 1.0))
+    )
 
 
 def test_damping_opposes_the_rate():
     grid = _plane_grid()
-    cm = ContactModel(sample_probe_face(ProbeGeometry.linear_l14_5()), grid, ContactParams(damping=0.05))
+    cm = ContactModel(
+        sample_probe_face(ProbeGeometry.linear_l14_5()), grid, ContactParams(damping=0.05)
+    )
     cm.evaluate(_pose(DOWN, [0, 0, -0.002]), dt=0.01)
     still = cm.evaluate(_pose(DOWN, [0, 0, -0.002]), dt=0.01, commit=False).normal_force
     pressing = cm.evaluate(_pose(DOWN, [0, 0, -0.0021]), dt=0.01, commit=False).normal_force

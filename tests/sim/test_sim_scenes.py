@@ -18,13 +18,23 @@ from usacq.sim.scenes import (
     scene_from_dict,
 )
 
+
 def _around(scene, offsets):
     """Base-frame xy of points offset (scene-frame x, y) from the contact point."""
     off = np.asarray(offsets, dtype=float) @ scene.scene2base[:2, :2].T
     return scene.contact_point_base[:2] + off
 
 
-ALL = ("forearm", "leg", "lower_back", "phantom_0", "phantom_10", "phantom_15", "phantom_5", "upper_arm")
+ALL = (
+    "forearm",
+    "leg",
+    "lower_back",
+    "phantom_0",
+    "phantom_10",
+    "phantom_15",
+    "phantom_5",
+    "upper_arm",
+)
 
 
 def test_bundled_scenes_are_listed():
@@ -92,7 +102,10 @@ def test_forearm_radius_is_shallow_and_stiffer():
 
 
 def test_upper_arm_is_softest_and_humerus_deep():
-    k = {n: float(load_scene(n).foundation_modulus(load_scene(n).contact_point_base[:2])) for n in ALL}
+    k = {
+        n: float(load_scene(n).foundation_modulus(load_scene(n).contact_point_base[:2]))
+        for n in ALL
+    }
     assert min(k, key=k.get) == "upper_arm"
     ua = load_scene("upper_arm")
     assert ua.depth_to_bone(ua.contact_point_base[:2]) > 0.025
@@ -107,7 +120,9 @@ def test_breathing_moves_only_the_lower_back():
     assert back.offset(1.0)[2] == pytest.approx(back.breathing.amplitude)  # quarter period
     assert np.all(back.offset(1.0, breathing=False) == 0)
     moved = back.skin_mesh_at(1.0)
-    assert moved.bounds[1, 2] - back.skin_mesh.bounds[1, 2] == pytest.approx(back.breathing.amplitude)
+    assert moved.bounds[1, 2] - back.skin_mesh.bounds[1, 2] == pytest.approx(
+        back.breathing.amplitude
+    )
     for name in ALL:
         if name != "lower_back":
             assert load_scene(name).breathing is None
@@ -129,7 +144,11 @@ def test_grid_is_exact_for_a_plane_and_cliffs_at_its_border():
 
 def test_layered_modulus_is_series_springs():
     t = TissueProperties(
-        (TissueLayer("skin", 0.002, 100e3), TissueLayer("fat", 0.004, 5e3), TissueLayer("muscle", math.inf, 20e3)),
+        (
+            TissueLayer("skin", 0.002, 100e3),
+            TissueLayer("fat", 0.004, 5e3),
+            TissueLayer("muscle", math.inf, 20e3),
+        ),
         max_depth=0.05,
     )
     d = 0.02
@@ -148,7 +167,12 @@ def test_scene_file_errors_name_the_key():
         scene_from_dict({"name": "x", "kind": "phantom"})
     with pytest.raises(SceneError, match="surface.type"):
         scene_from_dict(
-            {"name": "x", "kind": "phantom", "placement": {"origin": [0, 0, 0], "yaw_deg": 0.0}, "surface": {"type": "blob"}}
+            {
+                "name": "x",
+                "kind": "phantom",
+                "placement": {"origin": [0, 0, 0], "yaw_deg": 0.0},
+                "surface": {"type": "blob"},
+            }
         )
 
 
@@ -157,3 +181,17 @@ def test_off_surface_query_raises():
     far = s.scene2base[:3, :3] @ np.array([0.0, 0.2, 0.0]) + s.scene2base[:3, 3]
     with pytest.raises(ValueError, match="no skin"):
         s.surface_point_and_normal(far[:2])
+
+
+@pytest.mark.parametrize("name", ["forearm", "upper_arm", "phantom_10"])
+def test_probe_axis_meets_the_skin(name):
+    s = load_scene(name)
+    c = s.contact_point_base
+    d = np.array([0.2, -0.1, -1.0])
+    hit = s.intersect_line(c - 0.01 * d, d)
+    assert np.allclose(hit, c, atol=1e-9)
+    moved = load_scene("lower_back")
+    p = moved.contact_point_base
+    assert moved.intersect_line(p + [0, 0, 0.01], [0, 0, -1], t=1.0)[2] == pytest.approx(
+        p[2] + 0.002
+    )

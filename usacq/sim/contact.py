@@ -82,9 +82,9 @@ class ProbeFace:
         return float(np.sum(self.areas * self.normals[:, 2]))
 
 
-def _nodes(extent: float, edge: float, spacing: float, edge_samples: int) -> tuple[
-    NDArray[np.float64], NDArray[np.float64]
-]:
+def _nodes(
+    extent: float, edge: float, spacing: float, edge_samples: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Cell centres and widths over ``[-extent/2, extent/2]``, finer in the edge bands."""
     half = 0.5 * extent
     inner = max(half - edge, 0.0)
@@ -141,8 +141,8 @@ def sample_probe_face(
         raise ValueError(f"probe {probe.name}: face radius {R} m must exceed half the face length")
     xs, wx = _nodes(L, r, spacing, edge_samples)
     ys, wy = _nodes(W, r, spacing, edge_samples)
-    gx, gy = np.meshgrid(xs, ys, indexing="xy")
-    gx, gy = gx.ravel(), gy.ravel()
+    mx, my = np.meshgrid(xs, ys, indexing="xy")
+    gx, gy = mx.ravel(), my.ravel()
     da = np.outer(wy, wx).ravel()
     ex = np.maximum(np.abs(gx) - (0.5 * L - r), 0.0)
     ey = np.maximum(np.abs(gy) - (0.5 * W - r), 0.0)
@@ -347,7 +347,11 @@ class ContactModel:
         return self.evaluate_rt(t[:3, :3], t[:3, 3], dt, commit)
 
     def evaluate_rt(
-        self, rot: NDArray[np.float64], tr: NDArray[np.float64], dt: float = 0.0, commit: bool = True
+        self,
+        rot: NDArray[np.float64],
+        tr: NDArray[np.float64],
+        dt: float = 0.0,
+        commit: bool = True,
     ) -> ContactResult:
         """:meth:`evaluate` with the pose given as rotation (3, 3) and translation (3,)."""
         grid = self.grid

@@ -126,7 +126,8 @@ class FTSensorConfig:
             )
         if any(not (math.isfinite(f) and f > 0) for f in self.vibration_frequencies):
             raise ValueError(
-                f"FTSensorConfig.vibration_frequencies: expected values > 0 Hz, got {self.vibration_frequencies}"
+                "FTSensorConfig.vibration_frequencies: expected values > 0 Hz, got "
+                f"{self.vibration_frequencies}"
             )
         if self.bias_samples < 1:
             raise ValueError(f"FTSensorConfig.bias_samples: expected >= 1, got {self.bias_samples}")
@@ -255,7 +256,9 @@ class SimForceSensor:
             tau = tau + np.cross(self._com, g_s)
         return np.concatenate([f, tau], axis=1)
 
-    def _reading(self, t_phys: NDArray[np.float64], t_robot: NDArray[np.float64], noise: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _reading(
+        self, t_phys: NDArray[np.float64], t_robot: NDArray[np.float64], noise: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         w = self._model(t_phys)
         w += self._offset0 + self._drift * t_robot[:, None]
         if self.effects.ft_vibration > 0:

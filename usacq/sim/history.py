@@ -59,7 +59,11 @@ class StateHistory:
         return self._first_step + len(self) - 1
 
     def append(
-        self, t: float, position: NDArray[np.float64], rotation: NDArray[np.float64], wrench: NDArray[np.float64]
+        self,
+        t: float,
+        position: NDArray[np.float64],
+        rotation: NDArray[np.float64],
+        wrench: NDArray[np.float64],
     ) -> None:
         """Add the next servo step.
 
@@ -156,4 +160,3 @@ class StateHistory:
         k = min(max(k, 0), len(self) - 2)
         self._start += k
         self._first_step += k
-

@@ -53,9 +53,13 @@ IIWA7_D: NDArray[np.float64] = np.array([0.34, 0.0, 0.40, 0.0, 0.40, 0.0, 0.126]
 #: Twist angles ``alpha_i``, rad.
 IIWA7_ALPHA: NDArray[np.float64] = np.radians([-90.0, 90.0, 90.0, -90.0, -90.0, 90.0, 0.0])
 #: Symmetric joint limits ``|q_i| <= limit_i``, rad.
-IIWA7_JOINT_LIMITS: NDArray[np.float64] = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])
+IIWA7_JOINT_LIMITS: NDArray[np.float64] = np.radians(
+    [170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0]
+)
 #: Joint speed limits, rad/s (KUKA data sheet).
-IIWA7_SPEED_LIMITS: NDArray[np.float64] = np.radians([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0])
+IIWA7_SPEED_LIMITS: NDArray[np.float64] = np.radians(
+    [98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0]
+)
 #: Elbow-up posture with the flange pointing down, used as the IK nullspace target
 #: and first seed, rad.
 IIWA7_REST_POSTURE: NDArray[np.float64] = np.array([0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0])
@@ -293,7 +297,9 @@ def ik(
     """
     target = np.asarray(flange2base, dtype=np.float64)
     if target.shape != (4, 4) or not np.all(np.isfinite(target)):
-        raise ValueError(f"flange2base: expected a finite (4, 4) transform, got shape {target.shape}")
+        raise ValueError(
+            f"flange2base: expected a finite (4, 4) transform, got shape {target.shape}"
+        )
     seeds = [IIWA7_REST_POSTURE.copy() if q0 is None else _as_joints(q0, "q0").copy()]
     if q0 is not None:
         seeds.append(IIWA7_REST_POSTURE.copy())

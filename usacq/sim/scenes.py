@@ -266,10 +266,15 @@ class LimbSurface:
     taper: float
     length: float
 
-    def _ab(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+    def _ab(
+        self, x: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
         f = 1.0 + self.taper * x
-        return self.half_width * f, self.half_height * f, self.half_width * self.taper, (
-            self.half_height * self.taper
+        return (
+            self.half_width * f,
+            self.half_height * f,
+            self.half_width * self.taper,
+            (self.half_height * self.taper),
         )
 
     def height_and_gradient(
@@ -382,7 +387,12 @@ def _heightfield_solid(
     for j in range(ny - 1):
         for i in range(nx - 1):
             a, b, c, d = vid(i, j), vid(i + 1, j), vid(i + 1, j + 1), vid(i, j + 1)
-            faces += [[a, b, c], [a, c, d], [a + off, c + off, b + off], [a + off, d + off, c + off]]
+            faces += [
+                [a, b, c],
+                [a, c, d],
+                [a + off, c + off, b + off],
+                [a + off, d + off, c + off],
+            ]
     ring = (
         [vid(i, 0) for i in range(nx)]
         + [vid(nx - 1, j) for j in range(1, ny)]
@@ -415,11 +425,22 @@ class Bone:
     mesh: trimesh.Trimesh
 
 
-def _cylinder_x(center_yz: tuple[float, float], radius: float, length: float, x0: float = 0.0) -> trimesh.Trimesh:
+def _cylinder_x(
+    center_yz: tuple[float, float], radius: float, length: float, x0: float = 0.0
+) -> trimesh.Trimesh:
     """Closed cylinder along the scene x axis."""
-    rot = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    rot = np.array(
+        [[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]]
+    )
     rot[:3, 3] = [x0, center_yz[0], center_yz[1]]
     return trimesh.creation.cylinder(radius=radius, height=length, sections=64, transform=rot)
+
+
+def _concatenate(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    out = trimesh.util.concatenate(meshes)
+    if not isinstance(out, trimesh.Trimesh):  # pragma: no cover - trimesh returns a Trimesh
+        raise TypeError(f"expected a Trimesh, got {type(out).__name__}")
+    return out
 
 
 def _make_bone(spec: dict[str, Any], where: str) -> Bone:
@@ -447,7 +468,11 @@ def _make_bone(spec: dict[str, Any], where: str) -> Bone:
         e = _vec(spec, "extents", 3, where)
         tilt = math.radians(_get(spec, "tilt_deg", float, where))
         t = np.eye(4)
-        t[:3, :3] = [[math.cos(tilt), 0.0, math.sin(tilt)], [0.0, 1.0, 0.0], [-math.sin(tilt), 0.0, math.cos(tilt)]]
+        t[:3, :3] = [
+            [math.cos(tilt), 0.0, math.sin(tilt)],
+            [0.0, 1.0, 0.0],
+            [-math.sin(tilt), 0.0, math.cos(tilt)],
+        ]
         t[:3, 3] = c
         return Bone(name, trimesh.creation.box(extents=e, transform=t))
     if kind == "boxes":  # a row of equal boxes along x (spinous processes)
@@ -460,8 +485,10 @@ def _make_bone(spec: dict[str, Any], where: str) -> Bone:
             t = np.eye(4)
             t[:3, 3] = [c[0] + (k - 0.5 * (count - 1)) * pitch, c[1], c[2]]
             parts.append(trimesh.creation.box(extents=e, transform=t))
-        return Bone(name, trimesh.util.concatenate(parts))
-    raise SceneError(f"{where}.type: expected 'cylinder', 'box', 'tilted_box' or 'boxes', got {kind!r}")
+        return Bone(name, _concatenate(parts))
+    raise SceneError(
+        f"{where}.type: expected 'cylinder', 'box', 'tilted_box' or 'boxes', got {kind!r}"
+    )
 
 
 # --------------------------------------------------------------------------- grid
@@ -474,9 +501,9 @@ class SurfaceGrid:
     Channels (:data:`CHANNELS`): ``h`` height (m); ``nx, ny, nz`` the outward unit
     normal ``(-h_x, -h_y, 1) / |.|`` (interpolated componentwise, so unit to
     ``O(spacing^2 curvature^2)``); ``depth`` to bone along the inward normal ``D`` (m);
-    ``k0`` the foundation modulus (Pa/m).  Cells where the skin is not a height field carry ``h = -1 m``;
-    the grid is padded with one ring of such cells, so anything beyond the sampled
-    region is out of contact (a cliff at the border).
+    ``k0`` the foundation modulus (Pa/m).  Cells where the skin is not a height field
+    carry ``h = -1 m``; the grid is padded with one ring of such cells, so anything
+    beyond the sampled region is out of contact (a cliff at the border).
 
     Attributes
     ----------
@@ -554,9 +581,9 @@ class SurfaceGrid:
         coef[:-1, :-1, :, 1] = np.moveaxis(f01 - f00, 0, -1)
         coef[:-1, :-1, :, 2] = np.moveaxis(f10 - f00, 0, -1)
         coef[:-1, :-1, :, 3] = np.moveaxis(f11 - f10 - f01 + f00, 0, -1)
-        coef = coef.reshape(self.ny * self.nx, nc, 4)
-        coef.setflags(write=False)
-        object.__setattr__(self, "_coef", coef)
+        flat = coef.reshape(self.ny * self.nx, nc, 4)
+        flat.setflags(write=False)
+        object.__setattr__(self, "_coef", flat)
 
     def locate(
         self, x: NDArray[np.float64], y: NDArray[np.float64]
@@ -684,7 +711,9 @@ class Scene:
         return m
 
     # ---- geometry queries (exact, from the parametric surface)
-    def _to_scene_xy(self, xy_base: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+    def _to_scene_xy(
+        self, xy_base: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
         p = np.asarray(xy_base, dtype=np.float64)
         single = p.ndim == 1
         p2 = np.atleast_2d(p)
@@ -738,6 +767,45 @@ class Scene:
     def true_normal(self, point_base: ArrayLike) -> NDArray[np.float64]:
         """Outward unit normal (base frame) of the skin below/above a base point, (3,)."""
         return self.surface_point_and_normal(np.asarray(point_base, dtype=np.float64)[:2])[1]
+
+    def intersect_line(
+        self, point: ArrayLike, direction: ArrayLike, t: float = 0.0, breathing: bool = True
+    ) -> NDArray[np.float64]:
+        """Where the line ``point + s direction`` meets the undeformed skin, base frame, (3,) m.
+
+        Newton iteration on the analytic surface from the vertical projection of
+        ``point`` (the probe axis meets the skin close to the TCP).
+
+        Raises
+        ------
+        ValueError
+            If the line is (nearly) tangent to the skin or the iteration leaves the skin.
+        """
+        p = np.asarray(point, dtype=np.float64) - self.offset(t, breathing)
+        d = np.asarray(direction, dtype=np.float64)
+        rot, tr = self.scene2base[:3, :3], self.scene2base[:3, 3]
+        ps = rot.T @ (p - tr)
+        ds = rot.T @ d / np.linalg.norm(d)
+        sv = 0.0
+        for _ in range(20):
+            q = ps + sv * ds
+            h, hx, hy, ok = self.surface.height_and_gradient(q[:1], q[1:2])
+            if not ok[0]:
+                raise ValueError(
+                    f"scene {self.name!r}: line leaves the skin at scene point "
+                    f"{q.round(4).tolist()}"
+                )
+            g = q[2] - h[0]
+            dg = ds[2] - hx[0] * ds[0] - hy[0] * ds[1]
+            if abs(dg) < 1e-6:
+                raise ValueError(
+                    f"scene {self.name!r}: line direction {d.tolist()} is tangent to the skin"
+                )
+            step = g / dg
+            sv -= step
+            if abs(step) < 1e-12:
+                break
+        return rot @ (ps + sv * ds) + tr + self.offset(t, breathing)
 
     @property
     def contact_point_base(self) -> NDArray[np.float64]:
@@ -798,7 +866,9 @@ def _make_surface(spec: dict[str, Any], where: str) -> Surface:
         )
     if kind == "limb":
         ab = _vec(spec, "semi_axes", 2, where)
-        return LimbSurface(ab[0], ab[1], _get(spec, "taper", float, where), _get(spec, "length", float, where))
+        return LimbSurface(
+            ab[0], ab[1], _get(spec, "taper", float, where), _get(spec, "length", float, where)
+        )
     if kind == "torso":
         ext = _vec(spec, "extent", 2, where)
         return TorsoSurface(
@@ -814,7 +884,10 @@ def _make_surface(spec: dict[str, Any], where: str) -> Surface:
 
 
 def _ray_depth(
-    points: NDArray[np.float64], inward: NDArray[np.float64], bones: trimesh.Trimesh | None, max_depth: float
+    points: NDArray[np.float64],
+    inward: NDArray[np.float64],
+    bones: trimesh.Trimesh | None,
+    max_depth: float,
 ) -> NDArray[np.float64]:
     """Distance from each skin point along ``inward`` to the first bone hit (or max_depth)."""
     depth = np.full(points.shape[0], max_depth)
@@ -933,9 +1006,7 @@ def scene_from_dict(data: dict[str, Any], where: str = "scene") -> Scene:
         if isinstance(exc, SceneError):
             raise
         raise SceneError(f"{where}: {exc}") from None
-    bones = tuple(
-        _make_bone(b, f"{where}.bones[{i}]") for i, b in enumerate(data.get("bones", []))
-    )
+    bones = tuple(_make_bone(b, f"{where}.bones[{i}]") for i, b in enumerate(data.get("bones", [])))
     g = _get(data, "grid", dict, where)
     contact = _get(data, "contact", dict, where)
     cxy = np.array(_vec(contact, "xy", 2, f"{where}.contact"))
@@ -946,8 +1017,16 @@ def scene_from_dict(data: dict[str, Any], where: str = "scene") -> Scene:
     yr = _vec(g, "y", 2, f"{where}.grid")
     if not (xr[0] < cxy[0] < xr[1] and yr[0] < cxy[1] < yr[1]):
         raise SceneError(f"{where}.contact.xy: {cxy.tolist()} lies outside the grid {xr}, {yr}")
-    bone_union = trimesh.util.concatenate([b.mesh for b in bones]) if bones else None
-    grid = _build_grid(surface, tissue, bone_union, xr, yr, spacing, float(g.get("depth_spacing", 0.002)))
+    bone_union = _concatenate([b.mesh for b in bones]) if bones else None
+    grid = _build_grid(
+        surface,
+        tissue,
+        bone_union,
+        (xr[0], xr[1]),
+        (yr[0], yr[1]),
+        spacing,
+        float(g.get("depth_spacing", 0.002)),
+    )
     skin = surface.mesh()
     skin.apply_transform(s2b)
     bones_base = []
@@ -999,7 +1078,9 @@ def load_scene(name: str) -> Scene:
     names = available_scenes()
     if name not in names:
         raise SceneError(f"scene: unknown scene {name!r}; available: {', '.join(names)}")
-    text = resources.files("usacq.sim").joinpath("scenes", f"{name}.toml").read_text(encoding="utf-8")
+    text = (
+        resources.files("usacq.sim").joinpath("scenes", f"{name}.toml").read_text(encoding="utf-8")
+    )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -24,7 +24,9 @@ from usacq.sim.world import SimWorld
 __all__ = ["main", "run_protocol"]
 
 
-def run_protocol(scene: str = "phantom_5", probe: str = "linear", seed: int = 0) -> dict[str, float]:
+def run_protocol(
+    scene: str = "phantom_5", probe: str = "linear", seed: int = 0
+) -> dict[str, float]:
     """Run the protocol once; returns simulated, wall and CPU seconds and sample counts."""
     w0, c0 = time.perf_counter(), time.process_time()
     world = SimWorld.create(

@@ -26,7 +26,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, as_transform, invert_transform
 from usacq.io.alignment_log import ProbeGeometry
-from usacq.sim.contact import ContactModel, ContactParams, ContactResult, ProbeFace, sample_probe_face
+from usacq.sim.contact import (
+    ContactModel,
+    ContactParams,
+    ContactResult,
+    ProbeFace,
+    sample_probe_face,
+)
 from usacq.sim.effects import SimEffects, rng_streams
 from usacq.sim.ft_sensor import FTSensorConfig, ProbeLoad, SimForceSensor
 from usacq.sim.history import StateHistory
@@ -277,7 +283,9 @@ class SimWorld:
         pr = ProbeGeometry.by_name(probe) if isinstance(probe, str) else probe
         for name, v in (("tilt_in", tilt_in), ("tilt_out", tilt_out)):
             if not (math.isfinite(v) and abs(v) < math.radians(60)):
-                raise ValueError(f"{name}: expected a finite angle within +-60 deg (rad), got {v!r}")
+                raise ValueError(
+                    f"{name}: expected a finite angle within +-60 deg (rad), got {v!r}"
+                )
         if not (math.isfinite(clearance) and 0 <= clearance <= 0.05):
             raise ValueError(f"clearance: expected 0 .. 0.05 m, got {clearance!r}")
         point = sc.contact_point_base
@@ -312,9 +320,17 @@ class SimWorld:
         """Simulation time (= robot clock), s."""
         return self.robot.now()
 
+    def true_contact_point(self) -> NDArray[np.float64]:
+        """Where the probe axis (through the TCP along ``z_tcp``) meets the undeformed skin
+        now (breathing included), base frame, (3,) m."""
+        tcp = self.robot.true_pose()
+        return self.scene.intersect_line(
+            tcp[:3, 3], tcp[:3, 2], self.now(), breathing=self.environment.breathing
+        )
+
     def true_normal_base(self) -> NDArray[np.float64]:
-        """Outward unit normal (base) of the skin at the contact: below the current TCP, (3,)."""
-        return self.scene.true_normal(self.robot.true_pose()[:3, 3])
+        """Outward unit normal (base) of the undeformed skin at :meth:`true_contact_point`, (3,)."""
+        return self.scene.true_normal(self.true_contact_point())
 
     def true_contact_wrench(self) -> NDArray[np.float64]:
         """Contact wrench on the probe at the latest servo step, {tcp} about the TCP, (6,)."""
