@@ -286,6 +286,9 @@ class TrackedFrame:
             raise _fail("frame_number", f"expected an integer >= 0, got {n}")
         object.__setattr__(self, "frame_number", n)
 
+        for key in ("transforms", "transform_status", "fields"):
+            if not isinstance(getattr(self, key), Mapping):
+                raise _fail(key, f"expected a mapping, got {type(getattr(self, key)).__name__}")
         statuses = dict(self.transform_status)
         for name in statuses:
             if name not in self.transforms:
@@ -1080,20 +1083,21 @@ def _frame_record(frame: TrackedFrame, offset: int, data: memoryview, dtype: str
     return json.dumps(rec, separators=(",", ":")) + "\n"
 
 
-def _frame_lines(i: int, rec: Mapping[str, Any]) -> list[tuple[str, str]]:
+def _frame_lines(i: int, frame: TrackedFrame) -> list[tuple[str, str]]:
     """Header fields of one frame, in PLUS's documented order, file units (mm)."""
     p = f"Seq_Frame{i:04d}_"
     out: list[tuple[str, str]] = []
-    for name, vals in rec["transforms"].items():
-        m = np.array(vals, dtype=np.float64).reshape(4, 4)
-        m[:3, 3] *= _MM_PER_M
-        out.append((f"{p}{name}Transform", " ".join(_fmt(x) for x in m.ravel())))
-        out.append((f"{p}{name}TransformStatus", rec["transform_status"][name]))
-    out.append((f"{p}Timestamp", _fmt(rec["timestamp"])))
-    out.append((f"{p}UnfilteredTimestamp", _fmt(rec["unfiltered_timestamp"])))
-    out.append((f"{p}FrameNumber", str(int(rec["frame_number"]))))
-    out.append((f"{p}ImageStatus", rec["image_status"]))
-    for name, value in rec["fields"].items():
+    for name, m in frame.transforms.items():
+        mm = m.copy()
+        mm[:3, 3] *= _MM_PER_M
+        out.append((f"{p}{name}Transform", " ".join(_fmt(x) for x in mm.ravel())))
+        out.append((f"{p}{name}TransformStatus", frame.transform_status[name]))
+    out.append((f"{p}Timestamp", _fmt(frame.timestamp)))
+    u = frame.timestamp if frame.unfiltered_timestamp is None else frame.unfiltered_timestamp
+    out.append((f"{p}UnfilteredTimestamp", _fmt(u)))
+    out.append((f"{p}FrameNumber", str(frame.frame_number)))
+    out.append((f"{p}ImageStatus", frame.image_status))
+    for name, value in frame.fields.items():
         text = value if isinstance(value, str) else " ".join(_fmt(x) for x in value)
         out.append((f"{p}{name}", text))
     return out
@@ -1405,7 +1409,10 @@ class SequenceWriter:
             finally:
                 self._pix.close()
                 self._log.close()
-        self._result = _finalize(self._partial, self._dest, overwrite=self._overwrite)
+        # The writer saw every frame through; recovery is what checks the CRCs.
+        self._result = _finalize(
+            self._partial, self._dest, overwrite=self._overwrite, verify_crc=False
+        )
         return self._result
 
     def __enter__(self) -> SequenceWriter:
@@ -1467,25 +1474,42 @@ class PartialRecording:
         return len(self.dropped)
 
 
-_RECORD_KEYS = (
-    "offset",
-    "nbytes",
-    "crc32",
-    "shape",
-    "dtype",
-    "timestamp",
-    "unfiltered_timestamp",
-    "frame_number",
-    "image_status",
-    "transforms",
-    "transform_status",
-    "fields",
-)
+@dataclass(frozen=True)
+class _Record:
+    offset: int
+    nbytes: int
+    frame: TrackedFrame  # with a zero-stride stand-in image of the right shape and dtype
+
+
+def _record(raw: bytes) -> tuple[_Record, int]:
+    """Parse and validate one ``frames.jsonl`` line; returns the record and its CRC-32."""
+    rec = json.loads(raw)
+    shape = tuple(int(v) for v in rec["shape"])
+    stand_in = np.broadcast_to(np.zeros((), dtype=np.dtype(rec["dtype"])), shape)
+    frame = TrackedFrame(
+        image=stand_in,
+        timestamp=rec["timestamp"],
+        frame_number=rec["frame_number"],
+        unfiltered_timestamp=rec["unfiltered_timestamp"],
+        transforms={
+            k: np.array(v, dtype=np.float64).reshape(4, 4) for k, v in rec["transforms"].items()
+        },
+        transform_status=rec["transform_status"],
+        image_status=rec["image_status"],
+        fields={
+            k: v if isinstance(v, str) else np.array(v, dtype=np.float64)
+            for k, v in rec["fields"].items()
+        },
+    )
+    offset, nbytes = int(rec["offset"]), int(rec["nbytes"])
+    if offset < 0 or nbytes != stand_in.size * stand_in.itemsize:
+        raise ValueError(f"byte range {offset}+{nbytes} does not fit image {shape}")
+    return _Record(offset, nbytes, frame), int(rec["crc32"])
 
 
 def _scan_partial(
-    partial_dir: str | os.PathLike[str],
-) -> tuple[PartialRecording, list[dict[str, Any]], int]:
+    partial_dir: str | os.PathLike[str], *, verify_crc: bool = True
+) -> tuple[PartialRecording, list[_Record], int]:
     folder = Path(partial_dir)
     hp = folder / "header.json"
     try:
@@ -1514,35 +1538,31 @@ def _scan_partial(
     except OSError:
         lines = [b""]
     complete, tail = lines[:-1], lines[-1]
-    records: list[dict[str, Any]] = []
+    records: list[_Record] = []
     dropped: list[str] = []
     covered = 0
-    ref: tuple[Any, Any] | None = None
-    with open(pix, "rb") if pix.is_file() else open(os.devnull, "rb") as pf:
+    ref: tuple[tuple[int, int], np.dtype[Any]] | None = None
+    with open(pix if pix.is_file() else os.devnull, "rb") as pf:
         for k, raw in enumerate(complete):
             where = f"frames.jsonl record {k}"
             try:
-                rec = json.loads(raw)
-                if not isinstance(rec, dict) or any(key not in rec for key in _RECORD_KEYS):
-                    raise ValueError("missing keys")
-                off, nb = int(rec["offset"]), int(rec["nbytes"])
-            except (ValueError, TypeError):
-                dropped.append(f"{where}: unreadable")
+                rec, crc = _record(raw)
+            except (ValueError, TypeError, KeyError, AttributeError) as exc:
+                dropped.append(f"{where}: invalid ({exc})")
                 continue
-            covered = max(covered, off + nb)
-            if off + nb > pix_size:
-                dropped.append(
-                    f"{where} (FrameNumber {rec.get('frame_number')}): pixels truncated "
-                    f"({max(0, pix_size - off)} of {nb} bytes on disk)"
-                )
+            end = rec.offset + rec.nbytes
+            covered = max(covered, end)
+            where = f"{where} (FrameNumber {rec.frame.frame_number})"
+            if end > pix_size:
+                have = max(0, pix_size - rec.offset)
+                dropped.append(f"{where}: pixels truncated ({have} of {rec.nbytes} bytes on disk)")
                 continue
-            pf.seek(off)
-            if zlib.crc32(pf.read(nb)) != rec["crc32"]:
-                dropped.append(
-                    f"{where} (FrameNumber {rec.get('frame_number')}): pixel CRC mismatch"
-                )
-                continue
-            key = (tuple(rec["shape"]), rec["dtype"])
+            if verify_crc:
+                pf.seek(rec.offset)
+                if zlib.crc32(pf.read(rec.nbytes)) != crc:
+                    dropped.append(f"{where}: pixel CRC mismatch")
+                    continue
+            key = (rec.frame.shape, rec.frame.image.dtype)
             if ref is None:
                 ref = key
             elif key != ref:
@@ -1601,19 +1621,17 @@ def _copy_ranges(
     return written
 
 
-def _assemble(
-    info: PartialRecording, records: list[dict[str, Any]], level: int, dest: Path
-) -> None:
+def _assemble(info: PartialRecording, records: list[_Record], level: int, dest: Path) -> None:
     header = info.header
     if records:
-        h, w = (int(v) for v in records[0]["shape"])
-        dtype = np.dtype(records[0]["dtype"])
+        h, w = records[0].frame.shape
+        dtype = records[0].frame.image.dtype
     else:
         w, h = header.dimensions if header.dimensions is not None else (0, 0)
         dtype = header.dtype if header.dtype is not None else np.dtype(np.uint8)
     element_type = metaimage_element_type(dtype)
-    frame_fields = [kv for i, rec in enumerate(records) for kv in _frame_lines(i, rec)]
-    ranges = [(int(r["offset"]), int(r["nbytes"])) for r in records]
+    frame_fields = [kv for i, r in enumerate(records) for kv in _frame_lines(i, r.frame)]
+    ranges = [(r.offset, r.nbytes) for r in records]
     pix = info.path / "pixels.raw"
     dest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
@@ -1658,15 +1676,17 @@ def _assemble(
             zpath.unlink()
 
 
-def _finalize(partial: Path, dest: Path | None, *, overwrite: bool, warn: bool = True) -> Path:
-    info, records, level = _scan_partial(partial)
+def _finalize(
+    partial: Path, dest: Path | None, *, overwrite: bool, verify_crc: bool = True
+) -> Path:
+    info, records, level = _scan_partial(partial, verify_crc=verify_crc)
     target = info.dest if dest is None else Path(dest)
     if target.exists() and not overwrite:
         raise FileExistsError(
             f"{target}: already exists; the partial recording {partial} is kept "
             "(pass overwrite=True or another destination)"
         )
-    if info.dropped and warn:
+    if info.dropped:
         msg = (
             f"{partial}: recovered {info.n_frames} complete frame(s) into {target.name}; "
             f"dropped {info.n_dropped}: " + "; ".join(info.dropped)
