@@ -517,6 +517,10 @@ BAD_FILES = {
     "dimsize_count": ([_sub("DimSize", "DimSize = 4 2")], r"DimSize: expected 3 integers"),
     "dimsize_missing": ([_drop("DimSize")], r"DimSize: missing"),
     "truncated": ([_data(lambda d: d[:-5])], r"pixel data truncated: .* need 24 bytes, 19"),
+    "surplus_frames": (
+        [_data(lambda d: d + d[:8])],
+        r"DimSize: 3 frame\(s\), but bad.igs.mha holds 4 frames",
+    ),
     "element_type": (
         [_sub("ElementType", "ElementType = MET_FOO")],
         r"ElementType: unknown pixel type 'MET_FOO'",

@@ -983,6 +983,22 @@ def _frame(path: Path, i: int, ff: Mapping[str, str], image: NDArray[Any]) -> Tr
         raise SequenceError(f"{prefix[:-1]}: {exc}") from None
 
 
+def _check_frame_count(mh: MetaImageHeader, lay: _Layout) -> None:
+    """Uncompressed data holding whole frames more than ``DimSize`` says is a mismatch."""
+    if mh.flag("CompressedData", False):
+        return
+    frame_bytes = lay.height * lay.width * _pixel_dtype(mh, lay.dtype).itemsize
+    if frame_bytes == 0:
+        return
+    src, _, available = _data_source(mh, frame_bytes * lay.n)
+    if available >= frame_bytes * (lay.n + 1):
+        raise _fail(
+            f"{mh.path}",
+            f"DimSize: {lay.n} frame(s), but {src.name} holds {available // frame_bytes} "
+            f"frames of pixel data",
+        )
+
+
 def read_sequence(path: str | os.PathLike[str], *, mmap: bool = True) -> TrackedSequence:
     """Read a PLUS sequence file (``.igs.mha``, ``.seq.mha``, ``.mha`` or ``.mhd``).
 
@@ -1008,6 +1024,7 @@ def read_sequence(path: str | os.PathLike[str], *, mmap: bool = True) -> Tracked
     """
     mh = read_metaimage_header(path)
     lay = _layout(mh)
+    _check_frame_count(mh, lay)
     images = load_metaimage_data(mh, (lay.n, lay.height, lay.width), lay.dtype, mmap=mmap)
     frames = tuple(_frame(mh.path, i, lay.frame_fields[i], images[i]) for i in range(lay.n))
     return TrackedSequence(lay.header, images, frames, mh.path)
@@ -1023,6 +1040,7 @@ def iter_frames(path: str | os.PathLike[str]) -> Iterator[TrackedFrame]:
     """
     mh = read_metaimage_header(path)
     lay = _layout(mh)
+    _check_frame_count(mh, lay)
     return _iter_frames(mh, lay)
 
 
@@ -1385,8 +1403,6 @@ class SequenceWriter:
             self._shape = (int(img.shape[0]), int(img.shape[1]))
             self._dtype = dtype
         self._n += 1
-
-    append = write
 
     def close(self) -> Path:
         """Assemble the sequence file and remove the partial recording.
