@@ -67,7 +67,8 @@ class AlignmentProtocol:
     force : float, N
         Contact force held along ``z_tcp`` (eq. 15).
     out_of_plane_range, in_plane_range : (float, float), rad
-        Sweep of each rotation relative to the pose where it starts.
+        Sweep of each rotation relative to the pose where it starts, from the first
+        angle to the second (``(10, -15)`` deg sweeps backward).
     angular_velocity : float, rad/s
     back_and_forth : bool
         Sweep forth and back (centred on the current pose when the range contains it).
@@ -119,9 +120,9 @@ class AlignmentProtocol:
             )
         for name in ("out_of_plane_range", "in_plane_range"):
             lo, hi = getattr(self, name)
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo != hi):
                 raise ValueError(
-                    f"{name}: expected (start, end) with start < end, got ({lo}, {hi})"
+                    f"{name}: expected (start, end) with start != end, got ({lo}, {hi})"
                 )
             if max(abs(lo), abs(hi)) > 30 * DEG:
                 raise ValueError(
@@ -219,7 +220,7 @@ def record_rotation(
     otherwise ``start -> end -> start``.  Recording continues ``tail_time`` after
     the motion so that a lagging force stream is complete.
     """
-    centred = back_and_forth and start < 0.0 < end
+    centred = back_and_forth and min(start, end) < 0.0 < max(start, end)
     if not centred:
         if abs(start) > 1e-9:
             robot.rotate(axis, start, reposition_velocity)
@@ -353,7 +354,7 @@ def _rotation_pass(
             # Move onto the estimate, but never further than just beyond the swept range.
             rel = Rotation.from_matrix(issued[:3, :3].T @ est.tcp2base[:3, :3]).as_rotvec()
             offset = float(rel[0 if axis == "x" else 1])
-            if rng[0] - 5 * DEG <= offset <= rng[1] + 5 * DEG:
+            if min(rng) - 5 * DEG <= offset <= max(rng) + 5 * DEG:
                 _rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
             else:
                 say(f"  estimate {offset / DEG:.1f} deg is beyond the range; back to start")

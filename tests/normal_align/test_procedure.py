@@ -1,0 +1,127 @@
+"""The closed loop on the simulator, through the device interfaces only."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from normal_align.plugin import NormalAlignPlugin
+from normal_align.procedure import AlignmentProtocol, align, calibrate_in_free_air
+from usacq.cli import main
+from usacq.plugins import PluginHost, SweepContext
+from usacq.sim.trials import TrialSpec, run_trial
+from usacq.sim.world import SimWorld
+
+DEG = math.pi / 180
+
+
+def test_fast_protocol_aligns_on_a_flat_phantom():
+    spec = TrialSpec(
+        "phantom_0",
+        "linear",
+        seed=3,
+        tilt_in=5 * DEG,
+        tilt_out=-4 * DEG,
+        protocol=AlignmentProtocol.fast(),
+    )
+    result, outcome = run_trial(spec, keep_log=True)
+    assert result.online["e_normal"] < 1.5
+    assert result.online["verdict"] == "ok"
+    assert outcome is not None
+    kinds = [r.command.kind for r in outcome.log.rotations]
+    assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
+    assert outcome.log.true_normal_base is not None
+
+
+def test_paper_protocol_lands_in_the_papers_error_band():
+    # Benign scene; the paper reports 2.5 +- 1.3 deg (out) and 1.0 +- 0.7 deg (in).
+    spec = TrialSpec(
+        "phantom_0",
+        "linear",
+        seed=1,
+        tilt_in=-5 * DEG,
+        tilt_out=3 * DEG,
+        protocol=AlignmentProtocol.paper(angular_velocity=0.05),
+    )
+    result, _ = run_trial(spec)
+    assert result.online["e_out"] < 2.5 + 2 * 1.3
+    assert result.online["e_in"] < 1.0 + 2 * 0.7
+
+
+def test_same_seed_same_result():
+    spec = TrialSpec(
+        "phantom_5",
+        "convex",
+        seed=11,
+        tilt_in=3 * DEG,
+        protocol=AlignmentProtocol.fast(rotations=("out_of_plane",)),
+    )
+    a, _ = run_trial(spec)
+    b, _ = run_trial(spec)
+    assert a.online == b.online
+
+
+def test_requested_tilt_is_reached():
+    world = SimWorld.create("phantom_5", "linear", seed=2, tilt_in=4 * DEG, clearance=0.03)
+    cal, free = calibrate_in_free_air(
+        world.robot, world.sensor, world.probe, world.sensor2tcp, world.tcp2flange
+    )
+    out = align(
+        world.robot,
+        world.sensor,
+        cal,
+        world.probe,
+        world.sensor2tcp,
+        world.tcp2flange,
+        AlignmentProtocol.fast(tilt=10 * DEG, tilt_axis="x"),
+        free_air_records=free,
+    )
+    z = world.robot.true_pose()[:3, 2]
+    tilt = math.degrees(math.acos(np.clip(-z @ world.true_normal_base(), -1, 1)))
+    assert tilt == pytest.approx(10.0, abs=1.5)
+    assert out.duration > 0
+
+
+def test_protocol_validation():
+    with pytest.raises(ValueError, match="rotations beyond"):
+        AlignmentProtocol(out_of_plane_range=(-40 * DEG, 10 * DEG))
+    with pytest.raises(ValueError, match="angular_velocity"):
+        AlignmentProtocol(angular_velocity=0.0)
+    with pytest.raises(ValueError, match="rotations: expected"):
+        AlignmentProtocol(rotations=("sideways",))
+
+
+def test_plugin_aligns_before_the_sweep(tmp_path):
+    world = SimWorld.create("phantom_0", "linear", seed=4, tilt_out=3 * DEG, clearance=0.002)
+    host = PluginHost(plugins=[NormalAlignPlugin()])
+    ctx = SweepContext(
+        robot=world.robot,
+        sensor=world.sensor,
+        settings={"normal_align": {"protocol": "fast", "lift": 0.03}},
+        output_dir=str(tmp_path),
+        extras={
+            "probe": world.probe,
+            "sensor2tcp": world.sensor2tcp,
+            "tcp2flange": world.tcp2flange,
+            "true_normal_base": world.true_normal_base(),
+        },
+    )
+    host.call("before_sweep", ctx)
+    res = ctx.results["normal_align"]
+    assert res["outcome"].estimate.error < 2 * DEG
+    assert (tmp_path / "alignment_001.h5").is_file()
+    with pytest.raises(ValueError, match="unknown setting"):
+        NormalAlignPlugin.protocol_from_settings({"speed": 1})
+
+
+def test_cli_align_sim_json(tmp_path, capsys):
+    log = tmp_path / "a.h5"
+    assert main(["align", "--sim", "phantom_0", "--json", "--out", str(log)]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["protocol"] == "precise"
+    assert d["e_normal"] < 1.0 and log.is_file()
+    assert main(["align-offline", str(log), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["verdict"] == "ok"
+    assert main(["align", "--sim", "mars"]) == 2
+    assert "unknown scene 'mars'" in capsys.readouterr().err
