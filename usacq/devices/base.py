@@ -64,7 +64,8 @@ class WrenchBatch:
 
     Attributes
     ----------
-    times : (m,) float, s, sensor clock
+    times : (m,) float, s, on the source's clock (the simulator's sensor clock;
+        host ``time.monotonic`` receive time for a Net F/T)
     wrench : (m, 6) float, ``[Fx, Fy, Fz, Tx, Ty, Tz]`` in the sensor frame, N and N m
     """
 
