@@ -1,5 +1,25 @@
 """Device interfaces and backends (simulator, OpenIGTLink robot bridge, ATI Net F/T)."""
 
-from usacq.devices.base import DeviceError, ForceSensor, PoseBatch, Robot, WrenchBatch
+from usacq.devices.base import (
+    DeviceError,
+    ForceSensor,
+    ImageFrame,
+    ImageSource,
+    PoseBatch,
+    Robot,
+    WrenchBatch,
+)
+from usacq.devices.netft import NetFTCalibration, NetFTSensor, NetFTStats
 
-__all__ = ["DeviceError", "ForceSensor", "PoseBatch", "Robot", "WrenchBatch"]
+__all__ = [
+    "DeviceError",
+    "ForceSensor",
+    "ImageFrame",
+    "ImageSource",
+    "NetFTCalibration",
+    "NetFTSensor",
+    "NetFTStats",
+    "PoseBatch",
+    "Robot",
+    "WrenchBatch",
+]

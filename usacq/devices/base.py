@@ -13,7 +13,7 @@ nothing is lost between calls.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,6 +22,8 @@ from numpy.typing import NDArray
 __all__ = [
     "DeviceError",
     "ForceSensor",
+    "ImageFrame",
+    "ImageSource",
     "PoseBatch",
     "Robot",
     "WrenchBatch",
@@ -83,6 +85,49 @@ class WrenchBatch:
             np.concatenate([b.times for b in batches]),
             np.concatenate([b.wrench for b in batches]),
         )
+
+
+@dataclass(frozen=True)
+class ImageFrame:
+    """One B-mode frame as a source delivers it.
+
+    Attributes
+    ----------
+    image : (H, W) uint8
+        Row 0 is the shallowest row (near the transducer), column 0 the marked side
+        (PLUS ``MF`` orientation).
+    timestamp : float, s
+        On the source's clock (acquisition time when the source reports it).
+    spacing : (2,) float, m
+        Pixel size along columns (x, lateral) and rows (y, depth).
+    image2probe : (4, 4) float or None
+        Where the source places the image relative to the probe (an IGTL IMAGE's
+        embedded matrix, or the simulator's geometry); the session's calibration
+        applies when ``None``.
+    frame_number : int
+        Source's own counter (gaps mean dropped frames).
+    device : str
+        Source device name (``Image_Probe``, ``Image_Reference``...).
+    extras : dict
+        Anything else the source knows (simulator ground truth, metadata).
+    """
+
+    image: NDArray[np.uint8]
+    timestamp: float
+    spacing: tuple[float, float]
+    image2probe: NDArray[np.float64] | None = None
+    frame_number: int = 0
+    device: str = "Image"
+    extras: dict[str, object] = field(default_factory=dict)
+
+
+@runtime_checkable
+class ImageSource(Protocol):
+    """An ultrasound machine (or PLUS server, or the simulator) streaming B-mode frames."""
+
+    def drain(self) -> list[ImageFrame]:
+        """All frames since the previous call, oldest first."""
+        ...
 
 
 @runtime_checkable
