@@ -1,0 +1,6 @@
+"""Acquisition: sessions, configuration, aligned sweeps recorded to PLUS sequence files."""
+
+from usacq.acquisition.config import ConfigError, SessionConfig, SweepConfig, load_config
+from usacq.acquisition.session import Session, SweepResult
+
+__all__ = ["ConfigError", "Session", "SessionConfig", "SweepConfig", "SweepResult", "load_config"]

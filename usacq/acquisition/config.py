@@ -1,0 +1,298 @@
+"""Session configuration in TOML, validated at load with errors that name the key.
+
+Example (``docs/acquisition.md`` has the full reference)::
+
+    [session]
+    output_dir = "recordings"
+
+    [probe]
+    model = "linear"                  # "linear" (L14-5/38) or "convex" (C5-2/60)
+
+    [robot]
+    backend = "sim"                   # "sim" or "igtl" (the bridge of docs/protocol.md)
+    host = "127.0.0.1"
+    port = 18945
+
+    [force_sensor]
+    backend = "sim"                   # "sim" or "netft"
+    host = "192.168.1.1"
+    clock_offset_s = 0.0              # robot_time = sensor_time + offset
+
+    [image_source]
+    backend = "sim"                   # "sim" or "igtl" (PLUS server, ultrasound machine)
+    host = "127.0.0.1"
+    port = 18944
+    device = "Image_Probe"
+    frame_rate_hz = 20.0
+    temporal_calibration_s = 0.0      # robot_time = image_time + offset
+
+    [sim]
+    scene = "forearm"
+    seed = 0
+    tilt_in_deg = -6.0
+    tilt_out_deg = 4.0
+
+    [sweep]
+    length_mm = 50.0
+    speed_mm_s = 5.0
+    force_n = 5.0
+    direction = "y"                   # TCP axis of the sweep: "y" across the image plane
+
+    [plugins]
+    enabled = ["normal_align"]
+
+    [plugins.normal_align]
+    protocol = "precise"
+    tilt_deg = 0.0
+
+Lengths in mm and angles in degrees at this edge (what a lab types); everything is
+converted to SI on load.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "ForceSensorConfig",
+    "ImageSourceConfig",
+    "RobotConfig",
+    "SessionConfig",
+    "SimConfig",
+    "SweepConfig",
+    "load_config",
+    "parse_config",
+]
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the file and the key."""
+
+
+_SECTIONS = {"session", "probe", "robot", "force_sensor", "image_source", "sim", "sweep", "plugins"}
+
+
+class _Table:
+    """Typed access to one TOML table, recording which keys were used."""
+
+    def __init__(self, data: Any, where: str) -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+        self.data = data
+        self.where = where
+        self.used: set[str] = set()
+
+    def _get(self, key: str, default: Any) -> Any:
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def number(
+        self,
+        key: str,
+        default: float,
+        lo: float | None = None,
+        hi: float | None = None,
+        strict_lo: bool = False,
+    ) -> float:
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"{self.where}.{key}: expected a number, got {v!r}")
+        if lo is not None and (v < lo or (strict_lo and v == lo)):
+            raise ConfigError(
+                f"{self.where}.{key}: expected {'>' if strict_lo else '>='} {lo}, got {v}"
+            )
+        if hi is not None and v > hi:
+            raise ConfigError(f"{self.where}.{key}: expected <= {hi}, got {v}")
+        return float(v)
+
+    def integer(self, key: str, default: int, lo: int = 0, hi: int = 2**31) -> int:
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise ConfigError(f"{self.where}.{key}: expected an integer in [{lo}, {hi}], got {v!r}")
+        return int(v)
+
+    def string(self, key: str, default: str, choices: tuple[str, ...] | None = None) -> str:
+        v = self._get(key, default)
+        if not isinstance(v, str):
+            raise ConfigError(f"{self.where}.{key}: expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise ConfigError(f"{self.where}.{key}: expected one of {list(choices)}, got {v!r}")
+        return v
+
+    def finish(self, extra_ok: tuple[str, ...] = ()) -> None:
+        unknown = sorted(set(self.data) - self.used - set(extra_ok))
+        if unknown:
+            raise ConfigError(f"{self.where}: unknown key(s) {unknown}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    backend: str = "sim"
+    host: str = "127.0.0.1"
+    port: int = 18945
+
+
+@dataclass(frozen=True)
+class ForceSensorConfig:
+    backend: str = "sim"
+    host: str = "127.0.0.1"
+    port: int = 49152
+    http_port: int = 80
+    clock_offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class ImageSourceConfig:
+    backend: str = "sim"
+    host: str = "127.0.0.1"
+    port: int = 18944
+    device: str = "Image_Probe"
+    frame_rate: float = 20.0
+    temporal_calibration: float = 0.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scene: str = "forearm"
+    seed: int = 0
+    tilt_in: float = math.radians(-6.0)
+    tilt_out: float = math.radians(4.0)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A linear sweep under compliant force control (SI units).
+
+    Attributes
+    ----------
+    length : float, m
+    speed : float, m/s
+    force : float, N
+    direction : {"x", "y"}
+        TCP axis of the motion: ``"y"`` moves across the image plane (the usual sweep
+        for 3D compounding), ``"x"`` along it.
+    """
+
+    length: float = 0.05
+    speed: float = 0.005
+    force: float = 5.0
+    direction: str = "y"
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    output_dir: str = "recordings"
+    probe: str = "linear"
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    force_sensor: ForceSensorConfig = field(default_factory=ForceSensorConfig)
+    image_source: ImageSourceConfig = field(default_factory=ImageSourceConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    plugins_enabled: tuple[str, ...] | None = None
+    plugin_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    source: str = "<defaults>"
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfig:
+    """Validate a parsed TOML document; see the module docstring for the keys."""
+    unknown = sorted(set(data) - _SECTIONS)
+    if unknown:
+        raise ConfigError(f"{source}: unknown section(s) {unknown}; known: {sorted(_SECTIONS)}")
+
+    def table(name: str) -> _Table:
+        return _Table(data.get(name, {}), f"{source}: {name}")
+
+    s = table("session")
+    output_dir = s.string("output_dir", "recordings")
+    s.finish()
+    p = table("probe")
+    probe = p.string("model", "linear", ("linear", "convex"))
+    p.finish()
+    r = table("robot")
+    robot = RobotConfig(
+        r.string("backend", "sim", ("sim", "igtl")),
+        r.string("host", "127.0.0.1"),
+        r.integer("port", 18945, 1, 65535),
+    )
+    r.finish()
+    f = table("force_sensor")
+    force = ForceSensorConfig(
+        f.string("backend", "sim", ("sim", "netft")),
+        f.string("host", "127.0.0.1"),
+        f.integer("port", 49152, 1, 65535),
+        f.integer("http_port", 80, 1, 65535),
+        f.number("clock_offset_s", 0.0),
+    )
+    f.finish()
+    i = table("image_source")
+    image = ImageSourceConfig(
+        i.string("backend", "sim", ("sim", "igtl")),
+        i.string("host", "127.0.0.1"),
+        i.integer("port", 18944, 1, 65535),
+        i.string("device", "Image_Probe"),
+        i.number("frame_rate_hz", 20.0, 0.0, 200.0, strict_lo=True),
+        i.number("temporal_calibration_s", 0.0, -1.0, 1.0),
+    )
+    i.finish()
+    m = table("sim")
+    sim = SimConfig(
+        m.string("scene", "forearm"),
+        m.integer("seed", 0),
+        math.radians(m.number("tilt_in_deg", -6.0, -20.0, 20.0)),
+        math.radians(m.number("tilt_out_deg", 4.0, -20.0, 20.0)),
+    )
+    m.finish()
+    w = table("sweep")
+    sweep = SweepConfig(
+        w.number("length_mm", 50.0, 0.0, 300.0, strict_lo=True) / 1000.0,
+        w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
+        w.number("force_n", 5.0, 0.0, 20.0, strict_lo=True),
+        w.string("direction", "y", ("x", "y")),
+    )
+    w.finish()
+    g = table("plugins")
+    enabled = g._get("enabled", None)
+    if enabled is not None and (
+        not isinstance(enabled, list) or not all(isinstance(e, str) for e in enabled)
+    ):
+        raise ConfigError(f"{source}: plugins.enabled: expected a list of names, got {enabled!r}")
+    settings: dict[str, dict[str, Any]] = {}
+    for key, value in g.data.items():
+        if key == "enabled":
+            continue
+        if not isinstance(value, dict):
+            raise ConfigError(
+                f"{source}: plugins.{key}: expected a table of settings, got {value!r}"
+            )
+        settings[key] = dict(value)
+    return SessionConfig(
+        output_dir=output_dir,
+        probe=probe,
+        robot=robot,
+        force_sensor=force,
+        image_source=image,
+        sim=sim,
+        sweep=sweep,
+        plugins_enabled=tuple(enabled) if enabled is not None else None,
+        plugin_settings=settings,
+        source=source,
+    )
+
+
+def load_config(path: str | Path) -> SessionConfig:
+    """Read and validate a TOML configuration file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    return parse_config(data, str(p))

@@ -1,0 +1,475 @@
+"""Sessions: devices, clocks, plugins, and aligned sweeps recorded to disk.
+
+Python API for scripts::
+
+    from usacq.acquisition import Session
+
+    with Session.simulated(scene="forearm", seed=1) as s:      # or Session.from_config("lab.toml")
+        result = s.sweep()                                     # aligns (normal_align), sweeps, records
+        print(result.path, result.frames)
+
+A sweep: the plugins' ``before_sweep`` hooks run (normal_align aligns the probe and
+applies the requested tilt), then the probe moves along a straight line under 1-DOF
+compliant force control (5-DOF position control, eq. 15 of Jiang et al.) while
+every B-mode frame is written to a PLUS sequence file (``.igs.mha``) with the probe
+pose interpolated (Slerp) to the frame time, the interpolated wrench as a custom
+field, and the image-to-probe calibration; ``on_frame`` hooks see each frame and
+``after_sweep`` hooks run at the end, also after a failure.
+
+Clocks: poses are on the robot clock; image time + ``temporal_calibration`` and
+sensor time + ``clock_offset`` map the other streams onto it.
+
+Streaming: with network devices the motion runs in a worker thread and frames are
+written while the probe moves; with the in-process simulator nothing happens in
+wall time during a motion (it advances simulated time), so the frames are rendered
+and written one by one right after it.  Either way each frame is on disk as soon as
+it is written (``SequenceWriter``), so a crash loses at most the frame in flight.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from usacq.acquisition.config import SessionConfig, SweepConfig, load_config
+from usacq.devices.base import (
+    DeviceError,
+    ForceSensor,
+    ImageFrame,
+    ImageSource,
+    PoseBatch,
+    Robot,
+    WrenchBatch,
+)
+from usacq.geometry import PoseTrajectory
+from usacq.io.alignment_log import ProbeGeometry
+from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
+from usacq.plugins import PluginHost, SweepContext
+
+__all__ = ["Session", "SweepResult"]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What a sweep produced.
+
+    Attributes
+    ----------
+    path : Path
+        The ``.igs.mha`` sequence.
+    frames : int
+    skipped : int
+        Frames outside the pose stream's time span (not recorded, counted).
+    ground_truth : Path or None
+        ``.gt.npz`` with the simulator's per-frame ground truth (bone masks, surface).
+    duration : float, s
+        Robot-clock duration of the sweep motion.
+    plugin_results : dict
+        What the hooks reported (normal_align: the alignment outcome and log path).
+    """
+
+    path: Path
+    frames: int
+    skipped: int
+    ground_truth: Path | None
+    duration: float
+    plugin_results: dict[str, Any] = field(default_factory=dict)
+
+
+class Session:
+    """Devices plus what is needed to record with them.
+
+    Use :meth:`simulated` or :meth:`from_config`; a context manager closes devices.
+
+    Parameters
+    ----------
+    robot, sensor, images
+        Device objects (see ``usacq.devices``).
+    probe : ProbeGeometry
+    sensor2tcp, tcp2flange : (4, 4) float
+    config : SessionConfig
+    plugins : PluginHost, optional
+        Default: discover the ``usacq.plugins`` entry points enabled in the config.
+    extras : dict
+        Passed to hooks (e.g. the simulator's ground truth).
+    closers : list of callables
+        Called on :meth:`close`.
+    in_process : bool
+        Devices advance simulated time in the caller's thread (see module docstring).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        sensor: ForceSensor,
+        images: ImageSource,
+        probe: ProbeGeometry,
+        sensor2tcp: NDArray[np.float64],
+        tcp2flange: NDArray[np.float64],
+        config: SessionConfig,
+        plugins: PluginHost | None = None,
+        extras: dict[str, Any] | None = None,
+        closers: list[Callable[[], None]] | None = None,
+        in_process: bool = False,
+    ) -> None:
+        self.robot = robot
+        self.sensor = sensor
+        self.images = images
+        self.probe = probe
+        self.sensor2tcp = sensor2tcp
+        self.tcp2flange = tcp2flange
+        self.config = config
+        self.plugins = (
+            plugins if plugins is not None else PluginHost(enabled=config.plugins_enabled)
+        )
+        self.extras = dict(extras or {})
+        self._closers = list(closers or [])
+        self.in_process = in_process
+        self._sweeps = 0
+        self._closed = False
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def simulated(
+        cls,
+        scene: str = "forearm",
+        probe: str = "linear",
+        seed: int = 0,
+        config: SessionConfig | None = None,
+        plugins: PluginHost | None = None,
+        output_dir: str | None = None,
+        **sim_kw: Any,
+    ) -> Session:
+        """A session on the in-process simulator (robot, F/T sensor, ultrasound machine)."""
+        from usacq.sim.image_source import SimImageSource
+        from usacq.sim.world import SimWorld
+
+        cfg = config or SessionConfig()
+        if output_dir is not None:
+            cfg = _replace(cfg, output_dir=output_dir)
+        world = SimWorld.create(
+            scene,
+            probe,
+            seed=seed,
+            tilt_in=sim_kw.pop("tilt_in", cfg.sim.tilt_in),
+            tilt_out=sim_kw.pop("tilt_out", cfg.sim.tilt_out),
+            clearance=sim_kw.pop("clearance", 0.03),
+            **sim_kw,
+        )
+        images = SimImageSource(world, frame_rate=cfg.image_source.frame_rate, seed=seed)
+        extras = {
+            "true_normal_base": world.scene.true_normal(world.contact_point_base),
+            "source": f"sim:{scene} probe={probe} seed={seed}",
+            "world": world,
+        }
+        return cls(
+            world.robot,
+            world.sensor,
+            images,
+            world.probe,
+            world.sensor2tcp,
+            world.tcp2flange,
+            _replace(cfg, probe=probe),
+            plugins,
+            extras,
+            in_process=True,
+        )
+
+    @classmethod
+    def from_config(cls, path: str | Path, plugins: PluginHost | None = None) -> Session:
+        """A session from a TOML file (``usacq.acquisition.config``)."""
+        cfg = load_config(path)
+        backends = {cfg.robot.backend, cfg.force_sensor.backend, cfg.image_source.backend}
+        if backends == {"sim"}:
+            return cls.simulated(cfg.sim.scene, cfg.probe, cfg.sim.seed, cfg, plugins)
+        if "sim" in backends:
+            raise ValueError(
+                f"{cfg.source}: the in-process simulator drives robot, force_sensor and "
+                "image_source together; use 'usacq sim serve' and network backends to mix"
+            )
+        return cls._networked(cfg, plugins)
+
+    @classmethod
+    def _networked(cls, cfg: SessionConfig, plugins: PluginHost | None) -> Session:
+        from usacq.devices.igtl_images import IGTLImageSource
+        from usacq.devices.igtl_robot import IGTLRobot
+        from usacq.devices.netft import NetFTSensor
+        from usacq.sim.world import mounting
+
+        probe = ProbeGeometry.by_name(cfg.probe)
+        s2t, t2f = mounting(probe)
+        robot = IGTLRobot(cfg.robot.host, cfg.robot.port)
+        sensor = NetFTSensor(
+            cfg.force_sensor.host, cfg.force_sensor.port, http_port=cfg.force_sensor.http_port
+        )
+        images = IGTLImageSource(
+            cfg.image_source.host, cfg.image_source.port, device=cfg.image_source.device
+        )
+        closers: list[Callable[[], None]] = []
+        for dev in (robot, sensor, images):
+            dev.start()
+            closers.append(dev.close)
+        return cls(
+            robot,
+            sensor,
+            images,
+            probe,
+            s2t,
+            t2f,
+            cfg,
+            plugins,
+            {"source": "network"},
+            closers,
+            in_process=False,
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        errors = []
+        for fn in reversed(self._closers):
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - close everything, report after
+                errors.append(str(exc))
+        if errors:
+            raise DeviceError("closing devices: " + "; ".join(errors))
+
+    # ------------------------------------------------------------------ sweeps
+    def sweep(
+        self,
+        sweep: SweepConfig | None = None,
+        output: str | Path | None = None,
+        on_progress: Callable[[str], None] | None = None,
+    ) -> SweepResult:
+        """Align (plugins), sweep under force control, record; see the module docstring."""
+        if self._closed:
+            raise DeviceError("session is closed")
+        plan = sweep or self.config.sweep
+        say = on_progress or (lambda _m: None)
+        out_dir = Path(self.config.output_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self._sweeps += 1
+        path = Path(output) if output else out_dir / f"sweep_{self._sweeps:03d}.igs.mha"
+        ctx = SweepContext(
+            robot=self.robot,
+            sensor=self.sensor,
+            settings=self.config.plugin_settings,
+            output_dir=str(out_dir),
+            extras={
+                "probe": self.probe,
+                "sensor2tcp": self.sensor2tcp,
+                "tcp2flange": self.tcp2flange,
+                "sensor_clock_offset": self.config.force_sensor.clock_offset,
+                "progress": say,
+                **self.extras,
+            },
+        )
+        try:
+            self.plugins.call("before_sweep", ctx)
+            return self._record(plan, path, ctx, say)
+        finally:
+            self.plugins.call("after_sweep", ctx)
+
+    def _record(
+        self, plan: SweepConfig, path: Path, ctx: SweepContext, say: Callable[[str], None]
+    ) -> SweepResult:
+        robot, sensor, images = self.robot, self.sensor, self.images
+        robot.enter_force_mode(plan.force)
+        # Discard what came before the sweep.
+        robot.drain_poses()
+        sensor.drain()
+        if hasattr(images, "skip"):
+            images.skip()
+        else:
+            images.drain()
+        displacement = np.zeros(3)
+        displacement[0 if plan.direction == "x" else 1] = plan.length
+        say(
+            f"sweep {plan.length * 1e3:.0f} mm along {plan.direction}_tcp at "
+            f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N"
+        )
+        t0 = robot.now()
+        recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx)
+        try:
+            if self.in_process:
+                robot.move_linear(displacement, plan.speed)
+                robot.wait(0.2)
+                recorder.feed(robot.drain_poses(), sensor.drain(), images.drain(), final=True)
+            else:
+                self._record_while_moving(recorder, displacement, plan.speed)
+        except BaseException:
+            recorder.abort()
+            raise
+        duration = robot.now() - t0
+        result = recorder.close()
+        say(f"recorded {result[0]} frames to {path}")
+        return SweepResult(path, result[0], result[1], result[2], duration, dict(ctx.results))
+
+    def _record_while_moving(
+        self, recorder: _Recorder, displacement: NDArray[np.float64], speed: float
+    ) -> None:
+        failure: list[BaseException] = []
+
+        def move() -> None:
+            try:
+                self.robot.move_linear(displacement, speed)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                failure.append(exc)
+
+        worker = threading.Thread(target=move, name="usacq-sweep-motion", daemon=True)
+        worker.start()
+        while worker.is_alive():
+            worker.join(0.05)
+            recorder.feed(self.robot.drain_poses(), self.sensor.drain(), self.images.drain())
+        recorder.feed(
+            self.robot.drain_poses(), self.sensor.drain(), self.images.drain(), final=True
+        )
+        if failure:
+            raise failure[0]
+
+
+class _Recorder:
+    """Pairs frames with poses and wrenches and writes them as they become complete."""
+
+    def __init__(
+        self,
+        path: Path,
+        cfg: SessionConfig,
+        probe: ProbeGeometry,
+        plan: SweepConfig,
+        plugins: PluginHost,
+        ctx: SweepContext,
+    ) -> None:
+        self.path = path
+        self.cfg = cfg
+        self.plan = plan
+        self.plugins = plugins
+        self.ctx = ctx
+        self.writer: SequenceWriter | None = None
+        self.poses: list[PoseBatch] = []
+        self.wrenches: list[WrenchBatch] = []
+        self.pending: list[ImageFrame] = []
+        self.count = 0
+        self.skipped = 0
+        self.truth: dict[str, list[Any]] = {
+            "bone_mask": [],
+            "bone_rows": [],
+            "g_left": [],
+            "g_right": [],
+            "full_bone_mask": [],
+            "timestamp": [],
+        }
+        self.has_truth = False
+
+    def feed(
+        self, poses: PoseBatch, wrenches: WrenchBatch, frames: list[ImageFrame], final: bool = False
+    ) -> None:
+        if len(poses):
+            self.poses.append(poses)
+        if len(wrenches):
+            self.wrenches.append(wrenches)
+        self.pending.extend(frames)
+        if not self.poses:
+            return
+        p = PoseBatch.concatenate(self.poses)
+        self.poses = [p]
+        if len(p) < 2:
+            return
+        traj = PoseTrajectory(p.times, p.tcp2base, name="robot poses")
+        w = WrenchBatch.concatenate(self.wrenches) if self.wrenches else None
+        self.wrenches = [w] if w is not None else []
+        keep: list[ImageFrame] = []
+        for frame in self.pending:
+            t = frame.timestamp + self.cfg.image_source.temporal_calibration
+            if t > p.times[-1]:
+                if final:
+                    self.skipped += 1
+                else:
+                    keep.append(frame)  # its pose has not arrived yet
+                continue
+            if t < p.times[0]:
+                self.skipped += 1
+                continue
+            self._write(frame, t, traj, w)
+        self.pending = keep
+
+    def _write(
+        self, frame: ImageFrame, t: float, traj: PoseTrajectory, w: WrenchBatch | None
+    ) -> None:
+        tcp2base = traj.interpolate([t])[0]
+        fields: dict[str, Any] = {"ForceSetpoint": [self.plan.force]}
+        if w is not None and len(w) >= 2:
+            ts = w.times + self.cfg.force_sensor.clock_offset
+            fields["SensorWrench"] = [float(np.interp(t, ts, w.wrench[:, k])) for k in range(6)]
+        image2probe = frame.image2probe if frame.image2probe is not None else np.eye(4)
+        tracked = TrackedFrame(
+            image=frame.image,
+            timestamp=t,
+            frame_number=self.count,
+            unfiltered_timestamp=frame.timestamp,
+            transforms={"ProbeToReference": tcp2base, "ImageToProbe": image2probe},
+            fields=fields,
+        )
+        if self.writer is None:
+            header = SequenceHeader(element_spacing=frame.spacing)
+            self.writer = SequenceWriter(self.path, header, overwrite=True)
+        self.writer.write(tracked)
+        self.count += 1
+        if "bone_mask" in frame.extras:
+            self.has_truth = True
+            for key in self.truth:
+                self.truth[key].append(t if key == "timestamp" else frame.extras[key])
+        self.plugins.call("on_frame", self.ctx, tracked)
+
+    def abort(self) -> None:
+        """Keep what was written: close the writer so the file is complete and readable."""
+        if self.writer is not None:
+            self.writer.close()
+
+    def close(self) -> tuple[int, int, Path | None]:
+        if self.writer is None:
+            raise DeviceError(
+                "sweep recorded no frame: the image source delivered none inside the pose "
+                "stream's time span (check temporal_calibration and the image source)"
+            )
+        self.writer.close()
+        gt_path = None
+        if self.has_truth:
+            gt_path = self.path.with_name(self.path.name.replace(".igs.mha", "") + ".gt.npz")
+            masks = np.stack(self.truth["bone_mask"])
+            full = np.stack(self.truth["full_bone_mask"])
+            tmp = gt_path.with_suffix(".tmp.npz")
+            np.savez_compressed(
+                tmp,
+                bone_mask=np.packbits(masks, axis=-1),
+                full_bone_mask=np.packbits(full, axis=-1),
+                shape=np.array(masks.shape),
+                bone_rows=np.stack(self.truth["bone_rows"]),
+                g_left=np.array([-1 if g is None else g for g in self.truth["g_left"]]),
+                g_right=np.array([-1 if g is None else g for g in self.truth["g_right"]]),
+                timestamp=np.array(self.truth["timestamp"]),
+            )
+            os.replace(tmp, gt_path)
+        return self.count, self.skipped, gt_path
+
+
+def _replace(cfg: SessionConfig, **changes: Any) -> SessionConfig:
+    from dataclasses import replace
+
+    return replace(cfg, **changes)
