@@ -195,3 +195,19 @@ def test_probe_axis_meets_the_skin(name):
     assert moved.intersect_line(p + [0, 0, 0.01], [0, 0, -1], t=1.0)[2] == pytest.approx(
         p[2] + 0.002
     )
+
+
+def test_closest_skin_point_is_the_foot_of_the_normal():
+    s = load_scene("upper_arm")  # a cylinder: the foot is radial
+    top = s.contact_point_base
+    n = s.true_normal(top)
+    inside = top - 0.008 * n + s.scene2base[:3, :3] @ [0.0, 0.003, 0.0]
+    foot, normal, depth = s.closest_point(inside)
+    assert depth > 0.007
+    assert np.allclose(foot - depth * normal, inside, atol=1e-9)
+    assert np.allclose(s.true_normal(foot), normal, atol=1e-12)
+    flat = load_scene("phantom_10")
+    p = flat.contact_point_base
+    nf = flat.true_normal(p)
+    foot, normal, depth = flat.closest_point(p - 0.003 * nf)
+    assert np.allclose(foot, p, atol=1e-9) and depth == pytest.approx(0.003)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from usacq.geometry import SENSOR2TCP_ROTATION_PAPER
+from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, angle_between
 from usacq.sim.effects import SimEffects, rng_streams
 from usacq.sim.world import SimWorld, aligned_rotation, tilt_offsets
 
@@ -20,12 +20,14 @@ IDEAL = SimEffects.ideal()
 @pytest.mark.parametrize("probe", ["linear", "convex"])
 def test_create_places_the_probe_at_the_requested_offsets(scene, probe):
     w = SimWorld.create(scene, probe, seed=0, tilt_in=math.radians(-7), tilt_out=math.radians(4))
-    off = w.true_offsets()
+    n0 = w.scene.true_normal(w.contact_point_base)
+    off = tilt_offsets(w.robot.true_pose()[:3, :3], n0)
     assert off.tilt_in == pytest.approx(math.radians(-7), abs=1e-9)
     assert off.tilt_out == pytest.approx(math.radians(4), abs=1e-9)
     assert w.robot.last_contact.elements == 0  # in the air, just above the skin
-    n = w.true_normal_base()
-    assert np.allclose(n, w.scene.true_normal(w.contact_point_base), atol=1e-9)
+    # the ground truth is the normal at the skin point closest to the TCP (the pivot);
+    # hovering a few mm above a curved skin on a tilted axis, that is close to n0
+    assert math.degrees(angle_between(w.true_normal_base(), n0)) < 1.5
     # the probe axis passes through the suggested contact point
     tcp = w.robot.true_pose()
     rel = w.contact_point_base - tcp[:3, 3]
@@ -143,3 +145,22 @@ def test_effects_validate_and_ideal_is_off():
     )
     with pytest.raises(ValueError, match="tilt_in"):
         SimWorld.create("phantom_0", tilt_in=2.0)
+
+
+def test_package_exports_lazily():
+    import usacq.sim as sim
+
+    assert sim.SimWorld is SimWorld
+    assert set(sim.__all__) <= set(dir(sim))
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        sim.Nope  # noqa: B018
+
+
+def test_history_stays_bounded_in_a_long_session():
+    w = SimWorld.create("phantom_0", "linear", seed=0, effects=IDEAL)
+    for _ in range(20):
+        w.robot.wait(1.0)
+        w.robot.drain_poses()
+        w.sensor.drain()
+    assert len(w.history) < 3 * 200  # about one second of margin, not 20 s
+    assert w.history.last_step == round(w.now() * 200)

@@ -317,14 +317,14 @@ class ContactModel:
         self._area = np.ascontiguousarray(face.areas)
         self._d_prev = np.zeros(n)
         self._foot = np.zeros((2, n))  # horizontal offset to the foot of the normal, m
-        self._anchor = np.zeros((3, n))
-        self._stuck = np.zeros(n, dtype=bool)  # element has a valid stick anchor
+        self._anchor = np.zeros((3, n))  # stick anchors on the tissue, scene frame
+        self._fresh = True  # anchors not set yet: the first evaluation puts them in place
 
     def reset(self) -> None:
         """Forget the contact history (penetration rates, feet, stick anchors)."""
         self._d_prev[:] = 0.0
         self._foot[:] = 0.0
-        self._stuck[:] = False
+        self._fresh = True
 
     def evaluate(
         self, tcp2scene: NDArray[np.float64], dt: float = 0.0, commit: bool = True
@@ -362,22 +362,25 @@ class ContactModel:
         # previous step (quasi-static motion), not at its vertical projection: on a
         # curved skin the two differ by d tan(slope).
         foot = self._foot
-        vals = grid.interpolate(*grid.locate(q[0] + foot[0], q[1] + foot[1]))
-        n3 = vals[:, 1:4].T  # outward normals (3, n)
+        # channel-major copy: every channel a contiguous row (strided views are 3x slower)
+        vals = np.ascontiguousarray(
+            grid.interpolate(*grid.locate(q[0] + foot[0], q[1] + foot[1])).T
+        )
+        n3 = vals[1:4]  # outward normals (3, n)
         # Penetration along the normal: depth of q below the tangent plane at the foot.
         # Every element is processed (zero pressure when out of contact): gathers and
         # scatters would cost more than they save.
-        d = (vals[:, 0] - q[2]) * n3[2] + (foot * n3[:2]).sum(axis=0)
+        d = (vals[0] - q[2]) * n3[2] + (foot * n3[:2]).sum(axis=0)
         inside = d > 0.0
         count = int(np.count_nonzero(inside))
         if count == 0:
             if commit:
                 self._d_prev[:] = 0.0
                 self._foot[:] = 0.0
-                self._stuck[:] = False
+                self._fresh = True
             return ContactResult(np.zeros(6), 0.0, 0.0, 0, 0, 0.0)
         np.maximum(d, 0.0, out=d)
-        p, kt = pressure_law(d, vals[:, 4], vals[:, 5], prm.stiffening)
+        p, kt = pressure_law(d, vals[4], vals[5], prm.stiffening)
         # tissue area under each element: face area projected on the tangent plane
         a = self._area * np.abs(((rot @ self._nrm) * n3).sum(axis=0))
         a *= inside
@@ -387,21 +390,24 @@ class ContactModel:
         f = (p * a) * n3
         slipping = 0
         if prm.tangential:
-            # Stick anchors on the tissue; an element entering contact starts stuck in place.
-            u = q - np.where(self._stuck, self._anchor, q)
+            # Stick anchors on the tissue.  Out of contact an element's anchor follows it
+            # (scale 0 below), so it touches down stuck where it lands.
+            u = q - (q if self._fresh else self._anchor)
             u -= (u * n3).sum(axis=0) * n3  # tangential part
             ks = prm.shear_stiffness * kt
             if math.isfinite(prm.friction):
                 tmag = ks * np.sqrt((u * u).sum(axis=0))
-                limit = prm.friction * p  # Coulomb: |tau| <= mu p
-                slip = tmag > limit
-                # On slip the anchor follows so that the spring sits at the Coulomb limit.
-                u *= np.where(slip, limit / np.maximum(tmag, 1e-300), 1.0)
-                slipping = int(np.count_nonzero(slip & inside))
+                # Coulomb |tau| <= mu p: on slip the anchor follows so that the spring sits
+                # at the limit; out of contact p = 0, so the scale is 0.
+                scale = np.minimum(prm.friction * p / np.maximum(tmag, 1e-300), 1.0)
+                slipping = int(np.count_nonzero(scale < 1.0)) - (d.shape[0] - count)
+            else:
+                scale = inside.astype(np.float64)
+            u *= scale
             f -= (ks * a) * u
             if commit:
-                np.copyto(self._stuck, inside)
                 np.subtract(q, u, out=self._anchor)
+                self._fresh = False
         if commit:
             np.copyto(self._d_prev, d)
             np.multiply(d, n3[:2], out=self._foot)

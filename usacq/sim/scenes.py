@@ -807,6 +807,51 @@ class Scene:
                 break
         return rot @ (ps + sv * ds) + tr + self.offset(t, breathing)
 
+    def closest_point(
+        self, point: ArrayLike, t: float = 0.0, breathing: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """The skin point closest to ``point`` (the foot of the normal through it).
+
+        For a probe pivoting about its TCP this is the contact point whatever the
+        probe's orientation; its normal is the ground truth the alignment should find.
+
+        Parameters
+        ----------
+        point : (3,) array_like, m, base frame
+        t : float, s
+        breathing : bool
+
+        Returns
+        -------
+        foot : (3,) float, m, base frame
+        normal : (3,) float, outward unit normal at ``foot``, base frame
+        depth : float, m
+            Signed distance of ``point`` below the skin along the normal (> 0 inside).
+        """
+        p = np.asarray(point, dtype=np.float64) - self.offset(t, breathing)
+        rot, tr = self.scene2base[:3, :3], self.scene2base[:3, 3]
+        ps = rot.T @ (p - tr)
+        xy = ps[:2].copy()
+        depth = 0.0
+        nrm = np.array([0.0, 0.0, 1.0])
+        for _ in range(50):  # fixed point: ps = foot(xy) - depth n(xy)
+            h, hx, hy, ok = self.surface.height_and_gradient(xy[:1], xy[1:2])
+            if not ok[0]:
+                raise ValueError(
+                    f"scene {self.name!r}: no skin near scene point {ps.round(4).tolist()}"
+                )
+            nrm = np.array([-hx[0], -hy[0], 1.0])
+            nrm /= np.linalg.norm(nrm)
+            depth = float((np.array([xy[0], xy[1], h[0]]) - ps) @ nrm)
+            new = ps[:2] + depth * nrm[:2]
+            moved = float(np.max(np.abs(new - xy)))
+            xy = new
+            if moved < 1e-12:
+                break
+        h = self.surface.height_and_gradient(xy[:1], xy[1:2])[0][0]
+        foot = rot @ np.array([xy[0], xy[1], h]) + tr + self.offset(t, breathing)
+        return foot, rot @ nrm, depth
+
     @property
     def contact_point_base(self) -> NDArray[np.float64]:
         """Suggested contact point on the skin at rest, base frame, (3,) m."""

@@ -321,16 +321,16 @@ class SimWorld:
         return self.robot.now()
 
     def true_contact_point(self) -> NDArray[np.float64]:
-        """Where the probe axis (through the TCP along ``z_tcp``) meets the undeformed skin
-        now (breathing included), base frame, (3,) m."""
-        tcp = self.robot.true_pose()
-        return self.scene.intersect_line(
-            tcp[:3, 3], tcp[:3, 2], self.now(), breathing=self.environment.breathing
-        )
+        """The point of the undeformed skin closest to the TCP now (breathing included):
+        the contact point a rotation about the TCP pivots about, base frame, (3,) m."""
+        tcp = self.robot.true_pose()[:3, 3]
+        return self.scene.closest_point(tcp, self.now(), self.environment.breathing)[0]
 
     def true_normal_base(self) -> NDArray[np.float64]:
-        """Outward unit normal (base) of the undeformed skin at :meth:`true_contact_point`, (3,)."""
-        return self.scene.true_normal(self.true_contact_point())
+        """Outward unit normal (base) of the undeformed skin at :meth:`true_contact_point`:
+        the ground truth of the alignment, (3,)."""
+        tcp = self.robot.true_pose()[:3, 3]
+        return self.scene.closest_point(tcp, self.now(), self.environment.breathing)[1]
 
     def true_contact_wrench(self) -> NDArray[np.float64]:
         """Contact wrench on the probe at the latest servo step, {tcp} about the TCP, (6,)."""
