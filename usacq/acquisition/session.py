@@ -4,8 +4,9 @@ Python API for scripts::
 
     from usacq.acquisition import Session
 
-    with Session.simulated(scene="forearm", seed=1) as s:      # or Session.from_config("lab.toml")
-        result = s.sweep()                                     # aligns (normal_align), sweeps, records
+    # or Session.from_config("lab.toml")
+    with Session.simulated(scene="forearm", seed=1) as s:
+        result = s.sweep()  # aligns (normal_align), sweeps, records
         print(result.path, result.frames)
 
 A sweep: the plugins' ``before_sweep`` hooks run (normal_align aligns the probe and

@@ -68,7 +68,7 @@ class SimImageSource:
         n = int(np.floor((now - self._next_time) / period)) + 1 if now >= self._next_time else 0
         if n <= 0:
             return []
-        times = self._next_time + period * np.arange(n)
+        times = np.asarray(self._next_time + period * np.arange(n), dtype=np.float64)
         pos = self._history.interpolate(times, StateHistory.POSITION)
         rot = self._history.interpolate(times, StateHistory.ROTATION).reshape(-1, 3, 3)
         rot = Rotation.from_matrix(rot).as_matrix()  # re-orthonormalise the blend
