@@ -1,0 +1,62 @@
+"""Session configuration: defaults, units at the edge, every validation rule."""
+
+import math
+
+import pytest
+
+from usacq.acquisition.config import ConfigError, load_config, parse_config
+
+
+def test_defaults_and_unit_conversion():
+    cfg = parse_config({"sweep": {"length_mm": 40, "speed_mm_s": 4}, "sim": {"tilt_in_deg": 3}})
+    assert cfg.sweep.length == pytest.approx(0.040)
+    assert cfg.sweep.speed == pytest.approx(0.004)
+    assert cfg.sim.tilt_in == pytest.approx(math.radians(3))
+    assert cfg.robot.backend == "sim" and cfg.image_source.port == 18944
+
+
+def test_plugins_section():
+    cfg = parse_config(
+        {
+            "plugins": {
+                "enabled": ["normal_align"],
+                "normal_align": {"protocol": "paper", "tilt_deg": 5},
+            }
+        }
+    )
+    assert cfg.plugins_enabled == ("normal_align",)
+    assert cfg.plugin_settings["normal_align"]["protocol"] == "paper"
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"robt": {}}, r"unknown section\(s\) \['robt'\]"),
+        ({"sweep": {"length": 50}}, r"sweep: unknown key\(s\) \['length'\]"),
+        ({"sweep": {"length_mm": "fifty"}}, r"sweep.length_mm: expected a number, got 'fifty'"),
+        ({"sweep": {"speed_mm_s": 0}}, r"sweep.speed_mm_s: expected > 0.0, got 0"),
+        ({"sweep": {"force_n": 50}}, r"sweep.force_n: expected <= 20.0, got 50"),
+        ({"sweep": {"direction": "z"}}, r"sweep.direction: expected one of \['x', 'y'\]"),
+        ({"robot": {"backend": "ros"}}, r"robot.backend: expected one of"),
+        ({"robot": {"port": 70000}}, r"robot.port: expected an integer in"),
+        ({"probe": {"model": "phased"}}, r"probe.model: expected one of"),
+        ({"plugins": {"enabled": "normal_align"}}, r"plugins.enabled: expected a list"),
+        ({"plugins": {"normal_align": 3}}, r"plugins.normal_align: expected a table"),
+        ({"sweep": 5}, r"sweep: expected a table"),
+    ],
+)
+def test_validation_names_the_key(data, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_config(data, "lab.toml")
+
+
+def test_file_errors(tmp_path):
+    bad = tmp_path / "lab.toml"
+    bad.write_text("[sweep\nlength_mm = 3\n")
+    with pytest.raises(ConfigError, match=r"lab.toml: not valid TOML"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.toml")
+    good = tmp_path / "ok.toml"
+    good.write_text('[sweep]\nlength_mm = 30\n[sim]\nscene = "leg"\n')
+    assert load_config(good).sim.scene == "leg"

@@ -1,0 +1,75 @@
+"""Aligned sweeps on the in-process simulator, recorded to PLUS sequence files."""
+
+import numpy as np
+import pytest
+
+from usacq.acquisition import Session, SweepConfig
+from usacq.devices.base import DeviceError
+from usacq.io import read_sequence
+from usacq.plugins import PluginError, PluginHost
+
+
+class FrameCounter:
+    name = "counter"
+
+    def __init__(self):
+        self.frames = 0
+        self.after = 0
+
+    def on_frame(self, ctx, frame):
+        self.frames += 1
+
+    def after_sweep(self, ctx):
+        self.after += 1
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    from normal_align.plugin import NormalAlignPlugin
+
+    out = tmp_path_factory.mktemp("rec")
+    counter = FrameCounter()
+    host = PluginHost(plugins=[NormalAlignPlugin(), counter])
+    with Session.simulated("phantom_5", seed=2, output_dir=str(out), plugins=host) as s:
+        s.config.plugin_settings["normal_align"] = {"protocol": "fast"}
+        result = s.sweep(SweepConfig(length=0.006, speed=0.006, force=5.0))
+    return result, counter
+
+
+def test_sweep_records_every_frame_with_pose_and_wrench(recorded):
+    result, counter = recorded
+    seq = read_sequence(result.path)
+    assert result.frames == len(seq.frames) == counter.frames >= 15
+    assert counter.after == 1
+    t = seq.timestamps
+    assert np.all(np.diff(t) > 0)
+    assert set(seq.transform_names) >= {"ProbeToReference", "ImageToProbe"}
+    poses = np.stack([f.transforms["ProbeToReference"] for f in seq.frames])
+    travel = np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3])
+    assert travel == pytest.approx(0.006, abs=0.0015)
+    assert "SensorWrench" in seq.frames[0].fields
+    assert result.ground_truth is not None and result.ground_truth.is_file()
+    gt = np.load(result.ground_truth)
+    assert int(gt["shape"][0]) == result.frames
+
+
+def test_sweep_is_preceded_by_the_alignment(recorded):
+    result, _ = recorded
+    outcome = result.plugin_results["normal_align"]["outcome"]
+    assert outcome.estimate.error < np.radians(2.0)
+    assert result.plugin_results["normal_align"]["log_path"].endswith(".h5")
+
+
+def test_a_failing_plugin_keeps_nothing_half_done(tmp_path):
+    class Broken:
+        name = "broken"
+
+        def before_sweep(self, ctx):
+            raise DeviceError("robot not homed")
+
+    with Session.simulated(
+        "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost(plugins=[Broken()])
+    ) as s:
+        with pytest.raises(PluginError, match="robot not homed"):
+            s.sweep(SweepConfig(length=0.004, speed=0.004))
+    assert not list(tmp_path.glob("*.igs.mha"))
