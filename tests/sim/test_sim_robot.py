@@ -215,3 +215,27 @@ def test_spring_of_eq15_acts_after_settling(stiffness):
     kt = r.last_contact.stiffness_z
     expect = 5.0 + stiffness * kt * 0.002 / (kt + stiffness)
     assert r.last_contact.normal_force == pytest.approx(expect, abs=0.05 + 0.1 * (expect - 5.0))
+
+
+def test_zero_motions_take_no_time(world):
+    r = world.robot
+    r.rotate("y", 0.0, 0.02)
+    r.move_linear(np.zeros(3), 0.01)
+    r.move_to(r.true_pose(), 0.01)
+    assert r.now() == 0.0
+
+
+def test_pose_reports_do_not_depend_on_drain_pattern():
+    def reports(chunks: int):
+        w = SimWorld.create("phantom_0", "linear", seed=9)
+        out = []
+        for _ in range(chunks):
+            w.robot.wait(1.2 / chunks)  # whole servo periods
+            out.append(w.robot.drain_poses())
+        return out
+
+    from usacq.devices.base import PoseBatch
+
+    a = PoseBatch.concatenate(reports(1))
+    b = PoseBatch.concatenate(reports(8))
+    assert np.array_equal(a.times, b.times) and np.array_equal(a.tcp2base, b.tcp2base)

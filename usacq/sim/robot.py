@@ -507,6 +507,8 @@ class SimRobot:
         self._hist.trim()
 
     def _run_motion(self, motion: _Motion) -> None:
+        if motion.profile is None:  # nothing to do: zero angle and zero displacement
+            return
         self._check_path(motion)
         motion.t0 = self.now()
         self._motion = motion
@@ -671,7 +673,8 @@ class SimRobot:
             self._latched = False
 
     def wait(self, duration: float) -> None:
-        """Hold the current command for ``duration`` s (control and streams keep running)."""
+        """Hold the current command for ``duration`` s, rounded to whole servo periods
+        (control and streams keep running)."""
         d = float(duration)
         if not (math.isfinite(d) and d >= 0):
             raise ValueError(f"duration: expected a finite value >= 0 s, got {duration!r}")
