@@ -1,0 +1,318 @@
+"""Batched ray casting against a static triangle mesh, with smooth shading normals.
+
+:class:`MeshCaster` is built once per mesh (the "cached intersector") and answers, for a
+batch of rays, the first ``n`` hits along each ray: distance, face, barycentric
+coordinates, the hit point and an interpolated surface normal.  Two engines:
+
+``"numpy"``
+    Vectorised Moller-Trumbore over the faces that survive a cull against the bounding
+    box of all ray segments, taken in a frame the caller chooses (the probe frame:
+    the rays of one B-mode frame fill a thin slab there, so a few hundred of tens of
+    thousands of faces remain).  Needs nothing beyond numpy.
+``"trimesh"``
+    ``mesh.ray`` (trimesh's intersector, Embree through ``embreex`` when installed).
+
+``"auto"`` picks ``"trimesh"`` when Embree is available and ``"numpy"`` otherwise
+(trimesh's pure-Python fallback is about 30x slower than Embree on the B-mode rays).
+
+Shading normals are interpolated from per-corner normals that average the neighbouring
+face normals within a crease angle (smooth across the facets of a cylinder, sharp at
+the edges of a box), so the specular law does not see the tessellation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+__all__ = ["ENGINES", "Hits", "MeshCaster", "corner_normals"]
+
+#: Accepted ``engine`` names.
+ENGINES = ("auto", "numpy", "trimesh")
+
+_EPS_BARY = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class Hits:
+    """First ``k`` hits of ``n`` rays (missing hits: ``t = inf``, ``face = -1``).
+
+    Attributes
+    ----------
+    t : (n, k) float, m
+        Distance along the (unit) ray direction.
+    face : (n, k) int
+    points : (n, k, 3) float, m
+    normals : (n, k, 3) float
+        Unit shading normals, oriented against the ray (``normal . direction <= 0``).
+    """
+
+    t: NDArray[np.float64]
+    face: NDArray[np.intp]
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64]
+
+
+def corner_normals(
+    mesh: trimesh.Trimesh, crease: float = math.radians(30.0)
+) -> NDArray[np.float64]:
+    """Per-corner smooth normals.
+
+    The normal at corner ``k`` of face ``f`` is the area-weighted mean of the normals of
+    the faces around that vertex whose normal is within ``crease`` of face ``f``'s.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    crease : float, rad
+
+    Returns
+    -------
+    (F, 3, 3) float
+        ``out[f, k]`` is the unit normal at vertex ``mesh.faces[f, k]`` as seen from ``f``.
+    """
+    fn = np.asarray(mesh.face_normals, dtype=np.float64)
+    area = np.asarray(mesh.area_faces, dtype=np.float64)
+    vf = np.asarray(mesh.vertex_faces)  # (V, deg), padded with -1
+    nb = vf[np.asarray(mesh.faces)]  # (F, 3, deg)
+    valid = nb >= 0
+    nbc = np.where(valid, nb, 0)
+    nn = fn[nbc]  # (F, 3, deg, 3)
+    cos = np.einsum("fkdi,fi->fkd", nn, fn)
+    w = np.where(valid & (cos >= math.cos(crease)), area[nbc], 0.0)
+    out = np.einsum("fkd,fkdi->fki", w, nn)
+    norm = np.linalg.norm(out, axis=2, keepdims=True)
+    bad = norm[..., 0] < 1e-12
+    out = np.where(bad[..., None], fn[:, None, :], out / np.maximum(norm, 1e-300))
+    return out
+
+
+class MeshCaster:
+    """Cached ray intersector for one static mesh.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    engine : {"auto", "numpy", "trimesh"}
+    crease : float, rad
+        Crease angle of the smooth shading normals.
+    """
+
+    def __init__(
+        self, mesh: trimesh.Trimesh, engine: str = "auto", crease: float = math.radians(30.0)
+    ) -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
+        if len(mesh.faces) == 0:
+            raise ValueError("mesh: has no faces")
+        if engine == "auto":
+            engine = "trimesh" if trimesh.ray.has_embree else "numpy"
+        self.engine = engine
+        self.mesh = mesh
+        tri = np.asarray(mesh.triangles, dtype=np.float64)
+        self._v0 = np.ascontiguousarray(tri[:, 0])
+        self._e1 = np.ascontiguousarray(tri[:, 1] - tri[:, 0])
+        self._e2 = np.ascontiguousarray(tri[:, 2] - tri[:, 0])
+        self._vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        self._faces = np.asarray(mesh.faces, dtype=np.intp)
+        self._box_lo = tri.min(axis=1)
+        self._box_hi = tri.max(axis=1)
+        self._corner = corner_normals(mesh, crease)
+        self._intersector = mesh.ray if engine == "trimesh" else None
+
+    @property
+    def faces(self) -> int:
+        """Number of faces."""
+        return int(self._v0.shape[0])
+
+    def cast(
+        self,
+        origins: NDArray[np.float64],
+        directions: NDArray[np.float64],
+        t_max: float | NDArray[np.float64],
+        n_hits: int = 1,
+        frame2world: NDArray[np.float64] | None = None,
+    ) -> Hits:
+        """First ``n_hits`` hits with ``0 < t <= t_max`` along each ray.
+
+        Parameters
+        ----------
+        origins : (n, 3) float, m
+        directions : (n, 3) float
+            Unit vectors.
+        t_max : float or (n,) float, m
+            Length of each ray segment.
+        n_hits : int
+            Hits to return per ray, nearest first.
+        frame2world : (4, 4) float, optional
+            Frame in which the numpy engine culls faces against the bounding box of the
+            ray segments (default: the world axes).
+        """
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        n = o.shape[0]
+        if d.shape[0] != n:
+            raise ValueError(f"directions: expected {n} rays, got {d.shape[0]}")
+        tmax = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,))
+        if self.engine == "trimesh":
+            t, face = self._cast_trimesh(o, d, tmax, n_hits)
+        else:
+            t, face = self._cast_numpy(o, d, tmax, n_hits, frame2world)
+        hit = face >= 0
+        fc = np.where(hit, face, 0)
+        pts = o[:, None, :] + np.where(hit, t, 0.0)[..., None] * d[:, None, :]
+        nrm = self._normals(fc, pts)
+        flip = np.einsum("nki,ni->nk", nrm, d) > 0
+        nrm = np.where(flip[..., None], -nrm, nrm)
+        return Hits(t=t, face=face, points=pts, normals=nrm)
+
+    # ---- engines
+    def _cast_numpy(
+        self,
+        o: NDArray[np.float64],
+        d: NDArray[np.float64],
+        tmax: NDArray[np.float64],
+        n_hits: int,
+        frame2world: NDArray[np.float64] | None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+        n = o.shape[0]
+        t_out = np.full((n, n_hits), np.inf)
+        f_out = np.full((n, n_hits), -1, dtype=np.intp)
+        if n == 0:
+            return t_out, f_out
+        rot = np.eye(3) if frame2world is None else np.asarray(frame2world)[:3, :3]
+        ends = o + tmax[:, None] * d
+        seg = np.vstack([o, ends]) @ rot  # segment end points in the cull frame
+        lo, hi = seg.min(axis=0), seg.max(axis=0)
+        # faces whose world box meets the segments' world box, then the same test in the
+        # cull frame (tighter for a tilted slab of rays)
+        wlo, whi = np.minimum(o, ends).min(axis=0), np.maximum(o, ends).max(axis=0)
+        keep = np.flatnonzero(np.all((self._box_hi >= wlo) & (self._box_lo <= whi), axis=1))
+        if keep.size == 0:
+            return t_out, f_out
+        v = self._vertices @ rot
+        for k in range(3):
+            vk = v[:, k][self._faces[keep]]
+            keep = keep[(vk.max(axis=1) >= lo[k]) & (vk.min(axis=1) <= hi[k])]
+            if keep.size == 0:
+                return t_out, f_out
+        v0, e1, e2 = self._v0[keep], self._e1[keep], self._e2[keep]
+        # Chunk the faces to bound the (rays x faces) temporaries.
+        step = max(1, 400_000 // n)
+        ts, fs = [], []
+        for s in range(0, keep.size, step):
+            sl = slice(s, s + step)
+            tt = _moller_trumbore(o, d, v0[sl], e1[sl], e2[sl], tmax)
+            t_k, i_k = _smallest(tt, n_hits)
+            ts.append(t_k)
+            fs.append(keep[sl][i_k])
+        t_all = np.concatenate(ts, axis=1)
+        f_all = np.concatenate(fs, axis=1)
+        t_k, i_k = _smallest(t_all, n_hits)
+        f_k = np.take_along_axis(f_all, i_k, axis=1)
+        m = t_k.shape[1]
+        t_out[:, :m] = t_k
+        f_out[:, :m] = np.where(np.isfinite(t_k), f_k, -1)
+        return t_out, f_out
+
+    def _cast_trimesh(
+        self, o: NDArray[np.float64], d: NDArray[np.float64], tmax: NDArray[np.float64], n_hits: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+        n = o.shape[0]
+        t_out = np.full((n, n_hits), np.inf)
+        f_out = np.full((n, n_hits), -1, dtype=np.intp)
+        start = np.zeros(n)
+        active = np.arange(n)
+        assert self._intersector is not None
+        for j in range(n_hits):
+            if active.size == 0:
+                break
+            oo = o[active] + start[active, None] * d[active]
+            tri, ray, loc = self._intersector.intersects_id(
+                oo, d[active], multiple_hits=False, return_locations=True
+            )
+            tt = np.einsum("ij,ij->i", loc - oo[ray], d[active][ray]) + start[active][ray]
+            good = tt <= tmax[active][ray]
+            rows = active[ray[good]]
+            t_out[rows, j] = tt[good]
+            f_out[rows, j] = tri[good]
+            start[rows] = tt[good] + 1e-7
+            active = rows
+        return t_out, f_out
+
+    # ---- shading
+    def _normals(self, face: NDArray[np.intp], pts: NDArray[np.float64]) -> NDArray[np.float64]:
+        v0 = self._v0[face]
+        e1 = self._e1[face]
+        e2 = self._e2[face]
+        w = pts - v0
+        d11 = np.einsum("...i,...i->...", e1, e1)
+        d12 = np.einsum("...i,...i->...", e1, e2)
+        d22 = np.einsum("...i,...i->...", e2, e2)
+        dw1 = np.einsum("...i,...i->...", w, e1)
+        dw2 = np.einsum("...i,...i->...", w, e2)
+        den = d11 * d22 - d12 * d12
+        den = np.where(np.abs(den) < 1e-30, 1.0, den)
+        u = np.clip((d22 * dw1 - d12 * dw2) / den, 0.0, 1.0)
+        v = np.clip((d11 * dw2 - d12 * dw1) / den, 0.0, 1.0)
+        cn = self._corner[face]  # (..., 3, 3)
+        nrm = (
+            (1.0 - u - v)[..., None] * cn[..., 0, :]
+            + u[..., None] * cn[..., 1, :]
+            + v[..., None] * cn[..., 2, :]
+        )
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-300)
+        return nrm
+
+
+def _smallest(t: NDArray[np.float64], k: int) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """The ``k`` smallest values of each row, sorted, and their column indices."""
+    k = min(k, t.shape[1])
+    if k == 1:
+        i = np.argmin(t, axis=1)[:, None]
+    else:
+        i = np.argpartition(t, k - 1, axis=1)[:, :k] if t.shape[1] > k else np.argsort(t, axis=1)
+        i = np.take_along_axis(i, np.argsort(np.take_along_axis(t, i, axis=1), axis=1), axis=1)
+    return np.take_along_axis(t, i, axis=1), i
+
+
+def _moller_trumbore(
+    o: NDArray[np.float64],
+    d: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    e1: NDArray[np.float64],
+    e2: NDArray[np.float64],
+    tmax: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Ray-triangle distances for all (ray, face) pairs, ``inf`` where there is no hit.
+
+    Returns
+    -------
+    (n_rays, n_faces) float
+    """
+    # pvec = d x e2, broadcast (n, 1, 3) x (1, m, 3), written out per component
+    dx, dy, dz = (d[:, i, None] for i in range(3))
+    e1x, e1y, e1z = (e1[None, :, i] for i in range(3))
+    e2x, e2y, e2z = (e2[None, :, i] for i in range(3))
+    px = dy * e2z - dz * e2y
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    ok = np.abs(det) > 1e-18
+    inv = 1.0 / np.where(ok, det, 1.0)
+    tx = o[:, 0, None] - v0[None, :, 0]
+    ty = o[:, 1, None] - v0[None, :, 1]
+    tz = o[:, 2, None] - v0[None, :, 2]
+    u = (tx * px + ty * py + tz * pz) * inv
+    qx = ty * e1z - tz * e1y
+    qy = tz * e1x - tx * e1z
+    qz = tx * e1y - ty * e1x
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    ok &= (u >= -_EPS_BARY) & (v >= -_EPS_BARY) & (u + v <= 1.0 + _EPS_BARY)
+    ok &= (t > 0.0) & (t <= tmax[:, None])
+    return np.where(ok, t, np.inf)
