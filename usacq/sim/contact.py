@@ -363,9 +363,7 @@ class ContactModel:
         # curved skin the two differ by d tan(slope).
         foot = self._foot
         # channel-major copy: every channel a contiguous row (strided views are 3x slower)
-        vals = np.ascontiguousarray(
-            grid.interpolate(*grid.locate(q[0] + foot[0], q[1] + foot[1])).T
-        )
+        vals = np.ascontiguousarray(grid.interpolate(*grid.locate_xy(q[:2] + foot)).T)
         n3 = vals[1:4]  # outward normals (3, n)
         # Penetration along the normal: depth of q below the tangent plane at the foot.
         # Every element is processed (zero pressure when out of contact): gathers and

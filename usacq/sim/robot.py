@@ -329,7 +329,7 @@ class SimRobot:
 
     @property
     def servo_period(self) -> float:
-        """s."""
+        """Time between servo steps, s."""
         return self._dt
 
     @property
@@ -339,6 +339,7 @@ class SimRobot:
 
     @property
     def in_force_mode(self) -> bool:
+        """Whether the compliant force control along ``z_tcp`` is active."""
         return self._force_mode
 
     @property

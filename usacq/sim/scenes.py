@@ -225,6 +225,17 @@ class PlaneSurface:
     def height_and_gradient(
         self, x: NDArray[np.float64], y: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+        """``h``, ``dh/dx``, ``dh/dy`` at scene points ``(x, y)`` (m), and where defined.
+
+        Parameters
+        ----------
+        x, y : (n,) float, m
+
+        Returns
+        -------
+        h, hx, hy : (n,) float
+        ok : (n,) bool
+        """
         slope = math.tan(self.tilt)
         h = self.top - slope * x + 0.0 * y
         ok = np.ones(np.shape(h), dtype=bool)
@@ -240,6 +251,7 @@ class PlaneSurface:
         return out
 
     def mesh(self) -> trimesh.Trimesh:
+        """Closed skin mesh in the scene frame."""
         return trimesh.creation.box(extents=self.size, transform=self.block_transform())
 
 
@@ -280,6 +292,17 @@ class LimbSurface:
     def height_and_gradient(
         self, x: NDArray[np.float64], y: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+        """``h``, ``dh/dx``, ``dh/dy`` at scene points ``(x, y)`` (m), and where defined.
+
+        Parameters
+        ----------
+        x, y : (n,) float, m
+
+        Returns
+        -------
+        h, hx, hy : (n,) float
+        ok : (n,) bool
+        """
         a, b, da, db = self._ab(x)
         u = y / a
         ok = (np.abs(u) < 0.97) & (np.abs(x) < 0.5 * self.length)
@@ -290,6 +313,7 @@ class LimbSurface:
         return np.where(ok, h, NO_SURFACE), np.where(ok, hx, 0.0), np.where(ok, hy, 0.0), ok
 
     def mesh(self, sections: int = 160, stations: int = 61) -> trimesh.Trimesh:
+        """Closed skin mesh in the scene frame."""
         xs = np.linspace(-0.5 * self.length, 0.5 * self.length, stations)
         phi = np.linspace(0.0, 2.0 * math.pi, sections, endpoint=False)
         a, b, _, _ = self._ab(xs)
@@ -353,6 +377,17 @@ class TorsoSurface:
     def height_and_gradient(
         self, x: NDArray[np.float64], y: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+        """``h``, ``dh/dx``, ``dh/dy`` at scene points ``(x, y)`` (m), and where defined.
+
+        Parameters
+        ----------
+        x, y : (n,) float, m
+
+        Returns
+        -------
+        h, hx, hy : (n,) float
+        ok : (n,) bool
+        """
         g = self.groove_depth * np.exp(-(y * y) / (2.0 * self.groove_width**2))
         h = self.top - y * y / (2.0 * self.radius_across) + x * x / (2.0 * self.radius_along) - g
         hx = x / self.radius_along
@@ -361,6 +396,7 @@ class TorsoSurface:
         return np.where(ok, h, NO_SURFACE), np.where(ok, hx, 0.0), np.where(ok, hy, 0.0), ok
 
     def mesh(self, n: int = 121) -> trimesh.Trimesh:
+        """Closed skin mesh in the scene frame."""
         xs = np.linspace(-0.5 * self.extent[0], 0.5 * self.extent[0], n)
         ys = np.linspace(-0.5 * self.extent[1], 0.5 * self.extent[1], n)
         gx, gy = np.meshgrid(xs, ys, indexing="xy")
@@ -584,6 +620,8 @@ class SurfaceGrid:
         flat = coef.reshape(self.ny * self.nx, nc, 4)
         flat.setflags(write=False)
         object.__setattr__(self, "_coef", flat)
+        object.__setattr__(self, "_origin", np.array([[self.x0], [self.y0]]))
+        object.__setattr__(self, "_upper", np.array([[self.nx - 1.000001], [self.ny - 1.000001]]))
 
     def locate(
         self, x: NDArray[np.float64], y: NDArray[np.float64]
@@ -601,16 +639,18 @@ class SurfaceGrid:
         wx, wy : (n,) float
             Fractional position in the cell.
         """
-        inv = 1.0 / self.spacing
-        fx = (x - self.x0) * inv
-        fy = (y - self.y0) * inv
-        np.maximum(fx, 0.0, out=fx)
-        np.minimum(fx, self.nx - 1.000001, out=fx)
-        np.maximum(fy, 0.0, out=fy)
-        np.minimum(fy, self.ny - 1.000001, out=fy)
-        ix = fx.astype(np.intp)
-        iy = fy.astype(np.intp)
-        return iy * self.nx + ix, fx - ix, fy - iy
+        return self.locate_xy(np.vstack([x, y]))
+
+    def locate_xy(
+        self, xy: NDArray[np.float64]
+    ) -> tuple[NDArray[np.intp], NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`locate` for points given as one ``(2, n)`` array (faster)."""
+        f = (xy - self._origin) * (1.0 / self.spacing)  # type: ignore[attr-defined]
+        np.maximum(f, 0.0, out=f)
+        np.minimum(f, self._upper, out=f)  # type: ignore[attr-defined]
+        i = f.astype(np.intp)
+        w = f - i
+        return i[1] * self.nx + i[0], w[0], w[1]
 
     def interpolate(
         self, cell: NDArray[np.intp], wx: NDArray[np.float64], wy: NDArray[np.float64]

@@ -66,6 +66,7 @@ def run_protocol(
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command line entry: run the protocol ``--repeat`` times and print JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="phantom_5")
     ap.add_argument("--probe", default="linear", choices=("linear", "convex"))

@@ -165,6 +165,8 @@ class SceneEnvironment:
     def contact(
         self, rotation: NDArray[np.float64], position: NDArray[np.float64], t: float, dt: float
     ) -> ContactResult:
+        """Contact reaction for ``tcp2base = [rotation, position]`` at time ``t`` (s); the
+        contact state is committed when ``dt > 0``."""
         p = position
         if self.breathing:
             p = p - self.scene.offset(t)
