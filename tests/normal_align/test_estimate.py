@@ -1,0 +1,111 @@
+"""Method registry, composition of both rotations, target pose, error measures."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from normal_align.estimate import (
+    METHODS,
+    aligned_pose,
+    calibrate,
+    compose_normal,
+    estimate_normal,
+    true_zero_crossing_angle,
+)
+from usacq.geometry import angle_between, make_transform
+from usacq.sim.analytic import SyntheticLogConfig, probe_orientation, synthesize_log
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module")
+def residual_log():
+    # The in-plane rotation starts 2 deg off N_o, as after an imperfect first step.
+    return synthesize_log(SyntheticLogConfig(theta_out_residual=2 * DEG, latency=0.05), seed=7)
+
+
+def test_every_method_runs_and_reports(residual_log):
+    for m in METHODS:
+        est = estimate_normal(residual_log, m)
+        assert est.method == m
+        assert len(est.rotations) == 2
+        assert est.error is not None and est.error < 15 * DEG
+        assert np.isclose(np.linalg.norm(est.normal_base), 1.0)
+
+
+def test_composition_removes_the_in_plane_start_residual(residual_log):
+    improved = estimate_normal(residual_log, "improved")
+    paper = estimate_normal(residual_log, "paper")
+    # The paper's eq. 14 applied to the second rotation keeps the 2 deg residual ...
+    assert paper.error == pytest.approx(2 * DEG, abs=0.3 * DEG)
+    # ... intersecting both constraints does not.
+    assert improved.error < 0.2 * DEG
+
+
+def test_literal_phase_reading_is_biased_on_asymmetric_ranges(residual_log):
+    cal = calibrate(residual_log, "lstsq")
+    lit = estimate_normal(residual_log, "paper-phase", calibration=cal)
+    force = estimate_normal(residual_log, "paper", calibration=cal)
+    e_lit = lit.rotations[0].angle - force.rotations[0].angle
+    assert abs(e_lit) > 2 * DEG
+
+
+def test_compose_normal_is_the_cross_product_of_the_two_constraints():
+    n_true = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    # Poses that each satisfy one constraint exactly but are otherwise unrelated.
+    out_rot = probe_orientation(n_true, 7 * DEG, 0.0)  # N in the tcp x-z plane
+    in_rot = probe_orientation(n_true, 0.0, 0.0) @ Rotation.from_euler("x", 4 * DEG).as_matrix()
+    in_rot = in_rot @ Rotation.from_euler("y", 0.0).as_matrix()
+    # in_rot rotated about x: N must be orthogonal to its x axis
+    assert abs(in_rot[:, 0] @ n_true) < 1e-12 and abs(out_rot[:, 1] @ n_true) < 1e-12
+
+    class E:
+        def __init__(self, rot):
+            self.tcp2base = make_transform(rot, [0, 0, 0])
+            self.normal_base = -rot[:, 2]
+
+    n = compose_normal(E(out_rot), E(in_rot), "improved")  # type: ignore[arg-type]
+    assert angle_between(n, n_true) < 1e-9
+    n_paper = compose_normal(E(out_rot), E(in_rot), "paper")  # type: ignore[arg-type]
+    assert angle_between(n_paper, n_true) == pytest.approx(4 * DEG, abs=1e-6)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_aligned_pose_applies_the_requested_tilt(axis):
+    n = np.array([0.0, -math.sin(5 * DEG), math.cos(5 * DEG)])
+    pose = make_transform(probe_orientation(n, 8 * DEG, -6 * DEG), [0.5, 0.1, 0.2])
+    aligned = aligned_pose(pose, n)
+    assert angle_between(aligned[:3, 2], -n) < 1e-9
+    np.testing.assert_allclose(aligned[:3, 3], [0.5, 0.1, 0.2])
+    tilted = aligned_pose(pose, n, tilt=12 * DEG, tilt_axis=axis)
+    assert angle_between(tilted[:3, 2], -n) == pytest.approx(12 * DEG)
+    col = 0 if axis == "x" else 1
+    np.testing.assert_allclose(tilted[:3, col], aligned[:3, col], atol=1e-12)  # tilt axis kept
+    with pytest.raises(ValueError, match="tilt_axis"):
+        aligned_pose(pose, n, tilt_axis="z")
+    with pytest.raises(ValueError, match=r"\|tilt\| <= 45 deg"):
+        aligned_pose(pose, n, tilt=60 * DEG)
+
+
+def test_true_zero_crossing_angle_matches_the_generator():
+    cfg = SyntheticLogConfig(rotations=("out_of_plane",))
+    log = synthesize_log(cfg, seed=0)
+    rec = log.rotation("out_of_plane")
+    phi = true_zero_crossing_angle(rec.tcp2base[0], "x", log.true_normal_base)
+    # The rotation starts at -15 deg from N_o, so N_o is 15 deg into it.
+    assert phi == pytest.approx(15 * DEG, abs=1e-3 * DEG)
+    with pytest.raises(ValueError, match="axis"):
+        true_zero_crossing_angle(rec.tcp2base[0], "z", log.true_normal_base)
+
+
+def test_unknown_method_and_missing_rotations():
+    log = synthesize_log(SyntheticLogConfig(rotations=("free_air",)), seed=0)
+    with pytest.raises(ValueError, match="method: expected one of"):
+        estimate_normal(log, "magic")
+    with pytest.raises(ValueError, match="no out_of_plane or in_plane rotation"):
+        estimate_normal(log, "improved")
+    no_free = synthesize_log(SyntheticLogConfig(rotations=("out_of_plane",)), seed=0)
+    with pytest.raises(ValueError, match="no free_air rotation"):
+        estimate_normal(no_free, "improved")
