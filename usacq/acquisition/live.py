@@ -1,0 +1,266 @@
+"""Live view of an acquisition in 3D Slicer over OpenIGTLink.
+
+:class:`SlicerLink` is an OpenIGTLink server; 3D Slicer connects to it as a client
+(OpenIGTLinkIF: a connector of type *Client*, host of this machine, port 18944).
+The acquisition loop calls :meth:`SlicerLink.send_frame` and
+:meth:`SlicerLink.send_transform`; they never block it:
+
+* with no Slicer connected, each message is dropped and counted (the recording is
+  the source of truth; this is only a view);
+* each client has a small bounded send queue (``queue_size``); when Slicer falls
+  behind, the *new* message is dropped for that client and counted, so the view
+  lags by at most ``queue_size`` messages and the loop does not wait.
+
+Frames and coordinates
+----------------------
+Images go out as IMAGE ``Image_Reference`` with the image-to-Reference pose
+embedded, transforms as TRANSFORM (``ProbeToReference``), mm on the wire, as PLUS
+names them.  Slicer reads the matrix as RAS, so the robot base, used here as
+Reference, *is* Slicer's RAS: the scene appears in robot-base coordinates
+(x, y, z of the base = R, A, S, in mm).  To see it in patient or CT coordinates,
+add a linear transform ``ReferenceToRAS`` in Slicer (a registration, e.g. from
+fiducials with Fiducial Registration Wizard) and place ``Image_Reference`` and
+``ProbeToReference`` under it in the Data module's transform hierarchy.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from usacq.devices.igtl_images import pose_to_ijk2world
+from usacq.igtl import (
+    DEFAULT_PORT,
+    ConnectionClosedError,
+    Content,
+    Image,
+    LinkStats,
+    Message,
+    SendTimeoutError,
+    Server,
+    Transform,
+)
+
+__all__ = ["IMAGE_DEVICE", "SlicerLink", "SlicerLinkStats"]
+
+logger = logging.getLogger(__name__)
+
+#: Device name of the live B-mode frames (PLUS: an image in frame Reference).
+IMAGE_DEVICE = "Image_Reference"
+
+
+@dataclass(frozen=True)
+class SlicerLinkStats:
+    """Counters of a :class:`SlicerLink` since :meth:`~SlicerLink.start`.
+
+    Attributes
+    ----------
+    sent : int
+        Messages queued for a client (one per message and client).
+    dropped_no_client : int
+        Messages dropped because no client was connected.
+    dropped_full : int
+        Messages dropped for a client whose send queue was full (or that
+        disconnected meanwhile).
+    clients : int
+        Connected now.
+    link : LinkStats
+        The server's counters (``tx_dropped``: queued, not written when a client left).
+    """
+
+    sent: int = 0
+    dropped_no_client: int = 0
+    dropped_full: int = 0
+    clients: int = 0
+    link: LinkStats = LinkStats()
+
+    @property
+    def dropped(self) -> int:
+        return self.dropped_no_client + self.dropped_full
+
+
+class SlicerLink:
+    """OpenIGTLink server for 3D Slicer's live view (see the module docstring).
+
+    Parameters
+    ----------
+    port : int
+        18944, Slicer's default; 0 picks a free port (see :attr:`port`).
+    host : str
+        Interface to listen on; loopback by default ("0.0.0.0": Slicer on another
+        machine).
+    queue_size : int
+        Messages queued per client before new ones are dropped for it.
+    max_clients : int
+    slice_thickness : float, m
+        Length of the image matrix's k column (how thick Slicer draws the slice).
+    """
+
+    def __init__(
+        self,
+        port: int = DEFAULT_PORT,
+        host: str = "127.0.0.1",
+        *,
+        queue_size: int = 4,
+        max_clients: int = 4,
+        slice_thickness: float = 1e-3,
+    ) -> None:
+        self.slice_thickness = float(slice_thickness)
+        self._server = Server(
+            host,
+            port,
+            max_clients=max_clients,
+            send_queue_size=queue_size,
+            receive_queue_size=16,
+            receive_policy="drop_oldest",
+        )
+        self._lock = threading.Lock()
+        self._started = False
+        self._sent = 0
+        self._no_client = 0
+        self._full = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def port(self) -> int:
+        """The port listened on (the real one once started with port 0)."""
+        return self._server.port
+
+    def start(self) -> SlicerLink:
+        """Bind and accept Slicer connections; returns at once."""
+        if self._started:
+            raise RuntimeError("SlicerLink: already started")
+        self._server.start()
+        self._started = True
+        return self
+
+    def close(self, timeout: float = 1.0) -> None:
+        """Flush (up to ``timeout`` s) and disconnect every client; idempotent."""
+        self._server.close(timeout)
+
+    def __enter__(self) -> SlicerLink:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def clients(self) -> list[tuple[str, int]]:
+        return self._server.clients
+
+    def wait_for_clients(self, count: int = 1, timeout: float | None = None) -> bool:
+        """True once at least ``count`` clients are connected."""
+        return self._server.wait_for_clients(count, timeout)
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until everything queued has been written (tests, shutdown)."""
+        return self._server.flush(timeout)
+
+    def stats(self) -> SlicerLinkStats:
+        with self._lock:
+            return SlicerLinkStats(
+                sent=self._sent,
+                dropped_no_client=self._no_client,
+                dropped_full=self._full,
+                clients=len(self._server.clients),
+                link=self._server.stats(),
+            )
+
+    # ------------------------------------------------------------------ sending
+    def send_frame(
+        self,
+        image: ArrayLike,
+        spacing: tuple[float, float],
+        image2reference: ArrayLike,
+        timestamp: float | None = None,
+    ) -> int:
+        """Send one B-mode frame as IMAGE ``Image_Reference``, without blocking.
+
+        Parameters
+        ----------
+        image : (H, W) uint8
+            ``MF``: row 0 the near field, column 0 the marked side.
+        spacing : (dx, dy) float, m
+            Pixel size along columns and rows.
+        image2reference : (4, 4) float, m
+            Rigid pose of the image in Reference (the robot base): origin at the
+            centre of pixel ``(0, 0)``, x along the columns, y along the rows
+            (``tcp2base @ image2probe`` of a session's frame).
+        timestamp : float, s, optional
+            Header timestamp (seconds since 1970 for Slicer's display; any clock
+            works); None stamps ``time.time()``.
+
+        Returns
+        -------
+        int
+            Clients it was queued for (0: dropped, counted).
+
+        Raises
+        ------
+        ValueError
+            The image is not (H, W) uint8, the pose is not rigid, a spacing is not
+            positive (programming errors; the network never raises here).
+        """
+        pixels = np.asarray(image)
+        if pixels.ndim != 2 or pixels.dtype != np.uint8:
+            raise ValueError(
+                f"image: expected (H, W) uint8, got shape {pixels.shape} {pixels.dtype}"
+            )
+        ijk2world = pose_to_ijk2world(image2reference, spacing, self.slice_thickness)
+        return self._send(IMAGE_DEVICE, lambda: Image(pixels, ijk2world), timestamp)
+
+    def send_transform(
+        self, name: str, transform: ArrayLike, timestamp: float | None = None
+    ) -> int:
+        """Send a pose as TRANSFORM ``name`` (e.g. ``"ProbeToReference"``), without blocking.
+
+        Parameters
+        ----------
+        name : str
+            Device name, ``<From>To<To>`` as PLUS (at most 20 ASCII characters).
+        transform : (4, 4) float, translation in m
+            Sent in mm.
+        timestamp : float, s, optional
+
+        Returns
+        -------
+        int
+            Clients it was queued for.
+        """
+        matrix: NDArray[np.float64] = np.array(transform, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise ValueError(f"transform: expected shape (4, 4), got {matrix.shape}")
+        matrix[:3, 3] *= 1000.0
+        content = Transform(matrix)
+        return self._send(name, lambda: content, timestamp)
+
+    def _send(self, device: str, content: Callable[[], Content], timestamp: float | None) -> int:
+        if not self._started:
+            raise RuntimeError("SlicerLink: start() it first")
+        self._server.drain()  # Slicer's own messages (STATUS, commands) are not used
+        peers = self._server.clients
+        if not peers:
+            with self._lock:
+                self._no_client += 1
+            return 0
+        message = Message(device, content(), timestamp)
+        reached = 0
+        full = 0
+        for peer in peers:
+            try:
+                self._server.send_to(peer, message, timeout=0.0)
+            except (SendTimeoutError, ConnectionClosedError):
+                full += 1
+                continue
+            reached += 1
+        with self._lock:
+            self._sent += reached
+            self._full += full
+            if full and (self._full == full or self._full % 100 < full):
+                logger.info("SlicerLink: %d message(s) dropped for slow clients", self._full)
+        return reached

@@ -1,0 +1,540 @@
+"""B-mode frames from an ultrasound machine or a PLUS server over OpenIGTLink.
+
+:class:`IGTLImageSource` is an :class:`~usacq.devices.base.ImageSource`: it connects
+to an OpenIGTLink server (a PLUS server, a scanner's research interface, or
+:class:`usacq.sim.ultrasound_peer.UltrasoundPeer`) with :class:`usacq.igtl.Client`,
+keeps every IMAGE message of the selected device(s) in arrival order in a bounded
+buffer, and returns them as :class:`~usacq.devices.base.ImageFrame` on ``drain()``.
+See ``docs/igtl.md``, "Images from an ultrasound machine / to Slicer".
+
+Geometry
+--------
+The IMAGE matrix (:attr:`usacq.igtl.Image.ijk2world`, mm, column 3 = voxel
+``(0, 0, 0)``; the wire's centre convention is handled by the codec) is split into
+
+* ``spacing = (|column 0|, |column 1|) / 1000``: m per pixel along columns (i,
+  lateral) and rows (j, depth);
+* a rigid pose ``image2frame`` in m: rotation = the normalised columns (made
+  exactly orthonormal, third axis ``i x j``), translation = the centre of pixel
+  ``(0, 0)``.  Pixel ``(row r, column c)`` is the image-frame point
+  ``(c dx, r dy, 0)``, the convention of ``ImageFrame.image2probe``.
+
+Which frame the pose is in comes from the device name, ``Image_<Frame>`` (PLUS):
+``Image_Probe`` gives ``ImageFrame.image2probe``; any other frame (``Image_Reference``
+from a PLUS server that tracks the probe) leaves ``image2probe`` None and puts the
+pose in ``extras["image2reference"]`` (``"image2" + frame.lower()``), with the
+frame's name in ``extras["image_frame"]``.
+
+Orientation: ``ImageFrame.image`` is ``MF`` (row 0 the near field, column 0 the
+marked side).  PLUS sends ``MF``; a sender that uses another PLUS orientation code
+(``MN``, ``UF``, ``UN``) is declared with ``orientation`` and its pixels are flipped,
+the pose moved with them, so every pixel keeps its place in space.
+
+Clock: ``ImageFrame.timestamp`` is the message header's timestamp (seconds since
+1970 on the *sender's* clock; 0.0 if the sender leaves it unused), or with
+``clock="receive"`` the host's ``time.time()`` when the message was read.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import deque
+from collections.abc import Collection
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from usacq.devices.base import ImageFrame
+from usacq.igtl import (
+    DEFAULT_PORT,
+    Client,
+    ConnectionClosedError,
+    Image,
+    LinkStats,
+    ReceivedMessage,
+)
+
+__all__ = [
+    "ORIENTATIONS",
+    "PROBE_FRAME",
+    "IGTLImageSource",
+    "IGTLImageStats",
+    "frame_of_device",
+    "ijk2world_to_pose",
+    "pose_to_ijk2world",
+]
+
+logger = logging.getLogger(__name__)
+
+#: PLUS ``UltrasoundImageOrientation`` codes a sender may use: first letter the side
+#: at column 0 (M marked, U unmarked), second the rows at the bottom (F far, N near).
+ORIENTATIONS = ("MF", "MN", "UF", "UN")
+
+#: Frame name (``Image_<Frame>``) whose poses are image-to-probe.
+PROBE_FRAME = "Probe"
+
+#: Largest ``|cos|`` of the angle between the image's i and j axes accepted as
+#: perpendicular (about 0.6 degrees off): calibrations with a little shear pass.
+_MAX_SKEW = 1e-2
+#: Largest deviation from orthonormal of a rotation given to :func:`pose_to_ijk2world`.
+_RIGID_TOL = 1e-4
+
+Orientation = Literal["MF", "MN", "UF", "UN"]
+ClockSource = Literal["sender", "receive"]
+
+
+def _rigid(pose: ArrayLike, name: str) -> NDArray[np.float64]:
+    arr = np.array(pose, dtype=np.float64)
+    if arr.shape != (4, 4) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected a finite (4, 4) matrix, got shape {arr.shape}")
+    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
+    rot = arr[:3, :3]
+    if not np.allclose(rot.T @ rot, np.eye(3), atol=_RIGID_TOL) or np.linalg.det(rot) < 0:
+        raise ValueError(
+            f"{name}: rotation part is not a rotation (scaling belongs in the spacing, "
+            "metres in the translation)"
+        )
+    return arr
+
+
+def _spacing(spacing: ArrayLike) -> tuple[float, float]:
+    values = np.asarray(spacing, dtype=np.float64).reshape(-1)
+    if values.shape != (2,) or not np.all(np.isfinite(values)) or np.any(values <= 0):
+        raise ValueError(f"spacing: expected (dx, dy) > 0 in m, got {spacing!r}")
+    return float(values[0]), float(values[1])
+
+
+def pose_to_ijk2world(
+    image2frame: ArrayLike, spacing: ArrayLike, slice_thickness: float = 1e-3
+) -> NDArray[np.float64]:
+    """The IMAGE matrix of a 2-D frame: direction columns scaled by spacing, mm.
+
+    Parameters
+    ----------
+    image2frame : (4, 4) float, m
+        Rigid pose of the image in the frame; its origin is the centre of pixel
+        ``(0, 0)``, x along the columns, y along the rows.
+    spacing : (dx, dy) float, m
+        Pixel size along columns and rows.
+    slice_thickness : float, m
+        Length given to the third column (the k axis of a one-slice image); 1 mm as
+        PLUS does.  It only sets how thick Slicer draws the slice.
+
+    Returns
+    -------
+    (4, 4) float64, mm
+        ``ijk2world`` for :class:`usacq.igtl.Image` (column 3 = pixel ``(0, 0)``).
+
+    Raises
+    ------
+    ValueError
+        ``image2frame`` is not rigid, or a spacing is not positive.
+    """
+    pose = _rigid(image2frame, "image2frame")
+    dx, dy = _spacing(spacing)
+    if not (math.isfinite(slice_thickness) and slice_thickness > 0):
+        raise ValueError(f"slice_thickness: expected > 0 m, got {slice_thickness!r}")
+    out = np.eye(4)
+    out[:3, :3] = pose[:3, :3] * (np.array([dx, dy, slice_thickness]) * 1000.0)
+    out[:3, 3] = pose[:3, 3] * 1000.0
+    return out
+
+
+def ijk2world_to_pose(
+    ijk2world: ArrayLike,
+) -> tuple[NDArray[np.float64], tuple[float, float]]:
+    """Split an IMAGE matrix (mm) into a rigid pose (m) and the pixel spacing (m).
+
+    Parameters
+    ----------
+    ijk2world : (4, 4) float, mm
+        As :attr:`usacq.igtl.Image.ijk2world` (column 3 = voxel ``(0, 0, 0)``).
+
+    Returns
+    -------
+    image2frame : (4, 4) float64, m
+        Rotation from the normalised i and j columns and ``i x j`` (made exactly
+        orthonormal: the nearest rotation), translation = voxel ``(0, 0, 0)``.  The
+        k column's length and sign are ignored (one slice).
+    spacing : (dx, dy) float, m
+        Lengths of the i and j columns.
+
+    Raises
+    ------
+    ValueError
+        A column has zero length, or i and j are not perpendicular within about
+        0.6 degrees.
+    """
+    m = np.asarray(ijk2world, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"ijk2world: expected a finite (4, 4) matrix, got shape {m.shape}")
+    si, sj = float(np.linalg.norm(m[:3, 0])), float(np.linalg.norm(m[:3, 1]))
+    if si == 0.0 or sj == 0.0:
+        raise ValueError("ijk2world: the i or j column has zero length (spacing 0)")
+    ui, uj = m[:3, 0] / si, m[:3, 1] / sj
+    skew = float(abs(ui @ uj))
+    if skew > _MAX_SKEW:
+        raise ValueError(
+            f"ijk2world: i and j axes are {math.degrees(math.acos(min(skew, 1.0))):.2f} "
+            "degrees apart, not perpendicular"
+        )
+    u, _, vt = np.linalg.svd(np.column_stack([ui, uj, np.cross(ui, uj)]))
+    pose = np.eye(4)
+    pose[:3, :3] = u @ vt
+    pose[:3, 3] = m[:3, 3] / 1000.0
+    return pose, (si / 1000.0, sj / 1000.0)
+
+
+def frame_of_device(device_name: str) -> str:
+    """The frame an IMAGE is in, from its device name (PLUS: ``Image_<Frame>``).
+
+    ``"Image_Probe"`` -> ``"Probe"``, ``"Image_Reference"`` -> ``"Reference"``; any
+    other name -> ``"Image"`` (the matrix only carries the spacing).
+    """
+    prefix = "Image_"
+    if device_name.startswith(prefix) and len(device_name) > len(prefix):
+        return device_name[len(prefix) :]
+    return "Image"
+
+
+@dataclass(frozen=True)
+class IGTLImageStats:
+    """A snapshot of an :class:`IGTLImageSource`'s counters since :meth:`~IGTLImageSource.start`.
+
+    Attributes
+    ----------
+    received : int
+        IMAGE messages of the selected device(s) taken from the transport; each got
+        a frame number (1, 2, ...), so gaps in ``frame_number`` are the frames below.
+    accepted : int
+        Converted and put in the buffer (including those later dropped on overflow).
+    invalid : int
+        Rejected: not one slice, not one component, a scalar type other than uint8 /
+        uint16, or a matrix that is not a pose (``last_error`` says which).
+    dropped_overflow : int
+        Oldest frames discarded because the buffer was full (``drain()`` too rarely).
+    ignored : int
+        Other messages on the connection: other types (TRANSFORM, STATUS...) or
+        IMAGE of devices not selected.
+    buffered : int
+        Frames waiting for ``drain()``.
+    connected : bool
+    link : LinkStats
+        The transport's counters (``link.rx_lost``: CRC / decode errors on the wire).
+    last_error : str or None
+        Why the latest frame was rejected or dropped.
+    """
+
+    received: int = 0
+    accepted: int = 0
+    invalid: int = 0
+    dropped_overflow: int = 0
+    ignored: int = 0
+    buffered: int = 0
+    connected: bool = False
+    link: LinkStats = LinkStats()
+    last_error: str | None = None
+
+    @property
+    def lost(self) -> int:
+        """Frames that never reached ``drain()``: invalid, overflowed, lost on the wire."""
+        return self.invalid + self.dropped_overflow + self.link.rx_lost
+
+
+class _Rejected(ValueError):
+    """Internal: this IMAGE cannot become an ImageFrame."""
+
+
+class IGTLImageSource:
+    """B-mode frames over OpenIGTLink; implements ``ImageSource``.
+
+    Parameters
+    ----------
+    host : str
+        The OpenIGTLink server (PLUS server, scanner, ``UltrasoundPeer``).
+    port : int
+        18944 by default.
+    device : str, collection of str, or None
+        Device name(s) of the IMAGE messages to keep (``"Image_Probe"``,
+        ``"Image_Reference"``...); None keeps every IMAGE.  The rest is counted in
+        ``ignored``.
+    image_frame : str, optional
+        Frame the embedded matrix is in, overriding the device name
+        (:func:`frame_of_device`); ``"Probe"`` makes it ``image2probe``.
+    orientation : {"MF", "MN", "UF", "UN"}
+        The sender's PLUS image orientation; frames are flipped to ``MF``.  PLUS
+        sends ``MF``.
+    clock : {"sender", "receive"}
+        ``ImageFrame.timestamp``: the header timestamp (seconds since 1970, the
+        sender's clock; default), or the host's ``time.time()`` at receipt, for a
+        sender that does not stamp its frames.
+    uint16_bits : int, 8..16
+        Significant bits of uint16 images: they are shifted right by
+        ``uint16_bits - 8`` and clipped to 255 (so 16 maps 0..65535 to 0..255 and 12
+        maps a 12-bit scanner's 0..4095).  uint8 images are kept as they are.
+    buffer_size : int
+        Frames kept until ``drain()``; when full the oldest is dropped and counted.
+    reconnect : bool
+        Reconnect with backoff after a lost connection (the transport's).
+    receive_queue_size : int
+        The transport's queue between its reader and ours (policy "block":
+        back-pressure, no loss there).
+
+    Notes
+    -----
+    ``ImageFrame.image`` is a read-only view of the received message when no flip
+    is needed (no copy).  ``extras`` holds ``image_frame``, the pose in a frame
+    other than the probe (``image2<frame>``), ``receive_time`` (host ``time.time()``),
+    the transport's ``sequence`` and the ``peer``, and the message's ``metadata`` when
+    it has some (header version 2).
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int = DEFAULT_PORT,
+        device: str | Collection[str] | None = None,
+        *,
+        image_frame: str | None = None,
+        orientation: Orientation = "MF",
+        clock: ClockSource = "sender",
+        uint16_bits: int = 16,
+        buffer_size: int = 512,
+        reconnect: bool = True,
+        receive_queue_size: int = 64,
+    ) -> None:
+        if not isinstance(host, str) or not host:
+            raise ValueError(f"host: expected a non-empty string, got {host!r}")
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
+            raise ValueError(f"port: expected an integer in 1..65535, got {port!r}")
+        if device is None:
+            devices: frozenset[str] | None = None
+        elif isinstance(device, str):
+            devices = frozenset((device,))
+        else:
+            devices = frozenset(device)
+            if not devices or not all(isinstance(d, str) for d in devices):
+                raise ValueError(f"device: expected names (str), got {device!r}")
+        if image_frame is not None and (not isinstance(image_frame, str) or not image_frame):
+            raise ValueError(f"image_frame: expected a frame name, got {image_frame!r}")
+        if orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation: expected one of {ORIENTATIONS}, got {orientation!r}")
+        if clock not in ("sender", "receive"):
+            raise ValueError(f"clock: expected 'sender' or 'receive', got {clock!r}")
+        if isinstance(uint16_bits, bool) or uint16_bits not in range(8, 17):
+            raise ValueError(f"uint16_bits: expected an integer in 8..16, got {uint16_bits!r}")
+        if isinstance(buffer_size, bool) or not isinstance(buffer_size, int) or buffer_size < 1:
+            raise ValueError(f"buffer_size: expected an integer >= 1, got {buffer_size!r}")
+        self.host = host
+        self.port = port
+        self.devices = devices
+        self.image_frame = image_frame
+        self.orientation: Orientation = orientation
+        self.clock: ClockSource = clock
+        self.uint16_bits = uint16_bits
+        self.buffer_size = buffer_size
+        self._client = Client(
+            host, port, reconnect=reconnect, receive_queue_size=receive_queue_size
+        )
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
+        # Under _lock.
+        self._frames: deque[ImageFrame] = deque()
+        self._received = 0
+        self._accepted = 0
+        self._invalid = 0
+        self._dropped = 0
+        self._ignored = 0
+        self._last_error: str | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> IGTLImageSource:
+        """Start connecting and receiving in the background; returns at once.
+
+        See :meth:`wait_connected`.  Raises RuntimeError when started twice or
+        after :meth:`close`.
+        """
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("IGTLImageSource: closed, create a new one")
+            if self._thread is not None:
+                raise RuntimeError("IGTLImageSource: already started")
+            self._thread = threading.Thread(
+                target=self._run, name=f"igtl-images-{self.host}:{self.port}", daemon=True
+            )
+        self._client.start()
+        self._thread.start()
+        return self
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Disconnect and stop the receiver; idempotent.  Buffered frames stay drainable."""
+        with self._lock:
+            self._closed = True
+        self._client.close(timeout)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    def __enter__(self) -> IGTLImageSource:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def connected(self) -> bool:
+        return self._client.connected
+
+    def wait_connected(self, timeout: float | None = None) -> bool:
+        """True once connected to the server (False if ``timeout`` s passed first)."""
+        return self._client.wait_connected(timeout)
+
+    # ------------------------------------------------------------------ frames
+    def drain(self) -> list[ImageFrame]:
+        """Every frame received since the previous call, oldest first."""
+        with self._lock:
+            frames = list(self._frames)
+            self._frames.clear()
+        return frames
+
+    def wait(self, count: int = 1, timeout: float | None = None) -> int:
+        """Wait until at least ``count`` frames are buffered; return how many are.
+
+        Returns fewer than ``count`` when ``timeout`` s pass first or the source is
+        closed.
+        """
+        with self._arrived:
+            self._arrived.wait_for(lambda: len(self._frames) >= count or self._closed, timeout)
+            return len(self._frames)
+
+    def stats(self) -> IGTLImageStats:
+        with self._lock:
+            return IGTLImageStats(
+                received=self._received,
+                accepted=self._accepted,
+                invalid=self._invalid,
+                dropped_overflow=self._dropped,
+                ignored=self._ignored,
+                buffered=len(self._frames),
+                connected=self._client.connected,
+                link=self._client.stats(),
+                last_error=self._last_error,
+            )
+
+    # ------------------------------------------------------------------ receiving
+    def _run(self) -> None:
+        while True:
+            try:
+                record = self._client.receive()
+            except ConnectionClosedError:
+                break
+            try:
+                self._handle(record)
+            except Exception:  # a bug must not end the stream silently
+                logger.exception("IGTLImageSource: failed on a message from %s", record.peer)
+                with self._lock:
+                    self._invalid += 1
+                    self._last_error = "internal error (see log)"
+        with self._arrived:
+            self._arrived.notify_all()
+
+    def _handle(self, record: ReceivedMessage) -> None:
+        selected = record.type == "IMAGE" and (
+            self.devices is None or record.device_name in self.devices
+        )
+        with self._lock:
+            if not selected:
+                self._ignored += 1
+                return
+            self._received += 1
+            number = self._received
+        try:
+            frame = self._convert(record, number)
+        except _Rejected as exc:
+            text = f"IMAGE {number} from {record.device_name!r} rejected: {exc}"
+            with self._lock:
+                self._invalid += 1
+                first = self._last_error != text
+                self._last_error = text
+            (logger.warning if first else logger.debug)("%s", text)
+            return
+        with self._arrived:
+            self._accepted += 1
+            if len(self._frames) >= self.buffer_size:
+                self._frames.popleft()
+                self._dropped += 1
+                self._last_error = (
+                    f"buffer of {self.buffer_size} frames full: dropped the oldest "
+                    f"({self._dropped} so far; drain more often)"
+                )
+                if self._dropped == 1 or self._dropped % 100 == 0:
+                    logger.warning(
+                        "IGTLImageSource %s:%d: %s", self.host, self.port, self._last_error
+                    )
+            self._frames.append(frame)
+            self._arrived.notify_all()
+
+    def _convert(self, record: ReceivedMessage, number: int) -> ImageFrame:
+        image = record.content
+        if not isinstance(image, Image):  # pragma: no cover - the codec guarantees it
+            raise _Rejected(f"content is {type(image).__name__}, not Image")
+        nk, nj, ni, ncomp = image.pixels.shape
+        if nk != 1:
+            raise _Rejected(f"{nk} slices, expected a 2-D image (1 slice)")
+        if ncomp != 1:
+            raise _Rejected(f"{ncomp} components, expected 1 (grey B-mode)")
+        pixels = image.pixels[0, :, :, 0]
+        kind = pixels.dtype.str[1:]
+        if kind == "u1":
+            grey: NDArray[np.uint8] = pixels
+        elif kind == "u2":
+            shifted = pixels.astype(np.uint16) >> (self.uint16_bits - 8)
+            grey = np.minimum(shifted, 255).astype(np.uint8)
+        else:
+            raise _Rejected(f"scalar type {pixels.dtype} not supported (uint8 or uint16)")
+        m = np.array(image.ijk2world)
+        if self.orientation[0] == "U":  # unmarked side at column 0: mirror the columns
+            grey = grey[:, ::-1]
+            m[:3, 3] += (ni - 1) * m[:3, 0]
+            m[:3, 0] = -m[:3, 0]
+        if self.orientation[1] == "N":  # near field at the bottom: mirror the rows
+            grey = grey[::-1, :]
+            m[:3, 3] += (nj - 1) * m[:3, 1]
+            m[:3, 1] = -m[:3, 1]
+        if not grey.flags.c_contiguous:
+            grey = np.ascontiguousarray(grey)
+            grey.setflags(write=False)
+        try:
+            pose, spacing = ijk2world_to_pose(m)
+        except ValueError as exc:
+            raise _Rejected(str(exc)) from None
+        frame_name = self.image_frame or frame_of_device(record.device_name)
+        extras: dict[str, Any] = {
+            "image_frame": frame_name,
+            "receive_time": record.receive_time,
+            "sequence": record.sequence,
+            "peer": record.peer,
+        }
+        if record.metadata:
+            extras["metadata"] = dict(record.metadata)
+        image2probe: NDArray[np.float64] | None = None
+        if frame_name == PROBE_FRAME:
+            image2probe = pose
+        else:
+            extras[f"image2{frame_name.lower()}"] = pose
+        timestamp = record.timestamp if self.clock == "sender" else record.receive_time
+        return ImageFrame(
+            image=grey,
+            timestamp=float(timestamp),
+            spacing=spacing,
+            image2probe=image2probe,
+            frame_number=number,
+            device=record.device_name,
+            extras=extras,
+        )
