@@ -1,0 +1,568 @@
+"""The simulated robot on the network: :class:`RobotPeer` serves a SimRobot over the bridge
+protocol of ``docs/protocol.md`` (what :class:`usacq.devices.igtl_robot.IGTLRobot`, or
+any OpenIGTLink client speaking it, connects to).
+
+* **Paced to the wall clock.**  One simulation thread owns the robot.  It runs the
+  SimRobot's blocking calls (commands) and, between commands, holds the current
+  command (``wait`` in small steps), so simulated time always flows, and after
+  every servo step it sleeps until ``wall = start + robot_time / speed``
+  (``realtime=True``; ``speed`` > 1 runs faster, for tests).  A simulation that
+  falls behind by more than ``max_lag`` s re-anchors instead of bursting (counted
+  in ``late``).
+* **Streams** every pose report of the SimRobot (100 Hz) as TRANSFORM ``TCPToBase``
+  (mm) stamped with the robot clock, and with ``stream_wrench`` the true contact
+  wrench ({tcp} about the TCP) as SENSOR ``TCPWrench`` once per pose period; to
+  every connected client, while commands run and in between.
+* **Commands** (STRING ``CMD_<id>``) are parsed by a receive thread: malformed ones,
+  and motions arriving while another runs, are answered ``ERROR_<id>`` at once;
+  PING is answered there; others are acknowledged (``ACK_<id>``) and handed to the
+  simulation thread, which replies ``DONE_<id>`` after flushing the poses up to the
+  end, or ``ERROR_<id> <VERB>: <message>`` when the SimRobot raises
+  (:class:`~usacq.devices.base.DeviceError`: unreachable, force limit, no contact;
+  or ``ValueError``: a speed above its limit).  STOP interrupts the running command
+  (its ERROR says so), the robot holds its pose with force mode off, then STOP is
+  DONE.  When the client of the running command disconnects, the command is
+  interrupted the same way; when the last client leaves, force mode is left.
+* **Fault injection** for tests: :meth:`RobotPeer.disconnect_clients` and
+  :meth:`RobotPeer.schedule_disconnect` (a cable pulled at a given robot time).
+
+Stepping hook: the SimRobot has no public per-step callback yet, so :meth:`start`
+wraps the robot instance's ``_step`` (restored by :meth:`close`); a hook
+``SimRobot.step_callback`` would replace this.  While served, the robot belongs to
+the simulation thread: other threads reading the same world (``world.sensor.drain()``
+for a :class:`~usacq.sim.netft_peer.NetFTPeer`, ground truth) do it inside
+``with peer.hold():``, which pauses the simulation between two servo steps.
+
+Nothing starts in the constructor; :meth:`RobotPeer.start` binds (loopback only
+unless ``allow_remote``) and starts the threads, :meth:`RobotPeer.close` joins them.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Literal, cast
+
+import numpy as np
+
+from usacq.devices.base import DeviceError
+from usacq.devices.igtl_robot import (
+    ACK_PREFIX,
+    DONE_PREFIX,
+    ERROR_DEVICE,
+    ERROR_PREFIX,
+    POSE_DEVICE,
+    WRENCH_DEVICE,
+    CommandSyntaxError,
+    RobotCommand,
+    parse_command,
+    parse_command_id,
+)
+from usacq.igtl import (
+    ConnectionClosedError,
+    Message,
+    ReceivedMessage,
+    SendTimeoutError,
+    Sensor,
+    Server,
+    String,
+    Transform,
+)
+from usacq.sim.robot import SimRobot
+
+__all__ = ["RobotPeer", "RobotPeerStats"]
+
+logger = logging.getLogger(__name__)
+
+Peer = tuple[str, int]
+Axis = Literal["x", "y", "z"]
+_MM = 1000.0
+
+
+class _Interrupted(Exception):
+    """Internal: raised from the step hook to end the running SimRobot call."""
+
+
+@dataclass(frozen=True)
+class _Job:
+    cid: str
+    command: RobotCommand
+    peer: Peer
+
+
+@dataclass(frozen=True)
+class RobotPeerStats:
+    """What the peer has done since :meth:`RobotPeer.start`.
+
+    Attributes
+    ----------
+    accepted : int
+        Commands acknowledged (PING and STOP included).
+    refused : int
+        Commands answered ERROR without ACK (malformed, busy, not STRING).
+    done, failed : int
+        Accepted commands that ended DONE / ERROR (interrupted ones included in failed).
+    interrupted : int
+        Commands ended by STOP, a disconnect or closing.
+    poses_sent : int
+        Pose reports queued for at least one client (once each, whatever the number
+        of clients; reports made while nobody is connected are not counted).
+    send_failures : int
+        Messages that could not be queued for a client (gone, or its queue stayed full).
+    late : int
+        Times the simulation fell more than ``max_lag`` behind the wall clock.
+    """
+
+    accepted: int = 0
+    refused: int = 0
+    done: int = 0
+    failed: int = 0
+    interrupted: int = 0
+    poses_sent: int = 0
+    send_failures: int = 0
+    late: int = 0
+
+
+class RobotPeer:
+    """Serves a :class:`~usacq.sim.robot.SimRobot` over the robot bridge protocol.
+
+    Parameters
+    ----------
+    robot : SimRobot
+        ``world.robot``; owned by the peer's simulation thread while it runs.
+    host : str
+        Address to listen on (loopback unless ``allow_remote``).
+    port : int
+        0 picks a free port (read :attr:`port` after :meth:`start`); the bridge's
+        default is 18945.
+    realtime : bool
+        Pace simulated time to the wall clock; False runs as fast as it can.
+    speed : float
+        Simulated seconds per wall second when ``realtime``.
+    stream_wrench : bool
+        Also stream the contact wrench as SENSOR ``TCPWrench``.
+    max_lag : float, s (wall)
+        Falling further behind re-anchors the pacing.
+    send_timeout : float, s
+        Longest wait for room in a client's send queue.
+    allow_remote : bool
+        Permit a non-loopback ``host``.
+    """
+
+    def __init__(
+        self,
+        robot: SimRobot,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        realtime: bool = True,
+        speed: float = 1.0,
+        *,
+        stream_wrench: bool = False,
+        max_lag: float = 0.1,
+        send_timeout: float = 2.0,
+        allow_remote: bool = False,
+    ) -> None:
+        if not allow_remote and not _is_loopback(host):
+            raise ValueError(
+                f"host: {host!r} is not a loopback address (pass allow_remote=True to serve it)"
+            )
+        if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port < 65536:
+            raise ValueError(f"port: expected an integer in 0..65535, got {port!r}")
+        for name, value in (("speed", speed), ("max_lag", max_lag), ("send_timeout", send_timeout)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a finite value > 0, got {value!r}")
+        self.robot = robot
+        self.host = host
+        self.realtime = bool(realtime)
+        self.speed = float(speed)
+        self.stream_wrench = bool(stream_wrench)
+        self.max_lag = float(max_lag)
+        self.send_timeout = float(send_timeout)
+        self._lock = threading.Lock()  # held by the simulation thread except in hold()
+        self._holds = 0  # threads waiting in or running hold()
+        self._hold_cond = threading.Condition()
+        self._server = Server(host, port, send_queue_size=256)
+        self._closing = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started = False
+        self._closed = False
+        self._state = threading.Lock()  # guards the fields below
+        self._busy: _Job | None = None
+        self._jobs: queue.Queue[_Job] = queue.Queue()
+        self._stops: list[_Job] = []
+        self._stop_requested = threading.Event()
+        self._disconnect_at: float | None = None
+        self._sim_time = robot.now()
+        self._counts = dict.fromkeys(RobotPeerStats.__dataclass_fields__, 0)
+        # Owned by the simulation thread:
+        self._period = robot.config.servo_rate / robot.config.pose_rate * robot.servo_period
+        self._next_emit = 0.0
+        self._anchor_t = 0.0
+        self._anchor_wall = 0.0
+        self._had_clients = False
+        self._original_step: Callable[[], None] | None = None
+
+    # ------------------------------------------------------------------ life cycle
+    @property
+    def port(self) -> int:
+        """The TCP port listened on."""
+        return self._server.port
+
+    @property
+    def clients(self) -> list[Peer]:
+        """Addresses of the connected clients."""
+        return self._server.clients
+
+    @property
+    def busy(self) -> bool:
+        """True while a command (other than PING / STOP) is accepted and not finished."""
+        with self._state:
+            return self._busy is not None
+
+    @property
+    def stats(self) -> RobotPeerStats:
+        with self._state:
+            return RobotPeerStats(**self._counts)
+
+    @contextmanager
+    def hold(self) -> Iterator[None]:
+        """Pause the simulation between two servo steps while the block runs.
+
+        For reading or changing the served world from another thread (the F/T
+        sensor, ground truth).  The simulation thread yields within one servo step.
+        """
+        with self._hold_cond:
+            self._holds += 1
+        try:
+            with self._lock:
+                yield
+        finally:
+            with self._hold_cond:
+                self._holds -= 1
+                self._hold_cond.notify_all()
+
+    def _yield_to_holders(self) -> None:
+        """Simulation thread: let threads waiting in :meth:`hold` run."""
+        self._lock.release()
+        try:
+            with self._hold_cond:
+                self._hold_cond.wait_for(lambda: self._holds == 0)
+        finally:
+            self._lock.acquire()
+
+    def start(self) -> RobotPeer:
+        """Listen, hook the robot's servo step and start the two threads."""
+        if self._started:
+            raise RuntimeError("RobotPeer: already started")
+        self._started = True
+        self._server.start()
+        original = self.robot._step
+        self._original_step = original
+
+        def step() -> None:
+            original()
+            self._after_step()
+
+        self.robot._step = step  # type: ignore[method-assign]
+        self.robot.drain_poses()  # a robot streams the present: drop older reports
+        self._threads = [
+            threading.Thread(
+                target=self._sim_loop, name=f"robot-peer-sim-{self.port}", daemon=True
+            ),
+            threading.Thread(target=self._rx_loop, name=f"robot-peer-rx-{self.port}", daemon=True),
+        ]
+        for th in self._threads:
+            th.start()
+        return self
+
+    def close(self) -> None:
+        """Interrupt any command, stop both threads, close the server; idempotent.
+
+        The robot is left stopped (pose held, force mode off) and its step unhooked.
+        """
+        if self._closed or not self._started:
+            self._closed = True
+            return
+        self._closed = True
+        self._closing.set()
+        for th in self._threads:
+            if th.name.startswith("robot-peer-sim"):
+                th.join(10.0)
+        self._server.close(1.0)
+        for th in self._threads:
+            th.join(5.0)
+        if self._original_step is not None:
+            del self.robot._step  # the class's method again
+
+    def __enter__(self) -> RobotPeer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ fault injection
+    def disconnect_clients(self) -> None:
+        """Close every client connection now (after flushing what is queued)."""
+        for peer in self._server.clients:
+            self._server.disconnect(peer, 1.0)
+
+    def schedule_disconnect(self, robot_time: float) -> None:
+        """Close every client connection once the robot clock reaches ``robot_time`` s
+        (a cable pulled mid-motion: poses up to then are delivered)."""
+        with self._state:
+            self._disconnect_at = float(robot_time)
+
+    # ------------------------------------------------------------------ sending
+    def _count(self, name: str, amount: int = 1) -> None:
+        with self._state:
+            self._counts[name] += amount
+
+    def _reply(self, peer: Peer, prefix: str, cid: str | None, text: str) -> None:
+        name = ERROR_DEVICE if cid is None else f"{prefix}{cid}"
+        message = Message(name, String(text), timestamp=max(0.0, self._sim_time))
+        try:
+            self._server.send_to(peer, message, self.send_timeout)
+        except (ConnectionClosedError, SendTimeoutError) as exc:
+            self._count("send_failures")
+            logger.info("robot peer: %s to %s not sent: %s", name, peer, exc)
+
+    def _broadcast(self, message: Message) -> int:
+        """Queue ``message`` for every client; return for how many."""
+        try:
+            return self._server.broadcast(message, self.send_timeout)
+        except SendTimeoutError as exc:
+            self._count("send_failures")
+            logger.warning("robot peer: %s not sent to every client: %s", message.device_name, exc)
+            return 0
+
+    # ------------------------------------------------------------------ receive thread
+    def _rx_loop(self) -> None:
+        while True:
+            try:
+                record = self._server.receive(None)
+            except ConnectionClosedError:
+                break
+            try:
+                self._on_message(record)
+            except Exception:  # keep serving: one bad message must not end the peer
+                logger.exception("robot peer: handling %r failed", record.device_name)
+
+    def _on_message(self, rec: ReceivedMessage) -> None:
+        try:
+            cid = parse_command_id(rec.device_name)
+        except CommandSyntaxError as exc:
+            self._count("refused")
+            self._reply(rec.peer, ERROR_PREFIX, None, f"{rec.type} {exc}")
+            return
+        if not isinstance(rec.content, String):
+            self._count("refused")
+            self._reply(rec.peer, ERROR_PREFIX, cid, f"expected a STRING command, got {rec.type}")
+            return
+        try:
+            command = parse_command(rec.content.text)
+        except CommandSyntaxError as exc:
+            self._count("refused")
+            self._reply(rec.peer, ERROR_PREFIX, cid, str(exc))
+            return
+        job = _Job(cid, command, rec.peer)
+        t = f"{command.verb} {self._sim_time!r}"
+        if command.verb == "PING":
+            self._count("accepted")
+            self._reply(rec.peer, ACK_PREFIX, cid, t)
+            self._count("done")
+            self._reply(rec.peer, DONE_PREFIX, cid, t)
+            return
+        if command.verb == "STOP":
+            self._count("accepted")
+            self._reply(rec.peer, ACK_PREFIX, cid, t)  # before the DONE the sim thread sends
+            with self._state:
+                self._stops.append(job)
+                self._stop_requested.set()
+            return
+        with self._state:
+            busy = self._busy
+            if busy is None:
+                self._busy = job
+            self._counts["accepted" if busy is None else "refused"] += 1
+        if busy is not None:
+            refusal = f"busy: {busy.command.verb} (command {busy.cid}) is running"
+            self._reply(rec.peer, ERROR_PREFIX, cid, refusal)
+            return
+        self._reply(rec.peer, ACK_PREFIX, cid, t)  # before the job can send its DONE
+        self._jobs.put(job)
+
+    # ------------------------------------------------------------------ simulation thread
+    def _sim_loop(self) -> None:
+        with self._lock:
+            self._anchor(self.robot.now())
+            self._next_emit = self.robot.now()
+            while not self._closing.is_set():
+                try:
+                    job = self._jobs.get_nowait()
+                except queue.Empty:
+                    job = None
+                if job is None:
+                    self._idle()
+                else:
+                    self._execute(job)
+            # closing: leave the robot stopped, answer what is pending
+            self.robot.stop()
+            with self._state:
+                busy, self._busy = self._busy, None
+            if busy is not None:
+                self._finish(busy, "ERROR", f"{busy.command.verb}: robot peer closing")
+            self._answer_stops()
+
+    def _idle(self) -> None:
+        try:
+            self.robot.wait(self._period)
+        except _Interrupted:
+            self.robot.stop()
+            self._flush()
+        except DeviceError as exc:  # a safety stop while holding (e.g. force limit)
+            self._flush()
+            logger.error("robot peer: %s", exc)
+            self._broadcast(Message(ERROR_DEVICE, String(str(exc)), timestamp=self._sim_time))
+        self._answer_stops()
+
+    def _execute(self, job: _Job) -> None:
+        verb = job.command.verb
+        try:
+            self._run(job.command)
+        except _Interrupted as exc:
+            self.robot.stop()
+            self._flush()
+            self._count("interrupted")
+            self._finish(job, "ERROR", f"{verb}: {exc}; robot stopped, force mode off")
+        except (DeviceError, ValueError) as exc:
+            self._flush()
+            self._finish(job, "ERROR", f"{verb}: {exc}")
+        except Exception as exc:
+            logger.exception("robot peer: %s failed", verb)
+            self.robot.stop()
+            self._flush()
+            self._finish(job, "ERROR", f"{verb}: internal error of the simulator: {exc!r}")
+        else:
+            self._flush()
+            self._finish(job, "DONE", f"{verb} {self._sim_time!r}")
+        self._answer_stops()
+
+    def _finish(self, job: _Job, kind: str, text: str) -> None:
+        with self._state:
+            if self._busy is job:
+                self._busy = None
+            self._counts["done" if kind == "DONE" else "failed"] += 1
+        self._reply(job.peer, DONE_PREFIX if kind == "DONE" else ERROR_PREFIX, job.cid, text)
+
+    def _answer_stops(self) -> None:
+        with self._state:
+            stops, self._stops = self._stops, []
+            self._stop_requested.clear()
+        for job in stops:
+            self._finish(job, "DONE", f"STOP {self._sim_time!r}")
+
+    def _run(self, command: RobotCommand) -> None:
+        r, n = self.robot, command.numbers
+        if command.verb == "MOVE_TO":
+            target = np.array(n[:16]).reshape(4, 4)
+            target[:3, 3] /= _MM
+            r.move_to(target, n[16] / _MM)
+        elif command.verb == "MOVE_LINEAR":
+            r.move_linear(np.array(n[:3]) / _MM, n[3] / _MM)
+        elif command.verb == "ROTATE":
+            r.rotate(cast(Axis, command.axis), n[0], n[1])
+        elif command.verb == "FORCE_MODE":
+            r.enter_force_mode(n[0], n[1])
+        elif command.verb == "POSITION_MODE":
+            r.exit_force_mode()
+        elif command.verb == "WAIT":
+            r.wait(n[0])
+        else:  # parse_command admits nothing else here
+            raise ValueError(f"unexpected command {command.verb}")
+
+    # ------------------------------------------------------------------ step hook
+    def _after_step(self) -> None:
+        """After every servo step (simulation thread, holding ``_lock``)."""
+        if self._holds:
+            self._yield_to_holders()
+        t = self.robot.now()
+        self._sim_time = t
+        if t + 1e-9 < self._next_emit:
+            if self._stop_requested.is_set() or self._closing.is_set():
+                self._interrupt_if_needed()
+            return
+        self._next_emit = t + self._period
+        self._flush()
+        with self._state:
+            cut = self._disconnect_at is not None and t >= self._disconnect_at
+            if cut:
+                self._disconnect_at = None
+        if cut:
+            logger.info("robot peer: scheduled disconnect at t = %.3f s", t)
+            self.disconnect_clients()
+        self._watch_clients()
+        self._interrupt_if_needed()
+        self._pace(t)
+
+    def _interrupt_if_needed(self) -> None:
+        if self._closing.is_set():
+            raise _Interrupted("robot peer closing")
+        if self._stop_requested.is_set():
+            with self._state:
+                stop = self._stops[0] if self._stops else None
+            raise _Interrupted(f"stopped by STOP (command {stop.cid if stop else '?'})")
+
+    def _watch_clients(self) -> None:
+        clients = self._server.clients
+        with self._state:
+            busy = self._busy
+        if busy is not None and busy.peer not in clients:
+            raise _Interrupted(f"client {busy.peer[0]}:{busy.peer[1]} disconnected")
+        if self._had_clients and not clients and self.robot.in_force_mode:
+            logger.warning("robot peer: last client gone; leaving force mode")
+            self.robot.stop()
+        self._had_clients = bool(clients)
+
+    def _flush(self) -> None:
+        """Broadcast every pose report not sent yet (and the wrench)."""
+        batch = self.robot.drain_poses()
+        sent = 0
+        for i in range(len(batch)):
+            pose = batch.tcp2base[i].copy()
+            pose[:3, 3] *= _MM
+            message = Message(POSE_DEVICE, Transform(pose), timestamp=float(batch.times[i]))
+            sent += self._broadcast(message) > 0
+        if sent:
+            self._count("poses_sent", sent)
+            if self.stream_wrench:
+                wrench = Sensor.from_wrench(self.robot.last_contact.wrench)
+                self._broadcast(Message(WRENCH_DEVICE, wrench, timestamp=float(batch.times[-1])))
+
+    def _anchor(self, t: float) -> None:
+        self._anchor_t, self._anchor_wall = t, time.monotonic()
+
+    def _pace(self, t: float) -> None:
+        if not self.realtime:
+            return
+        delay = self._anchor_wall + (t - self._anchor_t) / self.speed - time.monotonic()
+        if delay > 0:
+            self._closing.wait(delay)
+        elif delay < -self.max_lag:
+            self._count("late")
+            self._anchor(t)
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
