@@ -170,7 +170,7 @@ class BModeConfig:
     frequency: float | None = None
     fractional_bandwidth: float = 0.6
     speed_of_sound: float = 1540.0
-    gain_db: float = 6.0
+    gain_db: float = 0.0
     dynamic_range_db: float = 60.0
     tgc_db_per_cm: float | None = None
     nominal_attenuation: float = 0.7
@@ -183,14 +183,14 @@ class BModeConfig:
     tissue_backscatter_db: float = -40.0
     layers: Mapping[str, LayerAcoustics] = field(default_factory=lambda: DEFAULT_LAYER_ACOUSTICS)
     bone_impedance: float = 7.8e6
-    bone_roughness: float = 5e-6
+    bone_roughness: float = 4e-6
     bone_facet_slope: float = math.radians(3.0)
     interface_facet_slope: float = math.radians(5.0)
     bone_waviness: float = math.radians(2.0)
     bone_tail: float = 0.4e-3
-    bone_tail_level: float = 0.5
-    noise_db: float = -95.0
-    gel_gap: float = 0.5e-3
+    bone_tail_level: float = 0.35
+    noise_db: float = -100.0
+    gel_gap: float = 1e-3
     visibility_db: float = 6.0
     annotation_thickness: float = 1.5e-3
     keep_envelope: bool = False

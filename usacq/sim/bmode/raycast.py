@@ -240,7 +240,7 @@ class MeshCaster:
             rows = active[ray[good]]
             t_out[rows, j] = tt[good]
             f_out[rows, j] = tri[good]
-            start[rows] = tt[good] + 1e-7
+            start[rows] = tt[good] + 1e-5  # step past the hit before casting again
             active = rows
         return t_out, f_out
 

@@ -356,7 +356,7 @@ class UltrasoundSimulator:
             hit = np.zeros((n_lines, n_sub), dtype=bool)
         s_bone = np.einsum("ljk,lk->lj", pts - o[:, None, :], d)
         top = np.maximum(np.where(np.isfinite(s_entry), s_entry, 0.0), 0.0)
-        hit &= (s_bone > top[:, None]) & (s_bone < depth) & (s_bone < s_exit[:, None])
+        hit &= (s_bone > top[:, None]) & (s_bone < depth) & (s_bone < s_exit[:, None] + 1e-3)
         s_bone = np.where(hit, s_bone, np.inf)
         return _Trace(
             rot=rot,
