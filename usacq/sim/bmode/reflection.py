@@ -116,14 +116,14 @@ class SurfaceEcho:
 
 
 def surface_echo(
-    points: NDArray[np.float64],
-    normals: NDArray[np.float64],
-    rays: NDArray[np.float64],
-    element: NDArray[np.float64],
-    axis_x: NDArray[np.float64],
-    axis_y: NDArray[np.float64],
-    axis_z: NDArray[np.float64],
-    element_position: NDArray[np.float64],
+    points: ArrayLike,
+    normals: ArrayLike,
+    rays: ArrayLike,
+    element: ArrayLike,
+    axis_x: ArrayLike,
+    axis_y: ArrayLike,
+    axis_z: ArrayLike,
+    element_position: ArrayLike,
     aperture: ReceiveAperture,
     wavenumber: float,
     roughness_rms: float,
@@ -154,11 +154,12 @@ def surface_echo(
     """
     n = np.asarray(normals, dtype=np.float64)
     b = np.asarray(rays, dtype=np.float64)
+    axis_x, axis_y, axis_z = (np.asarray(a, dtype=np.float64) for a in (axis_x, axis_y, axis_z))
     dot = np.einsum("...i,...i->...", n, b)
     n = np.where((dot > 0)[..., None], -n, n)
     cos_a = np.clip(np.abs(dot), 0.0, 1.0)
     r = b + 2.0 * cos_a[..., None] * n  # b - 2 (b . n) n with b . n = -cos_a
-    pe = np.asarray(points) - np.asarray(element)
+    pe = np.asarray(points, dtype=np.float64) - np.asarray(element, dtype=np.float64)
     depth = np.einsum("...i,...i->...", pe, axis_z)
     r_z = np.einsum("...i,...i->...", r, axis_z)
     back = r_z < -1e-9
@@ -172,7 +173,7 @@ def surface_echo(
     sf2 = (2.0 * tau * math.tan(facet_slope)) ** 2 + 1e-14
     acc_x = np.sqrt(sa_x2 / (sa_x2 + sf2)) * np.exp(-0.5 * dx * dx / (sa_x2 + sf2))
     acc_y = np.sqrt(sa_y2 / (sa_y2 + sf2)) * np.exp(-0.5 * dy * dy / (sa_y2 + sf2))
-    xi = np.asarray(element_position) + dx
+    xi = np.asarray(element_position, dtype=np.float64) + dx
     half_len = 0.5 * aperture.array_length
     sf = np.sqrt(2.0 * sf2)  # sqrt(2) x the spot's standard deviation
     f_edge = 0.5 * (
