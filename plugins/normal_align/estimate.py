@@ -71,12 +71,16 @@ class Calibration:
         ``"lstsq+latency"``, ``"pso"`` or ``"lstsq"``.
     fitness : float, N
         The eq. (17) fitness of the identification.
+    sensor2tcp : (4, 4) float or None
+        The mounting as identified (its rotation error estimated); ``None``: the
+        nominal one of the log or configuration.
     """
 
     load: LoadModel
     latency: float
     method: str
     fitness: float
+    sensor2tcp: NDArray[np.float64] | None = None
 
 
 def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Calibration:
@@ -92,7 +96,7 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
         )
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
-        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness)
+        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness, cal.sensor2tcp)
     data = calibration_data(records, log.sensor_clock_offset)
     if method in ("paper", "paper-phase"):
         res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)
@@ -119,7 +123,8 @@ def estimate_rotation(
         ``robot_time = sensor_time + offset``.
     method : {"paper", "paper-phase", "improved", "reaction-force", "min-force"}
     """
-    args = (record, calibration.load, sensor2tcp, sensor_clock_offset)
+    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
+    args = (record, calibration.load, s2t, sensor_clock_offset)
     if method == "improved":
         return estimate_rotation_improved(*args, calibration.latency, ImprovedConfig())
     if method == "paper":

@@ -147,9 +147,7 @@ def nominal_rate(times: ArrayLike) -> float:
     return float(1.0 / np.median(np.diff(t)))
 
 
-def resample_uniform(
-    times: ArrayLike, values: ArrayLike, fs: float | None = None
-) -> UniformSignal:
+def resample_uniform(times: ArrayLike, values: ArrayLike, fs: float | None = None) -> UniformSignal:
     """Linearly interpolate jittered samples onto a uniform grid.
 
     The grid starts at ``times[0]`` and steps by ``1 / fs`` up to ``times[-1]``.

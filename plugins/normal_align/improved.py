@@ -46,7 +46,13 @@ from scipy.optimize import least_squares, minimize_scalar
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
-from normal_align.calibration import LoadModel, calibration_data, identify_load_lstsq
+from normal_align.calibration import (
+    LoadModel,
+    base2sensor_rotations,
+    calibration_data,
+    identify_load_lstsq,
+    load_fitness,
+)
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import PoseTrajectory, make_transform
 from usacq.io.alignment_log import RotationRecord
@@ -124,6 +130,9 @@ class LatencyCalibration:
         RMS of the eq. (16) residual components at the chosen latency.
     fitness : float, N
         The eq. (17) fitness at the chosen latency.
+    sensor2tcp : (4, 4) float
+        The mounting with its rotation error estimated (``estimate_mounting``), or the
+        nominal one; use it instead of the nominal one for the contact rotations.
     samples_used : int
     seconds : float
         Wall time of the calibration.
@@ -135,6 +144,7 @@ class LatencyCalibration:
     fitness: float
     samples_used: int
     seconds: float
+    sensor2tcp: NDArray[np.float64]
 
 
 def calibrate_load_and_latency(
@@ -142,6 +152,7 @@ def calibrate_load_and_latency(
     sensor2tcp: NDArray[np.float64],
     sensor_clock_offset: float = 0.0,
     max_latency: float = 0.5,
+    estimate_mounting: bool = True,
 ) -> LatencyCalibration:
     """Identify probe weight, sensor offset and stream latency (eq. 16 + latency).
 
@@ -154,6 +165,11 @@ def calibrate_load_and_latency(
         ``robot_time = sensor_time + offset``.
     max_latency : float, s
         Search interval ``[-max_latency, max_latency]``.
+    estimate_mounting : bool
+        Also estimate the rotation error of the sensor mounting (see
+        :func:`_refine_mounting`): a degree of error leaks ``F_c sin(1 deg)`` of the
+        axial force into the lateral reading, which shifts the zero crossing by that
+        degree.
     """
     if not records:
         raise ValueError("records: need at least one free-air rotation")
@@ -174,14 +190,58 @@ def calibrate_load_and_latency(
     tau = float(res.x)
     data = calibration_data(records, sensor_clock_offset - tau)
     fit = identify_load_lstsq(data.tcp2base, data.forces_sensor, sensor2tcp)
+    load, s2t, rms = fit.load, np.asarray(sensor2tcp, dtype=np.float64), fit.rms
+    if estimate_mounting:
+        load, s2t, rms = _refine_mounting(data.tcp2base, data.forces_sensor, s2t, load)
     return LatencyCalibration(
-        load=fit.load,
+        load=load,
         latency=tau,
-        rms_residual=fit.rms,
-        fitness=fit.fitness,
+        rms_residual=rms,
+        fitness=load_fitness(load, data.tcp2base, data.forces_sensor, s2t),
         samples_used=fit.n_samples,
         seconds=time.perf_counter() - t0,
+        sensor2tcp=s2t,
     )
+
+
+def _refine_mounting(
+    tcp2base: NDArray[np.float64],
+    forces: NDArray[np.float64],
+    sensor2tcp: NDArray[np.float64],
+    load: LoadModel,
+) -> tuple[LoadModel, NDArray[np.float64], float]:
+    """Estimate the sensor's true mounting rotation from free-air gravity directions.
+
+    The weight seen in the sensor frame is ``R_e^T s_bR W`` where ``s_bR`` uses the
+    nominal mounting and ``R_e`` is its small error.  Gravity is vertical in {base}
+    (a robot is mounted level to a fraction of a degree), so ``W = [0, 0, -m g]``:
+    leaving W free would let a tilt of W trade off against ``R_e`` over the modest
+    orientation range of a free-air rotation.  With rotations about two tcp axes
+    ``R_e`` is then identifiable.  Solved by nonlinear least squares over
+    ``(rotvec of R_e, W_z, F_off, drift)`` from the linear solution; the drift (a
+    linear trend of the offset over the calibration) is estimated so that it does
+    not pose as a mounting error; the offset returned is the one at the end of the
+    calibration, the latest known.  Returns the load, the
+    corrected ``sensor2tcp`` and the RMS residual.
+    """
+    r_sb = base2sensor_rotations(tcp2base, sensor2tcp)  # nominal, (n, 3, 3)
+
+    # Sample index as a proxy of time for a linear offset drift (thermal).
+    u = np.linspace(-0.5, 0.5, forces.shape[0])[:, None]
+
+    def resid(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        r_e = Rotation.from_rotvec(p[:3]).as_matrix()
+        w = np.array([0.0, 0.0, p[3]])
+        pred = np.einsum("ji,njk,k->ni", r_e, r_sb, w) + p[4:7] + u * p[7:10]
+        return (pred - forces).ravel()
+
+    x0 = np.concatenate([np.zeros(3), [load.weight_base[2]], load.offset_sensor, np.zeros(3)])
+    sol = least_squares(resid, x0, method="lm")
+    r_e = Rotation.from_rotvec(sol.x[:3]).as_matrix()
+    s2t = np.asarray(sensor2tcp, dtype=np.float64).copy()
+    s2t[:3, :3] = s2t[:3, :3] @ r_e
+    refined = LoadModel(np.array([0.0, 0.0, sol.x[3]]), sol.x[4:7] + 0.5 * sol.x[7:10])
+    return refined, s2t, float(np.sqrt(np.mean(sol.fun**2)))
 
 
 @dataclass(frozen=True)

@@ -157,9 +157,9 @@ class ModelFit:
 # --------------------------------------------------------------------------- helpers
 
 
-def _as_series(x: ArrayLike, y: ArrayLike, xname: str, minimum: int) -> tuple[
-    NDArray[np.float64], NDArray[np.float64]
-]:
+def _as_series(
+    x: ArrayLike, y: ArrayLike, xname: str, minimum: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     xa = np.asarray(x, dtype=np.float64)
     ya = np.asarray(y, dtype=np.float64)
     if xa.ndim != 1:
@@ -318,9 +318,7 @@ def fit_sine(
         sn, cs = np.sin(phase), np.cos(phase)
         r = (q[0] + q[1] * sn - y) / y_scale
         val = 0.5 * float(r @ r) / n  # eq. (13)
-        g = np.array(
-            [r.sum(), r @ sn, q[1] * (r @ (cs * s)), q[1] * (r @ cs)]
-        ) / (n * y_scale)
+        g = np.array([r.sum(), r @ sn, q[1] * (r @ (cs * s)), q[1] * (r @ cs)]) / (n * y_scale)
         return val, g
 
     # eq. (13) for all k <=> at the two extreme (scaled) times, since the phase is linear.

@@ -151,9 +151,7 @@ class PaperConfig:
             raise ValueError(f"min_r_squared: expected in [0, 1], got {self.min_r_squared}")
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()
-        }
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -220,9 +218,7 @@ def lateral_index(axis: str) -> int:
     return _LATERAL_INDEX[axis]
 
 
-def rotation_angles(
-    tcp2base: ArrayLike, first_pose: ArrayLike, axis: str
-) -> NDArray[np.float64]:
+def rotation_angles(tcp2base: ArrayLike, first_pose: ArrayLike, axis: str) -> NDArray[np.float64]:
     """Rotation angle about the TCP ``axis`` of each pose relative to ``first_pose``, rad.
 
     The rotation vector of ``R_0^T R_i`` projected on the axis (exact for a pure
@@ -319,7 +315,10 @@ def preprocess_rotation(
     if cfg.cutoff_hz is None:
         lateral_raw = (f_kf @ s2t[:3, :3].T)[:, lat]
         c_psd = psd_cutoff(
-            lateral_raw, uni.fs, cfg.energy_fraction, method=cfg.psd_method,
+            lateral_raw,
+            uni.fs,
+            cfg.energy_fraction,
+            method=cfg.psd_method,
             detrend=cfg.psd_detrend,
         )
         lo, hi = cfg.cutoff_bounds_hz
@@ -420,9 +419,7 @@ def estimate_rotation_paper(
         model = sine_model(fit.params, sig.times, fit.origin)
         t_use = float(sig.times[int(np.argmin(np.abs(model)))])
     elif not (t_lo <= t_f <= t_hi):
-        reasons.append(
-            f"t_f = {t_f:.3f} s outside the fitted span [{t_lo:.3f}, {t_hi:.3f}] s"
-        )
+        reasons.append(f"t_f = {t_f:.3f} s outside the fitted span [{t_lo:.3f}, {t_hi:.3f}] s")
         t_use = float(np.clip(t_f, t_lo, t_hi))
     else:
         t_use = float(t_f)

@@ -40,8 +40,9 @@ def plot_fit(
     fig, axes = plt.subplots(1, len(kinds), figsize=(6.0 * len(kinds), 4.2), squeeze=False)
     for ax, kind in zip(axes[0], kinds, strict=True):
         rec = log.rotation(kind)
+        s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else log.sensor2tcp
         s = rotation_samples(
-            rec, calibration.load, log.sensor2tcp, log.sensor_clock_offset, calibration.latency
+            rec, calibration.load, s2t, log.sensor_clock_offset, calibration.latency
         )
         idx, label = _LATERAL[rec.command.axis]
         ang = np.degrees(s.angle)

@@ -253,7 +253,7 @@ def calibrate_in_free_air(
     tcp2flange: NDArray[np.float64],
     sensor_clock_offset: float = 0.0,
     method: str = "improved",
-    angle: float = 20 * DEG,
+    angle: float = 15 * DEG,
     angular_velocity: float = 0.2,
 ) -> tuple[Calibration, tuple[RotationRecord, ...]]:
     """Rotate the probe in free air about x and y and identify the load (eq. 16/17).
@@ -296,7 +296,8 @@ def _refresh_offset_in_air(
     if len(w) < 5 or len(poses) < 2:
         return calibration
     pose = poses.tcp2base[len(poses) // 2]
-    pred = calibration.load.predict_sensor(pose[None], sensor2tcp)[0]
+    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
+    pred = calibration.load.predict_sensor(pose[None], s2t)[0]
     resid = np.mean(w.wrench[:, :3], axis=0) - pred
     if float(np.linalg.norm(resid)) > 0.5:
         say(f"  offset refresh skipped: {np.linalg.norm(resid):.2f} N unexplained (contact?)")

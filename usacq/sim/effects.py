@@ -74,6 +74,15 @@ class SimEffects:
         Let scenes with a breathing motion (``lower_back``) move.
     gravity : bool
         Gravity on the probe (weight in the F/T reading).
+    ft_mount_error : float, rad
+        Standard deviation per axis of the rotation between the sensor's nominal
+        mounting (the paper's ``tcp_s R``) and the true one (a printed holder is good
+        to about a degree), drawn once per seed.  It leaks the axial contact force into
+        the lateral reading: ``F_c sin(error)``, a bias the paper's method cannot tell
+        from a tilt.
+    ft_crosstalk : float
+        Standard deviation of the off-diagonal terms of the force calibration matrix
+        (ATI specifies cross-talk of a few percent of full scale), drawn once per seed.
     """
 
     ft_noise_force: float = 0.05
@@ -95,6 +104,8 @@ class SimEffects:
     tissue_damping: float = 0.05
     breathing: bool = True
     gravity: bool = True
+    ft_mount_error: float = math.radians(1.0)
+    ft_crosstalk: float = 0.005
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -146,6 +157,8 @@ class SimEffects:
             tissue_damping=0.0,
             breathing=False,
             gravity=True,
+            ft_mount_error=0.0,
+            ft_crosstalk=0.0,
         )
 
     def as_dict(self) -> dict[str, float | bool]:

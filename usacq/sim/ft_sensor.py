@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 from usacq.devices.base import WrenchBatch
 from usacq.geometry import as_transform, as_vector3
@@ -188,8 +189,15 @@ class SimForceSensor:
         self._counts = np.array([c.counts_per_force] * 3 + [c.counts_per_torque] * 3)
         self._range = np.array(c.force_range + c.torque_range)
         self._rate_true = c.rate * (1.0 + e.ft_rate_error)  # samples per robot second
-        # Fixed mounting: tcp -> sensor.
-        r_s2t = self.sensor2tcp[:3, :3]
+        # Drawn after the parameters above so that their values do not change.
+        mount = par.normal(size=3) * e.ft_mount_error
+        xtalk = par.normal(size=(3, 3)) * e.ft_crosstalk
+        np.fill_diagonal(xtalk, 0.0)
+        self._crosstalk = np.eye(3) + xtalk
+        # Fixed mounting: tcp -> sensor.  The true sensor frame is the nominal one
+        # turned by the mounting error (what the estimator is told is the nominal).
+        r_err = Rotation.from_rotvec(mount).as_matrix()
+        r_s2t = self.sensor2tcp[:3, :3] @ r_err
         self._r_s2t = r_s2t.copy()
         # TCP origin in the sensor frame.
         self._tcp_in_sensor = -r_s2t.T @ self.sensor2tcp[:3, 3]
@@ -254,6 +262,7 @@ class SimForceSensor:
             g_s = g_tcp @ r
             f = f + g_s
             tau = tau + np.cross(self._com, g_s)
+        f = f @ self._crosstalk.T
         return np.concatenate([f, tau], axis=1)
 
     def _reading(
