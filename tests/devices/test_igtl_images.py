@@ -511,6 +511,11 @@ def test_slicer_link_drops_without_error(stack: ExitStack) -> None:
         assert link.send_frame(img, SPACING, np.eye(4)) == 0
         assert link.send_transform("ProbeToReference", np.eye(4)) == 0
     assert link.stats().dropped_no_client == 6
+    # Bad arguments fail at once, not only once Slicer connects.
+    with pytest.raises(ValueError, match="timestamp"):
+        link.send_transform("ProbeToReference", np.eye(4), timestamp=-1.0)
+    with pytest.raises(ValueError, match="device name"):
+        link.send_transform("P" * 21, np.eye(4))
     with pytest.raises(ValueError, match="uint8"):
         link.send_frame(img.astype(np.uint16), SPACING, np.eye(4))
     # A Slicer that connects and stops reading: the loop never waits, frames are dropped.

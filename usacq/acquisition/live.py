@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +36,6 @@ from usacq.devices.igtl_images import pose_to_ijk2world
 from usacq.igtl import (
     DEFAULT_PORT,
     ConnectionClosedError,
-    Content,
     Image,
     LinkStats,
     Message,
@@ -204,7 +202,8 @@ class SlicerLink:
         ------
         ValueError
             The image is not (H, W) uint8, the pose is not rigid, a spacing is not
-            positive (programming errors; the network never raises here).
+            positive, the timestamp is outside [0, 2**32) s: programming errors,
+            raised whether or not a client is connected (the network never raises).
         """
         pixels = np.asarray(image)
         if pixels.ndim != 2 or pixels.dtype != np.uint8:
@@ -212,7 +211,7 @@ class SlicerLink:
                 f"image: expected (H, W) uint8, got shape {pixels.shape} {pixels.dtype}"
             )
         ijk2world = pose_to_ijk2world(image2reference, spacing, self.slice_thickness)
-        return self._send(IMAGE_DEVICE, lambda: Image(pixels, ijk2world), timestamp)
+        return self._send(Message(IMAGE_DEVICE, Image(pixels, ijk2world), timestamp))
 
     def send_transform(
         self, name: str, transform: ArrayLike, timestamp: float | None = None
@@ -236,10 +235,11 @@ class SlicerLink:
         if matrix.shape != (4, 4):
             raise ValueError(f"transform: expected shape (4, 4), got {matrix.shape}")
         matrix[:3, 3] *= 1000.0
-        content = Transform(matrix)
-        return self._send(name, lambda: content, timestamp)
+        return self._send(Message(name, Transform(matrix), timestamp))
 
-    def _send(self, device: str, content: Callable[[], Content], timestamp: float | None) -> int:
+    def _send(self, message: Message) -> int:
+        # The message is built (and validated) whether or not anyone listens, so a bad
+        # argument fails at once, not when Slicer happens to connect.
         if not self._started:
             raise RuntimeError("SlicerLink: start() it first")
         self._server.drain()  # Slicer's own messages (STATUS, commands) are not used
@@ -248,7 +248,6 @@ class SlicerLink:
             with self._lock:
                 self._no_client += 1
             return 0
-        message = Message(device, content(), timestamp)
         reached = 0
         full = 0
         for peer in peers:

@@ -234,6 +234,13 @@ class UltrasoundPeer:
         -------
         int
             Frames queued for at least one client.
+
+        Raises
+        ------
+        ValueError
+            A frame cannot be an IMAGE message (not uint8 (H, W), a pose that is not
+            rigid, a timestamp outside [0, 2**32) s); the frames after it in the same
+            batch are not sent.
         """
         if not self._started:
             raise RuntimeError("UltrasoundPeer: start() it first")
@@ -248,11 +255,12 @@ class UltrasoundPeer:
                     continue
                 if frame.image2probe is None:
                     self._counts["unposed"] += 1
+                message = self.message(frame)  # validated even when nobody listens
                 if not self._server.clients:
                     self._counts["no_client"] += 1
                     continue
                 try:
-                    reached = self._server.broadcast(self.message(frame), self.send_timeout)
+                    reached = self._server.broadcast(message, self.send_timeout)
                 except SendTimeoutError as exc:
                     self._counts["send_timeouts"] += 1
                     logger.warning("UltrasoundPeer: frame %d: %s", frame.frame_number, exc)
