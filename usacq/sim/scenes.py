@@ -680,7 +680,8 @@ class SurfaceGrid:
 class Scene:
     """A tissue region: parametric skin, meshes, tissue, grid fields, breathing.
 
-    Build one with :func:`load_scene`.
+    Build one with :func:`load_scene`.  Scenes are cached and shared: treat the meshes
+    as read-only (``mesh.copy()`` before modifying; :meth:`skin_mesh_at` returns a copy).
 
     Attributes
     ----------
