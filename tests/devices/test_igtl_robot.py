@@ -164,9 +164,13 @@ def test_constructors_start_nothing_and_close_joins(world: SimWorld) -> None:
 def test_start_without_a_peer_fails_fast_naming_the_address() -> None:
     port = _closed_tcp_port()
     t0 = time.monotonic()
+    robot = IGTLRobot(HOST, port, connect_timeout=3.0)
     with pytest.raises(DeviceError, match=f"127.0.0.1:{port}: cannot connect"):
-        IGTLRobot(HOST, port, connect_timeout=3.0).start()
+        robot.start()
     assert time.monotonic() - t0 < 2.0
+    assert not robot.connected
+    with pytest.raises(DeviceError, match="closed"):
+        robot.wait(0.1)
 
 
 # ---------------------------------------------------------------------- a session
@@ -287,7 +291,7 @@ def test_peer_disconnect_mid_motion_raises_and_keeps_the_poses(
 def test_client_disconnect_mid_motion_stops_the_robot(peer: RobotPeer) -> None:
     with Client(HOST, peer.port, reconnect=False) as raw:
         assert raw.wait_connected(5.0)
-        raw.send(Message("CMD_1", String("MOVE_LINEAR 30 0 0 10")), 1.0)
+        raw.send(Message("CMD_1", String("MOVE_LINEAR 30 0 0 1")), 1.0)  # 30 s of robot time
         _replies(raw, 1)
         assert peer.busy
     eventually(lambda: peer.stats.interrupted == 1, what="motion interrupted")
@@ -311,7 +315,7 @@ def test_stop_from_another_thread_interrupts_a_motion(peer: RobotPeer, robot: IG
 
     def sweep() -> None:
         try:
-            robot.move_linear([0.03, 0.0, 0.0], speed=0.01)
+            robot.move_linear([0.03, 0.0, 0.0], speed=0.001)  # 30 s of robot time
         except DeviceError as exc:
             errors.append(exc)
 
@@ -367,7 +371,7 @@ def test_malformed_commands_are_answered_with_error(peer: RobotPeer) -> None:
         (ack, (name, text)) = ask("CMD_7", "PING", 2)
         assert ack[0] == "ACK_7" and name == "DONE_7" and text.startswith("PING ")
         # one motion at a time; STOP ends it
-        ((name, _),) = ask("CMD_8", "WAIT 5")
+        ((name, _),) = ask("CMD_8", "WAIT 600")  # 30 s of wall time at 20x
         assert name == "ACK_8"
         ((name, text),) = ask("CMD_9", "WAIT 1")
         assert name == "ERROR_9" and "busy: WAIT (command 8) is running" in text

@@ -384,7 +384,7 @@ class IGTLRobot:
         while not self._client.wait_connected(0.02):
             error = self._client.stats().last_error
             if time.monotonic() > deadline or (error or "").startswith("connect to"):
-                self._client.close(0.0)
+                self.close()
                 raise DeviceError(
                     f"IGTL robot {self.address}: cannot connect within "
                     f"{self.connect_timeout:.3g} s ({error or 'no answer'})"

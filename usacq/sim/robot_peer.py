@@ -19,10 +19,11 @@ any OpenIGTLink client speaking it, connects to).
   simulation thread, which replies ``DONE_<id>`` after flushing the poses up to the
   end, or ``ERROR_<id> <VERB>: <message>`` when the SimRobot raises
   (:class:`~usacq.devices.base.DeviceError`: unreachable, force limit, no contact;
-  or ``ValueError``: a speed above its limit).  STOP interrupts the running command
-  (its ERROR says so), the robot holds its pose with force mode off, then STOP is
-  DONE.  When the client of the running command disconnects, the command is
-  interrupted the same way; when the last client leaves, force mode is left.
+  or ``ValueError``: a speed above its limit).  STOP interrupts the running command,
+  or cancels one accepted before it and not started yet (its ERROR says so), the
+  robot holds its pose with force mode off, then STOP is DONE.  When the client of
+  the running command disconnects, the command is interrupted the same way; when
+  the last client leaves, force mode is left.
 * **Fault injection** for tests: :meth:`RobotPeer.disconnect_clients` and
   :meth:`RobotPeer.schedule_disconnect` (a cable pulled at a given robot time).
 
@@ -194,9 +195,9 @@ class RobotPeer:
         self._started = False
         self._closed = False
         self._state = threading.Lock()  # guards the fields below
-        self._busy: _Job | None = None
-        self._jobs: queue.Queue[_Job] = queue.Queue()
-        self._stops: list[_Job] = []
+        self._busy: _Job | None = None  # the accepted motion not finished yet
+        self._jobs: queue.Queue[_Job] = queue.Queue()  # motions and STOPs, in arrival order
+        self._stops: list[_Job] = []  # STOPs queued and not executed yet
         self._stop_requested = threading.Event()
         self._disconnect_at: float | None = None
         self._sim_time = robot.now()
@@ -384,7 +385,8 @@ class RobotPeer:
             self._reply(rec.peer, ACK_PREFIX, cid, t)  # before the DONE the sim thread sends
             with self._state:
                 self._stops.append(job)
-                self._stop_requested.set()
+                self._stop_requested.set()  # interrupts the running command at its next step
+            self._jobs.put(job)  # in arrival order with the motions
             return
         with self._state:
             busy = self._busy
@@ -407,30 +409,38 @@ class RobotPeer:
                 try:
                     job = self._jobs.get_nowait()
                 except queue.Empty:
-                    job = None
-                if job is None:
                     self._idle()
+                    continue
+                with self._state:
+                    stop = self._stops[0] if self._stops else None
+                if job.command.verb == "STOP":
+                    self._stop(job)
+                elif stop is not None:  # a STOP arrived after this motion: never start it
+                    self._count("interrupted")
+                    self._finish(
+                        job, "ERROR", f"{job.command.verb}: stopped by STOP (command {stop.cid})"
+                    )
                 else:
                     self._execute(job)
             # closing: leave the robot stopped, answer what is pending
             self.robot.stop()
-            with self._state:
-                busy, self._busy = self._busy, None
-            if busy is not None:
-                self._finish(busy, "ERROR", f"{busy.command.verb}: robot peer closing")
-            self._answer_stops()
+            while not self._jobs.empty():
+                job = self._jobs.get_nowait()
+                if job.command.verb == "STOP":
+                    self._stop(job)
+                else:
+                    self._finish(job, "ERROR", f"{job.command.verb}: robot peer closing")
 
     def _idle(self) -> None:
         try:
             self.robot.wait(self._period)
-        except _Interrupted:
+        except _Interrupted:  # a STOP (answered next), a disconnect or closing
             self.robot.stop()
             self._flush()
         except DeviceError as exc:  # a safety stop while holding (e.g. force limit)
             self._flush()
             logger.error("robot peer: %s", exc)
             self._broadcast(Message(ERROR_DEVICE, String(str(exc)), timestamp=self._sim_time))
-        self._answer_stops()
 
     def _execute(self, job: _Job) -> None:
         verb = job.command.verb
@@ -452,7 +462,6 @@ class RobotPeer:
         else:
             self._flush()
             self._finish(job, "DONE", f"{verb} {self._sim_time!r}")
-        self._answer_stops()
 
     def _finish(self, job: _Job, kind: str, text: str) -> None:
         with self._state:
@@ -461,12 +470,15 @@ class RobotPeer:
             self._counts["done" if kind == "DONE" else "failed"] += 1
         self._reply(job.peer, DONE_PREFIX if kind == "DONE" else ERROR_PREFIX, job.cid, text)
 
-    def _answer_stops(self) -> None:
+    def _stop(self, job: _Job) -> None:
+        """Execute a STOP: hold the pose, force mode off; DONE."""
+        self.robot.stop()
+        self._flush()
         with self._state:
-            stops, self._stops = self._stops, []
-            self._stop_requested.clear()
-        for job in stops:
-            self._finish(job, "DONE", f"STOP {self._sim_time!r}")
+            self._stops.remove(job)
+            if not self._stops:
+                self._stop_requested.clear()
+        self._finish(job, "DONE", f"STOP {self._sim_time!r}")
 
     def _run(self, command: RobotCommand) -> None:
         r, n = self.robot, command.numbers
