@@ -34,7 +34,7 @@ __all__ = ["ENGINES", "Hits", "MeshCaster", "corner_normals"]
 #: Accepted ``engine`` names.
 ENGINES = ("auto", "numpy", "trimesh")
 
-_EPS_BARY = 1e-9
+_EPS_BARY = 1e-6  # barycentric slack (float32 arithmetic): no ray slips between faces
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,8 +117,8 @@ class MeshCaster:
         self._v0 = np.ascontiguousarray(tri[:, 0])
         self._e1 = np.ascontiguousarray(tri[:, 1] - tri[:, 0])
         self._e2 = np.ascontiguousarray(tri[:, 2] - tri[:, 0])
-        self._vertices = np.asarray(mesh.vertices, dtype=np.float64)
-        self._faces = np.asarray(mesh.faces, dtype=np.intp)
+        self._tri = tri
+        self._face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
         self._box_lo = tri.min(axis=1)
         self._box_hi = tri.max(axis=1)
         self._corner = corner_normals(mesh, crease)
@@ -136,6 +136,7 @@ class MeshCaster:
         t_max: float | NDArray[np.float64],
         n_hits: int = 1,
         frame2world: NDArray[np.float64] | None = None,
+        front_only: bool = False,
     ) -> Hits:
         """First ``n_hits`` hits with ``0 < t <= t_max`` along each ray.
 
@@ -151,6 +152,9 @@ class MeshCaster:
         frame2world : (4, 4) float, optional
             Frame in which the numpy engine culls faces against the bounding box of the
             ray segments (default: the world axes).
+        front_only : bool
+            The mesh is closed with outward normals and the rays start outside it: the
+            numpy engine may skip faces turned away from all rays (first hits only).
         """
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -161,7 +165,7 @@ class MeshCaster:
         if self.engine == "trimesh":
             t, face = self._cast_trimesh(o, d, tmax, n_hits)
         else:
-            t, face = self._cast_numpy(o, d, tmax, n_hits, frame2world)
+            t, face = self._cast_numpy(o, d, tmax, n_hits, frame2world, front_only and n_hits == 1)
         hit = face >= 0
         fc = np.where(hit, face, 0)
         pts = o[:, None, :] + np.where(hit, t, 0.0)[..., None] * d[:, None, :]
@@ -178,6 +182,7 @@ class MeshCaster:
         tmax: NDArray[np.float64],
         n_hits: int,
         frame2world: NDArray[np.float64] | None,
+        front_only: bool,
     ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
         n = o.shape[0]
         t_out = np.full((n, n_hits), np.inf)
@@ -194,19 +199,34 @@ class MeshCaster:
         keep = np.flatnonzero(np.all((self._box_hi >= wlo) & (self._box_lo <= whi), axis=1))
         if keep.size == 0:
             return t_out, f_out
-        v = self._vertices @ rot
-        for k in range(3):
-            vk = v[:, k][self._faces[keep]]
-            keep = keep[(vk.max(axis=1) >= lo[k]) & (vk.min(axis=1) <= hi[k])]
-            if keep.size == 0:
-                return t_out, f_out
-        v0, e1, e2 = self._v0[keep], self._e1[keep], self._e2[keep]
+        if front_only:
+            # closed mesh, rays from outside: the first hit is on a face turned towards the
+            # ray; drop faces turned away from every ray of the bundle
+            dm = d.mean(axis=0)
+            dm /= np.linalg.norm(dm)
+            spread = float(np.sqrt(np.clip(1.0 - (d @ dm).min() ** 2, 0.0, 1.0)))
+            keep = keep[self._face_normals[keep] @ dm <= spread + 1e-3]
+        tri = self._tri[keep] @ rot  # (m, 3, 3) vertices in the cull frame
+        inside = np.all((tri.max(axis=1) >= lo) & (tri.min(axis=1) <= hi), axis=1)
+        keep = keep[inside]
+        if keep.size == 0:
+            return t_out, f_out
+        # float32 relative to the bundle's mean origin (tens of cm: ~10 nm resolution)
+        ref = o.mean(axis=0)
+        f32 = np.float32
+        o32, d32 = (o - ref).astype(f32), d.astype(f32)
+        v0, e1, e2 = (
+            (self._v0[keep] - ref).astype(f32),
+            self._e1[keep].astype(f32),
+            self._e2[keep].astype(f32),
+        )
+        tm32 = tmax.astype(f32)
         # Chunk the faces to bound the (rays x faces) temporaries.
         step = max(1, 400_000 // n)
         ts, fs = [], []
         for s in range(0, keep.size, step):
             sl = slice(s, s + step)
-            tt = _moller_trumbore(o, d, v0[sl], e1[sl], e2[sl], tmax)
+            tt = _moller_trumbore(o32, d32, v0[sl], e1[sl], e2[sl], tm32)
             t_k, i_k = _smallest(tt, n_hits)
             ts.append(t_k)
             fs.append(keep[sl][i_k])
@@ -215,9 +235,22 @@ class MeshCaster:
         t_k, i_k = _smallest(t_all, n_hits)
         f_k = np.take_along_axis(f_all, i_k, axis=1)
         m = t_k.shape[1]
-        t_out[:, :m] = t_k
         f_out[:, :m] = np.where(np.isfinite(t_k), f_k, -1)
+        t_out[:, :m] = self._refine(o, d, f_out[:, :m], t_k)
         return t_out, f_out
+
+    def _refine(
+        self, o: NDArray[np.float64], d: NDArray[np.float64], face: NDArray[np.intp], t: NDArray
+    ) -> NDArray[np.float64]:
+        """Distances of the found hits recomputed in float64 (ray-plane intersection)."""
+        hit = face >= 0
+        fc = np.where(hit, face, 0)
+        n = self._face_normals[fc]  # (n, k, 3)
+        num = np.einsum("nki,nki->nk", self._v0[fc] - o[:, None, :], n)
+        den = np.einsum("nki,ni->nk", n, d)
+        ok = hit & (np.abs(den) > 1e-12)
+        t64 = np.where(ok, num / np.where(ok, den, 1.0), t.astype(np.float64))
+        return np.where(hit, t64, np.inf)
 
     def _cast_trimesh(
         self, o: NDArray[np.float64], d: NDArray[np.float64], tmax: NDArray[np.float64], n_hits: int
@@ -269,7 +302,7 @@ class MeshCaster:
         return nrm
 
 
-def _smallest(t: NDArray[np.float64], k: int) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+def _smallest(t: NDArray[np.floating], k: int) -> tuple[NDArray[np.floating], NDArray[np.intp]]:
     """The ``k`` smallest values of each row, sorted, and their column indices."""
     k = min(k, t.shape[1])
     if k == 1:
@@ -281,13 +314,13 @@ def _smallest(t: NDArray[np.float64], k: int) -> tuple[NDArray[np.float64], NDAr
 
 
 def _moller_trumbore(
-    o: NDArray[np.float64],
-    d: NDArray[np.float64],
-    v0: NDArray[np.float64],
-    e1: NDArray[np.float64],
-    e2: NDArray[np.float64],
-    tmax: NDArray[np.float64],
-) -> NDArray[np.float64]:
+    o: NDArray[np.floating],
+    d: NDArray[np.floating],
+    v0: NDArray[np.floating],
+    e1: NDArray[np.floating],
+    e2: NDArray[np.floating],
+    tmax: NDArray[np.floating],
+) -> NDArray[np.floating]:
     """Ray-triangle distances for all (ray, face) pairs, ``inf`` where there is no hit.
 
     Returns
@@ -302,8 +335,8 @@ def _moller_trumbore(
     py = dz * e2x - dx * e2z
     pz = dx * e2y - dy * e2x
     det = e1x * px + e1y * py + e1z * pz
-    ok = np.abs(det) > 1e-18
-    inv = 1.0 / np.where(ok, det, 1.0)
+    ok = np.abs(det) > 1e-24
+    inv = np.reciprocal(np.where(ok, det, det.dtype.type(1.0)))
     tx = o[:, 0, None] - v0[None, :, 0]
     ty = o[:, 1, None] - v0[None, :, 1]
     tz = o[:, 2, None] - v0[None, :, 2]
@@ -315,4 +348,4 @@ def _moller_trumbore(
     t = (e2x * qx + e2y * qy + e2z * qz) * inv
     ok &= (u >= -_EPS_BARY) & (v >= -_EPS_BARY) & (u + v <= 1.0 + _EPS_BARY)
     ok &= (t > 0.0) & (t <= tmax[:, None])
-    return np.where(ok, t, np.inf)
+    return np.where(ok, t, det.dtype.type(np.inf))

@@ -207,7 +207,7 @@ class UltrasoundSimulator:
         self._tissue_scale = math.sqrt(ref / (ax_energy * self._lat_energy[i_f]))
         # speckle
         cell = cfg.speckle_cell or float(np.clip(line_sp[i_f], self.spacing, 3.0 * self.spacing))
-        self.speckle = ScattererField(self.seed, cell)
+        self.speckle = ScattererField(self.seed, cell, table_bits=16)
         self._patches = ScattererField(self.seed + 7919, 3e-3, table_bits=12)
         self._undulation = ScattererField(self.seed + 104729, 2e-3, table_bits=12)
         # gains
@@ -233,15 +233,17 @@ class UltrasoundSimulator:
         # depths (mean spacing 1.2 mm), tissue-fixed through the rest depth
         srng = np.random.default_rng([self.seed, 3])
         zmax = float(scene.tissue.max_depth) + self.depth + 0.02
-        nz = int(zmax / self.spacing) + 2
-        zz = np.arange(nz) * self.spacing
+        self._septa_dz = max(self.spacing, zmax / 30000.0)  # cv2.remap wants < 32767 columns
+        nz = int(zmax / self._septa_dz) + 2
+        zz = np.arange(nz) * self._septa_dz
         prof = np.zeros(nz)
         for zc in np.cumsum(srng.exponential(1.2e-3, int(zmax / 1.2e-3 * 2) + 8)):
             if zc > zmax:
                 break
             sel = np.abs(zz - zc) < 0.3e-3
             prof[sel] += srng.uniform(0.3, 1.0) * np.exp(-0.5 * ((zz[sel] - zc) / 90e-6) ** 2)
-        self._septa = np.minimum(prof, 1.0).astype(np.float32)
+        # a two-row image: a linear lookup table for cv2.remap
+        self._septa = np.repeat(np.minimum(prof, 1.0)[None, :], 2, axis=0).astype(np.float32)
         # cortical echo tail: causal kernel delta + level exp(-m ds / tail)
         if cfg.bone_tail > 0 and cfg.bone_tail_level > 0:
             m = np.arange(1, max(2, int(math.ceil(3.0 * cfg.bone_tail / self.spacing))) + 1)
@@ -253,7 +255,7 @@ class UltrasoundSimulator:
         self._tail = tail[::-1].astype(np.float32)[:, None]  # correlation kernel, anchor last
         # two-way amplitude attenuation per sample (nepers, <= 0); index K: no tissue
         att_db = np.array([2.0 * a.attenuation * f_mhz * 100.0 for a in ac] + [0.0])
-        self._att_np32 = (-att_db * self.spacing * math.log(10.0) / 20.0).astype(np.float32)
+        self._att_np_per_m = (-att_db[:-1] * math.log(10.0) / 20.0).astype(np.float32)
         self._impedance = np.array([a.impedance for a in ac])
         self._max_depth = float(scene.tissue.max_depth)
         # meshes (rest frame) and their intersectors
@@ -346,7 +348,7 @@ class UltrasoundSimulator:
         so = b.sub_origins.reshape(-1, 3) @ rot.T + org
         sd = b.sub_directions.reshape(-1, 3) @ rot.T
         if self._bones is not None:
-            bh = self._bones.cast(so, sd, 1.2 * depth, n_hits=1, frame2world=rest)
+            bh = self._bones.cast(so, sd, 1.2 * depth, n_hits=1, frame2world=rest, front_only=True)
             pts = bh.points[:, 0].reshape(n_lines, n_sub, 3)
             nrm = bh.normals[:, 0].reshape(n_lines, n_sub, 3)
             hit = (bh.face[:, 0] >= 0).reshape(n_lines, n_sub)
@@ -422,37 +424,10 @@ class UltrasoundSimulator:
         self, pts: NDArray[np.float64], nrm: NDArray[np.float64], rms: float
     ) -> NDArray[np.float64]:
         """Normals tilted by a smooth tissue-fixed random field of RMS angle ``rms``."""
-        v = np.stack([self._undulation.smooth(pts, salt=k) for k in range(3)], axis=-1)
+        v = self._undulation.smooth(pts, fields=3)
         v -= np.einsum("...i,...i->...", v, nrm)[..., None] * nrm
         out = nrm + (rms / math.sqrt(2.0)) * v  # two tangential components
         return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-    def _septa_gain(self, geo: _Trace, lay: _Layout) -> NDArray[np.float32]:
-        """``1 + striation_k septa(z) patch(p)``: bright septa parallel to the skin.
-
-        ``z`` is the rest depth below the skin; ``patch`` in [0, 1] is a coarse (3 mm)
-        tissue-fixed random field that breaks the septa into segments.
-        """
-        s_entry = np.where(np.isfinite(geo.s_entry), geo.s_entry, 0.0)
-        z = (lay.s_rest - s_entry.astype(np.float32)[None, :]) * geo.cos_beta.astype(np.float32)[
-            None, :
-        ]
-        idx = np.clip(
-            (z * np.float32(1.0 / self.spacing)).astype(np.intp), 0, self._septa.shape[0] - 1
-        )
-        septa = self._septa[idx]
-        # coarse patches on a sub-sampled grid, linearly interpolated
-        sub = lay.s_rest[::16, ::8]
-        o, d = geo.o[::8], geo.d[::8]
-        pts = o[None, :, :] + sub[..., None].astype(np.float64) * d[None, :, :]
-        patch: F32 = np.abs(self._patches.sample(pts)).astype(np.float32)
-        size = (septa.shape[1], septa.shape[0])
-        patch = cv2.resize(patch, size, interpolation=cv2.INTER_LINEAR)  # type: ignore[assignment]
-        gain = self._per_layer(self._striation32, lay)
-        gain *= septa
-        gain *= np.clip(patch - 0.3, 0.0, 1.0)
-        gain += 1.0
-        return gain
 
     def _per_layer(self, values: NDArray[np.float32], lay: _Layout) -> NDArray[np.float32]:
         """A per-layer constant at every sample (0 where there is no tissue), (n, L) float32."""
@@ -467,6 +442,44 @@ class UltrasoundSimulator:
         b = lay.bounds[1:-1]  # inner boundaries (K - 1, L)
         return (np.where(np.isfinite(s), s, 0.0)[None, :] >= b).sum(axis=0).astype(np.intp)
 
+    def _septa_gain(self, geo: _Trace, lay: _Layout) -> F32:
+        """``1 + striation_k septa(z) patch(p)``: bright septa parallel to the skin.
+
+        ``z`` is the rest depth below the skin; ``patch`` in [0, 1] is a coarse (3 mm)
+        tissue-fixed random field that breaks the septa into segments.
+        """
+        s_entry = np.where(np.isfinite(geo.s_entry), geo.s_entry, 0.0)
+        scale = (geo.cos_beta / self._septa_dz).astype(np.float32)[None, :]
+        idx = lay.s_rest - s_entry.astype(np.float32)[None, :]
+        idx *= scale  # rest depth below the skin, in table samples
+        zeros = np.zeros_like(idx)
+        septa = cv2.remap(self._septa, idx, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        # coarse patches on a sub-sampled grid, linearly interpolated
+        sub = lay.s_rest[::16, ::8]
+        o, d = geo.o[::8], geo.d[::8]
+        pts = o[None, :, :] + sub[..., None].astype(np.float64) * d[None, :, :]
+        patch = np.clip(np.abs(self._patches.sample(pts)) - 0.3, 0.0, 1.0).astype(np.float32)
+        size = (idx.shape[1], idx.shape[0])
+        gain: F32 = np.asarray(cv2.resize(patch, size, interpolation=cv2.INTER_LINEAR), np.float32)
+        gain *= septa
+        gain *= self._per_layer(self._striation32, lay)
+        gain += np.float32(1.0)
+        return gain
+
+    def _attenuation(self, lay: _Layout, s: F32 | F64) -> F32 | F64:
+        """Two-way attenuation at depths ``s`` along each line, nepers (<= 0).
+
+        ``-sum_k alpha_k |[b_k, b_k+1] cap [0, s]|`` for the piecewise-constant layer
+        attenuations (the deepest layer continues below the stack); ``s`` broadcasts
+        against ``(L,)``.
+        """
+        a = self._att_np_per_m
+        b = lay.bounds.astype(s.dtype)
+        out = a[0] * np.maximum(s - b[0], 0.0)
+        for k in range(1, a.shape[0]):
+            out += (a[k] - a[k - 1]) * np.maximum(s - b[k], 0.0)
+        return out
+
     def _echo_map(self, geo: _Trace) -> NDArray[np.complex64]:
         """Complex reflectivity map (depth samples x lines) convolved with the PSF."""
         cfg, b = self.config, self.beams
@@ -478,16 +491,24 @@ class UltrasoundSimulator:
         s_b = geo.s_bone
         w = b.sub_weights
         s32 = self._s32[:, None]
-        hit_any = np.any(geo.bone_hit, axis=1)
         shadow = np.ones((n, n_lines), dtype=np.float32)
-        if np.any(hit_any):
+        if np.any(geo.bone_hit):
+            fin = s_b[np.isfinite(s_b)]
+            lo = int(np.clip(fin.min() / self.spacing - 1, 0, n))
+            hi = int(np.clip(fin.max() / self.spacing + 1, lo, n))
+            band = shadow[lo:hi]
             for j in range(b.sub_rays):
-                shadow -= np.float32(w[j]) * (s32 >= s_b[:, j][None, :].astype(np.float32))
-        # tissue scatterers at their rest positions, scaled by echogenicity and shadow
-        amp = self._per_layer(self._echo_amp32, lay)
+                band -= np.float32(w[j]) * (s32[lo:hi] >= s_b[:, j][None, :].astype(np.float32))
+            shadow[hi:] = (1.0 - (w[None, :] * np.isfinite(s_b)).sum(axis=1))[None, :]
+        # tissue scatterers at their rest positions: echogenicity, septa, shadow and the
+        # two-way attenuation down to each sample
+        amp = self._per_layer(self._echo_amp32 * np.float32(self._tissue_scale), lay)
         amp *= shadow
         if np.any(self._striation32 > 0):
             amp *= self._septa_gain(geo, lay)
+        att = self._attenuation(lay, s32)
+        np.exp(att, out=att)
+        amp *= att
         cmap = self.speckle.sample_lines(o, d, lay.s_rest)
         cmap *= amp
         # layer interfaces (fascia): specular echo off planes parallel to the skin
@@ -517,7 +538,8 @@ class UltrasoundSimulator:
                 cfg.interface_facet_slope,
             )
             ai = np.sqrt(r_int * echo.specular) * _shadow_at(shadow, sk, self.spacing)
-            self._deposit(cmap, sk, (ai / self._tissue_scale).astype(np.complex64), ok)
+            ai *= np.exp(self._attenuation(lay, sk))
+            self._deposit(cmap, sk, ai.astype(np.complex64), ok)
         # bone: specular + diffuse per elevation sub-ray
         hit = geo.bone_hit
         if np.any(hit):
@@ -545,28 +567,14 @@ class UltrasoundSimulator:
             a: NDArray[np.complex128] = w[None, :] * (
                 np.sqrt(r_b[:, None] * echo.specular) + np.sqrt(r_b[:, None] * echo.diffuse) * g
             )
-            inten = (w[None, :] * r_b[:, None] * (echo.specular + echo.diffuse) * hit).sum(axis=1)
-            geo.bone_intensity = inten
+            geo.bone_intensity = (
+                w[None, :] * r_b[:, None] * (echo.specular + echo.diffuse) * hit
+            ).sum(axis=1)
             geo.bone_above = above
             ok = hit & coupled[:, None]
-            bmap = np.zeros_like(cmap)
-            for j in range(b.sub_rays):
-                self._deposit(
-                    bmap, s_b[:, j], (a[:, j] / self._tissue_scale).astype(np.complex64), ok[:, j]
-                )
-            if self._tail.shape[0] > 1:
-                m = self._tail.shape[0] - 1
-                bre = bmap.view(np.float32).reshape(n, n_lines, 2)
-                bre = cv2.filter2D(  # type: ignore[assignment]
-                    bre, -1, self._tail, anchor=(0, m), borderType=cv2.BORDER_CONSTANT
-                )
-                bmap = np.ascontiguousarray(bre).view(np.complex64).reshape(n, n_lines)
-            cmap += bmap
-        # two-way attenuation accumulated through the layers, then the overall scale
-        att = np.cumsum(self._per_layer(self._att_np32, lay), axis=0)
-        np.exp(att, out=att)
-        cmap *= att
-        cmap *= np.float32(self._tissue_scale)
+            s_fin = np.where(ok, s_b, 0.0)
+            a *= np.exp(self._attenuation(lay, s_fin.T)).T
+            self._deposit_bone(cmap, s_b, a.astype(np.complex64), ok)
         # PSF: axial envelope, then the depth-dependent lateral profile
         re = cmap.view(np.float32).reshape(n, n_lines, 2)
         re = cv2.filter2D(re, -1, self._axial[:, None], borderType=cv2.BORDER_CONSTANT)  # type: ignore[assignment]
@@ -574,6 +582,25 @@ class UltrasoundSimulator:
         for i0, i1, kern in self._lateral_bands:
             out[i0:i1] = cv2.filter2D(re[i0:i1], -1, kern, borderType=cv2.BORDER_CONSTANT)
         return out.view(np.complex64).reshape(n, n_lines)
+
+    def _deposit_bone(
+        self, cmap: NDArray[np.complex64], s: F64, a: NDArray[np.complex64], ok: NDArray[np.bool_]
+    ) -> None:
+        """Bone echoes of all sub-rays plus the cortical tail, added into ``cmap``."""
+        if not np.any(ok):
+            return
+        m = self._tail.shape[0] - 1
+        rows = (s[ok] / self.spacing - 0.5).astype(np.intp)
+        lo = max(int(rows.min()) - 1, 0)
+        hi = min(int(rows.max()) + m + 3, self.samples)
+        band = np.zeros((hi - lo, cmap.shape[1]), dtype=np.complex64)
+        for j in range(s.shape[1]):
+            self._deposit(band, s[:, j] - lo * self.spacing, a[:, j], ok[:, j])
+        if m > 0:
+            br = band.view(np.float32).reshape(hi - lo, cmap.shape[1], 2)
+            br = cv2.filter2D(br, -1, self._tail, anchor=(0, m), borderType=cv2.BORDER_CONSTANT)  # type: ignore[assignment]
+            band = np.ascontiguousarray(br).view(np.complex64).reshape(hi - lo, cmap.shape[1])
+        cmap[lo:hi] += band
 
     def _deposit(
         self,
@@ -589,7 +616,7 @@ class UltrasoundSimulator:
         x = s[cols] / self.spacing - 0.5
         i0 = np.floor(x).astype(np.intp)
         f = (x - i0).astype(np.float32)
-        n = self.samples
+        n = cmap.shape[0]
         for idx, wgt in ((i0, 1.0 - f), (i0 + 1, f)):
             good = (idx >= 0) & (idx < n)
             np.add.at(cmap, (idx[good], cols[good]), a[cols[good]] * wgt[good])

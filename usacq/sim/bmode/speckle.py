@@ -139,27 +139,28 @@ class ScattererField:
         h = _mix(q[0], q[1], q[2], self._salted(0))
         return self.table[h & self._mask]
 
-    def smooth(self, points: NDArray[np.float64], salt: int = 0) -> NDArray[np.float64]:
-        """A smooth real Gaussian field (unit variance, correlation length ~ ``cell``).
+    def smooth(self, points: NDArray[np.float64], fields: int = 1) -> NDArray[np.float64]:
+        """Smooth real Gaussian fields (unit variance, correlation length ~ ``cell``).
 
-        Trilinear interpolation of the real parts of the cell amplitudes (scaled to unit
-        variance) at the cell corners.
+        Trilinear interpolation of unit-variance table values hashed at the cell corners.
 
         Parameters
         ----------
         points : (..., 3) float, m
-        salt : int
+        fields : int
+            Number of independent fields.
 
         Returns
         -------
-        (...) float
+        (..., fields) float
         """
         p = np.asarray(points, dtype=np.float64) * self._inv - 0.5
         base = np.floor(p)
         f = p - base
         q = base.astype(np.int32)
-        salted = self._salted(salt)
-        out = np.zeros(p.shape[:-1])
+        salted = self._salted(1)
+        step = np.uint32(0x3C6EF372)
+        out = np.zeros((*p.shape[:-1], fields))
         for dx in (0, 1):
             wx = f[..., 0] if dx else 1.0 - f[..., 0]
             for dy in (0, 1):
@@ -167,7 +168,9 @@ class ScattererField:
                 for dz in (0, 1):
                     wz = f[..., 2] if dz else 1.0 - f[..., 2]
                     h = _mix(q[..., 0] + dx, q[..., 1] + dy, q[..., 2] + dz, salted)
-                    out += wx * wy * wz * self.table[h & self._mask].real
-        # trilinear interpolation of unit-variance (after x sqrt 2) corners lowers the
-        # variance by (2/3)^3 on average; rescale to unit variance
-        return out * math.sqrt(2.0) / (2.0 / 3.0) ** 1.5
+                    w = wx * wy * wz
+                    for k in range(fields):
+                        out[..., k] += w * self.table[(h + step * np.uint32(k)) & self._mask].real
+        # corners are unit variance after x sqrt 2; trilinear weights lower the variance
+        # by (2/3)^3 on average: rescale to unit variance
+        return out * (math.sqrt(2.0) / (2.0 / 3.0) ** 1.5)
