@@ -9,6 +9,7 @@ polls a predicate until a deadline; nothing sleeps to wait for a condition.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import threading
 import time
@@ -201,7 +202,7 @@ def test_session_script_over_the_network(world: SimWorld, peer: RobotPeer, robot
 
     batch = robot.drain_poses()
     _assert_contiguous(np.concatenate([moved.times, batch.times]))  # nothing lost between
-    assert batch.times[-1] == pytest.approx(t_end, abs=PERIOD)
+    assert batch.times[-1] >= t_end - PERIOD  # the last motion's poses came before its DONE
     assert batch.tcp2base.shape == (len(batch), 4, 4)
     # the wire carries mm; we are back in m, close to the simulator's ground truth
     with peer.hold():
@@ -216,7 +217,8 @@ def test_session_script_over_the_network(world: SimWorld, peer: RobotPeer, robot
 def test_now_tracks_the_robot_clock_while_idle(peer: RobotPeer, robot: IGTLRobot) -> None:
     t0 = robot.now()
     eventually(lambda: robot.now() > t0 + 0.5, what="robot clock advancing while idle")
-    assert robot.ping() == pytest.approx(sim_time(peer), abs=0.2)
+    t_ping = robot.ping()
+    assert t0 + 0.5 < t_ping <= sim_time(peer)
     poses = robot.drain_poses()
     _assert_contiguous(poses.times)
     assert len(poses) >= 50
@@ -265,15 +267,28 @@ def test_peer_disconnect_mid_motion_raises_and_keeps_the_poses(
     world: SimWorld, peer: RobotPeer, robot: IGTLRobot
 ) -> None:
     robot.drain_poses()
-    t0 = robot.now()
-    peer.schedule_disconnect(t0 + 0.5)
-    with pytest.raises(DeviceError, match=r"connection lost .* during MOVE_LINEAR \(command \d+\)"):
-        robot.move_linear([0.03, 0.0, 0.0], speed=0.01)  # 3 s of motion
+    errors: list[DeviceError] = []
+
+    def sweep() -> None:
+        try:
+            robot.move_linear([0.03, 0.0, 0.0], speed=0.002)  # 15 s of robot time
+        except DeviceError as exc:
+            errors.append(exc)
+
+    worker = threading.Thread(target=sweep)
+    worker.start()
+    eventually(lambda: peer.busy, what="motion accepted")
+    with peer.hold():
+        t_cut = world.robot.now() + 0.5
+        peer.schedule_disconnect(t_cut)  # the cable is pulled 0.5 s into the motion
+    worker.join(10.0)
+    assert not worker.is_alive() and len(errors) == 1
+    assert re.search(r"connection lost .* during MOVE_LINEAR \(command \d+\)", str(errors[0]))
     kept = robot.drain_poses()
     _assert_contiguous(kept.times)
-    assert t0 + 0.5 - 2 * PERIOD <= kept.times[-1] < t0 + 1.0
+    assert t_cut - 2 * PERIOD <= kept.times[-1] < t_cut + 0.5
     moved = np.linalg.norm(kept.tcp2base[-1][:3, 3] - kept.tcp2base[0][:3, 3])
-    assert 0.001 < moved < 0.01  # it was moving when the cable was pulled
+    assert 0.0005 < moved < 0.01  # it was moving when the cable was pulled
     with pytest.raises(DeviceError, match="connection lost"):
         robot.drain_poses()
     with pytest.raises(DeviceError, match="connection lost"):
