@@ -452,6 +452,7 @@ class IGTLRobot:
         except Exception as exc:  # a bug here must end the link loudly
             logger.exception("IGTL robot %s: receive loop failed", self.address)
             reason = f"receive loop failed: {exc!r}"
+            self._client.close(0.0)  # nobody reads any more: end the link (the robot stops)
         with self._cond:
             if self._lost is None:
                 self._lost = "closed" if self._closing else f"connection lost ({reason})"
