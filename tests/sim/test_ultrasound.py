@@ -96,6 +96,13 @@ def bone_line_contrast(frame) -> float:
     return float(np.mean(out))
 
 
+def bone_line_intensity(frame, dynamic_range: float = 60.0) -> float:
+    """Mean display intensity (grey mapped back to linear power) in the full-bone band."""
+    m = frame.full_bone_mask & frame.coupled[None, :]
+    grey = frame.image[m].astype(np.float64)
+    return float(np.mean(10.0 ** ((grey * dynamic_range / 255.0 - dynamic_range) / 10.0)))
+
+
 # ---------------------------------------------------------------- geometry
 
 
@@ -244,40 +251,44 @@ def test_surface_echo_mirror_geometry_and_aperture_law():
     assert rough.diffuse[0] < 0.05 * rough.specular[0]
 
 
-def brightness_curve(scene, sim, mode, point=None, indentation=0.003):
-    return np.array(
-        [
-            bone_line_contrast(
-                sim.frame(contact_pose(scene, indentation, point=point, **{mode: math.radians(a)}))
-            )
-            for a in TILTS
-        ]
-    )
+def brightness_curve(scene, sim, mode, metric, point=None, indentation=0.003):
+    frames = [
+        sim.frame(contact_pose(scene, indentation, point=point, **{mode: math.radians(a)}))
+        for a in TILTS
+    ]
+    return np.array([metric(f) for f in frames])
 
 
 def test_bone_brightness_falls_with_tilt_much_faster_than_cos_on_a_flat_bone(plate):
     scene, sim = plate
-    out_p = brightness_curve(scene, sim, "out_of_plane")
-    in_p = brightness_curve(scene, sim, "in_plane")
-    rel_out, rel_in = out_p / out_p[0], in_p / in_p[0]
     cos = np.cos(np.radians(TILTS))
-    assert rel_out[3] < 0.5 and rel_out[4] < 0.5  # > 50 % lost by 15 deg out of plane
-    assert rel_in[4] < 0.6  # in plane as well by 20 deg
-    assert np.all(rel_out[2:] < cos[2:] - 0.25) and rel_in[4] < cos[4] - 0.25
-    assert np.all(rel_out[1:4] < rel_in[1:4])  # out-of-plane tilt kills the echo fastest
-    # monotone within the speckle scatter
-    assert np.all(np.diff(rel_out[:4]) < 0.05) and np.all(np.diff(rel_in) < 0.05)
+    curves = {}
+    for mode in ("out_of_plane", "in_plane"):
+        lin = brightness_curve(scene, sim, mode, bone_line_intensity)
+        grey = brightness_curve(scene, sim, mode, bone_line_contrast)
+        curves[mode] = (lin / lin[0], grey / grey[0])
+    (out_lin, out_grey), (in_lin, in_grey) = curves["out_of_plane"], curves["in_plane"]
+    # the cos law (Burger et al. 2013, n = 1) keeps 94 % at 20 deg; the aperture law does not
+    assert out_lin[2] < 0.5 and out_lin[3] < 0.1  # > 50 % lost by 10 deg, > 90 % by 15 deg
+    assert in_lin[3] < 0.5 and in_lin[4] < 0.1
+    assert np.all(out_lin[1:] < cos[1:] - 0.3) and np.all(in_lin[2:] < cos[2:] - 0.3)
+    assert np.all(out_lin[1:] < in_lin[1:])  # out-of-plane tilt kills the echo fastest
+    assert np.all(np.diff(out_lin) < 0) and np.all(np.diff(in_lin) < 0)
+    # on the log-compressed display the bone line is less than half as bright by 20 deg
+    assert out_grey[4] < 0.5 and out_grey[3] < in_grey[3] and np.all(np.diff(out_grey) < 0.05)
 
 
 def test_forearm_bone_line_fades_with_out_of_plane_tilt_at_5_newton(forearm):
     scene, sim, p = forearm
-    # about 3 mm of push at 5 N (scene notes); tilted about the contact point
-    out_p = brightness_curve(scene, sim, "out_of_plane", point=p)
-    in_p = brightness_curve(scene, sim, "in_plane", point=p)
-    assert out_p[0] > 80  # a bright bone line at normal incidence
-    assert out_p[3] < 0.5 * out_p[0]  # > 50 % lost by 15 deg
-    assert np.all(np.diff(out_p) < 5)
-    assert in_p[3] > out_p[3] and in_p[4] < in_p[0]
+    # about 2.5 to 3 mm of push at 5 N (contact model); tilted about the contact point
+    out_grey = brightness_curve(scene, sim, "out_of_plane", bone_line_contrast, point=p)
+    in_grey = brightness_curve(scene, sim, "in_plane", bone_line_contrast, point=p)
+    out_lin = brightness_curve(scene, sim, "out_of_plane", bone_line_intensity, point=p)
+    assert out_grey[0] > 80  # a bright bone line at normal incidence
+    assert out_grey[3] < 0.5 * out_grey[0]  # > 50 % of the grey contrast lost by 15 deg
+    assert out_lin[3] < 0.05 * out_lin[0]  # and > 95 % of the echo power
+    assert np.all(np.diff(out_grey) < 5)
+    assert in_grey[3] > out_grey[3] and in_grey[4] < in_grey[0]
 
 
 def test_shadow_below_bone_is_dark(plate):
@@ -395,9 +406,9 @@ def test_invisible_bone_is_in_the_full_mask_only(plate):
     cfg = BModeConfig(height=128, width=192, lines=96, visibility_db=20.0)
     sim = UltrasoundSimulator(scene, "linear", cfg, seed=3)
     normal = sim.frame(contact_pose(scene, 0.003))
-    tilted = sim.frame(contact_pose(scene, 0.003, out_of_plane=math.radians(15)))
+    tilted = sim.frame(contact_pose(scene, 0.003, out_of_plane=math.radians(20)))
     assert np.isfinite(normal.bone_rows).all() and np.all(normal.bone_contrast_db > 20.0)
-    # at 15 deg out of plane only the diffuse echo is left: below 20 dB over the speckle
+    # at 20 deg out of plane only the diffuse echo is left: below 20 dB over the speckle
     assert not tilted.bone_mask.any() and tilted.g_left is None
     assert np.isfinite(tilted.full_bone_rows).all() and tilted.full_bone_mask.any()
     assert np.all(tilted.bone_contrast_db < 20.0)

@@ -184,7 +184,7 @@ class BModeConfig:
     layers: Mapping[str, LayerAcoustics] = field(default_factory=lambda: DEFAULT_LAYER_ACOUSTICS)
     bone_impedance: float = 7.8e6
     bone_roughness: float = 4e-6
-    bone_facet_slope: float = math.radians(3.0)
+    bone_facet_slope: float = math.radians(5.0)
     interface_facet_slope: float = math.radians(5.0)
     bone_waviness: float = math.radians(2.0)
     bone_tail: float = 0.4e-3
