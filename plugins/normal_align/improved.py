@@ -237,6 +237,24 @@ def _refine_mounting(
 
     x0 = np.concatenate([np.zeros(3), [load.weight_base[2]], load.offset_sensor, np.zeros(3)])
     sol = least_squares(resid, x0, method="lm")
+    # Keep the rotation only where the data show it: its norm must exceed three of
+    # its standard deviations (Jacobian covariance, inflated by 2 for the serial
+    # correlation of vibration and drift); otherwise the nominal mounting stands and
+    # only W_z, the offset and the drift are refitted.
+    sigma2 = float(np.sum(sol.fun**2) / max(1, sol.fun.size - sol.x.size))
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2 * 4.0
+        std = float(np.sqrt(np.trace(cov[:3, :3])))
+    except np.linalg.LinAlgError:
+        std = math.inf
+    if not float(np.linalg.norm(sol.x[:3])) > 3.0 * std:
+
+        def resid_nominal(p: NDArray[np.float64]) -> NDArray[np.float64]:
+            return resid(np.concatenate([np.zeros(3), p]))
+
+        sol_n = least_squares(resid_nominal, x0[3:], method="lm")
+        sol.x = np.concatenate([np.zeros(3), sol_n.x])
+        sol.fun = sol_n.fun
     r_e = Rotation.from_rotvec(sol.x[:3]).as_matrix()
     s2t = np.asarray(sensor2tcp, dtype=np.float64).copy()
     s2t[:3, :3] = s2t[:3, :3] @ r_e

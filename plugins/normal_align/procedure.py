@@ -253,14 +253,20 @@ def calibrate_in_free_air(
     tcp2flange: NDArray[np.float64],
     sensor_clock_offset: float = 0.0,
     method: str = "improved",
-    angle: float = 15 * DEG,
+    angle: float = 20 * DEG,
     angular_velocity: float = 0.2,
 ) -> tuple[Calibration, tuple[RotationRecord, ...]]:
     """Rotate the probe in free air about x and y and identify the load (eq. 16/17).
 
-    The probe must not touch anything. Returns the calibration and the records
+    The probe is first turned to point straight down, rotated by ``+-angle`` about
+    ``x_tcp`` and ``y_tcp``, and turned back.  It must not touch anything.  Returns
+    the calibration and the records
     (kept in every alignment log so that it can be re-estimated offline).
     """
+    start = robot.current_pose()
+    # Point the probe straight down first: the best-conditioned start (gravity along
+    # the probe axis) and the most room in the arm's workspace for the rotations.
+    _rotate_to(robot, aligned_pose(start, np.array([0.0, 0.0, 1.0]))[:3, :3], angular_velocity)
     records = []
     axes: tuple[Literal["x", "y"], ...] = ("x", "y")
     for axis in axes:
@@ -268,6 +274,7 @@ def calibrate_in_free_air(
             record_rotation(robot, sensor, "free_air", axis, -angle, angle, angular_velocity, 0.0)
         )
         robot.rotate(axis, -angle, angular_velocity)  # back to where it started
+    _rotate_to(robot, start[:3, :3], angular_velocity)
     log = AlignmentLog(probe, sensor2tcp, tcp2flange, tuple(records), sensor_clock_offset)
     return calibrate(log, method), tuple(records)
 
