@@ -137,8 +137,7 @@ def bone_metrics(frame: BModeFrame, dr: float) -> dict[str, float]:
     m = frame.full_bone_mask & frame.coupled[None, :]
     cols = np.flatnonzero(m.any(axis=0))
     if cols.size == 0:
-        return {"grey_contrast": 0.0, "display_intensity": 0.0, "echo_intensity": 0.0,
-                "columns": 0}
+        return {"grey_contrast": 0.0, "display_intensity": 0.0, "echo_intensity": 0.0, "columns": 0}
     dy = frame.pixel_spacing[1]
     lo, hi = int(round(4e-3 / dy)), int(round(1e-3 / dy))
     img = frame.image.astype(np.float64)
@@ -194,20 +193,33 @@ def plate_scene() -> Scene:
             "name": "bone_plate",
             "kind": "phantom",
             "placement": {"origin": [0.55, 0.0, 0.10], "yaw_deg": 90.0},
-            "surface": {"type": "tilted_plane", "top": top, "tilt_deg": 0.0,
-                        "size": [0.15, 0.10, 0.05]},
+            "surface": {
+                "type": "tilted_plane",
+                "top": top,
+                "tilt_deg": 0.0,
+                "size": [0.15, 0.10, 0.05],
+            },
             "grid": {"x": [-0.07, 0.07], "y": [-0.045, 0.045], "spacing": 0.001},
-            "tissue": {"max_depth": 0.06, "layers": [
-                {"name": "gel_wax", "thickness": math.inf, "youngs_modulus": 150e3}]},
-            "bones": [{"name": "plate", "type": "box", "center": [0.0, 0.0, top - depth - 0.005],
-                       "extents": [0.12, 0.08, 0.01]}],
+            "tissue": {
+                "max_depth": 0.06,
+                "layers": [{"name": "gel_wax", "thickness": math.inf, "youngs_modulus": 150e3}],
+            },
+            "bones": [
+                {
+                    "name": "plate",
+                    "type": "box",
+                    "center": [0.0, 0.0, top - depth - 0.005],
+                    "extents": [0.12, 0.08, 0.01],
+                }
+            ],
             "contact": {"xy": [0.0, 0.0]},
         }
     )
 
 
-def tilt_curves(scene: Scene, point: np.ndarray | None, force: float | None,
-                indentation: float = 0.003) -> tuple[dict[str, object], dict[str, list]]:
+def tilt_curves(
+    scene: Scene, point: np.ndarray | None, force: float | None, indentation: float = 0.003
+) -> tuple[dict[str, object], dict[str, list]]:
     sim = UltrasoundSimulator(scene, "linear", BModeConfig(), seed=1)
     dr = sim.config.dynamic_range_db
     out: dict[str, object] = {"scene": scene.name, "force_N": force}
@@ -216,6 +228,7 @@ def tilt_curves(scene: Scene, point: np.ndarray | None, force: float | None,
         rows = []
         images[mode] = []
         for a in TILTS:
+
             def pose_fn(d: float, a: float = a, mode: str = mode) -> np.ndarray:
                 return contact_pose(scene, d, point=point, **{mode: math.radians(a)})
 
@@ -242,11 +255,21 @@ def montage(images: dict[str, list], path: Path, spacing: tuple[float, float]) -
         for a, img in zip(TILTS, images[mode], strict=True):
             h, w = img.shape
             scale = spacing[1] / spacing[0]
-            tile = cv2.resize(img, (w // 2, int(round(h * scale / 2))), interpolation=cv2.INTER_AREA)
+            tile = cv2.resize(
+                img, (w // 2, int(round(h * scale / 2))), interpolation=cv2.INTER_AREA
+            )
             tile = cv2.cvtColor(tile, cv2.COLOR_GRAY2BGR)
             label = f"{'out-of-plane' if mode == 'out_of_plane' else 'in-plane'} {a:.0f} deg"
-            cv2.putText(tile, label, (6, tile.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        (80, 220, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                tile,
+                label,
+                (6, tile.shape[0] - 8),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (80, 220, 255),
+                1,
+                cv2.LINE_AA,
+            )
             row.append(tile)
             row.append(np.full((tile.shape[0], 3, 3), 255, np.uint8))
         tiles.append(np.hstack(row[:-1]))
@@ -280,9 +303,14 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
             f"{t['beam_grid'][1]} | {t['ms_per_frame']:.1f} | {t['frames_per_s']:.1f} | "
             f">= 20 ({ok}) | {t['ratio_to_ray_casting']:.2f} | {t['ratio_to_fftconvolve']:.2f} |"
         )
-    lines += ["", "Stage times (ms per frame) and baselines:", "",
-              "| scene | engine | trace | echo map | envelope | display | ground truth |"
-              " ray casting alone | fftconvolve |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Stage times (ms per frame) and baselines:",
+        "",
+        "| scene | engine | trace | echo map | envelope | display | ground truth |"
+        " ray casting alone | fftconvolve |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for t in res["throughput"]:  # type: ignore[attr-defined]
         s, b = t["stage_ms"], t["baseline_ms"]
         lines.append(
@@ -290,17 +318,24 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
             f"{s['envelope']:.1f} | {s['display']:.1f} | {s['ground_truth']:.1f} | "
             f"{b['ray_casting']:.1f} | {b['fftconvolve']:.1f} |"
         )
-    for key, title in (("forearm", "Forearm, linear probe, 5 N over the radius crest"),
-                       ("plate", "Flat bone plate 20 mm deep in gel, 3 mm push")):
+    for key, title in (
+        ("forearm", "Forearm, linear probe, 5 N over the radius crest"),
+        ("plate", "Flat bone plate 20 mm deep in gel, 3 mm push"),
+    ):
         cur = res["tilt"][key]  # type: ignore[index]
-        lines += ["", f"## Bone line vs tilt: {title}", "",
-                  "`grey` = peak grey in the bone band minus the tissue 1-4 mm above; "
-                  "`display` = mean display intensity in the band over the tissue above; "
-                  "`echo` = returned bone echo over the tissue speckle (model, before the image). "
-                  "All relative to 0 deg; `cos` is the n = 1 law.", "",
-                  "| tilt (deg) | push (mm) | out: grey | out: display | out: echo | "
-                  "in: grey | in: display | in: echo | cos |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"## Bone line vs tilt: {title}",
+            "",
+            "`grey` = peak grey in the bone band minus the tissue 1-4 mm above; "
+            "`display` = mean display intensity in the band over the tissue above; "
+            "`echo` = returned bone echo over the tissue speckle (model, before the image). "
+            "All relative to 0 deg; `cos` is the n = 1 law.",
+            "",
+            "| tilt (deg) | push (mm) | out: grey | out: display | out: echo | "
+            "in: grey | in: display | in: echo | cos |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for ro, ri in zip(cur["out_of_plane"], cur["in_plane"], strict=True):
             lines.append(
                 f"| {ro['tilt_deg']:.0f} | {ro['indentation_mm']:.1f} / {ri['indentation_mm']:.1f}"
@@ -309,8 +344,12 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
                 f"{ri['display_intensity_rel']:.3f} | {ri['echo_intensity_rel']:.3f} | "
                 f"{ro['cos_law']:.3f} |"
             )
-    lines += ["", "Montage (forearm; top: out of plane, bottom: in plane; 0, 5, 10, 15, 20 deg): "
-              "`docs/results/bmode_tilt.png`.", ""]
+    lines += [
+        "",
+        "Montage (forearm; top: out of plane, bottom: in plane; 0, 5, 10, 15, 20 deg): "
+        "`docs/results/bmode_tilt.png`.",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -116,6 +116,8 @@ class BModeConfig:
         Time-gain compensation slope per cm of depth (default: compensates the two-way
         attenuation of ``nominal_attenuation`` at the centre frequency).
     nominal_attenuation : float, dB/(cm MHz)
+    tgc_max_db : float
+        Range of the TGC amplifier: the depth gain saturates there.
     transmit_focus : float or None, m
         Default: half the depth.
     transmit_f_number, receive_f_number : float
@@ -174,6 +176,7 @@ class BModeConfig:
     dynamic_range_db: float = 60.0
     tgc_db_per_cm: float | None = None
     nominal_attenuation: float = 0.7
+    tgc_max_db: float = 50.0
     transmit_focus: float | None = None
     transmit_f_number: float = 2.5
     receive_f_number: float = 1.5
@@ -227,6 +230,7 @@ class BModeConfig:
             object.__setattr__(self, key, check_number(getattr(self, key), key))
         for key in (
             "nominal_attenuation",
+            "tgc_max_db",
             "bone_roughness",
             "gel_gap",
             "bone_tail",

@@ -215,7 +215,8 @@ class UltrasoundSimulator:
         tgc = cfg.tgc_db_per_cm
         if tgc is None:
             tgc = 2.0 * cfg.nominal_attenuation * f_mhz
-        self._tgc = (10.0 ** ((tgc * s * 100.0 + cfg.gain_db) / 20.0)).astype(np.float32)
+        tgc_db = np.minimum(tgc * s * 100.0, cfg.tgc_max_db)
+        self._tgc = (10.0 ** ((tgc_db + cfg.gain_db) / 20.0)).astype(np.float32)
         noise_sd = math.sqrt(10.0 ** (cfg.noise_db / 10.0) * 0.5)
         rng = np.random.default_rng([self.seed, 2])
         g = rng.standard_normal((2, self.samples + 64, lines + 64), dtype=np.float32)
