@@ -60,3 +60,14 @@ def test_file_errors(tmp_path):
     good = tmp_path / "ok.toml"
     good.write_text('[sweep]\nlength_mm = 30\n[sim]\nscene = "leg"\n')
     assert load_config(good).sim.scene == "leg"
+
+
+def test_image_calibration_in_mm():
+    row = [1, 0, 0, -19, 0, 1, 0, 2, 0, 0, 1, 0, 0, 0, 0, 1]
+    cfg = parse_config({"image_calibration": {"image2probe_mm": row}})
+    assert cfg.image_calibration is not None
+    assert cfg.image_calibration[0, 3] == pytest.approx(-0.019)
+    with pytest.raises(ConfigError, match="image2probe_mm: expected 16 numbers"):
+        parse_config({"image_calibration": {"image2probe_mm": [1, 2, 3]}})
+    with pytest.raises(ConfigError, match="not orthonormal"):
+        parse_config({"image_calibration": {"image2probe_mm": [2] + row[1:]}})

@@ -26,6 +26,9 @@ Example (``docs/acquisition.md`` has the full reference)::
     frame_rate_hz = 20.0
     temporal_calibration_s = 0.0      # robot_time = image_time + offset
 
+    [image_calibration]               # when the source sends images without a probe pose
+    image2probe_mm = [1, 0, 0, -19, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]   # 4x4 row by row
+
     [sim]
     scene = "forearm"
     seed = 0
@@ -56,6 +59,11 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from usacq.geometry import as_transform
 
 __all__ = [
     "ConfigError",
@@ -195,6 +203,7 @@ class SessionConfig:
     sweep: SweepConfig = field(default_factory=SweepConfig)
     plugins_enabled: tuple[str, ...] | None = None
     plugin_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    image_calibration: NDArray[np.float64] | None = None
     source: str = "<defaults>"
 
 
@@ -255,6 +264,25 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         w.string("direction", "y", ("x", "y")),
     )
     w.finish()
+    c = table("image_calibration")
+    calibration = None
+    raw = c._get("image2probe_mm", None)
+    if raw is not None:
+        arr = np.asarray(raw, dtype=object)
+        if arr.shape != (16,) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in arr
+        ):
+            raise ConfigError(
+                f"{source}: image_calibration.image2probe_mm: expected 16 numbers (4x4 row by "
+                f"row, mm), got {raw!r}"
+            )
+        mat = np.asarray(raw, dtype=np.float64).reshape(4, 4)
+        mat[:3, 3] /= 1000.0
+        try:
+            calibration = as_transform(mat, "image_calibration.image2probe_mm")
+        except ValueError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+    c.finish()
     g = table("plugins")
     enabled = g._get("enabled", None)
     if enabled is not None and (
@@ -280,6 +308,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         sweep=sweep,
         plugins_enabled=tuple(enabled) if enabled is not None else None,
         plugin_settings=settings,
+        image_calibration=calibration,
         source=source,
     )
 

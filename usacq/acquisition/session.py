@@ -49,7 +49,7 @@ from usacq.devices.base import (
     Robot,
     WrenchBatch,
 )
-from usacq.geometry import PoseTrajectory
+from usacq.geometry import PoseTrajectory, invert_transform
 from usacq.io.alignment_log import ProbeGeometry
 from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
@@ -418,7 +418,19 @@ class _Recorder:
         if w is not None and len(w) >= 2:
             ts = w.times + self.cfg.force_sensor.clock_offset
             fields["SensorWrench"] = [float(np.interp(t, ts, w.wrench[:, k])) for k in range(6)]
-        image2probe = frame.image2probe if frame.image2probe is not None else np.eye(4)
+        if frame.image2probe is not None:
+            image2probe = frame.image2probe
+        elif "image2reference" in frame.extras:
+            # The source placed the image in Reference (= the robot base here): the
+            # calibration at this frame is the probe pose undone.
+            image2probe = invert_transform(tcp2base) @ np.asarray(frame.extras["image2reference"])
+        elif self.cfg.image_calibration is not None:
+            image2probe = self.cfg.image_calibration
+        else:
+            raise DeviceError(
+                f"frame {frame.frame_number} from {frame.device!r} carries no image pose and "
+                "the configuration has no [image_calibration]"
+            )
         tracked = TrackedFrame(
             image=frame.image,
             timestamp=t,
