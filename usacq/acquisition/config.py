@@ -82,7 +82,17 @@ class ConfigError(ValueError):
     """Invalid configuration; the message names the file and the key."""
 
 
-_SECTIONS = {"session", "probe", "robot", "force_sensor", "image_source", "sim", "sweep", "plugins"}
+_SECTIONS = {
+    "session",
+    "probe",
+    "robot",
+    "force_sensor",
+    "image_source",
+    "image_calibration",
+    "sim",
+    "sweep",
+    "plugins",
+}
 
 
 class _Table:
