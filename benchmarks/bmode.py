@@ -115,7 +115,8 @@ def throughput(scene: Scene, probe: str, frames: int, engine: str) -> dict[str, 
     return {
         "scene": scene.name,
         "probe": probe,
-        "engine": sim._skin.engine,
+        "engine": sim._skin.engine
+        + ("+embree" if sim._skin.engine == "trimesh" and trimesh.ray.has_embree else ""),
         "image": [cfg.height, cfg.width],
         "beam_grid": [n, lines],
         "elevation_rays": cfg.elevation_rays,
@@ -218,19 +219,25 @@ def plate_scene() -> Scene:
 
 
 def tilt_curves(
-    scene: Scene, point: np.ndarray | None, force: float | None, indentation: float = 0.003
+    scene: Scene,
+    point: np.ndarray | None,
+    force: float | None,
+    indentation: float = 0.003,
+    heading: float | None = None,
+    modes: tuple[str, ...] = ("out_of_plane", "in_plane"),
 ) -> tuple[dict[str, object], dict[str, list]]:
     sim = UltrasoundSimulator(scene, "linear", BModeConfig(), seed=1)
     dr = sim.config.dynamic_range_db
     out: dict[str, object] = {"scene": scene.name, "force_N": force}
     images: dict[str, list] = {}
-    for mode in ("out_of_plane", "in_plane"):
+    for mode in modes:
         rows = []
         images[mode] = []
         for a in TILTS:
 
             def pose_fn(d: float, a: float = a, mode: str = mode) -> np.ndarray:
-                return contact_pose(scene, d, point=point, **{mode: math.radians(a)})
+                tilt = {mode: math.radians(a)}
+                return contact_pose(scene, d, point=point, heading=heading, **tilt)
 
             d = indentation_at(scene, pose_fn, force) if force is not None else indentation
             fr = sim.frame(pose_fn(d), 0.0)
@@ -247,25 +254,23 @@ def tilt_curves(
     return out, images
 
 
-def montage(images: dict[str, list], path: Path, spacing: tuple[float, float]) -> None:
-    """Rows: out-of-plane, in-plane; columns: 0/5/10/15/20 deg; true aspect ratio."""
+def montage(rows: list[tuple[str, list]], path: Path, spacing: tuple[float, float]) -> None:
+    """One row of frames per (label, images); columns 0/5/10/15/20 deg; true aspect ratio."""
     tiles = []
-    for mode in ("out_of_plane", "in_plane"):
+    for name, images in rows:
         row = []
-        for a, img in zip(TILTS, images[mode], strict=True):
+        for a, img in zip(TILTS, images, strict=True):
             h, w = img.shape
             scale = spacing[1] / spacing[0]
-            tile = cv2.resize(
-                img, (w // 2, int(round(h * scale / 2))), interpolation=cv2.INTER_AREA
-            )
+            size = (w // 2, int(round(h * scale / 2)))
+            tile = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
             tile = cv2.cvtColor(tile, cv2.COLOR_GRAY2BGR)
-            label = f"{'out-of-plane' if mode == 'out_of_plane' else 'in-plane'} {a:.0f} deg"
             cv2.putText(
                 tile,
-                label,
+                f"{name} {a:.0f} deg",
                 (6, tile.shape[0] - 8),
                 cv2.FONT_HERSHEY_SIMPLEX,
-                0.45,
+                0.42,
                 (80, 220, 255),
                 1,
                 cv2.LINE_AA,
@@ -285,7 +290,9 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
         "# B-mode simulator benchmark",
         "",
         f"Run on {res['date']} with `python {' '.join(argv)}` ({res['machine']}, Python "
-        f"{res['python']}, {res['cpu']}). Embree (`embreex`) available: {res['embree']}.",
+        f"{res['python']}, {res['cpu']} of {res['cores']}; shared machine, 1-min load average "
+        f"{res['load_average_start']:.1f} at the start and {res['load_average_end']:.1f} at the "
+        f"end). Embree (`embreex`) available: {res['embree']}.",
         "",
         "## Throughput at 256 x 512 on one core",
         "",
@@ -319,7 +326,8 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
             f"{b['ray_casting']:.1f} | {b['fftconvolve']:.1f} |"
         )
     for key, title in (
-        ("forearm", "Forearm, linear probe, 5 N over the radius crest"),
+        ("forearm", "Forearm, longitudinal view of the radius, linear probe, 5 N"),
+        ("forearm_transverse", "Forearm, transverse view of the radius (tilt along the bone), 5 N"),
         ("plate", "Flat bone plate 20 mm deep in gel, 3 mm push"),
     ):
         cur = res["tilt"][key]  # type: ignore[index]
@@ -336,7 +344,9 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
             "in: grey | in: display | in: echo | cos |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
-        for ro, ri in zip(cur["out_of_plane"], cur["in_plane"], strict=True):
+        for ro, ri in zip(
+            cur["out_of_plane"], cur.get("in_plane", cur["out_of_plane"]), strict=True
+        ):
             lines.append(
                 f"| {ro['tilt_deg']:.0f} | {ro['indentation_mm']:.1f} / {ri['indentation_mm']:.1f}"
                 f" | {ro['grey_contrast_rel']:.2f} | {ro['display_intensity_rel']:.3f} | "
@@ -346,8 +356,12 @@ def markdown(res: dict[str, object], argv: list[str]) -> str:
             )
     lines += [
         "",
-        "Montage (forearm; top: out of plane, bottom: in plane; 0, 5, 10, 15, 20 deg): "
-        "`docs/results/bmode_tilt.png`.",
+        "The transverse table repeats the out-of-plane columns in the in-plane ones (only the "
+        "tilt along the bone is run there).",
+        "",
+        "Montage `docs/results/bmode_tilt.png` (forearm at 5 N; rows: longitudinal view tilted "
+        "out of plane, longitudinal in plane, transverse view tilted out of plane, i.e. along "
+        "the radius; columns 0, 5, 10, 15, 20 deg).",
         "",
     ]
     return "\n".join(lines)
@@ -366,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "cpu": cpu,
         "embree": bool(trimesh.ray.has_embree),
+        "load_average_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "cores": os.cpu_count(),
     }
     forearm = load_scene("forearm")
     lower_back = load_scene("lower_back")
@@ -375,11 +391,24 @@ def main(argv: list[str] | None = None) -> int:
     res["throughput"] = [throughput(s, p, args.frames, e) for s, p, e in runs]
     point = bone_facing_point(forearm)
     fore, images = tilt_curves(forearm, point, force=5.0)
+    trans, t_images = tilt_curves(
+        forearm,
+        point,
+        force=5.0,
+        heading=forearm.probe_heading + math.pi / 2,
+        modes=("out_of_plane",),
+    )
     plate, _ = tilt_curves(plate_scene(), None, force=None)
-    res["tilt"] = {"forearm": fore, "plate": plate}
+    res["tilt"] = {"forearm": fore, "forearm_transverse": trans, "plate": plate}
     if args.montage is not None:
         sim = UltrasoundSimulator(forearm, "linear", BModeConfig())
-        montage(images, args.montage, (sim.grid.dx, sim.grid.dy))
+        rows = [
+            ("long. out-of-plane", images["out_of_plane"]),
+            ("long. in-plane", images["in_plane"]),
+            ("transverse out-of-plane", t_images["out_of_plane"]),
+        ]
+        montage(rows, args.montage, (sim.grid.dx, sim.grid.dy))
+    res["load_average_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     if args.out is not None:
         args.out.write_text(markdown(res, ["benchmarks/bmode.py", *(argv or sys.argv[1:])]))
     json.dump(res, sys.stdout, indent=1, default=float)

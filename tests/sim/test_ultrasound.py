@@ -289,6 +289,17 @@ def test_forearm_bone_line_fades_with_out_of_plane_tilt_at_5_newton(forearm):
     assert out_lin[3] < 0.05 * out_lin[0]  # and > 95 % of the echo power
     assert np.all(np.diff(out_grey) < 5)
     assert in_grey[3] > out_grey[3] and in_grey[4] < in_grey[0]
+    # transverse view (the radius as an arc, tilt along the bone): the crest echo fades too
+    across = scene.probe_heading + math.pi / 2
+    crest = [
+        np.nanmax(
+            sim.frame(
+                contact_pose(scene, 0.003, point=p, heading=across, out_of_plane=math.radians(a))
+            ).bone_contrast_db
+        )
+        for a in (0, 15)
+    ]
+    assert crest[0] > 25 and crest[0] - crest[1] > 10
 
 
 def test_shadow_below_bone_is_dark(plate):

@@ -20,6 +20,7 @@ def contact_pose(
     in_plane: float = 0.0,
     out_of_plane: float = 0.0,
     point: ArrayLike | None = None,
+    heading: float | None = None,
 ) -> NDArray[np.float64]:
     """Probe pose on a scene's skin, tilted about the contact point.
 
@@ -36,6 +37,10 @@ def contact_pose(
     in_plane, out_of_plane : float, rad
     point : (2,) or (3,) array_like, optional, m
         Base-frame ``(x, y)`` of the contact (default: the scene's suggested one).
+    heading : float, optional, rad
+        Direction of ``x_tcp`` from the scene x axis (default: the scene's suggested
+        heading); e.g. ``scene.probe_heading + pi / 2`` turns a longitudinal view of a
+        long bone into a transverse one.
 
     Returns
     -------
@@ -50,7 +55,7 @@ def contact_pose(
         )[0]
     n = scene.true_normal(p)
     s2b = scene.scene2base[:3, :3]
-    h = scene.probe_heading
+    h = scene.probe_heading if heading is None else float(heading)
     hint = math.cos(h) * s2b[:, 0] + math.sin(h) * s2b[:, 1]
     z = -n
     x = hint - np.dot(hint, z) * z
