@@ -197,6 +197,73 @@ def _cmd_align_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim_serve(args: argparse.Namespace) -> int:
+    from usacq.sim.scenes import available_scenes
+    from usacq.sim.serve import SimServer
+
+    if args.scene not in available_scenes():
+        print(
+            f"usacq sim serve: unknown scene {args.scene!r}; available: "
+            f"{', '.join(available_scenes())}",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
+    server = SimServer(args.scene, args.probe, args.seed, args.host, ports, speed=args.speed)
+    with server:
+        p = server.ports
+        print(json.dumps({"ports": p.__dict__, "config": p.as_config()}), flush=True)
+        try:
+            server.wait(args.duration)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from usacq.acquisition import ConfigError, Session
+    from usacq.acquisition.config import SweepConfig
+
+    say = None if args.json else (lambda m: print(m, file=sys.stderr))
+    try:
+        if args.config:
+            session = Session.from_config(args.config)
+        else:
+            session = Session.simulated(args.sim, args.probe, args.seed, output_dir=args.out)
+    except (ConfigError, ValueError) as exc:
+        print(f"usacq sweep: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    with session:
+        if args.protocol:
+            na = session.config.plugin_settings.setdefault("normal_align", {})
+            na["protocol"] = args.protocol
+        plan = session.config.sweep
+        if args.length is not None or args.speed is not None:
+            plan = SweepConfig(
+                (args.length if args.length is not None else plan.length * 1e3) / 1e3,
+                (args.speed if args.speed is not None else plan.speed * 1e3) / 1e3,
+                plan.force,
+                plan.direction,
+            )
+        result = session.sweep(plan, on_progress=say)
+    out: dict[str, Any] = {
+        "sequence": str(result.path),
+        "frames": result.frames,
+        "skipped": result.skipped,
+        "ground_truth": str(result.ground_truth) if result.ground_truth else None,
+        "duration_s": result.duration,
+    }
+    align = result.plugin_results.get("normal_align")
+    if align:
+        est = align["outcome"].estimate
+        out["alignment"] = {
+            "log": align.get("log_path"),
+            "error_deg": None if est.error is None else math.degrees(est.error),
+        }
+    print(json.dumps(out, indent=None if args.json else 2))
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from usacq import __version__
 
@@ -254,6 +321,34 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_align_sim)
+
+    w = sub.add_parser("sweep", help="align (normal_align) and record a sweep")
+    src = w.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", metavar="LAB.TOML", help="session configuration")
+    src.add_argument("--sim", metavar="SCENE", help="the in-process simulator")
+    w.add_argument("--probe", choices=["linear", "convex"], default="linear")
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--out", default="recordings", help="output folder (--sim)")
+    w.add_argument("--protocol", choices=["fast", "precise", "paper"], default=None)
+    w.add_argument("--length", type=float, default=None, help="sweep length, mm")
+    w.add_argument("--speed", type=float, default=None, help="sweep speed, mm/s")
+    w.add_argument("--json", action="store_true")
+    w.set_defaults(func=_cmd_sweep)
+
+    sim = sub.add_parser("sim", help="the simulator as network peers")
+    simsub = sim.add_subparsers(dest="sim_command", required=True)
+    sv = simsub.add_parser("serve", help="serve robot, F/T sensor and ultrasound on 127.0.0.1")
+    sv.add_argument("--scene", default="forearm")
+    sv.add_argument("--probe", choices=["linear", "convex"], default="linear")
+    sv.add_argument("--seed", type=int, default=0)
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--robot-port", type=int, default=18945)
+    sv.add_argument("--netft-port", type=int, default=49152)
+    sv.add_argument("--netft-http-port", type=int, default=8080)
+    sv.add_argument("--image-port", type=int, default=18946)
+    sv.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
+    sv.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    sv.set_defaults(func=_cmd_sim_serve)
     return p
 
 

@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -214,9 +215,25 @@ class Session:
             cfg.image_source.host, cfg.image_source.port, device=cfg.image_source.device
         )
         closers: list[Callable[[], None]] = []
-        for dev in (robot, sensor, images):
-            dev.start()
-            closers.append(dev.close)
+        try:
+            for dev in (robot, sensor, images):
+                dev.start()
+                closers.append(dev.close)
+        except BaseException:
+            for fn in reversed(closers):
+                fn()
+            raise
+        if cfg.force_sensor.clock_offset == 0.0:
+            # Net F/T samples carry the host's monotonic receive time; the poses carry
+            # the robot clock.  Map one onto the other from the latest pose (its lag,
+            # under a pose period plus the network, is absorbed by the latency that the
+            # improved calibration estimates in free air).
+            offsets = []
+            for _ in range(5):
+                robot.wait(0.02)
+                offsets.append(robot.now() - time.monotonic())
+            force = replace(cfg.force_sensor, clock_offset=float(np.median(offsets)))
+            cfg = replace(cfg, force_sensor=force)
         return cls(
             robot,
             sensor,

@@ -1,0 +1,98 @@
+"""Loopback end to end: ``usacq sim serve`` in a subprocess, a Session over the network."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from usacq.acquisition import Session, SweepConfig
+from usacq.devices.base import DeviceError
+from usacq.io import read_sequence
+
+
+@pytest.fixture
+def served(tmp_path):
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "usacq.cli",
+            "sim",
+            "serve",
+            "--scene",
+            "phantom_5",
+            "--robot-port",
+            "0",
+            "--netft-port",
+            "0",
+            "--netft-http-port",
+            "0",
+            "--image-port",
+            "0",
+            "--duration",
+            "120",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        if not line:
+            pytest.fail(f"usacq sim serve did not start: {proc.stderr.read()}")
+        cfg = json.loads(line)["config"]
+        toml = [f'[session]\noutput_dir = "{tmp_path / "rec"}"\n', "[plugins]\nenabled = []\n"]
+        for section, table in cfg.items():
+            toml.append(f"[{section}]")
+            for k, v in table.items():
+                toml.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v}")
+            toml.append("")
+        path = tmp_path / "lab.toml"
+        path.write_text("\n".join(toml))
+        yield proc, path
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+def test_sweep_over_the_network_records_every_frame_in_order(served):
+    _, lab = served
+    with Session.from_config(lab) as s:
+        assert not s.in_process
+        result = s.sweep(SweepConfig(length=0.004, speed=0.004, force=5.0))
+    seq = read_sequence(result.path)
+    assert result.frames == len(seq.frames) >= 10
+    assert np.all(np.diff(seq.timestamps) > 0)
+    travel = np.linalg.norm(
+        seq.frames[-1].transforms["ProbeToReference"][:3, 3]
+        - seq.frames[0].transforms["ProbeToReference"][:3, 3]
+    )
+    assert 0.002 < travel < 0.006
+    assert "SensorWrench" in seq.frames[0].fields
+
+
+def test_peer_disconnecting_mid_sweep_keeps_the_recording(served):
+    proc, lab = served
+    with Session.from_config(lab) as s:
+        out = s.config.output_dir
+        t0 = time.monotonic()
+
+        def kill_later(msg):
+            if msg.startswith("sweep"):
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-c",
+                        f"import os,time,signal; time.sleep(1.5); os.kill({proc.pid}, 9)",
+                    ]
+                )
+
+        with pytest.raises(DeviceError):
+            s.sweep(SweepConfig(length=0.03, speed=0.005), on_progress=kill_later)
+        assert time.monotonic() - t0 < 60
+    files = list((lab.parent / "rec").glob("*.igs.mha"))
+    assert files, f"nothing kept in {out}"
+    assert len(read_sequence(files[0]).frames) >= 1
