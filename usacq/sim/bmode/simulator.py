@@ -297,7 +297,7 @@ class UltrasoundSimulator:
         env = self._envelope(cplx, ts)
         image = self._display(env)
         gt = self._ground_truth(geo)
-        for a in (image, pose, *gt[:1]):
+        for a in (image, pose, env):
             a.setflags(write=False)
         i2t = self.grid.image2tcp
         return BModeFrame(
