@@ -1,5 +1,7 @@
 """Aligned sweeps on the in-process simulator, recorded to PLUS sequence files."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -73,3 +75,32 @@ def test_a_failing_plugin_keeps_nothing_half_done(tmp_path):
         with pytest.raises(PluginError, match="robot not homed"):
             s.sweep(SweepConfig(length=0.004, speed=0.004))
     assert not list(tmp_path.glob("*.igs.mha"))
+
+
+def test_live_view_reaches_slicer_while_recording(tmp_path):
+    from usacq.acquisition.config import SessionConfig
+    from usacq.igtl import Client
+
+    with Session.simulated(
+        "phantom_0",
+        seed=1,
+        output_dir=str(tmp_path),
+        plugins=PluginHost(plugins=[]),
+        config=SessionConfig(live_port=0),
+    ) as s:
+        from usacq.acquisition.live import SlicerLink
+
+        s.live = SlicerLink(0).start()
+        s._closers.append(s.live.close)
+        with Client("127.0.0.1", s.live.port) as slicer:
+            assert slicer.wait_connected(5.0)
+            assert s.live.wait_for_clients(1, 5.0)
+            result = s.sweep(SweepConfig(length=0.003, speed=0.003))
+            got = []
+            deadline = time.monotonic() + 10
+            while len(got) < 2 * result.frames and time.monotonic() < deadline:
+                try:
+                    got.append(slicer.receive(timeout=1.0).device_name)
+                except Exception:
+                    break
+    assert "Image_Reference" in got and "ProbeToReference" in got

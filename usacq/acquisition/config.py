@@ -41,6 +41,9 @@ Example (``docs/acquisition.md`` has the full reference)::
     force_n = 5.0
     direction = "y"                   # TCP axis of the sweep: "y" across the image plane
 
+    [live]
+    slicer_port = 18944               # 3D Slicer (OpenIGTLinkIF client) sees each frame; 0 = off
+
     [plugins]
     enabled = ["normal_align"]
 
@@ -214,6 +217,7 @@ class SessionConfig:
     plugins_enabled: tuple[str, ...] | None = None
     plugin_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     image_calibration: NDArray[np.float64] | None = None
+    live_port: int = 0
     source: str = "<defaults>"
 
 
@@ -293,6 +297,9 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         except ValueError as exc:
             raise ConfigError(f"{source}: {exc}") from None
     c.finish()
+    lv = table("live")
+    live_port = lv.integer("slicer_port", 0, 0, 65535)
+    lv.finish()
     g = table("plugins")
     enabled = g._get("enabled", None)
     if enabled is not None and (
@@ -319,6 +326,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         plugins_enabled=tuple(enabled) if enabled is not None else None,
         plugin_settings=settings,
         image_calibration=calibration,
+        live_port=live_port,
         source=source,
     )
 

@@ -136,6 +136,12 @@ class Session:
         self.in_process = in_process
         self._sweeps = 0
         self._closed = False
+        self.live: Any = None
+        if config.live_port:
+            from usacq.acquisition.live import SlicerLink
+
+            self.live = SlicerLink(config.live_port).start()
+            self._closers.append(self.live.close)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -323,7 +329,7 @@ class Session:
             f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N"
         )
         t0 = robot.now()
-        recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx)
+        recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx, self.live)
         try:
             if self.in_process:
                 robot.move_linear(displacement, plan.speed)
@@ -373,7 +379,9 @@ class _Recorder:
         plan: SweepConfig,
         plugins: PluginHost,
         ctx: SweepContext,
+        live: Any = None,
     ) -> None:
+        self.live = live
         self.path = path
         self.cfg = cfg
         self.plan = plan
@@ -465,6 +473,10 @@ class _Recorder:
             self.has_truth = True
             for key in self.truth:
                 self.truth[key].append(t if key == "timestamp" else frame.extras[key])
+        if self.live is not None:
+            # Live view only: never blocks, drops (and counts) when Slicer is slow or absent.
+            self.live.send_frame(frame.image, frame.spacing, tcp2base @ image2probe, t)
+            self.live.send_transform("ProbeToReference", tcp2base, t)
         self.plugins.call("on_frame", self.ctx, tracked)
 
     def abort(self) -> None:
