@@ -171,7 +171,8 @@ class AlignmentOutcome:
     log : AlignmentLog
         Every rotation performed (free-air, repeats included), ready to write.
     duration : float, s
-        Robot-clock time from the first contact rotation to the final pose.
+        Robot-clock time from the settled first contact to the final pose (lifts and
+        re-contacts of the precise protocol included).
     repeats : int
     final_tcp2base : (4, 4) float
     """
@@ -193,7 +194,9 @@ def _rotate_to(robot: Robot, target_rot: NDArray[np.float64], velocity: float) -
     a, b, c = Rotation.from_matrix(cur.T @ target_rot).as_euler("XYZ")
     steps: tuple[tuple[Literal["x", "y", "z"], float], ...] = (("x", a), ("y", b), ("z", c))
     for axis, ang in steps:
-        if abs(ang) > 1e-5:
+        # Components below 0.03 deg are decomposition residue (each motion costs its
+        # acceleration and settling time, about half a second on the iiwa).
+        if abs(ang) > 5e-4:
             robot.rotate(axis, float(ang), velocity)
 
 
@@ -215,9 +218,9 @@ def record_rotation(
 
     One way (``back_and_forth=False``): an unrecorded move to ``start``, a pause of
     ``settle_time``, then the recorded sweep to ``end``.  Forth and back: when the
-    range contains the current pose the sweep is centred on it, ``0 -> end -> start
-    -> 0``, all recorded (no repositioning, and the probe ends where it began);
-    otherwise ``start -> end -> start``.  Recording continues ``tail_time`` after
+    range contains the current pose the sweep is centred on it, ``0 -> end -> start``,
+    all recorded, with no repositioning (the caller moves onto the estimate from
+    there); otherwise ``start -> end -> start``.  Recording continues ``tail_time`` after
     the motion so that a lagging force stream is complete.
     """
     centred = back_and_forth and min(start, end) < 0.0 < max(start, end)
@@ -229,7 +232,7 @@ def record_rotation(
     sensor.drain()
     poses: list[PoseBatch] = []
     wrenches: list[WrenchBatch] = []
-    legs = [end, start - end, -start] if centred else [end - start]
+    legs = [end, start - end] if centred else [end - start]
     if back_and_forth and not centred:
         legs.append(start - end)
     for leg in legs:
@@ -412,11 +415,13 @@ def align(
     """
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
-    t_start = robot.now()
     cal = calibration
     if proto.refresh_offset:
         cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, sensor_clock_offset, say)
     robot.enter_force_mode(proto.force)
+    # The alignment time runs from the settled first contact (placing the probe on
+    # the tissue is not part of it) to the final pose.
+    t_start = robot.now()
     records: list[RotationRecord] = []
     estimates, repeats = _rotation_pass(
         robot,
