@@ -1,3 +1,70 @@
-"""bone_eval: bone surface detection and the lambda_c tilt study on recorded sweeps."""
+"""bone_eval: bone surface detection and the lambda_c tilt study on recorded sweeps.
 
-__all__: list[str] = []
+Works on recorded files only (``.igs.mha`` sweeps with their ``.gt.npz`` ground truth);
+see ``docs/bone_eval.md``.
+
+* :mod:`bone_eval.metrics`: lambda_c (Jiang et al. 2021, eq. 1), precision / recall / F1
+  and mean surface distance;
+* :mod:`bone_eval.detectors`: the :class:`Detector` protocol, :class:`ClassicalDetector`
+  (intensity, shadow and phase symmetry, dynamic programming), :func:`get_detector`;
+* :mod:`bone_eval.tilt_study`: :func:`tilt_study` (Sec. II-B, Fig. 3);
+* :mod:`bone_eval.report`, :mod:`bone_eval.cli` (``bone-eval tilt-study``).
+"""
+
+from bone_eval.detectors import (
+    ClassicalDetector,
+    Detector,
+    DetectorUnavailableError,
+    MissingWeightsError,
+    available_detectors,
+    detect_frames,
+    extract_surface,
+    get_detector,
+    register_detector,
+)
+from bone_eval.ground_truth import GroundTruth, GroundTruthError, load_ground_truth
+from bone_eval.metrics import (
+    LAMBDA_BIN_EDGES,
+    LAMBDA_BIN_LABELS,
+    SurfaceScores,
+    lambda_c,
+    lambda_histogram,
+    mean_surface_distance,
+    surface_scores,
+)
+from bone_eval.tilt_study import (
+    FrameResult,
+    SweepSummary,
+    TiltStudyError,
+    TiltStudyResult,
+    TiltSummary,
+    tilt_study,
+)
+
+__all__ = [
+    "LAMBDA_BIN_EDGES",
+    "LAMBDA_BIN_LABELS",
+    "ClassicalDetector",
+    "Detector",
+    "DetectorUnavailableError",
+    "FrameResult",
+    "GroundTruth",
+    "GroundTruthError",
+    "MissingWeightsError",
+    "SurfaceScores",
+    "SweepSummary",
+    "TiltStudyError",
+    "TiltStudyResult",
+    "TiltSummary",
+    "available_detectors",
+    "detect_frames",
+    "extract_surface",
+    "get_detector",
+    "lambda_c",
+    "lambda_histogram",
+    "load_ground_truth",
+    "mean_surface_distance",
+    "register_detector",
+    "surface_scores",
+    "tilt_study",
+]

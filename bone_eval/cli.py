@@ -1,0 +1,117 @@
+"""``bone-eval``: the command line of bone_eval (a face: parses, calls, reports).
+
+::
+
+    bone-eval tilt-study SWEEPS... [--detector classical|cnn] [--tilts 0,5,10,15,20]
+                                   [--out DIR] [--middle 0.5] [--ground-truth full|visible]
+                                   [--tolerance-mm 1.0] [--quiet]
+
+Exit status: 0 on success, 2 for a usage error or an input that cannot be evaluated
+(missing sweep or ground truth, malformed file, unknown tilt, unavailable detector),
+with one ``bone-eval: error: ...`` line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
+    """The argument parser (also used by ``usacq eval``)."""
+    parser = argparse.ArgumentParser(
+        prog=prog, description="Bone detection evaluation on recorded sweeps."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    ts = sub.add_parser(
+        "tilt-study",
+        help="lambda_c histogram per probe tilt (Jiang et al. 2021, Fig. 3)",
+        description="Detect the bone in the middle part of each sweep, compute lambda_c "
+        "(eq. 1) per frame and tabulate it per tilt beside the paper's numbers.",
+    )
+    ts.add_argument("sweeps", nargs="+", metavar="SWEEP", help=".igs.mha files (with .gt.npz)")
+    ts.add_argument("--detector", default="classical", help="classical (default) or cnn")
+    ts.add_argument(
+        "--tilts",
+        default=None,
+        help="tilt per sweep in deg, comma-separated (default: from each sweep's "
+        "TiltSetpoint field, its .gt.npz, or its name, e.g. forearm_tilt05)",
+    )
+    ts.add_argument("--out", default="bone_eval_out", help="output folder (default %(default)s)")
+    ts.add_argument(
+        "--middle", type=float, default=0.5, help="central fraction evaluated (default 0.5)"
+    )
+    ts.add_argument(
+        "--ground-truth",
+        choices=("full", "visible"),
+        default="full",
+        help="GT of eq. 1: all bone (default) or only visible bone",
+    )
+    ts.add_argument(
+        "--tolerance-mm", type=float, default=1.0, help="precision/recall tolerance (mm)"
+    )
+    ts.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _error(msg: str) -> int:
+    print(f"bone-eval: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _tilt_study(args: argparse.Namespace) -> int:
+    from bone_eval.detectors import DetectorUnavailableError
+    from bone_eval.ground_truth import GroundTruthError
+    from bone_eval.tilt_study import TiltStudyError, tilt_study
+    from usacq.io.sequence import SequenceError
+
+    try:
+        result = tilt_study(
+            args.sweeps,
+            detector=args.detector,
+            tilts=args.tilts,
+            out_dir=args.out,
+            middle=args.middle,
+            ground_truth=args.ground_truth,
+            tolerance_mm=args.tolerance_mm,
+            progress=not args.quiet,
+        )
+    except (
+        FileNotFoundError,
+        GroundTruthError,
+        SequenceError,
+        TiltStudyError,
+        DetectorUnavailableError,
+    ) as exc:
+        return _error(str(exc))
+    except ValueError as exc:  # settings out of range (middle, tolerance)
+        return _error(str(exc))
+    for t in result.tilts:
+        f = t.fractions
+        print(
+            f"tilt {t.tilt_deg:>5g} deg: {t.with_bone:4d} frames (+{t.no_bone} no bone)  "
+            f"lambda_c < 0.25: {100 * f[0]:5.1f} %   >= 0.75: {100 * f[3]:5.1f} %   "
+            f"precision {t.precision:.2f} recall {t.recall:.2f}"
+        )
+    for key, path in result.outputs.items():
+        print(f"{key}: {path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(list(argv) if argv is not None else None)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code) if isinstance(exc.code, int) else 2
+    if args.command == "tilt-study":
+        return _tilt_study(args)
+    return _error(f"unknown command {args.command!r}")  # pragma: no cover - argparse guards
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,588 @@
+"""Bone surface detectors for B-mode frames.
+
+A detector maps one frame to one surface row per image column (:class:`Detector`):
+
+    rows = detector.detect(image, spacing)   # (H, W) uint8, (dx, dy) m -> (W,) float, nan = none
+
+:class:`ClassicalDetector` is a feature-based detector in the manner of Foroughi et al.
+2007 (P. Foroughi, E. Boctor, M. J. Swartz, R. H. Taylor, G. Fichtinger, "Ultrasound
+bone segmentation using dynamic programming", IEEE Ultrasonics Symposium 2007,
+pp. 2523-2526): a bone-probability map from what bone looks like in ultrasound, then
+the surface as the globally best path through it by dynamic programming, one row per
+column, with a smoothness penalty on row jumps. The map combines
+
+* **intensity**: the bone surface is a strong reflector (speckle-smoothed grey level);
+* **shadow**: nothing comes back from below the surface, so the mean intensity in a
+  window below the pixel is low compared with the tissue above it;
+* **local phase symmetry** (Kovesi 1997; monogenic signal, Felsberg & Sommer 2001; used
+  for bone by Hacihaliloglu et al. 2009 and with dynamic programming by Jia et al. 2016):
+  a contrast-invariant measure of a bright ridge, high on the bone line and low on
+  edges and speckle, computed with ``phasepack.phasesymmono`` on an isotropic resampling
+  of the frame.
+
+The three are multiplied (a bone pixel must be bright, ridge-like and shadowing).
+The dynamic programme (:func:`extract_surface`) adds an "off" state per column, so
+columns with too little evidence are left ``nan``; the scores are in physical units
+(evidence per mm of surface, penalty per mm of jump), so the same settings work at any
+pixel spacing.
+
+Detectors are found by name with :func:`get_detector`: ``"classical"`` here, ``"cnn"``
+from ``bone_eval.cnn`` when that module is present (imported only when asked for).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage as ndi
+
+from bone_eval.metrics import as_spacing
+
+__all__ = [
+    "BoneFeatures",
+    "ClassicalDetector",
+    "Detector",
+    "DetectorUnavailableError",
+    "MissingWeightsError",
+    "available_detectors",
+    "detect_frames",
+    "extract_surface",
+    "get_detector",
+    "phase_symmetry",
+    "register_detector",
+]
+
+
+class DetectorUnavailableError(LookupError):
+    """A detector name is unknown, or its implementation or weights are not installed."""
+
+
+class MissingWeightsError(DetectorUnavailableError):
+    """A learned detector's weights file is missing (raise it from ``bone_eval.cnn``)."""
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """What the tilt study needs of a bone detector.
+
+    Attributes
+    ----------
+    name : str
+        Short name, written to the report and the per-frame CSV.
+
+    Methods
+    -------
+    detect(image, spacing) -> (W,) float
+        ``image`` (H, W) uint8 B-mode (MF orientation: far rows at the bottom),
+        ``spacing`` ``(dx, dy)`` m per column / per row. Returns the fractional row of
+        the bone surface in each column, ``nan`` where there is none.
+
+    A detector may also provide ``detect_batch(images (N, H, W), spacing) -> (N, W)``
+    (a CNN runs batches faster); :func:`detect_frames` uses it when present.
+    """
+
+    @property
+    def name(self) -> str:
+        """Short name of the detector."""
+        ...
+
+    def detect(self, image: NDArray[np.uint8], spacing: tuple[float, float]) -> NDArray[np.float64]:
+        """(W,) surface rows, ``nan`` for no bone."""
+        ...
+
+
+def _check_image(image: ArrayLike, name: str = "image") -> NDArray[np.float64]:
+    arr = np.asarray(image)
+    if arr.ndim != 2 or arr.shape[0] < 8 or arr.shape[1] < 2:
+        raise ValueError(f"{name}: expected an (H, W) B-mode frame, H >= 8, got shape {arr.shape}")
+    if arr.dtype == np.uint8:
+        return arr.astype(np.float64) / 255.0
+    if np.issubdtype(arr.dtype, np.floating):
+        f = arr.astype(np.float64)
+        if not np.all(np.isfinite(f)) or f.min() < 0 or f.max() > 1:
+            raise ValueError(f"{name}: a float image must be finite within [0, 1]")
+        return f
+    raise ValueError(f"{name}: expected uint8 (or float in [0, 1]), got dtype {arr.dtype}")
+
+
+# --------------------------------------------------------------------------- phase symmetry
+
+
+def _phasepack() -> Callable[..., Any]:
+    try:
+        with warnings.catch_warnings():
+            # phasepack warns at import that pyfftw is absent and falls back on scipy
+            warnings.simplefilter("ignore", UserWarning)
+            from phasepack import phasesymmono
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise DetectorUnavailableError(
+            "the classical detector needs phasepack (Kovesi's phase symmetry): "
+            "pip install phasepack"
+        ) from exc
+    return phasesymmono  # type: ignore[no-any-return]
+
+
+def phase_symmetry(
+    image: ArrayLike,
+    spacing: ArrayLike,
+    min_wavelength_mm: float = 0.6,
+    scales: int = 3,
+    mult: float = 2.0,
+    noise_k: float = 2.0,
+) -> NDArray[np.float64]:
+    """Bright-ridge phase symmetry in [0, 1] (``phasepack.phasesymmono``, polarity +1).
+
+    The frame is resampled to square pixels of the larger spacing, filtered with
+    ``scales`` log-Gabor scales of wavelengths ``min_wavelength_mm * mult**s``, and the
+    result resampled back, so the filters have the same physical size along both axes.
+
+    Parameters
+    ----------
+    image : (H, W) float
+    spacing : (dx, dy), m
+    min_wavelength_mm, scales, mult, noise_k
+        Smallest filter wavelength (mm), number of scales, ratio between scales, noise
+        threshold in standard deviations (Kovesi's ``k``).
+
+    Returns
+    -------
+    (H, W) float
+    """
+    img = np.asarray(image, dtype=np.float64)
+    dx, dy = as_spacing(spacing)
+    if not (min_wavelength_mm > 0 and scales >= 1 and mult > 1 and noise_k >= 0):
+        raise ValueError(
+            "phase symmetry: expected min_wavelength_mm > 0, scales >= 1, mult > 1, "
+            f"noise_k >= 0, got {min_wavelength_mm}, {scales}, {mult}, {noise_k}"
+        )
+    iso = max(dx, dy)
+    zoom = (dy / iso, dx / iso)
+    small = ndi.zoom(img, zoom, order=1, mode="nearest", grid_mode=True) if zoom != (1, 1) else img
+    wavelength_px = max(min_wavelength_mm * 1e-3 / iso, 2.0)
+    sym = _phasepack()(
+        small,
+        nscale=int(scales),
+        minWaveLength=wavelength_px,
+        mult=float(mult),
+        sigmaOnf=0.55,
+        k=float(noise_k),
+        polarity=1,
+    )[0]
+    if sym.shape != img.shape:
+        back = (img.shape[0] / sym.shape[0], img.shape[1] / sym.shape[1])
+        sym = ndi.zoom(sym, back, order=1, mode="nearest", grid_mode=True)
+        sym = sym[: img.shape[0], : img.shape[1]]
+        if sym.shape != img.shape:  # zoom rounding: pad by edge values
+            sym = np.pad(
+                sym, [(0, img.shape[0] - sym.shape[0]), (0, img.shape[1] - sym.shape[1])], "edge"
+            )
+    return np.clip(np.asarray(sym, dtype=np.float64), 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- features
+
+
+@dataclass(frozen=True)
+class BoneFeatures:
+    """The maps a :class:`ClassicalDetector` combines, all (H, W) float in [0, 1].
+
+    Attributes
+    ----------
+    intensity : smoothed grey level (1 = white).
+    shadow : 1 - (mean intensity in the window below) / (mean intensity in the window
+        above), clipped; 0 where the window below is shorter than the gap.
+    symmetry : bright-ridge phase symmetry.
+    probability : intensity * shadow * symmetry.
+    """
+
+    intensity: NDArray[np.float64]
+    shadow: NDArray[np.float64]
+    symmetry: NDArray[np.float64]
+    probability: NDArray[np.float64]
+
+
+def _window_mean(
+    cum: NDArray[np.float64], start: NDArray[np.int64], stop: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """Mean over rows [start, stop) per (row, column) from a cumulative sum with a 0 row."""
+    n = np.maximum(stop - start, 1)[:, None]
+    return (cum[stop] - cum[start]) / n
+
+
+def _shadow(
+    intensity: NDArray[np.float64],
+    dy: float,
+    gap_mm: float,
+    below_mm: float,
+    above_mm: float,
+    floor: float,
+) -> NDArray[np.float64]:
+    h = intensity.shape[0]
+    cum = np.concatenate([np.zeros((1, intensity.shape[1])), np.cumsum(intensity, axis=0)])
+    r = np.arange(h)
+    gap = max(int(round(gap_mm * 1e-3 / dy)), 1)
+    nb = max(int(round(below_mm * 1e-3 / dy)), 1)
+    na = max(int(round(above_mm * 1e-3 / dy)), 1)
+    b0 = np.minimum(r + gap, h)
+    b1 = np.minimum(r + gap + nb, h)
+    a1 = np.maximum(r - gap, 0)
+    a0 = np.maximum(r - gap - na, 0)
+    below = _window_mean(cum, b0, b1)
+    above = _window_mean(cum, a0, a1)
+    # no rows above (top of the image): compare with the pixel's own smoothed level
+    above = np.where((a1 > a0)[:, None], above, intensity)
+    s = 1.0 - below / np.maximum(above, floor)
+    s[b1 - b0 < gap] = 0.0  # too close to the bottom to see a shadow
+    return np.clip(s, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- dynamic programming
+
+
+def extract_surface(
+    probability: ArrayLike,
+    spacing: ArrayLike,
+    threshold: float = 0.08,
+    smoothness: float = 0.5,
+    gap_cost: float = 0.3,
+    max_slope: float = 1.5,
+    min_length_mm: float = 1.0,
+) -> NDArray[np.float64]:
+    """Best surface through a bone-probability map, one row per column (or none).
+
+    Maximises, over paths with one state per column (a row, or "off" = no bone),
+
+    ``sum_c (P[r_c, c] - threshold) dx  -  smoothness sum_c |r_c - r_(c-1)| dy
+    -  gap_cost (number of on/off switches)``
+
+    with lengths in mm: a column is on the surface only where the probability pays for
+    the threshold, a row jump costs ``smoothness`` per mm, and starting or ending a
+    segment costs ``gap_cost``. Adjacent on-columns may differ by at most
+    ``max_slope * dx`` in depth (at least one row); a steeper or broken surface goes
+    through "off". Rows are refined to sub-pixel by a parabola through the
+    probability of the chosen row and its neighbours; segments shorter than
+    ``min_length_mm`` are dropped.
+
+    Parameters
+    ----------
+    probability : (H, W) float, >= 0
+    spacing : (dx, dy), m
+    threshold : float
+        Evidence a column needs to be on the surface (probability units).
+    smoothness : float
+        Penalty per mm of row jump between adjacent columns (probability x mm per mm).
+    gap_cost : float
+        Penalty for each start or end of a segment (probability x mm).
+    max_slope : float
+        Largest depth change per lateral distance between adjacent columns.
+    min_length_mm : float
+
+    Returns
+    -------
+    (W,) float
+        Fractional rows, ``nan`` where off.
+    """
+    p = np.asarray(probability, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] < 3 or p.shape[1] < 1:
+        raise ValueError(f"probability: expected an (H, W) map with H >= 3, got shape {p.shape}")
+    if not np.all(np.isfinite(p)) or p.min() < 0:
+        raise ValueError("probability: expected finite values >= 0")
+    dx, dy = as_spacing(spacing)
+    for name, v in (
+        ("threshold", threshold),
+        ("smoothness", smoothness),
+        ("gap_cost", gap_cost),
+        ("max_slope", max_slope),
+        ("min_length_mm", min_length_mm),
+    ):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
+    h, w = p.shape
+    dx_mm, dy_mm = dx * 1e3, dy * 1e3
+    k = max(int(math.floor(max_slope * dx / dy + 1e-9)), 1)
+    unary = (p - threshold) * dx_mm  # (H, W)
+    neg = -np.inf
+    jumps = np.arange(-k, k + 1)
+    jump_cost = smoothness * np.abs(jumps) * dy_mm
+    back_row = np.zeros((w, h), dtype=np.int32)  # predecessor row of (c, r); -1 = from off
+    back_off = np.zeros(w, dtype=np.int32)  # predecessor of off at c: -1 = off, else row
+    score = unary[:, 0].copy()
+    score_off = 0.0
+    # column 0 starts a segment: the start costs gap_cost like any other
+    score -= gap_cost
+    back_row[0] = -1
+    back_off[0] = -1
+    padded = np.full(h + 2 * k, neg)
+    for c in range(1, w):
+        padded[k : k + h] = score
+        # candidate predecessor rows r + d for d in jumps
+        cand = np.stack([padded[k + d : k + d + h] for d in jumps]) - jump_cost[:, None]
+        best_j = np.argmax(cand, axis=0)
+        best = cand[best_j, np.arange(h)]
+        from_off = score_off - gap_cost
+        take_off = from_off > best
+        prev_best = np.where(take_off, from_off, best)
+        back_row[c] = np.where(take_off, -1, np.arange(h) + jumps[best_j])
+        r_best = int(np.argmax(score))
+        end_score = score[r_best] - gap_cost
+        if end_score > score_off:
+            new_off, back_off[c] = end_score, r_best
+        else:
+            new_off, back_off[c] = score_off, -1
+        score = prev_best + unary[:, c]
+        score_off = new_off
+    # backtrack from the better final state (ending on the surface costs the end too)
+    rows = np.full(w, -1, dtype=np.int64)
+    r_end = int(np.argmax(score))
+    state = r_end if score[r_end] - gap_cost > score_off else -1
+    for c in range(w - 1, -1, -1):
+        rows[c] = state
+        if state >= 0:
+            state = int(back_row[c, state])
+        else:
+            state = int(back_off[c]) if c > 0 else -1
+            # back_off[c] refers to the row held in column c - 1
+    out = np.full(w, np.nan)
+    on = rows >= 0
+    if not on.any():
+        return out
+    cols = np.flatnonzero(on)
+    r = rows[cols]
+    pc = p[r, cols]
+    pu = p[np.maximum(r - 1, 0), cols]
+    pd = p[np.minimum(r + 1, h - 1), cols]
+    denom = pu - 2 * pc + pd
+    shift = np.where(denom < 0, 0.5 * (pu - pd) / np.where(denom < 0, denom, -1.0), 0.0)
+    out[cols] = r + np.clip(shift, -0.5, 0.5)
+    if min_length_mm > 0:
+        out = _drop_short(out, min_length_mm / dx_mm)
+    return out
+
+
+def _drop_short(rows: NDArray[np.float64], min_columns: float) -> NDArray[np.float64]:
+    on = np.isfinite(rows)
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    out = rows.copy()
+    for a, b in zip(starts, stops, strict=True):
+        if b - a < min_columns:
+            out[a:b] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------- the detector
+
+
+@dataclass(frozen=True)
+class ClassicalDetector:
+    """Intensity x shadow x phase symmetry, then dynamic programming (module docstring).
+
+    Attributes
+    ----------
+    smooth_axial_mm, smooth_lateral_mm : float
+        Gaussian smoothing (standard deviation) of the frame before the intensity and
+        shadow features, mm along depth / laterally (speckle suppression).
+    shadow_gap_mm : float
+        Rows within this distance of the pixel are left out of the windows above and
+        below it (the bone line's own thickness).
+    shadow_below_mm, shadow_above_mm : float
+        Window lengths below and above.
+    shadow_floor : float
+        Smallest tissue level (grey / 255) the window below is compared with.
+    min_wavelength_mm, scales, mult, noise_k : float, int, float, float
+        Phase symmetry filters (:func:`phase_symmetry`).
+    threshold, smoothness, gap_cost, max_slope, min_length_mm : float
+        Dynamic programme (:func:`extract_surface`).
+    name : str
+    """
+
+    smooth_axial_mm: float = 0.1
+    smooth_lateral_mm: float = 0.3
+    shadow_gap_mm: float = 1.0
+    shadow_below_mm: float = 5.0
+    shadow_above_mm: float = 4.0
+    shadow_floor: float = 0.05
+    min_wavelength_mm: float = 0.6
+    scales: int = 3
+    mult: float = 2.0
+    noise_k: float = 2.0
+    threshold: float = 0.08
+    smoothness: float = 0.5
+    gap_cost: float = 0.3
+    max_slope: float = 1.5
+    min_length_mm: float = 1.0
+    name: str = "classical"
+
+    def __post_init__(self) -> None:
+        for key in (
+            "smooth_axial_mm",
+            "smooth_lateral_mm",
+            "shadow_gap_mm",
+            "shadow_below_mm",
+            "shadow_above_mm",
+            "shadow_floor",
+            "min_wavelength_mm",
+            "mult",
+            "noise_k",
+            "threshold",
+            "smoothness",
+            "gap_cost",
+            "max_slope",
+            "min_length_mm",
+        ):
+            v = getattr(self, key)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{key}: expected a finite number >= 0, got {v!r}")
+        if self.shadow_below_mm <= 0 or self.min_wavelength_mm <= 0 or self.mult <= 1:
+            raise ValueError(
+                "shadow_below_mm and min_wavelength_mm must be > 0 and mult > 1, got "
+                f"{self.shadow_below_mm}, {self.min_wavelength_mm}, {self.mult}"
+            )
+        if not (isinstance(self.scales, int) and self.scales >= 1):
+            raise ValueError(f"scales: expected an integer >= 1, got {self.scales!r}")
+
+    def features(self, image: ArrayLike, spacing: ArrayLike) -> BoneFeatures:
+        """The feature maps and the bone probability of one frame."""
+        img = _check_image(image)
+        dx, dy = as_spacing(spacing)
+        sigma = (self.smooth_axial_mm * 1e-3 / dy, self.smooth_lateral_mm * 1e-3 / dx)
+        inten = ndi.gaussian_filter(img, sigma, mode="nearest")
+        shadow = _shadow(
+            inten,
+            dy,
+            self.shadow_gap_mm,
+            self.shadow_below_mm,
+            self.shadow_above_mm,
+            self.shadow_floor,
+        )
+        sym = phase_symmetry(
+            inten, (dx, dy), self.min_wavelength_mm, self.scales, self.mult, self.noise_k
+        )
+        prob = inten * shadow * sym
+        return BoneFeatures(inten, shadow, sym, prob)
+
+    def detect(self, image: NDArray[np.uint8], spacing: tuple[float, float]) -> NDArray[np.float64]:
+        """(W,) surface rows, ``nan`` where no bone is found."""
+        f = self.features(image, spacing)
+        return extract_surface(
+            f.probability,
+            spacing,
+            self.threshold,
+            self.smoothness,
+            self.gap_cost,
+            self.max_slope,
+            self.min_length_mm,
+        )
+
+
+def detect_frames(
+    detector: Detector,
+    images: ArrayLike,
+    spacing: ArrayLike,
+    progress: Callable[[int], None] | None = None,
+) -> NDArray[np.float64]:
+    """Run a detector over ``(N, H, W)`` frames; ``(N, W)`` rows.
+
+    Uses ``detector.detect_batch`` when the detector has one; ``progress(k)`` is called
+    with the number of frames just done.
+    """
+    imgs = np.asarray(images)
+    if imgs.ndim != 3:
+        raise ValueError(f"images: expected (N, H, W), got shape {imgs.shape}")
+    sp = as_spacing(spacing)
+    batch = getattr(detector, "detect_batch", None)
+    if callable(batch):
+        out = np.asarray(batch(imgs, sp), dtype=np.float64)
+        if progress is not None:
+            progress(imgs.shape[0])
+    else:
+        out = np.full((imgs.shape[0], imgs.shape[2]), np.nan)
+        for i in range(imgs.shape[0]):
+            out[i] = detector.detect(imgs[i], sp)
+            if progress is not None:
+                progress(1)
+    if out.shape != (imgs.shape[0], imgs.shape[2]):
+        raise ValueError(
+            f"detector {getattr(detector, 'name', detector)!r} returned shape {out.shape}, "
+            f"expected {(imgs.shape[0], imgs.shape[2])}"
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- registry
+
+_REGISTRY: dict[str, Callable[..., Detector]] = {"classical": ClassicalDetector}
+
+
+def _cnn_factory(**kwargs: Any) -> Detector:
+    try:
+        mod = importlib.import_module("bone_eval.cnn")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("bone_eval.cnn", "bone_eval"):
+            raise DetectorUnavailableError(
+                f"the 'cnn' detector needs {exc.name!r}, which is not installed"
+            ) from exc
+        raise DetectorUnavailableError(
+            "the 'cnn' detector is not part of this installation (no module bone_eval.cnn); "
+            f"available: {', '.join(available_detectors())}"
+        ) from exc
+    make = getattr(mod, "create_detector", None) or getattr(mod, "CNNDetector", None)
+    if make is None:
+        raise DetectorUnavailableError(
+            "bone_eval.cnn defines neither create_detector() nor CNNDetector"
+        )
+    try:
+        det = make(**kwargs)
+    except DetectorUnavailableError:
+        raise
+    except FileNotFoundError as exc:
+        raise MissingWeightsError(
+            f"the 'cnn' detector's weights are missing: {exc}. Train or download them "
+            "into bone_eval/weights/ (see docs/bone_eval.md)"
+        ) from exc
+    return det  # type: ignore[no-any-return]
+
+
+def register_detector(name: str, factory: Callable[..., Detector]) -> None:
+    """Make ``get_detector(name)`` call ``factory(**kwargs)`` (replaces an existing name)."""
+    if not isinstance(name, str) or not name or not name.replace("-", "_").isidentifier():
+        raise ValueError(f"name: expected an identifier-like string, got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"factory: expected a callable, got {type(factory).__name__}")
+    _REGISTRY[name] = factory
+
+
+def available_detectors() -> tuple[str, ...]:
+    """Registered names, plus ``"cnn"`` (resolved only when asked for)."""
+    return tuple(sorted(set(_REGISTRY) | {"cnn"}))
+
+
+def get_detector(name: str | Detector, **kwargs: Any) -> Detector:
+    """A detector by name (``"classical"``, ``"cnn"``, or a registered one).
+
+    A :class:`Detector` instance is returned as is (so APIs accept either).
+
+    Raises
+    ------
+    DetectorUnavailableError
+        Unknown name, ``bone_eval.cnn`` absent, or (:class:`MissingWeightsError`) its
+        weights missing; the message says which.
+    """
+    if not isinstance(name, str):
+        if isinstance(name, Detector):
+            return name
+        raise ValueError(f"detector: expected a name or a Detector, got {type(name).__name__}")
+    if name in _REGISTRY:
+        return _REGISTRY[name](**kwargs)
+    if name == "cnn":
+        return _cnn_factory(**kwargs)
+    raise DetectorUnavailableError(
+        f"unknown detector {name!r}; available: {', '.join(available_detectors())}"
+    )

@@ -1,0 +1,636 @@
+"""The tilt study of Jiang et al. 2021, Sec. II-B and Fig. 3, on recorded sweeps.
+
+For each sweep (a ``.igs.mha`` sequence with its ``.gt.npz`` ground truth): take the
+middle part of the sweep, detect the bone in every frame, compute lambda_c (eq. 1,
+:func:`bone_eval.metrics.lambda_c`) and the surface scores per frame, and tabulate the
+fraction of frames in the four lambda_c bins per tilt angle, beside the paper's numbers.
+
+Tilt of a sweep, first that applies:
+
+1. ``tilts`` given explicitly (one per sweep, deg);
+2. the per-frame field ``TiltSetpoint`` of the sequence (rad, SI like ``ForceSetpoint``;
+   the median over frames);
+3. the key ``tilt_deg`` of the ground-truth sidecar;
+4. the file name: ``tilt`` followed by a number, e.g. ``forearm_tilt05.igs.mha`` -> 5 deg,
+   ``tilt7.5`` or ``tilt7p5`` -> 7.5 deg.
+
+Otherwise :class:`TiltStudyError`. When a lower-priority source disagrees with the one
+used by more than 0.5 deg, a :class:`TiltMismatchWarning` says so. As a check of the
+recording, each sweep's summary also carries the angle between its mean probe axis
+(``z`` of ``ProbeToReference``) and that of the sweep with the smallest tilt: on one
+contact point this is the tilt difference actually recorded.
+
+Middle part: frames whose probe position, projected on the sweep's direction of travel,
+lies in the central ``middle`` fraction of the distance travelled (default 0.5); by frame
+index when the sequence lacks valid poses or the probe did not move.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bone_eval.detectors import Detector, detect_frames, get_detector
+from bone_eval.ground_truth import (
+    GroundTruth,
+    GroundTruthError,
+    GroundTruthKind,
+    ground_truth_path,
+    load_ground_truth,
+)
+from bone_eval.metrics import lambda_c, lambda_histogram, surface_scores
+from usacq.io.sequence import TrackedSequence, frames_transform, read_sequence
+
+__all__ = [
+    "PAPER_FRACTION_AT_LEAST_050",
+    "PAPER_FRACTION_AT_LEAST_075",
+    "PAPER_FRACTION_BELOW_025",
+    "FrameResult",
+    "SweepSummary",
+    "TiltMismatchWarning",
+    "TiltStudyError",
+    "TiltStudyResult",
+    "TiltSummary",
+    "resolve_tilt",
+    "select_middle",
+    "tilt_from_name",
+    "tilt_study",
+]
+
+#: Jiang et al. 2021, Sec. II-B (Fig. 3): fraction of frames with lambda_c < 0.25 per tilt (deg).
+PAPER_FRACTION_BELOW_025: dict[float, float] = {0: 0.06, 5: 0.03, 10: 0.18, 15: 0.34, 20: 0.29}
+#: ... with lambda_c >= 0.75 (given for 0 deg only).
+PAPER_FRACTION_AT_LEAST_075: dict[float, float] = {0: 0.70}
+#: ... with lambda_c >= 0.5 (given for 5 and 10 deg).
+PAPER_FRACTION_AT_LEAST_050: dict[float, float] = {5: 0.73, 10: 0.66}
+
+_TILT_RE = re.compile(r"tilt[_-]?(\d+(?:[.p]\d+)?)", re.IGNORECASE)
+_MISMATCH_DEG = 0.5
+
+
+class TiltStudyError(ValueError):
+    """A sweep cannot be evaluated (no tilt, wrong inputs); the message names the file."""
+
+
+class TiltMismatchWarning(UserWarning):
+    """Two sources of a sweep's tilt disagree (the one used is the higher priority)."""
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One evaluated frame (a row of the per-frame CSV).
+
+    Attributes
+    ----------
+    sweep : str
+        Sweep name (file name without ``.igs.mha``).
+    frame : int
+        Index in the sequence.
+    frame_number : int
+        The sequence's ``FrameNumber``.
+    timestamp : float, s
+    tilt_deg : float
+    lambda_c : float
+        ``nan``: no bone in the ground truth.
+    detector : str
+    precision, recall, f1, mean_distance_mm : float
+        :class:`bone_eval.metrics.SurfaceScores`.
+    gt_columns : int
+        ``G_r - G_l + 1`` (0 without bone).
+    detected_columns : int
+    """
+
+    sweep: str
+    frame: int
+    frame_number: int
+    timestamp: float
+    tilt_deg: float
+    lambda_c: float
+    detector: str
+    precision: float
+    recall: float
+    f1: float
+    mean_distance_mm: float
+    gt_columns: int
+    detected_columns: int
+
+
+def _nanmean(values: Sequence[float] | NDArray[np.float64]) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else math.nan
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    """What one sweep gave.
+
+    Attributes
+    ----------
+    name : str
+    path : Path
+    tilt_deg : float
+    tilt_source : str
+        ``"explicit"``, ``"field TiltSetpoint"``, ``"sidecar tilt_deg"``, ``"file name"``.
+    frames : int
+        In the sequence.
+    evaluated : int
+        In the middle part.
+    selection : str
+        ``"position"`` or ``"index"`` (how the middle part was chosen).
+    fractions : (4,) float
+        Per lambda_c bin, of the evaluated frames with bone.
+    with_bone, no_bone : int
+    mean_lambda_c, precision, recall, f1, mean_distance_mm : float
+        Means over the evaluated frames where defined.
+    axis_angle_deg : float
+        Angle of the mean probe axis to that of the sweep with the smallest tilt (``nan``
+        without poses).
+    """
+
+    name: str
+    path: Path
+    tilt_deg: float
+    tilt_source: str
+    frames: int
+    evaluated: int
+    selection: str
+    fractions: tuple[float, float, float, float]
+    with_bone: int
+    no_bone: int
+    mean_lambda_c: float
+    precision: float
+    recall: float
+    f1: float
+    mean_distance_mm: float
+    axis_angle_deg: float = math.nan
+
+
+@dataclass(frozen=True)
+class TiltSummary:
+    """All sweeps of one tilt angle pooled (a row of the report's main table).
+
+    Attributes
+    ----------
+    tilt_deg : float
+    sweeps : int
+    fractions : (4,) float
+        Per lambda_c bin (``nan`` when no frame has bone).
+    with_bone, no_bone : int
+    mean_lambda_c, precision, recall, f1, mean_distance_mm : float
+    paper_below_025, paper_at_least_050, paper_at_least_075 : float
+        The paper's numbers for this tilt (``nan`` where it gives none).
+    """
+
+    tilt_deg: float
+    sweeps: int
+    fractions: tuple[float, float, float, float]
+    with_bone: int
+    no_bone: int
+    mean_lambda_c: float
+    precision: float
+    recall: float
+    f1: float
+    mean_distance_mm: float
+    paper_below_025: float
+    paper_at_least_050: float
+    paper_at_least_075: float
+
+    @property
+    def below_025(self) -> float:
+        return self.fractions[0]
+
+    @property
+    def at_least_050(self) -> float:
+        return self.fractions[2] + self.fractions[3]
+
+    @property
+    def at_least_075(self) -> float:
+        return self.fractions[3]
+
+
+@dataclass(frozen=True)
+class TiltStudyResult:
+    """The outcome of :func:`tilt_study`.
+
+    Attributes
+    ----------
+    frames : tuple of FrameResult
+    sweeps : tuple of SweepSummary
+        In input order.
+    tilts : tuple of TiltSummary
+        By increasing tilt.
+    detector : str
+    ground_truth : {"full", "visible"}
+    middle : float
+    tolerance_mm : float
+    outputs : dict of str to Path
+        ``"report"`` (markdown), ``"figure"`` (PNG), ``"frames"`` (CSV) when written.
+    """
+
+    frames: tuple[FrameResult, ...]
+    sweeps: tuple[SweepSummary, ...]
+    tilts: tuple[TiltSummary, ...]
+    detector: str
+    ground_truth: str
+    middle: float
+    tolerance_mm: float
+    outputs: dict[str, Path] = field(default_factory=dict)
+
+    def tilt(self, tilt_deg: float) -> TiltSummary:
+        """The summary of one tilt (KeyError if absent)."""
+        for t in self.tilts:
+            if abs(t.tilt_deg - tilt_deg) < 1e-9:
+                return t
+        raise KeyError(f"no sweep at {tilt_deg} deg (have {[t.tilt_deg for t in self.tilts]})")
+
+
+# --------------------------------------------------------------------------- tilt
+
+
+def tilt_from_name(path: str | os.PathLike[str]) -> float | None:
+    """Tilt (deg) from a file name such as ``forearm_tilt05.igs.mha``; ``None`` if none."""
+    matches = _TILT_RE.findall(Path(path).name)
+    if not matches:
+        return None
+    return float(matches[-1].replace("p", ".").replace("P", "."))
+
+
+def _tilt_from_field(seq: TrackedSequence) -> float | None:
+    vals = []
+    for f in seq.frames:
+        v = f.fields.get("TiltSetpoint")
+        if v is None:
+            continue
+        if isinstance(v, str) or np.size(v) != 1 or not np.all(np.isfinite(v)):
+            raise TiltStudyError(
+                f"{seq.path}: frame {f.frame_number}: TiltSetpoint: expected one finite "
+                f"angle in rad, got {v!r}"
+            )
+        vals.append(float(np.asarray(v).ravel()[0]))
+    return math.degrees(float(np.median(vals))) if vals else None
+
+
+def resolve_tilt(
+    path: str | os.PathLike[str],
+    sequence: TrackedSequence | None = None,
+    ground_truth: GroundTruth | None = None,
+    explicit: float | None = None,
+) -> tuple[float, str]:
+    """A sweep's tilt (deg) and where it came from (priority in the module docstring).
+
+    Raises
+    ------
+    TiltStudyError
+        When no source gives a tilt.
+    """
+    found: list[tuple[str, float]] = []
+    if explicit is not None:
+        if not math.isfinite(float(explicit)):
+            raise TiltStudyError(f"{path}: tilt: expected a finite angle in deg, got {explicit}")
+        found.append(("explicit", float(explicit)))
+    if sequence is not None:
+        t = _tilt_from_field(sequence)
+        if t is not None:
+            found.append(("field TiltSetpoint", t))
+    if ground_truth is not None and ground_truth.tilt_deg is not None:
+        found.append(("sidecar tilt_deg", ground_truth.tilt_deg))
+    t_name = tilt_from_name(path)
+    if t_name is not None:
+        found.append(("file name", t_name))
+    if not found:
+        raise TiltStudyError(
+            f"{path}: cannot tell the tilt of this sweep: no TiltSetpoint field, no tilt_deg "
+            "in its .gt.npz, no 'tiltNN' in its name; pass the tilts explicitly "
+            "(--tilts 0,5,10,15,20)"
+        )
+    source, value = found[0]
+    for other, v in found[1:]:
+        if abs(v - value) > _MISMATCH_DEG:
+            warnings.warn(
+                f"{path}: tilt {value:g} deg ({source}) but {v:g} deg from the {other}; "
+                f"using {value:g} deg",
+                TiltMismatchWarning,
+                stacklevel=2,
+            )
+    return value, source
+
+
+# --------------------------------------------------------------------------- middle part
+
+
+def select_middle(sequence: TrackedSequence, middle: float = 0.5) -> tuple[NDArray[np.int64], str]:
+    """Indices of the frames in the middle part of a sweep (module docstring).
+
+    Parameters
+    ----------
+    sequence : TrackedSequence
+    middle : float
+        Fraction of the sweep kept, centred, in (0, 1].
+
+    Returns
+    -------
+    indices : (K,) int
+        Increasing; at least one frame for a non-empty sequence.
+    selection : {"position", "index"}
+    """
+    m = float(middle)
+    if not (0 < m <= 1):
+        raise ValueError(f"middle: expected a fraction in (0, 1], got {middle!r}")
+    n = len(sequence)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), "index"
+    lo, hi = 0.5 * (1 - m), 0.5 * (1 + m)
+    s: NDArray[np.float64] | None = None
+    selection = "index"
+    try:
+        poses = frames_transform(sequence, "ProbeToReference")
+    except KeyError:
+        poses = None
+    if poses is not None and np.all(np.isfinite(poses)) and n >= 2:
+        pos = poses[:, :3, 3]
+        centred = pos - pos.mean(axis=0)
+        _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+        proj = centred @ vt[0]
+        if sv[0] > 0 and np.ptp(proj) > 1e-4:  # moved more than 0.1 mm
+            s = (proj - proj.min()) / np.ptp(proj)
+            if s[-1] < s[0]:  # orient start -> end
+                s = 1.0 - s
+            selection = "position"
+    if s is None:
+        s = (np.arange(n) + 0.5) / n
+    tol = 1e-9
+    idx = np.flatnonzero((s >= lo - tol) & (s <= hi + tol))
+    if idx.size == 0:
+        idx = np.array([int(np.argmin(np.abs(s - 0.5)))])
+    return idx.astype(np.int64), selection
+
+
+def _mean_axis(sequence: TrackedSequence) -> NDArray[np.float64] | None:
+    try:
+        poses = frames_transform(sequence, "ProbeToReference")
+    except KeyError:
+        return None
+    z = poses[:, :3, 2]
+    z = z[np.all(np.isfinite(z), axis=1)]
+    if z.size == 0:
+        return None
+    m = z.mean(axis=0)
+    norm = float(np.linalg.norm(m))
+    return m / norm if norm > 0 else None
+
+
+# --------------------------------------------------------------------------- the study
+
+
+@dataclass
+class _Sweep:
+    path: Path
+    name: str
+    seq: TrackedSequence
+    gt: GroundTruth
+    tilt: float
+    source: str
+    idx: NDArray[np.int64]
+    selection: str
+
+
+def _load(path: Path, explicit: float | None) -> tuple[TrackedSequence, GroundTruth, float, str]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such sweep file")
+    seq = read_sequence(path)
+    gt_path = ground_truth_path(path)
+    if not gt_path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no ground truth: expected {gt_path.name} beside it "
+            "(the simulator writes one per sweep; a real recording needs annotations)"
+        )
+    gt = load_ground_truth(gt_path, expected_shape=tuple(seq.images.shape))  # type: ignore[arg-type]
+    ts = seq.timestamps
+    both = np.isfinite(ts) & np.isfinite(gt.timestamp)
+    if np.any(np.abs(ts[both] - gt.timestamp[both]) > 1e-3):
+        k = int(np.flatnonzero(np.abs(ts - gt.timestamp) > 1e-3)[0])
+        raise GroundTruthError(
+            f"{gt_path}: frame {k} is at {gt.timestamp[k]:.4f} s but the sweep's frame {k} at "
+            f"{ts[k]:.4f} s: the ground truth belongs to another recording"
+        )
+    tilt, source = resolve_tilt(path, seq, gt, explicit)
+    return seq, gt, tilt, source
+
+
+def _names(paths: Sequence[Path]) -> list[str]:
+    base = [ground_truth_path(p).name[: -len(".gt.npz")] for p in paths]
+    return [str(p) if base.count(b) > 1 else b for p, b in zip(paths, base, strict=True)]
+
+
+def _parse_tilts(tilts: Sequence[float] | str | None, n: int) -> list[float | None]:
+    if tilts is None:
+        return [None] * n
+    if isinstance(tilts, str):
+        try:
+            values = [float(t) for t in tilts.replace(" ", "").split(",") if t]
+        except ValueError:
+            raise TiltStudyError(
+                f"tilts: expected comma-separated angles in deg, got {tilts!r}"
+            ) from None
+    else:
+        values = [float(t) for t in tilts]
+    if len(values) != n:
+        raise TiltStudyError(f"tilts: {len(values)} angle(s) given for {n} sweep(s)")
+    if not all(math.isfinite(v) for v in values):
+        raise TiltStudyError(f"tilts: expected finite angles in deg, got {values}")
+    return list(values)
+
+
+def tilt_study(
+    paths: Sequence[str | os.PathLike[str]],
+    detector: str | Detector = "classical",
+    tilts: Sequence[float] | str | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    middle: float = 0.5,
+    *,
+    ground_truth: GroundTruthKind = "full",
+    tolerance_mm: float = 1.0,
+    progress: bool = True,
+) -> TiltStudyResult:
+    """Evaluate bone detection against probe tilt over recorded sweeps.
+
+    Parameters
+    ----------
+    paths : sequence of path-like
+        ``.igs.mha`` sweeps, each with its ``.gt.npz`` beside it.
+    detector : str or Detector
+        ``"classical"``, ``"cnn"``, a registered name, or an instance.
+    tilts : sequence of float or str, optional
+        One tilt (deg) per sweep, or ``"0,5,10,15,20"``; default: from each sweep (module
+        docstring).
+    out_dir : path-like, optional
+        Write ``tilt_study.md``, ``tilt_study.png`` and ``tilt_study_frames.csv`` here.
+    middle : float
+        Central fraction of each sweep evaluated.
+    ground_truth : {"full", "visible"}
+        Which annotation is ``GT`` (``docs/bone_eval.md``): ``"full"`` (default) all
+        bone on the image plane, so a bone that the tilt made invisible still counts as
+        missed; ``"visible"`` only bone with a visible echo (frames without it are
+        "no bone").
+    tolerance_mm : float
+        Of the precision / recall matching.
+    progress : bool
+        Show a tqdm bar (stderr).
+
+    Raises
+    ------
+    FileNotFoundError
+        A sweep or its ground truth is missing.
+    GroundTruthError, usacq.io.sequence.SequenceError
+        Malformed or mismatched files.
+    TiltStudyError
+        No sweeps, or a sweep whose tilt cannot be determined.
+    bone_eval.detectors.DetectorUnavailableError
+        The detector cannot be made.
+    """
+    if not paths:
+        raise TiltStudyError("no sweeps given")
+    if ground_truth not in ("full", "visible"):
+        raise ValueError(f"ground_truth: expected 'full' or 'visible', got {ground_truth!r}")
+    if not (0 < float(middle) <= 1):
+        raise ValueError(f"middle: expected a fraction in (0, 1], got {middle!r}")
+    plist = [Path(p) for p in paths]
+    explicit = _parse_tilts(tilts, len(plist))
+    det = get_detector(detector)
+    det_name = str(getattr(det, "name", type(det).__name__))
+    names = _names(plist)
+    sweeps: list[_Sweep] = []
+    for p, name, t in zip(plist, names, explicit, strict=True):
+        seq, gt, tilt, source = _load(p, t)
+        idx, selection = select_middle(seq, middle)
+        sweeps.append(_Sweep(p, name, seq, gt, tilt, source, idx, selection))
+
+    from tqdm import tqdm
+
+    total = sum(int(s.idx.size) for s in sweeps)
+    frames: list[FrameResult] = []
+    summaries: list[SweepSummary] = []
+    ref = min(sweeps, key=lambda s: s.tilt)
+    ref_axis = _mean_axis(ref.seq)
+    with tqdm(
+        total=total, desc=f"tilt study ({det_name})", unit="frame", disable=not progress
+    ) as bar:
+        for s in sweeps:
+            bar.set_postfix_str(f"{s.name} ({s.tilt:g} deg)")
+            spacing = s.seq.header.element_spacing
+            rows = detect_frames(det, s.seq.images[s.idx], spacing, progress=bar.update)
+            res = [
+                _evaluate(s, int(i), rows[k], det_name, ground_truth, tolerance_mm)
+                for k, i in enumerate(s.idx)
+            ]
+            frames.extend(res)
+            summaries.append(_summarise(s, res, ref_axis))
+    tilt_rows = _by_tilt(summaries, frames)
+    result = TiltStudyResult(
+        tuple(frames),
+        tuple(summaries),
+        tuple(tilt_rows),
+        det_name,
+        ground_truth,
+        float(middle),
+        float(tolerance_mm),
+    )
+    if out_dir is not None:
+        from bone_eval.report import write_report
+
+        result = replace(result, outputs=write_report(result, out_dir))
+    return result
+
+
+def _evaluate(
+    s: _Sweep, i: int, rows: NDArray[np.float64], det: str, kind: GroundTruthKind, tol: float
+) -> FrameResult:
+    mask = s.gt.mask(kind, i)
+    lam = lambda_c(rows, mask)
+    sc = surface_scores(rows, s.gt.surface(kind, i), s.seq.header.element_spacing, tol)
+    cols = np.flatnonzero(mask.any(axis=0))
+    f = s.seq.frames[i]
+    return FrameResult(
+        sweep=s.name,
+        frame=i,
+        frame_number=int(f.frame_number),
+        timestamp=float(f.timestamp),
+        tilt_deg=s.tilt,
+        lambda_c=lam,
+        detector=det,
+        precision=sc.precision,
+        recall=sc.recall,
+        f1=sc.f1,
+        mean_distance_mm=sc.mean_distance_mm,
+        gt_columns=int(cols[-1] - cols[0] + 1) if cols.size else 0,
+        detected_columns=int(np.isfinite(rows).sum()),
+    )
+
+
+def _scores(res: Sequence[FrameResult]) -> dict[str, Any]:
+    lam = np.array([r.lambda_c for r in res])
+    frac, with_bone, no_bone = lambda_histogram(lam)
+    return {
+        "fractions": tuple(float(x) for x in frac),
+        "with_bone": with_bone,
+        "no_bone": no_bone,
+        "mean_lambda_c": _nanmean(lam),
+        "precision": _nanmean([r.precision for r in res]),
+        "recall": _nanmean([r.recall for r in res]),
+        "f1": _nanmean([r.f1 for r in res]),
+        "mean_distance_mm": _nanmean([r.mean_distance_mm for r in res]),
+    }
+
+
+def _summarise(
+    s: _Sweep, res: Sequence[FrameResult], ref_axis: NDArray[np.float64] | None
+) -> SweepSummary:
+    axis = _mean_axis(s.seq)
+    angle = math.nan
+    if axis is not None and ref_axis is not None:
+        angle = math.degrees(math.acos(float(np.clip(axis @ ref_axis, -1.0, 1.0))))
+    return SweepSummary(
+        name=s.name,
+        path=s.path,
+        tilt_deg=s.tilt,
+        tilt_source=s.source,
+        frames=len(s.seq),
+        evaluated=int(s.idx.size),
+        selection=s.selection,
+        axis_angle_deg=angle,
+        **_scores(res),
+    )
+
+
+def _by_tilt(sweeps: Sequence[SweepSummary], frames: Sequence[FrameResult]) -> list[TiltSummary]:
+    out = []
+    for t in sorted({s.tilt_deg for s in sweeps}):
+        res = [f for f in frames if f.tilt_deg == t]
+
+        def paper(table: dict[float, float], t: float = t) -> float:
+            return next((v for k, v in table.items() if abs(k - t) < 1e-9), math.nan)
+
+        out.append(
+            TiltSummary(
+                tilt_deg=t,
+                sweeps=sum(1 for s in sweeps if s.tilt_deg == t),
+                paper_below_025=paper(PAPER_FRACTION_BELOW_025),
+                paper_at_least_050=paper(PAPER_FRACTION_AT_LEAST_050),
+                paper_at_least_075=paper(PAPER_FRACTION_AT_LEAST_075),
+                **_scores(res),
+            )
+        )
+    return out
