@@ -238,12 +238,13 @@ def _refine_mounting(
     x0 = np.concatenate([np.zeros(3), [load.weight_base[2]], load.offset_sensor, np.zeros(3)])
     sol = least_squares(resid, x0, method="lm")
     # Keep the rotation only where the data show it: its norm must exceed three of
-    # its standard deviations (Jacobian covariance, inflated by 2 for the serial
-    # correlation of vibration and drift); otherwise the nominal mounting stands and
-    # only W_z, the offset and the drift are refitted.
+    # its standard deviations (Jacobian covariance; the serial correlation of the
+    # vibration and drift makes it optimistic, which errs towards estimating).
+    # Otherwise the nominal mounting stands and only W_z, the offset and the drift
+    # are refitted.
     sigma2 = float(np.sum(sol.fun**2) / max(1, sol.fun.size - sol.x.size))
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2 * 4.0
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * sigma2
         std = float(np.sqrt(np.trace(cov[:3, :3])))
     except np.linalg.LinAlgError:
         std = math.inf
