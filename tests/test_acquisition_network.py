@@ -96,3 +96,21 @@ def test_peer_disconnecting_mid_sweep_keeps_the_recording(served):
     files = list((lab.parent / "rec").glob("*.igs.mha"))
     assert files, f"nothing kept in {out}"
     assert len(read_sequence(files[0]).frames) >= 1
+
+
+def test_aligned_sweep_over_the_network(served):
+    # The whole path of a lab session on the real network peers, in real time:
+    # free-air calibration, the fast alignment protocol, then the sweep.
+    _, lab = served
+    text = lab.read_text().replace(
+        "[plugins]\nenabled = []\n",
+        '[plugins]\nenabled = ["normal_align"]\n\n[plugins.normal_align]\nprotocol = "fast"\n',
+    )
+    lab.write_text(text)
+    with Session.from_config(lab) as s:
+        result = s.sweep(SweepConfig(length=0.003, speed=0.003, force=5.0))
+    outcome = result.plugin_results["normal_align"]["outcome"]
+    assert outcome.estimate.verdict == "ok"
+    kinds = [r.command.kind for r in outcome.log.rotations]
+    assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
+    assert result.frames >= 5
