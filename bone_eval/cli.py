@@ -14,6 +14,7 @@ with one ``bone-eval: error: ...`` line on stderr.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 
@@ -57,6 +58,14 @@ def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
     return parser
 
 
+def _pct(v: float) -> str:
+    return f"{100 * v:5.1f} %" if math.isfinite(v) else "    – "
+
+
+def _num(v: float) -> str:
+    return f"{v:.2f}" if math.isfinite(v) else "–"
+
+
 def _error(msg: str) -> int:
     print(f"bone-eval: error: {msg}", file=sys.stderr)
     return 2
@@ -90,11 +99,10 @@ def _tilt_study(args: argparse.Namespace) -> int:
     except ValueError as exc:  # settings out of range (middle, tolerance)
         return _error(str(exc))
     for t in result.tilts:
-        f = t.fractions
         print(
             f"tilt {t.tilt_deg:>5g} deg: {t.with_bone:4d} frames (+{t.no_bone} no bone)  "
-            f"lambda_c < 0.25: {100 * f[0]:5.1f} %   >= 0.75: {100 * f[3]:5.1f} %   "
-            f"precision {t.precision:.2f} recall {t.recall:.2f}"
+            f"lambda_c < 0.25: {_pct(t.below_025)}   >= 0.75: {_pct(t.at_least_075)}   "
+            f"precision {_num(t.precision)}  recall {_num(t.recall)}"
         )
     for key, path in result.outputs.items():
         print(f"{key}: {path}")

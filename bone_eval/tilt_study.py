@@ -15,10 +15,15 @@ Tilt of a sweep, first that applies:
    ``tilt7.5`` or ``tilt7p5`` -> 7.5 deg.
 
 Otherwise :class:`TiltStudyError`. When a lower-priority source disagrees with the one
-used by more than 0.5 deg, a :class:`TiltMismatchWarning` says so. As a check of the
-recording, each sweep's summary also carries the angle between its mean probe axis
-(``z`` of ``ProbeToReference``) and that of the sweep with the smallest tilt: on one
-contact point this is the tilt difference actually recorded.
+used by more than 0.5 deg, a :class:`TiltMismatchWarning` says so. As checks of the
+recording, each sweep's summary also carries
+
+* ``measured_tilt_deg``: the mean angle between the probe axis (``z`` of
+  ``ProbeToReference``) of the evaluated frames and the inward true surface normal of the
+  alignment log beside the sweep (``<name>.alignment.h5``, as the dataset generator writes
+  it; simulated logs carry the true normal), ``nan`` without one;
+* ``axis_angle_deg``: the angle between its mean probe axis and that of the sweep with the
+  smallest tilt (on one contact point, the tilt difference actually recorded).
 
 Middle part: frames whose probe position, projected on the sweep's direction of travel,
 lies in the central ``middle`` fraction of the distance travelled (default 0.5); by frame
@@ -60,6 +65,8 @@ __all__ = [
     "TiltStudyError",
     "TiltStudyResult",
     "TiltSummary",
+    "alignment_log_path",
+    "measured_tilt",
     "resolve_tilt",
     "select_middle",
     "tilt_from_name",
@@ -158,6 +165,9 @@ class SweepSummary:
     axis_angle_deg : float
         Angle of the mean probe axis to that of the sweep with the smallest tilt (``nan``
         without poses).
+    measured_tilt_deg : float
+        Mean angle of the probe axis to the true normal of the alignment log beside the
+        sweep (``nan`` without one).
     """
 
     name: str
@@ -176,6 +186,7 @@ class SweepSummary:
     f1: float
     mean_distance_mm: float
     axis_angle_deg: float = math.nan
+    measured_tilt_deg: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -378,6 +389,44 @@ def select_middle(sequence: TrackedSequence, middle: float = 0.5) -> tuple[NDArr
     return idx.astype(np.int64), selection
 
 
+def alignment_log_path(sequence_path: str | os.PathLike[str]) -> Path:
+    """``<name>.alignment.h5`` beside ``<name>.igs.mha``."""
+    gt = ground_truth_path(sequence_path)
+    return gt.with_name(gt.name[: -len(".gt.npz")] + ".alignment.h5")
+
+
+def measured_tilt(
+    sequence: TrackedSequence, normal_base: NDArray[np.float64], frames: NDArray[np.int64]
+) -> float:
+    """Mean angle (deg) between the probe axis of ``frames`` and the inward ``-normal``."""
+    try:
+        poses = frames_transform(sequence, "ProbeToReference")[frames]
+    except KeyError:
+        return math.nan
+    z = poses[:, :3, 2]
+    z = z[np.all(np.isfinite(z), axis=1)]
+    if z.size == 0:
+        return math.nan
+    n = np.asarray(normal_base, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    cos = np.clip(-(z @ n) / np.linalg.norm(z, axis=1), -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)).mean())
+
+
+def _true_normal(path: Path) -> NDArray[np.float64] | None:
+    log = alignment_log_path(path)
+    if not log.is_file():
+        return None
+    from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
+
+    try:
+        normal = read_alignment_log(log).true_normal_base
+    except AlignmentLogError as exc:
+        warnings.warn(f"{log}: unreadable alignment log, no measured tilt ({exc})", stacklevel=3)
+        return None
+    return None if normal is None else np.asarray(normal, dtype=np.float64)
+
+
 def _mean_axis(sequence: TrackedSequence) -> NDArray[np.float64] | None:
     try:
         poses = frames_transform(sequence, "ProbeToReference")
@@ -405,6 +454,7 @@ class _Sweep:
     source: str
     idx: NDArray[np.int64]
     selection: str
+    normal: NDArray[np.float64] | None = None
 
 
 def _load(path: Path, explicit: float | None) -> tuple[TrackedSequence, GroundTruth, float, str]:
@@ -516,7 +566,7 @@ def tilt_study(
     for p, name, t in zip(plist, names, explicit, strict=True):
         seq, gt, tilt, source = _load(p, t)
         idx, selection = select_middle(seq, middle)
-        sweeps.append(_Sweep(p, name, seq, gt, tilt, source, idx, selection))
+        sweeps.append(_Sweep(p, name, seq, gt, tilt, source, idx, selection, _true_normal(p)))
 
     from tqdm import tqdm
 
@@ -611,6 +661,7 @@ def _summarise(
         evaluated=int(s.idx.size),
         selection=s.selection,
         axis_angle_deg=angle,
+        measured_tilt_deg=math.nan if s.normal is None else measured_tilt(s.seq, s.normal, s.idx),
         **_scores(res),
     )
 

@@ -17,6 +17,7 @@ from bone_eval.report import CSV_COLUMNS
 from bone_eval.tilt_study import (
     TiltMismatchWarning,
     TiltStudyError,
+    alignment_log_path,
     resolve_tilt,
     select_middle,
     tilt_from_name,
@@ -167,6 +168,39 @@ def test_study_rejects_foreign_ground_truth(sample_sweeps: list[Path], tmp_path:
     np.savez(ground_truth_path(p), **data)
     with pytest.raises(GroundTruthError, match="belongs to another recording"):
         tilt_study([p], progress=False)
+
+
+def test_measured_tilt_from_the_alignment_log(sample_sweeps: list[Path], tmp_path: Path) -> None:
+    from usacq.io.alignment_log import (
+        AlignmentLog,
+        ProbeGeometry,
+        RotationCommand,
+        RotationRecord,
+        write_alignment_log,
+    )
+    from usacq.sim.bmode import bone_facing_point
+    from usacq.sim.scenes import load_scene
+
+    scene = load_scene("forearm")
+    normal = scene.true_normal(bone_facing_point(scene))
+    rec = RotationRecord(
+        RotationCommand("out_of_plane", "x", -0.1, 0.1, 0.1, 5.0),
+        np.array([0.0, 1.0]),
+        np.stack([np.eye(4)] * 2),
+        np.array([0.0, 1.0]),
+        np.zeros((2, 6)),
+    )
+    log = AlignmentLog(
+        ProbeGeometry.linear_l14_5(), np.eye(4), np.eye(4), (rec,), true_normal_base=normal
+    )
+    p15 = copy_sweep(sample_sweeps[1], tmp_path / "forearm_tilt15.igs.mha")
+    write_alignment_log(alignment_log_path(p15), log)
+    p00 = copy_sweep(sample_sweeps[0], tmp_path / "forearm_tilt00.igs.mha")
+    alignment_log_path(p00).write_bytes(b"not hdf5")
+    with pytest.warns(UserWarning, match="unreadable alignment log"):
+        res = tilt_study([p00, p15], progress=False)
+    assert math.isnan(res.sweeps[0].measured_tilt_deg)
+    assert res.sweeps[1].measured_tilt_deg == pytest.approx(15.0, abs=0.05)
 
 
 # ----------------------------------------------------------------------------- command line
