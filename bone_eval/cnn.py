@@ -1,0 +1,614 @@
+"""CNN bone-surface detector: a small U-Net, its shipped weights and the surface curve.
+
+The network segments the annotated bone area (the simulator's ``bone_mask``: a band of
+1.5 mm centred on the visible bone surface) in a 256 x 256 B-mode frame; the surface is
+then read off the probability map, one row per column (:func:`surface_from_probability`)::
+
+    from bone_eval.cnn import CNNDetector
+
+    det = CNNDetector()                      # shipped weights, "cuda" when available
+    rows = det.detect(image, spacing)        # (H, W) uint8 -> (W,) float, nan = no bone
+    rows = det.detect_batch(images)          # (N, H, W) uint8 -> (N, W), batched
+
+Model (:class:`UNet`, :class:`UNetConfig`): a stride-2 stem convolution takes the frame
+to half resolution, four encoder levels of two 3 x 3 convolutions (batch norm, ReLU) with
+8, 16, 32, 64 channels and 2 x 2 max pooling, a 128-channel bottleneck, a decoder of
+transposed convolutions with skip connections, and a 1 x 1 head whose logits are
+upsampled (bilinear) back to the input size. About 0.5 M parameters; the half-resolution
+trunk is what keeps it above 50 frames/s on two CPU cores (the bone band is 4 to 10 rows
+thick at 256 rows, so half resolution loses nothing the curve needs).
+Input normalisation: ``grey / 127.5 - 1``. Frames of another size are resized to the
+training size (256 x 256) for the network and the rows mapped back.
+
+Weights ship in the package (``bone_eval/weights/unet_bone.pt``, a ``torch.save``
+dictionary loaded with ``weights_only=True``: the model configuration, the state dict
+and the training summary); ``python -m bone_eval.train_cnn`` rebuilds them
+reproducibly. A missing file raises :class:`WeightsNotFoundError` naming the path and
+the command. At load, batch norm is folded into the convolutions.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage as ndi
+from torch import nn
+
+from bone_eval.detectors import MissingWeightsError
+from bone_eval.metrics import as_spacing
+
+__all__ = [
+    "INPUT_SIZE",
+    "WEIGHTS_FORMAT",
+    "WEIGHTS_RESOURCE",
+    "CNNDetector",
+    "UNet",
+    "UNetConfig",
+    "WeightsNotFoundError",
+    "count_parameters",
+    "create_detector",
+    "default_device",
+    "load_model",
+    "load_weights",
+    "normalise",
+    "save_weights",
+    "surface_from_probability",
+]
+
+#: (rows, columns) the network is trained and run at.
+INPUT_SIZE: tuple[int, int] = (256, 256)
+#: Package-relative location of the shipped weights.
+WEIGHTS_RESOURCE: tuple[str, str] = ("weights", "unet_bone.pt")
+#: ``format`` entry of a weights file.
+WEIGHTS_FORMAT = "usacq-bone-unet"
+_WEIGHTS_VERSION = 1
+_NORMS = ("batch", "group")
+
+
+class WeightsNotFoundError(MissingWeightsError, FileNotFoundError):
+    """The CNN weights file is missing (a ``MissingWeightsError`` and a ``FileNotFoundError``)."""
+
+
+# --------------------------------------------------------------------------- model
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Architecture of the bone U-Net.
+
+    Attributes
+    ----------
+    channels : tuple of int
+        Channels of the encoder levels (one pooling after each), shallow to deep.
+    bottleneck : int
+        Channels at the deepest level.
+    stem_stride : {1, 2, 4}
+        Stride of the first convolution; the logits are upsampled by the same factor.
+    norm : {"batch", "group"}
+        Normalisation after every 3 x 3 convolution (group norm: 4 channels per group).
+    """
+
+    channels: tuple[int, ...] = (8, 16, 32, 64)
+    bottleneck: int = 128
+    stem_stride: int = 2
+    norm: str = "batch"
+
+    def __post_init__(self) -> None:
+        ch = tuple(self.channels)
+        if not ch or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in ch):
+            raise ValueError(f"channels: expected positive integers, got {self.channels!r}")
+        object.__setattr__(self, "channels", ch)
+        b = self.bottleneck
+        if isinstance(b, bool) or not isinstance(b, int) or b < 1:
+            raise ValueError(f"bottleneck: expected a positive integer, got {b!r}")
+        if self.stem_stride not in (1, 2, 4):
+            raise ValueError(f"stem_stride: expected 1, 2 or 4, got {self.stem_stride!r}")
+        if self.norm not in _NORMS:
+            raise ValueError(f"norm: expected one of {_NORMS}, got {self.norm!r}")
+        if self.norm == "group" and any(c % 4 for c in (*ch, b)):
+            raise ValueError(f"norm: group norm needs channels divisible by 4, got {ch}, {b}")
+
+    @property
+    def multiple(self) -> int:
+        """Input sizes must be multiples of this (stem stride x 2 ** levels)."""
+        return int(self.stem_stride * 2 ** len(self.channels))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"] = list(self.channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> UNetConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        known = {"channels", "bottleneck", "stem_stride", "norm"}
+        extra = set(d) - known
+        if extra:
+            raise ValueError(f"model config: unknown key(s) {sorted(extra)}")
+        kw = dict(d)
+        if "channels" in kw:
+            kw["channels"] = tuple(int(c) for c in kw["channels"])
+        return cls(**kw)
+
+
+def _norm(kind: str, c: int) -> nn.Module:
+    return nn.BatchNorm2d(c) if kind == "batch" else nn.GroupNorm(max(c // 4, 1), c)
+
+
+def _conv_block(cin: int, cout: int, norm: str, stride: int = 1) -> list[nn.Module]:
+    return [
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        _norm(norm, cout),
+        nn.ReLU(inplace=True),
+    ]
+
+
+def _double(cin: int, cout: int, norm: str) -> nn.Sequential:
+    return nn.Sequential(*_conv_block(cin, cout, norm), *_conv_block(cout, cout, norm))
+
+
+class UNet(nn.Module):
+    """Bone-area U-Net: ``(B, 1, H, W)`` normalised frames to ``(B, 1, H, W)`` logits.
+
+    ``H`` and ``W`` must be multiples of :attr:`UNetConfig.multiple` (32 by default).
+    """
+
+    def __init__(self, config: UNetConfig | None = None) -> None:
+        super().__init__()
+        cfg = UNetConfig() if config is None else config
+        if not isinstance(cfg, UNetConfig):
+            raise ValueError(f"config: expected a UNetConfig, got {type(cfg).__name__}")
+        self.config = cfg
+        ch = cfg.channels
+        if cfg.stem_stride > 1:
+            self.stem: nn.Module = nn.Sequential(
+                *_conv_block(1, ch[0], cfg.norm, stride=cfg.stem_stride)
+            )
+            cin = ch[0]
+        else:
+            self.stem = nn.Identity()
+            cin = 1
+        self.down = nn.ModuleList()
+        for c in ch:
+            self.down.append(_double(cin, c, cfg.norm))
+            cin = c
+        self.mid = _double(cin, cfg.bottleneck, cfg.norm)
+        self.up = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        cin = cfg.bottleneck
+        for c in reversed(ch):
+            self.up.append(nn.ConvTranspose2d(cin, c, 2, stride=2))
+            self.dec.append(_double(2 * c, c, cfg.norm))
+            cin = c
+        self.head = nn.Conv2d(ch[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 4 or x.shape[1] != 1:
+            raise ValueError(f"x: expected (B, 1, H, W), got {tuple(x.shape)}")
+        m = self.config.multiple
+        if x.shape[2] % m or x.shape[3] % m:
+            raise ValueError(f"x: H and W must be multiples of {m}, got {tuple(x.shape[2:])}")
+        y = self.stem(x)
+        skips = []
+        for block in self.down:
+            y = block(y)
+            skips.append(y)
+            y = F.max_pool2d(y, 2)
+        y = self.mid(y)
+        for up, block, skip in zip(self.up, self.dec, reversed(skips), strict=True):
+            y = block(torch.cat([up(y), skip], dim=1))
+        y = self.head(y)
+        if self.config.stem_stride > 1:
+            y = F.interpolate(y, size=x.shape[2:], mode="bilinear", align_corners=False)
+        return y
+
+    def fused(self) -> UNet:
+        """An eval-mode copy with every batch norm folded into its convolution."""
+        model = copy.deepcopy(self).eval()
+        if model.config.norm != "batch":
+            return model
+        for seq in model.modules():
+            if not isinstance(seq, nn.Sequential):
+                continue
+            mods = list(seq.children())
+            for i in range(len(mods) - 1):
+                conv, bn = mods[i], mods[i + 1]
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                    seq[i] = torch.nn.utils.fusion.fuse_conv_bn_eval(conv, bn)
+                    seq[i + 1] = nn.Identity()
+        return model
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
+
+
+def normalise(images: ArrayLike | torch.Tensor) -> torch.Tensor:
+    """``(N, H, W)`` or ``(H, W)`` grey frames (uint8, 0..255) to ``(N, 1, H, W)`` float32.
+
+    ``grey / 127.5 - 1``, so black is -1 and white +1.
+    """
+    t = images if isinstance(images, torch.Tensor) else torch.from_numpy(np.asarray(images))
+    if t.ndim == 2:
+        t = t[None]
+    if t.ndim != 3:
+        raise ValueError(f"images: expected (N, H, W) or (H, W), got shape {tuple(t.shape)}")
+    return (t.to(torch.float32) / 127.5 - 1.0)[:, None]
+
+
+# --------------------------------------------------------------------------- weights
+
+
+def _resource_path() -> Any:
+    return resources.files("bone_eval").joinpath(*WEIGHTS_RESOURCE)
+
+
+def save_weights(
+    path: str | os.PathLike[str],
+    model: UNet,
+    *,
+    threshold: float = 0.5,
+    summary: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a weights file (float32 state dict + configuration) readable by :func:`load_weights`.
+
+    Parameters
+    ----------
+    path : path
+    model : UNet
+        Saved unfused (batch norm as trained).
+    threshold : float
+        Default probability threshold of the surface extraction.
+    summary : mapping, optional
+        JSON-like training summary (numbers, strings, lists, dicts) stored alongside.
+    """
+    if not isinstance(model, UNet):
+        raise ValueError(f"model: expected a UNet, got {type(model).__name__}")
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu", torch.float32).clone() for k, v in model.state_dict().items()}
+    payload = {
+        "format": WEIGHTS_FORMAT,
+        "version": _WEIGHTS_VERSION,
+        "config": model.config.to_dict(),
+        "input_size": list(INPUT_SIZE),
+        "normalisation": "grey / 127.5 - 1",
+        "threshold": float(threshold),
+        "state_dict": state,
+        "summary": dict(summary or {}),
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    out.write_bytes(buf.getvalue())
+    return out
+
+
+def load_weights(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Read a weights file (default: the shipped ``bone_eval/weights/unet_bone.pt``).
+
+    Raises
+    ------
+    WeightsNotFoundError
+        The file does not exist (the message names it and how to build it).
+    ValueError
+        The file is not a bone U-Net weights file of a known version.
+    """
+    if path is None:
+        res = _resource_path()
+        where = str(res)
+        if not res.is_file():
+            raise WeightsNotFoundError(
+                f"CNN weights not found at {where} (package resource "
+                f"bone_eval/{'/'.join(WEIGHTS_RESOURCE)}); build them with "
+                "`python -m bone_eval.train_cnn --out bone_eval/weights/unet_bone.pt` "
+                "or reinstall the package"
+            )
+        data = res.read_bytes()
+    else:
+        p = Path(path)
+        where = str(p)
+        if not p.is_file():
+            raise WeightsNotFoundError(
+                f"CNN weights not found at {where}; build them with "
+                f"`python -m bone_eval.train_cnn --out {where}`"
+            )
+        data = p.read_bytes()
+    try:
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise ValueError(f"{where}: not a readable torch weights file ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{where}: not a bone U-Net weights file (format {WEIGHTS_FORMAT!r})")
+    if payload.get("version") != _WEIGHTS_VERSION:
+        raise ValueError(
+            f"{where}: weights version {payload.get('version')!r}, expected {_WEIGHTS_VERSION}"
+        )
+    return payload
+
+
+def load_model(path: str | os.PathLike[str] | None = None, fuse: bool = True) -> UNet:
+    """The trained U-Net in eval mode on the CPU (batch norm folded when ``fuse``)."""
+    payload = load_weights(path)
+    model = UNet(UNetConfig.from_dict(payload["config"]))
+    model.load_state_dict({k: v.to(torch.float32) for k, v in payload["state_dict"].items()})
+    model.eval()
+    return model.fused() if fuse else model
+
+
+def default_device() -> str:
+    """``"cuda"`` when a CUDA device is available, else ``"cpu"``."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+# --------------------------------------------------------------------------- post-processing
+
+
+def surface_from_probability(
+    probability: ArrayLike,
+    threshold: float = 0.5,
+    min_area: int = 30,
+    rel_area: float = 0.2,
+    smooth_columns: int = 0,
+) -> NDArray[np.float64]:
+    """Bone surface curve of a bone-area probability map, one row per column.
+
+    1. ``probability >= threshold`` is the segmented bone area; its 8-connected regions
+       are kept when their area is at least ``min_area`` pixels and ``rel_area`` times
+       the largest region's (so a second bone in view survives, speckle blobs do not).
+    2. In each column, the first (shallowest) run of kept pixels is the bone band; the
+       surface row is the probability-weighted mean row of that run: the annotated band
+       is centred on the surface, so its centre of mass is the surface.
+    3. Columns without a kept pixel (all probabilities below ``threshold`` among them)
+       are ``nan``; ``smooth_columns > 1`` applies a running median of that many
+       columns within each run of finite columns.
+
+    Parameters
+    ----------
+    probability : (H, W) float in [0, 1]
+    threshold : float in (0, 1)
+    min_area : int, pixels
+    rel_area : float in [0, 1]
+    smooth_columns : int
+        0 or 1 for none.
+
+    Returns
+    -------
+    (W,) float64
+        Fractional rows (pixel-centre convention: row ``r`` is the centre of pixel row
+        ``r``), ``nan`` where no bone.
+    """
+    p = np.asarray(probability, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] < 1 or p.shape[1] < 1:
+        raise ValueError(f"probability: expected an (H, W) map, got shape {p.shape}")
+    if not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1:
+        raise ValueError("probability: expected finite values in [0, 1]")
+    if not (isinstance(threshold, int | float) and 0 < threshold < 1):
+        raise ValueError(f"threshold: expected a number in (0, 1), got {threshold!r}")
+    if isinstance(min_area, bool) or not isinstance(min_area, int | np.integer) or min_area < 1:
+        raise ValueError(f"min_area: expected an integer >= 1 pixel, got {min_area!r}")
+    if not (isinstance(rel_area, int | float) and 0 <= rel_area <= 1):
+        raise ValueError(f"rel_area: expected a number in [0, 1], got {rel_area!r}")
+    if (
+        isinstance(smooth_columns, bool)
+        or not isinstance(smooth_columns, int | np.integer)
+        or smooth_columns < 0
+    ):
+        raise ValueError(f"smooth_columns: expected an integer >= 0, got {smooth_columns!r}")
+    h, w = p.shape
+    out = np.full(w, np.nan)
+    seg = p >= threshold
+    if not seg.any():
+        return out
+    labels, n = ndi.label(seg, structure=np.ones((3, 3), dtype=bool))
+    areas = np.bincount(labels.ravel(), minlength=n + 1)
+    areas[0] = 0
+    keep_id = areas >= max(float(min_area), rel_area * float(areas.max()))
+    keep_id[0] = False
+    keep = keep_id[labels]
+    has = keep.any(axis=0)
+    if not has.any():
+        return out
+    rr = np.arange(h)[:, None]
+    first = np.argmax(keep, axis=0)
+    after = (~keep) & (rr > first[None, :])
+    end = np.where(after.any(axis=0), np.argmax(after, axis=0), h)
+    run = (rr >= first[None, :]) & (rr < end[None, :]) & has[None, :]
+    wgt = np.where(run, p, 0.0)
+    tot = wgt.sum(axis=0)
+    ok = has & (tot > 0)
+    out[ok] = (wgt * rr).sum(axis=0)[ok] / tot[ok]
+    if smooth_columns > 1:
+        out = _running_median(out, int(smooth_columns))
+    return out
+
+
+def _running_median(rows: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    on = np.isfinite(rows)
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    out = rows.copy()
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+        out[a:b] = ndi.median_filter(rows[a:b], size=min(k, b - a), mode="nearest")
+    return out
+
+
+def _resample_rows(rows: NDArray[np.float64], width: int, row_scale: float) -> NDArray[np.float64]:
+    """Rows found at the model's width mapped onto ``width`` columns (pixel centres)."""
+    wm = rows.shape[0]
+    r = (rows + 0.5) * row_scale - 0.5
+    if width == wm:
+        return r
+    x = (np.arange(width) + 0.5) * (wm / width) - 0.5
+    i0 = np.clip(np.floor(x).astype(np.int64), 0, wm - 1)
+    i1 = np.clip(i0 + 1, 0, wm - 1)
+    f = np.clip(x - i0, 0.0, 1.0)
+    lin = (1 - f) * r[i0] + f * r[i1]
+    near = r[np.clip(np.rint(x).astype(np.int64), 0, wm - 1)]
+    return np.where(np.isfinite(lin), lin, near)
+
+
+# --------------------------------------------------------------------------- detector
+
+
+def _as_frames(images: ArrayLike, name: str) -> NDArray[np.uint8]:
+    arr = np.asarray(images)
+    if arr.ndim != 3 or arr.shape[1] < 8 or arr.shape[2] < 2:
+        raise ValueError(f"{name}: expected (N, H, W) B-mode frames, H >= 8, got {arr.shape}")
+    if arr.dtype == np.uint8:
+        return arr
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.max() > 1:
+            raise ValueError(f"{name}: a float image must be finite within [0, 1]")
+        return np.clip(np.rint(arr * 255.0), 0, 255).astype(np.uint8)
+    raise ValueError(f"{name}: expected uint8 (or float in [0, 1]), got dtype {arr.dtype}")
+
+
+class CNNDetector:
+    """U-Net bone detector (the :class:`bone_eval.detectors.Detector` protocol).
+
+    Parameters
+    ----------
+    device : str or torch.device, optional
+        Default ``"cuda"`` when available, else ``"cpu"``.
+    weights : path, optional
+        A weights file; default the shipped one.
+    threshold : float, optional
+        Probability threshold of the surface extraction (default: the one stored with
+        the weights, 0.5).
+    batch_size : int
+        Frames per forward pass in :meth:`detect_batch`.
+    num_threads : int or None
+        ``torch.set_num_threads`` on the CPU (process-wide); ``None`` leaves it.
+    min_area, rel_area, smooth_columns
+        :func:`surface_from_probability`.
+    channels_last : bool
+        Run the convolutions in channels-last memory format.
+
+    Raises
+    ------
+    WeightsNotFoundError
+        No weights file (see :func:`load_weights`).
+    """
+
+    name = "cnn"
+
+    def __init__(
+        self,
+        device: str | torch.device | None = None,
+        weights: str | os.PathLike[str] | None = None,
+        threshold: float | None = None,
+        batch_size: int = 16,
+        num_threads: int | None = 2,
+        min_area: int = 30,
+        rel_area: float = 0.2,
+        smooth_columns: int = 0,
+        channels_last: bool = False,
+    ) -> None:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
+        if num_threads is not None and (
+            isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1
+        ):
+            raise ValueError(f"num_threads: expected an integer >= 1 or None, got {num_threads!r}")
+        payload = load_weights(weights)
+        self.device = torch.device(default_device() if device is None else device)
+        if self.device.type == "cpu" and num_threads is not None:
+            torch.set_num_threads(num_threads)
+        model = UNet(UNetConfig.from_dict(payload["config"]))
+        model.load_state_dict({k: v.to(torch.float32) for k, v in payload["state_dict"].items()})
+        self._memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.model = model.eval().fused().to(self.device)
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.input_size = tuple(int(v) for v in payload.get("input_size", INPUT_SIZE))
+        th = float(payload.get("threshold", 0.5)) if threshold is None else threshold
+        self.threshold = th
+        self.batch_size = batch_size
+        self.min_area = min_area
+        self.rel_area = rel_area
+        self.smooth_columns = smooth_columns
+        self.summary: dict[str, Any] = dict(payload.get("summary", {}))
+        surface_from_probability(np.zeros((4, 4)), th, min_area, rel_area, smooth_columns)
+
+    def __repr__(self) -> str:
+        return (
+            f"CNNDetector(device={str(self.device)!r}, threshold={self.threshold}, "
+            f"batch_size={self.batch_size})"
+        )
+
+    def _resize_in(self, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        h, w = self.input_size
+        if frames.shape[1:] == (h, w):
+            return np.ascontiguousarray(frames)
+        shrink = frames.shape[1] >= h and frames.shape[2] >= w
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+
+    def _probability(self, frames: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """Probabilities at the model's input size, ``(N, h, w)``."""
+        small = self._resize_in(frames)
+        out = np.empty(small.shape, dtype=np.float32)
+        with torch.inference_mode():
+            for a in range(0, small.shape[0], self.batch_size):
+                x = normalise(small[a : a + self.batch_size]).to(
+                    self.device, memory_format=self._memory_format
+                )
+                out[a : a + x.shape[0]] = torch.sigmoid(self.model(x))[:, 0].float().cpu().numpy()
+        return out
+
+    def predict_proba(self, images: ArrayLike) -> NDArray[np.float32]:
+        """Bone-area probability of ``(N, H, W)`` (or one ``(H, W)``) frames, same size."""
+        arr = np.asarray(images)
+        single = arr.ndim == 2
+        frames = _as_frames(arr[None] if single else arr, "images")
+        prob = self._probability(frames)
+        h, w = frames.shape[1:]
+        if (h, w) != prob.shape[1:]:
+            prob = np.stack([cv2.resize(q, (w, h), interpolation=cv2.INTER_LINEAR) for q in prob])
+        return prob[0] if single else prob
+
+    def detect_batch(
+        self, images: ArrayLike, spacing: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
+        """Surface rows of ``(N, H, W)`` frames: ``(N, W)`` float, ``nan`` = no bone.
+
+        ``spacing`` (dx, dy) in m is validated when given; the network does not need it.
+        """
+        frames = _as_frames(images, "images")
+        if spacing is not None:
+            as_spacing(spacing)
+        prob = self._probability(frames)
+        n, h, w = frames.shape
+        scale = h / prob.shape[1]
+        out = np.empty((n, w), dtype=np.float64)
+        for i in range(n):
+            rows = surface_from_probability(
+                prob[i], self.threshold, self.min_area, self.rel_area, self.smooth_columns
+            )
+            out[i] = _resample_rows(rows, w, scale)
+        return out
+
+    def detect(self, image: ArrayLike, spacing: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Surface rows of one ``(H, W)`` frame: ``(W,)`` float, ``nan`` = no bone."""
+        arr = np.asarray(image)
+        if arr.ndim != 2:
+            raise ValueError(f"image: expected an (H, W) B-mode frame, got shape {arr.shape}")
+        return self.detect_batch(arr[None], spacing)[0]
+
+
+def create_detector(**kwargs: Any) -> CNNDetector:
+    """``CNNDetector(**kwargs)``: the factory ``bone_eval.detectors.get_detector("cnn")`` uses."""
+    return CNNDetector(**kwargs)
+

@@ -1,0 +1,1069 @@
+"""Train the bone U-Net of :mod:`bone_eval.cnn` on simulated B-mode sweeps (reproducible).
+
+Run::
+
+    python -m bone_eval.train_cnn --out bone_eval/weights/unet_bone.pt
+        [--frames 2400 --epochs 6 --seed 0 --batch 16 --threads 2 --workers 2]
+        [--data frames.npz] [--cache build/bone_cnn]
+
+writes the weights and, next to them, a JSON report (``unet_bone.json``: loss curve,
+data parameters, timings, validation Dice and surface precision / recall / F1 of the
+CNN and of the classical detector).
+
+Data (:func:`simulate_set`): ``usacq.sim.ultrasound`` sweeps of 12 frames, each sweep a
+fresh simulator (scene, probe, imaging settings, tissue seed) and a probe path on the
+skin near the bone-facing point, sliding 0.5 to 1.5 mm per frame along or across the
+bone while the tilt drifts between two random values (out of plane +-20 deg, in plane
++-12 deg), so sweeps run from a bright bone line to none. Targets are the simulator's
+annotated bone area (``bone_mask``: the band of 1.5 mm on the *visible* surface).
+
+* training (:data:`TRAIN_SPEC`): linear L14-5 and convex C5-2 probes, forearm, upper
+  arm, leg, lower back and the four phantoms; depth, frequency, gain (+-6 dB) and
+  dynamic range drawn per sweep; tissue seeds in ``[0, 1e6)``;
+* held-out (:data:`HELDOUT_SPEC`): the same distribution, other sweeps and tissue seeds
+  (``[1e6, 2e6)``);
+* robustness (:data:`ROBUST_SPEC`): images of a kind never trained on: a micro-convex
+  probe (:data:`ROBUST_PROBE`, 20 mm radius, 73 deg fan, 6.5 MHz), gain 7 to 10 dB above
+  or below nominal (outside the training range) and unseen tissue seeds (``[2e6, 3e6)``).
+
+``usacq.datasets.make_training_set`` (when installed) or ``--data frames.npz`` (keys
+``images`` (N, 256, 256) uint8 and ``masks`` (N, 256, 256) bool) replace the built-in
+generator for the training frames; the validation sets stay the ones above.
+
+Training: AdamW with a one-cycle learning rate, BCE + soft Dice on the bone-area
+logits, on-the-fly augmentation (horizontal flip, zoom / aspect / shift, gain, dynamic
+range, gamma, noise, blur). Everything is seeded (numpy, torch, the augmentation
+generator, the data); with the same arguments and thread count the weights are the
+same.
+"""
+
+from __future__ import annotations
+
+import os
+
+# A shared CPU: OpenMP threads that spin while waiting collapse throughput when other
+# processes hold the cores (5x slower at 2 threads on a loaded 2-core box).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse
+import hashlib
+import json
+import math
+import platform
+import random
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from bone_eval.cnn import (
+    INPUT_SIZE,
+    CNNDetector,
+    UNet,
+    UNetConfig,
+    count_parameters,
+    normalise,
+    save_weights,
+    surface_from_probability,
+)
+
+__all__ = [
+    "HELDOUT_SPEC",
+    "ROBUST_PROBE",
+    "ROBUST_SPEC",
+    "TRAIN_SPEC",
+    "DataSpec",
+    "SimulatedSet",
+    "TrainConfig",
+    "augment",
+    "dice_bce_loss",
+    "evaluate_detector",
+    "load_frames_npz",
+    "main",
+    "simulate_set",
+    "train",
+]
+
+_SEED_BLOCK = 1_000_000
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Distribution of a simulated set (SI units; ranges are ``(low, high)``, uniform).
+
+    Attributes
+    ----------
+    name : str
+    probes : tuple of str
+        ``"linear"``, ``"convex"`` or ``"micro_convex"`` (:data:`ROBUST_PROBE`).
+    scenes : tuple of str
+        ``usacq.sim.scenes`` names.
+    seed_block : int
+        Tissue seeds of this set are drawn in ``[seed_block * 1e6, (seed_block + 1) * 1e6)``.
+    frames_per_sweep : int
+    render_shape : (int, int)
+        Frames are rendered at this size and resampled (``INTER_AREA``; a mask pixel is
+        set where over half its area was) to 256 x 256, as ``usacq.datasets`` does
+        (256 x 512 is the simulator's and the sessions' default frame).
+    gain_db : tuple of (low, high) ranges
+        The gain is drawn from one of them (chosen uniformly).
+    dynamic_range_db : (low, high)
+    frequency_scale : (low, high)
+        Centre frequency over the probe's default.
+    depth_linear, depth_convex : (low, high), m
+        Imaging depth for linear and convex probes.
+    out_of_plane_deg, in_plane_deg : float
+        Largest tilt magnitudes.
+    indentation : (low, high), m
+    step : (low, high), m
+        Probe travel per frame.
+    transverse : float
+        Probability of a transverse view (heading + 90 deg).
+    """
+
+    name: str
+    probes: tuple[str, ...] = ("linear", "convex")
+    scenes: tuple[str, ...] = (
+        "forearm",
+        "upper_arm",
+        "leg",
+        "lower_back",
+        "phantom_0",
+        "phantom_5",
+        "phantom_10",
+        "phantom_15",
+    )
+    seed_block: int = 0
+    frames_per_sweep: int = 12
+    render_shape: tuple[int, int] = (256, 512)
+    gain_db: tuple[tuple[float, float], ...] = ((-6.0, 6.0),)
+    dynamic_range_db: tuple[float, float] = (50.0, 70.0)
+    frequency_scale: tuple[float, float] = (0.75, 1.3)
+    depth_linear: tuple[float, float] = (0.03, 0.065)
+    depth_convex: tuple[float, float] = (0.06, 0.11)
+    out_of_plane_deg: float = 20.0
+    in_plane_deg: float = 12.0
+    indentation: tuple[float, float] = (0.001, 0.005)
+    step: tuple[float, float] = (0.0005, 0.0015)
+    transverse: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not self.probes or any(p not in _PROBES for p in self.probes):
+            raise ValueError(f"probes: expected names among {sorted(_PROBES)}, got {self.probes!r}")
+        if not self.scenes:
+            raise ValueError("scenes: expected at least one scene name")
+        if self.frames_per_sweep < 1:
+            raise ValueError(f"frames_per_sweep: expected >= 1, got {self.frames_per_sweep!r}")
+        for key in ("dynamic_range_db", "frequency_scale", "depth_linear", "depth_convex",
+                    "indentation", "step"):
+            lo, hi = getattr(self, key)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"{key}: expected (low, high) with low <= high, got {(lo, hi)}")
+        if not self.gain_db or any(lo > hi for lo, hi in self.gain_db):
+            raise ValueError(f"gain_db: expected (low, high) ranges, got {self.gain_db!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def key(self, n_frames: int, seed: int) -> str:
+        """Cache key of ``n_frames`` frames of this spec with ``seed``."""
+        blob = json.dumps([self.to_dict(), n_frames, seed, _GENERATOR_VERSION], sort_keys=True)
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+_GENERATOR_VERSION = 1
+
+
+def _robust_probe() -> Any:
+    from usacq.sim.ultrasound import ProbeModel
+
+    return ProbeModel(
+        name="MC9-4/20",
+        kind="convex",
+        elements=128,
+        pitch=0.0002,
+        radius=0.02,
+        element_height=0.005,
+        elevation_focus=0.03,
+        max_active_elements=64,
+        center_frequency=6.5e6,
+        depth=0.06,
+    )
+
+
+#: The probe of the robustness set, not seen in training: micro-convex, 128 x 0.2 mm on a
+#: 20 mm radius (73 deg fan), 5 mm elements, lens focus 30 mm, 6.5 MHz, 45-70 mm depth.
+ROBUST_PROBE = "micro_convex"
+_PROBES: dict[str, Callable[[], Any]] = {
+    "linear": lambda: "linear",
+    "convex": lambda: "convex",
+    ROBUST_PROBE: _robust_probe,
+}
+
+#: Built-in training distribution (used when ``usacq.datasets`` is not installed).
+TRAIN_SPEC = DataSpec(name="train", probes=("linear",), seed_block=0)
+#: Same distribution, other sweeps and tissue seeds.
+HELDOUT_SPEC = DataSpec(name="heldout", probes=("linear",), seed_block=1)
+#: Built-in stand-in for ``usacq.datasets``' ``bone_heldout``: convex probe, gains
+#: outside the training range, unseen tissue seeds.
+CONVEX_SPEC = DataSpec(
+    name="convex", probes=("convex",), seed_block=2, gain_db=((-12.0, -6.0), (6.0, 12.0))
+)
+#: The micro-convex robustness set (a probe no set trains on).
+ROBUST_SPEC = DataSpec(
+    name="micro_convex",
+    probes=(ROBUST_PROBE,),
+    seed_block=3,
+    gain_db=((-10.0, -7.0), (7.0, 10.0)),
+    depth_convex=(0.045, 0.07),
+)
+
+
+@dataclass(frozen=True)
+class SimulatedSet:
+    """Frames with their ground truth.
+
+    Attributes
+    ----------
+    images : (N, H, W) uint8
+    masks : (N, H, W) bool
+        Annotated bone area.
+    rows : (N, W) float
+        Visible bone surface per column (``nan``: none).
+    spacing : (N, 2) float, m
+        ``(dx, dy)`` per frame.
+    meta : list of dict
+        Per frame: scene, probe, sweep, settings, tilts.
+    """
+
+    images: NDArray[np.uint8]
+    masks: NDArray[np.bool_]
+    rows: NDArray[np.float64]
+    spacing: NDArray[np.float64]
+    meta: list[dict[str, Any]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".part.npz")
+        np.savez_compressed(
+            tmp,
+            images=self.images,
+            masks=np.packbits(self.masks, axis=-1),
+            shape=np.array(self.masks.shape),
+            rows=self.rows,
+            spacing=self.spacing,
+            meta=np.array(json.dumps(self.meta)),
+        )
+        tmp.replace(out)
+        return out
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> SimulatedSet:
+        with np.load(path) as z:
+            shape = tuple(int(v) for v in z["shape"])
+            masks = np.unpackbits(z["masks"], axis=-1, count=shape[-1]).astype(bool)
+            return cls(
+                z["images"], masks, z["rows"], z["spacing"], json.loads(str(z["meta"]))
+            )
+
+
+_WORKER_CACHE: dict[str, Any] = {}
+
+
+def _scene_and_point(name: str) -> tuple[Any, NDArray[np.float64]]:
+    if name not in _WORKER_CACHE:
+        from usacq.sim.scenes import load_scene
+        from usacq.sim.ultrasound import bone_facing_point
+
+        scene = load_scene(name)
+        _WORKER_CACHE[name] = (scene, bone_facing_point(scene))
+    return _WORKER_CACHE[name]  # type: ignore[no-any-return]
+
+
+def _uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:
+    return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+
+def _resample(
+    image: NDArray[np.uint8], mask: NDArray[np.bool_]
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    h, w = INPUT_SIZE
+    if image.shape == (h, w):
+        return image, mask
+    img = np.asarray(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    m = cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
+    return img, m
+
+
+def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
+    """One sweep of ``spec.frames_per_sweep`` frames; a pure function of its arguments."""
+    from usacq.sim.ultrasound import BModeConfig, UltrasoundSimulator, contact_pose
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, spec.seed_block, index]))
+    scene_name = str(spec.scenes[int(rng.integers(len(spec.scenes)))])
+    probe_name = str(spec.probes[int(rng.integers(len(spec.probes)))])
+    probe = _PROBES[probe_name]()
+    convex = probe_name != "linear"
+    base_freq = 3.5e6 if probe_name == "convex" else 6.5e6 if convex else 7.5e6
+    g_lo, g_hi = spec.gain_db[int(rng.integers(len(spec.gain_db)))]
+    settings = {
+        "depth": _uniform(rng, spec.depth_convex if convex else spec.depth_linear),
+        "frequency": base_freq * _uniform(rng, spec.frequency_scale),
+        "gain_db": _uniform(rng, (g_lo, g_hi)),
+        "dynamic_range_db": _uniform(rng, spec.dynamic_range_db),
+    }
+    tissue_seed = int(spec.seed_block * _SEED_BLOCK + rng.integers(_SEED_BLOCK))
+    scene, p0 = _scene_and_point(scene_name)
+    config = BModeConfig(
+        height=int(spec.render_shape[0]),
+        width=int(spec.render_shape[1]),
+        depth=settings["depth"],
+        frequency=settings["frequency"],
+        gain_db=settings["gain_db"],
+        dynamic_range_db=settings["dynamic_range_db"],
+    )
+    sim = UltrasoundSimulator(scene, probe, config, tissue_seed)
+    s2b = scene.scene2base[:3, :3]
+    heading = scene.probe_heading + float(rng.normal(0.0, math.radians(8.0)))
+    if rng.random() < spec.transverse:
+        heading += math.pi / 2
+    along = math.cos(scene.probe_heading) * s2b[:, 0] + math.sin(scene.probe_heading) * s2b[:, 1]
+    n0 = scene.true_normal(p0)
+    across = np.cross(n0, along)
+    across /= np.linalg.norm(across)
+    start = p0 + rng.uniform(-0.008, 0.008) * across + rng.uniform(-0.03, 0.03) * along
+    direction = along if rng.random() < 0.6 else across
+    step = _uniform(rng, spec.step) * (1.0 if rng.random() < 0.5 else -1.0)
+    oop = rng.uniform(-spec.out_of_plane_deg, spec.out_of_plane_deg, 2)
+    inp = rng.uniform(-spec.in_plane_deg, spec.in_plane_deg, 2)
+    indent = _uniform(rng, spec.indentation)
+    k = spec.frames_per_sweep
+    images, masks, rows, spacing, meta = [], [], [], [], []
+    for i in range(k):
+        f = i / max(k - 1, 1)
+        a_out = float(oop[0] + f * (oop[1] - oop[0]))
+        a_in = float(inp[0] + f * (inp[1] - inp[0]))
+        xy = start + i * step * direction
+        try:
+            pose = contact_pose(
+                scene, indent, math.radians(a_in), math.radians(a_out), xy[:2], heading
+            )
+        except ValueError:  # off the scene's skin: end the sweep here
+            break
+        t = 0.04 * i
+        fr = sim.frame(pose, t)
+        img, mask = _resample(fr.image, fr.bone_mask)
+        images.append(img)
+        masks.append(mask)
+        rows.append(_metrics().surface_from_mask(mask))
+        dx, dy = fr.pixel_spacing
+        spacing.append(
+            (dx * fr.image.shape[1] / img.shape[1], dy * fr.image.shape[0] / img.shape[0])
+        )
+        meta.append(
+            {
+                "sweep": index,
+                "frame": i,
+                "scene": scene_name,
+                "probe": probe_name,
+                "tissue_seed": tissue_seed,
+                "out_of_plane_deg": a_out,
+                "in_plane_deg": a_in,
+                "transverse": bool(abs(heading - scene.probe_heading) > math.pi / 4),
+                **{key: float(v) for key, v in settings.items()},
+            }
+        )
+    return {"images": images, "masks": masks, "rows": rows, "spacing": spacing, "meta": meta}
+
+
+def simulate_set(
+    spec: DataSpec,
+    n_frames: int,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+    cache: str | os.PathLike[str] | None = None,
+) -> SimulatedSet:
+    """``n_frames`` simulated frames of ``spec``, deterministic in its arguments.
+
+    Sweeps are drawn independently (sweep ``k`` from ``SeedSequence([seed, block, k])``),
+    so the result does not depend on ``workers``. Sweeps that leave the skin end early;
+    more sweeps are drawn until ``n_frames`` are reached.
+
+    Parameters
+    ----------
+    spec : DataSpec
+    n_frames : int
+    seed : int
+    workers : int
+        Processes (1: in this process).
+    progress : bool
+        tqdm bar on stderr.
+    cache : path, optional
+        Folder: the set is stored there as ``<name>_<key>.npz`` and read back next time.
+    """
+    if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
+        raise ValueError(f"n_frames: expected an integer >= 1, got {n_frames!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    path = None
+    if cache is not None:
+        path = Path(cache) / f"{spec.name}_{spec.key(n_frames, seed)}.npz"
+        if path.is_file():
+            return SimulatedSet.load(path)
+    parts: list[dict[str, Any]] = []
+    got = 0
+    bar = tqdm(total=n_frames, desc=f"simulate {spec.name}", unit="frame", disable=not progress)
+    index = 0
+    pool = ProcessPoolExecutor(workers) if workers > 1 else None
+    try:
+        while got < n_frames:
+            need = math.ceil((n_frames - got) / spec.frames_per_sweep)
+            idx = list(range(index, index + need))
+            index += need
+            results: Iterator[dict[str, Any]]
+            if pool is None:
+                results = (_simulate_sweep(spec, seed, i) for i in idx)
+            else:
+                results = pool.map(_simulate_sweep, [spec] * need, [seed] * need, idx)
+            for res in results:
+                take = min(len(res["images"]), n_frames - got)
+                if take <= 0:
+                    continue
+                parts.append({k: v[:take] for k, v in res.items()})
+                got += take
+                bar.update(take)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown()
+    out = SimulatedSet(
+        images=np.stack([im for p in parts for im in p["images"]]).astype(np.uint8),
+        masks=np.stack([m for p in parts for m in p["masks"]]).astype(bool),
+        rows=np.stack([r for p in parts for r in p["rows"]]).astype(np.float64),
+        spacing=np.array([s for p in parts for s in p["spacing"]], dtype=np.float64),
+        meta=[m for p in parts for m in p["meta"]],
+    )
+    if path is not None:
+        out.save(path)
+    return out
+
+
+def load_frames_npz(path: str | os.PathLike[str]) -> SimulatedSet:
+    """Frames of a ``frames.npz`` (``usacq.datasets``: ``images``, ``masks``, ``meta``).
+
+    The surface rows are the centres of the mask's first run per column
+    (``bone_eval.metrics.surface_from_mask``: the band is centred on the surface); the
+    spacing is read from ``meta["dx_mm"]`` / ``meta["dy_mm"]`` when present (else nan).
+    """
+    with np.load(path, allow_pickle=False) as z:
+        if "images" not in z or "masks" not in z:
+            raise ValueError(f"{path}: expected arrays 'images' and 'masks', got {sorted(z)}")
+        images = np.asarray(z["images"])
+        masks = np.asarray(z["masks"]).astype(bool)
+        meta = np.asarray(z["meta"]) if "meta" in z else None
+    if images.dtype != np.uint8 or images.ndim != 3 or images.shape[1:] != INPUT_SIZE:
+        raise ValueError(
+            f"{path}: images: expected (N, {INPUT_SIZE[0]}, {INPUT_SIZE[1]}) uint8, got "
+            f"{images.shape} {images.dtype}"
+        )
+    if masks.shape != images.shape:
+        raise ValueError(f"{path}: masks shape {masks.shape} differs from images {images.shape}")
+    n = images.shape[0]
+    spacing = np.full((n, 2), np.nan)
+    records: list[dict[str, Any]] = []
+    if meta is not None and meta.dtype.names:
+        names = meta.dtype.names
+        if "dx_mm" in names and "dy_mm" in names:
+            spacing = np.column_stack([meta["dx_mm"], meta["dy_mm"]]).astype(np.float64) * 1e-3
+        records = [{k: meta[k][i].item() for k in names} for i in range(n)]
+    rows = np.stack([_metrics().surface_from_mask(m) for m in masks])
+    return SimulatedSet(images, masks, rows, spacing, records)
+
+
+def _concat(sets: Sequence[SimulatedSet]) -> SimulatedSet:
+    return SimulatedSet(
+        np.concatenate([s.images for s in sets]),
+        np.concatenate([s.masks for s in sets]),
+        np.concatenate([s.rows for s in sets]),
+        np.concatenate([s.spacing for s in sets]),
+        [m for s in sets for m in s.meta],
+    )
+
+
+def have_datasets() -> bool:
+    """Whether ``usacq.datasets.make_training_set`` is installed."""
+    try:
+        from usacq.datasets import make_training_set  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def datasets_frames(
+    name: str,
+    n_frames: int,
+    seed: int,
+    cache: str | os.PathLike[str],
+    progress: bool = False,
+    **parameters: Any,
+) -> SimulatedSet:
+    """``usacq.datasets.make_training_set(name=name, ...)``, generated once into ``cache``.
+
+    The folder is ``cache/<name>_n<N>_s<seed>[_<hash of parameters>]``; an existing
+    ``frames.npz`` there is read back instead of generating again.
+    """
+    from usacq.datasets import make_training_set
+
+    tag = f"{name}_n{n_frames}_s{seed}"
+    if parameters:
+        blob = json.dumps(parameters, sort_keys=True).encode()
+        tag += "_" + hashlib.sha1(blob).hexdigest()[:8]
+    folder = Path(cache) / tag
+    npz = folder / "frames.npz"
+    if not npz.is_file():
+        npz = Path(
+            make_training_set(
+                folder, n_frames=n_frames, seed=seed, progress=progress, name=name, **parameters
+            )
+        )
+    return load_frames_npz(npz)
+
+
+def _default_seed(name: str, fallback: int) -> int:
+    try:
+        from usacq.datasets import get_dataset
+    except ImportError:
+        return fallback
+    return int(get_dataset(name).seed)
+
+
+def _job(kind: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> SimulatedSet:
+    if kind == "datasets":
+        return datasets_frames(*args, **kwargs)
+    return simulate_set(*args, **kwargs)
+
+
+def build_sets(
+    n_frames: int,
+    val_frames: int,
+    seed: int,
+    cache: str | os.PathLike[str],
+    workers: int = 2,
+    progress: bool = True,
+    use_datasets: bool | None = None,
+    train: bool = True,
+) -> dict[str, tuple[SimulatedSet, dict[str, Any]]]:
+    """The training set and the three evaluation sets, generated in ``workers`` processes.
+
+    With ``usacq.datasets`` (``use_datasets`` None: when installed):
+
+    * ``train``: ``bone_training`` (linear probe; forearm, upper arm, leg, lower back;
+      gain +-6 dB; speckle seeds ``[0, 1e6)``), in ``workers`` chunks of seeds
+      ``seed * 1000 + k`` (chunks generate in parallel);
+    * ``heldout``: the same distribution, seed ``seed * 1000 + 999`` (other poses and
+      scenes) and speckle seeds ``[2e6, 3e6)`` (tissue never trained on);
+    * ``robustness``: ``bone_heldout`` at its registered seed: the convex probe, gains
+      6 to 12 dB outside nominal, speckle seeds ``[1e6, 2e6)``;
+    * ``micro_convex``: :data:`ROBUST_SPEC` from :func:`simulate_set` (a third probe).
+
+    Without it, :data:`TRAIN_SPEC`, :data:`HELDOUT_SPEC` and :data:`CONVEX_SPEC` stand in.
+    ``train=False`` builds the evaluation sets only.
+
+    Returns
+    -------
+    dict
+        ``name -> (set, description)``.
+    """
+    ext = have_datasets() if use_datasets is None else use_datasets
+    jobs: dict[str, tuple[str, tuple[Any, ...], dict[str, Any], dict[str, Any]]] = {}
+    chunks = max(1, min(workers, n_frames // 50 or 1)) if train else 0
+    if ext:
+        sizes = [n_frames // chunks + (k < n_frames % chunks) for k in range(chunks)]
+        for k, n in enumerate(sizes):
+            jobs[f"train:{k}"] = (
+                "datasets",
+                ("bone_training", n, seed * 1000 + k, cache),
+                {"progress": progress and k == 0},
+                {"source": "usacq.datasets", "name": "bone_training", "seed": seed * 1000 + k},
+            )
+        held = {"speckle_seeds": [2_000_000, 3_000_000]}
+        jobs["heldout"] = (
+            "datasets",
+            ("bone_training", val_frames, seed * 1000 + 999, cache),
+            held,
+            {"source": "usacq.datasets", "name": "bone_training", "seed": seed * 1000 + 999,
+             **held},
+        )
+        rseed = _default_seed("bone_heldout", 8)
+        jobs["robustness"] = (
+            "datasets",
+            ("bone_heldout", val_frames, rseed, cache),
+            {},
+            {"source": "usacq.datasets", "name": "bone_heldout", "seed": rseed},
+        )
+    elif train:
+        jobs["train:0"] = (
+            "sim",
+            (TRAIN_SPEC, n_frames, seed),
+            {"workers": 1, "progress": progress, "cache": cache},
+            {"source": "bone_eval.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
+        )
+    if not ext:
+        for key, spec in (("heldout", HELDOUT_SPEC), ("robustness", CONVEX_SPEC)):
+            jobs[key] = (
+                "sim",
+                (spec, val_frames, seed),
+                {"workers": 1, "progress": False, "cache": cache},
+                {"source": "bone_eval.train_cnn.simulate_set", **spec.to_dict(), "seed": seed},
+            )
+    jobs["micro_convex"] = (
+        "sim",
+        (ROBUST_SPEC, val_frames, seed),
+        {"workers": 1, "progress": False, "cache": cache},
+        {"source": "bone_eval.train_cnn.simulate_set", **ROBUST_SPEC.to_dict(), "seed": seed,
+         "probe": asdict(_robust_probe())},
+    )
+    results: dict[str, SimulatedSet] = {}
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            futs = {k: pool.submit(_job, kind, a, kw) for k, (kind, a, kw, _) in jobs.items()}
+            results = {k: f.result() for k, f in futs.items()}
+    else:
+        results = {k: _job(kind, a, kw) for k, (kind, a, kw, _) in jobs.items()}
+    train_parts = [results[k] for k in jobs if k.startswith("train:")]
+    out: dict[str, tuple[SimulatedSet, dict[str, Any]]] = {}
+    if train_parts:
+        out["train"] = (
+            _concat(train_parts),
+            {"chunks": [jobs[k][3] for k in jobs if k.startswith("train:")]},
+        )
+    for key in ("heldout", "robustness", "micro_convex"):
+        out[key] = (results[key], jobs[key][3])
+    return out
+
+
+# --------------------------------------------------------------------------- augmentation
+
+
+def augment(
+    images: torch.Tensor, masks: torch.Tensor, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random appearance and geometry changes of a training batch.
+
+    Parameters
+    ----------
+    images : (B, H, W) uint8
+    masks : (B, H, W) bool
+    gen : torch.Generator
+        All draws come from it (reproducible).
+
+    Returns
+    -------
+    x : (B, 1, H, W) float32, normalised (:func:`bone_eval.cnn.normalise`)
+    y : (B, 1, H, W) float32 in {0, 1}
+
+    Notes
+    -----
+    Geometry (image and mask together): horizontal flip (p 0.5); zoom 0.6-1.25 with an
+    aspect change of +-20 % and a shift (p 0.6; borders fill black as outside a fan).
+    Appearance, on pixels inside the imaged area (grey > 0): gain as a grey offset of
+    +-45 levels (about +-10 dB at 60 dB dynamic range), dynamic range (grey distance
+    from white x 0.75-1.3), gamma 0.7-1.5, Gaussian noise up to 12 levels (p 0.5),
+    Gaussian blur (p 0.25).
+    """
+    b, h, w = images.shape
+    g = images.to(torch.float32)[:, None]
+    y = masks.to(torch.float32)[:, None]
+
+    def u(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(*shape, generator=gen)
+
+    flip = torch.rand(b, generator=gen) < 0.5
+    g = torch.where(flip[:, None, None, None], g.flip(-1), g)
+    y = torch.where(flip[:, None, None, None], y.flip(-1), y)
+    geo = torch.rand(b, generator=gen) < 0.6
+    zoom = torch.where(geo, u(0.6, 1.25, b), torch.ones(b))
+    aspect = torch.where(geo, u(0.8, 1.2, b), torch.ones(b))
+    sx, sy = 1.0 / (zoom * aspect.sqrt()), 1.0 / (zoom / aspect.sqrt())
+    tx = torch.where(geo, u(-0.25, 0.25, b), torch.zeros(b))
+    ty = torch.where(geo, u(-0.3, 0.3, b), torch.zeros(b))
+    if bool(geo.any()):
+        theta = torch.zeros(b, 2, 3)
+        theta[:, 0, 0], theta[:, 1, 1] = sx, sy
+        theta[:, 0, 2], theta[:, 1, 2] = tx, ty
+        grid = F.affine_grid(theta, [b, 1, h, w], align_corners=False)
+        g = F.grid_sample(g, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        y = (F.grid_sample(y, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+             >= 0.5).float()
+    inside = g > 0.5
+    shift = u(-45.0, 45.0, b, 1, 1, 1)
+    dr = u(0.75, 1.3, b, 1, 1, 1)
+    gamma = u(0.7, 1.5, b, 1, 1, 1)
+    v = 255.0 - (255.0 - g) * dr + shift
+    v = 255.0 * (v.clamp(0.0, 255.0) / 255.0) ** gamma
+    noisy = (torch.rand(b, 1, 1, 1, generator=gen) < 0.5).float()
+    sigma = u(0.0, 12.0, b, 1, 1, 1) * noisy
+    v = v + sigma * torch.randn(v.shape, generator=gen)
+    blur = torch.rand(b, generator=gen) < 0.25
+    if bool(blur.any()):
+        k = torch.tensor([0.25, 0.5, 0.25])
+        kern = (k[:, None] * k[None, :])[None, None]
+        soft = F.conv2d(F.pad(v, (1, 1, 1, 1), mode="replicate"), kern)
+        v = torch.where(blur[:, None, None, None], soft, v)
+    v = torch.where(inside, v.clamp(0.0, 255.0), torch.zeros_like(v))
+    return v / 127.5 - 1.0, y
+
+
+def dice_bce_loss(logits: torch.Tensor, target: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
+    """``BCE + (1 - soft Dice)``, Dice over the whole batch (frames without bone included)."""
+    bce = F.binary_cross_entropy_with_logits(logits, target)
+    p = torch.sigmoid(logits)
+    inter = (p * target).sum()
+    dice = (2 * inter + smooth) / (p.sum() + target.sum() + smooth)
+    return bce + (1 - dice)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def _metrics() -> Any:
+    from bone_eval import metrics
+
+    return metrics
+
+
+def _aggregate(scores: Sequence[Any]) -> dict[str, Any]:
+    """Micro precision / recall / F1 over all columns, frame means, mean distance."""
+    det = sum(s.detected for s in scores)
+    tru = sum(s.truth for s in scores)
+    tp_det = sum(s.precision * s.detected for s in scores if s.detected)
+    tp_tru = sum(s.recall * s.truth for s in scores if s.truth)
+    p = tp_det / det if det else math.nan
+    r = tp_tru / tru if tru else math.nan
+    f1 = 2 * p * r / (p + r) if det and tru and p + r > 0 else 0.0 if det or tru else math.nan
+    f1s = [s.f1 for s in scores if math.isfinite(s.f1)]
+    msd = [s.mean_distance_mm for s in scores if math.isfinite(s.mean_distance_mm)]
+    empty_ok = sum(1 for s in scores if s.truth == 0 and s.detected == 0)
+    empty = sum(1 for s in scores if s.truth == 0)
+    return {
+        "frames": len(scores),
+        "precision": _f(p),
+        "recall": _f(r),
+        "f1": _f(f1),
+        "frame_mean_f1": _f(float(np.mean(f1s)) if f1s else math.nan),
+        "mean_distance_mm": _f(float(np.mean(msd)) if msd else math.nan),
+        "frames_without_bone": empty,
+        "frames_without_bone_correct": empty_ok,
+    }
+
+
+def _f(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def evaluate_detector(
+    detect: Callable[[NDArray[np.uint8], NDArray[np.float64]], NDArray[np.float64]],
+    data: SimulatedSet,
+    tolerance_mm: float = 1.0,
+) -> dict[str, Any]:
+    """Surface precision / recall / F1 (micro, over columns) and mean distance of a detector.
+
+    ``detect(images (N, H, W), spacing (N, 2)) -> (N, W)`` rows.
+    """
+    m = _metrics()
+    t0 = time.perf_counter()
+    rows = detect(data.images, data.spacing)
+    dt = time.perf_counter() - t0
+    scores = [
+        m.surface_scores(rows[i], data.rows[i], data.spacing[i], tolerance_mm)
+        for i in range(len(data))
+    ]
+    out = _aggregate(scores)
+    out["tolerance_mm"] = tolerance_mm
+    out["ms_per_frame"] = 1e3 * dt / max(len(data), 1)
+    return out
+
+
+def _dice(prob: NDArray[np.float32], masks: NDArray[np.bool_], threshold: float) -> float:
+    seg = prob >= threshold
+    inter = np.logical_and(seg, masks).sum()
+    tot = seg.sum() + masks.sum()
+    return float(2 * inter / tot) if tot else 1.0
+
+
+def _predict(model: UNet, images: NDArray[np.uint8], batch: int = 32) -> NDArray[np.float32]:
+    model.eval()
+    out = np.empty(images.shape, dtype=np.float32)
+    with torch.inference_mode():
+        for a in range(0, images.shape[0], batch):
+            x = normalise(images[a : a + batch])
+            out[a : a + x.shape[0]] = torch.sigmoid(model(x))[:, 0].numpy()
+    return out
+
+
+def _cnn_rows(prob: NDArray[np.float32], threshold: float) -> NDArray[np.float64]:
+    return np.stack([surface_from_probability(p, threshold) for p in prob])
+
+
+def validate(model: UNet, data: SimulatedSet, threshold: float = 0.5) -> dict[str, Any]:
+    """Pixel Dice of the bone area and the surface scores of the model on a set."""
+    t0 = time.perf_counter()
+    prob = _predict(model, data.images)
+    dt = time.perf_counter() - t0
+    rows = _cnn_rows(prob, threshold)
+    m = _metrics()
+    scores = [m.surface_scores(rows[i], data.rows[i], data.spacing[i]) for i in range(len(data))]
+    out = _aggregate(scores)
+    out["dice"] = _dice(prob, data.masks, threshold)
+    out["ms_per_frame"] = 1e3 * dt / max(len(data), 1)
+    return out
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of :func:`train`."""
+
+    epochs: int = 6
+    batch: int = 16
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        for key in ("epochs", "batch", "log_every"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{key}: expected an integer >= 1, got {v!r}")
+        for key in ("lr", "weight_decay"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{key}: expected a finite number >= 0, got {v!r}")
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed python, numpy and torch; return the augmentation generator."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - for any library drawing from the global state
+    torch.manual_seed(seed)
+    gen = torch.Generator()
+    gen.manual_seed(seed + 1)
+    return gen
+
+
+def train(
+    data: SimulatedSet,
+    config: TrainConfig,
+    model_config: UNetConfig | None = None,
+    val: SimulatedSet | None = None,
+    progress: bool = True,
+) -> tuple[UNet, dict[str, Any]]:
+    """Train a :class:`UNet` on ``data``; returns the model and the history.
+
+    The history holds the mean loss of every ``log_every`` steps, the per-epoch mean
+    loss, the learning rate and (with ``val``) per-epoch validation Dice / F1.
+    """
+    gen = seed_everything(config.seed)
+    model = UNet(model_config)
+    n = len(data)
+    steps_per_epoch = max(n // config.batch, 1)
+    total = steps_per_epoch * config.epochs
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=config.lr, total_steps=total, pct_start=0.15
+    )
+    images = torch.from_numpy(np.ascontiguousarray(data.images))
+    masks = torch.from_numpy(np.ascontiguousarray(data.masks))
+    hist: dict[str, Any] = {"step": [], "loss": [], "lr": [], "epoch_loss": [], "val": []}
+    bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
+    t0 = time.perf_counter()
+    step = 0
+    for epoch in range(config.epochs):
+        model.train()
+        order = torch.randperm(n, generator=gen)
+        run, ep_sum = [], 0.0
+        for k in range(steps_per_epoch):
+            idx = order[k * config.batch : (k + 1) * config.batch]
+            x, y = augment(images[idx], masks[idx], gen)
+            loss = dice_bce_loss(model(x), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            v = float(loss.detach())
+            run.append(v)
+            ep_sum += v
+            if len(run) == config.log_every or k == steps_per_epoch - 1:
+                hist["step"].append(step)
+                hist["loss"].append(float(np.mean(run)))
+                hist["lr"].append(float(sched.get_last_lr()[0]))
+                run = []
+            bar.set_postfix(epoch=epoch + 1, loss=f"{v:.3f}")
+            bar.update(1)
+        hist["epoch_loss"].append(ep_sum / steps_per_epoch)
+        if val is not None:
+            res = validate(model, val)
+            res["epoch"] = epoch + 1
+            res["elapsed_s"] = time.perf_counter() - t0
+            hist["val"].append({k: res[k] for k in ("epoch", "dice", "f1", "elapsed_s")})
+            bar.write(
+                f"epoch {epoch + 1}: loss {hist['epoch_loss'][-1]:.4f}  val dice "
+                f"{res['dice']:.3f}  F1 {res['f1']}"
+            )
+    bar.close()
+    hist["train_s"] = time.perf_counter() - t0
+    hist["steps"] = step
+    model.eval()
+    return model, hist
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _classical() -> Any | None:
+    try:
+        from bone_eval.detectors import ClassicalDetector
+
+        det = ClassicalDetector()
+        det.detect(np.zeros((64, 64), dtype=np.uint8), (1.5e-4, 1.5e-4))
+    except Exception:  # noqa: BLE001 - absent module or dependency: no comparison
+        return None
+    return det
+
+
+def _rows_of(det: Any) -> Callable[[NDArray[np.uint8], NDArray[np.float64]], NDArray[np.float64]]:
+    def run(images: NDArray[np.uint8], spacing: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.stack([det.detect(images[i], tuple(spacing[i])) for i in range(len(images))])
+
+    return run
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m bone_eval.train_cnn", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
+    ap.add_argument("--frames", type=int, default=2400, help="training frames (default 2400)")
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--val-frames", type=int, default=200, help="frames per evaluation set")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ap.add_argument("--workers", type=int, default=2, help="data generation processes")
+    ap.add_argument("--data", type=Path, help="training frames.npz instead of generating")
+    ap.add_argument("--builtin-data", action="store_true",
+                    help="use the built-in generator even when usacq.datasets is installed")
+    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"),
+                    help="folder for the generated sets (default build/bone_cnn)")
+    ap.add_argument("--no-classical", action="store_true", help="skip the classical comparison")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    a = ap.parse_args(argv)
+    for key in ("frames", "epochs", "batch", "val_frames", "threads", "workers"):
+        if getattr(a, key) < 1:
+            ap.error(f"--{key.replace('_', '-')}: expected an integer >= 1")
+    torch.set_num_threads(a.threads)
+    progress = not a.quiet
+    t0 = time.perf_counter()
+    sets = build_sets(
+        a.frames, a.val_frames, a.seed, a.cache, a.workers, progress,
+        False if a.builtin_data else None, train=a.data is None,
+    )
+    if a.data is not None:
+        data, data_info = load_frames_npz(a.data), {"source": str(a.data)}
+    else:
+        data, data_info = sets.pop("train")
+    val = sets["heldout"][0]
+    t_data = time.perf_counter() - t0
+    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed)
+    mcfg = UNetConfig()
+    model, hist = train(data, cfg, mcfg, val, progress)
+    results: dict[str, Any] = {k: {"cnn": validate(model, s)} for k, (s, _) in sets.items()}
+    classical = None if a.no_classical else _classical()
+    if classical is not None:
+        for k, (s, _) in sets.items():
+            results[k]["classical"] = evaluate_detector(_rows_of(classical), s)
+    n_params = count_parameters(model)
+    summary = {
+        "parameters": n_params,
+        "frames": len(data),
+        "epochs": cfg.epochs,
+        "seed": cfg.seed,
+        **{f"{k}_f1": results[k]["cnn"]["f1"] for k in results},
+    }
+    out = save_weights(a.out, model, threshold=0.5, summary=summary)
+    # the shipped inference path (fused batch norm) on the held-out set
+    det = CNNDetector(weights=out, device="cpu", num_threads=a.threads)
+    results["heldout"]["cnn_detector"] = evaluate_detector(
+        lambda im, sp: det.detect_batch(im), val
+    )
+    report = {
+        "command": " ".join(["python -m bone_eval.train_cnn", *(argv or sys.argv[1:])]),
+        "weights": str(out),
+        "weights_bytes": out.stat().st_size,
+        "model": {"architecture": "UNet", **mcfg.to_dict(), "parameters": n_params,
+                  "input_size": list(INPUT_SIZE), "normalisation": "grey / 127.5 - 1"},
+        "training": {**asdict(cfg), "loss": "BCE + soft Dice (batch)",
+                     "optimizer": "AdamW, one-cycle lr", "threads": a.threads,
+                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                     "train_s": hist["train_s"], "steps": hist["steps"], "data_s": t_data,
+                     "total_s": time.perf_counter() - t0},
+        "data": {
+            "train": {**data_info, "frames": len(data),
+                      "frames_with_bone": _with_bone(data),
+                      "bone_pixel_fraction": float(data.masks.mean())},
+            **{k: {**info, "frames": len(s), "frames_with_bone": _with_bone(s)}
+               for k, (s, info) in sets.items()},
+            "ground_truth": "surface = centre of the first run of the annotated band per column "
+                            "(bone_eval.metrics.surface_from_mask)",
+        },
+        "loss_curve": {"step": hist["step"], "loss": hist["loss"], "lr": hist["lr"],
+                       "epoch_loss": hist["epoch_loss"]},
+        "validation_per_epoch": hist["val"],
+        "results": results,
+        "environment": {"python": platform.python_version(), "torch": torch.__version__,
+                        "numpy": np.__version__, "machine": platform.machine(),
+                        "cpus": os.cpu_count(), "load_average": list(os.getloadavg())},
+    }
+    rep = out.with_suffix(".json")
+    rep.write_text(json.dumps(report, indent=2, allow_nan=False, default=_jsonable) + "\n")
+    print(json.dumps({"weights": str(out), "report": str(rep), "results": results}, indent=2))
+    return 0
+
+
+def _with_bone(s: SimulatedSet) -> int:
+    return int(s.masks.any(axis=(1, 2)).sum())
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, tuple | set):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
