@@ -307,36 +307,43 @@ def extract_surface(
     h, w = p.shape
     dx_mm, dy_mm = dx * 1e3, dy * 1e3
     k = max(int(math.floor(max_slope * dx / dy + 1e-9)), 1)
-    unary = (p - threshold) * dx_mm  # (H, W)
+    unary = np.ascontiguousarray(((p - threshold) * dx_mm).T)  # (W, H): one row per column
     neg = -np.inf
     jumps = np.arange(-k, k + 1)
     jump_cost = smoothness * np.abs(jumps) * dy_mm
     back_row = np.zeros((w, h), dtype=np.int32)  # predecessor row of (c, r); -1 = from off
     back_off = np.zeros(w, dtype=np.int32)  # predecessor of off at c: -1 = off, else row
-    score = unary[:, 0].copy()
+    score = unary[0].copy()
     score_off = 0.0
     # column 0 starts a segment: the start costs gap_cost like any other
     score -= gap_cost
     back_row[0] = -1
     back_off[0] = -1
     padded = np.full(h + 2 * k, neg)
+    # window d + k of `padded` is the score of predecessor row r + d, for every row r
+    windows = np.lib.stride_tricks.sliding_window_view(padded, h)
+    cost = jump_cost[:, None]
+    cand = np.empty((jumps.size, h))
+    rr = np.arange(h)
     for c in range(1, w):
         padded[k : k + h] = score
-        # candidate predecessor rows r + d for d in jumps
-        cand = np.stack([padded[k + d : k + d + h] for d in jumps]) - jump_cost[:, None]
-        best_j = np.argmax(cand, axis=0)
-        best = cand[best_j, np.arange(h)]
+        np.subtract(windows, cost, out=cand)
+        best_j = cand.argmax(axis=0)
+        best = cand[best_j, rr]
         from_off = score_off - gap_cost
-        take_off = from_off > best
-        prev_best = np.where(take_off, from_off, best)
-        back_row[c] = np.where(take_off, -1, np.arange(h) + jumps[best_j])
+        take_off = best < from_off
+        best[take_off] = from_off
+        prev = rr + jumps[best_j]
+        prev[take_off] = -1
+        back_row[c] = prev
+        prev_best = best
         r_best = int(np.argmax(score))
         end_score = score[r_best] - gap_cost
         if end_score > score_off:
             new_off, back_off[c] = end_score, r_best
         else:
             new_off, back_off[c] = score_off, -1
-        score = prev_best + unary[:, c]
+        score = prev_best + unary[c]
         score_off = new_off
     # backtrack from the better final state (ending on the surface costs the end too)
     rows = np.full(w, -1, dtype=np.int64)
