@@ -37,12 +37,16 @@ previous generation), never a folder of other files.
 
 Decisions (the paper leaves them open; each is a parameter, recorded in the manifest):
 
-* **View and sweep direction.**  The probe's long axis lies along the limb (the scenes'
-  suggested heading: a longitudinal view of the long bone) and the 50 mm sweep moves
-  along ``x_tcp``, i.e. along the bone, where "the forearm surface is seen as flat"
-  (Sec. II).  With the long axis across a forearm (transverse view) the 50 mm face spans
-  most of the limb and the in-plane force model breaks down (the simulated alignment
-  estimates tens of degrees), so ``view="transverse"`` is offered but not the default.
+* **View and sweep direction.**  The 50 mm sweep runs along the limb, where "the forearm
+  surface is seen as flat" (Sec. II), and along the TCP axis the tilt turns about, which
+  stays tangent to the skin: a tilt about the other axis would incline the sweep by
+  ``theta_t`` and the compliant control (a 500 N/m spring along ``z_tcp``) loses contact
+  within 50 mm at 20 deg.  So ``view="auto"`` gives, for the paper's out-of-plane tilt
+  (about ``x_tcp``), the probe's long axis along the limb (the scenes' suggested heading: a
+  longitudinal view of the long bone) and a sweep along ``x_tcp``; for an in-plane tilt
+  (``tilt_axis="y"``), the probe across the limb (transverse view) and a sweep along
+  ``y_tcp``.  Across a forearm the 50 mm face spans most of the limb and the simulated
+  in-plane estimate is worse (5 deg against 1-2 deg).
 * **Contact point.**  :func:`bone_contact_point` scans the cross-section at the middle of
   the sweep for the skin point whose inward normal meets the named bone head-on (the
   crest of the radius / tibia / humerus), so that ``theta_t = 0`` images the bone at
@@ -208,7 +212,7 @@ def _tilt_study(
         "frame_rate_hz": 20.0,
         "force_n": 5.0,
         "protocol": "precise",
-        "view": "longitudinal",
+        "view": "auto",
         "placement": placement,
         "initial_offsets_deg": [-6.0, 4.0],
         "middle_fraction": 0.5,
@@ -792,8 +796,19 @@ def _check_study(p: dict[str, Any]) -> None:
         raise ValueError(f"probe: expected 'linear' or 'convex', got {p['probe']!r}")
     if p["tilt_axis"] not in ("x", "y"):
         raise ValueError(f"tilt_axis: expected 'x' (out of plane) or 'y', got {p['tilt_axis']!r}")
-    if p["view"] not in ("longitudinal", "transverse"):
-        raise ValueError(f"view: expected 'longitudinal' or 'transverse', got {p['view']!r}")
+    if p["view"] not in ("auto", "longitudinal", "transverse"):
+        raise ValueError(
+            f"view: expected 'auto', 'longitudinal' or 'transverse', got {p['view']!r}"
+        )
+    if _study_view(p) != ("longitudinal" if p["tilt_axis"] == "x" else "transverse") and any(
+        float(t) > 0 for t in p["tilts_deg"]
+    ):
+        raise ValueError(
+            f"view {p['view']!r} with tilt_axis {p['tilt_axis']!r}: the sweep runs along the "
+            "limb, and a tilt about the other TCP axis inclines it to the skin; the compliant "
+            "control (a 500 N/m spring along z_tcp) then loses contact within 50 mm. Tilt "
+            "out of plane ('x') in the longitudinal view, in plane ('y') in the transverse one"
+        )
     if p["tilt_sign"] not in (1, -1):
         raise ValueError(f"tilt_sign: expected 1 or -1, got {p['tilt_sign']!r}")
     tilts = p["tilts_deg"]
@@ -806,6 +821,13 @@ def _check_study(p: dict[str, Any]) -> None:
             raise ValueError(f"{key}: expected > 0, got {p[key]!r}")
     if not 0 < float(p["middle_fraction"]) <= 1:
         raise ValueError(f"middle_fraction: expected (0, 1], got {p['middle_fraction']!r}")
+
+
+def _study_view(p: dict[str, Any]) -> str:
+    """``"auto"``: the view whose sweep axis (along the limb) is the tilt axis."""
+    if p["view"] != "auto":
+        return str(p["view"])
+    return "longitudinal" if p["tilt_axis"] == "x" else "transverse"
 
 
 def _study_prefix(p: dict[str, Any], tilt: float) -> str:
@@ -827,7 +849,7 @@ def _make_tilt_study(
     speed = full_length * rate / (n - 1)
     length = full_length
     scene = study_scene(p["region"], p["placement"])
-    transverse = p["view"] == "transverse"
+    transverse = _study_view(p) == "transverse"
     heading = scene.probe_heading + (math.pi / 2 if transverse else 0.0)
     direction = "y" if transverse else "x"
     # the bone-facing point is the middle of the sweep; the sweep starts half a length before
@@ -866,6 +888,7 @@ def _make_tilt_study(
             bar.update(1)
     cal = calibration[0]
     return {
+        "view": _study_view(p),
         "calibration": {
             "where": f"free air above {p['region']} at its bundled placement, same seed",
             "method": cal.method,
