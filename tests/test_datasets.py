@@ -160,6 +160,8 @@ def test_bone_training_quick(tmp_path: Path) -> None:
 
 
 def test_heldout_differs_and_make_training_set(tmp_path: Path) -> None:
+    (tmp_path / "held").mkdir()
+    (tmp_path / "held" / "notes.txt").write_text("the caller's own file")
     npz = datasets.make_training_set(
         tmp_path / "held",
         n_frames=2,
@@ -180,7 +182,11 @@ def test_heldout_differs_and_make_training_set(tmp_path: Path) -> None:
     held = datasets.get_dataset("bone_heldout").parameters
     assert held["probes"] != train["probes"]
     assert held["speckle_seeds"][0] >= train["speckle_seeds"][1]
-    _check_manifest(tmp_path / "held", "bone_heldout")
+    m = _manifest(tmp_path / "held")
+    assert m["name"] == "bone_heldout" and m["seed"] == 3
+    assert [e["path"] for e in m["files"]] == ["frames.npz"]  # not the caller's files
+    assert datasets.verify_manifest(tmp_path / "held") == []
+    assert (tmp_path / "held" / "notes.txt").is_file()
 
 
 # --------------------------------------------------------------------------- tilt study

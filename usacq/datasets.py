@@ -29,7 +29,9 @@ Two kinds of generator:
     tilts, gains, frequencies and speckle seeds, resampled to a fixed size, in one
     ``frames.npz`` (for training and testing a CNN bone segmenter).
 
-Every generator is deterministic under its seed and writes ``out_dir/<name>/`` with a
+Every generator is deterministic under its seed (files carry no wall-clock time: the
+alignment logs' ``created`` and the ``.npz`` entries are stamped ``SOURCE_DATE_EPOCH`` or
+1980-01-01, so a seed gives byte-identical files) and writes ``out_dir/<name>/`` with a
 ``manifest.json`` (parameters, seed, software versions, per-file size and sha256).  A
 folder is built beside the destination (``.<name>.partial``) and moved into place when
 complete; an existing destination is replaced only if it holds a ``manifest.json`` (a
@@ -272,8 +274,8 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 {"origin": [0.35, 0.0, 0.125], "yaw_deg": -90.0},
                 "Jiang et al. 2021 Fig. 3: forearm (radius), linear probe, 5 N, 50 mm sweeps of "
                 "195 frames at theta_t = 0, 5, 10, 15, 20 deg out of plane",
-                "130 MB",
-                "3 min",
+                "133 MB",
+                "2 min",
             ),
             _tilt_study(
                 "tilt_study_forearm_convex",
@@ -282,8 +284,8 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "radius",
                 {"origin": [0.35, 0.0, 0.125], "yaw_deg": -90.0},
                 "The Fig. 3 protocol with the convex probe (C5-2/60) on the forearm",
-                "130 MB",
-                "3 min",
+                "133 MB",
+                "2 min",
             ),
             _tilt_study(
                 "tilt_study_upper_arm",
@@ -292,8 +294,8 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "humerus",
                 None,
                 "The Fig. 3 protocol on the upper arm (humerus), linear probe",
-                "130 MB",
-                "3 min",
+                "133 MB",
+                "2 min",
             ),
             _tilt_study(
                 "tilt_study_leg",
@@ -302,8 +304,8 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "tibia",
                 {"origin": [0.35, 0.0, 0.105], "yaw_deg": -90.0},
                 "The Fig. 3 protocol on the lower leg (tibia), linear probe",
-                "130 MB",
-                "3 min",
+                "133 MB",
+                "2 min",
             ),
             DatasetInfo(
                 "bone_training",
@@ -312,8 +314,8 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "frames",
                 _freeze(_FRAMES_COMMON),
                 seed=7,
-                size="70 MB",
-                time="5 min",
+                size="78 MB",
+                time="5.5 min",
                 card="datasets/bone_training/README.md",
                 quick=_freeze({"n_frames": 4, "frames_per_config": 2}),
             ),
@@ -324,7 +326,7 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "frames",
                 _freeze({**_FRAMES_COMMON, **_HELDOUT_CHANGES}),
                 seed=8,
-                size="15 MB",
+                size="7 MB",
                 time="1 min",
                 card="datasets/bone_heldout/README.md",
                 quick=_freeze({"n_frames": 4, "frames_per_config": 2}),
@@ -404,7 +406,7 @@ def make(
         shutil.rmtree(work)
     work.mkdir()
     try:
-        summary = _generate(info.name, info.kind, work, params, s, quick, progress, info.card)
+        summary = _generate(info, work, params, s, quick, progress)
         if dest.exists():
             shutil.rmtree(dest)
         os.replace(work, dest)
@@ -419,7 +421,7 @@ def make(
 def make_training_set(
     out_dir: str | os.PathLike[str],
     n_frames: int = 2000,
-    seed: int = 7,
+    seed: int | None = None,
     *,
     progress: bool = True,
     name: str = "bone_training",
@@ -432,8 +434,8 @@ def make_training_set(
     out_dir : path-like
         Folder (created); receives ``frames.npz`` and ``manifest.json``.
     n_frames : int
-    seed : int
-        Draws every scene, pose, gain, frequency and speckle seed.
+    seed : int, optional
+        Draws every scene, pose, gain, frequency and speckle seed (default: the set's).
     progress : bool
     name : {"bone_training", "bone_heldout"}
         The registered set whose parameters are the defaults.
@@ -455,9 +457,8 @@ def make_training_set(
     params = info.resolved(False, n_frames=n_frames, **parameters)
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    summary = _generate(
-        name, "frames", folder, params, _check_seed(seed), False, progress, info.card
-    )
+    s = info.seed if seed is None else _check_seed(seed)
+    summary = _generate(info, folder, params, s, False, progress)
     if progress:
         print(f"{summary} -> {folder}", file=sys.stderr)
     return folder / "frames.npz"
@@ -498,36 +499,44 @@ def _check_seed(seed: object) -> int:
 
 
 def _generate(
-    name: str,
-    kind: str,
+    info: DatasetInfo,
     folder: Path,
     params: dict[str, Any],
     seed: int,
     quick: bool,
     progress: bool,
-    card: str,
 ) -> str:
     """Write the data and ``manifest.json`` into ``folder``; a one-line summary."""
+    name, kind = info.name, info.kind
     t0 = time.perf_counter()
     if kind == "tilt_study":
-        details = _make_tilt_study(folder, name, params, seed, progress)
+        details, written = _make_tilt_study(folder, name, params, seed, progress)
     elif kind == "frames":
-        details = _make_frames(folder, name, params, seed, progress)
+        details, written = _make_frames(folder, name, params, seed, progress)
     else:  # pragma: no cover - the registry only holds the two kinds
         raise ValueError(f"{name}: unknown generator kind {kind!r}")
     elapsed = time.perf_counter() - t0
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != "manifest.json")
+    files = sorted(folder / f for f in written)
+    regenerate = f"usacq datasets make {name}"
+    if seed != info.seed:
+        regenerate += f" --seed {seed}"
+    if quick:
+        regenerate += " --quick"
+    if params != info.resolved(quick):
+        regenerate = (
+            f"usacq.datasets.make({name!r}, out_dir, seed={seed}, quick={quick}, **changes)"
+        )
     manifest = {
         "manifest_version": MANIFEST_VERSION,
         "name": name,
         "kind": kind,
-        "card": card,
+        "card": info.card,
         "seed": seed,
         "quick": quick,
         "parameters": params,
         "software": _software(),
         "licence": "CC0-1.0 (simulated data, no subjects involved)",
-        "regenerate": f"usacq datasets make {name}" + (f" --seed {seed}" if seed else ""),
+        "regenerate": regenerate,
         "details": details,
         "files": [
             {
@@ -838,7 +847,7 @@ def _study_prefix(p: dict[str, Any], tilt: float) -> str:
 
 def _make_tilt_study(
     folder: Path, name: str, p: dict[str, Any], seed: int, progress: bool
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], list[str]]:
     from usacq.sim.world import aligned_rotation
 
     _check_study(p)
@@ -887,7 +896,8 @@ def _make_tilt_study(
             )
             bar.update(1)
     cal = calibration[0]
-    return {
+    written = [f for sw in sweeps for f in sw["files"].values()]
+    details = {
         "view": _study_view(p),
         "calibration": {
             "where": f"free air above {p['region']} at its bundled placement, same seed",
@@ -910,6 +920,7 @@ def _make_tilt_study(
         },
         "sweeps": sweeps,
     }
+    return details, written
 
 
 def _record_tilt(
@@ -1153,7 +1164,7 @@ def _resample(
 
 def _make_frames(
     folder: Path, name: str, p: dict[str, Any], seed: int, progress: bool
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], list[str]]:
     from usacq.sim.bmode import BModeConfig, UltrasoundSimulator, contact_pose
     from usacq.sim.scenes import load_scene
 
@@ -1248,7 +1259,7 @@ def _make_frames(
                 bar.update(1)
             config_index += 1
     _savez(folder / "frames.npz", images=images, masks=masks, full_masks=full, meta=meta)
-    return {
+    details = {
         "frames": n,
         "configs": config_index,
         "shape": [n, h, w],
@@ -1262,6 +1273,7 @@ def _make_frames(
             for s, c in contacts.items()
         },
     }
+    return details, ["frames.npz"]
 
 
 # --------------------------------------------------------------------------- CLI helpers
