@@ -4,7 +4,7 @@ Registered in ``pyproject.toml`` under the ``usacq.plugins`` entry-point group.
 Settings (``[plugins.normal_align]`` in the session configuration)::
 
     method = "improved"       # or "paper", "reaction-force", "min-force"
-    protocol = "fast"         # "fast" (ours), "paper" (published), "default"
+    protocol = "precise"      # "precise" or "fast" (ours), "paper" (published), "default"
     force = 5.0               # N
     tilt_deg = 0.0            # requested tilt theta_t from the normal
     tilt_axis = "x"           # "x": out of the image plane, "y": in it
@@ -50,9 +50,10 @@ class NormalAlignPlugin:
                 f"plugins.normal_align: unknown setting(s) {sorted(unknown)}; "
                 f"known: {sorted(_SETTINGS)}"
             )
-        kind = settings.get("protocol", "fast")
+        kind = settings.get("protocol", "precise")
         makers: dict[str, Callable[..., AlignmentProtocol]] = {
             "fast": AlignmentProtocol.fast,
+            "precise": AlignmentProtocol.precise,
             "paper": AlignmentProtocol.paper,
             "default": AlignmentProtocol,
         }

@@ -138,6 +138,8 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
     assert (tmp_path / "alignment_001.h5").is_file()
     with pytest.raises(ValueError, match="unknown setting"):
         NormalAlignPlugin.protocol_from_settings({"speed": 1})
+    assert NormalAlignPlugin.protocol_from_settings({"protocol": "precise"}).refine
+    assert NormalAlignPlugin.protocol_from_settings({}).refine  # precise by default
 
 
 def test_cli_align_sim_json(tmp_path, capsys):
