@@ -25,6 +25,10 @@ dictionary loaded with ``weights_only=True``: the model configuration, the state
 and the training summary); ``python -m bone_eval.train_cnn`` rebuilds them
 reproducibly. A missing file raises :class:`WeightsNotFoundError` naming the path and
 the command. At load, batch norm is folded into the convolutions.
+
+Threads: :class:`CNNDetector` sets ``torch.set_num_threads(2)`` on the CPU by default
+(``num_threads``), and importing this module before torch sets ``OMP_WAIT_POLICY=PASSIVE``
+unless it is set: on a shared machine spinning OpenMP threads are many times slower.
 """
 
 from __future__ import annotations
@@ -32,6 +36,12 @@ from __future__ import annotations
 import copy
 import io
 import os
+
+# OpenMP threads that spin while waiting for work collapse throughput when other processes
+# share the cores (measured: 10 forward passes 13 s instead of 0.16 s at 2 threads on the
+# loaded 2-core development machine). Only effective if torch is not imported yet, and
+# only when the user has not chosen a policy.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from importlib import resources

@@ -974,6 +974,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     ap.add_argument("--workers", type=int, default=2, help="data generation processes")
     ap.add_argument("--data", type=Path, help="training frames.npz instead of generating")
+    ap.add_argument("--val-data", type=Path,
+                    help="held-out frames.npz; then no other evaluation set is generated")
     ap.add_argument("--builtin-data", action="store_true",
                     help="use the built-in generator even when usacq.datasets is installed")
     ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"),
@@ -987,10 +989,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     progress = not a.quiet
     t0 = time.perf_counter()
-    sets = build_sets(
-        a.frames, a.val_frames, a.seed, a.cache, a.workers, progress,
-        False if a.builtin_data else None, train=a.data is None,
-    )
+    if a.val_data is not None:
+        sets = {"heldout": (load_frames_npz(a.val_data), {"source": str(a.val_data)})}
+        if a.data is None:
+            sets["train"] = build_sets(
+                a.frames, 1, a.seed, a.cache, 1, progress, False if a.builtin_data else None
+            )["train"]
+    else:
+        sets = build_sets(
+            a.frames, a.val_frames, a.seed, a.cache, a.workers, progress,
+            False if a.builtin_data else None, train=a.data is None,
+        )
     if a.data is not None:
         data, data_info = load_frames_npz(a.data), {"source": str(a.data)}
     else:

@@ -1,0 +1,374 @@
+"""The CNN bone detector: model, shipped weights, post-processing, training script."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+# as bone_eval.cnn does: threads that sleep while waiting (a loaded 2-core machine)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+torch = pytest.importorskip("torch")
+
+from bone_eval import cnn  # noqa: E402
+from bone_eval.cnn import (  # noqa: E402
+    CNNDetector,
+    UNet,
+    UNetConfig,
+    WeightsNotFoundError,
+    count_parameters,
+    load_model,
+    load_weights,
+    normalise,
+    save_weights,
+    surface_from_probability,
+)
+from bone_eval.detectors import MissingWeightsError  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module")
+def detector() -> CNNDetector:
+    return CNNDetector(device="cpu")
+
+
+# --------------------------------------------------------------------------- model
+
+
+def test_forward_shapes_and_size() -> None:
+    model = UNet().eval()
+    with torch.inference_mode():
+        assert model(torch.zeros(2, 1, 256, 256)).shape == (2, 1, 256, 256)
+        assert model(torch.zeros(1, 1, 64, 96)).shape == (1, 1, 64, 96)
+    assert 0.3e6 < count_parameters(model) < 2e6
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(torch.zeros(1, 1, 250, 256))
+    with pytest.raises(ValueError, match=r"\(B, 1, H, W\)"):
+        model(torch.zeros(1, 3, 256, 256))
+
+
+def test_config_validation_and_round_trip() -> None:
+    cfg = UNetConfig(channels=(8, 16), bottleneck=32, stem_stride=1, norm="group")
+    assert UNetConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.multiple == 4
+    for bad in (
+        {"stem_stride": 3},
+        {"channels": ()},
+        {"channels": (8, 0)},
+        {"bottleneck": 0},
+        {"norm": "layer"},
+        {"norm": "group", "channels": (6, 12)},
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            UNetConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown key"):
+        UNetConfig.from_dict({"depth": 3})
+
+
+def test_fused_batch_norm_matches() -> None:
+    torch.manual_seed(0)
+    model = UNet()
+    for m in model.modules():  # non-trivial running statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    model.eval()
+    x = torch.randn(2, 1, 64, 64)
+    fused = model.fused()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    with torch.inference_mode():
+        torch.testing.assert_close(fused(x), model(x), atol=1e-4, rtol=1e-4)
+
+
+def test_normalise() -> None:
+    x = normalise(np.array([[0, 255]], dtype=np.uint8))
+    assert x.shape == (1, 1, 1, 2) and x.dtype == torch.float32
+    assert x.flatten().tolist() == [-1.0, 1.0]
+    with pytest.raises(ValueError, match="expected"):
+        normalise(np.zeros((1, 1, 2, 2), dtype=np.uint8))
+
+
+# --------------------------------------------------------------------------- weights
+
+
+def test_shipped_weights_load_and_are_deterministic(detector: CNNDetector) -> None:
+    payload = load_weights()
+    assert payload["format"] == cnn.WEIGHTS_FORMAT
+    assert payload["input_size"] == [256, 256]
+    model = load_model()
+    assert count_parameters(model) == payload["summary"]["parameters"]
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (3, 256, 256), dtype=np.uint8)
+    p1 = detector.predict_proba(img)
+    p2 = CNNDetector(device="cpu").predict_proba(img)
+    assert p1.shape == (3, 256, 256) and p1.dtype == np.float32
+    np.testing.assert_array_equal(p1, p2)
+    np.testing.assert_array_equal(detector.predict_proba(img), p1)
+
+
+def test_registry_resolves_cnn() -> None:
+    from bone_eval.detectors import get_detector
+
+    det = get_detector("cnn", device="cpu")
+    assert isinstance(det, CNNDetector) and det.name == "cnn"
+
+
+def test_missing_weights_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(WeightsNotFoundError, match="nope.pt") as info:
+        CNNDetector(weights=missing)
+    assert isinstance(info.value, MissingWeightsError)
+    assert isinstance(info.value, FileNotFoundError)
+    assert "bone_eval.train_cnn" in str(info.value)
+    # the packaged resource gone: the message names it and how to rebuild
+    monkeypatch.setattr(cnn, "_resource_path", lambda: missing)
+    with pytest.raises(WeightsNotFoundError, match="unet_bone.pt"):
+        CNNDetector()
+
+
+def test_bad_weights_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_weights(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something else"}, other)
+    with pytest.raises(ValueError, match="not a bone U-Net"):
+        load_weights(other)
+
+
+def test_save_and_load_round_trip(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = UNet(UNetConfig(channels=(4, 8), bottleneck=8))
+    out = save_weights(tmp_path / "w.pt", model, threshold=0.4, summary={"note": "x"})
+    det = CNNDetector(weights=out, device="cpu")
+    assert det.threshold == 0.4 and det.summary == {"note": "x"}
+    x = normalise(np.full((1, 256, 256), 90, dtype=np.uint8))
+    with torch.inference_mode():
+        torch.testing.assert_close(det.model(x), model.eval()(x), atol=1e-4, rtol=1e-4)
+
+
+# --------------------------------------------------------------------------- post-processing
+
+
+def _band(h: int = 128, w: int = 96, top: int = 40, bottom: int = 50) -> np.ndarray:
+    p = np.full((h, w), 0.05)
+    p[top : bottom + 1, 10:80] = 0.9
+    return p
+
+
+def test_surface_of_a_band_is_its_centre() -> None:
+    rows = surface_from_probability(_band())
+    assert rows.shape == (96,)
+    np.testing.assert_allclose(rows[10:80], 45.0)
+    assert np.all(np.isnan(rows[:10])) and np.all(np.isnan(rows[80:]))
+
+
+def test_surface_is_nan_without_bone() -> None:
+    assert np.all(np.isnan(surface_from_probability(np.full((64, 32), 0.49))))
+    assert np.all(np.isnan(surface_from_probability(np.zeros((64, 32)))))
+
+
+def test_surface_weighted_toward_the_probable_rows() -> None:
+    p = _band()
+    p[40:45, 10:80] = 0.99
+    p[45:51, 10:80] = 0.55
+    rows = surface_from_probability(p)
+    assert np.all(rows[10:80] < 45.0) and np.all(rows[10:80] > 40.0)
+
+
+def test_surface_takes_the_shallowest_run_and_keeps_a_second_bone() -> None:
+    p = _band()
+    p[90:101, 30:60] = 0.9  # a deeper structure under the first band
+    p[16:31, 82:96] = 0.8  # a second, shallower bone beside it
+    rows = surface_from_probability(p)
+    np.testing.assert_allclose(rows[30:60], 45.0)
+    np.testing.assert_allclose(rows[82:96], 23.0)
+
+
+def test_small_blobs_are_dropped() -> None:
+    p = _band()
+    p[5:8, 85:88] = 0.95  # 9-pixel speckle blob
+    rows = surface_from_probability(p, min_area=30)
+    assert np.all(np.isnan(rows[85:88]))
+    rows = surface_from_probability(p, min_area=5, rel_area=0.0)
+    np.testing.assert_allclose(rows[85:88], 6.0)
+
+
+def test_threshold_and_smoothing() -> None:
+    p = _band()
+    p[:, 50] = 0.05  # column 50: the band is missing ...
+    p[61:80, 50] = 0.9  # ... and a deeper outlier (a region of 37 pixels) stands in
+    p[61:70, 49:52] = 0.9
+    rows = surface_from_probability(p, rel_area=0.0)
+    assert rows[50] > 60
+    smooth = surface_from_probability(p, rel_area=0.0, smooth_columns=5)
+    assert smooth[50] == pytest.approx(45.0)
+    assert np.all(np.isnan(surface_from_probability(p, threshold=0.95)))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"threshold": 0.0}, "threshold"),
+        ({"threshold": 1.0}, "threshold"),
+        ({"min_area": 0}, "min_area"),
+        ({"rel_area": 1.5}, "rel_area"),
+        ({"smooth_columns": -1}, "smooth_columns"),
+    ],
+)
+def test_surface_validation(kwargs: dict[str, Any], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        surface_from_probability(_band(), **kwargs)
+
+
+def test_surface_rejects_bad_maps() -> None:
+    with pytest.raises(ValueError, match="probability"):
+        surface_from_probability(np.zeros(5))
+    with pytest.raises(ValueError, match="probability"):
+        surface_from_probability(np.full((4, 4), 1.5))
+
+
+def test_rows_map_back_to_the_frame_size() -> None:
+    rows = np.full(256, np.nan)
+    rows[100:200] = 127.5
+    out = cnn._resample_rows(rows, 512, 2.0)
+    assert out.shape == (512,)
+    np.testing.assert_allclose(out[202:398], 255.5)
+    assert np.all(np.isnan(out[:199])) and np.all(np.isnan(out[401:]))
+
+
+# --------------------------------------------------------------------------- detector
+
+
+def test_detector_finds_the_bone_line(detector: CNNDetector, sim_frame: Any) -> None:
+    """Shipped weights on a 256 x 512 forearm frame over the radius at normal incidence."""
+    truth = sim_frame.bone_rows
+    rows = detector.detect(sim_frame.image, sim_frame.pixel_spacing)
+    assert rows.shape == truth.shape
+    both = np.isfinite(rows) & np.isfinite(truth)
+    assert both.sum() >= 0.8 * np.isfinite(truth).sum()
+    err = np.abs(rows[both] - truth[both])
+    assert np.median(err) < 2.0 and np.percentile(err, 95) < 4.0
+    # no detection where the simulator sees no bone
+    assert np.isfinite(rows[~np.isfinite(truth)]).sum() <= 0.05 * rows.size
+    batch = detector.detect_batch(np.stack([sim_frame.image] * 2))
+    np.testing.assert_allclose(batch[0], rows)
+    np.testing.assert_allclose(batch[1], rows)
+
+
+def test_detector_on_a_blank_frame(detector: CNNDetector) -> None:
+    rows = detector.detect(np.zeros((256, 256), dtype=np.uint8), (1.5e-4, 1.5e-4))
+    assert np.all(np.isnan(rows))
+
+
+def test_detector_input_validation(detector: CNNDetector) -> None:
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        detector.detect(np.zeros((2, 256, 256), dtype=np.uint8), (1e-4, 1e-4))
+    with pytest.raises(ValueError, match="dtype"):
+        detector.detect_batch(np.zeros((1, 64, 64), dtype=np.int32))
+    with pytest.raises(ValueError, match="spacing"):
+        detector.detect(np.zeros((64, 64), dtype=np.uint8), (1.0, -1.0))
+    with pytest.raises(ValueError, match="batch_size"):
+        CNNDetector(batch_size=0)
+    float_rows = detector.detect(np.zeros((64, 64)), None)
+    assert float_rows.shape == (64,)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _synthetic_frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    images = rng.integers(20, 90, (n, 256, 256)).astype(np.uint8)
+    masks = np.zeros((n, 256, 256), dtype=bool)
+    for i in range(n):
+        r = int(rng.integers(60, 200))
+        images[i, r - 3 : r + 4] = 230
+        images[i, r + 4 :] //= 4
+        masks[i, r - 5 : r + 6] = True
+    meta = np.zeros(n, dtype=[("dx_mm", "f4"), ("dy_mm", "f4")])
+    meta["dx_mm"], meta["dy_mm"] = 0.15, 0.156
+    return images, masks, meta
+
+
+def test_training_script_end_to_end(tmp_path: Path) -> None:
+    """``python -m bone_eval.train_cnn`` on 16 synthetic frames, one epoch of two steps."""
+    from bone_eval import train_cnn
+
+    for name, seed in (("train.npz", 0), ("val.npz", 1)):
+        images, masks, meta = _synthetic_frames(16 if name == "train.npz" else 4, seed)
+        np.savez(tmp_path / name, images=images, masks=masks, meta=meta)
+    out = tmp_path / "w" / "unet.pt"
+    rc = train_cnn.main(
+        [
+            "--out", str(out), "--data", str(tmp_path / "train.npz"),
+            "--val-data", str(tmp_path / "val.npz"), "--epochs", "1", "--batch", "8",
+            "--no-classical", "--quiet", "--cache", str(tmp_path / "cache"),
+        ]
+    )  # fmt: skip
+    assert rc == 0 and out.is_file()
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["training"]["steps"] == 2
+    assert len(report["loss_curve"]["loss"]) >= 1
+    assert all(math.isfinite(v) for v in report["loss_curve"]["loss"])
+    assert report["data"]["train"]["frames"] == 16
+    assert set(report["results"]["heldout"]) >= {"cnn", "cnn_detector"}
+    assert 0.0 <= report["results"]["heldout"]["cnn"]["dice"] <= 1.0
+    det = CNNDetector(weights=out, device="cpu")
+    assert det.detect(np.zeros((256, 256), dtype=np.uint8)).shape == (256,)
+
+
+def test_training_is_reproducible() -> None:
+    from bone_eval import train_cnn
+
+    images, masks, _ = _synthetic_frames(8, 3)
+    data = train_cnn.SimulatedSet(images, masks, np.full((8, 256), np.nan), np.full((8, 2), 1e-4))
+    cfg = train_cnn.TrainConfig(epochs=1, batch=4, seed=5)
+    small = UNetConfig(channels=(4, 8), bottleneck=8)
+    m1, h1 = train_cnn.train(data, cfg, small, progress=False)
+    m2, h2 = train_cnn.train(data, cfg, small, progress=False)
+    assert h1["loss"] == h2["loss"]
+    for (k, a), (_, b) in zip(m1.state_dict().items(), m2.state_dict().items(), strict=True):
+        torch.testing.assert_close(a, b, msg=k)
+
+
+def test_augment_is_seeded_and_keeps_shapes() -> None:
+    from bone_eval.train_cnn import augment, dice_bce_loss
+
+    images, masks, _ = _synthetic_frames(4, 2)
+    ti, tm = torch.from_numpy(images), torch.from_numpy(masks)
+    g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    x1, y1 = augment(ti, tm, g1)
+    x2, y2 = augment(ti, tm, g2)
+    assert x1.shape == (4, 1, 256, 256) and y1.shape == (4, 1, 256, 256)
+    torch.testing.assert_close(x1, x2)
+    torch.testing.assert_close(y1, y2)
+    assert float(x1.min()) >= -1.0 and float(x1.max()) <= 1.0
+    assert set(torch.unique(y1).tolist()) <= {0.0, 1.0}
+    perfect = dice_bce_loss(torch.where(y1 > 0, 20.0, -20.0), y1)
+    assert float(perfect) < 1e-3
+
+
+def test_simulated_set_is_deterministic(tmp_path: Path) -> None:
+    from bone_eval.train_cnn import DataSpec, SimulatedSet, simulate_set
+
+    spec = DataSpec("tiny", scenes=("phantom_0",), frames_per_sweep=2, depth_linear=(0.055, 0.06),
+                    probes=("linear",), render_shape=(256, 256))  # fmt: skip
+    a = simulate_set(spec, 2, seed=4, progress=False, cache=tmp_path)
+    b = simulate_set(spec, 2, seed=4, progress=False)
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.masks, b.masks)
+    assert a.images.shape == (2, 256, 256) and a.rows.shape == (2, 256)
+    assert a.meta[0]["scene"] == "phantom_0" and a.spacing.shape == (2, 2)
+    cached = SimulatedSet.load(next(tmp_path.glob("tiny_*.npz")))
+    np.testing.assert_array_equal(cached.images, a.images)
+    np.testing.assert_array_equal(cached.rows, a.rows)
