@@ -103,7 +103,7 @@ def test_shipped_weights_load_and_are_deterministic(detector: CNNDetector) -> No
     payload = load_weights()
     assert payload["format"] == cnn.WEIGHTS_FORMAT
     assert payload["input_size"] == [256, 256]
-    model = load_model()
+    model = load_model(fuse=False)
     assert count_parameters(model) == payload["summary"]["parameters"]
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (3, 256, 256), dtype=np.uint8)
