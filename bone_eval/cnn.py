@@ -504,7 +504,8 @@ class CNNDetector:
     min_area, rel_area, smooth_columns
         :func:`surface_from_probability`.
     channels_last : bool
-        Run the convolutions in channels-last memory format.
+        Run the convolutions in channels-last memory format (oneDNN's native layout:
+        faster on the CPU in most runs of ``benchmarks/bone_cnn.py``).
 
     Raises
     ------
@@ -524,7 +525,7 @@ class CNNDetector:
         min_area: int = 30,
         rel_area: float = 0.2,
         smooth_columns: int = 0,
-        channels_last: bool = False,
+        channels_last: bool = True,
     ) -> None:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
@@ -538,7 +539,7 @@ class CNNDetector:
             torch.set_num_threads(num_threads)
         model = UNet(UNetConfig.from_dict(payload["config"]))
         model.load_state_dict({k: v.to(torch.float32) for k, v in payload["state_dict"].items()})
-        self._memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.eval().fused().to(self.device)
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -573,7 +574,7 @@ class CNNDetector:
         with torch.inference_mode():
             for a in range(0, small.shape[0], self.batch_size):
                 x = normalise(small[a : a + self.batch_size]).to(
-                    self.device, memory_format=self._memory_format
+                    self.device, memory_format=self.memory_format
                 )
                 out[a : a + x.shape[0]] = torch.sigmoid(self.model(x))[:, 0].float().cpu().numpy()
         return out
