@@ -1,34 +1,40 @@
-"""Train the bone U-Net of :mod:`bone_eval.cnn` on simulated B-mode sweeps (reproducible).
+"""Train the bone U-Net of :mod:`bone_eval.cnn` on simulated B-mode frames (reproducible).
 
 Run::
 
     python -m bone_eval.train_cnn --out bone_eval/weights/unet_bone.pt
         [--frames 2400 --epochs 6 --seed 0 --batch 16 --threads 2 --workers 2]
-        [--data frames.npz] [--cache build/bone_cnn]
+        [--data frames.npz] [--val-data frames.npz] [--builtin-data] [--cache build/bone_cnn]
 
 writes the weights and, next to them, a JSON report (``unet_bone.json``: loss curve,
-data parameters, timings, validation Dice and surface precision / recall / F1 of the
-CNN and of the classical detector).
+data parameters, timings, per-epoch validation, Dice and surface precision / recall /
+F1 / mean distance of the CNN and of the classical detector on every evaluation set).
+The shipped weights: 2400 frames, 6 epochs, seed 0, 2 threads (22.5 min of training on
+the shared 2-core development machine, 11 min of data generation before it).
 
-Data (:func:`simulate_set`): ``usacq.sim.ultrasound`` sweeps of 12 frames, each sweep a
-fresh simulator (scene, probe, imaging settings, tissue seed) and a probe path on the
-skin near the bone-facing point, sliding 0.5 to 1.5 mm per frame along or across the
-bone while the tilt drifts between two random values (out of plane +-20 deg, in plane
-+-12 deg), so sweeps run from a bright bone line to none. Targets are the simulator's
-annotated bone area (``bone_mask``: the band of 1.5 mm on the *visible* surface).
+Data (:func:`build_sets`), all at 256 x 256 (rendered 256 x 512 and resampled), targets
+the simulator's annotated bone area (``bone_mask``: the 1.5 mm band on the *visible*
+surface):
 
-* training (:data:`TRAIN_SPEC`): linear L14-5 and convex C5-2 probes, forearm, upper
-  arm, leg, lower back and the four phantoms; depth, frequency, gain (+-6 dB) and
-  dynamic range drawn per sweep; tissue seeds in ``[0, 1e6)``;
-* held-out (:data:`HELDOUT_SPEC`): the same distribution, other sweeps and tissue seeds
-  (``[1e6, 2e6)``);
-* robustness (:data:`ROBUST_SPEC`): images of a kind never trained on: a micro-convex
-  probe (:data:`ROBUST_PROBE`, 20 mm radius, 73 deg fan, 6.5 MHz), gain 7 to 10 dB above
-  or below nominal (outside the training range) and unseen tissue seeds (``[2e6, 3e6)``).
+* ``train``: ``usacq.datasets.make_training_set`` (``bone_training``: linear probe;
+  forearm, upper arm, leg, lower back; random poses around the bone-facing contact,
+  tilts up to 20 deg, gain +-6 dB, 6-9 MHz, speckle seeds ``[0, 1e6)``), generated in
+  parallel chunks;
+* ``heldout``: the same distribution, another seed and speckle seeds ``[2e6, 3e6)``;
+* ``robustness``: ``bone_heldout`` (the convex C5-2 probe, gains 6 to 12 dB from
+  nominal, speckle seeds ``[1e6, 2e6)``);
+* ``micro_convex``: :data:`ROBUST_SPEC` from the built-in generator (:func:`simulate_set`):
+  a probe no set trains on (:data:`ROBUST_PROBE`, 20 mm radius, 73 deg fan, 6.5 MHz),
+  gains 7 to 10 dB from nominal, phantoms included, tissue seeds ``[3e6, 4e6)``.
 
-``usacq.datasets.make_training_set`` (when installed) or ``--data frames.npz`` (keys
-``images`` (N, 256, 256) uint8 and ``masks`` (N, 256, 256) bool) replace the built-in
-generator for the training frames; the validation sets stay the ones above.
+The built-in generator draws sweeps of 12 frames, each a fresh simulator (scene, probe,
+imaging settings, tissue seed) and a probe path on the skin near the bone-facing point,
+sliding 0.5 to 1.5 mm per frame along or across the bone while the tilt drifts between
+two random values (out of plane +-20 deg, in plane +-12 deg). Without ``usacq.datasets``
+(or with ``--builtin-data``) it also stands in for the first three sets
+(:data:`TRAIN_SPEC`, :data:`HELDOUT_SPEC`, :data:`CONVEX_SPEC`). ``--data`` /
+``--val-data`` take ``frames.npz`` files (``images`` (N, 256, 256) uint8, ``masks`` bool,
+optional ``meta`` with ``dx_mm`` / ``dy_mm``) instead.
 
 Training: AdamW with a one-cycle learning rate, BCE + soft Dice on the bone-area
 logits, on-the-fly augmentation (horizontal flip, zoom / aspect / shift, gain, dynamic
