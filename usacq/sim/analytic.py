@@ -209,9 +209,20 @@ def synthesize_log(config: SyntheticLogConfig | None = None, seed: int = 0) -> A
                     contact=False,
                 )
                 records.append(rec)
-        elif kind == "out_of_plane":
-            base_rot = probe_orientation(normal, cfg.theta_in, cfg.theta_out_initial)
-            lo, hi = (a - cfg.theta_out_initial for a in cfg.out_of_plane_range)
+        elif kind in ("out_of_plane", "in_plane"):
+            # Out-of-plane: about x_tcp from theta_in, range relative to the normal.
+            # In-plane: about y_tcp from the out-of-plane-aligned pose plus a residual.
+            if kind == "out_of_plane":
+                base_rot = probe_orientation(normal, cfg.theta_in, cfg.theta_out_initial)
+                lo, hi = (a - cfg.theta_out_initial for a in cfg.out_of_plane_range)
+                axis = "x"
+            else:
+                base_rot = (
+                    probe_orientation(normal, 0.0, 0.0)
+                    @ Rotation.from_euler("x", cfg.theta_out_residual).as_matrix()
+                )
+                lo, hi = cfg.in_plane_range
+                axis = "y"
             rec, t_cursor = _record(
                 cfg,
                 rng,
@@ -220,33 +231,11 @@ def synthesize_log(config: SyntheticLogConfig | None = None, seed: int = 0) -> A
                 normal,
                 base_rot,
                 contact,
-                "x",
+                axis,
                 _segments(lo, hi, cfg.back_and_forth),
                 cfg.angular_velocity,
                 t_cursor,
-                "out_of_plane",
-                contact=True,
-            )
-            records.append(rec)
-        elif kind == "in_plane":
-            base_rot = (
-                probe_orientation(normal, 0.0, 0.0)
-                @ Rotation.from_euler("x", cfg.theta_out_residual).as_matrix()
-            )
-            lo, hi = cfg.in_plane_range
-            rec, t_cursor = _record(
-                cfg,
-                rng,
-                probe,
-                sensor2tcp,
-                normal,
-                base_rot,
-                contact,
-                "y",
-                _segments(lo, hi, cfg.back_and_forth),
-                cfg.angular_velocity,
-                t_cursor,
-                "in_plane",
+                kind,
                 contact=True,
             )
             records.append(rec)
