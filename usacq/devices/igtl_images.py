@@ -209,8 +209,9 @@ class IGTLImageStats:
     Attributes
     ----------
     received : int
-        IMAGE messages of the selected device(s) taken from the transport; each got
-        a frame number (1, 2, ...), so gaps in ``frame_number`` are the frames below.
+        IMAGE messages of the selected device(s) taken from the transport and handled
+        (always ``accepted + invalid``, in one snapshot); each got a frame number
+        (1, 2, ...), so gaps in ``frame_number`` are the frames rejected.
     accepted : int
         Converted and put in the buffer (including those later dropped on overflow).
     invalid : int
@@ -347,7 +348,8 @@ class IGTLImageSource:
         self._arrived = threading.Condition(self._lock)
         # Under _lock.
         self._frames: deque[ImageFrame] = deque()
-        self._received = 0
+        self._numbered = 0  # frame numbers handed out
+        self._received = 0  # handled: accepted + invalid
         self._accepted = 0
         self._invalid = 0
         self._dropped = 0
@@ -439,6 +441,7 @@ class IGTLImageSource:
             except Exception:  # a bug must not end the stream silently
                 logger.exception("IGTLImageSource: failed on a message from %s", record.peer)
                 with self._lock:
+                    self._received += 1
                     self._invalid += 1
                     self._last_error = "internal error (see log)"
         with self._arrived:
@@ -452,19 +455,21 @@ class IGTLImageSource:
             if not selected:
                 self._ignored += 1
                 return
-            self._received += 1
-            number = self._received
+            self._numbered += 1
+            number = self._numbered
         try:
             frame = self._convert(record, number)
         except _Rejected as exc:
             text = f"IMAGE {number} from {record.device_name!r} rejected: {exc}"
             with self._lock:
+                self._received += 1
                 self._invalid += 1
                 first = self._last_error != text
                 self._last_error = text
             (logger.warning if first else logger.debug)("%s", text)
             return
         with self._arrived:
+            self._received += 1
             self._accepted += 1
             if len(self._frames) >= self.buffer_size:
                 self._frames.popleft()
