@@ -533,15 +533,15 @@ def datasets_frames(
 ) -> SimulatedSet:
     """``usacq.datasets.make_training_set(name=name, ...)``, generated once into ``cache``.
 
-    The folder is ``cache/<name>_n<N>_s<seed>[_<hash of parameters>]``; an existing
-    ``frames.npz`` there is read back instead of generating again.
+    The folder is ``cache/<name>_n<N>_s<seed>_<hash of the resolved parameters>`` (the
+    registered defaults included, so a change to the data set's definition never reads a
+    stale cache); an existing ``frames.npz`` there is read back instead of generating again.
     """
-    from usacq.datasets import make_training_set
+    from usacq.datasets import get_dataset, make_training_set
 
-    tag = f"{name}_n{n_frames}_s{seed}"
-    if parameters:
-        blob = json.dumps(parameters, sort_keys=True).encode()
-        tag += "_" + hashlib.sha1(blob).hexdigest()[:8]
+    resolved = get_dataset(name).resolved(False, n_frames=n_frames, **parameters)
+    blob = json.dumps(resolved, sort_keys=True, default=str).encode()
+    tag = f"{name}_n{n_frames}_s{seed}_{hashlib.sha1(blob).hexdigest()[:8]}"
     folder = Path(cache) / tag
     npz = folder / "frames.npz"
     if not npz.is_file():

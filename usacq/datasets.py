@@ -247,7 +247,7 @@ _FRAMES_COMMON: dict[str, Any] = {
     "gain_db": [[-6.0, 6.0]],
     "frequency_mhz": {"linear": [6.0, 9.0], "convex": [2.5, 4.5]},
     "speckle_seeds": [0, 1_000_000],
-    "tilt_max_deg": 20.0,
+    "tilt_max_deg": 30.0,
     "transverse_fraction": 0.4,
     "heading_jitter_deg": 15.0,
     "along_mm": 30.0,

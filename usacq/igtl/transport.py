@@ -509,18 +509,21 @@ class _Connection:
                     sequence=index,
                     peer=self.peer,
                 )
-                self.counters.add("rx_messages")
-                self.counters.add("rx_bytes", HEADER_SIZE + header.body_size)
+                # Counted once its fate is known (queued or dropped), rx_messages last:
+                # whoever sees rx_messages == n also sees the n-th message in the queue
+                # and every drop before it.
                 try:
                     dropped = self._rx.put(record, cancelled=lambda: self._finishing)
                 except _Closed:
                     self.counters.add("rx_dropped")
+                    self._count_received(header.body_size)
                     break
                 if dropped:
                     self.counters.error(
                         f"receive queue full, policy dropped a message from {self.peer}",
                         "rx_dropped",
                     )
+                self._count_received(header.body_size)
         except (ProtocolError, OSError) as exc:
             error = exc
         except Exception as exc:  # a bug here must close the connection loudly, not silently
@@ -529,6 +532,10 @@ class _Connection:
         finally:
             self._finish(None if self._finishing else error)
             self._thread_exited()
+
+    def _count_received(self, body_size: int) -> None:
+        self.counters.add("rx_bytes", HEADER_SIZE + body_size)
+        self.counters.add("rx_messages")
 
     # ------------------------------------------------------------------ closing
     def _finish(self, error: BaseException | None) -> None:
