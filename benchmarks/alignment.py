@@ -151,7 +151,7 @@ def _specs(experiments: list[str], reps: int, full: bool) -> list[dict[str, Any]
                 )
     rng = np.random.default_rng(2021)
     if "invivo" in experiments:
-        n = 10 if full else max(3, reps * 2)
+        n = 10  # the paper's ten starts per region, in quick mode too (Sec. V-E)
         for region in REGIONS:
             for _ in range(n):
                 ti, to = rng.uniform(-8, 8, 2)
