@@ -55,7 +55,7 @@ from bone_eval import metrics
 from bone_eval.cnn import CNNDetector, count_parameters, normalise
 from bone_eval.train_cnn import SimulatedSet, build_sets
 
-TILT_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.5))
+TILT_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, 25.0), (25.0, 30.5))
 TARGET_FPS = 50.0
 
 
@@ -186,13 +186,20 @@ def accuracy(name: str, data: SimulatedSet, rows: np.ndarray, seconds: float) ->
         for lo, hi in TILT_BINS:
             idx = np.flatnonzero((tilts >= lo) & (tilts < hi))
             if idx.size:
-                by[f"{lo:g}-{min(hi, 20):g}"] = {"frames": int(idx.size), **_micro([scores[i] for i in idx])}
+                by[_bin(lo, hi)] = {"frames": int(idx.size), **_micro([scores[i] for i in idx])}
         out["by_tilt_deg"] = by
     return out
 
 
-def evaluate(sets: dict[str, tuple[SimulatedSet, dict[str, Any]]]) -> dict[str, Any]:
+def _bin(lo: float, hi: float) -> str:
+    return f"{lo:g}-{math.floor(hi):g}"
+
+
+def evaluate(
+    sets: dict[str, tuple[SimulatedSet, dict[str, Any]]], compare: Path | None = None
+) -> dict[str, Any]:
     det = CNNDetector(device="cpu")
+    other = CNNDetector(device="cpu", weights=compare) if compare is not None else None
     try:
         from bone_eval.detectors import ClassicalDetector
 
@@ -210,6 +217,10 @@ def evaluate(sets: dict[str, tuple[SimulatedSet, dict[str, Any]]]) -> dict[str, 
             t0 = time.perf_counter()
             crow = np.stack([classical.detect(data.images[i], tuple(data.spacing[i])) for i in range(len(data))])
             entry["classical"] = accuracy("classical", data, crow, time.perf_counter() - t0)
+        if other is not None:
+            t0 = time.perf_counter()
+            orow = other.detect_batch(data.images)
+            entry["cnn_compare"] = accuracy("cnn_compare", data, orow, time.perf_counter() - t0)
         res[key] = entry
     return res
 
@@ -273,7 +284,7 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, e in res["accuracy"].items():
-        for name in ("cnn", "classical"):
+        for name in ("cnn", "cnn_compare", "classical"):
             if name not in e:
                 continue
             a = e[name]
@@ -283,11 +294,17 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
                 f"{_fmt(a['mean_distance_mm'], 2)} | {_fmt(a['mean_lambda_c'])} | {a['false_frames']} | "
                 f"{a['ms_per_frame']:.1f} |"
             )
+    if res.get("compare"):
+        lines += [
+            "",
+            f"`cnn_compare`: the same network with the weights `{res['compare']}`, on the same "
+            "frames.",
+        ]
     lines += ["", "F1 by tilt of the probe from the bone-facing pose (deg):", ""]
-    bins = [f"{lo:g}-{min(hi, 20):g}" for lo, hi in TILT_BINS]
+    bins = [_bin(lo, hi) for lo, hi in TILT_BINS]
     lines += ["| set | detector | " + " | ".join(bins) + " |", "|---|---|" + "---|" * len(bins)]
     for key, e in res["accuracy"].items():
-        for name in ("cnn", "classical"):
+        for name in ("cnn", "cnn_compare", "classical"):
             by = e.get(name, {}).get("by_tilt_deg")
             if not by:
                 continue
@@ -331,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
     ap.add_argument("--no-active", action="store_true", help="skip the ACTIVE wait-policy run")
     ap.add_argument("--speed-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--compare", type=Path, default=None,
+        help="another CNN weights file scored on the same sets (e.g. an earlier release)",
+    )
     a = ap.parse_args(args)
     sets = build_sets(1, a.frames, 0, a.cache, workers=2, progress=False, train=False)
     images = sets["heldout"][0].images
@@ -345,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
                "--repeats", str(a.repeats), "--cache", str(a.cache)]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
         res["speed_active"] = json.loads(proc.stdout) if proc.returncode == 0 else None
-    res["accuracy"] = evaluate(sets)
+    res["accuracy"] = evaluate(sets, a.compare)
+    res["compare"] = str(a.compare) if a.compare is not None else None
     from bone_eval import cnn
 
     res["environment"] = {

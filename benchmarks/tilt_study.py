@@ -120,7 +120,44 @@ def _markdown(r: dict, argv: list[str] | None) -> str:
             )
         L += ["", f"![{name}](bone_eval/{name}/tilt_study.png)", ""]
     L += ["## Targets", ""] + [f"- {t}" for t in r["targets"]] + [""]
+    L += ["## Reading the tables", ""] + [f"- {line}" for line in _reading(r)] + [""]
     return "\n".join(L)
+
+
+def _reading(r: dict) -> list[str]:
+    """Where each detector's histogram turns over, against the paper's gradual spread."""
+    out = []
+    for name, d in r["detectors"].items():
+        tilts = d["tilts"]
+        fall = next(
+            (
+                (a["tilt_deg"], b["tilt_deg"])
+                for a, b in zip(tilts, tilts[1:], strict=False)
+                if a["fractions"][3] >= 0.5 > b["fractions"][3]
+            ),
+            None,
+        )
+        where = (
+            f"between {fall[0]:.0f} and {fall[1]:.0f} deg" if fall else "nowhere in the range"
+        )
+        out.append(f"`{name}`: the share with lambda_c >= 0.75 drops below half {where}.")
+    out.append(
+        "The paper's histograms spread gradually (Fig. 3: 70 % of frames >= 0.75 at 0 deg, "
+        "6 to 34 % below 0.25 at every tilt); the simulated ones turn over within one 5 deg "
+        "step. In the simulated forearm (longitudinal view, out-of-plane tilt) the bone "
+        "band's intensity is 0.08 of its 0 deg value at 5 deg and 0.007 at 10 deg "
+        "(docs/ultrasound_sim.md), and the smooth bone mesh gives nearly the same incidence "
+        "in every frame of a sweep, so a frame shows the bone clearly or not at all; in vivo "
+        "the cortex's local curvature and roughness and the subject's motion vary the "
+        "incidence from frame to frame, which spreads the histogram."
+    )
+    out.append(
+        "lambda_c and F1 are both scored against all bone on the image plane (visible or "
+        "not, `ground_truth=\"full\"`): a detector that marked shadowed bone whose echo is "
+        "gone would score 1 at every tilt, which is what the CNN did before its training "
+        "set went past 20 deg (docs/bone_eval.md, the CNN detector)."
+    )
+    return out
 
 
 if __name__ == "__main__":

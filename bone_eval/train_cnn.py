@@ -18,7 +18,7 @@ surface):
 
 * ``train``: ``usacq.datasets.make_training_set`` (``bone_training``: linear probe;
   forearm, upper arm, leg, lower back; random poses around the bone-facing contact,
-  tilts up to 20 deg, gain +-6 dB, 6-9 MHz, speckle seeds ``[0, 1e6)``), generated in
+  tilts up to 30 deg, gain +-6 dB, 6-9 MHz, speckle seeds ``[0, 1e6)``), generated in
   parallel chunks;
 * ``heldout``: the same distribution, another seed and speckle seeds ``[2e6, 3e6)``;
 * ``robustness``: ``bone_heldout`` (the convex C5-2 probe, gains 6 to 12 dB from
