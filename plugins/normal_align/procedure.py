@@ -15,7 +15,7 @@ Sequence (Jiang et al. 2021, Section III-A, Fig. 1):
    requested tilt ``theta_t`` applied, and the probe rotated there about the contact.
 
 A rotation whose quality verdict is ``"repeat"`` is performed again (up to
-``max_repeats``), re-centred on its estimate.
+``max_repeats``), re-centred on its estimate, over ``repeat_range`` when set.
 """
 
 from __future__ import annotations
@@ -78,6 +78,10 @@ class AlignmentProtocol:
         Pause before a one-way sweep; recording after the motion.
     max_repeats : int
         How often a rotation with a ``"repeat"`` verdict is performed again.
+    repeat_range : float or None, rad
+        Half-width of a repeated rotation, centred on the estimate it was moved onto
+        (``None``: the rotation's own range again; an estimate beyond the range always
+        repeats the whole range from the start).
     tilt : float, rad
         Requested tilt ``theta_t`` from the normal at the end.
     tilt_axis : {"x", "y"}
@@ -102,6 +106,7 @@ class AlignmentProtocol:
     settle_time: float = 0.3
     tail_time: float = 0.2
     max_repeats: int = 1
+    repeat_range: float | None = None
     tilt: float = 0.0
     tilt_axis: str = "x"
     refresh_offset: bool = False
@@ -136,6 +141,10 @@ class AlignmentProtocol:
             raise ValueError(f"force: expected 0 < F <= 20 N, got {self.force}")
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
+        if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:
+            raise ValueError(
+                f"repeat_range: expected 0 < r <= 30 deg (in rad) or None, got {self.repeat_range}"
+            )
 
     @classmethod
     def paper(cls, **changes: Any) -> AlignmentProtocol:
@@ -144,13 +153,15 @@ class AlignmentProtocol:
 
     @classmethod
     def fast(cls, **changes: Any) -> AlignmentProtocol:
-        """Ours, one pass: +-6 deg forth and back at 0.15 rad/s, offset refreshed in air."""
+        """Ours, one pass: +-6 deg forth and back at 0.15 rad/s, offset refreshed in air;
+        a rotation to repeat sweeps +-3 deg about the estimate it was moved onto."""
         base = {
             "out_of_plane_range": (-6 * DEG, 6 * DEG),
             "in_plane_range": (-6 * DEG, 6 * DEG),
             "angular_velocity": 0.15,
             "back_and_forth": True,
             "refresh_offset": True,
+            "repeat_range": 3 * DEG,
         }
         return cls(**{**base, **changes})
 
@@ -367,6 +378,8 @@ def _rotation_pass(
             offset = float(rel[0 if axis == "x" else 1])
             if min(rng) - 5 * DEG <= offset <= max(rng) + 5 * DEG:
                 _rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
+                if proto.repeat_range is not None:
+                    rng = (-proto.repeat_range, proto.repeat_range)
             else:
                 say(f"  estimate {offset / DEG:.1f} deg is beyond the range; back to start")
                 _rotate_to(robot, issued[:3, :3], proto.reposition_velocity)

@@ -55,6 +55,27 @@ def test_fast_protocol_is_quick_and_within_the_papers_band():
     assert result.online["e_normal"] < 2.5 + 2 * 1.3
 
 
+def test_a_repeat_sweeps_the_narrow_range_about_the_estimate():
+    # 7.5 deg in plane is beyond the +-6 deg sweep: its zero crossing is extrapolated,
+    # the verdict asks for a repeat, and the repeat sweeps +-3 deg about the estimate.
+    spec = TrialSpec(
+        "phantom_0",
+        "linear",
+        seed=3,
+        tilt_in=7.5 * DEG,
+        tilt_out=0.0,
+        protocol=AlignmentProtocol.fast(),
+        effects=TRUE_MOUNT,
+    )
+    result, outcome = run_trial(spec, keep_log=True)
+    assert outcome is not None and result.online["repeats"] == 1
+    in_plane = [r.command for r in outcome.log.rotations if r.command.kind == "in_plane"]
+    assert len(in_plane) == 2
+    assert (in_plane[0].start_angle, in_plane[0].end_angle) == pytest.approx((-6 * DEG, 6 * DEG))
+    assert (in_plane[1].start_angle, in_plane[1].end_angle) == pytest.approx((-3 * DEG, 3 * DEG))
+    assert result.online["e_normal"] < 1.5
+
+
 def test_paper_protocol_lands_in_the_papers_error_band():
     # Benign scene; the paper reports 2.5 +- 1.3 deg (out) and 1.0 +- 0.7 deg (in).
     spec = TrialSpec(
@@ -113,6 +134,8 @@ def test_protocol_validation():
         AlignmentProtocol(angular_velocity=0.0)
     with pytest.raises(ValueError, match="rotations: expected"):
         AlignmentProtocol(rotations=("sideways",))
+    with pytest.raises(ValueError, match="repeat_range"):
+        AlignmentProtocol(repeat_range=0.0)
 
 
 def test_plugin_aligns_before_the_sweep(tmp_path):
