@@ -7,8 +7,12 @@ any OpenIGTLink client speaking it, connects to).
   command (``wait`` in small steps), so simulated time always flows, and after
   every servo step it sleeps until ``wall = start + robot_time / speed``
   (``realtime=True``; ``speed`` > 1 runs faster, for tests).  A simulation that
-  falls behind by more than ``max_lag`` s re-anchors instead of bursting (counted
-  in ``late``).
+  falls behind catches up (it runs unpaced until it is on time again), so the robot
+  clock stays on the wall clock as a real robot's does and a sensor-clock offset
+  estimated once at connect stays valid; only a stall beyond ``max_lag`` (2 s)
+  re-anchors instead of bursting (counted in ``late``). Re-anchoring at every 0.1 s
+  lag, as before, let the robot clock drift on a loaded host until the Net F/T
+  samples no longer overlapped the poses.
 * **Streams** every pose report of the SimRobot (100 Hz) as TRANSFORM ``TCPToBase``
   (mm) stamped with the robot clock, and with ``stream_wrench`` the true contact
   wrench ({tcp} about the TCP) as SENSOR ``TCPWrench`` once per pose period; to
@@ -166,7 +170,7 @@ class RobotPeer:
         speed: float = 1.0,
         *,
         stream_wrench: bool = False,
-        max_lag: float = 0.1,
+        max_lag: float = 2.0,
         send_timeout: float = 2.0,
         allow_remote: bool = False,
     ) -> None:
