@@ -57,6 +57,8 @@ from bone_eval.train_cnn import SimulatedSet, build_sets
 
 TILT_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, 25.0), (25.0, 30.5))
 TARGET_FPS = 50.0
+#: Detectors of a set entry, in report order (``cnn_compare`` only with ``--compare``).
+REPORTED = ("cnn", "cnn_compare", "classical")
 
 
 def _median_time(fn: Any, repeats: int) -> float:
@@ -284,7 +286,7 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, e in res["accuracy"].items():
-        for name in ("cnn", "cnn_compare", "classical"):
+        for name in REPORTED:
             if name not in e:
                 continue
             a = e[name]
@@ -304,7 +306,7 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
     bins = [_bin(lo, hi) for lo, hi in TILT_BINS]
     lines += ["| set | detector | " + " | ".join(bins) + " |", "|---|---|" + "---|" * len(bins)]
     for key, e in res["accuracy"].items():
-        for name in ("cnn", "cnn_compare", "classical"):
+        for name in REPORTED:
             by = e.get(name, {}).get("by_tilt_deg")
             if not by:
                 continue

@@ -55,8 +55,8 @@ Decisions (the paper leaves them open; each is a parameter, recorded in the mani
   normal incidence; the sweep starts half its length before that station.
 * **Placement.**  Over the crest of the radius the skin slopes by about 36 deg; with the
   forearm and leg scenes at their bundled placement (0.65 m and 0.55 m in front of the
-  simulated arm, limb axis along base y) that orientation is outside the arm's workspace, so these
-  studies place the same scene (same anatomy, meshes rebuilt) at 0.35 m with the limb
+  simulated arm, limb axis along base y) that orientation is outside the arm's workspace,
+  so these studies place the same scene (same anatomy, meshes rebuilt) at 0.35 m with the limb
   axis reversed (``placement``), where the alignment and every tilt are reachable.
 * **Tilt direction.**  ``theta_t`` is applied with the sign ``tilt_sign`` (+1): the other
   side would add the skin slope to the tilt and leave the workspace at 20 deg.

@@ -347,9 +347,10 @@ def _rotation_pass(
         ("out_of_plane", "x", ranges[0]),
         ("in_plane", "y", ranges[1]),
     )
-    for kind, axis, rng in plan:
+    for kind, axis, full_range in plan:
         if kind not in proto.rotations:
             continue
+        rng = full_range  # what this attempt sweeps; a repeat may narrow it
         for attempt in range(proto.max_repeats + 1):
             say(
                 f"{kind} rotation about {axis}_tcp [{rng[0] / DEG:.1f}, {rng[1] / DEG:.1f}] deg"
