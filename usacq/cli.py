@@ -220,6 +220,30 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep_option_error(exc: ValueError) -> str:
+    """A SweepConfig error in the command line's words (mm, mm/s, option names)."""
+    text = str(exc)
+    for field, option, scale, unit in (
+        ("length", "--length", 1e3, "mm"),
+        ("speed", "--speed", 1e3, "mm/s"),
+    ):
+        if text.startswith(f"SweepConfig.{field}:"):
+            lo, hi = (0.0, 300.0) if field == "length" else (0.0, 50.0)
+            got = text.rsplit("got ", 1)[-1]
+            try:
+                got = f"{float(got) * scale:g}"
+            except ValueError:
+                pass
+            return f"{option}: expected {lo:g} < {option[2:]} <= {hi:g} {unit}, got {got}"
+    return (
+        text.replace("SweepConfig.force_control", "--force-control")
+        .replace("SweepConfig.normal_tracking", "--normal-tracking")
+        .replace("SweepConfig.force", "--force")
+        .replace("SweepConfig.direction", "--direction")
+        .replace("SweepConfig.start", "--start")
+    )
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from usacq.acquisition import ConfigError, Session
     from usacq.acquisition.config import SweepConfig
@@ -238,13 +262,19 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             na = session.config.plugin_settings.setdefault("normal_align", {})
             na["protocol"] = args.protocol
         plan = session.config.sweep
-        if args.length is not None or args.speed is not None:
+        try:
             plan = SweepConfig(
                 (args.length if args.length is not None else plan.length * 1e3) / 1e3,
                 (args.speed if args.speed is not None else plan.speed * 1e3) / 1e3,
-                plan.force,
-                plan.direction,
+                args.force if args.force is not None else plan.force,
+                args.direction or plan.direction,
+                args.force_control or plan.force_control,
+                args.normal_tracking or plan.normal_tracking,
+                args.start or plan.start,
             )
+        except ValueError as exc:  # before any motion
+            print(f"usacq sweep: {_sweep_option_error(exc)}", file=sys.stderr)
+            return EXIT_USAGE
         result = session.sweep(plan, on_progress=say)
     out: dict[str, Any] = {
         "sequence": str(result.path),
@@ -354,6 +384,33 @@ def _build_parser() -> argparse.ArgumentParser:
     w.add_argument("--protocol", choices=["fast", "precise", "paper"], default=None)
     w.add_argument("--length", type=float, default=None, help="sweep length, mm")
     w.add_argument("--speed", type=float, default=None, help="sweep speed, mm/s")
+    w.add_argument("--force", type=float, default=None, help="contact force setpoint, N")
+    w.add_argument(
+        "--direction",
+        choices=["x", "y"],
+        default=None,
+        help="TCP axis of the sweep (default: the scene's with --sim, e.g. along the limb; "
+        "the configuration's with --config)",
+    )
+    w.add_argument(
+        "--force-control",
+        choices=["tracking", "spring"],
+        default=None,
+        help="tracking (default): the contact force follows the setpoint wherever the surface "
+        "goes; spring: the paper's eq. (15) about the settled position",
+    )
+    w.add_argument(
+        "--start",
+        choices=["centered", "contact"],
+        default=None,
+        help="centered (default): the aligned point is the middle of the sweep; contact: the "
+        "sweep starts there",
+    )
+    w.add_argument(
+        "--normal-tracking",
+        action="store_true",
+        help="keep the probe's angle to the local normal during the sweep (lateral force)",
+    )
     w.add_argument("--json", action="store_true")
     w.set_defaults(func=_cmd_sweep)
 

@@ -972,7 +972,13 @@ def _record_tilt(
     with session:
         world = session.extras["world"]
         result = session.sweep(
-            SweepConfig(length=length, speed=speed, force=float(p["force_n"]), direction=direction),
+            SweepConfig(
+                length=length,
+                speed=speed,
+                force=float(p["force_n"]),
+                direction=direction,
+                start="contact",
+            ),
             output=work / "sweep.igs.mha",
             on_progress=say,
         )

@@ -104,6 +104,7 @@ def test_command_grammar_round_trips() -> None:
         RobotCommand("POSITION_MODE"),
         RobotCommand("WAIT", (0.25,)),
         RobotCommand("FORCE_MODE", (5.0, 500.0)),
+        RobotCommand("FORCE_TRACK", (5.0, 1.0)),
         RobotCommand("ROTATE", (-0.1, 0.025), "y"),
         RobotCommand("MOVE_LINEAR", (1e-3, 0.0, -2.5, 10.0)),
         RobotCommand("MOVE_TO", (*pose.ravel(), 20.0)),
@@ -130,6 +131,7 @@ def test_command_grammar_round_trips() -> None:
         ("WAIT abc", "'abc' is not a number"),
         ("WAIT nan", "non-finite"),
         ("FORCE_MODE 5 inf", "non-finite"),
+        ("FORCE_TRACK 5 0.5", "normal tracking must be 0 or 1"),
         ("STOP now", r"STOP: expected 0 number\(s\), got 1"),
     ],
 )

@@ -40,6 +40,9 @@ Example (``docs/acquisition.md`` has the full reference)::
     speed_mm_s = 5.0
     force_n = 5.0
     direction = "y"                   # TCP axis of the sweep: "y" across the image plane
+    force_control = "tracking"        # or "spring": the paper's eq. (15) about a fixed P_0
+    normal_tracking = false           # keep the angle to the local normal from the lateral force
+    start = "centered"                # the aligned point mid-sweep ("contact": starts there)
 
     [live]
     slicer_port = 18944               # 3D Slicer (OpenIGTLinkIF client) sees each frame; 0 = off
@@ -69,6 +72,8 @@ from numpy.typing import NDArray
 from usacq.geometry import as_transform
 
 __all__ = [
+    "FORCE_CONTROLS",
+    "SWEEP_STARTS",
     "ConfigError",
     "ForceSensorConfig",
     "ImageSourceConfig",
@@ -79,6 +84,12 @@ __all__ = [
     "load_config",
     "parse_config",
 ]
+
+
+#: Force control of a sweep along ``z_tcp`` (see :class:`SweepConfig`).
+FORCE_CONTROLS = ("tracking", "spring")
+#: Where a sweep starts relative to the aligned point (see :class:`SweepConfig`).
+SWEEP_STARTS = ("centered", "contact")
 
 
 class ConfigError(ValueError):
@@ -145,6 +156,12 @@ class _Table:
             raise ConfigError(f"{self.where}.{key}: expected one of {list(choices)}, got {v!r}")
         return v
 
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self._get(key, default)
+        if not isinstance(v, bool):
+            raise ConfigError(f"{self.where}.{key}: expected true or false, got {v!r}")
+        return v
+
     def finish(self, extra_ok: tuple[str, ...] = ()) -> None:
         unknown = sorted(set(self.data) - self.used - set(extra_ok))
         if unknown:
@@ -197,12 +214,60 @@ class SweepConfig:
     direction : {"x", "y"}
         TCP axis of the motion: ``"y"`` moves across the image plane (the usual sweep
         for 3D compounding), ``"x"`` along it.
+    force_control : {"tracking", "spring"}
+        ``"tracking"`` (default): the reference along ``z_tcp`` follows the surface
+        so that the contact force tracks ``force`` (``Robot.enter_force_tracking``);
+        ``"spring"``: the paper's eq. (15), a spring about the position where the
+        force settled, which loses the force where the surface falls away.
+    normal_tracking : bool
+        With force tracking: keep the probe's angle to the local surface normal
+        during the sweep from the lateral force and the centre of pressure (off by
+        default).
+    start : {"centered", "contact"}
+        ``"centered"`` (default): the probe first moves back by half the length (under
+        force control, not recorded), so the aligned point is the middle of the
+        sweep; ``"contact"``: the sweep starts at the aligned point.
     """
 
     length: float = 0.05
     speed: float = 0.005
     force: float = 5.0
     direction: str = "y"
+    force_control: str = "tracking"
+    normal_tracking: bool = False
+    start: str = "centered"
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("length", self.length, 0.0, 0.3, "m"),
+            ("speed", self.speed, 0.0, 0.05, "m/s"),
+            ("force", self.force, 0.0, 20.0, "N"),
+        )
+        for name, v, lo, hi, unit in checks:
+            if not (isinstance(v, int | float) and math.isfinite(v) and lo < v <= hi):
+                raise ValueError(
+                    f"SweepConfig.{name}: expected {lo} < {name} <= {hi} {unit}, got {v!r}"
+                )
+        if self.direction not in ("x", "y"):
+            raise ValueError(f"SweepConfig.direction: expected 'x' or 'y', got {self.direction!r}")
+        if self.force_control not in FORCE_CONTROLS:
+            raise ValueError(
+                f"SweepConfig.force_control: expected one of {FORCE_CONTROLS}, "
+                f"got {self.force_control!r}"
+            )
+        if self.start not in SWEEP_STARTS:
+            raise ValueError(
+                f"SweepConfig.start: expected one of {SWEEP_STARTS}, got {self.start!r}"
+            )
+        if not isinstance(self.normal_tracking, bool):
+            raise ValueError(
+                f"SweepConfig.normal_tracking: expected true or false, got {self.normal_tracking!r}"
+            )
+        if self.normal_tracking and self.force_control != "tracking":
+            raise ValueError(
+                "SweepConfig.normal_tracking needs force_control = 'tracking' (the spring "
+                "of eq. 15 has no normal tracking)"
+            )
 
 
 @dataclass(frozen=True)
@@ -271,12 +336,18 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     )
     m.finish()
     w = table("sweep")
-    sweep = SweepConfig(
-        w.number("length_mm", 50.0, 0.0, 300.0, strict_lo=True) / 1000.0,
-        w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
-        w.number("force_n", 5.0, 0.0, 20.0, strict_lo=True),
-        w.string("direction", "y", ("x", "y")),
-    )
+    try:
+        sweep = SweepConfig(
+            w.number("length_mm", 50.0, 0.0, 300.0, strict_lo=True) / 1000.0,
+            w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
+            w.number("force_n", 5.0, 0.0, 20.0, strict_lo=True),
+            w.string("direction", "y", ("x", "y")),
+            w.string("force_control", "tracking", FORCE_CONTROLS),
+            w.boolean("normal_tracking", False),
+            w.string("start", "centered", SWEEP_STARTS),
+        )
+    except ValueError as exc:
+        raise ConfigError(f"{source}: sweep: {exc}") from None
     w.finish()
     c = table("image_calibration")
     calibration = None

@@ -11,7 +11,9 @@ Python API for scripts::
 
 A sweep: the plugins' ``before_sweep`` hooks run (normal_align aligns the probe and
 applies the requested tilt), then the probe moves along a straight line under 1-DOF
-compliant force control (5-DOF position control, eq. 15 of Jiang et al.) while
+force control along ``z_tcp`` (5-DOF position control; by default force tracking, so
+the force holds where the surface falls away, or the spring of eq. 15 of Jiang et al.;
+optionally with normal tracking, see ``SweepConfig``) while
 every B-mode frame is written to a PLUS sequence file (``.igs.mha``) with the probe
 pose interpolated (Slerp) to the frame time, the interpolated wrench as a custom
 field, and the image-to-probe calibration; ``on_frame`` hooks see each frame and
@@ -171,6 +173,9 @@ class Session:
             clearance=sim_kw.pop("clearance", 0.03),
             **sim_kw,
         )
+        if config is None:
+            # the scene knows which way a sweep stays on its anatomy (along a limb)
+            cfg = _replace(cfg, sweep=replace(cfg.sweep, direction=world.scene.sweep_direction))
         images = SimImageSource(world, frame_rate=cfg.image_source.frame_rate, seed=seed)
         extras = {
             "true_normal_base": world.scene.true_normal(world.contact_point_base),
@@ -314,7 +319,15 @@ class Session:
         self, plan: SweepConfig, path: Path, ctx: SweepContext, say: Callable[[str], None]
     ) -> SweepResult:
         robot, sensor, images = self.robot, self.sensor, self.images
-        robot.enter_force_mode(plan.force)
+        if plan.force_control == "tracking":
+            robot.enter_force_tracking(plan.force, normal_tracking=plan.normal_tracking)
+        else:
+            robot.enter_force_mode(plan.force)
+        displacement = np.zeros(3)
+        displacement[0 if plan.direction == "x" else 1] = plan.length
+        if plan.start == "centered":
+            say(f"moving back {plan.length * 500:.0f} mm: the aligned point is mid-sweep")
+            robot.move_linear(-0.5 * displacement, plan.speed)
         # Discard what came before the sweep.
         robot.drain_poses()
         sensor.drain()
@@ -322,11 +335,12 @@ class Session:
             images.skip()
         else:
             images.drain()
-        displacement = np.zeros(3)
-        displacement[0 if plan.direction == "x" else 1] = plan.length
+        control = "force tracking" if plan.force_control == "tracking" else "eq. 15 spring"
+        if plan.normal_tracking:
+            control += " + normal tracking"
         say(
             f"sweep {plan.length * 1e3:.0f} mm along {plan.direction}_tcp at "
-            f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N"
+            f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N ({control})"
         )
         t0 = robot.now()
         recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx, self.live)

@@ -174,6 +174,20 @@ class Robot(Protocol):
         """
         ...
 
+    def enter_force_tracking(self, force: float, normal_tracking: bool = False) -> None:
+        """Force tracking along ``z_tcp`` holding ``force`` (N), the sweeps' default.
+
+        Unlike eq. (15) there is no spring about a fixed ``P_0``: an outer force loop
+        moves the reference along ``z_tcp`` (bounded rate, bounded travel) until the
+        measured contact force equals ``force``, wherever the surface goes; the other
+        five degrees of freedom stay position-controlled.  With ``normal_tracking``,
+        small rotations about ``x_tcp`` / ``y_tcp`` through the TCP during linear
+        motions keep the lateral-force ratio at its value at the start of the motion,
+        so the probe keeps its angle to the local normal.  Blocks until the contact
+        force has settled (``docs/protocol.md``, ``FORCE_TRACK``).
+        """
+        ...
+
     def exit_force_mode(self) -> None:
         """Back to pure position control at the current pose."""
         ...

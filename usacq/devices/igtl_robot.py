@@ -10,7 +10,8 @@ The protocol is specified in ``docs/protocol.md``; in short:
   and N m, in {tcp} about the TCP).
 * Commands are STRING messages named ``CMD_<id>`` whose text follows the grammar of
   :func:`parse_command` (``MOVE_TO``, ``MOVE_LINEAR``, ``ROTATE``, ``FORCE_MODE``,
-  ``POSITION_MODE``, ``WAIT``, ``STOP``, ``PING``); lengths are mm on the wire.
+  ``FORCE_TRACK``, ``POSITION_MODE``, ``WAIT``, ``STOP``, ``PING``); lengths are mm on
+  the wire.
 * Each command is answered by STRING replies: ``ACK_<id>`` when accepted, then
   exactly one of ``DONE_<id>`` or ``ERROR_<id>``; or ``ERROR_<id>`` alone when
   refused (malformed, or another command is running).  Every pose up to the end of
@@ -97,6 +98,7 @@ VERBS: dict[str, int] = {
     "POSITION_MODE": 0,
     "WAIT": 1,
     "FORCE_MODE": 2,
+    "FORCE_TRACK": 2,
     "ROTATE": 2,
     "MOVE_LINEAR": 4,
     "MOVE_TO": 17,
@@ -140,6 +142,10 @@ class RobotCommand:
         bad = [v for v in numbers if not math.isfinite(v)]
         if bad:
             raise CommandSyntaxError(f"{self.verb}: non-finite argument(s) {bad}")
+        if self.verb == "FORCE_TRACK" and numbers[1] not in (0.0, 1.0):
+            raise CommandSyntaxError(
+                f"FORCE_TRACK: normal tracking must be 0 or 1, got {numbers[1]!r}"
+            )
         if (self.verb == "ROTATE") != (self.axis is not None):
             raise CommandSyntaxError(f"{self.verb}: an axis is for ROTATE only, got {self.axis!r}")
         if self.axis is not None and self.axis not in _AXES:
@@ -165,6 +171,7 @@ def parse_command(text: str) -> RobotCommand:
         PING | STOP | POSITION_MODE
         WAIT <duration s>
         FORCE_MODE <force N> <stiffness N/m>
+        FORCE_TRACK <force N> <normal tracking: 0 or 1>
         ROTATE <x|y|z> <angle rad> <angular velocity rad/s>
         MOVE_LINEAR <dx mm> <dy mm> <dz mm> <speed mm/s>      (TCP frame at the start)
         MOVE_TO <16 numbers: tcp2base row by row, translation mm> <speed mm/s>
@@ -517,7 +524,7 @@ class IGTLRobot:
         n = command.numbers
         if command.verb == "WAIT":
             return n[0]
-        if command.verb == "FORCE_MODE":
+        if command.verb in ("FORCE_MODE", "FORCE_TRACK"):
             return self.force_mode_time
         if command.verb == "ROTATE":
             return abs(n[0]) / n[1]
@@ -681,6 +688,14 @@ class IGTLRobot:
         if not (math.isfinite(k) and k >= 0):
             raise ValueError(f"stiffness: expected a finite value >= 0 N/m, got {stiffness!r}")
         self.execute(RobotCommand("FORCE_MODE", (f, k)))
+
+    def enter_force_tracking(self, force: float, normal_tracking: bool = False) -> None:
+        """Force tracking along ``z_tcp`` holding ``force`` N (``FORCE_TRACK``), optionally
+        with normal tracking; blocks until settled."""
+        f = _positive(force, "force", "N")
+        if not isinstance(normal_tracking, bool):
+            raise ValueError(f"normal_tracking: expected a bool, got {normal_tracking!r}")
+        self.execute(RobotCommand("FORCE_TRACK", (f, 1.0 if normal_tracking else 0.0)))
 
     def exit_force_mode(self) -> None:
         """Back to position control at the current pose."""

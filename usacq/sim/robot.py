@@ -18,6 +18,20 @@ Control (one servo step every ``1 / servo_rate`` s, default 200 Hz):
   the force settled (``P_0`` is latched when the force has settled at ``F_d``, so the
   spring acts on deviations from the settled position).  Integrated implicitly
   with the contact stiffness linearised, so stiff tissue near bone stays stable.
+* **Force tracking** (``enter_force_tracking``, the default for sweeps): the same
+  admittance without the spring, plus an integral of the force error, so the
+  reference along ``z_tcp`` moves until the measured contact force equals ``F_d``
+  wherever the surface goes (``m dv/dt + b v = F_d + I - F_c``,
+  ``dI/dt = k_I (F_d - F_c)`` in contact, ``|I| <= F_d``); the rate is bounded by
+  ``max_compliant_speed`` and the travel from where tracking began by
+  ``tracking_travel`` (beyond it: a safety stop, the surface is lost).
+* **Normal tracking** (optional, with force tracking): during the constant-speed part
+  of a ``move_linear``, small rotations about ``x_tcp`` / ``y_tcp`` through the TCP
+  drive the lateral-force ratio ``(F_x, F_y) / F_c`` back to the value it had when
+  the constant speed was reached (the orientation the sweep started with: the
+  alignment's result plus any requested tilt, and the friction of the motion):
+  ``omega = k_n (e_y, -e_x, 0)`` in {tcp}, rate and total angle bounded.  The path's
+  positions (5 DOF) are unchanged; only the orientation about the TCP follows.
 * **Safety**: a contact force above ``force_limit`` (25 N) stops the robot, leaves
   force mode and raises ``DeviceError``.
 
@@ -103,6 +117,29 @@ class RobotConfig:
         Spacing of the inverse-kinematics checks along a path (rotation).
     path_check_distance : float, m
         Same for translation.
+    force_integral_gain : float, 1/s
+        ``k_I`` of force tracking (integral of the force error).
+    tracking_travel : float, m
+        Largest compliant offset along ``z_tcp`` from where force tracking began.
+    normal_gain : float, 1/s
+        ``k_n`` of normal tracking (rad/s per unit of lateral-force ratio).
+    normal_max_rate : float, rad/s
+        Largest correction rate of normal tracking.
+    normal_max_angle : float, rad
+        Largest total correction of one motion.
+    normal_integral_gain : float, 1/s
+        Integral action of normal tracking (removes the lag behind a steadily
+        turning normal).
+    normal_cop_length : float, m
+        Centre-of-pressure shift that counts as much as a unit lateral-force ratio
+        (about the radius of a limb under a flat face).
+    normal_filter_time : float, s
+        Time constant of the low-pass on the lateral-force ratio.
+    normal_latch_time : float, s
+        Averaging window for the friction-biased lateral force along the motion, once
+        the speed is constant.
+    normal_settle_time : float, s
+        Wait after the end of the acceleration before that window opens (servo lag).
     """
 
     servo_rate: float = 200.0
@@ -121,6 +158,16 @@ class RobotConfig:
     max_angular_speed: float = 0.5
     path_check_angle: float = math.radians(3.0)
     path_check_distance: float = 0.01
+    force_integral_gain: float = 5.0
+    tracking_travel: float = 0.03
+    normal_gain: float = 3.0
+    normal_integral_gain: float = 2.0
+    normal_cop_length: float = 0.03
+    normal_max_rate: float = math.radians(8.0)
+    normal_max_angle: float = math.radians(30.0)
+    normal_filter_time: float = 0.1
+    normal_latch_time: float = 0.4
+    normal_settle_time: float = 0.3
 
     def __post_init__(self) -> None:
         for key in self.__dataclass_fields__:
@@ -312,6 +359,20 @@ class SimRobot:
         self._v = 0.0
         self._s_spring0 = 0.0  # s at which the spring of eq. (15) is relaxed
         self._latched = False
+        # force tracking: integral of the force error; travel is s - _s_spring0
+        self._tracking = False
+        self._integral = 0.0
+        # normal tracking: body-frame correction of the orientation about the TCP
+        self._normal_tracking = False
+        self._corr = _I3.copy()
+        self._corr_angle = 0.0
+        self._ratio = np.zeros(4)  # low-passed (F_x, F_y) / F_c and centre of pressure
+        self._ratio_ref: NDArray[np.float64] | None = None
+        self._ratio_sum = np.zeros(4)
+        self._ratio_n = 0
+        self._along = np.zeros(2)  # unit motion direction on the face, {tcp}
+        self._along_ref: float | None = None
+        self._normal_integral = np.zeros(2)
         self._rot_act = self._rot_ref.copy()
         self._pos_act = self._pos_ref.copy()
         self._contact = self._env.contact(self._rot_act, self._pos_act, 0.0, 0.0)
@@ -341,6 +402,18 @@ class SimRobot:
     def in_force_mode(self) -> bool:
         """Whether the compliant force control along ``z_tcp`` is active."""
         return self._force_mode
+
+    @property
+    def force_control(self) -> str:
+        """``"position"``, ``"spring"`` (eq. 15) or ``"tracking"``."""
+        if not self._force_mode:
+            return "position"
+        return "tracking" if self._tracking else "spring"
+
+    @property
+    def normal_tracking(self) -> bool:
+        """Whether normal tracking is on (with force tracking)."""
+        return self._force_mode and self._normal_tracking
 
     @property
     def last_contact(self) -> ContactResult:
@@ -455,6 +528,8 @@ class SimRobot:
             rot, pos = mo.pose(mo.u)
         else:
             rot, pos = self._rot_ref, self._pos_ref
+        if self._corr_angle > 0.0:
+            rot = rot @ self._corr
         if self._force_mode:
             pos = pos + self._s * rot[:, 2]
         contact = self._env.contact(rot, pos, t, dt)
@@ -471,27 +546,130 @@ class SimRobot:
         if self._force_mode:
             c = self.config
             m, b = c.admittance_mass, c.admittance_damping
-            spring = self._stiff * (self._s - self._s_spring0) if self._latched else 0.0
-            kk = self._stiff if self._latched else 0.0
             fc = -f[2]
+            if self._tracking:
+                spring, kk = 0.0, 0.0
+                if contact.elements:
+                    # integral of the force error (in contact only: no wind-up in free air)
+                    self._integral += dt * c.force_integral_gain * (self._fd - fc)
+                    self._integral = min(max(self._integral, -self._fd), self._fd)
+                target = self._fd + self._integral
+            else:
+                spring = self._stiff * (self._s - self._s_spring0) if self._latched else 0.0
+                kk = self._stiff if self._latched else 0.0
+                target = self._fd
             # implicit Euler, contact linearised: F_c(s') ~ F_c + k_c (s' - s) + c_c (v' - v)
             denom = m + dt * (b + contact.damping_z) + dt * dt * (kk + contact.stiffness_z)
-            v = (m * self._v + dt * (self._fd - spring - fc + contact.damping_z * self._v)) / denom
+            v = (m * self._v + dt * (target - spring - fc + contact.damping_z * self._v)) / denom
             vmax = c.max_compliant_speed
             v = min(max(v, -vmax), vmax)
             self._v = v
             self._s += v * dt
+            if (
+                self._tracking
+                and self._latched
+                and abs(self._s - self._s_spring0) > c.tracking_travel
+            ):
+                travel = (self._s - self._s_spring0) * 1000.0
+                self._safety_stop()
+                raise DeviceError(
+                    f"force tracking: the probe travelled {travel:+.1f} mm along z_tcp from "
+                    f"where tracking began (limit {c.tracking_travel * 1000:.0f} mm) at t = "
+                    f"{t:.3f} s: surface lost; robot stopped, force mode off"
+                )
+            if self._normal_tracking and mo is not None:
+                self._track_normal(mo, t, contact.wrench, fc, dt)
+
+    def _track_normal(
+        self, mo: _Motion, t: float, wrench: NDArray[np.float64], fc: float, dt: float
+    ) -> None:
+        """One step of normal tracking during a linear motion (module docstring).
+
+        Two signals of the face's angle to the surface: the lateral-force ratio
+        ``(F_x, F_y) / F_c`` (eq. 11: about ``tan`` of the angle on a plane) and the
+        centre of pressure on the face, ``(x, y)_cop = (M_y, -M_x) / F_c`` (a flat face
+        rolling on a curved limb barely changes the lateral force but moves the centre
+        of pressure by about the surface's radius times the angle).  Both are referred
+        to their values at rest when the motion starts (the aligned pose, and any
+        requested tilt), except the lateral force along the motion, which friction
+        biases: it is referred to its mean once the speed is constant and used from
+        then on.
+        """
+        c = self.config
+        prof = mo.profile
+        f, m = wrench[:3], wrench[3:]
+        if prof is None or mo.angle != 0.0:
+            return
+        if fc < 0.2 * self._fd:
+            return
+        signal = np.array([f[0] / fc, f[1] / fc, m[1] / fc, -m[0] / fc])
+        if self._ratio_ref is None:  # first step of the motion: the probe was at rest
+            self._ratio = signal.copy()
+            self._ratio_ref = signal.copy()
+            d = mo.rot0.T @ mo.disp
+            nd = float(np.hypot(d[0], d[1]))
+            self._along = d[:2] / nd if nd > 0 else np.zeros(2)
+            self._along_ref = None
+            self._normal_integral = np.zeros(2)
+            return
+        self._ratio += (dt / (c.normal_filter_time + dt)) * (signal - self._ratio)
+        tau = t - mo.t0
+        if tau > prof.duration - prof.t_acc:
+            return  # decelerating: friction fades, hold the orientation
+        lateral = self._ratio[:2] - self._ratio_ref[:2]
+        along = float(lateral @ self._along)
+        lateral = lateral - along * self._along  # across the motion: no friction bias
+        start = prof.t_acc + c.normal_settle_time
+        if tau >= start:
+            if self._along_ref is None:
+                self._ratio_sum[:1] += along
+                self._ratio_n += 1
+                if self._ratio_n * dt >= c.normal_latch_time:
+                    self._along_ref = float(self._ratio_sum[0] / self._ratio_n)
+            else:
+                lateral = lateral + (along - self._along_ref) * self._along
+        cop = self._ratio[2:] - self._ratio_ref[2:]
+        # angle errors about x_tcp and y_tcp (rad, approximately), then PI
+        err = np.array(
+            [lateral[1] - cop[1] / c.normal_cop_length, -lateral[0] + cop[0] / c.normal_cop_length]
+        )
+        self._normal_integral += err * dt
+        w = np.zeros(3)
+        w[:2] = c.normal_gain * (err + c.normal_integral_gain * self._normal_integral)
+        rate = float(np.linalg.norm(w))
+        if rate > c.normal_max_rate:
+            w *= c.normal_max_rate / rate
+        new = self._corr @ _small_rotations((w * dt)[None, :])[0]
+        angle = _rotvec_of(new)[1]
+        if angle <= c.normal_max_angle:
+            self._corr, self._corr_angle = new, max(angle, 1e-15)
+
+    def _reset_normal_tracking(self) -> None:
+        """Fold the orientation correction into the reference; a new reference ratio is
+        taken on the next constant-speed phase."""
+        if self._corr_angle > 0.0:
+            self._rot_ref = self._rot_ref @ self._corr
+        self._corr = _I3.copy()
+        self._corr_angle = 0.0
+        self._ratio_ref = None
+        self._ratio_sum = np.zeros(4)
+        self._ratio_n = 0
+        self._along_ref = None
+        self._normal_integral = np.zeros(2)
 
     def _safety_stop(self) -> None:
         self._freeze()
         self._force_mode = False
         self._latched = False
+        self._tracking = self._normal_tracking = False
 
     def _freeze(self) -> None:
         """End any motion: the current actual pose becomes the reference."""
         self._motion = None
         self._rot_ref = self._rot_act.copy()
         self._pos_ref = self._pos_act.copy()
+        self._corr, self._corr_angle = _I3.copy(), 0.0  # already in the actual pose
+        self._reset_normal_tracking()
         if self._force_mode:
             self._s_spring0 -= self._s
         self._s = self._v = 0.0
@@ -500,9 +678,11 @@ class SimRobot:
         """Fold the compliant offset into the reference so that a new path starts at the
         actual TCP; the spring of eq. (15) keeps its displacement."""
         if self._force_mode:
-            self._pos_ref = self._pos_ref + self._s * self._rot_ref[:, 2]
+            z = (self._rot_ref @ self._corr)[:, 2]
+            self._pos_ref = self._pos_ref + self._s * z
             self._s_spring0 -= self._s
             self._s = 0.0
+        self._reset_normal_tracking()
 
     def _finish_block(self) -> None:
         self._hist.trim()
@@ -527,6 +707,7 @@ class SimRobot:
             self._rot_ref, self._pos_ref = motion.pose(1.0)
             self._rot_ref = self._rot_ref.copy()
             self._pos_ref = self._pos_ref.copy()
+            self._reset_normal_tracking()
             self._motion = None
             try:
                 self._q = self._solve(self._rot_act, self._pos_act, self._q, motion.label)
@@ -626,19 +807,42 @@ class SimRobot:
         DeviceError
             If no contact is found within ``approach_travel`` (force mode is left).
         """
+        k = float(stiffness)
+        if not (math.isfinite(k) and k >= 0):
+            raise ValueError(f"stiffness: expected a finite value >= 0 N/m, got {stiffness!r}")
+        self._enter_force(force, k, tracking=False, normal_tracking=False)
+
+    def enter_force_tracking(self, force: float, normal_tracking: bool = False) -> None:
+        """Force tracking along ``z_tcp`` holding ``force`` (N): the reference moves until
+        the contact force equals ``force`` (no spring: see the module docstring), rate
+        and travel bounded; with ``normal_tracking`` the orientation also follows the
+        surface during linear motions.  Approaches and settles like
+        :meth:`enter_force_mode`.  Blocks.
+
+        Raises
+        ------
+        ValueError, DeviceError
+            As :meth:`enter_force_mode`.
+        """
+        if not isinstance(normal_tracking, bool):
+            raise ValueError(f"normal_tracking: expected a bool, got {normal_tracking!r}")
+        self._enter_force(force, 0.0, tracking=True, normal_tracking=normal_tracking)
+
+    def _enter_force(
+        self, force: float, stiffness: float, tracking: bool, normal_tracking: bool
+    ) -> None:
         c = self.config
         fd = float(force)
         if not (math.isfinite(fd) and 0 < fd < c.force_limit):
             raise ValueError(f"force: expected 0 < force < {c.force_limit} N, got {force!r}")
-        k = float(stiffness)
-        if not (math.isfinite(k) and k >= 0):
-            raise ValueError(f"stiffness: expected a finite value >= 0 N/m, got {stiffness!r}")
         if self._force_mode:
             self._rebase()
         else:
             self._s = self._v = 0.0
         self._s_spring0 = 0.0
-        self._force_mode, self._fd, self._stiff, self._latched = True, fd, k, False
+        self._force_mode, self._fd, self._stiff, self._latched = True, fd, stiffness, False
+        self._tracking, self._normal_tracking = tracking, False
+        self._integral = 0.0
         s_start = self._s
         in_tol = 0
         in_contact = 0.0
@@ -652,7 +856,7 @@ class SimRobot:
                     in_contact += self._dt
                 elif self._s - s_start > c.approach_travel:
                     self._freeze()
-                    self._force_mode = False
+                    self._force_mode = self._tracking = False
                     raise DeviceError(
                         f"enter_force_mode: no contact within {c.approach_travel * 1000:.0f} mm "
                         f"along z_tcp from {_describe_pose(self._rot_ref, self._pos_ref)}"
@@ -661,7 +865,8 @@ class SimRobot:
                 if in_tol >= need or in_contact > c.settle_timeout:
                     break
             self._s_spring0 = self._s
-            self._latched = True
+            self._latched = True  # P_0 of the spring; in tracking, the travel origin
+            self._normal_tracking = normal_tracking
         finally:
             self._finish_block()
 
@@ -672,6 +877,7 @@ class SimRobot:
             self._force_mode = False
             self._s = self._v = 0.0
             self._latched = False
+            self._tracking = self._normal_tracking = False
 
     def wait(self, duration: float) -> None:
         """Hold the current command for ``duration`` s, rounded to whole servo periods
@@ -688,9 +894,7 @@ class SimRobot:
 
     def stop(self) -> None:
         """Stop all motion now: hold the current pose, leave force mode."""
-        self._freeze()
-        self._force_mode = False
-        self._latched = False
+        self._safety_stop()
 
     # ------------------------------------------------------------------ helpers
     @staticmethod

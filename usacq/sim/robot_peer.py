@@ -496,6 +496,8 @@ class RobotPeer:
             r.rotate(cast(Axis, command.axis), n[0], n[1])
         elif command.verb == "FORCE_MODE":
             r.enter_force_mode(n[0], n[1])
+        elif command.verb == "FORCE_TRACK":
+            r.enter_force_tracking(n[0], normal_tracking=n[1] == 1.0)
         elif command.verb == "POSITION_MODE":
             r.exit_force_mode()
         elif command.verb == "WAIT":

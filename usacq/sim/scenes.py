@@ -708,6 +708,10 @@ class Scene:
         Base frame, at rest (no breathing offset).
     bones : tuple of Bone
         Base frame, at rest.
+    sweep_direction : {"x", "y"}
+        TCP axis along which a 50 mm sweep from the contact point stays on the
+        anatomy (limbs: along the limb; a straight sweep across a 70 mm forearm
+        leaves it whatever the force control).
     """
 
     name: str
@@ -723,6 +727,7 @@ class Scene:
     grid: SurfaceGrid
     skin_mesh: trimesh.Trimesh
     bones: tuple[Bone, ...]
+    sweep_direction: str = "x"
 
     # ---- frames
     @property
@@ -1095,6 +1100,11 @@ def scene_from_dict(data: dict[str, Any], where: str = "scene") -> Scene:
     bones = tuple(_make_bone(b, f"{where}.bones[{i}]") for i, b in enumerate(data.get("bones", [])))
     g = _get(data, "grid", dict, where)
     contact = _get(data, "contact", dict, where)
+    sweep_direction = contact.get("sweep_direction", "x")
+    if sweep_direction not in ("x", "y"):
+        raise SceneError(
+            f"{where}: contact.sweep_direction: expected 'x' or 'y', got {sweep_direction!r}"
+        )
     cxy = np.array(_vec(contact, "xy", 2, f"{where}.contact"))
     spacing = _get(g, "spacing", float, f"{where}.grid")
     if not 1e-4 <= spacing <= 5e-3:
@@ -1136,6 +1146,7 @@ def scene_from_dict(data: dict[str, Any], where: str = "scene") -> Scene:
         grid=grid,
         skin_mesh=skin,
         bones=tuple(bones_base),
+        sweep_direction=sweep_direction,
     )
 
 
