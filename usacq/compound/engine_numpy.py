@@ -1,0 +1,166 @@
+"""The CPU engine: per-pixel loops compiled with numba over numpy accumulators.
+
+Every pixel of a frame is placed by the frame's affine map ``P`` (pixel ``(row, col)``
+to a fractional voxel index ``P[:, 3] + row P[:, 1] + col P[:, 0]``) computed
+incrementally, so no array of world coordinates is ever built: memory is the volume's
+accumulators and the frame being read.  The arithmetic (float64, the same order of
+operations, the same rounding) is the one :mod:`usacq.compound.engine_torch` does in
+batches, so both engines give the same volume.
+
+Accumulators (``(nx, ny, nz)`` float64 each):
+
+* ``val``: sum of (weighted) values for MEAN, the running maximum for MAXIMUM (starts at
+  ``-inf``), the latest value (PNN) or the latest frame's weighted sum (linear) for LATEST;
+* ``wgt``: number of hits (PNN) or sum of trilinear weights (linear); for LATEST with
+  linear splatting, the latest frame's weight sum;
+* ``last``: (int64) the latest frame that touched the voxel (LATEST, linear only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["MODE_CODES", "splat_frame"]
+
+#: Compounding mode codes shared by both engines.
+MODE_CODES = {"mean": 0, "max": 1, "latest": 2}
+
+try:  # numba compiles the loops; without it they run as (slow) Python, still correct.
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a base dependency
+
+    def njit(*args, **kwargs):  # type: ignore[no-untyped-def,no-redef]
+        def wrap(f):  # type: ignore[no-untyped-def]
+            return f
+
+        return wrap(args[0]) if args and callable(args[0]) else wrap
+
+
+@njit(cache=True, nogil=True)
+def _pnn(img, mask, use_mask, p, mode, val, wgt):  # type: ignore[no-untyped-def]
+    h, w = img.shape
+    n0, n1, n2 = val.shape
+    for r in range(h):
+        bx = p[0, 3] + r * p[0, 1]
+        by = p[1, 3] + r * p[1, 1]
+        bz = p[2, 3] + r * p[2, 1]
+        for c in range(w):
+            if use_mask and not mask[r, c]:
+                continue
+            fx = bx + c * p[0, 0] + 0.5
+            fy = by + c * p[1, 0] + 0.5
+            fz = bz + c * p[2, 0] + 0.5
+            if fx < 0.0 or fy < 0.0 or fz < 0.0:
+                continue
+            i = int(fx)
+            j = int(fy)
+            k = int(fz)
+            if i >= n0 or j >= n1 or k >= n2:
+                continue
+            v = float(img[r, c])
+            if mode == 0:
+                val[i, j, k] += v
+            elif mode == 1:
+                if v > val[i, j, k]:
+                    val[i, j, k] = v
+            else:
+                val[i, j, k] = v
+            wgt[i, j, k] += 1.0
+
+
+@njit(cache=True, nogil=True)
+def _linear(img, mask, use_mask, p, mode, frame_id, val, wgt, last):  # type: ignore[no-untyped-def]
+    h, w = img.shape
+    n0, n1, n2 = val.shape
+    for r in range(h):
+        bx = p[0, 3] + r * p[0, 1]
+        by = p[1, 3] + r * p[1, 1]
+        bz = p[2, 3] + r * p[2, 1]
+        for c in range(w):
+            if use_mask and not mask[r, c]:
+                continue
+            fx = bx + c * p[0, 0]
+            fy = by + c * p[1, 0]
+            fz = bz + c * p[2, 0]
+            if fx <= -1.0 or fy <= -1.0 or fz <= -1.0:
+                continue
+            if fx >= n0 or fy >= n1 or fz >= n2:
+                continue
+            i0 = int(np.floor(fx))
+            j0 = int(np.floor(fy))
+            k0 = int(np.floor(fz))
+            ax = fx - i0
+            ay = fy - j0
+            az = fz - k0
+            v = float(img[r, c])
+            for di in range(2):
+                i = i0 + di
+                if i < 0 or i >= n0:
+                    continue
+                wx = ax if di == 1 else 1.0 - ax
+                for dj in range(2):
+                    j = j0 + dj
+                    if j < 0 or j >= n1:
+                        continue
+                    wy = ay if dj == 1 else 1.0 - ay
+                    for dk in range(2):
+                        k = k0 + dk
+                        if k < 0 or k >= n2:
+                            continue
+                        wz = az if dk == 1 else 1.0 - az
+                        wt = wx * wy * wz
+                        if wt <= 0.0:
+                            continue
+                        if mode == 0:
+                            val[i, j, k] += wt * v
+                        elif mode == 1:
+                            if v > val[i, j, k]:
+                                val[i, j, k] = v
+                        else:
+                            if last[i, j, k] != frame_id:
+                                last[i, j, k] = frame_id
+                                val[i, j, k] = 0.0
+                                wgt[i, j, k] = 0.0
+                            val[i, j, k] += wt * v
+                        wgt[i, j, k] += wt
+
+
+def splat_frame(
+    image: NDArray[np.generic],
+    mask: NDArray[np.bool_] | None,
+    pixel2index: NDArray[np.float64],
+    method: str,
+    mode: int,
+    frame_id: int,
+    val: NDArray[np.float64],
+    wgt: NDArray[np.float64],
+    last: NDArray[np.int64] | None,
+) -> None:
+    """Add one frame to the accumulators (in place).
+
+    Parameters
+    ----------
+    image : (H, W) array
+    mask : (H, W) bool or None
+        Pixels to use (None: all).
+    pixel2index : (3, 4) float64
+        Column 0: voxel-index step per column, 1: per row, 3: index of pixel (0, 0).
+    method : {"pnn", "linear"}
+    mode : int
+        :data:`MODE_CODES` value.
+    frame_id : int
+        Increasing over the sweep (LATEST).
+    val, wgt : (nx, ny, nz) float64
+    last : (nx, ny, nz) int64 or None
+        Needed for LATEST with linear splatting.
+    """
+    m = mask if mask is not None else np.ones((1, 1), dtype=np.bool_)
+    use = mask is not None
+    p = np.ascontiguousarray(pixel2index, dtype=np.float64)
+    img = np.ascontiguousarray(image)
+    if method == "pnn":
+        _pnn(img, m, use, p, mode, val, wgt)
+    else:
+        lst = last if last is not None else np.zeros((1, 1, 1), dtype=np.int64)
+        _linear(img, m, use, p, mode, frame_id, val, wgt, lst)
