@@ -446,6 +446,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     tilt.add_argument("rest", nargs=argparse.REMAINDER)
     ev.set_defaults(func=_cmd_eval)
+
+    from usacq.compound.cli import add_parser as add_compound
+
+    add_compound(sub)
     return p
 
 
