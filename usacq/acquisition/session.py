@@ -346,9 +346,12 @@ class Session:
         recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx, self.live)
         try:
             if self.in_process:
-                robot.move_linear(displacement, plan.speed)
-                robot.wait(0.2)
-                recorder.feed(robot.drain_poses(), sensor.drain(), images.drain(), final=True)
+                try:
+                    robot.move_linear(displacement, plan.speed)
+                    robot.wait(0.2)
+                finally:
+                    # Also after a fault mid-sweep: the frames before it are kept.
+                    recorder.feed(robot.drain_poses(), sensor.drain(), images.drain(), final=True)
             else:
                 self._record_while_moving(recorder, displacement, plan.speed)
         except BaseException:
