@@ -450,6 +450,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from usacq.compound.cli import add_parser as add_compound
 
     add_compound(sub)
+    from usacq.registration.cli import add_parser as add_register
+
+    add_register(sub)
     return p
 
 

@@ -82,7 +82,9 @@ class VolumeGrid:
 
     def centres(self, axis: int) -> NDArray[np.float64]:
         """(n,) voxel-centre coordinates along one axis, m."""
-        return self.origin[axis] + self.spacing * np.arange(self.shape[axis])
+        return np.asarray(
+            self.origin[axis] + self.spacing * np.arange(self.shape[axis]), dtype=np.float64
+        )
 
 
 def grid_from_bounds(lo: ArrayLike, hi: ArrayLike, spacing: float, margin: int = 1) -> VolumeGrid:

@@ -1,0 +1,141 @@
+"""usacq compound / usacq register: outputs, reports, one-line errors with exit 2."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from tests.compound import phantoms as ph
+from usacq.cli import main
+from usacq.compound import read_volume
+from usacq.io.sequence import TrackedFrame, write_sequence
+
+
+@pytest.fixture()
+def sweep_file(tmp_path: Path) -> Path:
+    c = ph.sweep_centre()
+    seq = ph.sweep(ph.sphere(c, 1e-3), n=12)
+    frames = list(seq.frames)
+    frames[5] = TrackedFrame(
+        frames[5].image,
+        frames[5].timestamp,
+        5,
+        transforms=frames[5].transforms,
+        transform_status={"ProbeToReference": "INVALID"},
+    )
+    return write_sequence(tmp_path / "s.igs.mha", frames, seq.header)
+
+
+def test_compound_writes_volume_and_alpha(sweep_file: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "v.nrrd"
+    rc = main(
+        [
+            "compound",
+            str(sweep_file),
+            "-o",
+            str(out),
+            "--spacing",
+            "0.25",
+            "--json",
+            "--no-progress",
+            "--method",
+            "linear",
+            "--fill-holes",
+        ]
+    )
+    assert rc == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["used"] == 11 and d["skipped"] == {"ProbeToReference INVALID": 1}
+    vals, grid = read_volume(out)
+    assert abs(grid.spacing - 2.5e-4) < 1e-12 and vals.shape == tuple(d["shape"])
+    alpha, _ = read_volume(tmp_path / "v.alpha.nrrd")
+    assert set(np.unique(alpha)) <= {0, 128, 255}
+    # Never overwritten silently.
+    assert main(["compound", str(sweep_file), "-o", str(out), "--no-progress"]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "compound",
+                str(sweep_file),
+                "-o",
+                str(out),
+                "--no-progress",
+                "--overwrite",
+                "--engine",
+                "torch",
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["missing.igs.mha", "-o", "v.nrrd"], "no such file"),
+        (["{sweep}", "-o", "v.xyz"], "unknown volume format"),
+        (["{sweep}", "-o", "v.nrrd", "--reference-frame", "Tracker"], "no chain"),
+    ],
+)
+def test_compound_bad_input(
+    argv, message, sweep_file: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    argv = [a.replace("{sweep}", str(sweep_file)) for a in argv]
+    assert main(["compound", *argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_compound_bad_spacing_exits_2(sweep_file: Path) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["compound", str(sweep_file), "-o", "v.nrrd", "--spacing", "0"])
+    assert exc.value.code == 2
+
+
+def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from bone_eval.detectors import register_detector
+
+    # A flat bone 2 mm below the top of every frame, found exactly by a stub detector.
+    class Flat:
+        name = "flat-test"
+
+        def detect(self, image, spacing):  # type: ignore[no-untyped-def]
+            return np.full(image.shape[1], 20.0)
+
+    register_detector("flat-test", Flat)
+    seq = ph.sweep(lambda p: 0 * p[..., 0], n=10, step=3e-4)
+    path = write_sequence(tmp_path / "s.igs.mha", seq.frames, seq.header)
+    box = trimesh.creation.box(extents=(40.0, 40.0, 10.0))  # mm
+    m = ph.image2reference(ph.probe_poses(1)[0])
+    top = (m @ np.array([0.0032, 0.002, 0.0, 1.0]))[:3] * 1000.0
+    box.apply_translation(top - np.array([0.0, 0.0, 5.0]))
+    mesh = tmp_path / "bone.stl"
+    box.export(mesh)
+    rc = main(
+        [
+            "register",
+            str(path),
+            "--mesh",
+            str(mesh),
+            "-o",
+            str(tmp_path / "r.h5"),
+            "--detector",
+            "flat-test",
+            "--points",
+            str(tmp_path / "p.csv"),
+            "--json",
+        ]
+    )
+    assert rc == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["inlier_ratio"] > 0.95 and d["fitness_mm"] < 0.05
+    assert (tmp_path / "r.h5").exists() and (tmp_path / "p.csv").exists()
+    assert main(["register", str(path), "--mesh", "none.stl", "-o", "r.h5"]) == 2

@@ -1,0 +1,324 @@
+"""Rigid registration of bone points to a bone mesh: several starts, then robust ICP.
+
+The mesh is sampled densely (points with their face normals, a k-d tree over them) and
+the points are registered by point-to-plane ICP with outlier rejection: each iteration
+keeps the correspondences nearer than a gate that shrinks with the fit (``gate_sigmas``
+robust standard deviations, never below ``inlier_distance``) and, of those, the
+``trim`` nearest share.  The initialisation does not rely on luck: a set of starts
+(rotations of ``start_angles_deg`` about each principal axis of the points, through
+their centroid, both ways, plus the given start) each runs a few iterations, and the
+best trimmed fit is refined to convergence.
+
+The result carries the fit's information matrix (the point-to-plane normal equations):
+its near-zero eigenvalues are the motions the data cannot see (a straight bone is a
+cylinder: sliding along it and rolling about it move no point off its surface).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+__all__ = ["MeshModel", "Registration", "register"]
+
+
+class MeshModel:
+    """A bone mesh ready for registration: dense surface samples, normals, a k-d tree.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        In the model frame, metres.
+    spacing : float, m
+        Mean distance between samples (0.4 mm by default).
+    seed : int
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, spacing: float = 4e-4, seed: int = 0) -> None:
+        if len(mesh.faces) == 0:
+            raise ValueError("mesh: no faces")
+        self.mesh = mesh
+        count = int(min(max(mesh.area / (spacing * spacing), 2000), 400_000))
+        pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+        self.points = np.asarray(pts, dtype=np.float64)
+        self.normals = np.asarray(mesh.face_normals[face], dtype=np.float64)
+        self.tree = cKDTree(self.points)
+
+    def distances(self, points: ArrayLike) -> NDArray[np.float64]:
+        """(n,) unsigned point-to-surface distances (m), exact (trimesh closest point)."""
+        p = np.asarray(points, dtype=np.float64)
+        _, d, _ = trimesh.proximity.closest_point(self.mesh, p)
+        return np.asarray(d, dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """A rigid registration of points (reference frame) to a mesh (model frame).
+
+    Attributes
+    ----------
+    model2reference : (4, 4) float64, m
+        Maps model points onto the reference frame (the mesh onto the points).
+    fitness : float, m
+        RMS point-to-plane distance of the inliers at the end.
+    inlier_ratio : float
+        Share of the points within ``inlier_distance`` of the surface at the end.
+    rms_all : float, m
+        RMS distance of all points (outliers included).
+    iterations : int
+        Of the refinement.
+    start : int
+        Which start won (0: the given initial pose).
+    starts : int
+    information : (6, 6) float64
+        Point-to-plane normal equations at the solution, in coordinates centred on
+        ``centre``, rotation rows scaled by ``scale`` (so both blocks are in metres).
+    centre : (3,) float64, m
+        Centroid of the inlier points in the model frame.
+    scale : float, m
+        RMS radius of the inliers about ``centre``.
+    n_points : int
+        Points used (after subsampling).
+    seconds : float
+    """
+
+    model2reference: NDArray[np.float64]
+    fitness: float
+    inlier_ratio: float
+    rms_all: float
+    iterations: int
+    start: int
+    starts: int
+    information: NDArray[np.float64]
+    centre: NDArray[np.float64]
+    scale: float
+    n_points: int
+    seconds: float
+
+    def observable_dof(self, rel: float = 1e-2) -> int:
+        """Motions the data constrain: eigenvalues of ``information`` above ``rel`` x max."""
+        ev = np.linalg.eigvalsh(self.information)
+        return int(np.sum(ev > rel * ev.max())) if ev.max() > 0 else 0
+
+
+def _apply(t: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
+    return p @ t[:3, :3].T + t[:3, 3]
+
+
+def _twist(d: NDArray[np.float64], c: NDArray[np.float64], scale: float) -> NDArray[np.float64]:
+    """(6,) twist of a rigid motion about ``c``: rotation vector x ``scale``, translation."""
+    w = Rotation.from_matrix(d[:3, :3]).as_rotvec()
+    v = d[:3, :3] @ c + d[:3, 3] - c
+    return np.concatenate([w * scale, v])
+
+
+def _step(
+    src: NDArray[np.float64],
+    q: NDArray[np.float64],
+    n: NDArray[np.float64],
+    moved: NDArray[np.float64],
+    prior: float,
+) -> NDArray[np.float64]:
+    """Point-to-plane Gauss-Newton step: (4, 4) increment moving ``src`` onto the planes.
+
+    ``moved`` is the motion already made since the start; ``prior`` (relative to the
+    data's mean information) pulls the total motion back towards zero, which holds the
+    motions the points do not constrain at the start instead of letting them drift.
+    """
+    c = src.mean(axis=0)
+    p = src - c
+    scale = float(np.sqrt(np.mean(np.sum(p * p, axis=1)))) or 1.0
+    j = np.concatenate([np.cross(p, n) / scale, n], axis=1)
+    r = np.einsum("ij,ij->i", q - src, n)
+    k = src.shape[0]
+    a = j.T @ j / k
+    lam = prior * float(np.trace(a)) / 6.0
+    x0 = _twist(moved, c, scale)
+    x = np.linalg.solve(a + (lam + 1e-15) * np.eye(6), j.T @ r / k - lam * x0)
+    inc = np.eye(4)
+    inc[:3, :3] = Rotation.from_rotvec(x[:3] / scale).as_matrix()
+    inc[:3, 3] = c + x[3:] - inc[:3, :3] @ c
+    return inc
+
+
+def _iterate(
+    model: MeshModel,
+    pts: NDArray[np.float64],
+    a: NDArray[np.float64],
+    iterations: int,
+    trim: float,
+    gate_min: float,
+    gate_sigmas: float,
+    tol: float,
+    prior: float,
+    origin: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], float, int]:
+    """ICP from ``a`` (reference -> model); returns (a, trimmed RMS, iterations).
+
+    ``origin`` is the start the prior pulls towards.
+    """
+    cost = math.inf
+    origin_inv = np.linalg.inv(origin)
+    done = 0
+    for it in range(1, iterations + 1):
+        done = it
+        src = _apply(a, pts)
+        d, idx = model.tree.query(src, workers=1)
+        q = model.points[idx]
+        n = model.normals[idx]
+        dp = np.abs(np.einsum("ij,ij->i", src - q, n))
+        sigma = 1.4826 * float(np.median(dp)) + 1e-9
+        gate = max(gate_min, gate_sigmas * sigma)
+        keep = d < gate + 2 * gate_min
+        if keep.sum() < 12:
+            keep = np.argsort(d)[: max(12, int(0.5 * d.size))]
+            keep = np.isin(np.arange(d.size), keep)
+        kd = np.nonzero(keep)[0]
+        if trim < 1.0 and kd.size > 12:
+            cut = np.quantile(dp[kd], trim)
+            kd = kd[dp[kd] <= cut]
+        cost = float(np.sqrt(np.mean(dp[kd] ** 2)))
+        inc = _step(src[kd], q[kd], n[kd], a @ origin_inv, prior)
+        a = inc @ a
+        moved = (
+            np.linalg.norm(inc[:3, 3])
+            + np.linalg.norm(Rotation.from_matrix(inc[:3, :3]).as_rotvec()) * 0.01
+        )
+        if moved < tol:
+            break
+    return a, cost, done
+
+
+def register(
+    points: ArrayLike,
+    model: MeshModel | trimesh.Trimesh,
+    initial: ArrayLike | None = None,
+    *,
+    start_angles_deg: tuple[float, ...] = (8.0, 16.0),
+    start_iterations: int = 8,
+    max_iterations: int = 60,
+    trim: float = 0.9,
+    inlier_distance: float = 1e-3,
+    gate_sigmas: float = 3.0,
+    max_points: int = 3000,
+    tol: float = 1e-7,
+    switch_margin: float = 0.1,
+    prior: float = 1e-2,
+    seed: int = 0,
+) -> Registration:
+    """Register bone points (reference frame) to a bone mesh (model frame).
+
+    Parameters
+    ----------
+    points : (n, 3) float, m
+        Bone points in the reference frame.
+    model : MeshModel or trimesh.Trimesh
+        The bone, in its own (model) frame, metres.
+    initial : (4, 4) float, optional
+        Initial guess of ``model2reference`` (default identity).
+    start_angles_deg : tuple of float
+        Extra starts: the initial guess rotated by each angle, both ways, about each of
+        the points' principal axes through their centroid (``6 x len`` starts);
+        ``()`` for the given start only.
+    start_iterations : int
+        ICP iterations per start before the best is refined.
+    max_iterations : int
+    trim : float
+        Share of the gated correspondences kept (the nearest).
+    inlier_distance : float, m
+        Inliers at the end are within this distance; the gate never shrinks below it.
+    gate_sigmas : float
+        Gate in robust standard deviations (1.4826 MAD) of the point-to-plane distance.
+    max_points : int
+        Points are subsampled (evenly, seeded) to at most this many.
+    prior : float
+        Weight of the pull towards the start, relative to the mean eigenvalue of the
+        data's information: motions whose information is below it (the data hardly see
+        them) stay near the start; 0 for plain ICP.
+    switch_margin : float
+        A start replaces the best one only if its trimmed RMS is lower by this share.
+    tol : float
+        Stop when an increment moves less than this (m; rotations count 1 cm per rad).
+    seed : int
+
+    Raises
+    ------
+    ValueError
+        Fewer than 12 finite points.
+    """
+    t0 = time.perf_counter()
+    m = model if isinstance(model, MeshModel) else MeshModel(model, seed=seed)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if p.shape[0] < 12:
+        raise ValueError(f"registration: need at least 12 finite points, got {p.shape[0]}")
+    if p.shape[0] > max_points:
+        rng = np.random.default_rng(seed)
+        p = p[np.sort(rng.choice(p.shape[0], max_points, replace=False))]
+    t_init = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
+    a0 = np.asarray(np.linalg.inv(t_init), dtype=np.float64)  # reference -> model
+    starts = [a0]
+    c_ref = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - c_ref, full_matrices=False)
+    for ang in start_angles_deg:
+        for ax in vt:
+            for sgn in (1.0, -1.0):
+                r = np.eye(4)
+                r[:3, :3] = Rotation.from_rotvec(sgn * math.radians(ang) * ax).as_matrix()
+                r[:3, 3] = c_ref - r[:3, :3] @ c_ref
+                starts.append(np.asarray(a0 @ r, dtype=np.float64))
+    best: tuple[float, int, NDArray[np.float64]] | None = None
+    for i, s in enumerate(starts):
+        a, cost, _ = _iterate(
+            m, p, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s
+        )
+        # Another start wins only if clearly better (by ``switch_margin``): where the
+        # data leave a motion free, every start fits equally and the given one stays.
+        if best is None or cost < best[0] * (1.0 - switch_margin):
+            best = (cost, i, a)
+    assert best is not None
+    a, cost, iters = _iterate(
+        m,
+        p,
+        best[2],
+        max_iterations,
+        trim,
+        inlier_distance,
+        gate_sigmas,
+        tol,
+        prior,
+        starts[best[1]],
+    )
+    src = _apply(a, p)
+    d, idx = m.tree.query(src, workers=1)
+    n = m.normals[idx]
+    dp = np.abs(np.einsum("ij,ij->i", src - m.points[idx], n))
+    dist = np.minimum(d, dp + 0.5 * d)  # point-to-plane where the sample is near
+    inl = dist <= inlier_distance
+    fit = float(np.sqrt(np.mean(dp[inl] ** 2))) if inl.any() else math.inf
+    sel = src[inl] if inl.sum() >= 12 else src
+    nn = n[inl] if inl.sum() >= 12 else n
+    centre = sel.mean(axis=0)
+    scale = float(np.sqrt(np.mean(np.sum((sel - centre) ** 2, axis=1)))) or 1.0
+    j = np.concatenate([np.cross(sel - centre, nn) / scale, nn], axis=1)
+    return Registration(
+        model2reference=np.asarray(np.linalg.inv(a), dtype=np.float64),
+        fitness=fit,
+        inlier_ratio=float(inl.mean()),
+        rms_all=float(np.sqrt(np.mean(dp**2))),
+        iterations=iters,
+        start=best[1],
+        starts=len(starts),
+        information=j.T @ j / sel.shape[0],
+        centre=centre,
+        scale=scale,
+        n_points=int(p.shape[0]),
+        seconds=time.perf_counter() - t0,
+    )
