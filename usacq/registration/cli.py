@@ -85,9 +85,10 @@ def run(args: argparse.Namespace) -> int:
             return _fail(f"{p}: no such file")
     if out.suffix.lower() not in (".h5", ".hdf5", ".tfm", ".txt", ".mat"):
         return _fail(f"{out}: expected a .h5, .tfm or .txt transform file")
-    for p in (out, Path(args.points) if args.points else None):
-        if p is not None and p.exists() and not args.overwrite:
-            return _fail(f"{p}: exists (use --overwrite)")
+    outputs = [out, *([Path(args.points)] if args.points else [])]
+    for q in outputs:
+        if q.exists() and not args.overwrite:
+            return _fail(f"{q}: exists (use --overwrite)")
     if args.column_step < 1 or not args.inlier_distance > 0:
         return _fail("--column-step must be >= 1 and --inlier-distance > 0")
     try:
