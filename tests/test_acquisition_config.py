@@ -15,6 +15,16 @@ def test_defaults_and_unit_conversion():
     assert cfg.robot.backend == "sim" and cfg.image_source.port == 18944
 
 
+def test_sweep_force_control_defaults_to_tracking():
+    cfg = parse_config({})
+    assert cfg.sweep.force_control == "tracking" and not cfg.sweep.normal_tracking
+    assert cfg.sweep.start == "centered"
+    cfg = parse_config({"sweep": {"force_control": "spring", "start": "contact"}})
+    assert cfg.sweep.force_control == "spring" and cfg.sweep.start == "contact"
+    cfg = parse_config({"sweep": {"normal_tracking": True}})
+    assert cfg.sweep.normal_tracking
+
+
 def test_plugins_section():
     cfg = parse_config(
         {
@@ -43,6 +53,13 @@ def test_plugins_section():
         ({"plugins": {"enabled": "normal_align"}}, r"plugins.enabled: expected a list"),
         ({"plugins": {"normal_align": 3}}, r"plugins.normal_align: expected a table"),
         ({"sweep": 5}, r"sweep: expected a table"),
+        ({"sweep": {"force_control": "pid"}}, r"sweep.force_control: expected one of"),
+        ({"sweep": {"normal_tracking": "yes"}}, r"sweep.normal_tracking: expected true or false"),
+        ({"sweep": {"start": "end"}}, r"sweep.start: expected one of \['centered', 'contact'\]"),
+        (
+            {"sweep": {"force_control": "spring", "normal_tracking": True}},
+            r"sweep: SweepConfig.normal_tracking needs force_control = 'tracking'",
+        ),
     ],
 )
 def test_validation_names_the_key(data, match):

@@ -62,6 +62,32 @@ def test_sweep_is_preceded_by_the_alignment(recorded):
     assert result.plugin_results["normal_align"]["log_path"].endswith(".h5")
 
 
+@pytest.mark.parametrize("start", ["centered", "contact"])
+def test_sweep_is_centred_on_the_aligned_point_under_force_tracking(tmp_path, start):
+    with Session.simulated(
+        "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost(plugins=[])
+    ) as s:
+        world = s.extras["world"]
+        contact = world.contact_point_base
+        result = s.sweep(SweepConfig(length=0.006, speed=0.006, start=start))
+        assert world.robot.force_control == "tracking"
+    seq = read_sequence(result.path)
+    poses = np.stack([f.transforms["ProbeToReference"] for f in seq.frames])
+    first, last = poses[0, :2, 3], poses[-1, :2, 3]
+    assert np.linalg.norm(last - first) == pytest.approx(0.006, abs=0.0015)
+    begin = 0.5 * (first + last) if start == "centered" else first
+    assert np.linalg.norm(begin - contact[:2]) < 1e-3
+
+
+def test_sweep_config_is_checked_before_any_motion():
+    with pytest.raises(ValueError, match=r"SweepConfig.speed: expected 0.0 < speed <= 0.05"):
+        SweepConfig(speed=-0.005)
+    with pytest.raises(ValueError, match="SweepConfig.length"):
+        SweepConfig(length=1.0)
+    with pytest.raises(ValueError, match="normal_tracking needs force_control"):
+        SweepConfig(force_control="spring", normal_tracking=True)
+
+
 def test_a_failing_plugin_keeps_nothing_half_done(tmp_path):
     class Broken:
         name = "broken"

@@ -80,3 +80,20 @@ def test_datasets_list_and_eval_help(capsys):
     assert "tilt-study" in capsys.readouterr().out
     assert main(["datasets", "make", "nope"]) == 2
     assert "unknown data set 'nope'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--length", "-10"], "--length: expected 0 < length <= 300 mm, got -10"),
+        (["--speed", "1000"], "--speed: expected 0 < speed <= 50 mm/s, got 1000"),
+        (["--force", "0"], "--force"),
+        (["--force-control", "spring", "--normal-tracking"], "--normal-tracking needs"),
+    ],
+)
+def test_sweep_options_are_checked_before_motion(tmp_path, capsys, args, message):
+    out = tmp_path / "rec"
+    assert main(["sweep", "--sim", "phantom_0", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not list(out.glob("*")) if out.exists() else True

@@ -216,6 +216,19 @@ def test_session_script_over_the_network(world: SimWorld, peer: RobotPeer, robot
     assert peer.stats.failed == 0 and peer.stats.done == 6
 
 
+def test_force_tracking_over_the_network(world: SimWorld, peer: RobotPeer, robot: IGTLRobot):
+    robot.enter_force_tracking(5.0, normal_tracking=True)
+    with peer.hold():
+        assert world.robot.force_control == "tracking" and world.robot.normal_tracking
+        assert world.robot.last_contact.normal_force == pytest.approx(5.0, abs=0.1)
+    robot.enter_force_mode(5.0)  # back to the spring of eq. 15, as the alignment uses
+    with peer.hold():
+        assert world.robot.force_control == "spring" and not world.robot.normal_tracking
+    robot.exit_force_mode()
+    with peer.hold():
+        assert world.robot.force_control == "position"
+
+
 def test_now_tracks_the_robot_clock_while_idle(peer: RobotPeer, robot: IGTLRobot) -> None:
     t0 = robot.now()
     eventually(lambda: robot.now() > t0 + 0.5, what="robot clock advancing while idle")
