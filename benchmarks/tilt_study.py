@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         for t in res.tilts:
             rows.append({
                 "tilt_deg": t.tilt_deg, "frames_with_bone": t.with_bone,
+                "frames_without_contact": sum(
+                    s.no_contact for s in res.sweeps if s.tilt_deg == t.tilt_deg
+                ),
                 "fractions": list(t.fractions), "mean_lambda_c": t.mean_lambda_c,
                 "precision": t.precision, "recall": t.recall, "f1": t.f1,
                 "paper_below_025": t.paper_below_025, "paper_at_least_075": t.paper_at_least_075,
@@ -102,19 +105,21 @@ def _markdown(r: dict, argv: list[str] | None) -> str:
         f"Run on {r['date']} with `{cmd.strip()}` ({r['machine']}). Dataset `{r['dataset']}` "
         f"(`datasets/{r['dataset']}/README.md`): the simulated forearm, linear probe, 5 N, "
         "normal_align's precise alignment then the requested out-of-plane tilt, 50 mm sweeps "
-        "of 195 frames; the middle 50 % of each sweep evaluated against the annotated bone "
-        "area (all bone on the image plane).",
+        "of 195 frames under force tracking; every frame of each sweep evaluated against the "
+        "annotated bone area (all bone on the image plane), frames without contact counted "
+        "(the paper evaluated the middle part; `bone-eval tilt-study --middle 0.5` does that).",
         "",
     ]
     for name, d in r["detectors"].items():
         L += [f"## Detector `{name}` ({d['seconds']:.1f} s for {len(r['sweeps'])} sweeps)", "",
-              "| tilt (deg) | frames | " + " | ".join(BINS) + " | paper < 0.25 | paper >= 0.75 | "
-              "mean lambda_c | F1 |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| tilt (deg) | frames | no contact | " + " | ".join(BINS)
+              + " | paper < 0.25 | paper >= 0.75 | mean lambda_c | F1 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for t in d["tilts"]:
             f = t["fractions"]
             L.append(
-                f"| {t['tilt_deg']:.0f} | {t['frames_with_bone']} | {_pct(f[0])} | {_pct(f[1])} | "
+                f"| {t['tilt_deg']:.0f} | {t['frames_with_bone']} | {t['frames_without_contact']} | "
+                f"{_pct(f[0])} | {_pct(f[1])} | "
                 f"{_pct(f[2])} | {_pct(f[3])} | {_pct(t['paper_below_025'])} | "
                 f"{_pct(t['paper_at_least_075'])} | {t['mean_lambda_c']:.2f} | {t['f1']:.2f} |"
             )

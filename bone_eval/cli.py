@@ -3,7 +3,7 @@
 ::
 
     bone-eval tilt-study SWEEPS... [--detector classical|cnn] [--tilts 0,5,10,15,20]
-                                   [--out DIR] [--middle 0.5] [--ground-truth full|visible]
+                                   [--out DIR] [--middle 1.0] [--ground-truth full|visible]
                                    [--tolerance-mm 1.0] [--quiet]
 
 Exit status: 0 on success, 2 for a usage error or an input that cannot be evaluated
@@ -30,7 +30,7 @@ def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
     ts = sub.add_parser(
         "tilt-study",
         help="lambda_c histogram per probe tilt (Jiang et al. 2021, Fig. 3)",
-        description="Detect the bone in the middle part of each sweep, compute lambda_c "
+        description="Detect the bone in each sweep (or its middle part), compute lambda_c "
         "(eq. 1) per frame and tabulate it per tilt beside the paper's numbers.",
     )
     ts.add_argument("sweeps", nargs="+", metavar="SWEEP", help=".igs.mha files (with .gt.npz)")
@@ -43,7 +43,11 @@ def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
     )
     ts.add_argument("--out", default="bone_eval_out", help="output folder (default %(default)s)")
     ts.add_argument(
-        "--middle", type=float, default=0.5, help="central fraction evaluated (default 0.5)"
+        "--middle",
+        type=float,
+        default=1.0,
+        help="central fraction of each sweep evaluated (default 1: the whole sweep, frames "
+        "without contact counted; 0.5: the paper's middle part)",
     )
     ts.add_argument(
         "--ground-truth",

@@ -100,18 +100,20 @@ def format_report(result: TiltStudyResult, figure: str | None = "tilt_study.png"
         "`measured` is the mean angle of the probe axis to the true surface normal of the "
         "sweep's alignment log (`<name>.alignment.h5`, when there is one); `axis` the angle "
         "between the sweep's mean probe axis and that of the sweep with the smallest tilt (on "
-        "one contact point, the tilt difference actually recorded).",
+        "one contact point, the tilt difference actually recorded). `no contact`: evaluated "
+        "frames without any echo (mean grey level below 1 % of full scale: the probe did not "
+        "couple), counted, never cropped away.",
         "",
     ]
     lines += _header(
-        ["sweep", "tilt (deg)", "from", "frames", "evaluated (by)", "bone / none"]
+        ["sweep", "tilt (deg)", "from", "frames", "evaluated (by)", "no contact", "bone / none"]
         + [*LAMBDA_BIN_LABELS, "mean lambda_c", "precision", "recall", "F1"]
         + ["measured (deg)", "axis (deg)"]
     )
     for s in result.sweeps:
         lines.append(
             f"| {s.name} | {s.tilt_deg:g} | {s.tilt_source} | {s.frames} | {s.evaluated} "
-            f"({s.selection}) | {s.with_bone} / {s.no_bone} | "
+            f"({s.selection}) | {s.no_contact} | {s.with_bone} / {s.no_bone} | "
             + " | ".join(_pct(f) for f in s.fractions)
             + f" | {_num(s.mean_lambda_c)} | {_num(s.precision)} | {_num(s.recall)}"
             f" | {_num(s.f1)} | {_num(s.measured_tilt_deg, 1)} | {_num(s.axis_angle_deg, 1)} |"

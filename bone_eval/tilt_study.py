@@ -1,9 +1,10 @@
 """The tilt study of Jiang et al. 2021, Sec. II-B and Fig. 3, on recorded sweeps.
 
 For each sweep (a ``.igs.mha`` sequence with its ``.gt.npz`` ground truth): take the
-middle part of the sweep, detect the bone in every frame, compute lambda_c (eq. 1,
-:func:`bone_eval.metrics.lambda_c`) and the surface scores per frame, and tabulate the
-fraction of frames in the four lambda_c bins per tilt angle, beside the paper's numbers.
+whole sweep (or, as the paper did, its middle part), detect the bone in every frame,
+compute lambda_c (eq. 1, :func:`bone_eval.metrics.lambda_c`) and the surface scores per
+frame, and tabulate the fraction of frames in the four lambda_c bins per tilt angle,
+beside the paper's numbers.
 
 Tilt of a sweep, first that applies:
 
@@ -26,7 +27,8 @@ recording, each sweep's summary also carries
   smallest tilt (on one contact point, the tilt difference actually recorded).
 
 Middle part: frames whose probe position, projected on the sweep's direction of travel,
-lies in the central ``middle`` fraction of the distance travelled (default 0.5); by frame
+lies in the central ``middle`` fraction of the distance travelled (default 1: all of it;
+the paper used the middle part, 0.5); by frame
 index when the sequence lacks valid poses or the probe did not move.
 """
 
@@ -56,6 +58,7 @@ from bone_eval.metrics import lambda_c, lambda_histogram, surface_scores
 from usacq.io.sequence import TrackedSequence, frames_transform, read_sequence
 
 __all__ = [
+    "NO_CONTACT_LEVEL",
     "PAPER_FRACTION_AT_LEAST_050",
     "PAPER_FRACTION_AT_LEAST_075",
     "PAPER_FRACTION_BELOW_025",
@@ -66,6 +69,7 @@ __all__ = [
     "TiltStudyResult",
     "TiltSummary",
     "alignment_log_path",
+    "count_no_contact",
     "measured_tilt",
     "resolve_tilt",
     "select_middle",
@@ -168,6 +172,10 @@ class SweepSummary:
     measured_tilt_deg : float
         Mean angle of the probe axis to the true normal of the alignment log beside the
         sweep (``nan`` without one).
+    no_contact : int
+        Evaluated frames without any echo (mean grey level below
+        :data:`NO_CONTACT_LEVEL` of full scale: the probe did not couple), counted
+        rather than cropped away.
     """
 
     name: str
@@ -187,6 +195,7 @@ class SweepSummary:
     mean_distance_mm: float
     axis_angle_deg: float = math.nan
     measured_tilt_deg: float = math.nan
+    no_contact: int = 0
 
 
 @dataclass(frozen=True)
@@ -340,6 +349,20 @@ def resolve_tilt(
 
 
 # --------------------------------------------------------------------------- middle part
+#: Mean grey level, as a fraction of the image type's full scale, below which a frame
+#: counts as recorded without contact (no echo at all).
+NO_CONTACT_LEVEL = 0.01
+
+
+def count_no_contact(sequence: TrackedSequence, indices: NDArray[np.int64]) -> int:
+    """Frames among ``indices`` whose image has no echo (see :data:`NO_CONTACT_LEVEL`)."""
+    if indices.size == 0:
+        return 0
+    images = sequence.images
+    full = float(np.iinfo(images.dtype).max) if images.dtype.kind in "ui" else 1.0
+    means = np.array([float(np.mean(images[int(i)])) for i in indices])
+    return int(np.sum(means < NO_CONTACT_LEVEL * full))
+
 
 
 def select_middle(sequence: TrackedSequence, middle: float = 0.5) -> tuple[NDArray[np.int64], str]:
@@ -509,7 +532,7 @@ def tilt_study(
     detector: str | Detector = "classical",
     tilts: Sequence[float] | str | None = None,
     out_dir: str | os.PathLike[str] | None = None,
-    middle: float = 0.5,
+    middle: float = 1.0,
     *,
     ground_truth: GroundTruthKind = "full",
     tolerance_mm: float = 1.0,
@@ -529,7 +552,9 @@ def tilt_study(
     out_dir : path-like, optional
         Write ``tilt_study.md``, ``tilt_study.png`` and ``tilt_study_frames.csv`` here.
     middle : float
-        Central fraction of each sweep evaluated.
+        Central fraction of each sweep evaluated: 1 (default) the whole sweep, so frames
+        that lost contact are scored and counted (``SweepSummary.no_contact``); 0.5 the
+        paper's "middle part".
     ground_truth : {"full", "visible"}
         Which annotation is ``GT`` (``docs/bone_eval.md``): ``"full"`` (default) all
         bone on the image plane, so a bone that the tilt made invisible still counts as
@@ -662,6 +687,7 @@ def _summarise(
         selection=s.selection,
         axis_angle_deg=angle,
         measured_tilt_deg=math.nan if s.normal is None else measured_tilt(s.seq, s.normal, s.idx),
+        no_contact=count_no_contact(s.seq, s.idx),
         **_scores(res),
     )
 

@@ -42,10 +42,11 @@ Decisions (the paper leaves them open; each is a parameter, recorded in the mani
 * **View and sweep direction.**  The 50 mm sweep runs along the limb, where "the forearm
   surface is seen as flat" (Sec. II), and along the TCP axis the tilt turns about, which
   stays tangent to the skin: a tilt about the other axis would incline the sweep by
-  ``theta_t`` and the compliant control (a 500 N/m spring along ``z_tcp``) loses contact
-  within 50 mm at 20 deg.  So ``view="auto"`` gives, for the paper's out-of-plane tilt
-  (about ``x_tcp``), the probe's long axis along the limb (the scenes' suggested heading: a
-  longitudinal view of the long bone) and a sweep along ``x_tcp``; for an in-plane tilt
+  ``theta_t`` (force tracking follows it, but the image plane would then cut the bone
+  obliquely; the paper's eq. 15 spring lost contact within 50 mm at 20 deg).  So
+  ``view="auto"`` gives, for the paper's out-of-plane tilt (about ``x_tcp``), the probe's
+  long axis along the limb (the scenes' suggested heading: a longitudinal view of the
+  long bone) and a sweep along ``x_tcp``; for an in-plane tilt
   (``tilt_axis="y"``), the probe across the limb (transverse view) and a sweep along
   ``y_tcp``.  Across a forearm the 50 mm face spans most of the limb and the simulated
   in-plane estimate is worse (5 deg against 1-2 deg).
@@ -65,8 +66,10 @@ Decisions (the paper leaves them open; each is a parameter, recorded in the mani
 * **195 frames over 50 mm.**  The sweep runs at ``length * rate / (frames - 1)``
   (5.155 mm/s at 20 Hz); the session records the still frames before and after the
   motion too, and the file keeps the ``frames`` consecutive frames from the last still
-  one (``manifest.json`` gives the span actually covered).  "The middle of each sweep"
-  is the central ``middle_fraction`` (half) of the frames, ``evaluate = [i0, i1)``.
+  one (``manifest.json`` gives the span actually covered).  ``evaluate = [i0, i1)`` is
+  the central ``middle_fraction`` of the frames: all of them by default (the paper
+  evaluated "the middle of each sweep", ``middle_fraction = 0.5``; cropping would hide
+  frames that lost contact, which the tilt study counts instead).
 """
 
 from __future__ import annotations
@@ -217,7 +220,7 @@ def _tilt_study(
         "view": "auto",
         "placement": placement,
         "initial_offsets_deg": [-6.0, 4.0],
-        "middle_fraction": 0.5,
+        "middle_fraction": 1.0,
         "max_slope_deg": 45.0,
     }
     # 10 frames at the speed of the full sweep (9 frame periods of 50 mm / 194)

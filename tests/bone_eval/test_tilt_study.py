@@ -242,3 +242,23 @@ def test_cli_unknown_tilt_detector_and_usage(
     assert "middle" in capsys.readouterr().err
     assert main([]) == 2
     assert main(["--help"]) == 0
+
+
+def test_frames_without_contact_are_counted_not_cropped(
+    sample_sweeps: list[Path], tmp_path: Path
+) -> None:
+    from dataclasses import replace
+
+    from bone_eval.tilt_study import count_no_contact
+
+    seq = read_sequence(sample_sweeps[0], mmap=False)
+    everything = np.arange(len(seq))
+    assert count_no_contact(seq, everything) == 0
+    images = seq.images.copy()
+    images[-2:] = 0  # the probe lost contact for the last two frames: black
+    black = replace(seq, images=images)
+    assert count_no_contact(black, everything) == 2
+    assert count_no_contact(black, everything[:-2]) == 0
+    # the whole sweep is the default: nothing is left out of the evaluation
+    res = tilt_study(sample_sweeps[:1], "classical", progress=False)
+    assert res.middle == 1.0 and res.sweeps[0].evaluated == len(seq)
