@@ -70,7 +70,7 @@ from usacq.devices.netft import (
     canonical_torque_unit,
 )
 
-__all__ = ["NetFTPeer", "NetFTPeerStats"]
+__all__ = ["NetFTPeer", "NetFTPeerStats", "WrenchFeed"]
 
 _INT32_MIN = -(1 << 31)
 _INT32_MAX = (1 << 31) - 1
@@ -122,6 +122,93 @@ class NetFTPeerStats:
     streaming: bool = False
 
 
+class WrenchFeed:
+    """A drain source filled from another thread: what a simulation pushes, the peer sends at once.
+
+    :meth:`push` appends samples (from any thread, typically the simulation's, after
+    every servo step) and wakes the peer's UDP thread through :meth:`fileno` (one end
+    of a socket pair), so a record goes out as soon as its sample exists instead of
+    at the next poll; :meth:`drain` takes everything pushed.  Nothing is dropped
+    silently: beyond ``capacity`` samples the oldest are discarded and counted in
+    :attr:`overflow` (a peer that is not streaming drains and discards, so this only
+    happens when the peer's thread does not run for ``capacity`` samples).
+
+    Parameters
+    ----------
+    rate : float, Hz, optional
+        The rate of the samples pushed (the sensor's); the peer serves it as
+        ``comrdtrate``.
+    capacity : int
+        Samples kept until drained.
+    """
+
+    def __init__(self, rate: float | None = None, capacity: int = 65536) -> None:
+        if rate is not None and not (
+            isinstance(rate, int | float) and math.isfinite(rate) and rate > 0
+        ):
+            raise ValueError(f"rate: expected > 0 Hz or None, got {rate!r}")
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity: expected an integer >= 1, got {capacity!r}")
+        self.rate = None if rate is None else float(rate)
+        self.capacity = capacity
+        #: Samples discarded because the buffer was full.
+        self.overflow = 0
+        self._lock = threading.Lock()
+        self._batches: list[WrenchBatch] = []
+        self._count = 0
+        self._signalled = False
+        self._rx, self._tx = socket.socketpair()
+        self._rx.setblocking(False)
+        self._tx.setblocking(False)
+
+    def fileno(self) -> int:
+        """Readable while samples are waiting (for ``select``)."""
+        return self._rx.fileno()
+
+    def push(self, batch: WrenchBatch) -> None:
+        """Append ``batch`` (times (m,), wrench (m, 6), N and N m) and wake the reader."""
+        if len(batch) == 0:
+            return
+        with self._lock:
+            self._batches.append(batch)
+            self._count += len(batch)
+            while self._count > self.capacity:
+                first = self._batches[0]
+                extra = self._count - self.capacity
+                if len(first) <= extra:
+                    self._batches.pop(0)
+                    self._count -= len(first)
+                    self.overflow += len(first)
+                else:
+                    self._batches[0] = WrenchBatch(first.times[extra:], first.wrench[extra:])
+                    self._count -= extra
+                    self.overflow += extra
+            wake = not self._signalled
+            self._signalled = True
+        if wake:
+            try:
+                self._tx.send(b"\0")
+            except OSError:
+                pass  # closed, or the pipe is full: the reader is awake anyway
+
+    def drain(self) -> WrenchBatch:
+        """Every sample pushed since the last call, oldest first."""
+        with self._lock:
+            batches, self._batches, self._count = self._batches, [], 0
+            self._signalled = False
+            try:
+                while self._rx.recv(4096):
+                    pass
+            except OSError:
+                pass  # nothing more to read (BlockingIOError) or closed
+        return WrenchBatch.concatenate(batches)
+
+    def close(self) -> None:
+        """Close the socket pair."""
+        self._rx.close()
+        self._tx.close()
+
+
 class _QuietHTTPServer(HTTPServer):
     allow_reuse_address = True
 
@@ -149,8 +236,15 @@ class NetFTPeer:
     http_port : int or None
         HTTP port (0 = chosen by the OS; a real box uses 80); None serves no HTTP.
     rate : float, Hz
-        Sampling (callable source) or polling (drain source) rate; the RDT output
-        rate (a real box streams up to 7000 Hz; the paper's robot side read 83 Hz).
+        Sampling rate of a callable source; polling rate of a drain source (one
+        with ``fileno()``, such as :class:`WrenchFeed`, is not polled: it wakes the
+        peer when it has samples).
+    stream_rate : float, Hz, optional
+        The rate the records really go out at, served as ``comrdtrate`` (rounded
+        to an integer, as a box reports it): by default ``rate`` for a callable
+        source, the source's own ``rate`` attribute for a drain source that has one
+        (a :class:`WrenchFeed`), else ``rate``.  A real box streams up to 7000 Hz;
+        the paper's robot side read 83 Hz.
     counts_per_force : float, counts per ``force_unit``
     counts_per_torque : float, counts per ``torque_unit``
     force_unit, torque_unit : str
@@ -161,7 +255,10 @@ class NetFTPeer:
     first_sequence : int
         ``rdt_sequence`` of the first record of each request (the box starts at 1).
     serial : str
-        Reported as ``setserial``.
+        Reported as ``setserial`` and ``cfgcalsn`` (the calibration's serial).
+    max_rating : (6,) float, N and N m
+        Sensing range per axis, served as ``cfgmr`` in the configured units
+        (default: the Gamma SI-32-2.5, 32, 32, 100 N and 2.5 N m).
     allow_remote : bool
         Permit a non-loopback ``host``.
     """
@@ -181,6 +278,8 @@ class NetFTPeer:
         buffer_size: int = 40,
         first_sequence: int = 1,
         serial: str = "FT-SIM-0001",
+        stream_rate: float | None = None,
+        max_rating: Any = (32.0, 32.0, 100.0, 2.5, 2.5, 2.5),
         allow_remote: bool = False,
     ) -> None:
         drain = getattr(source, "drain", None)
@@ -212,6 +311,16 @@ class NetFTPeer:
         ):
             if not (isinstance(cpu, int | float) and math.isfinite(cpu) and cpu > 0):
                 raise ValueError(f"{name}: expected > 0, got {cpu!r}")
+        if stream_rate is None:
+            own = getattr(source, "rate", None) if self._drain is not None else None
+            stream_rate = own if isinstance(own, int | float) else rate
+        if not (
+            isinstance(stream_rate, int | float) and math.isfinite(stream_rate) and stream_rate > 0
+        ):
+            raise ValueError(f"stream_rate: expected > 0 Hz, got {stream_rate!r}")
+        mr = np.asarray(max_rating, dtype=np.float64)
+        if mr.shape != (6,) or not np.all(np.isfinite(mr)) or np.any(mr <= 0):
+            raise ValueError(f"max_rating: expected six values > 0 (N, N m), got {max_rating!r}")
         if not isinstance(buffer_size, int) or not 1 <= buffer_size <= 1000:
             raise ValueError(f"buffer_size: expected an integer in 1..1000, got {buffer_size!r}")
         if not isinstance(first_sequence, int) or not 0 <= first_sequence < _SEQ_MOD:
@@ -220,6 +329,9 @@ class NetFTPeer:
         self.port = port
         self.http_port = http_port
         self.rate = float(rate)
+        self.stream_rate = float(stream_rate)
+        self.max_rating = mr
+        self._wake: Any = source if self._drain is not None and hasattr(source, "fileno") else None
         self.counts_per_force = float(counts_per_force)
         self.counts_per_torque = float(counts_per_torque)
         self.force_unit = canonical_force_unit(force_unit)
@@ -256,6 +368,7 @@ class NetFTPeer:
         self._last_raw = np.zeros(6, dtype=np.int64)
         self._last_out = np.zeros(6, dtype=np.int64)
         self._batch: list[bytes] = []
+        self._backlog: list[NDArray[np.int64]] = []
         self._batch_first = 0
         self._held: list[tuple[int, bytes]] = []
         self._drop: set[int] = set()
@@ -385,31 +498,53 @@ class NetFTPeer:
             return self._streaming
 
     def netftapi2_xml(self) -> str:
-        """The configuration page, as a box serves it."""
+        """The configuration page, as a box serves it (``GET /netftapi2.xml``).
+
+        The elements that Net F/T clients read: the active configuration
+        (``setcfgsel``, ``cfgcalsel``, ``cfgnam``, ``cfgcalsn``), the scaling and units
+        (``cfgcpf``, ``cfgcpt``, ``cfgfu``, ``cfgtu``, ``scfgfu``, ``scfgtu``), the sensing
+        range (``cfgmr``), the tool transform (``cfgtfx``, ``scfgtdu``, ``scfgtau``), the
+        RDT settings (``comrdte``, ``comrdtrate``: the rate the records really go out
+        at, an integer as on a box; ``comrdtbsiz``; ``runrate``), the filter
+        (``setuserfilter``), the status word (``runstat``), the latest reading and the
+        bias in counts (``runft``, ``setbias``), the address (``netip``) and the box
+        (``setserial``, ``setfwver``).
+        """
         with self._lock:
             out = self._last_out.copy()
             tare = self._tare.copy()
             status = self.status
         cpf = _number(self.counts_per_force)
         cpt = _number(self.counts_per_torque)
+        rate = str(max(1, round(self.stream_rate)))
+        per_unit = np.repeat([FORCE_UNITS[self.force_unit], TORQUE_UNITS[self.torque_unit]], 3)
+        rating = ";".join(format(v, ".6g") for v in self.max_rating / per_unit)
         fields = [
             ("setserial", self.serial),
             ("setfwver", "usacq-sim"),
             ("netip", self.host),
             ("runstat", f"0x{status & 0xFFFFFFFF:08X}"),
+            ("runrate", rate),
             ("runft", ";".join(str(int(v)) for v in out)),
+            ("setcfgsel", "0"),
+            ("setuserfilter", "0"),
             ("setbias", ";".join(str(int(v)) for v in tare)),
             ("comrdte", "Enabled"),
-            ("comrdtrate", _number(self.rate)),
+            ("comrdtrate", rate),
             ("comrdtbsiz", str(self.buffer_size)),
-            ("cfgcalsel", "0"),
             ("cfgnam", "usacq simulated sensor"),
+            ("cfgcalsel", "0"),
+            ("cfgcalsn", self.serial),
             ("cfgfu", str(_FORCE_CODE[self.force_unit])),
             ("cfgtu", str(_TORQUE_CODE[self.torque_unit])),
-            ("cfgcpf", cpf),
-            ("cfgcpt", cpt),
             ("scfgfu", _FORCE_TEXT[self.force_unit]),
             ("scfgtu", _TORQUE_TEXT[self.torque_unit]),
+            ("cfgcpf", cpf),
+            ("cfgcpt", cpt),
+            ("cfgmr", rating),
+            ("cfgtfx", "0;0;0;0;0;0"),
+            ("scfgtdu", "mm"),
+            ("scfgtau", "degrees"),
         ]
         body = "".join(f"<{k}>{_xml_escape(v)}</{k}>" for k, v in fields)
         return f'<?xml version="1.0" encoding="utf-8"?>\n<netft>{body}</netft>\n'
@@ -422,16 +557,30 @@ class NetFTPeer:
     def _udp_loop(self) -> None:
         udp = self._udp
         assert udp is not None
+        wake = self._wake
+        waitables: list[Any] = [udp] if wake is None else [udp, wake]
         while not self._stop.is_set():
             now = time.monotonic()
             wait = 0.05
-            if self._streaming:
+            if self._streaming and wake is None:
                 wait = min(wait, max(0.0, self._next_tick - now))
-            readable, _, _ = select.select([udp], [], [], wait)
-            if readable:
+            readable, _, _ = select.select(waitables, [], [], wait)
+            if udp in readable:
                 self._read_requests(udp)
-            if self._streaming and time.monotonic() >= self._next_tick:
+            if wake is not None:
+                if wake in readable:
+                    if self._streaming:
+                        self._emit_due(udp)
+                    else:
+                        self._discard()
+            elif self._streaming and time.monotonic() >= self._next_tick:
                 self._emit_due(udp)
+
+    def _discard(self) -> None:
+        """Drop what a drain source has (a box streams the present, not a backlog)."""
+        assert self._drain is not None
+        self._drain()
+        self._backlog = []
 
     def _read_requests(self, udp: socket.socket) -> None:
         while True:
@@ -456,7 +605,7 @@ class NetFTPeer:
             self._count("requests")
             if command in (CMD_START_REALTIME, CMD_START_BUFFERED):
                 if self._drain is not None:
-                    self._drain()  # the backlog is history, not the present
+                    self._discard()  # the backlog is history, not the present
                 with self._lock:
                     self._client = addr
                     self._streaming = True
@@ -482,7 +631,9 @@ class NetFTPeer:
         assert self._drain is not None
         batch = self._drain()
         if len(batch):
-            self._last_raw = self._counts(batch.wrench[-1])
+            # Sent with the next records: reading the present must not lose samples.
+            self._backlog.extend(self._counts(w) for w in batch.wrench)
+            self._last_raw = self._backlog[-1]
         return self._last_raw.copy()
 
     def _counts(self, wrench: Any) -> NDArray[np.int64]:
@@ -497,7 +648,7 @@ class NetFTPeer:
             return [self._counts(self._fn(base + k / self.rate)) for k in range(ticks)]
         assert self._drain is not None
         batch = self._drain()
-        out = [self._counts(w) for w in batch.wrench]
+        out, self._backlog = self._backlog + [self._counts(w) for w in batch.wrench], []
         if out:
             self._last_raw = out[-1]
         return out

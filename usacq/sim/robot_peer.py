@@ -213,6 +213,7 @@ class RobotPeer:
         self._anchor_wall = 0.0
         self._had_clients = False
         self._original_step: Callable[[], None] | None = None
+        self._listeners: list[Callable[[float], None]] = []
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -252,6 +253,20 @@ class RobotPeer:
             with self._hold_cond:
                 self._holds -= 1
                 self._hold_cond.notify_all()
+
+    def add_step_listener(self, listener: Callable[[float], None]) -> None:
+        """Call ``listener(t)`` after every servo step, in the simulation thread.
+
+        ``t`` is the robot time (s) just reached.  The listener runs between two
+        steps, so it may read the world (e.g. drain the F/T sensor) without
+        :meth:`hold`; it must be quick (it delays the servo loop) and must not call
+        :meth:`hold`.  Add listeners before :meth:`start`.
+        """
+        if self._started:
+            raise RuntimeError("RobotPeer.add_step_listener: add listeners before start()")
+        if not callable(listener):
+            raise ValueError(f"listener: expected a callable listener(t), got {listener!r}")
+        self._listeners.append(listener)
 
     def _yield_to_holders(self) -> None:
         """Simulation thread: let threads waiting in :meth:`hold` run."""
@@ -512,20 +527,23 @@ class RobotPeer:
             self._yield_to_holders()
         t = self.robot.now()
         self._sim_time = t
-        if t + 1e-9 < self._next_emit:
-            if self._stop_requested.is_set() or self._closing.is_set():
-                self._interrupt_if_needed()
-            return
-        self._next_emit = t + self._period
-        self._flush()
-        with self._state:
-            cut = self._disconnect_at is not None and t >= self._disconnect_at
+        for listener in list(self._listeners):
+            try:
+                listener(t)
+            except Exception:  # a broken reader of the world must not stop the robot
+                logger.exception("robot peer: step listener %r failed; removed", listener)
+                self._listeners.remove(listener)
+        if t + 1e-9 >= self._next_emit:
+            self._next_emit = t + self._period
+            self._flush()
+            with self._state:
+                cut = self._disconnect_at is not None and t >= self._disconnect_at
+                if cut:
+                    self._disconnect_at = None
             if cut:
-                self._disconnect_at = None
-        if cut:
-            logger.info("robot peer: scheduled disconnect at t = %.3f s", t)
-            self.disconnect_clients()
-        self._watch_clients()
+                logger.info("robot peer: scheduled disconnect at t = %.3f s", t)
+                self.disconnect_clients()
+            self._watch_clients()
         self._interrupt_if_needed()
         self._pace(t)
 
@@ -571,7 +589,13 @@ class RobotPeer:
             return
         delay = self._anchor_wall + (t - self._anchor_t) / self.speed - time.monotonic()
         if delay > 0:
-            self._closing.wait(delay)
+            # Between two servo steps: the world is consistent, so holders run now
+            # instead of waiting for the next step.
+            self._lock.release()
+            try:
+                self._closing.wait(delay)
+            finally:
+                self._lock.acquire()
         elif delay < -self.max_lag:
             self._count("late")
             self._anchor(t)

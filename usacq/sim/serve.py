@@ -11,8 +11,15 @@ real network path:
 * the ultrasound machine as an OpenIGTLink IMAGE server
   (:class:`~usacq.sim.ultrasound_peer.UltrasoundPeer`).
 
-The robot peer owns the simulation thread; the sensor and the image source read
-the same world only inside :meth:`RobotPeer.hold`, between two servo steps.
+How it keeps time (``docs/simulator.md``, "The served simulator"): the robot peer
+owns the simulation thread, paced to the wall clock.  After every servo step that
+thread itself hands the new F/T samples to the Net F/T peer (a
+:class:`~usacq.sim.netft_peer.WrenchFeed`, which wakes the peer's UDP thread at
+once) and queues the image frames due (time and true pose only) to a
+:class:`~usacq.sim.render_pool.RenderPool`: the B-mode rendering runs in a worker
+process at a lower priority, never between two servo steps and never under this
+process's interpreter lock.  When rendering falls behind, images are dropped (the
+newest kept); the servo loop, the poses and the F/T samples are not.
 """
 
 from __future__ import annotations
@@ -22,7 +29,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from usacq.sim.image_source import SimImageSource
-from usacq.sim.netft_peer import NetFTPeer
+from usacq.sim.netft_peer import NetFTPeer, WrenchFeed
+from usacq.sim.render_pool import PooledImageSource, RenderPool
 from usacq.sim.robot_peer import RobotPeer
 from usacq.sim.ultrasound_peer import UltrasoundPeer
 from usacq.sim.world import SimWorld
@@ -59,18 +67,6 @@ class SimServerPorts:
         }
 
 
-class _Held:
-    """Drain a world device only between two servo steps of the robot peer."""
-
-    def __init__(self, peer: RobotPeer, device: Any) -> None:
-        self._peer = peer
-        self._device = device
-
-    def drain(self) -> Any:
-        with self._peer.hold():
-            return self._device.drain()
-
-
 class SimServer:
     """A simulated world served as network peers.
 
@@ -85,6 +81,12 @@ class SimServer:
     speed : float
         Simulated seconds per wall second (1 = real time, like hardware).
     frame_rate : float, Hz
+    clearance : float, m
+        Start of the probe above the skin.
+    render_workers : int
+        Processes rendering the images.
+    render_nice : int
+        Niceness added to those processes (0: the same priority as the servo loop).
     """
 
     def __init__(
@@ -97,17 +99,35 @@ class SimServer:
         speed: float = 1.0,
         frame_rate: float = 20.0,
         clearance: float = 0.03,
+        *,
+        render_workers: int = 1,
+        render_nice: int = 5,
     ) -> None:
         self.world = SimWorld.create(scene, probe, seed=seed, clearance=clearance)
         self.robot_peer = RobotPeer(self.world.robot, host, ports[0], realtime=True, speed=speed)
-        self.images = SimImageSource(self.world, frame_rate=frame_rate, seed=seed)
+        self.images = SimImageSource(self.world, frame_rate=frame_rate, seed=seed, lazy=True)
+        self.render_pool = RenderPool(self.images.spec(), render_workers, nice=render_nice)
+        self.pooled_images = PooledImageSource(self.images, self.render_pool)
+        sensor = self.world.sensor.config
+        self.ft_feed = WrenchFeed(rate=sensor.rate)
         self.netft_peer = NetFTPeer(
-            _Held(self.robot_peer, self.world.sensor), host, ports[1], ports[2], rate=1000.0
+            self.ft_feed,
+            host,
+            ports[1],
+            ports[2],
+            stream_rate=sensor.rate,
+            max_rating=sensor.force_range + sensor.torque_range,
         )
-        self.image_peer = UltrasoundPeer(_Held(self.robot_peer, self.images), host, ports[3])
+        self.image_peer = UltrasoundPeer(self.pooled_images, host, ports[3])
+        self.robot_peer.add_step_listener(self._after_step)
         self.host = host
-        self._frame_period = 1.0 / frame_rate
+        self._pump_period = min(0.01, 0.2 / frame_rate)
         self._stopped = threading.Event()
+
+    def _after_step(self, t: float) -> None:
+        """Simulation thread, between two servo steps: hand over what the step made."""
+        self.ft_feed.push(self.world.sensor.drain())
+        self.pooled_images.request(t)
 
     @property
     def ports(self) -> SimServerPorts:
@@ -120,10 +140,12 @@ class SimServer:
         )
 
     def start(self) -> SimServer:
+        """Start the render workers (blocks until they are ready), then the peers."""
+        self.pooled_images.start()
         self.robot_peer.start()
         self.netft_peer.start()
         self.image_peer.start()
-        self.image_peer.start_thread(self._frame_period)
+        self.image_peer.start_thread(self._pump_period)
         return self
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -134,6 +156,8 @@ class SimServer:
         self._stopped.set()
         for peer in (self.image_peer, self.netft_peer, self.robot_peer):
             peer.close()
+        self.pooled_images.close()
+        self.ft_feed.close()
 
     def __enter__(self) -> SimServer:
         return self.start()

@@ -1,0 +1,443 @@
+"""Real-time benchmark of ``usacq sim serve``: do the served streams keep their rate on a busy host?
+
+Run::
+
+    python benchmarks/realtime_peers.py [--seconds 60] [--hogs 2] [--out docs/results/realtime_peers.md]
+
+For each phase (a baseline with no load, then ``--hogs`` CPU-bound processes beside
+it) the benchmark starts ``python -m usacq.cli sim serve`` in a subprocess (the same
+command a user runs, OS-chosen ports), connects three independent client processes
+and measures, over ``--seconds``:
+
+* the Net F/T stream, read by a **strict RDT client** written here on a raw UDP
+  socket (nothing of ``usacq.devices.netft``): it sends the RDT start request
+  (``!HHI`` = ``0x1234``, ``0x0002``, 0 = endless), treats 0.1 s without a record as
+  a dead sensor, and then reconnects (stop request, new socket, start request),
+  counting reconnects; record inter-arrival gaps (max, p99) and the mean rate
+  against the nominal 83 Hz, records lost (``rdt_sequence`` gaps);
+* the pose stream (TRANSFORM over the OpenIGTLink robot bridge, read by a raw TCP
+  reader of OpenIGTLink headers): gaps and mean rate against 100 Hz;
+* the image stream (IMAGE, the same reader): mean rate and longest gap, against
+  the 20 Hz the server is configured for;
+* ``netftapi2.xml``: the ``comrdtrate`` the server advertises.
+
+The hog processes are ``while True: pass`` loops in Python that stop by themselves
+after the phase.  Prints JSON to stdout and writes a markdown report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import select
+import socket
+import struct
+import subprocess
+import sys
+import time
+import urllib.request
+import xml.etree.ElementTree as ET
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+FT_NOMINAL = 83.0  # Hz, the simulated sensor's rate
+POSE_NOMINAL = 100.0  # Hz, the robot's pose reports
+IMAGE_NOMINAL = 20.0  # Hz, the served frame rate
+STRICT_TIMEOUT = 0.1  # s of silence after which the strict client reconnects
+TARGET_GAP = 0.025  # s, longest allowed gap (F/T and poses)
+TARGET_RATE = 0.02  # relative error of the mean rate
+
+# RDT as documented by ATI (docs/netft.md): request !HHI, record !IIIiiiiii.
+RDT_REQUEST = struct.Struct("!HHI")
+RDT_RECORD = struct.Struct("!IIIiiiiii")
+RDT_HEADER = 0x1234
+RDT_START = 0x0002
+RDT_STOP = 0x0000
+# OpenIGTLink header: version, type, device, timestamp, body size, crc.
+IGTL_HEADER = struct.Struct(">H12s20sQQQ")
+
+HOG = "import time, sys\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
+
+
+# ---------------------------------------------------------------------------- clients
+def strict_rdt_client(
+    host: str, port: int, start: float, end: float, timeout: float, out: Any
+) -> None:
+    """A strict third-party RDT client: 0.1 s of silence is a dead sensor; reconnect.
+
+    Sends its result (arrival times within ``[start, end]``, reconnects, lost
+    records) through the pipe ``out``.
+    """
+
+    def connect() -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.connect((host, port))
+        s.settimeout(timeout)
+        s.send(RDT_REQUEST.pack(RDT_HEADER, RDT_START, 0))
+        return s
+
+    sock = connect()
+    arrivals: list[float] = []
+    reconnects = 0
+    reconnect_times: list[float] = []
+    lost = 0
+    malformed = 0
+    last_seq: int | None = None
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        try:
+            data = sock.recv(4096)
+        except (TimeoutError, ConnectionRefusedError, OSError):
+            t = time.monotonic()
+            if start <= t <= end:
+                reconnects += 1
+                reconnect_times.append(t - start)
+            try:
+                sock.send(RDT_REQUEST.pack(RDT_HEADER, RDT_STOP, 0))
+            except OSError:
+                pass
+            sock.close()
+            sock = connect()
+            last_seq = None
+            continue
+        t = time.monotonic()
+        if len(data) == 0 or len(data) % RDT_RECORD.size:
+            malformed += 1
+            continue
+        for k in range(len(data) // RDT_RECORD.size):
+            seq = RDT_RECORD.unpack_from(data, k * RDT_RECORD.size)[0]
+            if start <= t <= end:
+                arrivals.append(t)
+                if last_seq is not None and seq != (last_seq + 1) % (1 << 32):
+                    lost += (seq - last_seq - 1) % (1 << 32)
+            last_seq = seq
+    try:
+        sock.send(RDT_REQUEST.pack(RDT_HEADER, RDT_STOP, 0))
+    except OSError:
+        pass
+    sock.close()
+    out.send(
+        {
+            "arrivals": arrivals,
+            "reconnects": reconnects,
+            "reconnect_times": reconnect_times[:50],
+            "lost": lost,
+            "malformed": malformed,
+        }
+    )
+    out.close()
+
+
+def igtl_reader(host: str, port: int, start: float, end: float, out: Any) -> None:
+    """Read an OpenIGTLink stream from raw TCP; arrival time of each message per type."""
+    sock = socket.create_connection((host, port), timeout=5.0)
+    sock.setblocking(False)
+    buf = bytearray()
+    arrivals: dict[str, list[float]] = {}
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        readable, _, _ = select.select([sock], [], [], min(0.1, end - now))
+        if not readable:
+            continue
+        try:
+            chunk = sock.recv(1 << 20)
+        except BlockingIOError:
+            continue
+        if not chunk:
+            break
+        t = time.monotonic()
+        buf += chunk
+        while len(buf) >= IGTL_HEADER.size:
+            _, kind, _, _, size, _ = IGTL_HEADER.unpack_from(buf)
+            total = IGTL_HEADER.size + size
+            if len(buf) < total:
+                break
+            del buf[:total]
+            if start <= t <= end:
+                arrivals.setdefault(kind.rstrip(b"\0").decode("ascii"), []).append(t)
+    sock.close()
+    out.send({"arrivals": arrivals})
+    out.close()
+
+
+# ---------------------------------------------------------------------------- phase
+def _stream_stats(arrivals: list[float], window: float, nominal: float) -> dict[str, Any]:
+    t = np.asarray(arrivals, dtype=np.float64)
+    gaps = np.diff(t) if t.size > 1 else np.zeros(0)
+    rate = t.size / window
+    return {
+        "samples": int(t.size),
+        "rate_hz": round(rate, 3),
+        "rate_error": round(rate / nominal - 1.0, 4),
+        "gap_max_ms": round(1e3 * float(gaps.max()), 2) if gaps.size else None,
+        "gap_p99_ms": round(1e3 * float(np.percentile(gaps, 99)), 2) if gaps.size else None,
+        "gap_p50_ms": round(1e3 * float(np.median(gaps)), 2) if gaps.size else None,
+        "gaps_over_25ms": int(np.count_nonzero(gaps > TARGET_GAP)),
+        "gaps_over_100ms": int(np.count_nonzero(gaps > STRICT_TIMEOUT)),
+    }
+
+
+def _fetch_xml(host: str, port: int) -> dict[str, str]:
+    with urllib.request.urlopen(f"http://{host}:{port}/netftapi2.xml", timeout=5.0) as r:
+        root = ET.fromstring(r.read())
+    return {child.tag: (child.text or "") for child in root}
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process and its waited-for children (Linux /proc), s."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    ticks = sum(int(v) for v in fields[11:15])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu(pid: int) -> float:
+    """CPU time of the direct children of ``pid`` (the render workers), s."""
+    total = 0.0
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            kids = [int(v) for v in f.read().split()]
+    except OSError:
+        return 0.0
+    for kid in kids:
+        c = _cpu_seconds(kid)
+        if c == c:
+            total += c
+    return total
+
+
+def run_phase(seconds: float, hogs: int, scene: str, warmup: float) -> dict[str, Any]:
+    """One phase: a fresh server, ``hogs`` CPU-bound processes, three clients."""
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "usacq.cli",
+            "sim",
+            "serve",
+            "--scene",
+            scene,
+            "--robot-port",
+            "0",
+            "--netft-port",
+            "0",
+            "--netft-http-port",
+            "0",
+            "--image-port",
+            "0",
+            "--duration",
+            str(seconds + warmup + 60.0),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    hog_procs: list[subprocess.Popen[bytes]] = []
+    clients: list[Any] = []
+    try:
+        line = server.stdout.readline() if server.stdout else ""
+        if not line:
+            err = server.stderr.read() if server.stderr else ""
+            raise RuntimeError(f"usacq sim serve did not start: {err}")
+        ports = json.loads(line)["ports"]
+        host = ports["host"]
+        time.sleep(2.0)  # let the server settle (render workers loading the scene)
+        hog_procs = [
+            subprocess.Popen([sys.executable, "-c", HOG, str(seconds + warmup + 5.0)])
+            for _ in range(hogs)
+        ]
+        start = time.monotonic() + warmup
+        end = start + seconds
+        ctx = mp.get_context("spawn")
+        pipes = {}
+        for name, target, args in (
+            ("ft", strict_rdt_client, (host, ports["netft"], start, end, STRICT_TIMEOUT)),
+            ("robot", igtl_reader, (host, ports["robot"], start, end)),
+            ("images", igtl_reader, (host, ports["images"], start, end)),
+        ):
+            rx, tx = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=target, args=(*args, tx), daemon=True)
+            p.start()
+            tx.close()
+            clients.append(p)
+            pipes[name] = rx
+        xml = _fetch_xml(host, ports["netft_http"])
+        cpu0 = _cpu_seconds(server.pid) + _children_cpu(server.pid)
+        load0 = os.getloadavg()
+        results = {name: rx.recv() for name, rx in pipes.items()}
+        cpu1 = _cpu_seconds(server.pid) + _children_cpu(server.pid)
+        load1 = os.getloadavg()
+        for p in clients:
+            p.join(10.0)
+    finally:
+        server.terminate()
+        try:
+            server.wait(20.0)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(10.0)
+        for h in hog_procs:
+            h.wait(seconds + warmup + 30.0)
+        for p in clients:
+            if p.is_alive():
+                p.terminate()
+    ft = results["ft"]
+    poses = results["robot"]["arrivals"].get("TRANSFORM", [])
+    images = results["images"]["arrivals"].get("IMAGE", [])
+    out = {
+        "hogs": hogs,
+        "seconds": seconds,
+        "loadavg_start": [round(v, 2) for v in load0],
+        "loadavg_end": [round(v, 2) for v in load1],
+        "server_cpu_s": round(cpu1 - cpu0, 2),
+        "ft": {
+            **_stream_stats(ft["arrivals"], seconds, FT_NOMINAL),
+            "reconnects": ft["reconnects"],
+            "reconnect_times_s": [round(v, 2) for v in ft["reconnect_times"]],
+            "lost": ft["lost"],
+            "malformed": ft["malformed"],
+        },
+        "poses": _stream_stats(poses, seconds, POSE_NOMINAL),
+        "images": _stream_stats(images, seconds, IMAGE_NOMINAL),
+        "netftapi2": {k: xml.get(k) for k in ("comrdtrate", "comrdtbsiz", "cfgcpf", "scfgfu")},
+    }
+    return out
+
+
+# ---------------------------------------------------------------------------- report
+def _verdict(phase: dict[str, Any]) -> dict[str, bool]:
+    ft, poses = phase["ft"], phase["poses"]
+    xml_rate = float(phase["netftapi2"]["comrdtrate"] or "nan")
+    return {
+        "ft_gap": ft["gap_max_ms"] is not None and ft["gap_max_ms"] <= 1e3 * TARGET_GAP,
+        "ft_rate": abs(ft["rate_error"]) <= TARGET_RATE,
+        "pose_gap": poses["gap_max_ms"] is not None and poses["gap_max_ms"] <= 1e3 * TARGET_GAP,
+        "pose_rate": abs(poses["rate_error"]) <= TARGET_RATE,
+        "reconnects": ft["reconnects"] == 0,
+        "comrdtrate": abs(xml_rate / (ft["rate_hz"] or float("nan")) - 1.0) <= TARGET_RATE,
+    }
+
+
+def _yes(ok: bool) -> str:
+    return "met" if ok else "**not met**"
+
+
+def write_report(path: Path, result: dict[str, Any], command: str) -> None:
+    phases = result["phases"]
+    lines = [
+        "# Served simulator in real time (`usacq sim serve` on a busy host)",
+        "",
+        f"Run on {result['date']} ({result['machine']}, {result['cpus']} CPUs, "
+        f"Python {result['python']}), with:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        "Each phase starts a fresh `python -m usacq.cli sim serve` (scene "
+        f"`{result['scene']}`), waits {result['warmup']:.0f} s, then measures for "
+        f"{result['seconds']:.0f} s with three client processes: a strict RDT client on a raw "
+        "UDP socket (written in the benchmark; 0.1 s without a record = dead sensor, "
+        "it reconnects), and raw OpenIGTLink readers of the robot bridge (TRANSFORM) "
+        "and the image server (IMAGE). Gaps are inter-arrival times at the client. "
+        "Hogs are Python busy loops, one process each.",
+        "",
+        f"Load average before the run: {result['loadavg_before']} (1, 5, 15 min; "
+        "the phases add their own hogs).",
+        "",
+        "| Metric | Target | " + " | ".join(f"{p['hogs']} hogs" for p in phases) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in phases) + " |",
+    ]
+
+    def row(label: str, target: str, get: Any) -> None:
+        lines.append(f"| {label} | {target} | " + " | ".join(str(get(p)) for p in phases) + " |")
+
+    row("F/T longest gap, ms", "<= 25", lambda p: p["ft"]["gap_max_ms"])
+    row("F/T gap p99, ms", "", lambda p: p["ft"]["gap_p99_ms"])
+    row("F/T gaps > 25 ms", "0", lambda p: p["ft"]["gaps_over_25ms"])
+    row("F/T mean rate, Hz", "83 +- 2 %", lambda p: p["ft"]["rate_hz"])
+    row("F/T records lost (rdt_sequence)", "0", lambda p: p["ft"]["lost"])
+    row("Strict client reconnects (0.1 s timeout)", "0", lambda p: p["ft"]["reconnects"])
+    row("Pose longest gap, ms", "<= 25", lambda p: p["poses"]["gap_max_ms"])
+    row("Pose gap p99, ms", "", lambda p: p["poses"]["gap_p99_ms"])
+    row("Pose mean rate, Hz", "100 +- 2 %", lambda p: p["poses"]["rate_hz"])
+    row("Image mean rate, Hz", "20 (may drop)", lambda p: p["images"]["rate_hz"])
+    row("Image longest gap, ms", "", lambda p: p["images"]["gap_max_ms"])
+    row("`comrdtrate` served, Hz", "= F/T rate", lambda p: p["netftapi2"]["comrdtrate"])
+    row("Server CPU (all its processes), s", "", lambda p: p["server_cpu_s"])
+    row("Load average at the end (1 min)", "", lambda p: p["loadavg_end"][0])
+    lines.append("")
+    for p in phases:
+        v = _verdict(p)
+        met = [k for k, ok in v.items() if ok]
+        missed = [k for k, ok in v.items() if not ok]
+        lines.append(
+            f"- {p['hogs']} hogs: targets met: {', '.join(met) or 'none'}; "
+            f"not met: {', '.join(missed) or 'none'}."
+        )
+    lines.append("")
+    if result.get("note"):
+        lines += [result["note"], ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="measured seconds per phase")
+    ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes in the load phase")
+    ap.add_argument("--scene", default="forearm")
+    ap.add_argument("--warmup", type=float, default=3.0, help="s between connecting and measuring")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the phase without hogs")
+    ap.add_argument("--note", default="", help="a line added to the report")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "realtime_peers.md")
+    args = ap.parse_args(argv)
+    if not args.seconds > 0:
+        ap.error(f"--seconds: expected > 0, got {args.seconds}")
+    if args.hogs < 0:
+        ap.error(f"--hogs: expected >= 0, got {args.hogs}")
+    loadavg = [round(v, 2) for v in os.getloadavg()]
+    phases = []
+    for hogs in ([] if args.no_baseline else [0]) + [args.hogs]:
+        print(f"phase: {hogs} hogs, {args.seconds:.0f} s ...", file=sys.stderr, flush=True)
+        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup))
+    result = {
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "scene": args.scene,
+        "seconds": args.seconds,
+        "warmup": args.warmup,
+        "loadavg_before": loadavg,
+        "note": args.note,
+        "phases": phases,
+        "verdict": [_verdict(p) for p in phases],
+    }
+    print(json.dumps(result, indent=2))
+    command = "python benchmarks/realtime_peers.py" + "".join(
+        f" {a}" for a in (argv if argv is not None else sys.argv[1:])
+    )
+    write_report(args.out, result, command)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
