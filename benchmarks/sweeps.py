@@ -18,8 +18,9 @@ at 5 mm/s and 5 N, centred on the aligned point, along the scene's sweep directi
 ``normal``    force tracking plus normal tracking.
 
 Stress cases beyond the targets: sweeps *across* the limbs (the surface falls away
-and turns by tens of degrees within 50 mm) and sweeps with a 15 deg in-plane tilt (the
-path is inclined to the surface by 15 deg).
+and turns by tens of degrees within 50 mm) and the back (the face crosses the shoulder
+of the midline groove), and sweeps with a 15 deg in-plane tilt (the path is inclined to
+the surface by 15 deg).
 
 Every recorded frame is scored against the simulator's ground truth at the frame's
 time: the true contact force (the normal force of the distributed contact), whether
@@ -61,7 +62,7 @@ SCENES = (
     "leg",
     "lower_back",
 )
-LIMBS = ("forearm", "upper_arm", "leg")
+ACROSS = ("forearm", "upper_arm", "leg", "lower_back")
 MODES = ("spring", "tracking", "normal")
 FORCE_TOL = 0.5  # N
 NORMAL_TOL = 2.0  # deg
@@ -82,11 +83,11 @@ def cases(scenes: tuple[str, ...], length: float, stress: bool) -> list[dict[str
                      length=length, kind="target")
             )
     if stress:
-        for scene in (s for s in scenes if s in LIMBS):
+        for scene in (s for s in scenes if s in ACROSS):
             for mode in MODES:
                 out.append(
                     dict(scene=scene, direction="y", mode=mode, tilt_deg=0.0, tilt_axis="x",
-                         length=length, kind="across the limb")
+                         length=length, kind="across the limb or back")
                 )
         for scene in (s for s in ("phantom_5", "forearm") if s in scenes):
             for mode in MODES:
@@ -193,6 +194,19 @@ def _fmt(v: Any, digits: int = 2) -> str:
     return str(v)
 
 
+def _fault(message: str | None) -> str:
+    """The reason of a fault, without the pose dump."""
+    if not message:
+        return ""
+    if "surface lost" in message:
+        return "surface lost: force tracking's travel limit"
+    if "unreachable" in message:
+        where = message.rsplit("(at ", 1)
+        at = f" at {where[1].split(' ')[0]} of the path" if len(where) == 2 else ""
+        return f"path unreachable (joint limits){at}, refused before moving"
+    return message[:80]
+
+
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     target = [r for r in results if r["kind"] == "target"]
     track = [r for r in target if r["mode"] == "tracking"]
@@ -248,7 +262,7 @@ def write_report(results: list[dict[str, Any]], summary: dict[str, Any], argv: l
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
-            fault = (r["error"] or "").split(":")[0]
+            fault = _fault(r["error"])
             lines.append(
                 f"| {r['scene']} | {r['direction']} | {r['mode']} | {r['frames']} / "
                 f"{r['frames_expected']} | {r['frames_without_contact']} | {r['black_frames']} | "
@@ -265,10 +279,12 @@ def write_report(results: list[dict[str, Any]], summary: dict[str, Any], argv: l
         "* `spring` is the paper's eq. (15), kept as the alignment's force mode; along a",
         "  surface that stays level it holds the force too, but where the surface falls away",
         "  (across a limb, an inclined path) 10 mm of surface lost removes the whole 5 N.",
-        "* The scenes' sweep direction runs along the limb: a 50 mm straight sweep *across* a",
-        "  70 mm forearm leaves the limb whatever the force control (stress rows): force",
-        "  tracking follows the surface down until its travel limit (30 mm) stops the robot,",
-        "  and the frames recorded before the stop are kept.",
+        "* The scenes' sweep direction runs along the limb (the spine, the block): a 50 mm",
+        "  straight sweep *across* a 70 mm forearm leaves the limb whatever the force control,",
+        "  and across the back the 13 mm face crosses the shoulder of the midline groove,",
+        "  where the skin normal under the TCP turns faster than a face can follow (stress",
+        "  rows). Force tracking follows the surface down until its travel limit (30 mm)",
+        "  stops the robot; the frames recorded before a stop are kept.",
         "* Normal tracking corrects the orientation from the lateral force and the centre of",
         "  pressure; its error includes the alignment's own error at the start of the sweep.",
         "",

@@ -53,9 +53,9 @@ from usacq.devices.base import (
     WrenchBatch,
 )
 from usacq.geometry import PoseTrajectory, invert_transform
-from usacq.io.alignment_log import ProbeGeometry
 from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
+from usacq.rig import ProbeGeometry
 
 __all__ = ["Session", "SweepResult"]
 
@@ -327,7 +327,10 @@ class Session:
         displacement[0 if plan.direction == "x" else 1] = plan.length
         if plan.start == "centered":
             say(f"moving back {plan.length * 500:.0f} mm: the aligned point is mid-sweep")
+            aligned = robot.current_pose()[:3, :3]
             robot.move_linear(-0.5 * displacement, plan.speed)
+            # the sweep runs along the aligned frame's axis, whatever normal tracking did
+            displacement = robot.current_pose()[:3, :3].T @ (aligned @ displacement)
         # Discard what came before the sweep.
         robot.drain_poses()
         sensor.drain()

@@ -126,7 +126,7 @@ class RobotConfig:
     normal_max_rate : float, rad/s
         Largest correction rate of normal tracking.
     normal_max_angle : float, rad
-        Largest total correction of one motion.
+        Largest total turn of normal tracking from the orientation where tracking began.
     normal_integral_gain : float, 1/s
         Integral action of normal tracking (removes the lag behind a steadily
         turning normal).
@@ -364,6 +364,7 @@ class SimRobot:
         self._integral = 0.0
         # normal tracking: body-frame correction of the orientation about the TCP
         self._normal_tracking = False
+        self._track_rot0 = _I3.copy()
         self._corr = _I3.copy()
         self._corr_angle = 0.0
         self._ratio = np.zeros(4)  # low-passed (F_x, F_y) / F_c and centre of pressure
@@ -640,9 +641,10 @@ class SimRobot:
         if rate > c.normal_max_rate:
             w *= c.normal_max_rate / rate
         new = self._corr @ _small_rotations((w * dt)[None, :])[0]
-        angle = _rotvec_of(new)[1]
-        if angle <= c.normal_max_angle:
-            self._corr, self._corr_angle = new, max(angle, 1e-15)
+        # the bound is on the total turn since tracking began, over all motions
+        total = _rotvec_of(mo.rot0 @ new @ self._track_rot0.T)[1]
+        if total <= c.normal_max_angle:
+            self._corr, self._corr_angle = new, max(_rotvec_of(new)[1], 1e-15)
 
     def _reset_normal_tracking(self) -> None:
         """Fold the orientation correction into the reference; a new reference ratio is
@@ -866,6 +868,7 @@ class SimRobot:
                     break
             self._s_spring0 = self._s
             self._latched = True  # P_0 of the spring; in tracking, the travel origin
+            self._track_rot0 = self._rot_act.copy()  # normal tracking's bound refers to it
             self._normal_tracking = normal_tracking
         finally:
             self._finish_block()
