@@ -11,6 +11,11 @@ The acquisition loop calls :meth:`SlicerLink.send_frame` and
   behind, the *new* message is dropped for that client and counted, so the view
   lags by at most ``queue_size`` messages and the loop does not wait.
 
+A compounded volume can ride along: :meth:`SlicerLink.attach_volume` takes a
+:class:`usacq.compound.live.LiveVolume`; each frame sent is then compounded into it too,
+and every ``every`` frames the volume goes out as a 3D IMAGE ``Volume_Reference``
+(:meth:`SlicerLink.send_volume`).
+
 Frames and coordinates
 ----------------------
 Images go out as IMAGE ``Image_Reference`` with the image-to-Reference pose
@@ -28,6 +33,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,6 +51,9 @@ from usacq.igtl import (
 )
 
 __all__ = ["IMAGE_DEVICE", "SlicerLink", "SlicerLinkStats"]
+
+if TYPE_CHECKING:
+    from usacq.compound.live import LiveVolume
 
 logger = logging.getLogger(__name__)
 
@@ -122,6 +131,7 @@ class SlicerLink:
         self._sent = 0
         self._no_client = 0
         self._full = 0
+        self._volume: LiveVolume | None = None
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -211,7 +221,62 @@ class SlicerLink:
                 f"image: expected (H, W) uint8, got shape {pixels.shape} {pixels.dtype}"
             )
         ijk2world = pose_to_ijk2world(image2reference, spacing, self.slice_thickness)
-        return self._send(Message(IMAGE_DEVICE, Image(pixels, ijk2world), timestamp))
+        reached = self._send(Message(IMAGE_DEVICE, Image(pixels, ijk2world), timestamp))
+        vol = self._volume
+        if vol is not None and vol.add(pixels, spacing, image2reference):
+            self.send_live_volume(timestamp)
+        return reached
+
+    # ------------------------------------------------------------------ volumes
+    def attach_volume(self, volume: LiveVolume | None) -> None:
+        """Compound every frame sent into ``volume`` and send it every ``volume.every``
+        frames (None detaches)."""
+        self._volume = volume
+
+    def send_live_volume(self, timestamp: float | None = None) -> int:
+        """Send the attached live volume now (e.g. once more when the sweep ends)."""
+        vol = self._volume
+        if vol is None or vol.grid is None:
+            return 0
+        values, _ = vol.snapshot()
+        return self.send_volume(values, vol.grid.ijk2reference, timestamp=timestamp)
+
+    def send_volume(
+        self,
+        values: ArrayLike,
+        ijk2reference: ArrayLike,
+        name: str = "Volume_Reference",
+        timestamp: float | None = None,
+    ) -> int:
+        """Send a volume as a 3D IMAGE, without blocking.
+
+        Parameters
+        ----------
+        values : (nx, ny, nz) array
+            Voxel ``(i, j, k)``; sent as uint8 (clipped to 0..255) unless already an
+            OpenIGTLink scalar type other than float64.
+        ijk2reference : (4, 4) float, m
+            Voxel index to Reference (the robot base), e.g. ``VolumeGrid.ijk2reference``.
+        name : str
+            Device name (``Volume_Reference``: a volume in frame Reference).
+        timestamp : float, s, optional
+
+        Returns
+        -------
+        int
+            Clients it was queued for.
+        """
+        v = np.asarray(values)
+        if v.ndim != 3:
+            raise ValueError(f"values: expected (nx, ny, nz), got shape {v.shape}")
+        if v.dtype == np.float64 or v.dtype.kind == "f":
+            v = np.clip(np.rint(v), 0, 255).astype(np.uint8)
+        m = np.array(ijk2reference, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"ijk2reference: expected shape (4, 4), got {m.shape}")
+        m[:3, :] *= 1000.0  # mm; Slicer reads the matrix as RAS = robot base
+        pixels = np.ascontiguousarray(v.transpose(2, 1, 0))  # (nk, nj, ni)
+        return self._send(Message(name, Image(pixels, m), timestamp))
 
     def send_transform(
         self, name: str, transform: ArrayLike, timestamp: float | None = None

@@ -39,34 +39,55 @@ except ImportError:  # pragma: no cover - numba is a base dependency
 
 @njit(cache=True, nogil=True)
 def _pnn(img, mask, use_mask, p, mode, val, wgt):  # type: ignore[no-untyped-def]
+    # Neighbouring pixels of a row mostly fall into the same voxel: they are gathered in
+    # a run (sum, count, max or last value) that is written once when the voxel changes.
     h, w = img.shape
     n0, n1, n2 = val.shape
+    fv = val.reshape(-1)
+    fw = wgt.reshape(-1)
     for r in range(h):
         bx = p[0, 3] + r * p[0, 1]
         by = p[1, 3] + r * p[1, 1]
         bz = p[2, 3] + r * p[2, 1]
-        for c in range(w):
-            if use_mask and not mask[r, c]:
-                continue
-            fx = bx + c * p[0, 0] + 0.5
-            fy = by + c * p[1, 0] + 0.5
-            fz = bz + c * p[2, 0] + 0.5
-            if fx < 0.0 or fy < 0.0 or fz < 0.0:
-                continue
-            i = int(fx)
-            j = int(fy)
-            k = int(fz)
-            if i >= n0 or j >= n1 or k >= n2:
-                continue
-            v = float(img[r, c])
-            if mode == 0:
-                val[i, j, k] += v
-            elif mode == 1:
-                if v > val[i, j, k]:
-                    val[i, j, k] = v
-            else:
-                val[i, j, k] = v
-            wgt[i, j, k] += 1.0
+        cur = -1
+        acc = 0.0
+        cnt = 0.0
+        for c in range(w + 1):
+            lin = -1
+            v = 0.0
+            if c < w and (not use_mask or mask[r, c]):
+                fx = bx + c * p[0, 0] + 0.5
+                fy = by + c * p[1, 0] + 0.5
+                fz = bz + c * p[2, 0] + 0.5
+                if fx >= 0.0 and fy >= 0.0 and fz >= 0.0:
+                    i = int(fx)
+                    j = int(fy)
+                    k = int(fz)
+                    if i < n0 and j < n1 and k < n2:
+                        lin = (i * n1 + j) * n2 + k
+                        v = float(img[r, c])
+            if lin != cur:
+                if cur >= 0:
+                    if mode == 0:
+                        fv[cur] += acc
+                    elif mode == 1:
+                        if acc > fv[cur]:
+                            fv[cur] = acc
+                    else:
+                        fv[cur] = acc
+                    fw[cur] += cnt
+                cur = lin
+                cnt = 0.0
+                acc = 0.0 if mode == 0 else -np.inf
+            if lin >= 0:
+                if mode == 0:
+                    acc += v
+                elif mode == 1:
+                    if v > acc:
+                        acc = v
+                else:
+                    acc = v
+                cnt += 1.0
 
 
 @njit(cache=True, nogil=True)

@@ -91,28 +91,42 @@ class TorchAccumulator:
             vals = v[ok]
             self._accumulate(lin, vals, torch.ones_like(vals), None)
             return
-        i0 = torch.floor(f)
-        a = f - i0
-        i0 = i0.to(torch.int64)
-        lins, vals, wts, fids = [], [], [], []
-        fb = fid[:, None].expand(b, f.shape[2])
+        i0f = torch.floor(f)
+        a = f - i0f
+        i0 = i0f.to(torch.int64)
+        del f, i0f
+        n1, n2 = self.shape[1], self.shape[2]
+        base = (i0[:, 0] * n1 + i0[:, 1]) * n2 + i0[:, 2]
+        dims = self.dims[None, :, None]
+        ok_lo = (i0 >= 0) & (i0 < dims)  # corner offset 0 inside, per axis
+        ok_hi = (i0 + 1 >= 0) & (i0 + 1 < dims)  # corner offset 1 inside
+        w_lo, w_hi = 1.0 - a, a
+        fb = fid[:, None].expand_as(base)
+        latest = self.mode == 2
+        parts: list[tuple[Any, Any, Any, Any]] = []
         for di in (0, 1):
             for dj in (0, 1):
                 for dk in (0, 1):
-                    d = torch.tensor([di, dj, dk], device=self.device)
-                    idx = i0 + d[None, :, None]
-                    ok = ((idx >= 0) & (idx < self.dims[None, :, None])).all(dim=1)
-                    wx = a[:, 0] if di else 1.0 - a[:, 0]
-                    wy = a[:, 1] if dj else 1.0 - a[:, 1]
-                    wz = a[:, 2] if dk else 1.0 - a[:, 2]
-                    wt = wx * wy * wz
-                    ok &= wt > 0.0
-                    lin = (idx[:, 0] * self.shape[1] + idx[:, 1]) * self.shape[2] + idx[:, 2]
-                    lins.append(lin[ok])
-                    vals.append(v[ok])
-                    wts.append(wt[ok])
-                    fids.append(fb[ok])
-        self._accumulate(torch.cat(lins), torch.cat(vals), torch.cat(wts), torch.cat(fids))
+                    sel = (ok_hi if di else ok_lo)[:, 0]
+                    sel = sel & (ok_hi if dj else ok_lo)[:, 1] & (ok_hi if dk else ok_lo)[:, 2]
+                    wt = (
+                        (w_hi if di else w_lo)[:, 0]
+                        * (w_hi if dj else w_lo)[:, 1]
+                        * (w_hi if dk else w_lo)[:, 2]
+                    )
+                    sel &= wt > 0.0
+                    lin = base[sel] + (di * n1 * n2 + dj * n2 + dk)
+                    if latest:
+                        parts.append((lin, v[sel], wt[sel], fb[sel]))
+                    else:
+                        self._accumulate(lin, v[sel], wt[sel], None)
+        if latest:
+            self._accumulate(
+                torch.cat([q[0] for q in parts]),
+                torch.cat([q[1] for q in parts]),
+                torch.cat([q[2] for q in parts]),
+                torch.cat([q[3] for q in parts]),
+            )
 
     def _accumulate(self, lin: Any, v: Any, wt: Any, fid: Any) -> None:
         torch = self.torch

@@ -239,6 +239,7 @@ def compound(
     calibration: Mapping[str, ArrayLike] | None = None,
     element_spacing: tuple[float, float] | None = None,
     batch_frames: int = 8,
+    threads: int | None = None,
     progress: bool = False,
 ) -> CompoundedVolume:
     """Compound a tracked sweep into a volume.
@@ -280,6 +281,10 @@ def compound(
         Pixel size for frames given in memory (a file or sequence carries its own).
     batch_frames : int
         Frames per batch of the torch engine.
+    threads : int, optional
+        CPU threads of the numpy engine for MEAN and MAXIMUM (each with its own
+        accumulators, summed or maxed at the end); default ``min(2, cpu_count)``.
+        LATEST runs on one thread.
     progress : bool
         A tqdm bar on stderr.
 
@@ -363,18 +368,68 @@ def compound(
     t0 = time.perf_counter()
     frames2, _, _ = _frames(source)
     if engine == "numpy":
-        val = np.full(grid.shape, -np.inf if mode == 1 else 0.0)
-        wgt = np.zeros(grid.shape)
-        last = (
-            np.full(grid.shape, -1, dtype=np.int64) if (method == "linear" and mode == 2) else None
-        )
-        for i, f in enumerate(frames2):
-            pm = pmaps.get(i)
-            if pm is None:
-                continue
-            splat_frame(f.image, mask, pm, method, mode, i, val, wgt, last)
-            if bar is not None:
-                bar.update(1)
+        n_threads = min(2, os.cpu_count() or 1) if threads is None else int(threads)
+        if mode == 2:
+            n_threads = 1  # LATEST depends on the order of all frames: one accumulator
+        n_threads = max(1, n_threads)
+        accs = [
+            (
+                np.full(grid.shape, -np.inf if mode == 1 else 0.0),
+                np.zeros(grid.shape),
+                np.full(grid.shape, -1, dtype=np.int64)
+                if (method == "linear" and mode == 2)
+                else None,
+            )
+            for _ in range(n_threads)
+        ]
+        if n_threads == 1:
+            val, wgt, last = accs[0]
+            for i, f in enumerate(frames2):
+                pm = pmaps.get(i)
+                if pm is None:
+                    continue
+                splat_frame(f.image, mask, pm, method, mode, i, val, wgt, last)
+                if bar is not None:
+                    bar.update(1)
+        else:
+            # Frames alternate between accumulators, one thread each (numba releases
+            # the GIL); at most one frame in flight per thread. Merged at the end.
+            from concurrent.futures import Future, ThreadPoolExecutor
+
+            pools = [ThreadPoolExecutor(1) for _ in range(n_threads)]
+            pending: list[Future[None] | None] = [None] * n_threads
+            try:
+                k = 0
+                for i, f in enumerate(frames2):
+                    pm = pmaps.get(i)
+                    if pm is None:
+                        continue
+                    slot = k % n_threads
+                    k += 1
+                    prev = pending[slot]
+                    if prev is not None:
+                        prev.result()
+                        if bar is not None:
+                            bar.update(1)
+                    a = accs[slot]
+                    pending[slot] = pools[slot].submit(
+                        splat_frame, f.image, mask, pm, method, mode, i, a[0], a[1], a[2]
+                    )
+                for fut in pending:
+                    if fut is not None:
+                        fut.result()
+                        if bar is not None:
+                            bar.update(1)
+            finally:
+                for pool in pools:
+                    pool.shutdown(wait=True)
+            val, wgt, _ = accs[0]
+            for other in accs[1:]:
+                if mode == 0:
+                    val += other[0]
+                else:
+                    np.maximum(val, other[0], out=val)
+                wgt += other[1]
         dev = "cpu"
     else:
         from usacq.compound.engine_torch import TorchAccumulator

@@ -55,13 +55,27 @@ def surface_distance(points: ArrayLike, true_mesh: trimesh.Trimesh) -> dict[str,
 
 
 def landmarks_near(
-    mesh: trimesh.Trimesh, centre: ArrayLike, radius: float, count: int = 16, seed: int = 0
+    mesh: trimesh.Trimesh,
+    centre: ArrayLike,
+    radius: float,
+    count: int = 16,
+    seed: int = 0,
+    facing: ArrayLike | None = None,
+    min_cos: float = 0.9,
 ) -> NDArray[np.float64]:
-    """``count`` points on ``mesh`` within ``radius`` (m) of ``centre``, spread (seeded)."""
+    """``count`` points on ``mesh`` within ``radius`` (m) of ``centre``, spread (seeded).
+
+    With ``facing`` (a direction towards the probe), only surface points whose outward
+    normal is within ``arccos(min_cos)`` of it: the bone surface the sweep looked at.
+    """
     c = np.asarray(centre, dtype=np.float64)
-    pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=seed)
+    pts, face = trimesh.sample.sample_surface(mesh, 40000, seed=seed)
     pts = np.asarray(pts)
-    near = pts[np.linalg.norm(pts - c, axis=1) <= radius]
+    keep = np.linalg.norm(pts - c, axis=1) <= radius
+    if facing is not None:
+        f = np.asarray(facing, dtype=np.float64)
+        keep &= mesh.face_normals[face] @ (f / np.linalg.norm(f)) >= min_cos
+    near = pts[keep]
     if near.shape[0] < count:
         raise ValueError(f"landmarks: only {near.shape[0]} surface points within {radius} m")
     # Farthest-point sampling: spread over the region.

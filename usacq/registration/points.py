@@ -135,36 +135,105 @@ def bone_points_from_volume(
     beam_direction: ArrayLike,
     *,
     threshold: float | None = None,
+    step: float | None = None,
+    criterion: str = "peak",
+    shadow: float = 6e-3,
+    contrast: float = 0.5,
 ) -> BonePoints:
-    """The bone surface of a compounded volume: the brightest voxel of each beam line.
+    """The bone surface of a compounded volume: per beam line, the bone echo or shadow onset.
+
+    Lines run along ``beam_direction`` (the image rows' direction in the reference frame:
+    the depth), one per ``step`` x ``step`` cell of the plane across them, over the
+    measured part of the volume; each is sampled (trilinear) every half voxel.
+    ``criterion="peak"``: the brightest measured sample, kept if it reaches ``threshold``
+    (a visible bone echo). ``criterion="shadow"``: the sample that reaches ``threshold``
+    and best separates bright tissue above from a dark
+    shadow below (``mean above + value - 2 mean below``, means over ``shadow`` metres
+    below and half that above: bone casts an acoustic shadow, bright soft tissue does
+    not) is kept if the shadow is darker than ``1 - contrast`` of its value.
 
     Parameters
     ----------
     volume : CompoundedVolume
     beam_direction : (3,) float
-        Mean direction of the image rows (depth) in the reference frame; the volume axis
-        closest to it is searched.
+        Direction of the image rows (depth) in the reference frame.
     threshold : float, optional
-        Minimum value of a surface voxel; default the 99th percentile of the measured
-        voxels.
+        Minimum value of a surface sample; default the 99th ("peak") or 50th
+        ("shadow") percentile of the measured voxels.
+    criterion : {"peak", "shadow"}
+    step : float, m, optional
+        Spacing of the lines (default one voxel).
+    shadow : float, m
+        Depth below a candidate over which the shadow is measured.
+    contrast : float
+        Required drop from the candidate to its shadow, as a share of its value.
     """
+    from scipy import ndimage
+
     d = np.asarray(beam_direction, dtype=np.float64)
-    axis = int(np.argmax(np.abs(d)))
-    v = volume.values.astype(np.float64)
+    d = d / np.linalg.norm(d)
+    grid = volume.grid
     known = volume.alpha > 0
+    empty = BonePoints(np.zeros((0, 3)), np.zeros(0, np.int64), 0, 0, {}, "volume")
     if not known.any():
-        return BonePoints(np.zeros((0, 3)), np.zeros(0, np.int64), 0, 0, {}, "volume")
-    thr = float(np.percentile(v[known], 99.0)) if threshold is None else float(threshold)
-    vv = np.where(known, v, -np.inf)
-    vv = np.moveaxis(vv, axis, -1)
-    best = np.argmax(vv, axis=-1)
-    peak = np.take_along_axis(vv, best[..., None], axis=-1)[..., 0]
-    ok = peak >= thr
-    a, b = np.nonzero(ok)
-    ijk = np.zeros((a.size, 3))
-    others = [k for k in range(3) if k != axis]
-    ijk[:, others[0]] = a
-    ijk[:, others[1]] = b
-    ijk[:, axis] = best[a, b]
-    pts = volume.grid.to_reference(ijk)
-    return BonePoints(pts, np.full(a.size, -1, np.int64), 0, 0, {}, "volume")
+        return empty
+    v = volume.values.astype(np.float64)
+    if criterion not in ("peak", "shadow"):
+        raise ValueError(f"criterion: expected 'peak' or 'shadow', got {criterion!r}")
+    pct = 99.0 if criterion == "peak" else 50.0
+    thr = float(np.percentile(v[known], pct)) if threshold is None else float(threshold)
+    h = grid.spacing if step is None else float(step)
+    # A frame (u, w, d) across and along the beam.
+    u = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(d, u)
+    pts = grid.to_reference(np.argwhere(known))
+    c = pts.mean(axis=0)
+    rel = pts - c
+    pu, pw, pd = rel @ u, rel @ w, rel @ d
+    us = np.arange(pu.min(), pu.max() + h, h)
+    ws = np.arange(pw.min(), pw.max() + h, h)
+    ts = np.arange(pd.min(), pd.max() + grid.spacing / 2, grid.spacing / 2)
+    # Only the cells that hold measured voxels.
+    cell = np.unique(
+        np.stack([np.round((pu - us[0]) / h), np.round((pw - ws[0]) / h)], axis=1).astype(int),
+        axis=0,
+    )
+    out: list[NDArray[np.float64]] = []
+    for chunk in np.array_split(cell, max(1, cell.shape[0] // 2000)):
+        base = c + us[chunk[:, 0], None] * u + ws[chunk[:, 1], None] * w  # (m, 3)
+        line = base[:, None, :] + ts[None, :, None] * d  # (m, t, 3)
+        ijk = grid.to_index(line.reshape(-1, 3)).T
+        val = ndimage.map_coordinates(v, ijk, order=1, mode="constant", cval=0.0)
+        kn = ndimage.map_coordinates(known.astype(np.float32), ijk, order=0, mode="constant")
+        val = val.reshape(line.shape[:2])
+        kn = kn.reshape(line.shape[:2]) > 0.5
+        # Bone: bright tissue above, an acoustic shadow below (means over the ``shadow``
+        # metres on either side of the candidate).
+        k = max(1, int(round(shadow / (grid.spacing / 2))))
+        z = np.where(kn, val, 0.0)
+        cs = np.concatenate([np.zeros((z.shape[0], 1)), np.cumsum(z, axis=1)], axis=1)
+        cn = np.concatenate([np.zeros((z.shape[0], 1)), np.cumsum(kn, axis=1)], axis=1)
+        n_t = z.shape[1]
+        t = np.arange(n_t)
+        b1, b2 = np.minimum(t + 1, n_t), np.minimum(t + 1 + k, n_t)
+        a1, a2 = np.maximum(t - k // 2, 0), t
+        below_n = cn[:, b2] - cn[:, b1]
+        below = (cs[:, b2] - cs[:, b1]) / np.maximum(below_n, 1)
+        above = (cs[:, a2] - cs[:, a1]) / np.maximum(cn[:, a2] - cn[:, a1], 1)
+        rows = np.arange(z.shape[0])
+        if criterion == "peak":
+            score = np.where(kn & (val >= thr), val, -np.inf)
+            best = np.argmax(score, axis=1)
+            ok = np.isfinite(score[rows, best])
+        else:
+            score = np.where(
+                kn & (val >= thr) & (below_n >= k // 2), above + val - 2.0 * below, -np.inf
+            )
+            best = np.argmax(score, axis=1)
+            ok = np.isfinite(score[rows, best]) & (
+                below[rows, best] <= (1.0 - contrast) * val[rows, best]
+            )
+        out.append(line[np.nonzero(ok)[0], best[ok]])
+    p = np.concatenate(out) if out else np.zeros((0, 3))
+    return BonePoints(p, np.full(p.shape[0], -1, np.int64), 0, 0, {}, "volume")

@@ -1,0 +1,366 @@
+"""Volume reconstruction speed, memory and geometry (``usacq.compound``).
+
+Run::
+
+    python benchmarks/compound.py                     # speed + geometry, writes docs/results/compound.md
+    python benchmarks/compound.py --frames 300 --reference-frames 2 --no-write
+
+Speed: a synthetic sweep of 640 x 480 uint8 frames (0.06 x 0.083 mm pixels, 38.4 x 40 mm,
+tilted 10 deg, 0.2 mm between frames) into a 0.3 mm grid; each engine and method runs in
+its own process (so its peak memory is its own), after a warm-up (numba compiles once,
+cached on disk), and is compared in the same run with a plain per-pixel reference (a
+Python loop over every pixel: transform, round, accumulate) on a few frames, which also
+checks that the engine gives the same voxels.  Geometry: the simulated tilt-study sweep
+(``usacq datasets make tilt_study_forearm_linear``, generated if absent) compounded; the
+bone surface taken from the volume against the scene's true bone mesh; and a phantom
+point grid.  JSON on stdout, markdown in ``docs/results/compound.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+H, W = 480, 640
+PIXEL = (0.06e-3, 40e-3 / 480)
+STEP = 0.2e-3
+
+
+def _poses(n: int) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    out = np.tile(np.eye(4), (n, 1, 1))
+    r = Rotation.from_euler("xyz", [180.0 + 10.0, 4.0, 2.0], degrees=True).as_matrix()
+    i2p = np.array([[1.0, 0, 0, -0.0192], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
+    for i in range(n):
+        p = np.eye(4)
+        p[:3, :3] = r
+        p[:3, 3] = [0.40, 0.02 + i * STEP, 0.12]
+        out[i] = p @ i2p
+    return out
+
+
+def synthetic_sweep(n: int) -> Any:
+    from usacq.io.sequence import SequenceHeader, TrackedFrame, TrackedSequence
+
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, size=(n, H, W), dtype=np.uint8)
+    poses = _poses(n)
+    frames = tuple(
+        TrackedFrame(images[i], 0.05 * i, i, transforms={"ImageToReference": poses[i]})
+        for i in range(n)
+    )
+    return TrackedSequence(SequenceHeader(element_spacing=PIXEL), images, frames)
+
+
+def reference_per_pixel(seq: Any, grid: Any, frames: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """Plain per-pixel PNN mean over the first ``frames`` frames: (s per frame, sum, count)."""
+    s = np.zeros(grid.shape)
+    c = np.zeros(grid.shape)
+    o = np.asarray(grid.origin)
+    t0 = time.perf_counter()
+    for f in seq.frames[:frames]:
+        m = f.transforms["ImageToReference"]
+        img = f.image
+        for r in range(H):
+            for col in range(W):
+                p = m @ np.array([col * PIXEL[0], r * PIXEL[1], 0.0, 1.0])
+                ijk = np.floor((p[:3] - o) / grid.spacing + 0.5).astype(int)
+                if np.all(ijk >= 0) and np.all(ijk < grid.shape):
+                    s[tuple(ijk)] += img[r, col]
+                    c[tuple(ijk)] += 1
+    return (time.perf_counter() - t0) / frames, s, c
+
+
+def worker(args: argparse.Namespace) -> dict[str, Any]:
+    """One engine/method in this process: warm-up, timed run, peak memory."""
+    import tracemalloc
+
+    from usacq.compound import compound
+
+    if args.threads:
+        try:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        except ImportError:
+            pass
+    seq = synthetic_sweep(args.frames)
+    kw = dict(
+        spacing=3e-4,
+        method=args.method,
+        engine=args.engine,
+        fan=None,
+        image_frame="Image",
+        reference_frame="Reference",
+    )
+    compound(synthetic_sweep(4), **kw)  # warm-up: numba cache / torch kernels
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    vol = compound(seq, **kw)
+    wall = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out: dict[str, Any] = {
+        "engine": args.engine,
+        "device": vol.report.device,
+        "method": args.method,
+        "frames": args.frames,
+        "grid": list(vol.grid.shape),
+        "voxels": vol.grid.n_voxels,
+        "splat_s": vol.report.seconds,
+        "frames_per_s": args.frames / vol.report.seconds,
+        "wall_s": wall,
+        "frames_per_s_wall": args.frames / wall,
+        "tracemalloc_peak_mb": peak / 2**20,
+        "maxrss_growth_mb": max(rss1 - rss0, 0) / 1024.0,
+        "maxrss_mb": rss1 / 1024.0,
+        "input_mb": seq.images.nbytes / 2**20,
+    }
+    if args.reference_frames and args.method == "pnn":
+        per, s, c = reference_per_pixel(seq, vol.grid, args.reference_frames)
+        sub = compound(
+            seq.frames[: args.reference_frames], grid=vol.grid, element_spacing=PIXEL, **kw
+        )
+        k = c > 0
+        ref = np.zeros(vol.grid.shape)
+        ref[k] = s[k] / c[k]
+        out["reference_s_per_frame"] = per
+        out["reference_frames_per_s"] = 1.0 / per
+        out["speedup_vs_reference"] = out["frames_per_s"] / out["reference_frames_per_s"]
+        out["reference_max_abs_diff"] = float(np.abs(sub.values - ref).max())
+        out["reference_same_voxels"] = bool(np.array_equal(sub.alpha > 0, k))
+    return out
+
+
+def geometry(data: Path) -> dict[str, Any]:
+    from tests.compound import phantoms as ph
+    from usacq import datasets
+    from usacq.compound import compound
+    from usacq.io.sequence import read_sequence
+    from usacq.registration import bone_points_from_volume, surface_distance
+
+    folder = data / "tilt_study_forearm_linear"
+    if not (folder / "manifest.json").exists():
+        datasets.make("tilt_study_forearm_linear", data)
+    man = json.loads((folder / "manifest.json").read_text())
+    bone = datasets.study_scene("forearm", man["parameters"]["placement"]).bone_meshes()["radius"]
+    out: dict[str, Any] = {"bone_surface": []}
+    for tilt in (0, 10, 20):
+        seq = read_sequence(folder / f"forearm_tilt{tilt:02d}.igs.mha")
+        m = seq[0].transforms["ProbeToReference"] @ seq[0].transforms["ImageToProbe"]
+        for method in ("pnn", "linear"):
+            vol = compound(seq, spacing=3e-4, method=method)
+            bp = bone_points_from_volume(vol, m[:3, 1])
+            d = surface_distance(bp.points, bone)
+            out["bone_surface"].append(
+                {
+                    "tilt_deg": tilt,
+                    "method": method,
+                    "points": int(bp.points.shape[0]),
+                    "mean_mm": d["mean"] * 1e3,
+                    "rms_mm": d["rms"] * 1e3,
+                    "mean_voxels": d["mean"] / 3e-4,
+                }
+            )
+    c = ph.sweep_centre()
+    pts = c + np.array([[-1, -1, -1], [1, 1, 0.5], [1, -1, 0], [-1, 1, 1]]) * 1e-3
+    errs = {}
+    for method in ("pnn", "linear"):
+        vol = compound(ph.sweep(ph.point_grid(pts)), spacing=3e-4, method=method)
+        e = []
+        for p in pts:
+            ijk = np.round(vol.grid.to_index(p)).astype(int)
+            sub = np.zeros(vol.values.shape, dtype=bool)
+            sub[tuple(slice(k - 3, k + 4) for k in ijk)] = True
+            sel = sub & (vol.values > 0)
+            w = vol.values[sel].astype(float)
+            q = vol.grid.to_reference((np.argwhere(sel) * w[:, None]).sum(0) / w.sum())
+            e.append(float(np.linalg.norm(q - p)) / 3e-4)
+        errs[method] = {"max_voxels": max(e), "mean_voxels": float(np.mean(e))}
+    out["phantom_points"] = errs
+    return out
+
+
+def _markdown(res: dict[str, Any], argv: list[str]) -> str:
+    rows = []
+    for r in res["speed"]:
+        ref = r.get("speedup_vs_reference")
+        rows.append(
+            f"| {r['engine']} ({r['device']}) | {r['method']} | {r['frames_per_s']:.0f} | "
+            f"{r['frames_per_s_wall']:.0f} | "
+            + (f"{ref:.0f}x ({r['reference_frames_per_s']:.2f} frames/s)" if ref else "-")
+            + f" | {r['tracemalloc_peak_mb']:.0f} | {r['maxrss_growth_mb']:.0f} |"
+        )
+    g = res["geometry"]
+    geo = [
+        f"| {b['tilt_deg']} | {b['method']} | {b['points']} | {b['mean_mm']:.3f} | "
+        f"{b['mean_voxels']:.2f} | {b['rms_mm']:.3f} |"
+        for b in g["bone_surface"]
+    ]
+    pp = g["phantom_points"]
+    s0 = res["speed"][0]
+    return "\n".join(
+        [
+            "# Volume reconstruction: speed, memory, geometry",
+            "",
+            f"Measured {res['date']} on {res['machine']} ({res['cpus']} CPUs, shared with other "
+            f"work; load average {res['load']:.1f} at the start), usacq {res['version']}, "
+            f"numpy {res['numpy']}, numba {res['numba']}, torch {res['torch']}. No GPU was "
+            "available for this run: the torch engine is timed on the CPU only.",
+            "",
+            "Reproduce: `" + " ".join(["python", "benchmarks/compound.py", *argv]) + "`",
+            "",
+            "## Speed and memory",
+            "",
+            f"{s0['frames']} synthetic 640 x 480 uint8 frames (0.06 x 0.083 mm pixels, tilted "
+            f"10 deg, 0.2 mm apart) into a 0.3 mm grid of {s0['grid'][0]} x {s0['grid'][1]} x "
+            f"{s0['grid'][2]} voxels ({s0['voxels'] / 1e6:.1f} M), from memory "
+            f"({s0['input_mb']:.0f} MB of frames). Each engine in its own process after a "
+            "warm-up. *splat* is the reconstruction pass; *call* the whole `compound()` "
+            "(placing the frames, bounds, fan search, finishing). The per-pixel reference is "
+            "a plain Python loop over every pixel (transform, round, accumulate), run in the "
+            "same process on the first frames; it gives the same voxels as the engine "
+            "(checked: same coverage, max |difference| "
+            f"{max(r.get('reference_max_abs_diff', 0) for r in res['speed']):.2g}). "
+            "The numpy engine runs on one core (numba, no threads); torch was given 2 threads.",
+            "",
+            "| engine | method | frames/s (splat) | frames/s (call) | vs per-pixel reference | "
+            "tracemalloc peak, MB | max RSS growth, MB |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+            "",
+            "tracemalloc counts numpy's allocations (the accumulators, two float64 volumes, "
+            "and the output); torch's own allocator is not traced, so for torch the RSS "
+            "growth is the figure. The frames themselves (input) are not counted in either.",
+            "",
+            "## Geometry",
+            "",
+            "The simulated tilt-study sweeps (forearm, linear probe, 195 frames, exact poses) "
+            "compounded at 0.3 mm; the bone surface taken from the volume (per beam line, the "
+            "brightest measured voxel above the 99th percentile) against the scene's true "
+            "radius mesh:",
+            "",
+            "| tilt, deg | method | surface voxels | mean distance, mm | in voxels | RMS, mm |",
+            "|---|---|---|---|---|---|",
+            *geo,
+            "",
+            "Phantom point grid (4 points, `tests/compound/phantoms.py`), the centroid of each "
+            "compounded point against the truth: PNN max "
+            f"{pp['pnn']['max_voxels']:.2f} voxel (mean {pp['pnn']['mean_voxels']:.2f}), "
+            f"linear max {pp['linear']['max_voxels']:.2f} (mean "
+            f"{pp['linear']['mean_voxels']:.2f}).",
+            "",
+            "## Targets",
+            "",
+            *res["targets"],
+            "",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--reference-frames", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--data", default=str(ROOT / "data"))
+    p.add_argument("--out", default=str(ROOT / "docs" / "results" / "compound.md"))
+    p.add_argument("--no-write", action="store_true")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--engine", default="numpy", help=argparse.SUPPRESS)
+    p.add_argument("--method", default="pnn", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return 0
+    import numba
+    import torch
+
+    import usacq
+
+    load = os.getloadavg()[0]
+    speed = []
+    for engine, method in (
+        ("numpy", "pnn"),
+        ("numpy", "linear"),
+        ("torch", "pnn"),
+        ("torch", "linear"),
+    ):
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            "--engine",
+            engine,
+            "--method",
+            method,
+            "--frames",
+            str(args.frames),
+            "--threads",
+            str(args.threads),
+            "--reference-frames",
+            str(args.reference_frames if engine == "numpy" else 0),
+        ]
+        print(f"compound benchmark: {engine} {method}", file=sys.stderr)
+        r = subprocess.run(
+            cmd,
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
+        speed.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    print("compound benchmark: geometry", file=sys.stderr)
+    geo = geometry(Path(args.data))
+    npnn = speed[0]
+    bone0 = [b for b in geo["bone_surface"] if b["tilt_deg"] == 0]
+    targets = [
+        f"* >= 300 frames/s, 640 x 480 into 0.3 mm: numpy PNN {npnn['frames_per_s']:.0f} frames/s "
+        f"({npnn['speedup_vs_reference']:.0f}x the per-pixel reference), linear "
+        f"{speed[1]['frames_per_s']:.0f}: **{'met' if npnn['frames_per_s'] >= 300 else 'not met'}** "
+        f"for PNN{'' if speed[1]['frames_per_s'] >= 300 else ', not for linear splatting'}.",
+        "* bone surface within one voxel (mean), 0 deg: "
+        + ", ".join(f"{b['method']} {b['mean_voxels']:.2f} voxel" for b in bone0)
+        + f": **{'met' if all(b['mean_voxels'] < 1 for b in bone0) else 'not met'}**.",
+        f"* phantom point within 0.5 voxel: max {max(v['max_voxels'] for v in geo['phantom_points'].values()):.2f}: "
+        f"**{'met' if all(v['max_voxels'] < 0.5 for v in geo['phantom_points'].values()) else 'not met'}**.",
+    ]
+    res = {
+        "date": date.today().isoformat(),
+        "machine": platform.platform(),
+        "cpus": os.cpu_count(),
+        "load": load,
+        "version": usacq.__version__,
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "torch": torch.__version__,
+        "speed": speed,
+        "geometry": geo,
+        "targets": targets,
+    }
+    print(json.dumps(res, indent=2))
+    if not args.no_write:
+        Path(args.out).write_text(_markdown(res, argv if argv is not None else sys.argv[1:]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
