@@ -37,7 +37,7 @@ import numpy as np
 import scipy.signal
 import trimesh
 
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.scenes import Scene, load_scene, scene_from_dict
 from usacq.sim.ultrasound import (
     BModeConfig,

@@ -40,7 +40,8 @@ from normal_align.estimate import (
 from normal_align.result import NormalEstimate, RotationEstimate
 from usacq.devices.base import ForceSensor, PoseBatch, Robot, WrenchBatch
 from usacq.geometry import angle_between
-from usacq.io.alignment_log import AlignmentLog, ProbeGeometry, RotationCommand, RotationRecord
+from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
+from usacq.rig import ProbeGeometry
 
 __all__ = [
     "AlignmentOutcome",

@@ -173,11 +173,11 @@ def test_study_rejects_foreign_ground_truth(sample_sweeps: list[Path], tmp_path:
 def test_measured_tilt_from_the_alignment_log(sample_sweeps: list[Path], tmp_path: Path) -> None:
     from usacq.io.alignment_log import (
         AlignmentLog,
-        ProbeGeometry,
         RotationCommand,
         RotationRecord,
         write_alignment_log,
     )
+    from usacq.rig import ProbeGeometry
     from usacq.sim.bmode import bone_facing_point
     from usacq.sim.scenes import load_scene
 

@@ -11,12 +11,12 @@ from usacq.io.alignment_log import (
     FORMAT_VERSION,
     AlignmentLog,
     AlignmentLogError,
-    ProbeGeometry,
     RotationCommand,
     RotationRecord,
     read_alignment_log,
     write_alignment_log,
 )
+from usacq.rig import ProbeGeometry, RigError
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
 
@@ -171,7 +171,7 @@ def test_records_validate_on_construction():
         RotationCommand("out_of_plane", "x", -0.1, 0.1, 0.0, 5.0)
     with pytest.raises(AlignmentLogError, match="kind: expected one of"):
         RotationCommand("sideways", "x", -0.1, 0.1, 0.1, 5.0)
-    with pytest.raises(AlignmentLogError, match="probe.kind"):
+    with pytest.raises(RigError, match="probe.kind"):
         ProbeGeometry("p", "phased", 0.05, 0.01, math.inf, 0.001, 0.2)
     with pytest.raises(AlignmentLogError, match="at least 2 samples"):
         RotationRecord(cmd, np.zeros(1), np.eye(4)[None], np.arange(3.0), np.zeros((3, 6)))

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from usacq.devices.base import ForceSensor
 from usacq.geometry import SENSOR2TCP_ROTATION_PAPER
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.effects import SimEffects, rng_streams
 from usacq.sim.ft_sensor import GRAVITY, FTSensorConfig, ProbeLoad, SimForceSensor
 from usacq.sim.history import StateHistory

@@ -3,7 +3,6 @@
 from usacq.io.alignment_log import (
     AlignmentLog,
     AlignmentLogError,
-    ProbeGeometry,
     RotationCommand,
     RotationRecord,
     read_alignment_log,
@@ -39,7 +38,6 @@ __all__ = [
     "write_sequence",
     "AlignmentLog",
     "AlignmentLogError",
-    "ProbeGeometry",
     "RotationCommand",
     "RotationRecord",
     "read_alignment_log",

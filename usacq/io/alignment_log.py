@@ -31,13 +31,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from usacq import __version__
 from usacq.geometry import as_transform, as_transforms, as_unit_vector, as_vector3
+from usacq.rig import ProbeGeometry, RigError
 
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "AlignmentLog",
     "AlignmentLogError",
-    "ProbeGeometry",
     "RotationCommand",
     "RotationRecord",
     "read_alignment_log",
@@ -50,7 +50,6 @@ FORMAT_VERSION = 1
 RotationKind = Literal["free_air", "out_of_plane", "in_plane"]
 _KINDS = ("free_air", "out_of_plane", "in_plane")
 _AXES = ("x", "y", "z")
-_PROBE_KINDS = ("linear", "convex")
 
 
 class AlignmentLogError(ValueError):
@@ -59,68 +58,6 @@ class AlignmentLogError(ValueError):
 
 def _fail(where: str, msg: str) -> AlignmentLogError:
     return AlignmentLogError(f"{where}: {msg}")
-
-
-@dataclass(frozen=True)
-class ProbeGeometry:
-    """Geometry of the probe face in the TCP frame.
-
-    Attributes
-    ----------
-    name : str
-        Model, e.g. ``"L14-5/38"``.
-    kind : {"linear", "convex"}
-    face_length : float, m
-        Extent of the face along ``x_tcp`` (the array, in-plane).
-    face_width : float, m
-        Extent along ``y_tcp`` (elevation, out-of-plane).
-    face_radius : float, m
-        Radius of curvature of the face in the x-z plane; ``inf`` for a flat face.
-    edge_radius : float, m
-        Radius of the rounded edges around the face.
-    length : float, m
-        Distance from the F/T sensor origin to the TCP along the probe axis (``|C|``).
-    """
-
-    name: str
-    kind: str
-    face_length: float
-    face_width: float
-    face_radius: float
-    edge_radius: float
-    length: float
-
-    def __post_init__(self) -> None:
-        if self.kind not in _PROBE_KINDS:
-            raise _fail("probe.kind", f"expected one of {_PROBE_KINDS}, got {self.kind!r}")
-        for key in ("face_length", "face_width", "edge_radius", "length"):
-            v = float(getattr(self, key))
-            if not (math.isfinite(v) and v >= 0):
-                raise _fail(f"probe.{key}", f"expected a finite length >= 0 m, got {v}")
-            object.__setattr__(self, key, v)
-        r = float(self.face_radius)
-        if not (r > 0):
-            raise _fail("probe.face_radius", f"expected > 0 m (inf for flat), got {r}")
-        object.__setattr__(self, "face_radius", r)
-
-    @classmethod
-    def linear_l14_5(cls) -> ProbeGeometry:
-        """BK L14-5/38-like linear probe: flat 50 x 13 mm face."""
-        return cls("L14-5/38", "linear", 0.050, 0.013, math.inf, 0.002, 0.20)
-
-    @classmethod
-    def convex_c5_2(cls) -> ProbeGeometry:
-        """BK C5-2/60-like convex probe: 60 mm radius arc, about 56 mm chord."""
-        return cls("C5-2/60", "convex", 0.056, 0.018, 0.060, 0.003, 0.22)
-
-    @classmethod
-    def by_name(cls, name: str) -> ProbeGeometry:
-        """``"linear"`` or ``"convex"`` (the two probes of the paper)."""
-        if name == "linear":
-            return cls.linear_l14_5()
-        if name == "convex":
-            return cls.convex_c5_2()
-        raise ValueError(f"probe: expected 'linear' or 'convex', got {name!r}")
 
 
 @dataclass(frozen=True)
@@ -477,7 +414,10 @@ def _read(f: Any, name: str) -> AlignmentLog:
         )
     if "probe" not in f:
         raise _fail("probe", "missing group")
-    probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
+    try:
+        probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
+    except RigError as exc:
+        raise AlignmentLogError(str(exc)) from None
     if "rotations" not in f or len(f["rotations"]) == 0:
         raise _fail("rotations", "missing or empty")
     rotations = []

@@ -37,7 +37,8 @@ from usacq.geometry import (
     invert_transform,
     make_transform,
 )
-from usacq.io.alignment_log import AlignmentLog, ProbeGeometry, RotationCommand, RotationRecord
+from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
+from usacq.rig import ProbeGeometry
 
 __all__ = [
     "SyntheticLogConfig",

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.scenes import SurfaceGrid
 
 __all__ = [

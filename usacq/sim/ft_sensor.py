@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from usacq.devices.base import WrenchBatch
 from usacq.geometry import as_transform, as_vector3
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.effects import SimEffects
 from usacq.sim.history import StateHistory
 

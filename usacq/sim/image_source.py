@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from usacq.devices.base import ImageFrame
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.bmode import BModeConfig, UltrasoundSimulator
 from usacq.sim.history import StateHistory
 from usacq.sim.scenes import Scene

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, as_transform, invert_transform
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.geometry import as_transform
+from usacq.rig import SENSOR_MOUNT_HEIGHT, ProbeGeometry, nominal_mounting
 from usacq.sim.contact import (
     ContactModel,
     ContactParams,
@@ -49,19 +49,10 @@ __all__ = [
     "tilt_offsets",
 ]
 
-#: Flange to F/T sensor origin along ``z_flange`` (ATI Gamma 33.3 mm + adapter), m.
-SENSOR_MOUNT_HEIGHT = 0.035
-
-
 def mounting(probe: ProbeGeometry) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``sensor2tcp`` and ``tcp2flange`` of the simulated set-up, (4, 4) each."""
-    s2t = np.eye(4)
-    s2t[:3, :3] = SENSOR2TCP_ROTATION_PAPER
-    s2t[:3, 3] = [0.0, 0.0, -probe.length]  # sensor origin behind the TCP on the probe axis
-    s2f = np.eye(4)
-    s2f[:3, 3] = [0.0, 0.0, SENSOR_MOUNT_HEIGHT]
-    t2f = s2f @ invert_transform(s2t)
-    return s2t, t2f
+    """``sensor2tcp`` and ``tcp2flange`` of the simulated set-up (the rig's nominal
+    mounting, :func:`usacq.rig.nominal_mounting`), (4, 4) each."""
+    return nominal_mounting(probe)
 
 
 def _rx(a: float) -> NDArray[np.float64]:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 
 __all__ = ["BeamSet", "ImageGrid", "ProbeModel"]
 

@@ -47,7 +47,7 @@ import trimesh
 from numpy.typing import ArrayLike, NDArray
 
 from usacq.geometry import as_transform
-from usacq.io.alignment_log import ProbeGeometry
+from usacq.rig import ProbeGeometry
 from usacq.sim.bmode.config import BModeConfig, BModeFrame, check_number
 from usacq.sim.bmode.ground_truth import band_mask, column_extent, surface_rows
 from usacq.sim.bmode.probe import BeamSet, ImageGrid, ProbeModel
