@@ -105,6 +105,7 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
         method=args.method,
         engine=args.engine,
         fan=None,
+        threads=args.cpu_threads or None,
         image_frame="Image",
         reference_frame="Reference",
     )
@@ -119,6 +120,7 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     out: dict[str, Any] = {
         "engine": args.engine,
+        "cpu_threads": args.cpu_threads if args.engine == "numpy" else args.threads,
         "device": vol.report.device,
         "method": args.method,
         "frames": args.frames,
@@ -165,14 +167,15 @@ def geometry(data: Path) -> dict[str, Any]:
     for tilt in (0, 10, 20):
         seq = read_sequence(folder / f"forearm_tilt{tilt:02d}.igs.mha")
         m = seq[0].transforms["ProbeToReference"] @ seq[0].transforms["ImageToProbe"]
-        for method in ("pnn", "linear"):
+        for method, crit in (("pnn", "peak"), ("linear", "peak"), ("linear", "shadow")):
             vol = compound(seq, spacing=3e-4, method=method)
-            bp = bone_points_from_volume(vol, m[:3, 1])
+            bp = bone_points_from_volume(vol, m[:3, 1], criterion=crit)
             d = surface_distance(bp.points, bone)
             out["bone_surface"].append(
                 {
                     "tilt_deg": tilt,
                     "method": method,
+                    "criterion": crit,
                     "points": int(bp.points.shape[0]),
                     "mean_mm": d["mean"] * 1e3,
                     "rms_mm": d["rms"] * 1e3,
@@ -203,14 +206,15 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
     for r in res["speed"]:
         ref = r.get("speedup_vs_reference")
         rows.append(
-            f"| {r['engine']} ({r['device']}) | {r['method']} | {r['frames_per_s']:.0f} | "
+            f"| {r['engine']} ({r['device']}, {r['cpu_threads']} thread{'s' if r['cpu_threads'] != 1 else ''}) | "
+            f"{r['method']} | {r['frames']} | {r['frames_per_s']:.0f} | "
             f"{r['frames_per_s_wall']:.0f} | "
             + (f"{ref:.0f}x ({r['reference_frames_per_s']:.2f} frames/s)" if ref else "-")
             + f" | {r['tracemalloc_peak_mb']:.0f} | {r['maxrss_growth_mb']:.0f} |"
         )
     g = res["geometry"]
     geo = [
-        f"| {b['tilt_deg']} | {b['method']} | {b['points']} | {b['mean_mm']:.3f} | "
+        f"| {b['tilt_deg']} | {b['method']} | {b['criterion']} | {b['points']} | {b['mean_mm']:.3f} | "
         f"{b['mean_voxels']:.2f} | {b['rms_mm']:.3f} |"
         for b in g["bone_surface"]
     ]
@@ -239,11 +243,13 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "same process on the first frames; it gives the same voxels as the engine "
             "(checked: same coverage, max |difference| "
             f"{max(r.get('reference_max_abs_diff', 0) for r in res['speed']):.2g}). "
-            "The numpy engine runs on one core (numba, no threads); torch was given 2 threads.",
+            "The numpy engine ran with 2 threads (frames alternating between two accumulator "
+            "sets) and with 1; torch was given 2 threads, on fewer frames (it is slow on a "
+            "CPU; it is meant for a GPU).",
             "",
-            "| engine | method | frames/s (splat) | frames/s (call) | vs per-pixel reference | "
+            "| engine | method | frames | frames/s (splat) | frames/s (call) | vs per-pixel reference | "
             "tracemalloc peak, MB | max RSS growth, MB |",
-            "|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|",
             *rows,
             "",
             "tracemalloc counts numpy's allocations (the accumulators, two float64 volumes, "
@@ -253,12 +259,14 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "## Geometry",
             "",
             "The simulated tilt-study sweeps (forearm, linear probe, 195 frames, exact poses) "
-            "compounded at 0.3 mm; the bone surface taken from the volume (per beam line, the "
-            "brightest measured voxel above the 99th percentile) against the scene's true "
-            "radius mesh:",
+            "compounded at 0.3 mm; the bone surface taken from the volume along the beam "
+            "(`bone_points_from_volume`: *peak*, the brightest measured sample per line above "
+            "the 99th percentile; *shadow*, where the acoustic shadow starts) against the "
+            "scene's true radius mesh. From 10 deg on the simulated bone echo has faded (its "
+            "shadow remains): *peak* then finds the skin line, *shadow* the shadow's edge.",
             "",
-            "| tilt, deg | method | surface voxels | mean distance, mm | in voxels | RMS, mm |",
-            "|---|---|---|---|---|---|",
+            "| tilt, deg | method | criterion | surface points | mean distance, mm | in voxels | RMS, mm |",
+            "|---|---|---|---|---|---|---|",
             *geo,
             "",
             "Phantom point grid (4 points, `tests/compound/phantoms.py`), the centroid of each "
@@ -280,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--reference-frames", type=int, default=2)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--torch-frames", type=int, default=60, help="frames for the torch engine")
+    p.add_argument("--cpu-threads", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--data", default=str(ROOT / "data"))
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "compound.md"))
     p.add_argument("--no-write", action="store_true")
@@ -297,12 +307,15 @@ def main(argv: list[str] | None = None) -> int:
 
     load = os.getloadavg()[0]
     speed = []
-    for engine, method in (
-        ("numpy", "pnn"),
-        ("numpy", "linear"),
-        ("torch", "pnn"),
-        ("torch", "linear"),
-    ):
+    runs = (
+        ("numpy", "pnn", 2),
+        ("numpy", "pnn", 1),
+        ("numpy", "linear", 2),
+        ("torch", "pnn", 0),
+        ("torch", "linear", 0),
+    )
+    for engine, method, cpu in runs:
+        n = args.frames if engine == "numpy" else args.torch_frames
         cmd = [
             sys.executable,
             __file__,
@@ -312,11 +325,13 @@ def main(argv: list[str] | None = None) -> int:
             "--method",
             method,
             "--frames",
-            str(args.frames),
+            str(n),
             "--threads",
             str(args.threads),
+            "--cpu-threads",
+            str(cpu),
             "--reference-frames",
-            str(args.reference_frames if engine == "numpy" else 0),
+            str(args.reference_frames if (engine, cpu) == ("numpy", 2) else 0),
         ]
         print(f"compound benchmark: {engine} {method}", file=sys.stderr)
         r = subprocess.run(
@@ -331,12 +346,13 @@ def main(argv: list[str] | None = None) -> int:
     print("compound benchmark: geometry", file=sys.stderr)
     geo = geometry(Path(args.data))
     npnn = speed[0]
-    bone0 = [b for b in geo["bone_surface"] if b["tilt_deg"] == 0]
+    speed_linear = speed[2]
+    bone0 = [b for b in geo["bone_surface"] if b["tilt_deg"] == 0 and b["criterion"] == "peak"]
     targets = [
         f"* >= 300 frames/s, 640 x 480 into 0.3 mm: numpy PNN {npnn['frames_per_s']:.0f} frames/s "
         f"({npnn['speedup_vs_reference']:.0f}x the per-pixel reference), linear "
-        f"{speed[1]['frames_per_s']:.0f}: **{'met' if npnn['frames_per_s'] >= 300 else 'not met'}** "
-        f"for PNN{'' if speed[1]['frames_per_s'] >= 300 else ', not for linear splatting'}.",
+        f"{speed_linear['frames_per_s']:.0f}: **{'met' if npnn['frames_per_s'] >= 300 else 'not met'}** "
+        f"for PNN{'' if speed_linear['frames_per_s'] >= 300 else ', not for linear splatting'}.",
         "* bone surface within one voxel (mean), 0 deg: "
         + ", ".join(f"{b['method']} {b['mean_voxels']:.2f} voxel" for b in bone0)
         + f": **{'met' if all(b['mean_voxels'] < 1 for b in bone0) else 'not met'}**.",

@@ -339,6 +339,31 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "",
             *res["findings"],
             "",
+            "**The bone points degrade with tilt, the registration cannot show it as TRE.** "
+            "Each tilt-study sweep is longitudinal: the probe lies along the radius and moves "
+            "along it, so every frame is (nearly) the same plane and the bone points form a "
+            "thin strip along the crest of a straight bone, which the simulator models as a "
+            "cylinder. Points on a line along a cylinder fix only the line's height and pitch "
+            "(the *constrained DOF* column: 2, sometimes 3 of 6); sliding along the bone, "
+            "rolling about it and shifting across it move no point off the surface to first "
+            "order. The registration holds those motions at the start (its pull towards the "
+            "start) instead of letting them drift, so the TRE stays near the start's "
+            f"{res['start_tre']:.1f} mm whatever the points' quality, and the surface error at "
+            "landmarks around the bone follows the unconstrained roll and shift. What tilt "
+            "changes is the first measured column: how far the bone points are from the true "
+            "surface. That is the error a registration inherits in the directions the data do "
+            "constrain, and it is where normal alignment pays off.",
+            "",
+            "A registration that sees all six motions (an irregular bone, part of its surface, "
+            "15 deg and 8 mm off, 10 % outliers) recovers the transform to a TRE below 0.3 mm "
+            "(`tests/compound/test_registration.py`); on the simulated forearm's straight "
+            "radius no single sweep, and no combination of sweeps over the shaft, can fix "
+            "the slide along its axis.",
+            "",
+            "## Targets",
+            "",
+            *res["targets"],
+            "",
         ]
     )
 
@@ -397,6 +422,28 @@ def main(argv: list[str] | None = None) -> int:
     results = _run_all(specs, args.scheduler, args.workers)
     wall = time.perf_counter() - t0
     summary = summarise(results)
+    ok = [r for r in summary if "error" not in r]
+    start_tre = float(np.mean([r["tre_start_mm"][0] for r in ok])) if ok else float("nan")
+    all_times = [
+        row["register_s"] for res_ in results for row in res_["rows"] if "error" not in row
+    ]
+    zero = [r for r in ok if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn")]
+    targets = [
+        f"* registration of one 195-frame sweep's points <= 2 s: mean "
+        f"{np.mean(all_times):.2f} s, worst {np.max(all_times):.2f} s over "
+        f"{len(all_times)} registrations (model sampling included, on a shared 2-core host): "
+        f"**{'met' if np.mean(all_times) <= 2 else 'not met'}** on average"
+        + ("" if np.max(all_times) <= 2 else ", not for every trial")
+        + ".",
+        "* TRE <= 1 mm at 0 deg on the simulated forearm: "
+        + ", ".join(f"{r['source']} {r['tre_mm'][0]:.2f} mm" for r in zero)
+        + f" (start {start_tre:.2f} mm): **"
+        + ("met" if zero and all(r["tre_mm"][0] <= 1 for r in zero) else "not met")
+        + "**: a longitudinal sweep over a straight bone does not determine the slide and "
+        "roll (see above); the bone points themselves are within "
+        + ", ".join(f"{r['points_to_true_surface_rms_mm']:.2f} mm" for r in zero)
+        + " RMS of the true surface at 0 deg.",
+    ]
     res = {
         "date": date.today().isoformat(),
         "machine": platform.platform(),
@@ -414,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
         },
         "summary": summary,
         "findings": _findings(summary),
+        "targets": targets,
+        "start_tre": start_tre,
         "sweeps": results,
     }
     print(json.dumps(res, indent=2))
