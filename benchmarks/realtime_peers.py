@@ -339,8 +339,14 @@ def _yes(ok: bool) -> str:
     return "met" if ok else "**not met**"
 
 
-def write_report(path: Path, result: dict[str, Any], command: str) -> None:
-    phases = result["phases"]
+def write_report(
+    path: Path, result: dict[str, Any], command: str, before: dict[str, Any] | None = None
+) -> None:
+    phases = list(result["phases"])
+    labels = [f"{p['hogs']} hogs" for p in phases]
+    if before is not None:
+        phases = list(before["phases"]) + phases
+        labels = [f"before, {p['hogs']} hogs" for p in before["phases"]] + labels
     lines = [
         "# Served simulator in real time (`usacq sim serve` on a busy host)",
         "",
@@ -362,7 +368,7 @@ def write_report(path: Path, result: dict[str, Any], command: str) -> None:
         f"Load average before the run: {result['loadavg_before']} (1, 5, 15 min; "
         "the phases add their own hogs).",
         "",
-        "| Metric | Target | " + " | ".join(f"{p['hogs']} hogs" for p in phases) + " |",
+        "| Metric | Target | " + " | ".join(labels) + " |",
         "| --- | --- | " + " | ".join("---" for _ in phases) + " |",
     ]
 
@@ -384,12 +390,18 @@ def write_report(path: Path, result: dict[str, Any], command: str) -> None:
     row("Server CPU (all its processes), s", "", lambda p: p["server_cpu_s"])
     row("Load average at the end (1 min)", "", lambda p: p["loadavg_end"][0])
     lines.append("")
-    for p in phases:
+    if before is not None:
+        lines += [
+            f'"before" columns: the code before this change, measured on {before["date"]} '
+            f"with the same benchmark (load average before it: {before['loadavg_before']}).",
+            "",
+        ]
+    for label, p in zip(labels, phases, strict=True):
         v = _verdict(p)
         met = [k for k, ok in v.items() if ok]
         missed = [k for k, ok in v.items() if not ok]
         lines.append(
-            f"- {p['hogs']} hogs: targets met: {', '.join(met) or 'none'}; "
+            f"- {label}: targets met: {', '.join(met) or 'none'}; "
             f"not met: {', '.join(missed) or 'none'}."
         )
     lines.append("")
@@ -408,11 +420,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the phase without hogs")
     ap.add_argument("--note", default="", help="a line added to the report")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "realtime_peers.md")
+    ap.add_argument(
+        "--before", type=Path, default=None, help="JSON printed by an earlier run, shown beside"
+    )
+    ap.add_argument("--json-out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     if not args.seconds > 0:
         ap.error(f"--seconds: expected > 0, got {args.seconds}")
     if args.hogs < 0:
         ap.error(f"--hogs: expected >= 0, got {args.hogs}")
+    if args.before is not None and not args.before.is_file():
+        ap.error(f"--before: no such file: {args.before}")
     loadavg = [round(v, 2) for v in os.getloadavg()]
     phases = []
     for hogs in ([] if args.no_baseline else [0]) + [args.hogs]:
@@ -432,10 +450,13 @@ def main(argv: list[str] | None = None) -> int:
         "verdict": [_verdict(p) for p in phases],
     }
     print(json.dumps(result, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result, indent=2))
+    before = json.loads(args.before.read_text()) if args.before is not None else None
     command = "python benchmarks/realtime_peers.py" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:])
     )
-    write_report(args.out, result, command)
+    write_report(args.out, result, command, before)
     return 0
 
 

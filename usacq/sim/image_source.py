@@ -97,7 +97,10 @@ class RenderSpec:
 
 
 def render_frame(
-    simulator: UltrasoundSimulator, request: FrameRequest, latency: float = 0.0
+    simulator: UltrasoundSimulator,
+    request: FrameRequest,
+    latency: float = 0.0,
+    ground_truth: bool = True,
 ) -> ImageFrame:
     """Render one due frame.
 
@@ -107,14 +110,26 @@ def render_frame(
     request : FrameRequest
     latency : float, s
         Added to ``request.time`` for the frame's timestamp.
+    ground_truth : bool
+        Put the ground truth (bone rows and masks, G_l, G_r) in ``extras``; without
+        it ``extras`` holds ``true_tcp2base`` only (what a served frame needs).
 
     Returns
     -------
     ImageFrame
-        Stamped ``request.time + latency``, with the ground truth in ``extras``.
+        Stamped ``request.time + latency``.
     """
     pose = request.tcp2base
     f = simulator.frame(pose, float(request.time))
+    extras: dict[str, Any] = {"true_tcp2base": pose}
+    if ground_truth:
+        extras.update(
+            bone_rows=f.bone_rows,
+            bone_mask=f.bone_mask,
+            g_left=f.g_left,
+            g_right=f.g_right,
+            full_bone_mask=f.full_bone_mask,
+        )
     return ImageFrame(
         image=f.image,
         timestamp=float(request.time) + latency,
@@ -122,14 +137,7 @@ def render_frame(
         image2probe=f.image2tcp,
         frame_number=request.frame_number,
         device="Image_Probe",
-        extras={
-            "true_tcp2base": pose,
-            "bone_rows": f.bone_rows,
-            "bone_mask": f.bone_mask,
-            "g_left": f.g_left,
-            "g_right": f.g_right,
-            "full_bone_mask": f.full_bone_mask,
-        },
+        extras=extras,
     )
 
 

@@ -123,15 +123,15 @@ class NetFTPeerStats:
 
 
 class WrenchFeed:
-    """A drain source filled from another thread: what a simulation pushes, the peer sends at once.
+    """A drain source filled from another thread, each sample sent when it is due.
 
-    :meth:`push` appends samples (from any thread, typically the simulation's, after
-    every servo step) and wakes the peer's UDP thread through :meth:`fileno` (one end
-    of a socket pair), so a record goes out as soon as its sample exists instead of
-    at the next poll; :meth:`drain` takes everything pushed.  Nothing is dropped
-    silently: beyond ``capacity`` samples the oldest are discarded and counted in
-    :attr:`overflow` (a peer that is not streaming drains and discards, so this only
-    happens when the peer's thread does not run for ``capacity`` samples).
+    :meth:`push` appends samples with the ``time.monotonic()`` instant each is due
+    on the wire (from any thread, typically the simulation's, after every servo
+    step) and wakes the peer's UDP thread through :meth:`fileno` (one end of a
+    socket pair); the peer then sends every sample at its due time, the way a box
+    streams at its own rate, whatever the moment the sample was made.  :meth:`drain`
+    takes the samples due by an instant.  Nothing is dropped silently: beyond
+    ``capacity`` samples the oldest are discarded and counted in :attr:`overflow`.
 
     Parameters
     ----------
@@ -154,35 +154,43 @@ class WrenchFeed:
         #: Samples discarded because the buffer was full.
         self.overflow = 0
         self._lock = threading.Lock()
-        self._batches: list[WrenchBatch] = []
-        self._count = 0
+        self._due = np.zeros(0)
+        self._times = np.zeros(0)
+        self._wrench = np.zeros((0, 6))
         self._signalled = False
         self._rx, self._tx = socket.socketpair()
         self._rx.setblocking(False)
         self._tx.setblocking(False)
 
     def fileno(self) -> int:
-        """Readable while samples are waiting (for ``select``)."""
+        """Readable after a push (for ``select``); :meth:`drain` clears it."""
         return self._rx.fileno()
 
-    def push(self, batch: WrenchBatch) -> None:
-        """Append ``batch`` (times (m,), wrench (m, 6), N and N m) and wake the reader."""
-        if len(batch) == 0:
+    def push(self, batch: WrenchBatch, due: Any = None) -> None:
+        """Append ``batch`` and wake the reader.
+
+        Parameters
+        ----------
+        batch : WrenchBatch
+            times (m,), wrench (m, 6), N and N m.
+        due : (m,) float, s, optional
+            ``time.monotonic()`` instant at which each sample goes out; default now.
+        """
+        m = len(batch)
+        if m == 0:
             return
+        d = np.full(m, time.monotonic()) if due is None else np.asarray(due, dtype=np.float64)
+        if d.shape != (m,):
+            raise ValueError(f"due: expected {m} instants, got shape {d.shape}")
         with self._lock:
-            self._batches.append(batch)
-            self._count += len(batch)
-            while self._count > self.capacity:
-                first = self._batches[0]
-                extra = self._count - self.capacity
-                if len(first) <= extra:
-                    self._batches.pop(0)
-                    self._count -= len(first)
-                    self.overflow += len(first)
-                else:
-                    self._batches[0] = WrenchBatch(first.times[extra:], first.wrench[extra:])
-                    self._count -= extra
-                    self.overflow += extra
+            self._due = np.concatenate([self._due, d])
+            self._times = np.concatenate([self._times, batch.times])
+            self._wrench = np.concatenate([self._wrench, batch.wrench])
+            extra = self._due.size - self.capacity
+            if extra > 0:
+                self._due, self._times = self._due[extra:], self._times[extra:]
+                self._wrench = self._wrench[extra:]
+                self.overflow += extra
             wake = not self._signalled
             self._signalled = True
         if wake:
@@ -191,17 +199,24 @@ class WrenchFeed:
             except OSError:
                 pass  # closed, or the pipe is full: the reader is awake anyway
 
-    def drain(self) -> WrenchBatch:
-        """Every sample pushed since the last call, oldest first."""
+    def next_due(self) -> float | None:
+        """When the oldest waiting sample is due (``time.monotonic()``, s); None if none."""
         with self._lock:
-            batches, self._batches, self._count = self._batches, [], 0
+            return float(self._due[0]) if self._due.size else None
+
+    def drain(self, until: float | None = None) -> WrenchBatch:
+        """The samples due by ``until`` (``time.monotonic()``, s; None: all), oldest first."""
+        with self._lock:
             self._signalled = False
             try:
                 while self._rx.recv(4096):
                     pass
             except OSError:
                 pass  # nothing more to read (BlockingIOError) or closed
-        return WrenchBatch.concatenate(batches)
+            n = self._due.size if until is None else int(np.searchsorted(self._due, until, "right"))
+            out = WrenchBatch(self._times[:n], self._wrench[:n])
+            self._due, self._times, self._wrench = self._due[n:], self._times[n:], self._wrench[n:]
+        return out
 
     def close(self) -> None:
         """Close the socket pair."""
@@ -331,7 +346,7 @@ class NetFTPeer:
         self.rate = float(rate)
         self.stream_rate = float(stream_rate)
         self.max_rating = mr
-        self._wake: Any = source if self._drain is not None and hasattr(source, "fileno") else None
+        self._feed = source if isinstance(source, WrenchFeed) else None
         self.counts_per_force = float(counts_per_force)
         self.counts_per_torque = float(counts_per_torque)
         self.force_unit = canonical_force_unit(force_unit)
@@ -557,29 +572,30 @@ class NetFTPeer:
     def _udp_loop(self) -> None:
         udp = self._udp
         assert udp is not None
-        wake = self._wake
-        waitables: list[Any] = [udp] if wake is None else [udp, wake]
+        feed = self._feed
+        waitables: list[Any] = [udp] if feed is None else [udp, feed]
         while not self._stop.is_set():
             now = time.monotonic()
             wait = 0.05
-            if self._streaming and wake is None:
-                wait = min(wait, max(0.0, self._next_tick - now))
+            if self._streaming:
+                due = self._next_tick if feed is None else feed.next_due()
+                if due is not None:
+                    wait = min(wait, max(0.0, due - now))
             readable, _, _ = select.select(waitables, [], [], wait)
             if udp in readable:
                 self._read_requests(udp)
-            if wake is not None:
-                if wake in readable:
-                    if self._streaming:
-                        self._emit_due(udp)
-                    else:
-                        self._discard()
+            if feed is not None:
+                if self._streaming:
+                    self._emit_due(udp)  # what is due now; clears the wake-up
+                elif feed in readable:
+                    self._discard()
             elif self._streaming and time.monotonic() >= self._next_tick:
                 self._emit_due(udp)
 
     def _discard(self) -> None:
         """Drop what a drain source has (a box streams the present, not a backlog)."""
         assert self._drain is not None
-        self._drain()
+        self._drain()  # a WrenchFeed: everything, due or not
         self._backlog = []
 
     def _read_requests(self, udp: socket.socket) -> None:
@@ -629,7 +645,7 @@ class NetFTPeer:
         if self._fn is not None:
             return self._counts(self._fn(time.monotonic() - self._t0))
         assert self._drain is not None
-        batch = self._drain()
+        batch = self._feed.drain(time.monotonic()) if self._feed is not None else self._drain()
         if len(batch):
             # Sent with the next records: reading the present must not lose samples.
             self._backlog.extend(self._counts(w) for w in batch.wrench)
@@ -647,7 +663,7 @@ class NetFTPeer:
             base = self._next_tick - self._t0
             return [self._counts(self._fn(base + k / self.rate)) for k in range(ticks)]
         assert self._drain is not None
-        batch = self._drain()
+        batch = self._feed.drain(time.monotonic()) if self._feed is not None else self._drain()
         out, self._backlog = self._backlog + [self._counts(w) for w in batch.wrench], []
         if out:
             self._last_raw = out[-1]

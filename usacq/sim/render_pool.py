@@ -55,7 +55,7 @@ def _exit_with_parent(sentinel: int) -> None:
     os._exit(0)  # the serving process is gone (killed): so is its renderer
 
 
-def _init_worker(spec: RenderSpec, nice: int, threads: int) -> None:
+def _init_worker(spec: RenderSpec, nice: int, threads: int, ground_truth: bool) -> None:
     parent = multiprocessing.parent_process()
     if parent is not None:
         threading.Thread(
@@ -74,6 +74,7 @@ def _init_worker(spec: RenderSpec, nice: int, threads: int) -> None:
         pass
     _WORKER["simulator"] = spec.build()
     _WORKER["latency"] = spec.latency
+    _WORKER["ground_truth"] = ground_truth
 
 
 def _ready() -> int:
@@ -81,7 +82,7 @@ def _ready() -> int:
 
 
 def _render(request: FrameRequest) -> ImageFrame:
-    return render_frame(_WORKER["simulator"], request, _WORKER["latency"])
+    return render_frame(_WORKER["simulator"], request, _WORKER["latency"], _WORKER["ground_truth"])
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,9 @@ class RenderPool:
     start_method : str
         ``"spawn"`` or ``"forkserver"`` (never ``"fork"``: the serving process has
         threads).
+    ground_truth : bool
+        Return the frames' ground truth in ``extras`` (as ``SimImageSource`` does);
+        False returns ``true_tcp2base`` only, less to copy between processes.
     """
 
     def __init__(
@@ -143,6 +147,7 @@ class RenderPool:
         max_waiting: int = 1,
         threads: int = 1,
         start_method: str = "spawn",
+        ground_truth: bool = True,
     ) -> None:
         if not isinstance(spec, RenderSpec):
             raise ValueError(f"spec: expected a RenderSpec, got {type(spec).__name__}")
@@ -164,6 +169,7 @@ class RenderPool:
         self.max_waiting = max_waiting
         self.threads = threads
         self.start_method = start_method
+        self.ground_truth = bool(ground_truth)
         # Reentrant: a future already done runs its callback inside _dispatch.
         self._lock = threading.RLock()
         self._executor: ProcessPoolExecutor | None = None
@@ -192,7 +198,7 @@ class RenderPool:
             max_workers=self.workers,
             mp_context=multiprocessing.get_context(self.start_method),
             initializer=_init_worker,
-            initargs=(self.spec, self.nice, self.threads),
+            initargs=(self.spec, self.nice, self.threads, self.ground_truth),
         )
         ready = [self._executor.submit(_ready) for _ in range(self.workers)]
         done, pending = wait_futures(ready, timeout)

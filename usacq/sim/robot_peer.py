@@ -12,11 +12,18 @@ any OpenIGTLink client speaking it, connects to).
   estimated once at connect stays valid; only a stall beyond ``max_lag`` (2 s)
   re-anchors instead of bursting (counted in ``late``). Re-anchoring at every 0.1 s
   lag, as before, let the robot clock drift on a loaded host until the Net F/T
-  samples no longer overlapped the poses.
+  samples no longer overlapped the poses.  While it sleeps between two steps the
+  thread lets go of the world, so :meth:`RobotPeer.hold` gets in at once.
 * **Streams** every pose report of the SimRobot (100 Hz) as TRANSFORM ``TCPToBase``
   (mm) stamped with the robot clock, and with ``stream_wrench`` the true contact
   wrench ({tcp} about the TCP) as SENSOR ``TCPWrench`` once per pose period; to
-  every connected client, while commands run and in between.
+  every connected client, while commands run and in between.  With
+  ``stream_delay`` > 0 what the simulation thread sends (poses, and the DONE /
+  ERROR replies and scheduled disconnects after them, in order) is handed to a
+  sender thread that puts each on the wire ``stream_delay`` after the wall-clock
+  instant of its robot time: a servo step made up to that much late (a busy host)
+  does not show as a gap in the stream; the receive thread's answers (ACK, PING,
+  refusals) go out at once.
 * **Commands** (STRING ``CMD_<id>``) are parsed by a receive thread: malformed ones,
   and motions arriving while another runs, are answered ``ERROR_<id>`` at once;
   PING is answered there; others are acknowledged (``ACK_<id>``) and handed to the
@@ -34,8 +41,9 @@ any OpenIGTLink client speaking it, connects to).
 Stepping hook: the SimRobot has no public per-step callback yet, so :meth:`start`
 wraps the robot instance's ``_step`` (restored by :meth:`close`); a hook
 ``SimRobot.step_callback`` would replace this.  While served, the robot belongs to
-the simulation thread: other threads reading the same world (``world.sensor.drain()``
-for a :class:`~usacq.sim.netft_peer.NetFTPeer`, ground truth) do it inside
+the simulation thread: what must follow every step (the served F/T samples, the
+image frames due) runs in that thread through :meth:`RobotPeer.add_step_listener`
+(quick work only); other threads reading the same world (ground truth) do it inside
 ``with peer.hold():``, which pauses the simulation between two servo steps.
 
 Nothing starts in the constructor; :meth:`RobotPeer.start` binds (loopback only
@@ -44,6 +52,7 @@ unless ``allow_remote``) and starts the threads, :meth:`RobotPeer.close` joins t
 
 from __future__ import annotations
 
+import collections
 import ipaddress
 import logging
 import math
@@ -53,9 +62,10 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from usacq.devices.base import DeviceError
 from usacq.devices.igtl_robot import (
@@ -155,6 +165,9 @@ class RobotPeer:
         Also stream the contact wrench as SENSOR ``TCPWrench``.
     max_lag : float, s (wall)
         Falling further behind re-anchors the pacing.
+    stream_delay : float, s
+        Send the poses (and the replies after them) this long after their robot
+        time's wall-clock instant (``realtime`` only); 0 sends them as they are made.
     send_timeout : float, s
         Longest wait for room in a client's send queue.
     allow_remote : bool
@@ -172,6 +185,7 @@ class RobotPeer:
         stream_wrench: bool = False,
         max_lag: float = 2.0,
         send_timeout: float = 2.0,
+        stream_delay: float = 0.0,
         allow_remote: bool = False,
     ) -> None:
         if not allow_remote and not _is_loopback(host):
@@ -183,6 +197,8 @@ class RobotPeer:
         for name, value in (("speed", speed), ("max_lag", max_lag), ("send_timeout", send_timeout)):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a finite value > 0, got {value!r}")
+        if not (isinstance(stream_delay, int | float) and 0 <= stream_delay < 1):
+            raise ValueError(f"stream_delay: expected 0 <= delay < 1 s, got {stream_delay!r}")
         self.robot = robot
         self.host = host
         self.realtime = bool(realtime)
@@ -190,6 +206,7 @@ class RobotPeer:
         self.stream_wrench = bool(stream_wrench)
         self.max_lag = float(max_lag)
         self.send_timeout = float(send_timeout)
+        self.stream_delay = float(stream_delay)
         self._lock = threading.Lock()  # held by the simulation thread except in hold()
         self._holds = 0  # threads waiting in or running hold()
         self._hold_cond = threading.Condition()
@@ -209,8 +226,12 @@ class RobotPeer:
         # Owned by the simulation thread:
         self._period = robot.config.servo_rate / robot.config.pose_rate * robot.servo_period
         self._next_emit = 0.0
-        self._anchor_t = 0.0
-        self._anchor_wall = 0.0
+        self._anchor_pair = (0.0, time.monotonic())  # (robot time, wall time), set at once
+        # What the simulation thread sends, due stream_delay after its robot time.
+        self._outbox: collections.deque[tuple[float, Callable[[], object]]] = collections.deque()
+        self._outbox_cond = threading.Condition()
+        self._outbox_stop = False
+        self._sim_ident: int | None = None
         self._had_clients = False
         self._original_step: Callable[[], None] | None = None
         self._listeners: list[Callable[[float], None]] = []
@@ -297,6 +318,7 @@ class RobotPeer:
                 target=self._sim_loop, name=f"robot-peer-sim-{self.port}", daemon=True
             ),
             threading.Thread(target=self._rx_loop, name=f"robot-peer-rx-{self.port}", daemon=True),
+            threading.Thread(target=self._tx_loop, name=f"robot-peer-tx-{self.port}", daemon=True),
         ]
         for th in self._threads:
             th.start()
@@ -314,6 +336,12 @@ class RobotPeer:
         self._closing.set()
         for th in self._threads:
             if th.name.startswith("robot-peer-sim"):
+                th.join(10.0)
+        with self._outbox_cond:  # send what is still due, now
+            self._outbox_stop = True
+            self._outbox_cond.notify_all()
+        for th in self._threads:
+            if th.name.startswith("robot-peer-tx"):
                 th.join(10.0)
         self._server.close(1.0)
         for th in self._threads:
@@ -344,17 +372,65 @@ class RobotPeer:
         with self._state:
             self._counts[name] += amount
 
+    def wall_time(self, robot_time: float | NDArray[np.float64]) -> Any:
+        """When the pacing puts ``robot_time`` (s) on ``time.monotonic()`` (s); same shape."""
+        anchor_t, anchor_wall = self._anchor_pair
+        return anchor_wall + (np.asarray(robot_time, dtype=np.float64) - anchor_t) / self.speed
+
+    def _later(self, action: Callable[[], object]) -> None:
+        """Run ``action`` (a send) ``stream_delay`` after the robot time reached, in order.
+
+        Only what the simulation thread sends is delayed (poses and what follows
+        them: DONE, ERROR, a scheduled disconnect), so that a late servo step within
+        ``stream_delay`` does not show on the wire; the receive thread's answers go
+        out at once.
+        """
+        if self.stream_delay == 0 or not self.realtime or threading.get_ident() != self._sim_ident:
+            action()
+            return
+        due = float(self.wall_time(self._sim_time)) + self.stream_delay
+        with self._outbox_cond:
+            self._outbox.append((due, action))
+            self._outbox_cond.notify()
+
+    def _tx_loop(self) -> None:
+        """Send the simulation thread's messages when they are due."""
+        while True:
+            with self._outbox_cond:
+                while True:
+                    if self._outbox:
+                        wait = self._outbox[0][0] - time.monotonic()
+                        if wait <= 0 or self._outbox_stop:
+                            action = self._outbox.popleft()[1]
+                            break
+                        self._outbox_cond.wait(wait)
+                    elif self._outbox_stop:
+                        return
+                    else:
+                        self._outbox_cond.wait(0.5)
+            try:
+                action()
+            except Exception:  # keep streaming: one failed send must not end the stream
+                logger.exception("robot peer: a delayed send failed")
+
     def _reply(self, peer: Peer, prefix: str, cid: str | None, text: str) -> None:
         name = ERROR_DEVICE if cid is None else f"{prefix}{cid}"
         message = Message(name, String(text), timestamp=max(0.0, self._sim_time))
+        self._later(lambda: self._send_to(peer, message))
+
+    def _send_to(self, peer: Peer, message: Message) -> None:
         try:
             self._server.send_to(peer, message, self.send_timeout)
         except (ConnectionClosedError, SendTimeoutError) as exc:
             self._count("send_failures")
-            logger.info("robot peer: %s to %s not sent: %s", name, peer, exc)
+            logger.info("robot peer: %s to %s not sent: %s", message.device_name, peer, exc)
 
-    def _broadcast(self, message: Message) -> int:
-        """Queue ``message`` for every client; return for how many."""
+    def _broadcast(self, message: Message) -> None:
+        """Queue ``message`` for every client (after the poses before it)."""
+        self._later(lambda: self._broadcast_now(message))
+
+    def _broadcast_now(self, message: Message) -> int:
+        """Queue ``message`` for every client now; return for how many."""
         try:
             return self._server.broadcast(message, self.send_timeout)
         except SendTimeoutError as exc:
@@ -421,6 +497,7 @@ class RobotPeer:
 
     # ------------------------------------------------------------------ simulation thread
     def _sim_loop(self) -> None:
+        self._sim_ident = threading.get_ident()
         with self._lock:
             self._anchor(self.robot.now())
             self._next_emit = self.robot.now()
@@ -542,7 +619,7 @@ class RobotPeer:
                     self._disconnect_at = None
             if cut:
                 logger.info("robot peer: scheduled disconnect at t = %.3f s", t)
-                self.disconnect_clients()
+                self._later(self.disconnect_clients)
             self._watch_clients()
         self._interrupt_if_needed()
         self._pace(t)
@@ -569,25 +646,34 @@ class RobotPeer:
     def _flush(self) -> None:
         """Broadcast every pose report not sent yet (and the wrench)."""
         batch = self.robot.drain_poses()
-        sent = 0
+        if not len(batch):
+            return
+        messages = []
         for i in range(len(batch)):
             pose = batch.tcp2base[i].copy()
             pose[:3, 3] *= _MM
-            message = Message(POSE_DEVICE, Transform(pose), timestamp=float(batch.times[i]))
-            sent += self._broadcast(message) > 0
+            messages.append(Message(POSE_DEVICE, Transform(pose), timestamp=float(batch.times[i])))
+        wrench = None
+        if self.stream_wrench:
+            w = Sensor.from_wrench(self.robot.last_contact.wrench)
+            wrench = Message(WRENCH_DEVICE, w, timestamp=float(batch.times[-1]))
+        self._later(lambda: self._send_poses(messages, wrench))
+
+    def _send_poses(self, messages: list[Message], wrench: Message | None) -> None:
+        sent = sum(self._broadcast_now(m) > 0 for m in messages)
         if sent:
             self._count("poses_sent", sent)
-            if self.stream_wrench:
-                wrench = Sensor.from_wrench(self.robot.last_contact.wrench)
-                self._broadcast(Message(WRENCH_DEVICE, wrench, timestamp=float(batch.times[-1])))
+            if wrench is not None:
+                self._broadcast_now(wrench)
 
     def _anchor(self, t: float) -> None:
-        self._anchor_t, self._anchor_wall = t, time.monotonic()
+        self._anchor_pair = (t, time.monotonic())
 
     def _pace(self, t: float) -> None:
         if not self.realtime:
             return
-        delay = self._anchor_wall + (t - self._anchor_t) / self.speed - time.monotonic()
+        anchor_t, anchor_wall = self._anchor_pair
+        delay = anchor_wall + (t - anchor_t) / self.speed - time.monotonic()
         if delay > 0:
             # Between two servo steps: the world is consistent, so holders run now
             # instead of waiting for the next step.

@@ -24,9 +24,12 @@ newest kept); the servo loop, the poses and the F/T samples are not.
 
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from usacq.sim.image_source import SimImageSource
 from usacq.sim.netft_peer import NetFTPeer, WrenchFeed
@@ -87,6 +90,10 @@ class SimServer:
         Processes rendering the images.
     render_nice : int
         Niceness added to those processes (0: the same priority as the servo loop).
+    stream_delay : float, s
+        The poses (with the replies after them) and the F/T records go out this long
+        after the robot time they belong to, each at its own instant: a servo step
+        made up to this much late does not show on the wire (0: sent as made).
     """
 
     def __init__(
@@ -101,14 +108,22 @@ class SimServer:
         clearance: float = 0.03,
         *,
         render_workers: int = 1,
-        render_nice: int = 5,
+        render_nice: int = 10,
+        stream_delay: float = 0.04,
     ) -> None:
         self.world = SimWorld.create(scene, probe, seed=seed, clearance=clearance)
-        self.robot_peer = RobotPeer(self.world.robot, host, ports[0], realtime=True, speed=speed)
+        self.robot_peer = RobotPeer(
+            self.world.robot, host, ports[0], realtime=True, speed=speed, stream_delay=stream_delay
+        )
+        self.stream_delay = float(stream_delay)
         self.images = SimImageSource(self.world, frame_rate=frame_rate, seed=seed, lazy=True)
-        self.render_pool = RenderPool(self.images.spec(), render_workers, nice=render_nice)
+        self.render_pool = RenderPool(
+            self.images.spec(), render_workers, nice=render_nice, ground_truth=False
+        )
         self.pooled_images = PooledImageSource(self.images, self.render_pool)
         sensor = self.world.sensor.config
+        # samples per robot second (the sensor clock's rate error included)
+        self._ft_rate = sensor.rate * (1.0 + self.world.sensor.effects.ft_rate_error)
         self.ft_feed = WrenchFeed(rate=sensor.rate)
         self.netft_peer = NetFTPeer(
             self.ft_feed,
@@ -123,10 +138,17 @@ class SimServer:
         self.host = host
         self._pump_period = min(0.01, 0.2 / frame_rate)
         self._stopped = threading.Event()
+        self._switch_interval: float | None = None
 
     def _after_step(self, t: float) -> None:
         """Simulation thread, between two servo steps: hand over what the step made."""
-        self.ft_feed.push(self.world.sensor.drain())
+        batch = self.world.sensor.drain()
+        if len(batch):
+            # Each record goes out at its acquisition instant (on the sample grid: the
+            # stamps' jitter is the sensor clock's, not the box's output timing).
+            t_acq = self.world.sensor.sensor_to_robot_time(batch.times)
+            t_acq = np.round(t_acq * self._ft_rate) / self._ft_rate
+            self.ft_feed.push(batch, self.robot_peer.wall_time(t_acq) + self.stream_delay)
         self.pooled_images.request(t)
 
     @property
@@ -140,7 +162,13 @@ class SimServer:
         )
 
     def start(self) -> SimServer:
-        """Start the render workers (blocks until they are ready), then the peers."""
+        """Start the render workers (blocks until they are ready), then the peers.
+
+        While served, the interpreter hands the lock between threads every 1 ms
+        (instead of 5 ms), so a sender waiting for its instant waits at most that.
+        """
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 0.001))
         self.pooled_images.start()
         self.robot_peer.start()
         self.netft_peer.start()
@@ -158,6 +186,9 @@ class SimServer:
             peer.close()
         self.pooled_images.close()
         self.ft_feed.close()
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
 
     def __enter__(self) -> SimServer:
         return self.start()
