@@ -25,6 +25,27 @@ def test_sweep_force_control_defaults_to_tracking():
     assert cfg.sweep.normal_tracking
 
 
+def test_live_and_mounting_sections():
+    # [live] was documented and rejected as an unknown section
+    cfg = parse_config(
+        {
+            "live": {"slicer_port": 18944},
+            "mounting": {"sensor2tcp_mm": [0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 1, -150, 0, 0, 0, 1]},
+            "probe": {"model": "convex"},
+        }
+    )
+    assert cfg.live_port == 18944
+    rig = cfg.rig()
+    assert rig.probe.kind == "convex"
+    assert rig.sensor2tcp[2, 3] == pytest.approx(-0.150)
+    # without [mounting], the nominal set-up of the probe
+    assert parse_config({}).rig().transform("sensor", "tcp")[2, 3] == pytest.approx(-0.200)
+    with pytest.raises(ConfigError, match=r"mounting.tcp2flange_mm: expected 16 numbers"):
+        parse_config({"mounting": {"tcp2flange_mm": [1, 2, 3]}})
+    with pytest.raises(ConfigError, match=r"mounting.sensor2tcp_mm"):
+        parse_config({"mounting": {"sensor2tcp_mm": [2, 0, 0, 0] * 3 + [0, 0, 0, 1]}})
+
+
 def test_plugins_section():
     cfg = parse_config(
         {

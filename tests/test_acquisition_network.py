@@ -114,3 +114,39 @@ def test_aligned_sweep_over_the_network(served):
     kinds = [r.command.kind for r in outcome.log.rotations]
     assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
     assert result.frames >= 5
+
+
+def test_network_session_takes_the_configured_mounting_and_calibration_file(served, tmp_path):
+    # A real rig's mounting comes from [mounting], never from the simulator's constants;
+    # the Net F/T calibration from a file when one is configured.
+    _, path = served
+    xml = tmp_path / "netftapi2.xml"
+    xml.write_text(
+        "<netft><cfgcpf>1000000</cfgcpf><cfgcpt>1000000</cfgcpt>"
+        "<scfgfu>N</scfgfu><scfgtu>Nm</scfgtu></netft>"
+    )
+    lab = path.read_text().replace(
+        "[force_sensor]", f'[force_sensor]\ncalibration_file = "{xml}"'
+    )
+    lab += (
+        "\n[mounting]\n"
+        "sensor2tcp_mm = [0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 1, -150, 0, 0, 0, 1]\n"
+        "tcp2flange_mm = [0, -1, 0, 0, 1, 0, 0, 0, 0, 0, 1, 190, 0, 0, 0, 1]\n"
+    )
+    path.write_text(lab)
+    with Session.from_config(path) as s:
+        assert s.rig.sensor2tcp[2, 3] == pytest.approx(-0.150)
+        assert s.rig.transform("sensor", "flange")[2, 3] == pytest.approx(0.040)
+        assert s.sensor.calibration.counts_per_force == 1e6
+
+
+def test_missing_calibration_file_is_a_one_line_config_error(served, tmp_path):
+    from usacq.acquisition import ConfigError
+
+    _, path = served
+    lab = path.read_text().replace(
+        "[force_sensor]", f'[force_sensor]\ncalibration_file = "{tmp_path / "none.xml"}"'
+    )
+    path.write_text(lab)
+    with pytest.raises(ConfigError, match=r"force_sensor.calibration_file: cannot read"):
+        Session.from_config(path)

@@ -777,30 +777,11 @@ def _free_air_calibration(region: str, probe: str, seed: int) -> tuple[Any, tupl
 
 
 def _alignment_plugin(free_air: tuple[Any, ...] = ()) -> Any:
-    """normal_align, accepting ``protocol = "precise"`` even where the plugin predates it,
-    and keeping the free-air records of a calibration done elsewhere in its logs."""
+    """normal_align, keeping the free-air records of a calibration done elsewhere in its
+    logs."""
     from normal_align.plugin import NormalAlignPlugin
 
-    class _Plugin(NormalAlignPlugin):
-        def __init__(self) -> None:
-            super().__init__()
-            if free_air and hasattr(self, "_free_air"):
-                self._free_air = tuple(free_air)
-
-        @staticmethod
-        def protocol_from_settings(settings: dict[str, Any]) -> Any:
-            s = dict(settings)
-            if s.get("protocol") != "precise":
-                return NormalAlignPlugin.protocol_from_settings(s)
-            try:
-                return NormalAlignPlugin.protocol_from_settings(s)
-            except ValueError:
-                # "precise" = "fast" + the refinement pass (AlignmentProtocol.precise)
-                s["protocol"] = "fast"
-                proto = NormalAlignPlugin.protocol_from_settings(s)
-                return dataclasses.replace(proto, refine=True)
-
-    return _Plugin()
+    return NormalAlignPlugin(free_air_records=free_air)
 
 
 def _check_study(p: dict[str, Any]) -> None:
@@ -952,7 +933,6 @@ def _record_tilt(
         "protocol": p["protocol"],
         "tilt_deg": p["tilt_sign"] * tilt,
         "tilt_axis": p["tilt_axis"],
-        "force": float(p["force_n"]),
     }
     cfg = SessionConfig(
         output_dir=str(work),

@@ -2,9 +2,12 @@
 
 One frozen :class:`Rig` record describes the physical set-up a session works with, built
 from the configuration (``[probe]``, ``[mounting]``, ``[image_calibration]``, the clock
-offsets and ``[sweep] force_n``) and handed to the alignment, the sweeps and the
-recording, on hardware and on the simulator alike.  Its named transforms live in one
-place, a :class:`pytransform3d.transform_manager.TransformManager` over the frames
+offsets, the Net F/T calibration file) and handed to the alignment, the sweeps and the
+recording, on hardware and on the simulator alike.  The contact force setpoint has one
+source, the sweep's (``[sweep] force_n``, :class:`usacq.acquisition.SweepConfig`), which
+the alignment uses too, and one range check, :func:`check_force_setpoint`.  Its named
+transforms live in one place, a
+:class:`pytransform3d.transform_manager.TransformManager` over the frames
 ``sensor``, ``tcp``, ``flange`` and ``image`` (:meth:`Rig.transform` chains them):
 
 >>> rig = Rig.nominal("linear")
@@ -179,8 +182,6 @@ class Rig:
         ``robot_time = sensor_time + sensor_clock_offset``.
     image_temporal_calibration : float, s
         ``robot_time = image_time + image_temporal_calibration``.
-    force_setpoint : float, N
-        The contact force of the alignment and of the sweep (one source).
     netft_calibration_file : str or None
         A ``netftapi2.xml`` to read the Net F/T calibration from instead of the sensor.
     """
@@ -191,7 +192,6 @@ class Rig:
     image2probe: NDArray[np.float64] | None = None
     sensor_clock_offset: float = 0.0
     image_temporal_calibration: float = 0.0
-    force_setpoint: float = 5.0
     netft_calibration_file: str | None = None
     _tm: TransformManager = field(init=False, repr=False)
 
@@ -207,9 +207,6 @@ class Rig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise RigError(f"{key}: expected a finite time in s, got {v!r}")
             object.__setattr__(self, key, float(v))
-        object.__setattr__(
-            self, "force_setpoint", check_force_setpoint(self.force_setpoint, "force_setpoint")
-        )
         tm = TransformManager(strict_check=True, check=True)
         tm.add_transform("sensor", "tcp", np.array(self.sensor2tcp))
         tm.add_transform("tcp", "flange", np.array(self.tcp2flange))

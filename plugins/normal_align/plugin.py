@@ -5,10 +5,14 @@ Settings (``[plugins.normal_align]`` in the session configuration)::
 
     method = "improved"       # or "paper", "reaction-force", "min-force"
     protocol = "precise"      # "precise" or "fast" (ours), "paper" (published), "default"
-    force = 5.0               # N
     tilt_deg = 0.0            # requested tilt theta_t from the normal
     tilt_axis = "x"           # "x": out of the image plane, "y": in it
     lift = 0.03               # m, lift for the free-air calibration when none is stored
+
+The contact force is the sweep's (``[sweep] force_n``): one setpoint for the alignment
+and the sweep, handed over as ``context.extras["force_setpoint"]``; a ``force`` setting
+here is refused with a pointer to it.  The probe, the mounting and the sensor's clock
+come from the session's rig (``context.extras["rig"]``, :class:`usacq.rig.Rig`).
 
 The free-air calibration is done once per session (lifting the probe off the
 tissue along ``-z_tcp``) and reused; the session may also provide one in
@@ -29,7 +33,7 @@ from usacq.io.alignment_log import write_alignment_log
 
 __all__ = ["NormalAlignPlugin"]
 
-_SETTINGS = {"method", "protocol", "force", "tilt_deg", "tilt_axis", "lift", "max_repeats"}
+_SETTINGS = {"method", "protocol", "tilt_deg", "tilt_axis", "lift", "max_repeats"}
 
 
 class NormalAlignPlugin:
@@ -37,13 +41,24 @@ class NormalAlignPlugin:
 
     name = "normal_align"
 
-    def __init__(self) -> None:
+    def __init__(self, free_air_records: tuple[Any, ...] = ()) -> None:
+        """``free_air_records``: the rotations of a free-air calibration done elsewhere
+        (given with ``context.extras["normal_align.calibration"]``), kept in the logs."""
         self._calibration: Any = None
-        self._free_air: tuple[Any, ...] = ()
+        self._free_air: tuple[Any, ...] = tuple(free_air_records)
         self.alignments = 0
 
     @staticmethod
-    def protocol_from_settings(settings: dict[str, Any]) -> AlignmentProtocol:
+    def protocol_from_settings(
+        settings: dict[str, Any], force: float | None = None
+    ) -> AlignmentProtocol:
+        """The protocol the settings describe, holding ``force`` N (default the
+        protocol's own); raises ValueError naming a bad setting."""
+        if "force" in settings:
+            raise ValueError(
+                "plugins.normal_align.force: the contact force has one source, the sweep's "
+                "([sweep] force_n), used by the alignment too"
+            )
         unknown = set(settings) - _SETTINGS
         if unknown:
             raise ValueError(
@@ -64,8 +79,8 @@ class NormalAlignPlugin:
         changes: dict[str, Any] = {}
         if "method" in settings:
             changes["method"] = str(settings["method"])
-        if "force" in settings:
-            changes["force"] = float(settings["force"])
+        if force is not None:
+            changes["force"] = float(force)
         if "tilt_deg" in settings:
             changes["tilt"] = math.radians(float(settings["tilt_deg"]))
         if "tilt_axis" in settings:
@@ -76,10 +91,11 @@ class NormalAlignPlugin:
 
     def before_sweep(self, context: Any) -> None:
         settings = dict(context.settings.get(self.name, {}))
-        proto = self.protocol_from_settings(settings)
         ex = context.extras
-        probe, s2t, t2f = ex["probe"], ex["sensor2tcp"], ex["tcp2flange"]
-        offset = float(ex.get("sensor_clock_offset", 0.0))
+        proto = self.protocol_from_settings(settings, ex.get("force_setpoint"))
+        rig = ex["rig"]
+        probe, s2t, t2f = rig.probe, rig.sensor2tcp, rig.tcp2flange
+        offset = rig.sensor_clock_offset
         robot, sensor = context.robot, context.sensor
         if "normal_align.calibration" in ex:
             self._calibration = ex["normal_align.calibration"]
@@ -90,7 +106,7 @@ class NormalAlignPlugin:
             self._calibration, self._free_air = calibrate_in_free_air(
                 robot,
                 sensor,
-                ex["probe"],
+                probe,
                 s2t,
                 t2f,
                 offset,

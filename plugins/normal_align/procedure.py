@@ -41,7 +41,7 @@ from normal_align.result import NormalEstimate, RotationEstimate
 from usacq.devices.base import ForceSensor, PoseBatch, Robot, WrenchBatch
 from usacq.geometry import angle_between
 from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
-from usacq.rig import ProbeGeometry
+from usacq.rig import ProbeGeometry, check_force_setpoint
 
 __all__ = [
     "AlignmentOutcome",
@@ -138,8 +138,7 @@ class AlignmentProtocol:
             raise ValueError(
                 f"angular_velocity: expected 0 < w <= 0.5 rad/s, got {self.angular_velocity}"
             )
-        if not 0 < self.force <= 20:
-            raise ValueError(f"force: expected 0 < F <= 20 N, got {self.force}")
+        check_force_setpoint(self.force, "force")
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
         if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:

@@ -10,6 +10,7 @@ from normal_align.plugin import NormalAlignPlugin
 from normal_align.procedure import AlignmentProtocol, align, calibrate_in_free_air
 from usacq.cli import main
 from usacq.plugins import PluginHost, SweepContext
+from usacq.rig import Rig
 from usacq.sim.effects import SimEffects
 from usacq.sim.trials import TrialSpec, run_trial
 from usacq.sim.world import SimWorld
@@ -149,9 +150,8 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
         settings={"normal_align": {"protocol": "fast", "lift": 0.03}},
         output_dir=str(tmp_path),
         extras={
-            "probe": world.probe,
-            "sensor2tcp": world.sensor2tcp,
-            "tcp2flange": world.tcp2flange,
+            "rig": Rig(world.probe, world.sensor2tcp, world.tcp2flange),
+            "force_setpoint": 4.0,
             "true_normal_base": world.true_normal_base(),
         },
     )
@@ -159,6 +159,11 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
     res = ctx.results["normal_align"]
     assert res["outcome"].estimate.error < 2 * DEG
     assert (tmp_path / "alignment_001.h5").is_file()
+    # the sweep's setpoint is the alignment's: one source
+    contact = [r for r in res["outcome"].log.rotations if r.command.kind != "free_air"]
+    assert contact and all(r.command.force_setpoint == 4.0 for r in contact)
+    with pytest.raises(ValueError, match=r"force: the contact force has one source.*force_n"):
+        NormalAlignPlugin.protocol_from_settings({"force": 5.0})
     with pytest.raises(ValueError, match="unknown setting"):
         NormalAlignPlugin.protocol_from_settings({"speed": 1})
     assert NormalAlignPlugin.protocol_from_settings({"protocol": "precise"}).refine

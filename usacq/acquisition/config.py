@@ -17,6 +17,7 @@ Example (``docs/acquisition.md`` has the full reference)::
     backend = "sim"                   # "sim" or "netft"
     host = "192.168.1.1"
     clock_offset_s = 0.0              # robot_time = sensor_time + offset
+    calibration_file = ""             # a netftapi2.xml to use instead of the sensor's own
 
     [image_source]
     backend = "sim"                   # "sim" or "igtl" (PLUS server, ultrasound machine)
@@ -25,6 +26,11 @@ Example (``docs/acquisition.md`` has the full reference)::
     device = "Image_Probe"
     frame_rate_hz = 20.0
     temporal_calibration_s = 0.0      # robot_time = image_time + offset
+
+    [mounting]                        # sensor and TCP (usacq identify-mounting); default:
+    # the paper's set-up, 4x4 row by row, translation in mm
+    sensor2tcp_mm = [0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 1, -200, 0, 0, 0, 1]
+    tcp2flange_mm = [0, -1, 0, 0, 1, 0, 0, 0, 0, 0, 1, 235, 0, 0, 0, 1]
 
     [image_calibration]               # when the source sends images without a probe pose
     image2probe_mm = [1, 0, 0, -19, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]   # 4x4 row by row
@@ -70,6 +76,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from usacq.geometry import as_transform
+from usacq.rig import (
+    FORCE_SETPOINT_MAX,
+    ProbeGeometry,
+    Rig,
+    RigError,
+    check_force_setpoint,
+    nominal_mounting,
+)
 
 __all__ = [
     "FORCE_CONTROLS",
@@ -103,6 +117,8 @@ _SECTIONS = {
     "force_sensor",
     "image_source",
     "image_calibration",
+    "mounting",
+    "live",
     "sim",
     "sweep",
     "plugins",
@@ -162,6 +178,26 @@ class _Table:
             raise ConfigError(f"{self.where}.{key}: expected true or false, got {v!r}")
         return v
 
+    def transform_mm(self, key: str) -> NDArray[np.float64] | None:
+        """A rigid 4x4 transform given as 16 numbers row by row, translation in mm, in
+        m; ``None`` when the key is absent."""
+        raw = self._get(key, None)
+        if raw is None:
+            return None
+        arr = np.asarray(raw, dtype=object)
+        if arr.shape != (16,) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in arr
+        ):
+            raise ConfigError(
+                f"{self.where}.{key}: expected 16 numbers (4x4 row by row, mm), got {raw!r}"
+            )
+        mat = np.asarray(raw, dtype=np.float64).reshape(4, 4)
+        mat[:3, 3] /= 1000.0
+        try:
+            return as_transform(mat, f"{self.where}.{key}")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
     def finish(self, extra_ok: tuple[str, ...] = ()) -> None:
         unknown = sorted(set(self.data) - self.used - set(extra_ok))
         if unknown:
@@ -182,6 +218,7 @@ class ForceSensorConfig:
     port: int = 49152
     http_port: int = 80
     clock_offset: float = 0.0
+    calibration_file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -241,13 +278,16 @@ class SweepConfig:
         checks = (
             ("length", self.length, 0.0, 0.3, "m"),
             ("speed", self.speed, 0.0, 0.05, "m/s"),
-            ("force", self.force, 0.0, 20.0, "N"),
         )
         for name, v, lo, hi, unit in checks:
             if not (isinstance(v, int | float) and math.isfinite(v) and lo < v <= hi):
                 raise ValueError(
                     f"SweepConfig.{name}: expected {lo} < {name} <= {hi} {unit}, got {v!r}"
                 )
+        try:
+            check_force_setpoint(self.force, "SweepConfig.force")
+        except RigError as exc:
+            raise ValueError(str(exc)) from None
         if self.direction not in ("x", "y"):
             raise ValueError(f"SweepConfig.direction: expected 'x' or 'y', got {self.direction!r}")
         if self.force_control not in FORCE_CONTROLS:
@@ -284,6 +324,32 @@ class SessionConfig:
     image_calibration: NDArray[np.float64] | None = None
     live_port: int = 0
     source: str = "<defaults>"
+    sensor2tcp: NDArray[np.float64] | None = None
+    tcp2flange: NDArray[np.float64] | None = None
+
+    def rig(self, clock_offset: float | None = None) -> Rig:
+        """The rig this configuration describes (``usacq.rig``): the probe, the
+        ``[mounting]`` (default the nominal one), the image calibration and the clocks.
+
+        Raises
+        ------
+        ConfigError
+            For a mounting that is not a rigid transform, naming the file.
+        """
+        probe = ProbeGeometry.by_name(self.probe)
+        s2t, t2f = nominal_mounting(probe)
+        try:
+            return Rig(
+                probe,
+                self.sensor2tcp if self.sensor2tcp is not None else s2t,
+                self.tcp2flange if self.tcp2flange is not None else t2f,
+                self.image_calibration,
+                self.force_sensor.clock_offset if clock_offset is None else clock_offset,
+                self.image_source.temporal_calibration,
+                self.force_sensor.calibration_file,
+            )
+        except RigError as exc:
+            raise ConfigError(f"{self.source}: {exc}") from None
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfig:
@@ -315,6 +381,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         f.integer("port", 49152, 1, 65535),
         f.integer("http_port", 80, 1, 65535),
         f.number("clock_offset_s", 0.0),
+        f.string("calibration_file", "") or None,
     )
     f.finish()
     i = table("image_source")
@@ -340,7 +407,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         sweep = SweepConfig(
             w.number("length_mm", 50.0, 0.0, 300.0, strict_lo=True) / 1000.0,
             w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
-            w.number("force_n", 5.0, 0.0, 20.0, strict_lo=True),
+            w.number("force_n", 5.0, 0.0, FORCE_SETPOINT_MAX, strict_lo=True),
             w.string("direction", "y", ("x", "y")),
             w.string("force_control", "tracking", FORCE_CONTROLS),
             w.boolean("normal_tracking", False),
@@ -350,24 +417,12 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         raise ConfigError(f"{source}: sweep: {exc}") from None
     w.finish()
     c = table("image_calibration")
-    calibration = None
-    raw = c._get("image2probe_mm", None)
-    if raw is not None:
-        arr = np.asarray(raw, dtype=object)
-        if arr.shape != (16,) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in arr
-        ):
-            raise ConfigError(
-                f"{source}: image_calibration.image2probe_mm: expected 16 numbers (4x4 row by "
-                f"row, mm), got {raw!r}"
-            )
-        mat = np.asarray(raw, dtype=np.float64).reshape(4, 4)
-        mat[:3, 3] /= 1000.0
-        try:
-            calibration = as_transform(mat, "image_calibration.image2probe_mm")
-        except ValueError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+    calibration = c.transform_mm("image2probe_mm")
     c.finish()
+    mt = table("mounting")
+    sensor2tcp = mt.transform_mm("sensor2tcp_mm")
+    tcp2flange = mt.transform_mm("tcp2flange_mm")
+    mt.finish()
     lv = table("live")
     live_port = lv.integer("slicer_port", 0, 0, 65535)
     lv.finish()
@@ -399,6 +454,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         image_calibration=calibration,
         live_port=live_port,
         source=source,
+        sensor2tcp=sensor2tcp,
+        tcp2flange=tcp2flange,
     )
 
 

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from usacq.acquisition.config import SessionConfig, SweepConfig, load_config
+from usacq.acquisition.config import ConfigError, SessionConfig, SweepConfig, load_config
 from usacq.devices.base import (
     DeviceError,
     ForceSensor,
@@ -55,7 +55,7 @@ from usacq.devices.base import (
 from usacq.geometry import PoseTrajectory, invert_transform
 from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
-from usacq.rig import ProbeGeometry
+from usacq.rig import ProbeGeometry, Rig
 
 __all__ = ["Session", "SweepResult"]
 
@@ -96,8 +96,8 @@ class Session:
     ----------
     robot, sensor, images
         Device objects (see ``usacq.devices``).
-    probe : ProbeGeometry
-    sensor2tcp, tcp2flange : (4, 4) float
+    rig : usacq.rig.Rig
+        Probe, sensor mounting, TCP, image calibration and clocks.
     config : SessionConfig
     plugins : PluginHost, optional
         Default: discover the ``usacq.plugins`` entry points enabled in the config.
@@ -114,9 +114,7 @@ class Session:
         robot: Robot,
         sensor: ForceSensor,
         images: ImageSource,
-        probe: ProbeGeometry,
-        sensor2tcp: NDArray[np.float64],
-        tcp2flange: NDArray[np.float64],
+        rig: Rig,
         config: SessionConfig,
         plugins: PluginHost | None = None,
         extras: dict[str, Any] | None = None,
@@ -126,9 +124,7 @@ class Session:
         self.robot = robot
         self.sensor = sensor
         self.images = images
-        self.probe = probe
-        self.sensor2tcp = sensor2tcp
-        self.tcp2flange = tcp2flange
+        self.rig = rig
         self.config = config
         self.plugins = (
             plugins if plugins is not None else PluginHost(enabled=config.plugins_enabled)
@@ -144,6 +140,11 @@ class Session:
 
             self.live = SlicerLink(config.live_port).start()
             self._closers.append(self.live.close)
+
+    @property
+    def probe(self) -> ProbeGeometry:
+        """The rig's probe."""
+        return self.rig.probe
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -182,14 +183,21 @@ class Session:
             "source": f"sim:{scene} probe={probe} seed={seed}",
             "world": world,
         }
+        cfg = _replace(cfg, probe=probe)
+        rig = Rig(
+            world.probe,
+            world.sensor2tcp,
+            world.tcp2flange,
+            cfg.image_calibration,
+            cfg.force_sensor.clock_offset,
+            cfg.image_source.temporal_calibration,
+        )
         return cls(
             world.robot,
             world.sensor,
             images,
-            world.probe,
-            world.sensor2tcp,
-            world.tcp2flange,
-            _replace(cfg, probe=probe),
+            rig,
+            cfg,
             plugins,
             extras,
             in_process=True,
@@ -213,14 +221,29 @@ class Session:
     def _networked(cls, cfg: SessionConfig, plugins: PluginHost | None) -> Session:
         from usacq.devices.igtl_images import IGTLImageSource
         from usacq.devices.igtl_robot import IGTLRobot
-        from usacq.devices.netft import NetFTSensor
-        from usacq.sim.world import mounting
+        from usacq.devices.netft import NetFTSensor, parse_netftapi2
 
-        probe = ProbeGeometry.by_name(cfg.probe)
-        s2t, t2f = mounting(probe)
+        rig = cfg.rig()  # the configured mounting, never the simulator's constants
+        calibration = None
+        if rig.netft_calibration_file:
+            path = Path(rig.netft_calibration_file)
+            try:
+                calibration = parse_netftapi2(path.read_bytes())
+            except OSError as exc:
+                raise ConfigError(
+                    f"{cfg.source}: force_sensor.calibration_file: cannot read {path} "
+                    f"({exc.strerror or exc})"
+                ) from None
+            except ValueError as exc:
+                raise ConfigError(
+                    f"{cfg.source}: force_sensor.calibration_file {path}: {exc}"
+                ) from None
         robot = IGTLRobot(cfg.robot.host, cfg.robot.port)
         sensor = NetFTSensor(
-            cfg.force_sensor.host, cfg.force_sensor.port, http_port=cfg.force_sensor.http_port
+            cfg.force_sensor.host,
+            cfg.force_sensor.port,
+            http_port=cfg.force_sensor.http_port,
+            calibration=calibration,
         )
         images = IGTLImageSource(
             cfg.image_source.host, cfg.image_source.port, device=cfg.image_source.device
@@ -245,13 +268,12 @@ class Session:
                 offsets.append(robot.now() - time.monotonic())
             force = replace(cfg.force_sensor, clock_offset=float(np.median(offsets)))
             cfg = replace(cfg, force_sensor=force)
+            rig = replace(rig, sensor_clock_offset=cfg.force_sensor.clock_offset)
         return cls(
             robot,
             sensor,
             images,
-            probe,
-            s2t,
-            t2f,
+            rig,
             cfg,
             plugins,
             {"source": "network"},
@@ -301,10 +323,8 @@ class Session:
             settings=self.config.plugin_settings,
             output_dir=str(out_dir),
             extras={
-                "probe": self.probe,
-                "sensor2tcp": self.sensor2tcp,
-                "tcp2flange": self.tcp2flange,
-                "sensor_clock_offset": self.config.force_sensor.clock_offset,
+                "rig": self.rig,
+                "force_setpoint": plan.force,  # one setpoint for the alignment and the sweep
                 "progress": say,
                 **self.extras,
             },
@@ -346,7 +366,7 @@ class Session:
             f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N ({control})"
         )
         t0 = robot.now()
-        recorder = _Recorder(path, self.config, self.probe, plan, self.plugins, ctx, self.live)
+        recorder = _Recorder(path, self.rig, plan, self.plugins, ctx, self.live)
         try:
             if self.in_process:
                 try:
@@ -394,16 +414,15 @@ class _Recorder:
     def __init__(
         self,
         path: Path,
-        cfg: SessionConfig,
-        probe: ProbeGeometry,
+        rig: Rig,
         plan: SweepConfig,
         plugins: PluginHost,
         ctx: SweepContext,
         live: Any = None,
     ) -> None:
+        self.rig = rig
         self.live = live
         self.path = path
-        self.cfg = cfg
         self.plan = plan
         self.plugins = plugins
         self.ctx = ctx
@@ -442,7 +461,7 @@ class _Recorder:
         self.wrenches = [w] if w is not None else []
         keep: list[ImageFrame] = []
         for frame in self.pending:
-            t = frame.timestamp + self.cfg.image_source.temporal_calibration
+            t = frame.timestamp + self.rig.image_temporal_calibration
             if t > p.times[-1]:
                 if final:
                     self.skipped += 1
@@ -461,7 +480,7 @@ class _Recorder:
         tcp2base = traj.interpolate([t])[0]
         fields: dict[str, Any] = {"ForceSetpoint": [self.plan.force]}
         if w is not None and len(w) >= 2:
-            ts = w.times + self.cfg.force_sensor.clock_offset
+            ts = w.times + self.rig.sensor_clock_offset
             fields["SensorWrench"] = [float(np.interp(t, ts, w.wrench[:, k])) for k in range(6)]
         if frame.image2probe is not None:
             image2probe = frame.image2probe
@@ -469,8 +488,8 @@ class _Recorder:
             # The source placed the image in Reference (= the robot base here): the
             # calibration at this frame is the probe pose undone.
             image2probe = invert_transform(tcp2base) @ np.asarray(frame.extras["image2reference"])
-        elif self.cfg.image_calibration is not None:
-            image2probe = self.cfg.image_calibration
+        elif self.rig.image2probe is not None:
+            image2probe = self.rig.image2probe
         else:
             raise DeviceError(
                 f"frame {frame.frame_number} from {frame.device!r} carries no image pose and "
