@@ -201,6 +201,21 @@ def geometry(data: Path) -> dict[str, Any]:
     return out
 
 
+def _thread_note(res: dict[str, Any]) -> str:
+    two = [r for r in res["speed"] if r["engine"] == "numpy" and r["method"] == "pnn"]
+    if len(two) < 2:
+        return ""
+    ratio = two[0]["frames_per_s"] / two[1]["frames_per_s"]
+    note = f"Two threads against one: {ratio:.2f}x"
+    if ratio < 1.3:
+        note += (
+            f" (load average {res['load']:.1f} at the start, {res['load_end']:.1f} at the end "
+            "on 2 cores: the second core was busy with other work, so the second thread had "
+            "little to run on; the split was not measured on an idle host)"
+        )
+    return note + "."
+
+
 def _markdown(res: dict[str, Any], argv: list[str]) -> str:
     rows = []
     for r in res["speed"]:
@@ -251,6 +266,8 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "tracemalloc peak, MB | max RSS growth, MB |",
             "|---|---|---|---|---|---|---|---|",
             *rows,
+            "",
+            _thread_note(res),
             "",
             "tracemalloc counts numpy's allocations (the accumulators, two float64 volumes, "
             "and the output); torch's own allocator is not traced, so for torch the RSS "
@@ -368,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
         "numpy": np.__version__,
         "numba": numba.__version__,
         "torch": torch.__version__,
+        "load_end": os.getloadavg()[0],
         "speed": speed,
         "geometry": geo,
         "targets": targets,

@@ -34,13 +34,15 @@ def test_live_volume_equals_offline_compounding() -> None:
 def test_session_link_sends_the_volume_to_slicer() -> None:
     seq = ph.sweep(lambda p: 100.0 + 0 * p[..., 0], n=6)
     with ExitStack() as stack:
-        link = stack.enter_context(SlicerLink(port=0))
+        link = stack.enter_context(SlicerLink(port=0, queue_size=32))  # never drops here
         client = stack.enter_context(Client(HOST, link.port))
         assert client.wait_connected(5.0) and link.wait_for_clients(1, 5.0)
         vol = LiveVolume(spacing=5e-4, extent=0.01, every=3)
         link.attach_volume(vol)
         for f in seq.frames:
             link.send_frame(f.image, ph.SPACING, f.transforms["ProbeToReference"] @ ph.IMAGE2PROBE)
+        assert link.flush(10.0)
+        assert link.stats().dropped == 0
         got = []
         while len(got) < 8:  # 6 frames + 2 volumes
             msg = client.receive(5.0)
