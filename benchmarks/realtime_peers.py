@@ -64,6 +64,13 @@ RDT_STOP = 0x0000
 # OpenIGTLink header: version, type, device, timestamp, body size, crc.
 IGTL_HEADER = struct.Struct(">H12s20sQQQ")
 
+# Kernel receive stamps (Linux): when each datagram reached the socket, whenever the
+# client got to run; their gaps are the stream as sent, without the client's own delays.
+# SO_TIMESTAMPNS (= SCM_TIMESTAMPNS) is 35 on Linux; Python 3.11 does not name it.
+SCM_TIMESTAMPNS: int | None = getattr(
+    socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None
+)
+
 HOG = "import time, sys\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
@@ -80,6 +87,8 @@ def strict_rdt_client(
     def connect() -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        if SCM_TIMESTAMPNS is not None:
+            s.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)
         s.connect((host, port))
         s.settimeout(timeout)
         s.send(RDT_REQUEST.pack(RDT_HEADER, RDT_START, 0))
@@ -87,6 +96,7 @@ def strict_rdt_client(
 
     sock = connect()
     arrivals: list[float] = []
+    stamps: list[float] = []  # kernel receive time of each record's datagram (realtime clock)
     reconnects = 0
     reconnect_times: list[float] = []
     lost = 0
@@ -97,7 +107,7 @@ def strict_rdt_client(
         if now >= end:
             break
         try:
-            data = sock.recv(4096)
+            data, anc, _, _ = sock.recvmsg(4096, socket.CMSG_SPACE(16))
         except (TimeoutError, ConnectionRefusedError, OSError):
             t = time.monotonic()
             if start <= t <= end:
@@ -112,6 +122,11 @@ def strict_rdt_client(
             last_seq = None
             continue
         t = time.monotonic()
+        stamp = float("nan")
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = struct.unpack("qq", raw[:16])
+                stamp = sec + 1e-9 * nsec
         if len(data) == 0 or len(data) % RDT_RECORD.size:
             malformed += 1
             continue
@@ -119,6 +134,7 @@ def strict_rdt_client(
             seq = RDT_RECORD.unpack_from(data, k * RDT_RECORD.size)[0]
             if start <= t <= end:
                 arrivals.append(t)
+                stamps.append(stamp)
                 if last_seq is not None and seq != (last_seq + 1) % (1 << 32):
                     lost += (seq - last_seq - 1) % (1 << 32)
             last_seq = seq
@@ -130,6 +146,7 @@ def strict_rdt_client(
     out.send(
         {
             "arrivals": arrivals,
+            "stamps": stamps,
             "reconnects": reconnects,
             "reconnect_times": reconnect_times[:50],
             "lost": lost,
@@ -187,6 +204,19 @@ def _stream_stats(arrivals: list[float], window: float, nominal: float) -> dict[
         "gap_p50_ms": round(1e3 * float(np.median(gaps)), 2) if gaps.size else None,
         "gaps_over_25ms": int(np.count_nonzero(gaps > TARGET_GAP)),
         "gaps_over_100ms": int(np.count_nonzero(gaps > STRICT_TIMEOUT)),
+    }
+
+
+def _gap_stats(stamps: list[float]) -> dict[str, Any]:
+    """Longest and p99 gap (ms) of kernel receive stamps; None without stamps."""
+    t = np.asarray(stamps, dtype=np.float64)
+    t = t[np.isfinite(t)]
+    if t.size < 2:
+        return {"gap_max_ms": None, "gap_p99_ms": None}
+    gaps = np.diff(t)
+    return {
+        "gap_max_ms": round(1e3 * float(gaps.max()), 2),
+        "gap_p99_ms": round(1e3 * float(np.percentile(gaps, 99)), 2),
     }
 
 
@@ -309,6 +339,7 @@ def run_phase(seconds: float, hogs: int, scene: str, warmup: float) -> dict[str,
         "server_cpu_s": round(cpu1 - cpu0, 2),
         "ft": {
             **_stream_stats(ft["arrivals"], seconds, FT_NOMINAL),
+            "socket_gaps": _gap_stats(ft["stamps"]),
             "reconnects": ft["reconnects"],
             "reconnect_times_s": [round(v, 2) for v in ft["reconnect_times"]],
             "lost": ft["lost"],
@@ -377,6 +408,16 @@ def write_report(
 
     row("F/T longest gap, ms", "<= 25", lambda p: p["ft"]["gap_max_ms"])
     row("F/T gap p99, ms", "", lambda p: p["ft"]["gap_p99_ms"])
+    row(
+        "F/T longest gap at the socket (kernel stamps), ms",
+        "",
+        lambda p: p["ft"].get("socket_gaps", {}).get("gap_max_ms"),
+    )
+    row(
+        "F/T gap p99 at the socket, ms",
+        "",
+        lambda p: p["ft"].get("socket_gaps", {}).get("gap_p99_ms"),
+    )
     row("F/T gaps > 25 ms", "0", lambda p: p["ft"]["gaps_over_25ms"])
     row("F/T mean rate, Hz", "83 +- 2 %", lambda p: p["ft"]["rate_hz"])
     row("F/T records lost (rdt_sequence)", "0", lambda p: p["ft"]["lost"])
