@@ -65,3 +65,79 @@ def test_hook_failure_names_plugin_and_hook(register_plugins):
         host.call("before_sweep", SweepContext(robot=None, sensor=None))
     with pytest.raises(ValueError, match="hook: expected one of"):
         host.call("during_sweep")
+
+
+def test_an_enabled_plugin_that_is_not_installed_is_an_error():
+    # a typo in [plugins] enabled recorded an unaligned sweep with exit 0
+    with pytest.raises(PluginError, match=r"'normal_allign' is enabled but not installed"):
+        PluginHost(enabled=["normal_allign"])
+
+
+def test_an_enabled_plugin_that_failed_to_load_is_an_error(register_plugins):
+    register_plugins({"broken": "raise ImportError('missing dependency foo')\n"})
+    with pytest.raises(PluginError, match=r"'broken' is enabled but failed to load.*foo"):
+        PluginHost(enabled=["broken"])
+
+
+def test_hooks_are_checked_against_the_specification(register_plugins):
+    register_plugins(
+        {
+            "typo": """
+            class Plugin:
+                name = "typo"
+                def before_sweeps(self, ctx):
+                    pass
+        """,
+            "arity": """
+            class Plugin:
+                name = "arity"
+                def on_frame(self, ctx):
+                    pass
+        """,
+        }
+    )
+    host = PluginHost()
+    errors = {e.name: e.error for e in host.errors}
+    assert "before_sweeps is not a hook" in errors["typo"]
+    assert "hook on_frame must accept (context, frame)" in errors["arity"]
+
+    class Direct:
+        name = "direct"
+
+        def after_sweep(self):
+            pass
+
+    with pytest.raises(PluginError, match="hook after_sweep must accept"):
+        PluginHost(plugins=[Direct()])
+
+
+def test_plugin_settings_are_validated_at_load():
+    from normal_align.plugin import NormalAlignPlugin
+
+    host = PluginHost(plugins=[NormalAlignPlugin()])
+    host.validate_settings({"normal_align": {"protocol": "fast", "tilt_deg": 5}})
+    for settings, match in [
+        ({"tilt_deg": "ten"}, r"plugins.normal_align.tilt_deg: expected a number"),
+        ({"protocl": "fast"}, r"unknown setting\(s\) \['protocl'\]"),
+        ({"protocol": "quick"}, r"protocol: expected one of"),
+        ({"tilt_axis": "z"}, r"tilt_axis: expected 'x' or 'y'"),
+        ({"force": 5}, r"the contact force has one source"),
+    ]:
+        with pytest.raises(PluginError, match=match):
+            host.validate_settings({"normal_align": settings}, "lab.toml")
+    with pytest.raises(PluginError, match=r"lab.toml: plugins.normal_alig: settings for a plugin"):
+        host.validate_settings({"normal_alig": {}}, "lab.toml")
+
+
+def test_session_from_config_names_plugin_and_device_mistakes(tmp_path, capsys):
+    from usacq.acquisition import ConfigError, Session
+    from usacq.cli import main
+
+    lab = tmp_path / "lab.toml"
+    lab.write_text('[sim]\nscene = "phantom_0"\n[plugins]\nenabled = ["normal_allign"]\n')
+    assert main(["sweep", "--config", str(lab), "--out", str(tmp_path / "rec")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'normal_allign' is enabled but not installed" in err and len(err.splitlines()) == 1
+    lab.write_text('[session]\noutput_dir = "rec"\n')  # no device at all: not the simulator
+    with pytest.raises(ConfigError, match=r"no \[robot\], \[force_sensor\], \[image_source\]"):
+        Session.from_config(lab)

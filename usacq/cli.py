@@ -247,6 +247,7 @@ def _sweep_option_error(exc: ValueError) -> str:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from usacq.acquisition import ConfigError, Session
     from usacq.acquisition.config import SweepConfig
+    from usacq.plugins import PluginError
 
     say = None if args.json else (lambda m: print(m, file=sys.stderr))
     try:
@@ -254,7 +255,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             session = Session.from_config(args.config)
         else:
             session = Session.simulated(args.sim, args.probe, args.seed, output_dir=args.out)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, PluginError, ValueError) as exc:
         print(f"usacq sweep: {exc}", file=sys.stderr)
         return EXIT_USAGE
     with session:

@@ -16,26 +16,90 @@ Hooks (all optional), called in discovery order:
 ``before_sweep(context)``   before the probe sweeps (normal_align aligns here)
 ``on_frame(context, frame)`` for every recorded frame
 ``after_sweep(context)``    when the sweep has ended, also after a failure
+``validate_settings(settings)`` when the configuration is loaded, before any motion:
+                            raise ``ValueError`` naming a bad ``[plugins.<name>]`` key
+
+The hook specification (:data:`HOOK_SPECS`, :class:`Plugin`) is checked when a plugin is
+registered: a hook that is not callable with its arguments, or a method that looks like a
+hook but is none of them (``before_sweeps``), is a load error.  An enabled plugin that is
+not installed, or that failed to load, is a :class:`PluginError` naming it; failures of
+plugins that are not enabled are logged as warnings.
 """
 
 from __future__ import annotations
 
+import inspect
+import logging
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Protocol, runtime_checkable
 
-__all__ = ["ENTRY_POINT_GROUP", "Plugin", "PluginError", "PluginHost", "SweepContext"]
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "HOOK_SPECS",
+    "Plugin",
+    "PluginError",
+    "PluginHost",
+    "SweepContext",
+    "check_plugin",
+]
+
+logger = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "usacq.plugins"
+#: Hook name -> the positional arguments it is called with (after ``self``).
+HOOK_SPECS: dict[str, tuple[str, ...]] = {
+    "before_sweep": ("context",),
+    "on_frame": ("context", "frame"),
+    "after_sweep": ("context",),
+    "validate_settings": ("settings",),
+}
 HOOKS = ("before_sweep", "on_frame", "after_sweep")
+_HOOK_LIKE = re.compile(r"^(before|after|on|validate)_")
 
 
 @runtime_checkable
 class Plugin(Protocol):
-    """What the host needs of a plugin: a name. Hooks are looked up by name."""
+    """What the host needs of a plugin: a name; the hooks of :data:`HOOK_SPECS` are
+    optional methods, checked by :func:`check_plugin` at registration."""
 
     name: str
+
+
+def check_plugin(plugin: Any) -> None:
+    """Check a plugin against the hook specification.
+
+    Raises
+    ------
+    TypeError
+        Naming the plugin and what is wrong: no string ``name``, a hook that is not
+        callable or does not take its arguments, an unknown hook-like method.
+    """
+    name = getattr(plugin, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError("plugin has no string attribute 'name'")
+    for attr in dir(plugin):
+        if attr.startswith("_"):
+            continue
+        if attr in HOOK_SPECS:
+            fn = getattr(plugin, attr)
+            if not callable(fn):
+                raise TypeError(f"plugin {name!r}: hook {attr} is not callable")
+            args = HOOK_SPECS[attr]
+            try:
+                inspect.signature(fn).bind(*args)
+            except TypeError:
+                raise TypeError(
+                    f"plugin {name!r}: hook {attr} must accept ({', '.join(args)})"
+                ) from None
+            except ValueError:  # no signature (a builtin): trust it
+                pass
+        elif _HOOK_LIKE.match(attr) and callable(getattr(plugin, attr, None)):
+            raise TypeError(
+                f"plugin {name!r}: {attr} is not a hook (hooks: {', '.join(HOOK_SPECS)})"
+            )
 
 
 @dataclass
@@ -92,11 +156,39 @@ class PluginHost:
         self, plugins: Iterable[Any] | None = None, enabled: Iterable[str] | None = None
     ) -> None:
         self.errors: list[PluginLoadError] = []
-        loaded = list(plugins) if plugins is not None else self._discover()
-        keep = set(enabled) if enabled is not None else None
+        if plugins is not None:
+            loaded = list(plugins)
+            for p in loaded:
+                try:
+                    check_plugin(p)
+                except TypeError as exc:
+                    raise PluginError(str(exc)) from None
+        else:
+            loaded = self._discover()
+        wanted = list(enabled) if enabled is not None else None
+        keep = set(wanted) if wanted is not None else None
         self.plugins: list[Any] = [
             p for p in loaded if keep is None or getattr(p, "name", None) in keep
         ]
+        if wanted is not None:
+            have = {p.name for p in self.plugins}
+            for want in wanted:
+                if want in have:
+                    continue
+                failed = [e for e in self.errors if e.name == want]
+                if failed:
+                    raise PluginError(
+                        f"plugin {want!r} is enabled but failed to load ({failed[0].value}): "
+                        f"{failed[0].error}"
+                    )
+                known = sorted({getattr(p, "name", "?") for p in loaded})
+                raise PluginError(
+                    f"plugin {want!r} is enabled but not installed (installed: "
+                    f"{', '.join(known) or 'none'}; entry-point group {ENTRY_POINT_GROUP!r})"
+                )
+        for e in self.errors:
+            if keep is None or e.name not in keep:
+                logger.warning("plugin %r (%s) not loaded: %s", e.name, e.value, e.error)
 
     def _discover(self) -> list[Any]:
         found: list[Any] = []
@@ -104,8 +196,7 @@ class PluginHost:
             try:
                 obj = ep.load()
                 plugin = obj() if callable(obj) else obj
-                if not isinstance(getattr(plugin, "name", None), str):
-                    raise TypeError("plugin has no string attribute 'name'")
+                check_plugin(plugin)
             except Exception as exc:  # noqa: BLE001 - a broken plugin must not stop start-up
                 self.errors.append(
                     PluginLoadError(ep.name, ep.value, f"{type(exc).__name__}: {exc}")
@@ -113,6 +204,32 @@ class PluginHost:
                 continue
             found.append(plugin)
         return found
+
+    def validate_settings(self, settings: dict[str, dict[str, Any]], source: str = "") -> None:
+        """Check each plugin's ``[plugins.<name>]`` table (hook ``validate_settings``).
+
+        Raises
+        ------
+        PluginError
+            Naming the source, the plugin and the setting; also for settings of a
+            plugin that is not enabled (a typo in its name).
+        """
+        where = f"{source}: " if source else ""
+        names = set(self.names)
+        for key in settings:
+            if key not in names:
+                raise PluginError(
+                    f"{where}plugins.{key}: settings for a plugin that is not enabled "
+                    f"(enabled: {', '.join(sorted(names)) or 'none'})"
+                )
+        for p in self.plugins:
+            fn = getattr(p, "validate_settings", None)
+            if fn is None:
+                continue
+            try:
+                fn(dict(settings.get(p.name, {})))
+            except (ValueError, TypeError) as exc:
+                raise PluginError(f"{where}{exc}") from None
 
     @property
     def names(self) -> list[str]:

@@ -89,6 +89,26 @@ class NormalAlignPlugin:
             changes["max_repeats"] = int(settings["max_repeats"])
         return makers[kind](**changes)
 
+    def validate_settings(self, settings: dict[str, Any]) -> None:
+        """Hook: check ``[plugins.normal_align]`` at load, before any motion."""
+        where = "plugins.normal_align"
+        for key, kind in (("tilt_deg", "number"), ("lift", "number"), ("max_repeats", "int")):
+            if key in settings:
+                v = settings[key]
+                ok = isinstance(v, int) if kind == "int" else isinstance(v, int | float)
+                if isinstance(v, bool) or not ok:
+                    raise ValueError(f"{where}.{key}: expected a {kind}, got {v!r}")
+        axis = settings.get("tilt_axis", "x")
+        if axis not in ("x", "y"):
+            raise ValueError(f"{where}.tilt_axis: expected 'x' or 'y', got {axis!r}")
+        if "lift" in settings and not 0 < settings["lift"] <= 0.1:
+            raise ValueError(f"{where}.lift: expected 0 < lift <= 0.1 m, got {settings['lift']!r}")
+        try:
+            self.protocol_from_settings(settings)
+        except ValueError as exc:
+            text = str(exc)
+            raise ValueError(text if text.startswith(where) else f"{where}: {text}") from None
+
     def before_sweep(self, context: Any) -> None:
         settings = dict(context.settings.get(self.name, {}))
         ex = context.extras

@@ -326,6 +326,7 @@ class SessionConfig:
     source: str = "<defaults>"
     sensor2tcp: NDArray[np.float64] | None = None
     tcp2flange: NDArray[np.float64] | None = None
+    sections: tuple[str, ...] = ()
 
     def rig(self, clock_offset: float | None = None) -> Rig:
         """The rig this configuration describes (``usacq.rig``): the probe, the
@@ -456,6 +457,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         source=source,
         sensor2tcp=sensor2tcp,
         tcp2flange=tcp2flange,
+        sections=tuple(sorted(data)),
     )
 
 

@@ -129,6 +129,8 @@ class Session:
         self.plugins = (
             plugins if plugins is not None else PluginHost(enabled=config.plugins_enabled)
         )
+        # at load, before any motion: a typo in a plugin setting is named here
+        self.plugins.validate_settings(config.plugin_settings, config.source)
         self.extras = dict(extras or {})
         self._closers = list(closers or [])
         self.in_process = in_process
@@ -207,6 +209,11 @@ class Session:
     def from_config(cls, path: str | Path, plugins: PluginHost | None = None) -> Session:
         """A session from a TOML file (``usacq.acquisition.config``)."""
         cfg = load_config(path)
+        if not {"robot", "force_sensor", "image_source", "sim"} & set(cfg.sections):
+            raise ConfigError(
+                f"{cfg.source}: no [robot], [force_sensor], [image_source] or [sim] section: "
+                "name the devices (docs/acquisition.md), or the simulator with [sim] scene = ..."
+            )
         backends = {cfg.robot.backend, cfg.force_sensor.backend, cfg.image_source.backend}
         if backends == {"sim"}:
             return cls.simulated(cfg.sim.scene, cfg.probe, cfg.sim.seed, cfg, plugins)
@@ -329,6 +336,7 @@ class Session:
                 **self.extras,
             },
         )
+        self.plugins.validate_settings(self.config.plugin_settings, self.config.source)
         try:
             self.plugins.call("before_sweep", ctx)
             return self._record(plan, path, ctx, say)
