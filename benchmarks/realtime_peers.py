@@ -252,8 +252,15 @@ def _children_cpu(pid: int) -> float:
     return total
 
 
-def run_phase(seconds: float, hogs: int, scene: str, warmup: float) -> dict[str, Any]:
-    """One phase: a fresh server, ``hogs`` CPU-bound processes, three clients."""
+def run_phase(
+    seconds: float, hogs: int, scene: str, warmup: float, hog_session: str = "same"
+) -> dict[str, Any]:
+    """One phase: a fresh server, ``hogs`` CPU-bound processes, three clients.
+
+    ``hog_session`` ``"same"`` runs the hogs in the server's session (on Linux with
+    autogroup scheduling, in its CPU group: the harder case), ``"own"`` in sessions
+    of their own, as work started from another terminal would be.
+    """
     server = subprocess.Popen(
         [
             sys.executable,
@@ -290,7 +297,10 @@ def run_phase(seconds: float, hogs: int, scene: str, warmup: float) -> dict[str,
         host = ports["host"]
         time.sleep(2.0)  # let the server settle (render workers loading the scene)
         hog_procs = [
-            subprocess.Popen([sys.executable, "-c", HOG, str(seconds + warmup + 5.0)])
+            subprocess.Popen(
+                [sys.executable, "-c", HOG, str(seconds + warmup + 5.0)],
+                start_new_session=hog_session == "own",
+            )
             for _ in range(hogs)
         ]
         start = time.monotonic() + warmup
@@ -333,6 +343,7 @@ def run_phase(seconds: float, hogs: int, scene: str, warmup: float) -> dict[str,
     images = results["images"]["arrivals"].get("IMAGE", [])
     out = {
         "hogs": hogs,
+        "hog_session": hog_session,
         "seconds": seconds,
         "loadavg_start": [round(v, 2) for v in load0],
         "loadavg_end": [round(v, 2) for v in load1],
@@ -374,10 +385,17 @@ def write_report(
     path: Path, result: dict[str, Any], command: str, before: dict[str, Any] | None = None
 ) -> None:
     phases = list(result["phases"])
-    labels = [f"{p['hogs']} hogs" for p in phases]
+
+    def label(p: dict[str, Any]) -> str:
+        if not p["hogs"]:
+            return "no hogs"
+        where = p.get("hog_session", "same")
+        return f"{p['hogs']} hogs ({'server' if where == 'same' else 'own'} session)"
+
+    labels = [label(p) for p in phases]
     if before is not None:
         phases = list(before["phases"]) + phases
-        labels = [f"before, {p['hogs']} hogs" for p in before["phases"]] + labels
+        labels = [f"before, {label(p)}" for p in before["phases"]] + labels
     lines = [
         "# Served simulator in real time (`usacq sim serve` on a busy host)",
         "",
@@ -394,7 +412,9 @@ def write_report(
         "UDP socket (written in the benchmark; 0.1 s without a record = dead sensor, "
         "it reconnects), and raw OpenIGTLink readers of the robot bridge (TRANSFORM) "
         "and the image server (IMAGE). Gaps are inter-arrival times at the client. "
-        "Hogs are Python busy loops, one process each.",
+        "Hogs are Python busy loops, one process each, in the server's session (on Linux "
+        "with autogroup scheduling: in the server's CPU group, the harder case) or in "
+        "sessions of their own (as if started from another terminal).",
         "",
         f"Load average before the run: {result['loadavg_before']} (1, 5, 15 min; "
         "the phases add their own hogs).",
@@ -437,12 +457,12 @@ def write_report(
             f"with the same benchmark (load average before it: {before['loadavg_before']}).",
             "",
         ]
-    for label, p in zip(labels, phases, strict=True):
+    for name, p in zip(labels, phases, strict=True):
         v = _verdict(p)
         met = [k for k, ok in v.items() if ok]
         missed = [k for k, ok in v.items() if not ok]
         lines.append(
-            f"- {label}: targets met: {', '.join(met) or 'none'}; "
+            f"- {name}: targets met: {', '.join(met) or 'none'}; "
             f"not met: {', '.join(missed) or 'none'}."
         )
     lines.append("")
@@ -459,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="forearm")
     ap.add_argument("--warmup", type=float, default=3.0, help="s between connecting and measuring")
     ap.add_argument("--no-baseline", action="store_true", help="skip the phase without hogs")
+    ap.add_argument(
+        "--hog-session",
+        choices=("same", "own", "both"),
+        default="same",
+        help="hogs in the server's session (same CPU group), in their own, or a phase of each",
+    )
     ap.add_argument("--note", default="", help="a line added to the report")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "realtime_peers.md")
     ap.add_argument(
@@ -474,9 +500,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--before: no such file: {args.before}")
     loadavg = [round(v, 2) for v in os.getloadavg()]
     phases = []
-    for hogs in ([] if args.no_baseline else [0]) + [args.hogs]:
-        print(f"phase: {hogs} hogs, {args.seconds:.0f} s ...", file=sys.stderr, flush=True)
-        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup))
+    plan = [] if args.no_baseline else [(0, "same")]
+    sessions = ("same", "own") if args.hog_session == "both" else (args.hog_session,)
+    plan += [(args.hogs, where) for where in sessions]
+    for hogs, where in plan:
+        print(f"phase: {hogs} hogs ({where} session), {args.seconds:.0f} s ...", file=sys.stderr)
+        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup, where))
     result = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": platform.machine(),
