@@ -386,6 +386,35 @@ def _findings(summary: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def _targets(
+    summary: list[dict[str, Any]], results: list[dict[str, Any]]
+) -> tuple[float, list[str]]:
+    """The start TRE (mean over every trial) and the target lines."""
+    ok = [r for r in summary if "error" not in r]
+    start_tre = float(np.mean([r["tre_start_mm"][0] for r in ok])) if ok else float("nan")
+    all_times = [
+        row["register_s"] for res_ in results for row in res_["rows"] if "error" not in row
+    ]
+    zero = [r for r in ok if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn")]
+    targets = [
+        f"* registration of one 195-frame sweep's points <= 2 s: mean "
+        f"{np.mean(all_times):.2f} s, worst {np.max(all_times):.2f} s over "
+        f"{len(all_times)} registrations (model sampling included, on a shared 2-core host): "
+        f"**{'met' if np.mean(all_times) <= 2 else 'not met'}** on average"
+        + ("" if np.max(all_times) <= 2 else ", not for every trial")
+        + ".",
+        "* TRE <= 1 mm at 0 deg on the simulated forearm: "
+        + ", ".join(f"{r['source']} {r['tre_mm'][0]:.2f} mm" for r in zero)
+        + f" (start, mean over all trials: {start_tre:.2f} mm): **"
+        + ("met" if zero and all(r["tre_mm"][0] <= 1 for r in zero) else "not met")
+        + "**: a longitudinal sweep over a straight bone does not determine the slide and "
+        "roll (see above); the bone points themselves are within "
+        + ", ".join(f"{r['points_to_true_surface_rms_mm']:.2f} mm" for r in zero)
+        + " RMS of the true surface at 0 deg.",
+    ]
+    return start_tre, targets
+
+
 def main(argv: list[str] | None = None) -> int:
     from usacq import __version__, datasets
 
@@ -422,28 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     results = _run_all(specs, args.scheduler, args.workers)
     wall = time.perf_counter() - t0
     summary = summarise(results)
-    ok = [r for r in summary if "error" not in r]
-    start_tre = float(np.mean([r["tre_start_mm"][0] for r in ok])) if ok else float("nan")
-    all_times = [
-        row["register_s"] for res_ in results for row in res_["rows"] if "error" not in row
-    ]
-    zero = [r for r in ok if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn")]
-    targets = [
-        f"* registration of one 195-frame sweep's points <= 2 s: mean "
-        f"{np.mean(all_times):.2f} s, worst {np.max(all_times):.2f} s over "
-        f"{len(all_times)} registrations (model sampling included, on a shared 2-core host): "
-        f"**{'met' if np.mean(all_times) <= 2 else 'not met'}** on average"
-        + ("" if np.max(all_times) <= 2 else ", not for every trial")
-        + ".",
-        "* TRE <= 1 mm at 0 deg on the simulated forearm: "
-        + ", ".join(f"{r['source']} {r['tre_mm'][0]:.2f} mm" for r in zero)
-        + f" (start {start_tre:.2f} mm): **"
-        + ("met" if zero and all(r["tre_mm"][0] <= 1 for r in zero) else "not met")
-        + "**: a longitudinal sweep over a straight bone does not determine the slide and "
-        "roll (see above); the bone points themselves are within "
-        + ", ".join(f"{r['points_to_true_surface_rms_mm']:.2f} mm" for r in zero)
-        + " RMS of the true surface at 0 deg.",
-    ]
+    start_tre, targets = _targets(summary, results)
     res = {
         "date": date.today().isoformat(),
         "machine": platform.platform(),
