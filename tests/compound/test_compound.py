@@ -321,3 +321,19 @@ def test_bad_options() -> None:
         compound(seq, spacing=-1.0)
     with pytest.raises(ValueError, match="too large"):
         compound(seq, spacing=1e-7)
+
+
+def test_numpy_path_does_not_import_torch(tmp_path: Path) -> None:
+    """torch is an optional extra to be: only the torch engine may import it."""
+    import subprocess
+    import sys
+
+    seq = ph.sweep(lambda p: 0 * p[..., 0] + 50, n=3)
+    path = write_sequence(tmp_path / "s.igs.mha", seq.frames, seq.header)
+    code = (
+        "import sys; import usacq.compound as c, usacq.registration, usacq.cli; "
+        f"c.compound({str(path)!r}); usacq.cli._build_parser(); "
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
