@@ -125,6 +125,14 @@ _SECTIONS = {
 }
 
 
+def _backends() -> tuple[str, ...] | None:
+    """The installed backends (``usacq.backends``); ``None`` (any name) when none is
+    registered, so that a source checkout without its metadata still parses."""
+    from usacq.backends import available_backends
+
+    return available_backends() or None
+
+
 class _Table:
     """Typed access to one TOML table, recording which keys were used."""
 
@@ -370,14 +378,14 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     p.finish()
     r = table("robot")
     robot = RobotConfig(
-        r.string("backend", "sim", ("sim", "igtl")),
+        r.string("backend", "sim", _backends()),
         r.string("host", "127.0.0.1"),
         r.integer("port", 18945, 1, 65535),
     )
     r.finish()
     f = table("force_sensor")
     force = ForceSensorConfig(
-        f.string("backend", "sim", ("sim", "netft")),
+        f.string("backend", "sim", _backends()),
         f.string("host", "127.0.0.1"),
         f.integer("port", 49152, 1, 65535),
         f.integer("http_port", 80, 1, 65535),
@@ -387,7 +395,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     f.finish()
     i = table("image_source")
     image = ImageSourceConfig(
-        i.string("backend", "sim", ("sim", "igtl")),
+        i.string("backend", "sim", _backends()),
         i.string("host", "127.0.0.1"),
         i.integer("port", 18944, 1, 65535),
         i.string("device", "Image_Probe"),

@@ -43,8 +43,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from usacq.acquisition.config import ConfigError, SessionConfig, SweepConfig, load_config
+from usacq.backends import ROLES, BackendError, load_backend
 from usacq.devices.base import (
     DeviceError,
+    DeviceSet,
     ForceSensor,
     ImageFrame,
     ImageSource,
@@ -160,101 +162,67 @@ class Session:
         output_dir: str | None = None,
         **sim_kw: Any,
     ) -> Session:
-        """A session on the in-process simulator (robot, F/T sensor, ultrasound machine)."""
-        from usacq.sim.image_source import SimImageSource
-        from usacq.sim.world import SimWorld
-
+        """A session on the in-process simulator (robot, F/T sensor, ultrasound machine),
+        the ``sim`` backend; ``sim_kw`` go to ``SimWorld.create``."""
         cfg = config or SessionConfig()
         if output_dir is not None:
             cfg = _replace(cfg, output_dir=output_dir)
-        world = SimWorld.create(
-            scene,
-            probe,
-            seed=seed,
-            tilt_in=sim_kw.pop("tilt_in", cfg.sim.tilt_in),
-            tilt_out=sim_kw.pop("tilt_out", cfg.sim.tilt_out),
-            clearance=sim_kw.pop("clearance", 0.03),
-            **sim_kw,
+        devices = load_backend("sim").open_all(
+            cfg, scene, probe, seed, scene_sweep_direction=config is None, **sim_kw
         )
-        if config is None:
-            # the scene knows which way a sweep stays on its anatomy (along a limb)
-            cfg = _replace(cfg, sweep=replace(cfg.sweep, direction=world.scene.sweep_direction))
-        images = SimImageSource(world, frame_rate=cfg.image_source.frame_rate, seed=seed)
-        extras = {
-            "true_normal_base": world.scene.true_normal(world.contact_point_base),
-            "source": f"sim:{scene} probe={probe} seed={seed}",
-            "world": world,
-        }
-        cfg = _replace(cfg, probe=probe)
-        rig = Rig(
-            world.probe,
-            world.sensor2tcp,
-            world.tcp2flange,
-            cfg.image_calibration,
-            cfg.force_sensor.clock_offset,
-            cfg.image_source.temporal_calibration,
-        )
+        return cls._from_devices(devices, cfg, plugins)
+
+    @classmethod
+    def _from_devices(
+        cls, devices: DeviceSet, cfg: SessionConfig, plugins: PluginHost | None
+    ) -> Session:
+        cfg = _replace(cfg, **devices.config_changes) if devices.config_changes else cfg
         return cls(
-            world.robot,
-            world.sensor,
-            images,
-            rig,
+            devices.robot,
+            devices.force_sensor,
+            devices.image_source,
+            devices.rig,
             cfg,
             plugins,
-            extras,
-            in_process=True,
+            devices.extras,
+            devices.closers,
+            in_process=devices.in_process,
         )
 
     @classmethod
     def from_config(cls, path: str | Path, plugins: PluginHost | None = None) -> Session:
-        """A session from a TOML file (``usacq.acquisition.config``)."""
+        """A session from a TOML file (``usacq.acquisition.config``): each device from
+        the backend its section names (``usacq.backends``)."""
         cfg = load_config(path)
         if not {"robot", "force_sensor", "image_source", "sim"} & set(cfg.sections):
             raise ConfigError(
                 f"{cfg.source}: no [robot], [force_sensor], [image_source] or [sim] section: "
                 "name the devices (docs/acquisition.md), or the simulator with [sim] scene = ..."
             )
-        backends = {cfg.robot.backend, cfg.force_sensor.backend, cfg.image_source.backend}
-        if backends == {"sim"}:
-            return cls.simulated(cfg.sim.scene, cfg.probe, cfg.sim.seed, cfg, plugins)
-        if "sim" in backends:
-            raise ValueError(
-                f"{cfg.source}: the in-process simulator drives robot, force_sensor and "
-                "image_source together; use 'usacq sim serve' and network backends to mix"
-            )
-        return cls._networked(cfg, plugins)
+        names = {role: getattr(cfg, role).backend for role in ROLES}
+        try:
+            backends = {role: load_backend(name, role) for role, name in names.items()}
+            if len(set(names.values())) == 1 and hasattr(backends["robot"], "open_all"):
+                return cls._from_devices(backends["robot"].open_all(cfg), cfg, plugins)
+            owners = [r for r, b in backends.items() if not hasattr(b, "open")]
+            if owners:
+                raise BackendError(
+                    f"backend {names[owners[0]]!r} drives robot, force_sensor and image_source "
+                    "together; use 'usacq sim serve' and network backends to mix"
+                )
+            devices = {role: backends[role].open(cfg, role) for role in ROLES}
+        except BackendError as exc:
+            text = str(exc)
+            msg = text if text.startswith(cfg.source) else f"{cfg.source}: {text}"
+            raise ConfigError(msg) from None
+        return cls._networked(cfg, devices, plugins)
 
     @classmethod
-    def _networked(cls, cfg: SessionConfig, plugins: PluginHost | None) -> Session:
-        from usacq.devices.igtl_images import IGTLImageSource
-        from usacq.devices.igtl_robot import IGTLRobot
-        from usacq.devices.netft import NetFTSensor, parse_netftapi2
-
+    def _networked(
+        cls, cfg: SessionConfig, devices: dict[str, Any], plugins: PluginHost | None
+    ) -> Session:
+        robot, sensor, images = (devices[r] for r in ROLES)
         rig = cfg.rig()  # the configured mounting, never the simulator's constants
-        calibration = None
-        if rig.netft_calibration_file:
-            path = Path(rig.netft_calibration_file)
-            try:
-                calibration = parse_netftapi2(path.read_bytes())
-            except OSError as exc:
-                raise ConfigError(
-                    f"{cfg.source}: force_sensor.calibration_file: cannot read {path} "
-                    f"({exc.strerror or exc})"
-                ) from None
-            except ValueError as exc:
-                raise ConfigError(
-                    f"{cfg.source}: force_sensor.calibration_file {path}: {exc}"
-                ) from None
-        robot = IGTLRobot(cfg.robot.host, cfg.robot.port)
-        sensor = NetFTSensor(
-            cfg.force_sensor.host,
-            cfg.force_sensor.port,
-            http_port=cfg.force_sensor.http_port,
-            calibration=calibration,
-        )
-        images = IGTLImageSource(
-            cfg.image_source.host, cfg.image_source.port, device=cfg.image_source.device
-        )
         closers: list[Callable[[], None]] = []
         try:
             for dev in (robot, sensor, images):

@@ -13,13 +13,18 @@ nothing is lost between calls.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
+if TYPE_CHECKING:
+    from usacq.rig import Rig
+
 __all__ = [
+    "DeviceSet",
     "DeviceError",
     "ForceSensor",
     "ImageFrame",
@@ -218,3 +223,34 @@ class Robot(Protocol):
     def stop(self) -> None:
         """Stop all motion now."""
         ...
+
+
+@dataclass(frozen=True, eq=False)
+class DeviceSet:
+    """What a backend that owns every role (the simulator) hands to a session.
+
+    Attributes
+    ----------
+    robot : Robot
+    force_sensor : ForceSensor
+    image_source : ImageSource
+    rig : usacq.rig.Rig
+        The set-up these devices are (for the simulator: its own mounting).
+    extras : dict
+        Passed to plugin hooks (e.g. the simulator's ground truth).
+    closers : list of callables
+        Called when the session closes.
+    in_process : bool
+        The devices advance simulated time in the caller's thread.
+    config_changes : dict
+        Fields of the session configuration the backend settles (e.g. the probe).
+    """
+
+    robot: Robot
+    force_sensor: ForceSensor
+    image_source: ImageSource
+    rig: Rig
+    extras: dict[str, Any] = field(default_factory=dict)
+    closers: list[Callable[[], None]] = field(default_factory=list)
+    in_process: bool = False
+    config_changes: dict[str, Any] = field(default_factory=dict)
