@@ -115,6 +115,15 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     vol = compound(seq, **kw)
     wall = time.perf_counter() - t0
+    splat = [vol.report.seconds]
+    walls = [wall]
+    for _ in range(args.repeats - 1):
+        t0 = time.perf_counter()
+        again = compound(seq, **kw)
+        walls.append(time.perf_counter() - t0)
+        splat.append(again.report.seconds)
+        del again
+    splat_s, wall = float(np.median(splat)), float(np.median(walls))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -126,8 +135,10 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
         "frames": args.frames,
         "grid": list(vol.grid.shape),
         "voxels": vol.grid.n_voxels,
-        "splat_s": vol.report.seconds,
-        "frames_per_s": args.frames / vol.report.seconds,
+        "repeats": args.repeats,
+        "splat_s": splat_s,
+        "splat_s_all": splat,
+        "frames_per_s": args.frames / splat_s,
         "wall_s": wall,
         "frames_per_s_wall": args.frames / wall,
         "tracemalloc_peak_mb": peak / 2**20,
@@ -205,7 +216,7 @@ def _thread_note(res: dict[str, Any]) -> str:
     two = [r for r in res["speed"] if r["engine"] == "numpy" and r["method"] == "pnn"]
     if len(two) < 2:
         return ""
-    ratio = two[0]["frames_per_s"] / two[1]["frames_per_s"]
+    ratio = two[1]["frames_per_s"] / two[0]["frames_per_s"]
     note = f"Two threads against one: {ratio:.2f}x"
     if ratio < 1.3:
         note += (
@@ -258,8 +269,9 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "same process on the first frames; it gives the same voxels as the engine "
             "(checked: same coverage, max |difference| "
             f"{max(r.get('reference_max_abs_diff', 0) for r in res['speed']):.2g}). "
-            "The numpy engine ran with 2 threads (frames alternating between two accumulator "
-            "sets) and with 1; torch was given 2 threads, on fewer frames (it is slow on a "
+            "The numpy engine ran with 1 thread (its default) and with 2 (frames alternating "
+            "between two accumulator sets); each numpy row is the median of "
+            f"{s0.get('repeats', 1)} runs; torch was given 2 threads, on fewer frames (it is slow on a "
             "CPU; it is meant for a GPU).",
             "",
             "| engine | method | frames | frames/s (splat) | frames/s (call) | vs per-pixel reference | "
@@ -307,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--torch-frames", type=int, default=60, help="frames for the torch engine")
     p.add_argument("--cpu-threads", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--repeats", type=int, default=3, help="numpy runs per row (median)")
     p.add_argument("--data", default=str(ROOT / "data"))
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "compound.md"))
     p.add_argument("--no-write", action="store_true")
@@ -325,9 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0]
     speed = []
     runs = (
-        ("numpy", "pnn", 2),
         ("numpy", "pnn", 1),
-        ("numpy", "linear", 2),
+        ("numpy", "pnn", 2),
+        ("numpy", "linear", 1),
         ("torch", "pnn", 0),
         ("torch", "linear", 0),
     )
@@ -347,8 +360,10 @@ def main(argv: list[str] | None = None) -> int:
             str(args.threads),
             "--cpu-threads",
             str(cpu),
+            "--repeats",
+            str(args.repeats if engine == "numpy" else 1),
             "--reference-frames",
-            str(args.reference_frames if (engine, cpu) == ("numpy", 2) else 0),
+            str(args.reference_frames if (engine, method, cpu) == ("numpy", "pnn", 1) else 0),
         ]
         print(f"compound benchmark: {engine} {method}", file=sys.stderr)
         r = subprocess.run(

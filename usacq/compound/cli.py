@@ -74,6 +74,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--device", default=None, help="torch device (default: cuda if present, else cpu)"
     )
     c.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="numpy engine threads for mean/max (default 1; each adds an accumulator set)",
+    )
+    c.add_argument(
         "--fan",
         choices=["auto", "none"],
         default="auto",
@@ -162,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
             fill=bool(args.fill_holes),
             engine=args.engine,
             device=args.device,
+            threads=max(1, args.threads),
             bounds=bounds,
             clip=ClipRect(*args.clip) if args.clip else None,
             fan="auto" if args.fan == "auto" else None,

@@ -282,9 +282,9 @@ def compound(
     batch_frames : int
         Frames per batch of the torch engine.
     threads : int, optional
-        CPU threads of the numpy engine for MEAN and MAXIMUM (each with its own
-        accumulators, summed or maxed at the end); default ``min(2, cpu_count)``.
-        LATEST runs on one thread.
+        CPU threads of the numpy engine for MEAN and MAXIMUM (frames alternate between
+        per-thread accumulators, summed or maxed at the end: memory grows with them);
+        default 1. LATEST always runs on one thread.
     progress : bool
         A tqdm bar on stderr.
 
@@ -368,7 +368,7 @@ def compound(
     t0 = time.perf_counter()
     frames2, _, _ = _frames(source)
     if engine == "numpy":
-        n_threads = min(2, os.cpu_count() or 1) if threads is None else int(threads)
+        n_threads = 1 if threads is None else int(threads)
         if mode == 2:
             n_threads = 1  # LATEST depends on the order of all frames: one accumulator
         n_threads = max(1, n_threads)
