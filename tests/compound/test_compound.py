@@ -337,3 +337,13 @@ def test_numpy_path_does_not_import_torch(tmp_path: Path) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("mode", ["mean", "max"])
+def test_two_threads_give_the_same_volume(mode: str) -> None:
+    rng = np.random.default_rng(4)
+    seq = ph.sweep(lambda p: rng.uniform(0, 255, size=p.shape[:-1]), n=9)
+    one = compound(seq, spacing=S, compounding=mode, method="linear", threads=1)
+    two = compound(seq, spacing=S, compounding=mode, method="linear", threads=2)
+    np.testing.assert_array_equal(one.alpha, two.alpha)
+    np.testing.assert_allclose(one.values, two.values, rtol=1e-12, atol=1e-9)
