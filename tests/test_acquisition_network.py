@@ -150,3 +150,40 @@ def test_missing_calibration_file_is_a_one_line_config_error(served, tmp_path):
     path.write_text(lab)
     with pytest.raises(ConfigError, match=r"force_sensor.calibration_file: cannot read"):
         Session.from_config(path)
+
+
+@pytest.mark.slow  # the fast protocol in real time: about 45 s
+def test_align_on_the_configured_devices_from_the_written_config(tmp_path, capsys):
+    # hardware first-class in the CLI: 'usacq sim serve --write-config' writes the lab.toml
+    # that 'usacq align --config' (no --sim) uses, as it would on the real robot
+    from usacq.cli import main
+
+    lab = tmp_path / "lab.toml"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", "phantom_5",
+         "--robot-port", "0", "--netft-port", "0", "--netft-http-port", "0",
+         "--image-port", "0", "--duration", "180", "--write-config", str(lab)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline(), proc.stderr.read()
+        text = lab.read_text()
+        assert '[robot]\nbackend = "igtl"' in text and 'enabled = ["normal_align"]' in text
+        text = text.replace("[probe]", f'[session]\noutput_dir = "{tmp_path / "rec"}"\n\n[probe]')
+        lab.write_text(text)
+        log = tmp_path / "a.h5"
+        code = main(["align", "--config", str(lab), "--protocol", "fast", "--json",
+                     "--out", str(log)])
+        assert code == 0, capsys.readouterr().err
+        out = json.loads(capsys.readouterr().out)
+        n = np.asarray(out["normal_base"])
+        true = np.array([0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])
+        assert np.degrees(np.arccos(abs(n @ true))) < 2.0 and log.is_file()
+    finally:
+        proc.kill()
+        proc.wait(10)
+    # an existing file is never overwritten without --overwrite
+    assert main(["sim", "serve", "--write-config", str(lab)]) == 2
+    assert "exists (--overwrite replaces it)" in capsys.readouterr().err

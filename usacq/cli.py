@@ -7,6 +7,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -114,6 +115,64 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_align(args: argparse.Namespace) -> int:
+    return _cmd_align_config(args) if args.config else _cmd_align_sim(args)
+
+
+def _cmd_align_config(args: argparse.Namespace) -> int:
+    """``usacq align --config lab.toml``: align on the configured devices (the robot)."""
+    import shutil
+
+    from usacq.acquisition import ConfigError, Session
+    from usacq.plugins import PluginError
+
+    say = None if args.json else (lambda m: print(m, file=sys.stderr))
+    try:
+        session = Session.from_config(args.config)
+    except (ConfigError, PluginError, ValueError) as exc:
+        print(f"usacq align: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    with session:
+        if "normal_align" not in session.plugins.names:
+            print(
+                f"usacq align: {args.config}: the normal_align plugin is not enabled "
+                "([plugins] enabled)",
+                file=sys.stderr,
+            )
+            return EXIT_USAGE
+        na = session.config.plugin_settings.setdefault("normal_align", {})
+        na["protocol"] = args.protocol
+        na["tilt_deg"] = args.tilt
+        na["tilt_axis"] = args.tilt_axis
+        if args.method:
+            na["method"] = args.method
+        results = session.align(on_progress=say)
+    res = results["normal_align"]
+    est = res["outcome"].estimate
+    out = {
+        "config": str(args.config),
+        "protocol": args.protocol,
+        "normal_base": [float(v) for v in est.normal_base],
+        "verdict": est.verdict,
+        "error_deg": None if est.error is None else math.degrees(est.error),
+        "log": res.get("log_path"),
+    }
+    if args.out and out["log"]:
+        shutil.copyfile(out["log"], args.out)
+        out["log"] = str(args.out)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        n = out["normal_base"]
+        print(f"devices       {args.config} ({args.protocol} protocol)")
+        print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
+        print(f"verdict       {out['verdict']}")
+        if out["error_deg"] is not None:
+            print(f"true error    {out['error_deg']:.3f} deg")
+        print(f"log           {out['log']}")
+    return 0
+
+
 def _cmd_align_sim(args: argparse.Namespace) -> int:
     from normal_align.procedure import AlignmentProtocol
     from usacq.io.alignment_log import write_alignment_log
@@ -208,16 +267,57 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
+    if args.write_config and Path(args.write_config).exists() and not args.overwrite:
+        print(
+            f"usacq sim serve: --write-config {args.write_config} exists (--overwrite replaces it)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
     server = SimServer(args.scene, args.probe, args.seed, args.host, ports, speed=args.speed)
     with server:
         p = server.ports
+        if args.write_config:
+            _write_lab_toml(Path(args.write_config), p.as_config(), args)
         print(json.dumps({"ports": p.__dict__, "config": p.as_config()}), flush=True)
         try:
             server.wait(args.duration)
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string is a JSON string
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _write_lab_toml(path: Path, tables: dict[str, dict[str, Any]], args: Any) -> None:
+    """The ``lab.toml`` that points a session at the served peers (written atomically)."""
+    lines = [
+        f"# Written by 'usacq sim serve --write-config' for the {args.scene} scene "
+        f"({args.probe} probe, seed {args.seed}):",
+        "# 'usacq align --config' / 'usacq sweep --config' reach the served simulator.",
+        "",
+        "[probe]",
+        f"model = {_toml_value(args.probe)}",
+        "",
+    ]
+    for name, table in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    lines += ["[plugins]", 'enabled = ["normal_align"]', ""]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(path)
 
 
 def _sweep_option_error(exc: ValueError) -> str:
@@ -352,11 +452,16 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Calibrate the probe load in free air, approach the tissue under force "
         "control, perform the fan rotations, estimate and move onto the surface normal.",
     )
-    s.add_argument(
+    src_a = s.add_mutually_exclusive_group(required=True)
+    src_a.add_argument(
         "--sim",
         metavar="SCENE",
-        required=True,
         help="simulated scene (phantom_0/5/10/15, forearm, upper_arm, leg, lower_back)",
+    )
+    src_a.add_argument(
+        "--config",
+        metavar="LAB.TOML",
+        help="the lab's devices (the real robot, or 'usacq sim serve --write-config')",
     )
     s.add_argument("--probe", choices=["linear", "convex"], default="linear")
     s.add_argument("--protocol", choices=["fast", "precise", "paper"], default="precise")
@@ -373,7 +478,7 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tilt-axis", choices=["x", "y"], default="x")
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
     s.add_argument("--json", action="store_true")
-    s.set_defaults(func=_cmd_align_sim)
+    s.set_defaults(func=_cmd_align)
 
     w = sub.add_parser("sweep", help="align (normal_align) and record a sweep")
     src = w.add_mutually_exclusive_group(required=True)
@@ -428,6 +533,12 @@ def _build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--image-port", type=int, default=18946)
     sv.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
     sv.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    sv.add_argument(
+        "--write-config",
+        metavar="LAB.TOML",
+        help="write the configuration a session needs to reach these peers",
+    )
+    sv.add_argument("--overwrite", action="store_true", help="replace an existing --write-config")
     sv.set_defaults(func=_cmd_sim_serve)
 
     d = sub.add_parser("datasets", help="simulated data sets: list, make")

@@ -277,6 +277,35 @@ class Session:
             raise DeviceError("closing devices: " + "; ".join(errors))
 
     # ------------------------------------------------------------------ sweeps
+    def align(
+        self, force: float | None = None, on_progress: Callable[[str], None] | None = None
+    ) -> dict[str, Any]:
+        """Run the plugins' ``before_sweep`` hooks without sweeping (normal_align aligns
+        the probe and applies the requested tilt) and return what they reported.
+
+        ``force`` (N) defaults to the configured sweep's, the one setpoint.
+        """
+        if self._closed:
+            raise DeviceError("session is closed")
+        if force is None:
+            force = self.config.sweep.force
+        say = on_progress or (lambda _m: None)
+        out_dir = Path(self.config.output_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.plugins.validate_settings(self.config.plugin_settings, self.config.source)
+        ctx = SweepContext(
+            robot=self.robot,
+            sensor=self.sensor,
+            settings=self.config.plugin_settings,
+            output_dir=str(out_dir),
+            extras={"rig": self.rig, "force_setpoint": force, "progress": say, **self.extras},
+        )
+        try:
+            self.plugins.call("before_sweep", ctx)
+        finally:
+            self.plugins.call("after_sweep", ctx)
+        return dict(ctx.results)
+
     def sweep(
         self,
         sweep: SweepConfig | None = None,
