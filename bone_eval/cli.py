@@ -22,7 +22,7 @@ __all__ = ["build_parser", "main"]
 
 
 def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
-    """The argument parser (also used by ``usacq eval``)."""
+    """The argument parser."""
     parser = argparse.ArgumentParser(
         prog=prog, description="Bone detection evaluation on recorded sweeps."
     )

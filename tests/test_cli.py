@@ -69,15 +69,9 @@ def test_console_script_runs_as_a_process():
     assert json.loads(r.stdout)["verdict"] == "ok"
 
 
-def test_datasets_list_and_eval_help(capsys):
+def test_datasets_list_and_make_errors(capsys):
     assert main(["datasets", "list"]) == 0
     assert "tilt_study_forearm_linear" in capsys.readouterr().out
-    try:
-        rc = main(["eval", "tilt", "--help"])
-    except SystemExit as exc:  # argparse's --help
-        rc = int(exc.code or 0)
-    assert rc == 0
-    assert "tilt-study" in capsys.readouterr().out
     assert main(["datasets", "make", "nope"]) == 2
     assert "unknown data set 'nope'" in capsys.readouterr().err
 

@@ -115,15 +115,17 @@ def test_tilt_axis_must_be_the_sweep_axis(tmp_path: Path) -> None:
     assert not any(tmp_path.iterdir())  # nothing left behind
 
 
-def test_cli_helpers(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    assert datasets.main_list([]) == 0
+def test_cli_list_and_make(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from usacq.cli import main
+
+    assert main(["datasets", "list"]) == 0
     out = capsys.readouterr().out
     for d in datasets.list_datasets():
         assert d.name in out
-    assert datasets.main_list(["--json"]) == 0
+    assert main(["datasets", "list", "--json"]) == 0  # documented, once rejected
     listed = json.loads(capsys.readouterr().out)
     assert [d["name"] for d in listed] == [d.name for d in datasets.list_datasets()]
-    assert datasets.main_make(["nope", "--out", str(tmp_path)]) == 2
+    assert main(["datasets", "make", "nope", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "tilt_study_forearm_linear" in capsys.readouterr().err
 
 

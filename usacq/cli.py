@@ -399,22 +399,23 @@ def _cmd_datasets(args: argparse.Namespace) -> int:
     from usacq import datasets
 
     if args.datasets_command == "list":
-        for info in datasets.list_datasets():
-            print(f"{info.name:<28} {info.summary}")
+        items = datasets.list_datasets()
+        if args.json:
+            print(json.dumps([datasets.describe(d) for d in items], indent=2))
+            return 0
+        width = max(len(d.name) for d in items)
+        for d in items:
+            print(f"{d.name:<{width}}  {d.size:>7}  {d.time:>6}  {d.summary}")
         return 0
     try:
-        path = datasets.make(args.name, args.out, seed=args.seed, quick=args.quick)
-    except ValueError as exc:
+        path = datasets.make(
+            args.name, args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress
+        )
+    except (ValueError, FileExistsError) as exc:
         print(f"usacq datasets make: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print(path)
     return 0
-
-
-def _cmd_eval(args: argparse.Namespace) -> int:
-    from bone_eval.cli import main as bone_eval_main
-
-    return int(bone_eval_main(["tilt-study", *args.rest]))
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -543,21 +544,15 @@ def _build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("datasets", help="simulated data sets: list, make")
     dsub = d.add_subparsers(dest="datasets_command", required=True)
-    dsub.add_parser("list", help="the registered data sets")
-    mk = dsub.add_parser("make", help="generate a data set")
-    mk.add_argument("name")
-    mk.add_argument("--out", default="data", help="output folder (default %(default)s)")
-    mk.add_argument("--seed", type=int, default=None)
+    ls = dsub.add_parser("list", help="the registered data sets (name, size, time, summary)")
+    ls.add_argument("--json", action="store_true", help="everything, as JSON")
+    mk = dsub.add_parser("make", help="generate a data set into OUT/NAME/ (docs/datasets.md)")
+    mk.add_argument("name", help="data set name (usacq datasets list)")
+    mk.add_argument("--out", default="data", help="parent folder (default %(default)s)")
+    mk.add_argument("--seed", type=int, default=None, help="seed (default: the data set's)")
     mk.add_argument("--quick", action="store_true", help="a tiny version (tests, CI)")
+    mk.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(func=_cmd_datasets)
-
-    ev = sub.add_parser("eval", help="evaluate recorded sweeps (bone_eval)")
-    evsub = ev.add_subparsers(dest="eval_command", required=True)
-    tilt = evsub.add_parser(
-        "tilt", help="lambda_c per probe tilt (same as bone-eval tilt-study)", add_help=False
-    )
-    tilt.add_argument("rest", nargs=argparse.REMAINDER)
-    ev.set_defaults(func=_cmd_eval)
 
     from usacq.compound.cli import add_parser as add_compound
 
@@ -571,11 +566,6 @@ def _build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``usacq`` console script."""
     args_list = list(sys.argv[1:] if argv is None else argv)
-    if args_list[:2] == ["eval", "tilt"]:
-        # Delegated whole, so that bone-eval's own options (and --help) apply.
-        from bone_eval.cli import main as bone_eval_main
-
-        return int(bone_eval_main(["tilt-study", *args_list[2:]]))
     parser = _build_parser()
     args = parser.parse_args(args_list)
     return int(args.func(args))

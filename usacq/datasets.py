@@ -10,9 +10,9 @@ Python API::
     npz = datasets.make_training_set("data/bones", n_frames=500, seed=3)
     images, masks, meta = datasets.load_training_set(npz)
 
-Command line (``usacq datasets list`` / ``usacq datasets make NAME [--out DIR]``): see
-:func:`main_list` and :func:`main_make`; ``docs/datasets.md`` has the overview and every
-data set has a card, ``datasets/<name>/README.md``.
+Command line: ``usacq datasets list [--json]`` / ``usacq datasets make NAME [--out DIR]
+[--seed N] [--quick] [--no-progress]`` (:mod:`usacq.cli`); ``docs/datasets.md`` has the
+overview and every data set has a card, ``datasets/<name>/README.md``.
 
 Two kinds of generator:
 
@@ -74,7 +74,6 @@ Decisions (the paper leaves them open; each is a parameter, recorded in the mani
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import functools
@@ -107,8 +106,7 @@ __all__ = [
     "get_dataset",
     "list_datasets",
     "load_training_set",
-    "main_list",
-    "main_make",
+    "describe",
     "make",
     "make_training_set",
     "study_scene",
@@ -1265,59 +1263,18 @@ def _make_frames(
     return details, ["frames.npz"]
 
 
-# --------------------------------------------------------------------------- CLI helpers
+# --------------------------------------------------------------------------- listing
 
 
-def main_list(argv: Sequence[str] | None = None) -> int:
-    """``usacq datasets list``: one line per data set (``--json`` for a machine-readable list)."""
-    ap = argparse.ArgumentParser(prog="usacq datasets list", description=main_list.__doc__)
-    ap.add_argument("--json", action="store_true", help="print JSON")
-    args = ap.parse_args(list(argv) if argv is not None else [])
-    items = list_datasets()
-    if args.json:
-        print(
-            json.dumps(
-                [
-                    {
-                        "name": d.name,
-                        "kind": d.kind,
-                        "summary": d.summary,
-                        "seed": d.seed,
-                        "size": d.size,
-                        "time": d.time,
-                        "card": d.card,
-                        "parameters": _thaw(d.parameters),
-                    }
-                    for d in items
-                ],
-                indent=2,
-            )
-        )
-        return 0
-    width = max(len(d.name) for d in items)
-    for d in items:
-        print(f"{d.name:<{width}}  {d.size:>7}  {d.time:>6}  {d.summary}")
-    return 0
-
-
-def main_make(argv: Sequence[str]) -> int:
-    """``usacq datasets make NAME [--out DIR] [--seed N] [--quick] [--no-progress]``."""
-    ap = argparse.ArgumentParser(
-        prog="usacq datasets make",
-        description="Generate a simulated data set into DIR/NAME/ (see docs/datasets.md).",
-    )
-    ap.add_argument("name", help="data set name (usacq datasets list)")
-    ap.add_argument("--out", default=".", help="parent folder (default: the current one)")
-    ap.add_argument("--seed", type=int, default=None, help="seed (default: the data set's)")
-    ap.add_argument("--quick", action="store_true", help="tiny version (tests, CI)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = ap.parse_args(list(argv))
-    try:
-        path = make(
-            args.name, args.out, seed=args.seed, quick=args.quick, progress=not args.no_progress
-        )
-    except (ValueError, FileExistsError) as exc:
-        print(f"usacq datasets make: {exc}", file=sys.stderr)
-        return 2
-    print(path)
-    return 0
+def describe(info: DatasetInfo) -> dict[str, Any]:
+    """A data set's registry entry as JSON-friendly values (``usacq datasets list --json``)."""
+    return {
+        "name": info.name,
+        "kind": info.kind,
+        "summary": info.summary,
+        "seed": info.seed,
+        "size": info.size,
+        "time": info.time,
+        "card": info.card,
+        "parameters": _thaw(info.parameters),
+    }
