@@ -91,3 +91,34 @@ def test_sweep_options_are_checked_before_motion(tmp_path, capsys, args, message
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not list(out.glob("*")) if out.exists() else True
+
+
+def test_identify_mounting_recovers_the_simulated_mounting_error(tmp_path, capsys):
+    # the simulated sensor sits turned from its nominal mounting (SimEffects.ft_mount_error);
+    # the free-air rotations of an alignment log identify it, and the command prints the
+    # [mounting] table a lab.toml takes
+    import math
+    import tomllib
+
+    import numpy as np
+
+    from usacq.acquisition.config import parse_config
+    from usacq.sim.world import SimWorld
+
+    log = tmp_path / "a.h5"
+    assert main(["align", "--sim", "phantom_0", "--protocol", "fast", "--out", str(log)]) == 0
+    capsys.readouterr()
+    assert main(["identify-mounting", str(log)]) == 0
+    text = capsys.readouterr().out
+    table = "\n".join(line for line in text.splitlines() if not line.startswith("#"))
+    rig = parse_config(tomllib.loads(table)).rig()
+    truth = SimWorld.create("phantom_0", "linear", seed=0).sensor._r_s2t
+
+    def turn(r: np.ndarray) -> float:
+        return math.degrees(math.acos(min(1.0, (np.trace(r.T @ truth) - 1) / 2)))
+
+    nominal = SimWorld.create("phantom_0", "linear", seed=0).sensor2tcp[:3, :3]
+    assert turn(nominal) > 1.5
+    assert turn(rig.sensor2tcp[:3, :3]) < 0.35 * turn(nominal)
+    assert main(["identify-mounting", str(tmp_path / "missing.h5")]) == 2
+    assert "missing.h5" in capsys.readouterr().err

@@ -115,6 +115,51 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mm_row(t: Any) -> str:
+    m = np.array(t, dtype=np.float64)
+    m[:3, 3] *= 1000.0
+    return "[" + ", ".join(f"{v:.6g}" for v in m.ravel()) + "]"
+
+
+def _cmd_identify_mounting(args: argparse.Namespace) -> int:
+    """``usacq identify-mounting LOG``: the sensor mounting from a log's free-air rotations."""
+    from normal_align.estimate import calibrate
+    from usacq.geometry import angle_between
+    from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
+
+    try:
+        log = read_alignment_log(args.log)
+        cal = calibrate(log, "improved")
+    except (OSError, AlignmentLogError, ValueError) as exc:
+        print(f"usacq identify-mounting: {args.log}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    s2t = cal.sensor2tcp if cal.sensor2tcp is not None else log.sensor2tcp
+    r0, r1 = np.asarray(log.sensor2tcp)[:3, :3], np.asarray(s2t)[:3, :3]
+    turn = max(
+        float(angle_between(r0[:, k], r1[:, k])) for k in range(3)
+    )
+    out = {
+        "log": str(args.log),
+        "sensor2tcp_mm": _mm_row(s2t),
+        "tcp2flange_mm": _mm_row(log.tcp2flange),
+        "rotation_change_deg": math.degrees(turn),
+        "probe_weight_n": float(np.linalg.norm(cal.load.weight_base)),
+        "latency_ms": cal.latency * 1e3,
+        "fitness_n": cal.fitness,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"# identified from the free-air rotations of {args.log}: the sensor's axes turned "
+          f"{out['rotation_change_deg']:.2f} deg from the log's mounting;")
+    print(f"# probe weight {out['probe_weight_n']:.2f} N, force lag {out['latency_ms']:.1f} ms, "
+          f"fitness {out['fitness_n']:.4f} N. Paste into lab.toml:")
+    print("[mounting]")
+    print(f"sensor2tcp_mm = {out['sensor2tcp_mm']}")
+    print(f"tcp2flange_mm = {out['tcp2flange_mm']}")
+    return 0
+
+
 def _cmd_align(args: argparse.Namespace) -> int:
     return _cmd_align_config(args) if args.config else _cmd_align_sim(args)
 
@@ -480,6 +525,17 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_align)
+
+    im = sub.add_parser(
+        "identify-mounting",
+        help="the F/T sensor's mounting from an alignment log's free-air rotations",
+        description="Identify the sensor mounting (its rotation about the nominal one, from "
+        "the gravity directions of the free-air rotations), the probe weight and the force "
+        "lag; prints the [mounting] table for lab.toml (docs/acquisition.md).",
+    )
+    im.add_argument("log", metavar="LOG", help="alignment log (.h5) with free-air rotations")
+    im.add_argument("--json", action="store_true")
+    im.set_defaults(func=_cmd_identify_mounting)
 
     w = sub.add_parser("sweep", help="align (normal_align) and record a sweep")
     src = w.add_mutually_exclusive_group(required=True)
