@@ -146,6 +146,15 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
         "maxrss_mb": rss1 / 1024.0,
         "input_mb": seq.images.nbytes / 2**20,
     }
+    if args.engine == "numpy" and args.method == "pnn" and args.cpu_threads == 1:
+        # 1 and 2 threads alternately, so that both see the same load from other work.
+        inter: dict[str, list[float]] = {"1": [], "2": []}
+        for _ in range(args.interleave):
+            for th in (1, 2):
+                r = compound(seq, **{**kw, "threads": th})
+                inter[str(th)].append(args.frames / r.report.seconds)
+        out["interleaved_frames_per_s"] = inter
+        out["load_during"] = os.getloadavg()[0]
     if args.reference_frames and args.method == "pnn":
         per, s, c = reference_per_pixel(seq, vol.grid, args.reference_frames)
         sub = compound(
@@ -213,18 +222,18 @@ def geometry(data: Path) -> dict[str, Any]:
 
 
 def _thread_note(res: dict[str, Any]) -> str:
-    two = [r for r in res["speed"] if r["engine"] == "numpy" and r["method"] == "pnn"]
-    if len(two) < 2:
+    inter = res["speed"][0].get("interleaved_frames_per_s")
+    if not inter:
         return ""
-    ratio = two[1]["frames_per_s"] / two[0]["frames_per_s"]
-    note = f"Two threads against one: {ratio:.2f}x"
-    if ratio < 1.3:
-        note += (
-            f" (load average {res['load']:.1f} at the start, {res['load_end']:.1f} at the end "
-            "on 2 cores: the second core was busy with other work, so the second thread had "
-            "little to run on; the split was not measured on an idle host)"
-        )
-    return note + "."
+    a, b = np.array(inter["1"]), np.array(inter["2"])
+    return (
+        f"The rows above ran one after the other while the host's load from other work "
+        f"changed (load average {res['load']:.1f} at the start, {res['load_end']:.1f} at the "
+        "end, on 2 cores), so their ratio says little. Run alternately in one process, "
+        f"{a.size} times each, numpy PNN gave {np.median(a):.0f} frames/s with 1 thread "
+        f"(range {a.min():.0f}-{a.max():.0f}) and {np.median(b):.0f} with 2 "
+        f"(range {b.min():.0f}-{b.max():.0f}): {np.median(b) / np.median(a):.2f}x."
+    )
 
 
 def _markdown(res: dict[str, Any], argv: list[str]) -> str:
@@ -320,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--torch-frames", type=int, default=60, help="frames for the torch engine")
     p.add_argument("--cpu-threads", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--repeats", type=int, default=3, help="numpy runs per row (median)")
+    p.add_argument(
+        "--interleave", type=int, default=5, help="alternating 1- and 2-thread runs (numpy PNN)"
+    )
     p.add_argument("--data", default=str(ROOT / "data"))
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "compound.md"))
     p.add_argument("--no-write", action="store_true")
@@ -379,12 +391,16 @@ def main(argv: list[str] | None = None) -> int:
     geo = geometry(Path(args.data))
     npnn = speed[0]
     speed_linear = speed[2]
+    inter = npnn.get("interleaved_frames_per_s", {"1": [npnn["frames_per_s"]], "2": [0.0]})
+    med1, med2 = float(np.median(inter["1"])), float(np.median(inter["2"]))
     bone0 = [b for b in geo["bone_surface"] if b["tilt_deg"] == 0 and b["criterion"] == "peak"]
     targets = [
-        f"* >= 300 frames/s, 640 x 480 into 0.3 mm: numpy PNN {npnn['frames_per_s']:.0f} frames/s "
-        f"({npnn['speedup_vs_reference']:.0f}x the per-pixel reference), linear "
-        f"{speed_linear['frames_per_s']:.0f}: **{'met' if npnn['frames_per_s'] >= 300 else 'not met'}** "
-        f"for PNN{'' if speed_linear['frames_per_s'] >= 300 else ', not for linear splatting'}.",
+        f"* >= 300 frames/s, 640 x 480 into 0.3 mm on 2 cores: numpy PNN "
+        f"{med1:.0f} frames/s with 1 thread, {med2:.0f} with 2 (medians of the alternating "
+        f"runs; {npnn['speedup_vs_reference']:.0f}x the per-pixel reference), linear "
+        f"{speed_linear['frames_per_s']:.0f} (1 thread): "
+        f"**{'met' if max(med1, med2) >= 300 else 'not met'}** for PNN"
+        f"{'' if speed_linear['frames_per_s'] >= 300 else ', not for linear splatting'}.",
         "* bone surface within one voxel (mean), 0 deg: "
         + ", ".join(f"{b['method']} {b['mean_voxels']:.2f} voxel" for b in bone0)
         + f": **{'met' if all(b['mean_voxels'] < 1 for b in bone0) else 'not met'}**.",
