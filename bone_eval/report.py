@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 
 from bone_eval.metrics import LAMBDA_BIN_LABELS
-from bone_eval.tilt_study import FrameResult, TiltStudyResult
+from bone_eval.results import FrameResult, TiltStudyResult
 
 __all__ = [
     "CSV_COLUMNS",
