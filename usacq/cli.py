@@ -116,8 +116,9 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
 
 
 def _mm_row(t: Any) -> str:
-    m = np.array(t, dtype=np.float64)
-    m[:3, 3] *= 1000.0
+    from usacq.geometry import transform_to_mm
+
+    m = transform_to_mm(t)
     return "[" + ", ".join(f"{v:.6g}" for v in m.ravel()) + "]"
 
 

@@ -39,7 +39,9 @@ __all__ = [
     "invert_transform",
     "make_transform",
     "rotate_about_point",
+    "transform_from_mm",
     "transform_points",
+    "transform_to_mm",
     "transform_wrench",
 ]
 
@@ -51,6 +53,23 @@ SENSOR2TCP_ROTATION_PAPER: NDArray[np.float64] = np.array(
 SENSOR2TCP_ROTATION_PAPER.setflags(write=False)
 
 _ORTHO_TOL = 1e-6
+
+#: Millimetres per metre: files and wires speak mm (PLUS, OpenIGTLink), we speak m.
+MM_PER_M = 1000.0
+
+
+def transform_to_mm(transform: ArrayLike) -> NDArray[np.float64]:
+    """A copy of a (..., 4, 4) transform with its translation in mm (from m)."""
+    out = np.array(transform, dtype=np.float64)
+    out[..., :3, 3] *= MM_PER_M
+    return out
+
+
+def transform_from_mm(transform: ArrayLike) -> NDArray[np.float64]:
+    """A copy of a (..., 4, 4) transform with its translation in m (from mm)."""
+    out = np.array(transform, dtype=np.float64)
+    out[..., :3, 3] /= MM_PER_M
+    return out
 
 
 def _as_float_array(value: ArrayLike, name: str) -> NDArray[np.float64]:

@@ -75,7 +75,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from usacq.geometry import as_transform
+from usacq.geometry import as_transform, transform_from_mm
 from usacq.rig import (
     FORCE_SETPOINT_MAX,
     ProbeGeometry,
@@ -199,8 +199,7 @@ class _Table:
             raise ConfigError(
                 f"{self.where}.{key}: expected 16 numbers (4x4 row by row, mm), got {raw!r}"
             )
-        mat = np.asarray(raw, dtype=np.float64).reshape(4, 4)
-        mat[:3, 3] /= 1000.0
+        mat = transform_from_mm(np.asarray(raw, dtype=np.float64).reshape(4, 4))
         try:
             return as_transform(mat, f"{self.where}.{key}")
         except ValueError as exc:

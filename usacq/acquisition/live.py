@@ -36,9 +36,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from usacq.devices.igtl_images import pose_to_ijk2world
+from usacq.geometry import transform_to_mm
 from usacq.igtl import (
     DEFAULT_PORT,
     ConnectionClosedError,
@@ -296,10 +297,9 @@ class SlicerLink:
         int
             Clients it was queued for.
         """
-        matrix: NDArray[np.float64] = np.array(transform, dtype=np.float64)
+        matrix = transform_to_mm(transform)
         if matrix.shape != (4, 4):
             raise ValueError(f"transform: expected shape (4, 4), got {matrix.shape}")
-        matrix[:3, 3] *= 1000.0
         return self._send(Message(name, Transform(matrix), timestamp))
 
     def _send(self, message: Message) -> int:

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from usacq.devices.base import DeviceError, PoseBatch, WrenchBatch
-from usacq.geometry import as_transform, as_vector3
+from usacq.geometry import as_transform, as_vector3, transform_from_mm, transform_to_mm
 from usacq.igtl import (
     Client,
     ConnectionClosedError,
@@ -251,9 +251,7 @@ class IGTLRobotStats:
 
 
 def _mm_to_m(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
-    out = np.array(matrix, dtype=np.float64)
-    out[:3, 3] /= _M_TO_MM
-    return out
+    return transform_from_mm(matrix)
 
 
 def _rotation_angle(rot: NDArray[np.float64]) -> float:
@@ -677,8 +675,7 @@ class IGTLRobot:
         """Cartesian move to ``tcp2base`` ((4, 4), m) at ``speed`` m/s. Blocks."""
         target = as_transform(tcp2base, "tcp2base")
         v = _positive(speed, "speed", "m/s")
-        mm = target.copy()
-        mm[:3, 3] *= _M_TO_MM
+        mm = transform_to_mm(target)
         self.execute(RobotCommand("MOVE_TO", (*mm.ravel(), v * _M_TO_MM)))
 
     def enter_force_mode(self, force: float, stiffness: float = 500.0) -> None:

@@ -66,6 +66,8 @@ from typing import IO, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from usacq.geometry import transform_from_mm, transform_to_mm
+
 __all__ = [
     "METAIMAGE_ELEMENT_TYPES",
     "PARTIAL_FORMAT",
@@ -955,8 +957,7 @@ def _frame(path: Path, i: int, ff: Mapping[str, str], image: NDArray[Any]) -> Tr
             status[name] = value.upper()
         elif key.endswith("Transform"):
             vals = _parse_floats(value, f"{prefix}{key}", 16)
-            m = np.array(vals, dtype=np.float64).reshape(4, 4)
-            m[:3, 3] /= _MM_PER_M
+            m = transform_from_mm(np.array(vals, dtype=np.float64).reshape(4, 4))
             transforms[key[: -len("Transform")]] = m
         elif key not in _RESERVED_FIELDS:
             try:
@@ -1106,8 +1107,7 @@ def _frame_lines(i: int, frame: TrackedFrame) -> list[tuple[str, str]]:
     p = f"Seq_Frame{i:04d}_"
     out: list[tuple[str, str]] = []
     for name, m in frame.transforms.items():
-        mm = m.copy()
-        mm[:3, 3] *= _MM_PER_M
+        mm = transform_to_mm(m)
         out.append((f"{p}{name}Transform", " ".join(_fmt(x) for x in mm.ravel())))
         out.append((f"{p}{name}TransformStatus", frame.transform_status[name]))
     out.append((f"{p}Timestamp", _fmt(frame.timestamp)))
