@@ -2,7 +2,7 @@
 
 A sweep is a list of B-mode frames, each with its timestamps, frame number, the
 transforms recorded with it (``ProbeToReference``, ``ImageToProbe``...) and any
-custom per-frame field (``ProbeWrench``, ``ForceSetpoint``). PLUS, the SlicerIGT
+custom per-frame field (``SensorWrench``, ``ForceSetpoint``). PLUS, the SlicerIGT
 tools and 3D Slicer's Sequences module read and write such sweeps as a MetaImage
 (``.mha``) whose header carries one ``Seq_FrameNNNN_<field> = <value>`` line per
 frame field, followed by the pixels of all frames (``DimSize = W H N``). See
@@ -244,7 +244,7 @@ class TrackedFrame:
     image_status : str
         ``"OK"`` or ``"INVALID"``.
     fields : mapping of str to str or (k,) float
-        Custom per-frame fields, e.g. ``"ProbeWrench"`` (6,) in N and N m,
+        Custom per-frame fields, e.g. ``"SensorWrench"`` (6,) in N and N m,
         ``"ForceSetpoint"`` (1,) in N. Written verbatim; a string that parses as
         numbers reads back as a vector, and surrounding whitespace is not kept.
     """
