@@ -205,8 +205,12 @@ class RenderPool:
         if pending:
             self.close()
             raise RuntimeError(f"RenderPool: workers not ready within {timeout:g} s")
-        for f in done:
-            f.result()  # raises what a worker's initializer raised
+        try:
+            for f in done:
+                f.result()  # raises what a worker's initializer raised
+        except BaseException:
+            self.close()
+            raise
         return self
 
     def close(self) -> None:

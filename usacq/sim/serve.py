@@ -19,7 +19,10 @@ once) and queues the image frames due (time and true pose only) to a
 :class:`~usacq.sim.render_pool.RenderPool`: the B-mode rendering runs in a worker
 process at a lower priority, never between two servo steps and never under this
 process's interpreter lock.  When rendering falls behind, images are dropped (the
-newest kept); the servo loop, the poses and the F/T samples are not.
+newest kept); the servo loop, the poses and the F/T samples are not.  The poses (and
+the replies after them) and the F/T records go out ``stream_delay`` after the
+wall-clock instant of their robot time, each at its own instant, so that a servo step
+made a little late on a busy host does not show as a gap on the wire.
 """
 
 from __future__ import annotations
@@ -169,7 +172,12 @@ class SimServer:
         """
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 0.001))
-        self.pooled_images.start()
+        try:
+            self.pooled_images.start()
+        except BaseException:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
+            raise
         self.robot_peer.start()
         self.netft_peer.start()
         self.image_peer.start()
