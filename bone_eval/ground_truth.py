@@ -1,26 +1,10 @@
-"""The ground-truth sidecar of a recorded sweep (``<name>.gt.npz``).
-
-A simulated session writes it next to ``<name>.igs.mha`` (``usacq.acquisition.session``;
-the fields are the simulator's, ``docs/ultrasound_sim.md`` "Ground truth"):
-
-================  ============  ==========================================================
-key               shape         meaning
-================  ============  ==========================================================
-bone_mask         (N, H, W/8)   annotated *visible* bone area (``GT`` of eq. 1), packed
-                                with ``np.packbits(axis=-1)``
-full_bone_mask    (N, H, W/8)   the same band around all bone on the image plane, visible
-                                or not, packed
-shape             (3,)          ``(N, H, W)``
-bone_rows         (N, W)        visible bone surface, fractional rows, ``nan`` = none
-g_left, g_right   (N,)          ``G_l`` / ``G_r`` of ``bone_mask``, -1 = no bone
-timestamp         (N,)          frame times, s (the sequence's ``Timestamp``)
-tilt_deg          ()            optional: the requested probe tilt of the sweep, deg
-================  ============  ==========================================================
+"""The ground truth of a recorded sweep for evaluation: its ``<name>.gt.npz`` sidecar
+(the format, its key list, reader and writer: :mod:`usacq.io.ground_truth`) as the
+annotation of eq. 1, visible or full.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bone_eval.metrics import surface_from_mask
+from usacq.io.ground_truth import GroundTruthError, ground_truth_path, read_ground_truth
 
 __all__ = [
     "GroundTruth",
@@ -42,24 +27,6 @@ __all__ = [
 #: Which annotation plays ``GT``: ``"full"`` all bone on the image plane, ``"visible"``
 #: only bone whose echo is visible (the simulator's annotator).
 GroundTruthKind = Literal["full", "visible"]
-
-_REQUIRED = ("bone_mask", "full_bone_mask", "shape", "bone_rows", "g_left", "g_right", "timestamp")
-
-
-class GroundTruthError(ValueError):
-    """A ground-truth sidecar is malformed or does not belong to its sweep (names the file)."""
-
-
-def ground_truth_path(sequence_path: str | os.PathLike[str]) -> Path:
-    """``<name>.gt.npz`` beside ``<name>.igs.mha`` (or ``<stem>.gt.npz`` for other names)."""
-    p = Path(sequence_path)
-    name = p.name
-    for suffix in (".igs.mha", ".seq.mha", ".mha", ".mhd"):
-        if name.lower().endswith(suffix):
-            name = name[: -len(suffix)]
-            break
-    return p.with_name(name + ".gt.npz")
-
 
 @dataclass(frozen=True)
 class GroundTruth:
@@ -114,7 +81,7 @@ def _kind(kind: str) -> GroundTruthKind:
 def load_ground_truth(
     path: str | os.PathLike[str], expected_shape: tuple[int, int, int] | None = None
 ) -> GroundTruth:
-    """Read and check a ``.gt.npz`` sidecar.
+    """Read and check a ``.gt.npz`` sidecar (:func:`usacq.io.ground_truth.read_ground_truth`).
 
     Parameters
     ----------
@@ -129,57 +96,14 @@ def load_ground_truth(
     GroundTruthError
         Missing keys, inconsistent shapes, a shape other than ``expected_shape``.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no ground-truth sidecar (expected a .gt.npz file)")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            data = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError) as exc:
-        raise GroundTruthError(f"{p}: not a readable .npz file ({exc})") from None
-    missing = [k for k in _REQUIRED if k not in data]
-    if missing:
-        raise GroundTruthError(f"{p}: missing key(s) {missing} (has {sorted(data)})")
-    shape = tuple(int(v) for v in data["shape"].ravel())
-    if len(shape) != 3 or min(shape) < 1:
-        raise GroundTruthError(f"{p}: shape: expected (N, H, W), got {shape}")
-    n, h, w = shape
-    masks = {}
-    for key in ("bone_mask", "full_bone_mask"):
-        packed = data[key]
-        if packed.dtype != np.uint8 or packed.shape != (n, h, (w + 7) // 8):
-            raise GroundTruthError(
-                f"{p}: {key}: expected uint8 packed bits of shape {(n, h, (w + 7) // 8)}, "
-                f"got {packed.dtype} {packed.shape}"
-            )
-        masks[key] = np.unpackbits(packed, axis=-1, count=w).astype(bool)
-    rows = np.asarray(data["bone_rows"], dtype=np.float64)
-    if rows.shape != (n, w):
-        raise GroundTruthError(f"{p}: bone_rows: expected shape {(n, w)}, got {rows.shape}")
-    per_frame = {}
-    for key in ("g_left", "g_right", "timestamp"):
-        v = data[key]
-        if v.shape != (n,):
-            raise GroundTruthError(f"{p}: {key}: expected shape {(n,)}, got {v.shape}")
-        per_frame[key] = v
-    if expected_shape is not None and tuple(expected_shape) != shape:
-        raise GroundTruthError(
-            f"{p}: ground truth is for frames of shape {shape} (N, H, W) but the sweep has "
-            f"{tuple(expected_shape)}: it belongs to another recording"
-        )
-    tilt = None
-    if "tilt_deg" in data:
-        t = data["tilt_deg"]
-        if t.size != 1 or not math.isfinite(float(t.ravel()[0])):
-            raise GroundTruthError(f"{p}: tilt_deg: expected one finite angle in deg, got {t}")
-        tilt = float(t.ravel()[0])
+    t = read_ground_truth(path, expected_shape)
     return GroundTruth(
-        path=p,
-        bone_mask=masks["bone_mask"],
-        full_bone_mask=masks["full_bone_mask"],
-        bone_rows=rows,
-        g_left=per_frame["g_left"].astype(np.int64),
-        g_right=per_frame["g_right"].astype(np.int64),
-        timestamp=per_frame["timestamp"].astype(np.float64),
-        tilt_deg=tilt,
+        path=Path(path),
+        bone_mask=t.bone_mask,
+        full_bone_mask=t.full_bone_mask,
+        bone_rows=t.bone_rows,
+        g_left=t.g_left,
+        g_right=t.g_right,
+        timestamp=t.timestamp,
+        tilt_deg=t.tilt_deg,
     )

@@ -1016,6 +1016,7 @@ def _offsets_deg(o: Any) -> dict[str, float] | None:
 def _trim_sweep(work: Path, folder: Path, prefix: str, n: int, middle: float) -> dict[str, Any]:
     """Keep ``n`` consecutive frames from the last still one before the motion."""
     from usacq.io import read_sequence, write_sequence
+    from usacq.io.ground_truth import read_ground_truth, select_ground_truth, write_ground_truth
 
     seq = read_sequence(work / "sweep.igs.mha", mmap=False)
     pos = np.array([f.transforms["ProbeToReference"][:3, 3] for f in seq.frames])
@@ -1034,21 +1035,17 @@ def _trim_sweep(work: Path, folder: Path, prefix: str, n: int, middle: float) ->
     gt_src = work / "sweep.gt.npz"
     visible = None
     if gt_src.is_file():
-        with np.load(gt_src) as gt:
-            data = {k: gt[k] for k in gt.files}
-        if len(data["timestamp"]) != len(seq.frames):
+        truth = read_ground_truth(gt_src)
+        if len(truth) != len(seq.frames):
             raise RuntimeError(
-                f"{prefix}: ground truth has {len(data['timestamp'])} frames, the sequence "
+                f"{prefix}: ground truth has {len(truth)} frames, the sequence "
                 f"{len(seq.frames)}"
             )
-        idx = np.asarray(keep)
-        for key in ("bone_mask", "full_bone_mask", "bone_rows", "g_left", "g_right", "timestamp"):
-            data[key] = data[key][idx]
-        data["shape"] = np.array([len(idx), *data["shape"][1:]])
-        _savez(folder / f"{prefix}.gt.npz", **data)
+        kept = select_ground_truth(truth, keep)
+        write_ground_truth(folder / f"{prefix}.gt.npz", kept)
         files["ground_truth"] = f"{prefix}.gt.npz"
-        width = int(data["shape"][2])
-        g_l, g_r = data["g_left"], data["g_right"]
+        width = int(kept.bone_mask.shape[2])
+        g_l, g_r = kept.g_left, kept.g_right
         visible = np.where(g_l >= 0, (g_r - g_l + 1) / width, 0.0)
     k = len(keep)
     m0 = int(round(k * (1 - middle) / 2))

@@ -31,7 +31,6 @@ it is written (``SequenceWriter``), so a crash loses at most the frame in flight
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -55,6 +54,7 @@ from usacq.devices.base import (
     WrenchBatch,
 )
 from usacq.geometry import PoseTrajectory, invert_transform
+from usacq.io.ground_truth import GroundTruthFrames, ground_truth_path, write_ground_truth
 from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
 from usacq.rig import ProbeGeometry, Rig
@@ -537,21 +537,18 @@ class _Recorder:
         self.writer.close()
         gt_path = None
         if self.has_truth:
-            gt_path = self.path.with_name(self.path.name.replace(".igs.mha", "") + ".gt.npz")
-            masks = np.stack(self.truth["bone_mask"])
-            full = np.stack(self.truth["full_bone_mask"])
-            tmp = gt_path.with_suffix(".tmp.npz")
-            np.savez_compressed(
-                tmp,
-                bone_mask=np.packbits(masks, axis=-1),
-                full_bone_mask=np.packbits(full, axis=-1),
-                shape=np.array(masks.shape),
-                bone_rows=np.stack(self.truth["bone_rows"]),
-                g_left=np.array([-1 if g is None else g for g in self.truth["g_left"]]),
-                g_right=np.array([-1 if g is None else g for g in self.truth["g_right"]]),
-                timestamp=np.array(self.truth["timestamp"]),
+            g = self.truth
+            gt_path = write_ground_truth(
+                ground_truth_path(self.path),
+                GroundTruthFrames(
+                    np.stack(g["bone_mask"]),
+                    np.stack(g["full_bone_mask"]),
+                    np.stack(g["bone_rows"]),
+                    np.array([-1 if v is None else v for v in g["g_left"]]),
+                    np.array([-1 if v is None else v for v in g["g_right"]]),
+                    np.array(g["timestamp"]),
+                ),
             )
-            os.replace(tmp, gt_path)
         return self.count, self.skipped, gt_path
 
 
