@@ -374,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
             str(cpu),
             "--repeats",
             str(args.repeats if engine == "numpy" else 1),
+            "--interleave",
+            str(args.interleave),
             "--reference-frames",
             str(args.reference_frames if (engine, method, cpu) == ("numpy", "pnn", 1) else 0),
         ]
