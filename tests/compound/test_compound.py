@@ -347,3 +347,17 @@ def test_two_threads_give_the_same_volume(mode: str) -> None:
     two = compound(seq, spacing=S, compounding=mode, method="linear", threads=2)
     np.testing.assert_array_equal(one.alpha, two.alpha)
     np.testing.assert_allclose(one.values, two.values, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["pnn", "linear"])
+def test_engines_agree_with_a_clip_and_a_fan(method: str) -> None:
+    pytest.importorskip("torch")
+    fan = Fan((32.0, -20.0), 22.0, 62.0, -0.45, 0.45)
+    seq = ph.sweep(lambda p: 90.0 + 1e4 * p[..., 2] % 50, n=8)
+    kw = dict(spacing=2e-4, method=method, fan=fan, clip=ClipRect(4, 0, 56, 44))
+    a = compound(seq, engine="numpy", **kw)  # type: ignore[arg-type]
+    b = compound(seq, engine="torch", device="cpu", batch_frames=3, **kw)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-5, atol=1e-4)
+    full = compound(seq, engine="numpy", spacing=2e-4, method=method, fan=None, grid=a.grid)
+    assert a.report.covered < full.report.covered

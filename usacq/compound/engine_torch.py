@@ -2,10 +2,14 @@
 
 Does the arithmetic of :mod:`usacq.compound.engine_numpy` (float64, same order of
 operations and rounding) on a batch of frames at once, so the two engines give the same
-volume.  Memory: the accumulators on the device plus, per batch, the voxel indices and
-weights of the batch's pixels (``batch x pixels x 8`` entries for linear splatting):
-bounded by the batch size, never the whole sweep.  torch is imported here only, when
-this engine is chosen.
+volume.  A pixel's fractional voxel index is ``(p3 + row p1) + col p0``: the row term and
+the column term are computed once per row and per column and added by broadcasting, as
+the numpy engine adds them.  Pixels (or trilinear corners) outside the grid or the mask
+go to one extra "dump" voxel past the end of the accumulators instead of being filtered
+out, so a batch is a few dense operations.  Memory: the accumulators on the device plus,
+per batch, the voxel indices and weights of the batch's pixels (``batch x pixels`` per
+corner for linear splatting): bounded by the batch size, never the whole sweep.  torch is
+imported here only, when this engine is chosen.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ class TorchAccumulator:
     ----------
     shape : (3,) int
         Grid shape.
+    image_shape : (H, W)
     method : {"pnn", "linear"}
     mode : int
         ``MODE_CODES`` value (0 mean, 1 max, 2 latest).
@@ -51,25 +56,30 @@ class TorchAccumulator:
         self.method = method
         self.mode = mode
         f64 = torch.float64
+        # One more voxel: the dump for everything outside the grid or the mask.
         self.val = torch.full(
-            (self.n,), -np.inf if mode == 1 else 0.0, dtype=f64, device=self.device
+            (self.n + 1,), -np.inf if mode == 1 else 0.0, dtype=f64, device=self.device
         )
-        self.wgt = torch.zeros(self.n, dtype=f64, device=self.device)
+        self.wgt = torch.zeros(self.n + 1, dtype=f64, device=self.device)
         h, w = image_shape
-        rows, cols = np.mgrid[0:h, 0:w]
-        if mask is not None:
-            keep = np.asarray(mask, dtype=bool).ravel()
-        else:
-            keep = np.ones(h * w, dtype=bool)
-        self.keep = torch.as_tensor(np.nonzero(keep)[0], device=self.device)
-        self.rows = torch.as_tensor(rows.ravel()[keep], dtype=f64, device=self.device)
-        self.cols = torch.as_tensor(cols.ravel()[keep], dtype=f64, device=self.device)
-        self.dims = torch.as_tensor(self.shape, dtype=torch.int64, device=self.device)
+        self.h, self.w = h, w
+        self.rows = torch.arange(h, dtype=f64, device=self.device)
+        self.cols = torch.arange(w, dtype=f64, device=self.device)
+        self.mask = (
+            None
+            if mask is None
+            else torch.as_tensor(np.asarray(mask, dtype=bool).ravel(), device=self.device)
+        )
+        self.dims = [int(v) for v in self.shape]
 
-    def _coords(self, p: Any) -> Any:
-        # (B, 3, npix): (p3 + r p1) + c p0, the numpy engine's order of operations.
-        base = p[:, :, 3:4] + self.rows[None, None, :] * p[:, :, 1:2]
-        return base + self.cols[None, None, :] * p[:, :, 0:1]
+    def _coords(self, p: Any, axis: int, offset: float) -> Any:
+        """(B, H*W) fractional index along ``axis``: ``(p3 + r p1) + c p0 (+ offset)``."""
+        row = p[:, axis, 3, None] + self.rows[None, :] * p[:, axis, 1, None]  # (B, H)
+        col = self.cols[None, :] * p[:, axis, 0, None]  # (B, W)
+        f = row[:, :, None] + col[:, None, :]
+        if offset:
+            f = f + offset
+        return f.reshape(p.shape[0], -1)
 
     def add_batch(
         self, images: NDArray[np.generic], pixel2index: NDArray[np.float64], frame_ids: Any
@@ -78,48 +88,62 @@ class TorchAccumulator:
         torch = self.torch
         b = images.shape[0]
         img = torch.as_tensor(np.ascontiguousarray(images).reshape(b, -1), device=self.device)
-        v = img[:, self.keep].to(torch.float64)  # (B, npix)
+        v = img.to(torch.float64)  # (B, HW)
         p = torch.as_tensor(np.asarray(pixel2index, dtype=np.float64), device=self.device)
-        f = self._coords(p)  # (B, 3, npix)
         fid = torch.as_tensor(np.asarray(frame_ids, dtype=np.int64), device=self.device)
+        keep = None if self.mask is None else self.mask[None, :].expand(b, -1)
+        n1, n2 = self.dims[1], self.dims[2]
         if self.method == "pnn":
-            g = f + 0.5
-            ok = ((g >= 0) & (g < self.dims[None, :, None].to(g.dtype))).all(dim=1)
-            idx = torch.floor(g).to(torch.int64)
-            lin = (idx[:, 0] * self.shape[1] + idx[:, 1]) * self.shape[2] + idx[:, 2]
-            lin = lin[ok]
-            vals = v[ok]
-            self._accumulate(lin, vals, torch.ones_like(vals), None)
+            lin = None
+            ok = keep
+            for axis, stride in ((0, n1 * n2), (1, n2), (2, 1)):
+                g = self._coords(p, axis, 0.5)
+                inside = (g >= 0) & (g < self.dims[axis])
+                ok = inside if ok is None else ok & inside
+                idx = torch.floor(g).to(torch.int64) * stride
+                lin = idx if lin is None else lin + idx
+                del g, inside, idx
+            assert lin is not None and ok is not None
+            lin = torch.where(ok, lin, self.n)
+            self._accumulate(lin.reshape(-1), v.reshape(-1), ok.reshape(-1).to(v.dtype), None)
             return
-        i0f = torch.floor(f)
-        a = f - i0f
-        i0 = i0f.to(torch.int64)
-        del f, i0f
-        n1, n2 = self.shape[1], self.shape[2]
-        base = (i0[:, 0] * n1 + i0[:, 1]) * n2 + i0[:, 2]
-        dims = self.dims[None, :, None]
-        ok_lo = (i0 >= 0) & (i0 < dims)  # corner offset 0 inside, per axis
-        ok_hi = (i0 + 1 >= 0) & (i0 + 1 < dims)  # corner offset 1 inside
-        w_lo, w_hi = 1.0 - a, a
+        base = None
+        frac = []
+        lo_ok, hi_ok = [], []
+        for axis, stride in ((0, n1 * n2), (1, n2), (2, 1)):
+            f = self._coords(p, axis, 0.0)
+            i0f = torch.floor(f)
+            frac.append(f - i0f)
+            i0 = i0f.to(torch.int64)
+            lo_ok.append((i0 >= 0) & (i0 < self.dims[axis]))
+            hi_ok.append((i0 + 1 >= 0) & (i0 + 1 < self.dims[axis]))
+            base = i0 * stride if base is None else base + i0 * stride
+            del f, i0f, i0
+        assert base is not None
         fb = fid[:, None].expand_as(base)
         latest = self.mode == 2
         parts: list[tuple[Any, Any, Any, Any]] = []
         for di in (0, 1):
             for dj in (0, 1):
                 for dk in (0, 1):
-                    sel = (ok_hi if di else ok_lo)[:, 0]
-                    sel = sel & (ok_hi if dj else ok_lo)[:, 1] & (ok_hi if dk else ok_lo)[:, 2]
+                    sel = (hi_ok[0] if di else lo_ok[0]) & (hi_ok[1] if dj else lo_ok[1])
+                    sel = sel & (hi_ok[2] if dk else lo_ok[2])
+                    if keep is not None:
+                        sel = sel & keep
                     wt = (
-                        (w_hi if di else w_lo)[:, 0]
-                        * (w_hi if dj else w_lo)[:, 1]
-                        * (w_hi if dk else w_lo)[:, 2]
+                        (frac[0] if di else 1.0 - frac[0])
+                        * (frac[1] if dj else 1.0 - frac[1])
+                        * (frac[2] if dk else 1.0 - frac[2])
                     )
-                    sel &= wt > 0.0
-                    lin = base[sel] + (di * n1 * n2 + dj * n2 + dk)
+                    sel = sel & (wt > 0.0)
+                    lin = torch.where(sel, base + (di * n1 * n2 + dj * n2 + dk), self.n)
+                    wt = torch.where(sel, wt, 0.0)
                     if latest:
-                        parts.append((lin, v[sel], wt[sel], fb[sel]))
+                        parts.append(
+                            (lin.reshape(-1), v.reshape(-1), wt.reshape(-1), fb.reshape(-1))
+                        )
                     else:
-                        self._accumulate(lin, v[sel], wt[sel], None)
+                        self._accumulate(lin.reshape(-1), v.reshape(-1), wt.reshape(-1), None)
         if latest:
             self._accumulate(
                 torch.cat([q[0] for q in parts]),
@@ -141,14 +165,14 @@ class TorchAccumulator:
         elif self.method == "pnn":
             # LATEST: the last pixel in sweep order (frame, then row, then column) wins.
             pos = torch.arange(lin.numel(), device=self.device)
-            best = torch.full((self.n,), -1, dtype=torch.int64, device=self.device)
+            best = torch.full((self.n + 1,), -1, dtype=torch.int64, device=self.device)
             best.scatter_reduce_(0, lin, pos, reduce="amax", include_self=True)
             win = best[lin] == pos
             self.val[lin[win]] = v[win]
             self.wgt.index_add_(0, lin, wt)
         else:
             # LATEST, linear: the weighted mean of the latest frame touching each voxel.
-            latest = torch.full((self.n,), -1, dtype=torch.int64, device=self.device)
+            latest = torch.full((self.n + 1,), -1, dtype=torch.int64, device=self.device)
             latest.scatter_reduce_(0, lin, fid, reduce="amax", include_self=True)
             keep = latest[lin] == fid
             touched = torch.unique(lin)
@@ -158,8 +182,8 @@ class TorchAccumulator:
             self.wgt.index_add_(0, lin[keep], wt[keep])
 
     def result(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(val, wgt)`` as (nx, ny, nz) float64 numpy arrays."""
+        """``(val, wgt)`` as (nx, ny, nz) float64 numpy arrays (the dump voxel dropped)."""
         return (
-            self.val.reshape(self.shape).cpu().numpy(),
-            self.wgt.reshape(self.shape).cpu().numpy(),
+            self.val[: self.n].reshape(self.shape).cpu().numpy(),
+            self.wgt[: self.n].reshape(self.shape).cpu().numpy(),
         )
