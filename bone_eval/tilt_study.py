@@ -56,7 +56,8 @@ from bone_eval.ground_truth import (
 )
 from bone_eval.metrics import lambda_c, lambda_histogram, surface_scores
 from bone_eval.results import FrameResult, SweepSummary, TiltStudyResult, TiltSummary
-from usacq.io.sequence import TrackedSequence, frames_transform, read_sequence
+from usacq.io.sequence import read_sequence
+from usacq.io.tracked_frame import TrackedSequence, frames_transform
 
 __all__ = [
     "NO_CONTACT_LEVEL",

@@ -55,7 +55,8 @@ from usacq.devices.base import (
 )
 from usacq.geometry import PoseTrajectory, invert_transform
 from usacq.io.ground_truth import GroundTruthFrames, ground_truth_path, write_ground_truth
-from usacq.io.sequence import SequenceHeader, SequenceWriter, TrackedFrame
+from usacq.io.sequence import SequenceWriter
+from usacq.io.tracked_frame import SequenceHeader, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
 from usacq.rig import ProbeGeometry, Rig
 
