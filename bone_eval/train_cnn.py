@@ -82,6 +82,7 @@ from bone_eval.cnn import (
     save_weights,
     surface_from_probability,
 )
+from usacq.io.frame_set import read_frame_set
 
 __all__ = [
     "HELDOUT_SPEC",
@@ -479,26 +480,18 @@ def load_frames_npz(path: str | os.PathLike[str]) -> SimulatedSet:
     (``bone_eval.metrics.surface_from_mask``: the band is centred on the surface); the
     spacing is read from ``meta["dx_mm"]`` / ``meta["dy_mm"]`` when present (else nan).
     """
-    with np.load(path, allow_pickle=False) as z:
-        if "images" not in z or "masks" not in z:
-            raise ValueError(f"{path}: expected arrays 'images' and 'masks', got {sorted(z)}")
-        images = np.asarray(z["images"])
-        masks = np.asarray(z["masks"]).astype(bool)
-        meta = np.asarray(z["meta"]) if "meta" in z else None
-    if images.dtype != np.uint8 or images.ndim != 3 or images.shape[1:] != INPUT_SIZE:
+    fs = read_frame_set(path)
+    images, masks, meta = fs.images, fs.masks, fs.meta
+    if images.shape[1:] != INPUT_SIZE:
         raise ValueError(
             f"{path}: images: expected (N, {INPUT_SIZE[0]}, {INPUT_SIZE[1]}) uint8, got "
             f"{images.shape} {images.dtype}"
         )
-    if masks.shape != images.shape:
-        raise ValueError(f"{path}: masks shape {masks.shape} differs from images {images.shape}")
     n = images.shape[0]
-    spacing = np.full((n, 2), np.nan)
+    spacing = fs.spacing
     records: list[dict[str, Any]] = []
     if meta is not None and meta.dtype.names:
         names = meta.dtype.names
-        if "dx_mm" in names and "dy_mm" in names:
-            spacing = np.column_stack([meta["dx_mm"], meta["dy_mm"]]).astype(np.float64) * 1e-3
         records = [{k: meta[k][i].item() for k in names} for i in range(n)]
     rows = np.stack([_metrics().surface_from_mask(m) for m in masks])
     return SimulatedSet(images, masks, rows, spacing, records)

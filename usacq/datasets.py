@@ -469,11 +469,12 @@ def load_training_set(
     path: str | os.PathLike[str],
 ) -> tuple[NDArray[np.uint8], NDArray[np.bool_], NDArray[Any]]:
     """``(images, masks, meta)`` of a ``frames.npz`` (or of the folder holding one)."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / "frames.npz"
-    with np.load(p, allow_pickle=False) as d:
-        return d["images"], d["masks"], d["meta"]
+    from usacq.io.frame_set import read_frame_set
+
+    fs = read_frame_set(path)
+    if fs.meta is None:
+        raise ValueError(f"{path}: a usacq training set carries per-frame meta records")
+    return fs.images, fs.masks, fs.meta
 
 
 def verify_manifest(folder: str | os.PathLike[str]) -> list[str]:
@@ -1242,7 +1243,9 @@ def _make_frames(
                 i += 1
                 bar.update(1)
             config_index += 1
-    _savez(folder / "frames.npz", images=images, masks=masks, full_masks=full, meta=meta)
+    from usacq.io.frame_set import FrameSet, frame_set_arrays
+
+    _savez(folder / "frames.npz", **frame_set_arrays(FrameSet(images, masks, full, meta)))
     details = {
         "frames": n,
         "configs": config_index,
