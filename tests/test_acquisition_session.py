@@ -130,3 +130,38 @@ def test_live_view_reaches_slicer_while_recording(tmp_path):
                 except Exception:
                     break
     assert "Image_Reference" in got and "ProbeToReference" in got
+
+
+def test_a_spacing_change_mid_sweep_keeps_each_frame_s_geometry(tmp_path):
+    # the file has one ElementSpacing; a frame imaged at another pixel size keeps its true
+    # geometry through ImageToProbe (only the first frame's spacing used to be recorded)
+    from dataclasses import replace as dc_replace
+
+    with Session.simulated(
+        "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost(plugins=[])
+    ) as s:
+        inner = s.images
+
+        class Zoomed:
+            def drain(self):
+                out = []
+                for f in inner.drain():
+                    if f.frame_number % 2:
+                        f = dc_replace(f, spacing=(f.spacing[0] * 2, f.spacing[1] * 1.5))
+                    out.append(f)
+                return out
+
+        s.images = Zoomed()
+        result = s.sweep(SweepConfig(length=0.003, speed=0.003))
+    seq = read_sequence(result.path)
+    sx0, sy0 = seq.header.element_spacing
+    changed = 0
+    for f in seq.frames:
+        sx, sy = f.fields["PixelSpacing"]
+        m = f.transforms["ImageToProbe"][:3, :3]
+        # pixel (1, 1) at header spacing, through ImageToProbe, lands where the frame's
+        # own pixel size puts it
+        np.testing.assert_allclose(np.linalg.norm(m[:, 0]) * sx0, sx, rtol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(m[:, 1]) * sy0, sy, rtol=1e-9)
+        changed += not np.isclose(sx, sx0)
+    assert 0 < changed < len(seq.frames)

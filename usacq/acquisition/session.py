@@ -501,6 +501,17 @@ class _Recorder:
                 f"frame {frame.frame_number} from {frame.device!r} carries no image pose and "
                 "the configuration has no [image_calibration]"
             )
+        if self.writer is None:
+            header = SequenceHeader(element_spacing=frame.spacing)
+            self.writer = SequenceWriter(self.path, header, overwrite=True)
+        # Spacing per frame: the file has one ElementSpacing (the first frame's); a frame
+        # imaged at another pixel size (a depth or zoom change mid-sweep) keeps its true
+        # geometry through its ImageToProbe, scaled as PLUS does, and says so in a field.
+        sx0, sy0 = self.writer.header.element_spacing
+        sx, sy = float(frame.spacing[0]), float(frame.spacing[1])
+        fields["PixelSpacing"] = [sx, sy]
+        if abs(sx - sx0) > 1e-12 or abs(sy - sy0) > 1e-12:
+            image2probe = image2probe @ np.diag([sx / sx0, sy / sy0, 1.0, 1.0])
         tracked = TrackedFrame(
             image=frame.image,
             timestamp=t,
@@ -509,9 +520,6 @@ class _Recorder:
             transforms={"ProbeToReference": tcp2base, "ImageToProbe": image2probe},
             fields=fields,
         )
-        if self.writer is None:
-            header = SequenceHeader(element_spacing=frame.spacing)
-            self.writer = SequenceWriter(self.path, header, overwrite=True)
         self.writer.write(tracked)
         self.count += 1
         if "bone_mask" in frame.extras:

@@ -448,6 +448,11 @@ class SequenceWriter:
         return self._dest
 
     @property
+    def header(self) -> SequenceHeader:
+        """The header the sequence is written with."""
+        return self._header
+
+    @property
     def partial_dir(self) -> Path:
         """The partial recording folder (``<path>.partial``)."""
         return self._partial
