@@ -20,17 +20,17 @@ import numpy as np
 import pytest
 
 from usacq.devices.base import DeviceError, Robot
-from usacq.devices.igtl_robot import (
+from usacq.devices.igtl_robot import IGTLRobot
+from usacq.igtl import Client, Message, String, Transform
+from usacq.igtl.bridge import (
     MAX_ID_LENGTH,
     VERBS,
     CommandSyntaxError,
-    IGTLRobot,
     RobotCommand,
     format_command,
     parse_command,
     parse_command_id,
 )
-from usacq.igtl import Client, Message, String, Transform
 from usacq.sim.robot_peer import RobotPeer
 from usacq.sim.world import SimWorld
 

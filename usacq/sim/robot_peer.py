@@ -68,7 +68,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from usacq.devices.base import DeviceError
-from usacq.devices.igtl_robot import (
+from usacq.igtl import (
+    ConnectionClosedError,
+    Message,
+    ReceivedMessage,
+    SendTimeoutError,
+    Sensor,
+    Server,
+    String,
+    Transform,
+)
+from usacq.igtl.bridge import (
     ACK_PREFIX,
     DONE_PREFIX,
     ERROR_DEVICE,
@@ -79,16 +89,6 @@ from usacq.devices.igtl_robot import (
     RobotCommand,
     parse_command,
     parse_command_id,
-)
-from usacq.igtl import (
-    ConnectionClosedError,
-    Message,
-    ReceivedMessage,
-    SendTimeoutError,
-    Sensor,
-    Server,
-    String,
-    Transform,
 )
 from usacq.sim.robot import SimRobot
 
