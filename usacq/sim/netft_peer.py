@@ -13,7 +13,9 @@ client: ATI's demo, pynetft, the ROS drivers) sends to a real box:
   produced and never restarts.  Other datagrams are counted and ignored.
 * ``GET /netftapi2.xml`` on HTTP: the configuration page with ``cfgcpf`` /
   ``cfgcpt``, the units as text (``scfgfu`` / ``scfgtu``) and codes (``cfgfu`` /
-  ``cfgtu``), the RDT rate, the status and the latest reading.
+  ``cfgtu``), the RDT rate the records really go out at (``comrdtrate``, an integer),
+  the active configuration (``setcfgsel``, ``cfgcalsel``), the sensing range
+  (``cfgmr``), the status and the latest reading (``docs/netft.md`` lists them all).
 
 What it streams comes from ``source``:
 
@@ -22,7 +24,10 @@ What it streams comes from ``source``:
 * or an object with ``drain() -> WrenchBatch`` (the simulator's F/T sensor), polled at
   ``rate``: every sample it returns becomes one record, so the stream runs at the
   source's own rate.  Samples drained while not streaming are discarded (a box
-  streams the present).
+  streams the present);
+* or a :class:`WrenchFeed`, filled by another thread with each sample's instant on
+  the wire: not polled, it wakes the UDP thread, which sends every record at its
+  instant (how ``usacq sim serve`` streams the simulated sensor at its 83 Hz).
 
 Wrenches are converted to the configured units, scaled by the counts per unit,
 rounded and clipped to int32.  For tests the peer can drop, reorder or duplicate
