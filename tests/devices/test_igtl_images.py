@@ -22,13 +22,9 @@ from scipy.spatial.transform import Rotation
 
 from usacq.acquisition.live import IMAGE_DEVICE, SlicerLink
 from usacq.devices.base import ImageFrame, ImageSource
-from usacq.devices.igtl_images import (
-    IGTLImageSource,
-    frame_of_device,
-    ijk2world_to_pose,
-    pose_to_ijk2world,
-)
+from usacq.devices.igtl_images import IGTLImageSource, frame_of_device
 from usacq.igtl import HEADER_SIZE, Client, Image, Message, Server, Transform, unpack_header
+from usacq.igtl.image_geometry import ijk2world_to_pose, pose_to_ijk2world
 from usacq.sim.ultrasound_peer import UNPOSED_DEVICE, UltrasoundPeer
 
 HOST = "127.0.0.1"

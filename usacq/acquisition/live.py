@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
-from usacq.devices.igtl_images import pose_to_ijk2world
 from usacq.geometry import transform_to_mm
 from usacq.igtl import (
     DEFAULT_PORT,
@@ -50,6 +49,7 @@ from usacq.igtl import (
     Server,
     Transform,
 )
+from usacq.igtl.image_geometry import pose_to_ijk2world
 
 __all__ = ["IMAGE_DEVICE", "SlicerLink", "SlicerLinkStats"]
 

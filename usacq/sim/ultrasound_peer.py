@@ -9,7 +9,7 @@ OpenIGTLink client) expects from a scanner or a PLUS server:
 * one IMAGE message per frame, device ``device`` (``"Image_Probe"``), uint8, one
   slice, the pixels in ``MF`` order as the source gives them;
 * the embedded matrix is the frame's ``image2probe`` with the spacing, in mm
-  (:func:`usacq.devices.igtl_images.pose_to_ijk2world`; the codec puts the image
+  (:func:`usacq.igtl.image_geometry.pose_to_ijk2world`; the codec puts the image
   centre on the wire, as the reference implementation does); a frame without
   ``image2probe`` goes out as ``Image_Image`` with the spacing only, counted in
   ``unposed``, so that no receiver mistakes an identity for a calibration;
@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from usacq.devices.base import ImageFrame, ImageSource
-from usacq.devices.igtl_images import pose_to_ijk2world
 from usacq.igtl import Image, LinkStats, Message, SendTimeoutError, Server
+from usacq.igtl.image_geometry import pose_to_ijk2world
 
 __all__ = ["UNPOSED_DEVICE", "UltrasoundPeer", "UltrasoundPeerStats"]
 
