@@ -59,7 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from usacq.devices.base import WrenchBatch
-from usacq.devices.netft import (
+from usacq.devices.rdt import (
     CMD_SET_SOFTWARE_BIAS,
     CMD_START_BUFFERED,
     CMD_START_REALTIME,
