@@ -46,10 +46,9 @@ from usacq.igtl import (
     LinkStats,
     Message,
     SendTimeoutError,
-    Server,
     Transform,
 )
-from usacq.igtl.image_geometry import pose_to_ijk2world
+from usacq.igtl.image_server import ImageServer
 
 __all__ = ["IMAGE_DEVICE", "SlicerLink", "SlicerLinkStats"]
 
@@ -92,7 +91,7 @@ class SlicerLinkStats:
         return self.dropped_no_client + self.dropped_full
 
 
-class SlicerLink:
+class SlicerLink(ImageServer):
     """OpenIGTLink server for 3D Slicer's live view (see the module docstring).
 
     Parameters
@@ -109,6 +108,8 @@ class SlicerLink:
         Length of the image matrix's k column (how thick Slicer draws the slice).
     """
 
+    kind = "SlicerLink"
+
     def __init__(
         self,
         port: int = DEFAULT_PORT,
@@ -118,57 +119,18 @@ class SlicerLink:
         max_clients: int = 4,
         slice_thickness: float = 1e-3,
     ) -> None:
-        self.slice_thickness = float(slice_thickness)
-        self._server = Server(
+        super().__init__(
             host,
             port,
+            slice_thickness=slice_thickness,
             max_clients=max_clients,
             send_queue_size=queue_size,
-            receive_queue_size=16,
-            receive_policy="drop_oldest",
         )
         self._lock = threading.Lock()
-        self._started = False
         self._sent = 0
         self._no_client = 0
         self._full = 0
         self._volume: LiveVolume | None = None
-
-    # ------------------------------------------------------------------ lifecycle
-    @property
-    def port(self) -> int:
-        """The port listened on (the real one once started with port 0)."""
-        return self._server.port
-
-    def start(self) -> SlicerLink:
-        """Bind and accept Slicer connections; returns at once."""
-        if self._started:
-            raise RuntimeError("SlicerLink: already started")
-        self._server.start()
-        self._started = True
-        return self
-
-    def close(self, timeout: float = 1.0) -> None:
-        """Flush (up to ``timeout`` s) and disconnect every client; idempotent."""
-        self._server.close(timeout)
-
-    def __enter__(self) -> SlicerLink:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def clients(self) -> list[tuple[str, int]]:
-        return self._server.clients
-
-    def wait_for_clients(self, count: int = 1, timeout: float | None = None) -> bool:
-        """True once at least ``count`` clients are connected."""
-        return self._server.wait_for_clients(count, timeout)
-
-    def flush(self, timeout: float | None = None) -> bool:
-        """Wait until everything queued has been written (tests, shutdown)."""
-        return self._server.flush(timeout)
 
     def stats(self) -> SlicerLinkStats:
         with self._lock:
@@ -221,8 +183,9 @@ class SlicerLink:
             raise ValueError(
                 f"image: expected (H, W) uint8, got shape {pixels.shape} {pixels.dtype}"
             )
-        ijk2world = pose_to_ijk2world(image2reference, spacing, self.slice_thickness)
-        reached = self._send(Message(IMAGE_DEVICE, Image(pixels, ijk2world), timestamp))
+        reached = self._send(
+            self.image_message(IMAGE_DEVICE, pixels, spacing, image2reference, timestamp)
+        )
         vol = self._volume
         if vol is not None and vol.add(pixels, spacing, image2reference):
             self.send_live_volume(timestamp)

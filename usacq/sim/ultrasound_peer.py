@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from usacq.devices.base import ImageFrame, ImageSource
-from usacq.igtl import Image, LinkStats, Message, SendTimeoutError, Server
-from usacq.igtl.image_geometry import pose_to_ijk2world
+from usacq.igtl import LinkStats, Message, SendTimeoutError
+from usacq.igtl.image_server import ImageServer
 
 __all__ = ["UNPOSED_DEVICE", "UltrasoundPeer", "UltrasoundPeerStats"]
 
@@ -86,7 +86,7 @@ class UltrasoundPeerStats:
     link: LinkStats = LinkStats()
 
 
-class UltrasoundPeer:
+class UltrasoundPeer(ImageServer):
     """OpenIGTLink server streaming an ImageSource's frames as IMAGE messages.
 
     Parameters
@@ -112,6 +112,8 @@ class UltrasoundPeer:
         Length of the matrix's k column (1 mm, as PLUS).
     """
 
+    kind = "UltrasoundPeer"
+
     def __init__(
         self,
         source: ImageSource,
@@ -136,19 +138,13 @@ class UltrasoundPeer:
         self.device = device
         self.rate = None if rate is None else float(rate)
         self.send_timeout = float(send_timeout)
-        self.slice_thickness = float(slice_thickness)
-        self._server = Server(
-            host,
-            port,
-            send_queue_size=send_queue_size,
-            receive_queue_size=16,
-            receive_policy="drop_oldest",
+        super().__init__(
+            host, port, slice_thickness=slice_thickness, send_queue_size=send_queue_size
         )
         self._pump_lock = threading.Lock()
         self._next_due: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._started = False
         self.error: BaseException | None = None
         """What stopped :meth:`start_thread`'s thread, if anything did."""
         self._counts = dict.fromkeys(
@@ -156,47 +152,12 @@ class UltrasoundPeer:
         )
 
     # ------------------------------------------------------------------ lifecycle
-    @property
-    def port(self) -> int:
-        """The port listened on (the real one once started with port 0)."""
-        return self._server.port
-
-    @property
-    def host(self) -> str:
-        return self._server.host
-
-    def start(self) -> UltrasoundPeer:
-        """Bind and accept clients."""
-        if self._started:
-            raise RuntimeError("UltrasoundPeer: already started")
-        self._server.start()
-        self._started = True
-        return self
-
     def close(self, timeout: float = 2.0) -> None:
         """Stop the pump thread (if any), flush and close every client; idempotent."""
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
-        self._server.close(timeout)
-
-    def __enter__(self) -> UltrasoundPeer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def clients(self) -> list[tuple[str, int]]:
-        return self._server.clients
-
-    def wait_for_clients(self, count: int = 1, timeout: float | None = None) -> bool:
-        """True once at least ``count`` clients are connected."""
-        return self._server.wait_for_clients(count, timeout)
-
-    def flush(self, timeout: float | None = None) -> bool:
-        """Wait until every queued frame has been written to every client."""
-        return self._server.flush(timeout)
+        super().close(timeout)
 
     def stats(self) -> UltrasoundPeerStats:
         with self._pump_lock:
@@ -212,8 +173,7 @@ class UltrasoundPeer:
             pose, device = np.eye(4), UNPOSED_DEVICE
         else:
             pose, device = frame.image2probe, self.device
-        ijk2world = pose_to_ijk2world(pose, frame.spacing, self.slice_thickness)
-        return Message(device, Image(frame.image, ijk2world), timestamp=float(frame.timestamp))
+        return self.image_message(device, frame.image, frame.spacing, pose, float(frame.timestamp))
 
     def _due(self, t: float) -> bool:
         if self.rate is None:
