@@ -380,14 +380,11 @@ def main(argv: list[str] | None = None) -> int:
             str(args.reference_frames if (engine, method, cpu) == ("numpy", "pnn", 1) else 0),
         ]
         print(f"compound benchmark: {engine} {method}", file=sys.stderr)
-        r = subprocess.run(
-            cmd,
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=ROOT,
-            env={**os.environ, "PYTHONPATH": str(ROOT)},
-        )
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+        if r.returncode != 0:  # say why, and try once more (a shared host runs out of things)
+            print(f"compound benchmark: {engine} {method} failed:\n{r.stderr}", file=sys.stderr)
+            r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, check=True)
         speed.append(json.loads(r.stdout.strip().splitlines()[-1]))
     print("compound benchmark: geometry", file=sys.stderr)
     geo = geometry(Path(args.data))
