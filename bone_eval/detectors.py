@@ -534,7 +534,8 @@ def _cnn_factory(**kwargs: Any) -> Detector:
     except ModuleNotFoundError as exc:
         if exc.name not in ("bone_eval.cnn", "bone_eval"):
             raise DetectorUnavailableError(
-                f"the 'cnn' detector needs {exc.name!r}, which is not installed"
+                f"the 'cnn' detector needs {exc.name!r}, which is not installed "
+                "(pip install 'usacq[cnn]'; README, Set-up)"
             ) from exc
         raise DetectorUnavailableError(
             "the 'cnn' detector is not part of this installation (no module bone_eval.cnn); "

@@ -372,3 +372,16 @@ def test_simulated_set_is_deterministic(tmp_path: Path) -> None:
     cached = SimulatedSet.load(next(tmp_path.glob("tiny_*.npz")))
     np.testing.assert_array_equal(cached.images, a.images)
     np.testing.assert_array_equal(cached.rows, a.rows)
+
+
+def test_without_torch_the_cnn_detector_says_how_to_install_it(monkeypatch):
+    # torch is the 'cnn' extra: the base install (classical detector) works without it
+    import sys
+
+    from bone_eval.detectors import DetectorUnavailableError, get_detector
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ModuleNotFoundError
+    monkeypatch.delitem(sys.modules, "bone_eval.cnn", raising=False)
+    with pytest.raises(DetectorUnavailableError, match=r"needs 'torch'.*usacq\[cnn\]"):
+        get_detector("cnn")
+    assert get_detector("classical") is not None
