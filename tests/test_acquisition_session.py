@@ -165,3 +165,34 @@ def test_a_spacing_change_mid_sweep_keeps_each_frame_s_geometry(tmp_path):
         np.testing.assert_allclose(np.linalg.norm(m[:, 1]) * sy0, sy, rtol=1e-9)
         changed += not np.isclose(sx, sx0)
     assert 0 < changed < len(seq.frames)
+
+
+def test_live_volume_reaches_slicer_from_the_configuration(tmp_path):
+    # [live] volume = true: the session compounds the sweep as it records and sends it
+    from usacq.acquisition.config import LiveVolumeConfig, SessionConfig, parse_config
+    from usacq.acquisition.live import SlicerLink
+    from usacq.igtl import Client
+
+    cfg = parse_config({"live": {"volume": True, "volume_spacing_mm": 1.0, "volume_every": 4}})
+    assert cfg.live_volume == LiveVolumeConfig(True, 1e-3, 0.06, 4)
+    with Session.simulated(
+        "phantom_0",
+        seed=1,
+        output_dir=str(tmp_path),
+        plugins=PluginHost(plugins=[]),
+        config=SessionConfig(live_volume=cfg.live_volume),
+    ) as s:
+        s.live = SlicerLink(0).start()
+        s._closers.append(s.live.close)
+        with Client("127.0.0.1", s.live.port) as slicer:
+            assert slicer.wait_connected(5.0) and s.live.wait_for_clients(1, 5.0)
+            s.sweep(SweepConfig(length=0.003, speed=0.003))
+            s.live.flush(10.0)
+            names = []
+            deadline = time.monotonic() + 10
+            while "Volume_Reference" not in names and time.monotonic() < deadline:
+                try:
+                    names.append(slicer.receive(timeout=1.0).device_name)
+                except Exception:
+                    break
+    assert "Volume_Reference" in names

@@ -52,6 +52,10 @@ Example (``docs/acquisition.md`` has the full reference)::
 
     [live]
     slicer_port = 18944               # 3D Slicer (OpenIGTLinkIF client) sees each frame; 0 = off
+    volume = false                    # also a volume compounded during the sweep (IMAGE)
+    volume_spacing_mm = 0.5
+    volume_extent_mm = 60.0
+    volume_every = 10                 # frames between two volumes sent
 
     [plugins]
     enabled = ["normal_align"]
@@ -91,6 +95,7 @@ __all__ = [
     "ConfigError",
     "ForceSensorConfig",
     "ImageSourceConfig",
+    "LiveVolumeConfig",
     "RobotConfig",
     "SessionConfig",
     "SimConfig",
@@ -318,6 +323,26 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class LiveVolumeConfig:
+    """A volume compounded during each sweep and sent to Slicer (``[live] volume``).
+
+    Attributes
+    ----------
+    enabled : bool
+    spacing : float, m
+    extent : float, m
+        Edge of the cube around the first frame.
+    every : int
+        Frames between two volumes sent.
+    """
+
+    enabled: bool = False
+    spacing: float = 5e-4
+    extent: float = 0.06
+    every: int = 10
+
+
+@dataclass(frozen=True)
 class SessionConfig:
     output_dir: str = "recordings"
     probe: str = "linear"
@@ -330,6 +355,7 @@ class SessionConfig:
     plugin_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     image_calibration: NDArray[np.float64] | None = None
     live_port: int = 0
+    live_volume: LiveVolumeConfig = field(default_factory=lambda: LiveVolumeConfig())
     source: str = "<defaults>"
     sensor2tcp: NDArray[np.float64] | None = None
     tcp2flange: NDArray[np.float64] | None = None
@@ -433,6 +459,12 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     mt.finish()
     lv = table("live")
     live_port = lv.integer("slicer_port", 0, 0, 65535)
+    live_volume = LiveVolumeConfig(
+        lv.boolean("volume", False),
+        lv.number("volume_spacing_mm", 0.5, 0.0, 10.0, strict_lo=True) / 1000.0,
+        lv.number("volume_extent_mm", 60.0, 0.0, 500.0, strict_lo=True) / 1000.0,
+        lv.integer("volume_every", 10, 1, 10000),
+    )
     lv.finish()
     g = table("plugins")
     enabled = g._get("enabled", None)
@@ -461,6 +493,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         plugin_settings=settings,
         image_calibration=calibration,
         live_port=live_port,
+        live_volume=live_volume,
         source=source,
         sensor2tcp=sensor2tcp,
         tcp2flange=tcp2flange,

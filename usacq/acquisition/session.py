@@ -371,6 +371,12 @@ class Session:
             f"sweep {plan.length * 1e3:.0f} mm along {plan.direction}_tcp at "
             f"{plan.speed * 1e3:.1f} mm/s, {plan.force:.1f} N ({control})"
         )
+        lvc = self.config.live_volume
+        if self.live is not None and lvc.enabled:
+            from usacq.compound.live import LiveVolume
+
+            # a fresh volume for every sweep, centred on its first frame
+            self.live.attach_volume(LiveVolume(lvc.spacing, lvc.extent, every=lvc.every))
         t0 = robot.now()
         recorder = _Recorder(path, self.rig, plan, self.plugins, ctx, self.live)
         try:
