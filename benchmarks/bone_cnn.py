@@ -21,7 +21,7 @@ what the policy is worth on a shared machine.
 Accuracy (``bone_eval.metrics.surface_scores``, 1 mm tolerance; micro-averaged over
 columns, frame-mean F1, symmetric mean surface distance; lambda_c of eq. 1) of the CNN
 and of ``bone_eval.detectors.ClassicalDetector`` on the evaluation sets of
-``bone_eval.train_cnn.build_sets`` (read from the training run's cache when present):
+``usacq.train_cnn.build_sets`` (read from the training run's cache when present):
 ``heldout`` (the training distribution, unseen poses and tissue), ``robustness``
 (``usacq.datasets`` ``bone_heldout``: convex probe, gain outside the training range,
 unseen speckle seeds) and ``micro_convex`` (a third probe), with F1 per tilt bin.
@@ -53,7 +53,7 @@ import torch
 
 from bone_eval import metrics
 from bone_eval.cnn import CNNDetector, count_parameters, normalise
-from bone_eval.train_cnn import SimulatedSet, build_sets
+from usacq.train_cnn import SimulatedSet, build_sets
 
 TILT_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, 25.0), (25.0, 30.5))
 TARGET_FPS = 50.0

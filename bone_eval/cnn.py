@@ -22,7 +22,7 @@ training size (256 x 256) for the network and the rows mapped back.
 
 Weights ship in the package (``bone_eval/weights/unet_bone.pt``, a ``torch.save``
 dictionary loaded with ``weights_only=True``: the model configuration, the state dict
-and the training summary); ``python -m bone_eval.train_cnn`` rebuilds them
+and the training summary); ``python -m usacq.train_cnn`` rebuilds them
 reproducibly. A missing file raises :class:`WeightsNotFoundError` naming the path and
 the command. At load, batch norm is folded into the convolutions.
 
@@ -323,7 +323,7 @@ def load_weights(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             raise WeightsNotFoundError(
                 f"CNN weights not found at {where} (package resource "
                 f"bone_eval/{'/'.join(WEIGHTS_RESOURCE)}); build them with "
-                "`python -m bone_eval.train_cnn --out bone_eval/weights/unet_bone.pt` "
+                "`python -m usacq.train_cnn --out bone_eval/weights/unet_bone.pt` "
                 "or reinstall the package"
             )
         data = res.read_bytes()
@@ -333,7 +333,7 @@ def load_weights(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         if not p.is_file():
             raise WeightsNotFoundError(
                 f"CNN weights not found at {where}; build them with "
-                f"`python -m bone_eval.train_cnn --out {where}`"
+                f"`python -m usacq.train_cnn --out {where}`"
             )
         data = p.read_bytes()
     try:

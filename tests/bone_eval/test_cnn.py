@@ -127,7 +127,7 @@ def test_missing_weights_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
         CNNDetector(weights=missing)
     assert isinstance(info.value, MissingWeightsError)
     assert isinstance(info.value, FileNotFoundError)
-    assert "bone_eval.train_cnn" in str(info.value)
+    assert "usacq.train_cnn" in str(info.value)
     # the packaged resource gone: the message names it and how to rebuild
     monkeypatch.setattr(cnn, "_resource_path", lambda: missing)
     with pytest.raises(WeightsNotFoundError, match="unet_bone.pt"):
@@ -301,8 +301,8 @@ def _synthetic_frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def test_training_script_end_to_end(tmp_path: Path) -> None:
-    """``python -m bone_eval.train_cnn`` on 16 synthetic frames, one epoch of two steps."""
-    from bone_eval import train_cnn
+    """``python -m usacq.train_cnn`` on 16 synthetic frames, one epoch of two steps."""
+    from usacq import train_cnn
 
     for name, seed in (("train.npz", 0), ("val.npz", 1)):
         images, masks, meta = _synthetic_frames(16 if name == "train.npz" else 4, seed)
@@ -328,7 +328,7 @@ def test_training_script_end_to_end(tmp_path: Path) -> None:
 
 
 def test_training_is_reproducible() -> None:
-    from bone_eval import train_cnn
+    from usacq import train_cnn
 
     images, masks, _ = _synthetic_frames(8, 3)
     data = train_cnn.SimulatedSet(images, masks, np.full((8, 256), np.nan), np.full((8, 2), 1e-4))
@@ -342,7 +342,7 @@ def test_training_is_reproducible() -> None:
 
 
 def test_augment_is_seeded_and_keeps_shapes() -> None:
-    from bone_eval.train_cnn import augment, dice_bce_loss
+    from usacq.train_cnn import augment, dice_bce_loss
 
     images, masks, _ = _synthetic_frames(4, 2)
     ti, tm = torch.from_numpy(images), torch.from_numpy(masks)
@@ -359,7 +359,7 @@ def test_augment_is_seeded_and_keeps_shapes() -> None:
 
 
 def test_simulated_set_is_deterministic(tmp_path: Path) -> None:
-    from bone_eval.train_cnn import DataSpec, SimulatedSet, simulate_set
+    from usacq.train_cnn import DataSpec, SimulatedSet, simulate_set
 
     spec = DataSpec("tiny", scenes=("phantom_0",), frames_per_sweep=2, depth_linear=(0.055, 0.06),
                     probes=("linear",), render_shape=(256, 256))  # fmt: skip

@@ -12,7 +12,7 @@ meta           (N,)          optional structured records (``usacq.datasets.META_
 =============  ============  ===========================================================
 
 Written by the data set generators (``usacq datasets make bone_training``), read by
-``bone_eval.train_cnn`` and by anyone with ``np.load``.
+``usacq.train_cnn`` and by anyone with ``np.load``.
 """
 
 from __future__ import annotations

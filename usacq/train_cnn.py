@@ -2,7 +2,7 @@
 
 Run::
 
-    python -m bone_eval.train_cnn --out bone_eval/weights/unet_bone.pt
+    python -m usacq.train_cnn --out bone_eval/weights/unet_bone.pt
         [--frames 2400 --epochs 6 --seed 0 --batch 16 --threads 2 --workers 2]
         [--data frames.npz] [--val-data frames.npz] [--builtin-data] [--cache build/bone_cnn]
 
@@ -623,7 +623,7 @@ def build_sets(
             "sim",
             (TRAIN_SPEC, n_frames, seed),
             {"workers": 1, "progress": progress, "cache": cache},
-            {"source": "bone_eval.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
+            {"source": "usacq.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
         )
     if not ext:
         for key, spec in (("heldout", HELDOUT_SPEC), ("robustness", CONVEX_SPEC)):
@@ -631,13 +631,13 @@ def build_sets(
                 "sim",
                 (spec, val_frames, seed),
                 {"workers": 1, "progress": False, "cache": cache},
-                {"source": "bone_eval.train_cnn.simulate_set", **spec.to_dict(), "seed": seed},
+                {"source": "usacq.train_cnn.simulate_set", **spec.to_dict(), "seed": seed},
             )
     jobs["micro_convex"] = (
         "sim",
         (ROBUST_SPEC, val_frames, seed),
         {"workers": 1, "progress": False, "cache": cache},
-        {"source": "bone_eval.train_cnn.simulate_set", **ROBUST_SPEC.to_dict(), "seed": seed,
+        {"source": "usacq.train_cnn.simulate_set", **ROBUST_SPEC.to_dict(), "seed": seed,
          "probe": asdict(_robust_probe())},
     )
     results: dict[str, SimulatedSet] = {}
@@ -961,7 +961,7 @@ def _rows_of(det: Any) -> Callable[[NDArray[np.uint8], NDArray[np.float64]], NDA
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m bone_eval.train_cnn", description=__doc__.split("\n\n")[0]
+        prog="python -m usacq.train_cnn", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
     ap.add_argument("--frames", type=int, default=2400, help="training frames (default 2400)")
@@ -1028,7 +1028,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lambda im, sp: det.detect_batch(im), val
     )
     report = {
-        "command": " ".join(["python -m bone_eval.train_cnn", *(argv or sys.argv[1:])]),
+        "command": " ".join(["python -m usacq.train_cnn", *(argv or sys.argv[1:])]),
         "weights": str(out),
         "weights_bytes": out.stat().st_size,
         "model": {"architecture": "UNet", **mcfg.to_dict(), "parameters": n_params,
