@@ -31,6 +31,7 @@ __all__ = [
     "SENSOR2TCP_ROTATION_PAPER",
     "PoseTrajectory",
     "angle_between",
+    "as_pixel_spacing",
     "as_rotation_matrix",
     "as_transform",
     "as_transforms",
@@ -56,6 +57,24 @@ _ORTHO_TOL = 1e-6
 
 #: Millimetres per metre: files and wires speak mm (PLUS, OpenIGTLink), we speak m.
 MM_PER_M = 1000.0
+
+
+def as_pixel_spacing(value: object, name: str = "spacing") -> tuple[float, float]:
+    """The pixel size of a 2-D image, ``(dx, dy)`` along columns and rows, m: the one check
+    (two finite numbers > 0) of every reader and writer of frames.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name`` and the value.
+    """
+    try:
+        values = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected (dx, dy) in m, got {value!r}") from None
+    if values.shape != (2,) or not np.all(np.isfinite(values)) or np.any(values <= 0):
+        raise ValueError(f"{name}: expected (dx, dy) > 0 in m, got {value!r}")
+    return float(values[0]), float(values[1])
 
 
 def transform_to_mm(transform: ArrayLike) -> NDArray[np.float64]:

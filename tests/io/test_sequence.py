@@ -902,8 +902,8 @@ def test_invalid_transforms_may_hold_nan_and_images_are_read_only_views():
 
 
 BAD_HEADERS = [
-    (dict(element_spacing=(0.0, 1e-3)), r"element_spacing: expected finite spacings > 0"),
-    (dict(element_spacing=(1e-3,)), r"element_spacing: expected \(sx, sy\)"),
+    (dict(element_spacing=(0.0, 1e-3)), r"element_spacing: expected \(dx, dy\) > 0 in m"),
+    (dict(element_spacing=(1e-3,)), r"element_spacing: expected \(dx, dy\) > 0 in m, got \(0.001"),
     (dict(image_orientation="mf"), r"image_orientation: expected a PLUS orientation"),
     (dict(image_type="B mode"), r"image_type"),
     (dict(dimensions=(-1, 3)), r"dimensions: expected \(W, H\) >= 0"),

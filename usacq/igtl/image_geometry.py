@@ -12,6 +12,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from usacq.geometry import as_pixel_spacing
+
 __all__ = ["ijk2world_to_pose", "pose_to_ijk2world"]
 
 #: Largest ``|cos|`` of the angle between the image's i and j axes accepted as
@@ -37,10 +39,7 @@ def _rigid(pose: ArrayLike, name: str) -> NDArray[np.float64]:
 
 
 def _spacing(spacing: ArrayLike) -> tuple[float, float]:
-    values = np.asarray(spacing, dtype=np.float64).reshape(-1)
-    if values.shape != (2,) or not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise ValueError(f"spacing: expected (dx, dy) > 0 in m, got {spacing!r}")
-    return float(values[0]), float(values[1])
+    return as_pixel_spacing(spacing, "spacing")
 
 
 def pose_to_ijk2world(

@@ -17,7 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from usacq.geometry import transform_to_mm
+from usacq.geometry import as_pixel_spacing, transform_to_mm
 from usacq.io.metaimage import (
     _KEY_RE,
     METAIMAGE_ELEMENT_TYPES,
@@ -247,13 +247,9 @@ class TrackedFrame:
 
 def _spacing(value: object) -> tuple[float, float]:
     try:
-        sx, sy = (float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise _fail("element_spacing", f"expected (sx, sy) in m, got {value!r}") from None
-    for s in (sx, sy):
-        if not (math.isfinite(s) and s > 0):
-            raise _fail("element_spacing", f"expected finite spacings > 0 m, got {(sx, sy)}")
-    return sx, sy
+        return as_pixel_spacing(value, "element_spacing")
+    except ValueError as exc:
+        raise _fail("element_spacing", str(exc).split(": ", 1)[-1]) from None
 
 
 @dataclass(frozen=True)
