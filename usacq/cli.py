@@ -320,7 +320,16 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
-    server = SimServer(args.scene, args.probe, args.seed, args.host, ports, speed=args.speed)
+    server = SimServer(
+        args.scene,
+        args.probe,
+        args.seed,
+        args.host,
+        ports,
+        speed=args.speed,
+        stream_delay=args.stream_delay / 1000.0,
+        niceness=None if args.nice is None else args.nice,
+    )
     with server:
         p = server.ports
         if args.write_config:
@@ -591,6 +600,19 @@ def _build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--image-port", type=int, default=18946)
     sv.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
     sv.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    sv.add_argument(
+        "--stream-delay",
+        type=float,
+        default=40.0,
+        help="ms between a sample's robot time and its send time (absorbs late servo steps)",
+    )
+    sv.add_argument(
+        "--nice",
+        type=int,
+        default=-10,
+        help="scheduling niceness asked for (default -10: the peers stand in for real-time "
+        "devices; not permitted without CAP_SYS_NICE, then the default priority)",
+    )
     sv.add_argument(
         "--write-config",
         metavar="LAB.TOML",

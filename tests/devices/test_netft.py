@@ -21,17 +21,19 @@ import pytest
 
 from usacq.devices.base import DeviceError, ForceSensor, WrenchBatch
 from usacq.devices.netft import (
+    NetFTCalibration,
+    NetFTSensor,
+    SequenceCounter,
+    fetch_calibration,
+    parse_netftapi2,
+)
+from usacq.devices.rdt import (
     CMD_START_REALTIME,
     FORCE_UNITS,
     RECORD,
     TORQUE_UNITS,
-    NetFTCalibration,
-    NetFTSensor,
-    SequenceCounter,
     canonical_force_unit,
     canonical_torque_unit,
-    fetch_calibration,
-    parse_netftapi2,
 )
 from usacq.sim.netft_peer import NetFTPeer
 

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from usacq.devices.base import WrenchBatch
-from usacq.devices.netft import RECORD, parse_netftapi2
+from usacq.devices.netft import parse_netftapi2
+from usacq.devices.rdt import RECORD
 from usacq.sim.bmode import BModeConfig
 from usacq.sim.image_source import SimImageSource
 from usacq.sim.netft_peer import NetFTPeer, WrenchFeed
@@ -254,3 +255,23 @@ def test_render_pool_drops_the_oldest_waiting_requests() -> None:
         RenderPool(source.spec(), workers=0)
     with pytest.raises(ValueError, match="start_method"):
         RenderPool(source.spec(), start_method="fork")
+
+
+def test_served_simulator_asks_for_priority_and_runs_without_it(monkeypatch, caplog):
+    # the peers stand in for real-time devices: the serving process asks for a higher
+    # scheduling priority, and where the host refuses it runs on (and says so once)
+    import os
+
+    from usacq.sim import serve
+
+    calls = []
+    monkeypatch.setattr(os, "setpriority", lambda *a: calls.append(a))
+    assert serve._set_niceness(-10) is True and calls == [(os.PRIO_PROCESS, 0, -10)]
+
+    def refuse(*a):
+        raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr(os, "setpriority", refuse)
+    with caplog.at_level("WARNING"):
+        assert serve._set_niceness(-10) is False
+    assert "could not raise the scheduling priority" in caplog.text

@@ -27,6 +27,8 @@ made a little late on a busy host does not show as a gap on the wire.
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 import threading
 from dataclasses import dataclass
@@ -40,6 +42,8 @@ from usacq.sim.render_pool import PooledImageSource, RenderPool
 from usacq.sim.robot_peer import RobotPeer
 from usacq.sim.ultrasound_peer import UltrasoundPeer
 from usacq.sim.world import SimWorld
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["SimServer", "SimServerPorts"]
 
@@ -73,6 +77,30 @@ class SimServerPorts:
         }
 
 
+def _set_niceness(value: int) -> bool:
+    """Ask for niceness ``value`` for this process (and, on Linux with autogroup
+    scheduling, for its CPU group, which is what weighs against work started from other
+    sessions); False (logged once) when not permitted."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, int(value))
+        group = "/proc/self/autogroup"
+        if os.path.exists(group):
+            try:
+                with open(group, "w") as f:
+                    f.write(str(int(value)))
+            except OSError:
+                pass  # autogroup off or not permitted: the process priority still holds
+    except (PermissionError, OSError) as exc:
+        logger.warning(
+            "usacq sim serve: could not raise the scheduling priority to nice %d (%s); the "
+            "peers run at the default priority and may lag behind CPU-bound work",
+            value,
+            exc,
+        )
+        return False
+    return True
+
+
 class SimServer:
     """A simulated world served as network peers.
 
@@ -97,6 +125,12 @@ class SimServer:
         The poses (with the replies after them) and the F/T records go out this long
         after the robot time they belong to, each at its own instant: a servo step
         made up to this much late does not show on the wire (0: sent as made).
+    niceness : int or None
+        Scheduling niceness the serving process asks for at :meth:`start` (default -10:
+        it stands in for a robot controller and a sensor, which are real-time devices,
+        so CPU-bound work beside it on the host waits rather than its servo loop and
+        streams); where the host does not permit it (no CAP_SYS_NICE) it runs at its
+        own and says so once (:attr:`niceness_applied`). ``None`` leaves it.
     """
 
     def __init__(
@@ -113,7 +147,10 @@ class SimServer:
         render_workers: int = 1,
         render_nice: int = 10,
         stream_delay: float = 0.04,
+        niceness: int | None = -10,
     ) -> None:
+        self.niceness = niceness
+        self.niceness_applied: bool | None = None
         self.world = SimWorld.create(scene, probe, seed=seed, clearance=clearance)
         self.robot_peer = RobotPeer(
             self.world.robot, host, ports[0], realtime=True, speed=speed, stream_delay=stream_delay
@@ -170,6 +207,8 @@ class SimServer:
         While served, the interpreter hands the lock between threads every 1 ms
         (instead of 5 ms), so a sender waiting for its instant waits at most that.
         """
+        if self.niceness is not None:
+            self.niceness_applied = _set_niceness(self.niceness)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 0.001))
         try:
