@@ -126,11 +126,12 @@ class SimServer:
         after the robot time they belong to, each at its own instant: a servo step
         made up to this much late does not show on the wire (0: sent as made).
     niceness : int or None
-        Scheduling niceness the serving process asks for at :meth:`start` (default -10:
-        it stands in for a robot controller and a sensor, which are real-time devices,
-        so CPU-bound work beside it on the host waits rather than its servo loop and
-        streams); where the host does not permit it (no CAP_SYS_NICE) it runs at its
-        own and says so once (:attr:`niceness_applied`). ``None`` leaves it.
+        Scheduling niceness the serving process asks for at :meth:`start` (``usacq sim
+        serve`` asks for -10: it stands in for a robot controller and a sensor, which are
+        real-time devices, so CPU-bound work beside it on the host waits rather than its
+        servo loop and streams); where the host does not permit it (no CAP_SYS_NICE) it
+        runs at its own and says so once (:attr:`niceness_applied`). ``None`` (default,
+        for a server inside another program) leaves the process as it is.
     """
 
     def __init__(
@@ -147,7 +148,7 @@ class SimServer:
         render_workers: int = 1,
         render_nice: int = 10,
         stream_delay: float = 0.04,
-        niceness: int | None = -10,
+        niceness: int | None = None,
     ) -> None:
         self.niceness = niceness
         self.niceness_applied: bool | None = None
