@@ -78,18 +78,13 @@ class SimServerPorts:
 
 
 def _set_niceness(value: int) -> bool:
-    """Ask for niceness ``value`` for this process (and, on Linux with autogroup
-    scheduling, for its CPU group, which is what weighs against work started from other
-    sessions); False (logged once) when not permitted."""
+    """Ask for niceness ``value`` for this process; False (logged once) when not permitted.
+
+    The process's own priority only: on Linux with autogroup scheduling, work started from
+    another session (terminal) weighs as its own group, and renicing the server's group
+    would renice the user's whole session with it."""
     try:
         os.setpriority(os.PRIO_PROCESS, 0, int(value))
-        group = "/proc/self/autogroup"
-        if os.path.exists(group):
-            try:
-                with open(group, "w") as f:
-                    f.write(str(int(value)))
-            except OSError:
-                pass  # autogroup off or not permitted: the process priority still holds
     except (PermissionError, OSError) as exc:
         logger.warning(
             "usacq sim serve: could not raise the scheduling priority to nice %d (%s); the "
