@@ -196,3 +196,23 @@ def test_live_volume_reaches_slicer_from_the_configuration(tmp_path):
                 except Exception:
                     break
     assert "Volume_Reference" in names
+
+
+def test_sweeps_never_overwrite_and_refuse_a_leftover_partial_before_motion(tmp_path):
+    # a second sweep into the same folder silently overwrote sweep_001; a leftover
+    # .partial failed only after the alignment
+    with Session.simulated(
+        "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost(plugins=[])
+    ) as s:
+        (tmp_path / "sweep_001.igs.mha").write_text("an earlier recording")
+        (tmp_path / "sweep_002.igs.mha.partial").mkdir()
+        first = s.sweep(SweepConfig(length=0.003, speed=0.003))
+        assert first.path.name == "sweep_003.igs.mha"
+        assert (tmp_path / "sweep_001.igs.mha").read_text() == "an earlier recording"
+        t0 = s.robot.now()
+        with pytest.raises(FileExistsError, match="overwrite=True"):
+            s.sweep(SweepConfig(length=0.003, speed=0.003), output=first.path)
+        (tmp_path / "x.igs.mha.partial").mkdir()
+        with pytest.raises(FileExistsError, match="partial recording of an interrupted sweep"):
+            s.sweep(SweepConfig(length=0.003, speed=0.003), output=tmp_path / "x.igs.mha")
+        assert s.robot.now() == t0  # refused before any motion

@@ -122,3 +122,16 @@ def test_identify_mounting_recovers_the_simulated_mounting_error(tmp_path, capsy
     assert turn(rig.sensor2tcp[:3, :3]) < 0.35 * turn(nominal)
     assert main(["identify-mounting", str(tmp_path / "missing.h5")]) == 2
     assert "missing.h5" in capsys.readouterr().err
+
+
+def test_sweep_with_a_config_honours_out(tmp_path, capsys):
+    # --out was silently ignored with --config (the recording went to [session] output_dir)
+    lab = tmp_path / "lab.toml"
+    lab.write_text(
+        f'[session]\noutput_dir = "{tmp_path / "configured"}"\n'
+        '[sim]\nscene = "phantom_0"\n[plugins]\nenabled = []\n'
+    )
+    out = tmp_path / "given"
+    assert main(["sweep", "--config", str(lab), "--out", str(out), "--length", "3",
+                 "--speed", "3", "--json"]) == 0
+    assert list(out.glob("sweep_001.igs.mha")) and not (tmp_path / "configured").exists()

@@ -400,6 +400,8 @@ def _sweep_option_error(exc: ValueError) -> str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from usacq.acquisition import ConfigError, Session
     from usacq.acquisition.config import SweepConfig
     from usacq.plugins import PluginError
@@ -408,8 +410,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     try:
         if args.config:
             session = Session.from_config(args.config)
+            if args.out is not None:  # the command line wins over [session] output_dir
+                session.config = replace(session.config, output_dir=args.out)
         else:
-            session = Session.simulated(args.sim, args.probe, args.seed, output_dir=args.out)
+            session = Session.simulated(
+                args.sim, args.probe, args.seed, output_dir=args.out or "recordings"
+            )
     except (ConfigError, PluginError, ValueError) as exc:
         print(f"usacq sweep: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -431,7 +437,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         except ValueError as exc:  # before any motion
             print(f"usacq sweep: {_sweep_option_error(exc)}", file=sys.stderr)
             return EXIT_USAGE
-        result = session.sweep(plan, on_progress=say)
+        try:
+            result = session.sweep(plan, on_progress=say)
+        except FileExistsError as exc:  # checked before any motion
+            print(f"usacq sweep: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     out: dict[str, Any] = {
         "sequence": str(result.path),
         "frames": result.frames,
@@ -553,7 +563,11 @@ def _build_parser() -> argparse.ArgumentParser:
     src.add_argument("--sim", metavar="SCENE", help="the in-process simulator")
     w.add_argument("--probe", choices=["linear", "convex"], default="linear")
     w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--out", default="recordings", help="output folder (--sim)")
+    w.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default: recordings, or the configuration's [session] output_dir)",
+    )
     w.add_argument("--protocol", choices=["fast", "precise", "paper"], default=None)
     w.add_argument("--length", type=float, default=None, help="sweep length, mm")
     w.add_argument("--speed", type=float, default=None, help="sweep speed, mm/s")

@@ -55,6 +55,7 @@ from usacq.devices.base import (
 )
 from usacq.geometry import PoseTrajectory, invert_transform
 from usacq.io.ground_truth import GroundTruthFrames, ground_truth_path, write_ground_truth
+from usacq.io.partial import partial_recording_dir
 from usacq.io.sequence import SequenceWriter
 from usacq.io.tracked_frame import SequenceHeader, TrackedFrame
 from usacq.plugins import PluginHost, SweepContext
@@ -312,16 +313,41 @@ class Session:
         sweep: SweepConfig | None = None,
         output: str | Path | None = None,
         on_progress: Callable[[str], None] | None = None,
+        *,
+        overwrite: bool = False,
     ) -> SweepResult:
-        """Align (plugins), sweep under force control, record; see the module docstring."""
+        """Align (plugins), sweep under force control, record; see the module docstring.
+
+        Without ``output`` the sweep is ``sweep_NNN.igs.mha`` in the output folder, the
+        first number whose file (and partial recording) is not there yet: nothing
+        recorded is overwritten.  An ``output`` that exists is refused unless
+        ``overwrite``; a partial recording left at it (a crash) is always refused, before
+        any motion, so that it can be recovered (``usacq.io.recover_sequence``).
+        """
         if self._closed:
             raise DeviceError("session is closed")
         plan = sweep or self.config.sweep
         say = on_progress or (lambda _m: None)
         out_dir = Path(self.config.output_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        self._sweeps += 1
-        path = Path(output) if output else out_dir / f"sweep_{self._sweeps:03d}.igs.mha"
+        if output:
+            path = Path(output)
+            if path.exists() and not overwrite:
+                raise FileExistsError(
+                    f"{path} exists: pass overwrite=True to replace it (nothing was moved)"
+                )
+        else:
+            while True:
+                self._sweeps += 1
+                path = out_dir / f"sweep_{self._sweeps:03d}.igs.mha"
+                if not path.exists() and not partial_recording_dir(path).exists():
+                    break
+        leftover = partial_recording_dir(path)
+        if leftover.exists():
+            raise FileExistsError(
+                f"{leftover}: a partial recording of an interrupted sweep is there; recover "
+                "it (usacq.io.recover_sequence) or remove it (nothing was moved)"
+            )
         ctx = SweepContext(
             robot=self.robot,
             sensor=self.sensor,

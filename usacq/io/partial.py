@@ -39,6 +39,7 @@ from usacq.io.tracked_frame import (
 )
 
 __all__ = [
+    "partial_recording_dir",
     "PARTIAL_FORMAT",
     "PARTIAL_VERSION",
     "PartialRecording",
@@ -125,8 +126,11 @@ def _header_from_json(d: Mapping[str, Any]) -> SequenceHeader:
     )
 
 
-def _partial_dir(dest: Path) -> Path:
-    return dest.with_name(dest.name + ".partial")
+def partial_recording_dir(dest: str | os.PathLike[str]) -> Path:
+    """The partial-recording folder of a sequence being written to ``dest``."""
+    p = Path(dest)
+    return p.with_name(p.name + ".partial")
+
 
 
 @dataclass(frozen=True)

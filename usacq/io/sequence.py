@@ -86,9 +86,9 @@ from usacq.io.partial import (  # re-exported: the sequence file's API
     _frame_record,
     _fsync_dir,
     _header_to_json,
-    _partial_dir,
     _write_all,
     inspect_partial,
+    partial_recording_dir,
     recover_sequence,
 )
 from usacq.io.tracked_frame import (  # re-exported: the sequence file's API
@@ -394,7 +394,7 @@ class SequenceWriter:
         if not isinstance(self._header, SequenceHeader):
             raise TypeError(f"header: expected SequenceHeader, got {type(header).__name__}")
         self._dest = dest
-        self._partial = _partial_dir(dest)
+        self._partial = partial_recording_dir(dest)
         self._overwrite = bool(overwrite)
         self._fsync_every = fsync_every
         self._n = 0
