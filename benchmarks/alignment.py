@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from dask_runner import run_on_dask
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -222,26 +223,7 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_all(specs: list[dict[str, Any]], scheduler: str | None, workers: int) -> list[dict]:
-    from dask.distributed import Client, LocalCluster, as_completed
-    from tqdm import tqdm
-
-    cluster = None
-    if scheduler:
-        client = Client(scheduler)
-    else:
-        cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
-        )
-        client = Client(cluster)
-    try:
-        futures = client.map(run_one, specs, pure=False)
-        results = []
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="trials", file=sys.stderr):
-            results.append(fut.result())
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    results = run_on_dask(run_one, specs, scheduler, workers, "trials")
     return results
 
 

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from dask_runner import run_on_dask
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -168,26 +169,7 @@ def run_sweep(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_all(specs: list[dict[str, Any]], scheduler: str | None, workers: int) -> list[dict]:
-    from dask.distributed import Client, LocalCluster, as_completed
-    from tqdm import tqdm
-
-    cluster = None
-    if scheduler:
-        client = Client(scheduler)
-    else:
-        cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
-        )
-        client = Client(cluster)
-    try:
-        futures = client.map(run_sweep, specs, pure=False)
-        results = []
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="sweeps", file=sys.stderr):
-            results.append(fut.result())
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    results = run_on_dask(run_sweep, specs, scheduler, workers, "sweeps")
     return sorted(results, key=lambda r: r["tilt_deg"])
 
 

@@ -369,7 +369,7 @@ class SimRobot:
         self._corr_angle = 0.0
         self._ratio = np.zeros(4)  # low-passed (F_x, F_y) / F_c and centre of pressure
         self._ratio_ref: NDArray[np.float64] | None = None
-        self._ratio_sum = np.zeros(4)
+        self._along_sum = 0.0
         self._ratio_n = 0
         self._along = np.zeros(2)  # unit motion direction on the face, {tcp}
         self._along_ref: float | None = None
@@ -623,10 +623,10 @@ class SimRobot:
         start = prof.t_acc + c.normal_settle_time
         if tau >= start:
             if self._along_ref is None:
-                self._ratio_sum[:1] += along
+                self._along_sum += along
                 self._ratio_n += 1
                 if self._ratio_n * dt >= c.normal_latch_time:
-                    self._along_ref = float(self._ratio_sum[0] / self._ratio_n)
+                    self._along_ref = self._along_sum / self._ratio_n
             else:
                 lateral = lateral + (along - self._along_ref) * self._along
         cop = self._ratio[2:] - self._ratio_ref[2:]
@@ -654,7 +654,7 @@ class SimRobot:
         self._corr = _I3.copy()
         self._corr_angle = 0.0
         self._ratio_ref = None
-        self._ratio_sum = np.zeros(4)
+        self._along_sum = 0.0
         self._ratio_n = 0
         self._along_ref = None
         self._normal_integral = np.zeros(2)
