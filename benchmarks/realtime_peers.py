@@ -76,13 +76,14 @@ HOG = "import time, sys\nend = time.monotonic() + float(sys.argv[1])\nwhile time
 
 # ---------------------------------------------------------------------------- clients
 def strict_rdt_client(
-    host: str, port: int, start: float, end: float, timeout: float, out: Any
+    host: str, port: int, start: float, end: float, timeout: float, out: Any, niceness: int = 0
 ) -> None:
     """A strict third-party RDT client: 0.1 s of silence is a dead sensor; reconnect.
 
     Sends its result (arrival times within ``[start, end]``, reconnects, lost
     records) through the pipe ``out``.
     """
+    _renice(niceness)
 
     def connect() -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -156,12 +157,25 @@ def strict_rdt_client(
     out.close()
 
 
-def igtl_reader(host: str, port: int, start: float, end: float, out: Any) -> None:
-    """Read an OpenIGTLink stream from raw TCP; arrival time of each message per type."""
+def igtl_reader(
+    host: str, port: int, start: float, end: float, out: Any, niceness: int = 0
+) -> None:
+    """Read an OpenIGTLink stream from raw TCP; arrival time of each message per type.
+
+    Besides the time this reader got each message, it keeps the kernel's receive stamp
+    of the read that completed it (``SO_TIMESTAMPNS`` on TCP: the stamp of the last
+    segment the read consumed). Segments that queued while the reader was not running
+    may have been merged into one, which then carries the latest arrival: the socket
+    gaps are an upper bound of the gaps as sent, never an underestimate.
+    """
+    _renice(niceness)
     sock = socket.create_connection((host, port), timeout=5.0)
+    if SCM_TIMESTAMPNS is not None:
+        sock.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)
     sock.setblocking(False)
     buf = bytearray()
     arrivals: dict[str, list[float]] = {}
+    stamps: dict[str, list[float]] = {}
     while True:
         now = time.monotonic()
         if now >= end:
@@ -170,12 +184,17 @@ def igtl_reader(host: str, port: int, start: float, end: float, out: Any) -> Non
         if not readable:
             continue
         try:
-            chunk = sock.recv(1 << 20)
+            chunk, anc, _, _ = sock.recvmsg(1 << 16, socket.CMSG_SPACE(16))
         except BlockingIOError:
             continue
         if not chunk:
             break
         t = time.monotonic()
+        stamp = float("nan")
+        for level, kind_, raw in anc:
+            if level == socket.SOL_SOCKET and kind_ == SCM_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = struct.unpack("qq", raw[:16])
+                stamp = sec + 1e-9 * nsec
         buf += chunk
         while len(buf) >= IGTL_HEADER.size:
             _, kind, _, _, size, _ = IGTL_HEADER.unpack_from(buf)
@@ -184,10 +203,22 @@ def igtl_reader(host: str, port: int, start: float, end: float, out: Any) -> Non
                 break
             del buf[:total]
             if start <= t <= end:
-                arrivals.setdefault(kind.rstrip(b"\0").decode("ascii"), []).append(t)
+                name = kind.rstrip(b"\0").decode("ascii")
+                arrivals.setdefault(name, []).append(t)
+                stamps.setdefault(name, []).append(stamp)
     sock.close()
-    out.send({"arrivals": arrivals})
+    out.send({"arrivals": arrivals, "stamps": stamps})
     out.close()
+
+
+def _renice(niceness: int) -> None:
+    """Run this measuring process at ``niceness`` (a lab's reader would run at the
+    server's priority); the default 0 leaves it as it is."""
+    if niceness:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, niceness)
+        except OSError as exc:  # not permitted: measure at the default, and say so
+            print(f"reader: cannot set niceness {niceness}: {exc}", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- phase
@@ -253,7 +284,12 @@ def _children_cpu(pid: int) -> float:
 
 
 def run_phase(
-    seconds: float, hogs: int, scene: str, warmup: float, hog_session: str = "same"
+    seconds: float,
+    hogs: int,
+    scene: str,
+    warmup: float,
+    hog_session: str = "same",
+    reader_nice: int = 0,
 ) -> dict[str, Any]:
     """One phase: a fresh server, ``hogs`` CPU-bound processes, three clients.
 
@@ -313,7 +349,7 @@ def run_phase(
             ("images", igtl_reader, (host, ports["images"], start, end)),
         ):
             rx, tx = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=target, args=(*args, tx), daemon=True)
+            p = ctx.Process(target=target, args=(*args, tx, reader_nice), daemon=True)
             p.start()
             tx.close()
             clients.append(p)
@@ -340,10 +376,12 @@ def run_phase(
                 p.terminate()
     ft = results["ft"]
     poses = results["robot"]["arrivals"].get("TRANSFORM", [])
+    pose_stamps = results["robot"]["stamps"].get("TRANSFORM", [])
     images = results["images"]["arrivals"].get("IMAGE", [])
     out = {
         "hogs": hogs,
         "hog_session": hog_session,
+        "reader_nice": reader_nice,
         "seconds": seconds,
         "loadavg_start": [round(v, 2) for v in load0],
         "loadavg_end": [round(v, 2) for v in load1],
@@ -356,7 +394,10 @@ def run_phase(
             "lost": ft["lost"],
             "malformed": ft["malformed"],
         },
-        "poses": _stream_stats(poses, seconds, POSE_NOMINAL),
+        "poses": {
+            **_stream_stats(poses, seconds, POSE_NOMINAL),
+            "socket_gaps": _gap_stats(pose_stamps),
+        },
         "images": _stream_stats(images, seconds, IMAGE_NOMINAL),
         "netftapi2": {k: xml.get(k) for k in ("comrdtrate", "comrdtbsiz", "cfgcpf", "scfgfu")},
     }
@@ -390,7 +431,10 @@ def write_report(
         if not p["hogs"]:
             return "no hogs"
         where = p.get("hog_session", "same")
-        return f"{p['hogs']} hogs ({'server' if where == 'same' else 'own'} session)"
+        text = f"{p['hogs']} hogs ({'server' if where == 'same' else 'own'} session)"
+        if p.get("reader_nice"):
+            text += f", readers at nice {p['reader_nice']}"
+        return text
 
     labels = [label(p) for p in phases]
     if before is not None:
@@ -444,6 +488,11 @@ def write_report(
     row("Strict client reconnects (0.1 s timeout)", "0", lambda p: p["ft"]["reconnects"])
     row("Pose longest gap, ms", "<= 25", lambda p: p["poses"]["gap_max_ms"])
     row("Pose gap p99, ms", "", lambda p: p["poses"]["gap_p99_ms"])
+    row(
+        "Pose longest gap at the socket (kernel stamps, upper bound), ms",
+        "",
+        lambda p: p["poses"].get("socket_gaps", {}).get("gap_max_ms"),
+    )
     row("Pose mean rate, Hz", "100 +- 2 %", lambda p: p["poses"]["rate_hz"])
     row("Image mean rate, Hz", "20 (may drop)", lambda p: p["images"]["rate_hz"])
     row("Image longest gap, ms", "", lambda p: p["images"]["gap_max_ms"])
@@ -485,6 +534,13 @@ def main(argv: list[str] | None = None) -> int:
         default="same",
         help="hogs in the server's session (same CPU group), in their own, or a phase of each",
     )
+    ap.add_argument(
+        "--reader-nice",
+        type=int,
+        default=0,
+        help="also run each hog phase with the measuring clients at this niceness "
+        "(e.g. -10, the server's; 0: only at the default)",
+    )
     ap.add_argument("--note", default="", help="a line added to the report")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "realtime_peers.md")
     ap.add_argument(
@@ -500,12 +556,18 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--before: no such file: {args.before}")
     loadavg = [round(v, 2) for v in os.getloadavg()]
     phases = []
-    plan = [] if args.no_baseline else [(0, "same")]
+    plan = [] if args.no_baseline else [(0, "same", 0)]
     sessions = ("same", "own") if args.hog_session == "both" else (args.hog_session,)
-    plan += [(args.hogs, where) for where in sessions]
-    for hogs, where in plan:
-        print(f"phase: {hogs} hogs ({where} session), {args.seconds:.0f} s ...", file=sys.stderr)
-        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup, where))
+    plan += [(args.hogs, where, 0) for where in sessions]
+    if args.reader_nice:
+        plan += [(args.hogs, where, args.reader_nice) for where in sessions]
+    for hogs, where, nice in plan:
+        print(
+            f"phase: {hogs} hogs ({where} session, readers at nice {nice}), "
+            f"{args.seconds:.0f} s ...",
+            file=sys.stderr,
+        )
+        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup, where, nice))
     result = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": platform.machine(),

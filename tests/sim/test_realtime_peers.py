@@ -9,6 +9,7 @@ measurement and stops by itself.
 from __future__ import annotations
 
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -275,3 +276,57 @@ def test_served_simulator_asks_for_priority_and_runs_without_it(monkeypatch, cap
     with caplog.at_level("WARNING"):
         assert serve._set_niceness(-10) is False
     assert "could not raise the scheduling priority" in caplog.text
+
+
+_REALTIME_CHILD = r"""
+import os, sys, threading, json
+from usacq.sim import serve
+
+ready, done = threading.Event(), threading.Event()
+before = threading.Thread(target=lambda: (ready.set(), done.wait()), daemon=True)
+before.start(); ready.wait()
+applied = serve._set_realtime(10)
+policies = {}
+def probe():
+    policies["after"] = os.sched_getscheduler(0)
+after = threading.Thread(target=probe); after.start(); after.join()
+policies["before"] = os.sched_getscheduler(before.native_id)
+policies["main"] = os.sched_getscheduler(0)
+done.set()
+print(json.dumps({"applied": applied, "fifo": os.SCHED_FIFO, **policies}))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling only")
+def test_realtime_policy_covers_every_thread_of_the_server() -> None:
+    """Threads started before the switch (the render pool's handlers) are real-time too:
+    a normal thread holding the interpreter lock would hold the real-time ones up."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _REALTIME_CHILD], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    if not r["applied"]:
+        pytest.skip("this host refuses real-time scheduling (no CAP_SYS_NICE)")
+    assert r["main"] == r["fifo"] and r["before"] == r["fifo"] and r["after"] == r["fifo"]
+
+
+def test_realtime_refused_falls_back_with_a_warning(monkeypatch, caplog) -> None:
+    import os
+
+    from usacq.sim import serve
+
+    def refuse(*a):
+        raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    monkeypatch.setattr(os, "SCHED_FIFO", 1, raising=False)
+    with caplog.at_level("WARNING"):
+        assert serve._set_realtime(10) is False
+    assert "could not get real-time priority" in caplog.text
+    with pytest.raises(ValueError, match="realtime_priority must be 1-99"):
+        serve.SimServer(realtime_priority=0)

@@ -61,6 +61,10 @@ def _init_worker(spec: RenderSpec, nice: int, threads: int, ground_truth: bool) 
         threading.Thread(
             target=_exit_with_parent, args=(parent.sentinel,), name="render-watchdog", daemon=True
         ).start()
+    if hasattr(os, "sched_setscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        # started by a real-time server (a restarted worker inherits its policy):
+        # rendering is normal work and must never hold up the servo loop
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     if nice:
         try:
             os.nice(nice)

@@ -96,6 +96,43 @@ def _set_niceness(value: int) -> bool:
     return True
 
 
+def _set_realtime(priority: int) -> bool:
+    """Ask for the FIFO real-time policy at ``priority`` for this process's threads and
+    those started after (they inherit it); False (logged once) when not permitted.
+
+    Render workers started later (a restarted worker inherits the policy) go back to the
+    normal policy first thing (:mod:`usacq.sim.render_pool`). The kernel keeps 5 % of
+    each second for normal work (``sched_rt_runtime_us``), so a runaway loop cannot take
+    the host."""
+    policy = getattr(os, "SCHED_FIFO", None)
+    if policy is None:  # not Linux
+        logger.warning("usacq sim serve: no real-time scheduling on this platform")
+        return False
+    # Every thread of this process, those already running included (the render pool's
+    # result handlers): a normal-priority thread holding the interpreter lock while
+    # CPU-bound work runs would otherwise hold the real-time ones up.
+    tids = [0]
+    try:
+        tids += [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        pass
+    try:
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, policy, os.sched_param(int(priority)))
+            except ProcessLookupError:  # a thread that ended meanwhile
+                pass
+    except (PermissionError, OSError) as exc:
+        logger.warning(
+            "usacq sim serve: could not get real-time priority %d (%s); falling back to "
+            "niceness",
+            priority,
+            exc,
+        )
+        return False
+    return True
+
+
 class SimServer:
     """A simulated world served as network peers.
 
@@ -127,6 +164,15 @@ class SimServer:
         servo loop and streams); where the host does not permit it (no CAP_SYS_NICE) it
         runs at its own and says so once (:attr:`niceness_applied`). ``None`` (default,
         for a server inside another program) leaves the process as it is.
+    realtime_priority : int or None
+        FIFO real-time priority (1-99) for the peers' threads, asked for at :meth:`start`
+        after the render workers are up (they stay at the normal policy). Niceness weighs
+        only within the server's own scheduling group: on Linux with autogroup scheduling,
+        CPU-bound work started from another terminal is a group of its own and still
+        takes its share first; the real-time policy runs the servo loop and the streams
+        ahead of all normal work (``usacq sim serve`` asks for 10 and falls back to
+        ``niceness`` where the host refuses; :attr:`realtime_applied`). ``None``
+        (default) leaves the policy as it is.
     """
 
     def __init__(
@@ -144,9 +190,17 @@ class SimServer:
         render_nice: int = 10,
         stream_delay: float = 0.04,
         niceness: int | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
+        if realtime_priority is not None and not 1 <= int(realtime_priority) <= 99:
+            raise ValueError(
+                f"SimServer: realtime_priority must be 1-99 (FIFO priority), got "
+                f"{realtime_priority}"
+            )
         self.niceness = niceness
         self.niceness_applied: bool | None = None
+        self.realtime_priority = realtime_priority
+        self.realtime_applied: bool | None = None
         self.world = SimWorld.create(scene, probe, seed=seed, clearance=clearance)
         self.robot_peer = RobotPeer(
             self.world.robot, host, ports[0], realtime=True, speed=speed, stream_delay=stream_delay
@@ -213,6 +267,9 @@ class SimServer:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
             raise
+        if self.realtime_priority is not None:
+            # after the render workers: they are started at the normal policy
+            self.realtime_applied = _set_realtime(self.realtime_priority)
         self.robot_peer.start()
         self.netft_peer.start()
         self.image_peer.start()
