@@ -329,6 +329,7 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
         speed=args.speed,
         stream_delay=args.stream_delay / 1000.0,
         niceness=None if args.nice is None else args.nice,
+        realtime_priority=args.rt_priority or None,
     )
     with server:
         p = server.ports
@@ -626,6 +627,15 @@ def _build_parser() -> argparse.ArgumentParser:
         default=-10,
         help="scheduling niceness asked for (default -10: the peers stand in for real-time "
         "devices; not permitted without CAP_SYS_NICE, then the default priority)",
+    )
+    sv.add_argument(
+        "--rt-priority",
+        type=int,
+        default=10,
+        choices=range(0, 100),
+        metavar="0-99",
+        help="FIFO real-time priority of the peers' threads (default 10; the render workers "
+        "stay at the normal policy; 0: none, niceness only; refused by the host: niceness only)",
     )
     sv.add_argument(
         "--write-config",
