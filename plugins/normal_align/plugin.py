@@ -16,7 +16,9 @@ come from the session's rig (``context.extras["rig"]``, :class:`usacq.rig.Rig`).
 
 The free-air calibration is done once per session (lifting the probe off the
 tissue along ``-z_tcp``) and reused; the session may also provide one in
-``context.extras["normal_align.calibration"]``.
+``context.extras["normal_align.calibration"]``.  ``context.extras["normal_align.on_rotation"]``,
+when given, sees each contact rotation as soon as it is estimated
+(:data:`normal_align.procedure.RotationCallback`; the GUI draws it).
 """
 
 from __future__ import annotations
@@ -146,6 +148,7 @@ class NormalAlignPlugin:
             true_normal_base=ex.get("true_normal_base"),
             source=str(ex.get("source", "session")),
             on_progress=ex.get("progress"),
+            on_rotation=ex.get("normal_align.on_rotation"),
         )
         self.alignments += 1
         result: dict[str, Any] = {"outcome": outcome}

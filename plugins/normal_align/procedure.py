@@ -46,12 +46,17 @@ from usacq.rig import ProbeGeometry, check_force_setpoint
 __all__ = [
     "AlignmentOutcome",
     "AlignmentProtocol",
+    "RotationCallback",
     "align",
     "calibrate_in_free_air",
     "record_rotation",
 ]
 
 DEG = math.pi / 180
+
+#: ``on_rotation(record, estimate, calibration)``: a contact rotation as soon as it is
+#: estimated (its lateral force and fit can be drawn before the alignment ends).
+RotationCallback = Callable[[RotationRecord, RotationEstimate, Calibration], None]
 
 
 @dataclass(frozen=True)
@@ -339,8 +344,10 @@ def _rotation_pass(
     velocity: float,
     records: list[RotationRecord],
     say: Callable[[str], None],
+    on_rotation: RotationCallback | None = None,
 ) -> tuple[dict[str, RotationEstimate], int]:
-    """Out-of-plane then in-plane rotation, each followed by a move onto its estimate."""
+    """Out-of-plane then in-plane rotation, each followed by a move onto its estimate;
+    ``on_rotation`` sees each rotation's record and estimate as soon as it is made."""
     estimates: dict[str, RotationEstimate] = {}
     repeats = 0
     plan: tuple[tuple[str, Literal["x", "y"], tuple[float, float]], ...] = (
@@ -374,6 +381,8 @@ def _rotation_pass(
             records.append(rec)
             est = estimate_rotation(rec, calibration, sensor2tcp, sensor_clock_offset, proto.method)
             estimates[kind] = est
+            if on_rotation is not None:
+                on_rotation(rec, est, calibration)
             # Move onto the estimate, but never further than just beyond the swept range.
             rel = Rotation.from_matrix(issued[:3, :3].T @ est.tcp2base[:3, :3]).as_rotvec()
             offset = float(rel[0 if axis == "x" else 1])
@@ -405,6 +414,7 @@ def align(
     true_normal_base: NDArray[np.float64] | None = None,
     source: str = "robot",
     on_progress: Callable[[str], None] | None = None,
+    on_rotation: RotationCallback | None = None,
 ) -> AlignmentOutcome:
     """Run the two-rotation alignment with the probe in contact.
 
@@ -426,6 +436,9 @@ def align(
         reported error, never by the estimation.
     on_progress : callable, optional
         Receives one line per step.
+    on_rotation : callable, optional
+        ``on_rotation(record, estimate, calibration)`` after each contact rotation, as
+        soon as it is estimated (a GUI draws the lateral force and the fit from it).
     """
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
@@ -448,6 +461,7 @@ def align(
         proto.angular_velocity,
         records,
         say,
+        on_rotation,
     )
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), proto.method)
     if proto.refine:
@@ -475,6 +489,7 @@ def align(
             proto.refine_velocity,
             records,
             say,
+            on_rotation,
         )
         repeats += more
         estimates = fine
