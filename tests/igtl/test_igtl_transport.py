@@ -29,6 +29,7 @@ from usacq.igtl import (
     String,
     Transform,
     TruncatedMessageError,
+    decode_frame,
     encode_message,
 )
 from usacq.igtl.framing import pack_header
@@ -330,7 +331,9 @@ def test_stalled_message_times_out() -> None:
             peer, _ = listener.accept()
             with peer:
                 peer.sendall(frame[: HEADER_SIZE + 10])
-                with pytest.raises(ConnectionClosedError, match="stalled for 0.2 s") as info:
+                with pytest.raises(
+                    ConnectionClosedError, match="not complete within 0.2 s of its first byte"
+                ) as info:
                     client.receive(timeout=TIMEOUT)
     assert isinstance(info.value.reason, TruncatedMessageError)
 
@@ -414,9 +417,13 @@ def test_server_refuses_clients_beyond_max(eventually: Callable[..., None]) -> N
         with Client(port=server.port) as client:
             assert client.wait_connected(TIMEOUT) and server.wait_for_clients(1, TIMEOUT)
             with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT) as extra:
-                assert extra.recv(1) == b""
-            eventually(lambda: "refused" in (server.stats().last_error or ""), TIMEOUT, "refusal")
-            assert server.clients == [server.clients[0]] and len(server.clients) == 1
+                data = b""
+                while chunk := extra.recv(4096):
+                    data += chunk
+            header, message = decode_frame(data)  # told why, then closed
+            assert header.type == "STATUS" and b"1 clients already connected" in data
+            eventually(lambda: server.stats().refused == 1, TIMEOUT, "refusal counted")
+            assert len(server.clients) == 1
 
 
 @pytest.mark.parametrize(

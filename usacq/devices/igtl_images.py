@@ -229,10 +229,16 @@ class IGTLImageSource:
         self.uint16_bits = uint16_bits
         self.buffer_size = buffer_size
         self._client = Client(
-            host, port, reconnect=reconnect, receive_queue_size=receive_queue_size
+            host,
+            port,
+            reconnect=reconnect,
+            receive_queue_size=receive_queue_size,
+            on_disconnect=self._connection_ended,
         )
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._ended = False  # the receiver stopped (no reconnection, or closed)
+        self._disconnects = 0  # connections ended so far (wakes wait())
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         # Under _lock.
@@ -244,6 +250,9 @@ class IGTLImageSource:
         self._dropped = 0
         self._ignored = 0
         self._last_error: str | None = None
+        self._latest_time: float | None = None
+        self._buffering = True
+        self._overflow_said = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> IGTLImageSource:
@@ -292,17 +301,58 @@ class IGTLImageSource:
         with self._lock:
             frames = list(self._frames)
             self._frames.clear()
+            self._overflow_said = False
         return frames
+
+    @property
+    def buffering(self) -> bool:
+        """Whether received frames are kept for :meth:`drain` (default True).
+
+        A session turns it off while nothing is recorded (the alignment): frames are
+        then counted and their time kept (:meth:`latest_frame_time`, the watchdog), not
+        buffered, so a long alignment neither fills the buffer nor floods the log.
+        Turning it off also forgets the buffered frames.
+        """
+        return self._buffering
+
+    @buffering.setter
+    def buffering(self, keep: bool) -> None:
+        with self._lock:
+            self._buffering = bool(keep)
+            if not keep:
+                self._frames.clear()
+                self._overflow_said = False
+
+    def latest_frame_time(self) -> float | None:
+        """``timestamp`` of the latest frame accepted (buffered or not), s; ``None``
+        before the first."""
+        with self._lock:
+            return self._latest_time
 
     def wait(self, count: int = 1, timeout: float | None = None) -> int:
         """Wait until at least ``count`` frames are buffered; return how many are.
 
-        Returns fewer than ``count`` when ``timeout`` s pass first or the source is
-        closed.
+        Returns fewer than ``count`` when ``timeout`` s pass first, the source is
+        closed, or the connection ends meanwhile (with ``reconnect`` the source goes
+        on reconnecting; call again to wait on the next connection).
         """
         with self._arrived:
-            self._arrived.wait_for(lambda: len(self._frames) >= count or self._closed, timeout)
+            seen = self._disconnects
+            self._arrived.wait_for(
+                lambda: (
+                    len(self._frames) >= count
+                    or self._closed
+                    or self._ended
+                    or self._disconnects != seen
+                ),
+                timeout,
+            )
             return len(self._frames)
+
+    def _connection_ended(self, reason: BaseException | None) -> None:
+        with self._arrived:
+            self._disconnects += 1
+            self._arrived.notify_all()
 
     def stats(self) -> IGTLImageStats:
         with self._lock:
@@ -334,6 +384,7 @@ class IGTLImageSource:
                     self._invalid += 1
                     self._last_error = "internal error (see log)"
         with self._arrived:
+            self._ended = True
             self._arrived.notify_all()
 
     def _handle(self, record: ReceivedMessage) -> None:
@@ -360,14 +411,18 @@ class IGTLImageSource:
         with self._arrived:
             self._received += 1
             self._accepted += 1
+            self._latest_time = frame.timestamp
+            if not self._buffering:
+                return
             if len(self._frames) >= self.buffer_size:
                 self._frames.popleft()
                 self._dropped += 1
                 self._last_error = (
-                    f"buffer of {self.buffer_size} frames full: dropped the oldest "
-                    f"({self._dropped} so far; drain more often)"
+                    f"buffer of {self.buffer_size} frames full: dropping the oldest until "
+                    f"drained ({self._dropped} so far, counted in stats)"
                 )
-                if self._dropped == 1 or self._dropped % 100 == 0:
+                if not self._overflow_said:  # once until the next drain, not per frame
+                    self._overflow_said = True
                     logger.warning(
                         "IGTLImageSource %s:%d: %s", self.host, self.port, self._last_error
                     )

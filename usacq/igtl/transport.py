@@ -24,9 +24,31 @@ Guarantees
   written but not yet read by the peer when a connection breaks are lost
   unnoticed; OpenIGTLink has no message-level acknowledgement to detect that.
 * The CRC64 of every body is checked.  A header that is malformed, announces a
-  body above ``max_body_size`` (never allocated) or a stream that ends or stalls
-  mid-message closes that one connection with a :class:`~usacq.igtl.framing.ProtocolError`;
-  a server keeps serving its other clients and accepting new ones.
+  body above ``max_body_size`` or a stream that ends mid-message closes that one
+  connection with a :class:`~usacq.igtl.framing.ProtocolError`; a server keeps
+  serving its other clients and accepting new ones.
+
+Hostile peers (``docs/safety.md``, "Threat model / network")
+-------------------------------------------------------------
+* **Memory follows the bytes received, never the header's word.**  A body is read
+  into a buffer that starts at 64 KiB and doubles only as the bytes arrive, so a
+  58-byte header announcing 64 MiB costs 64 KiB.  Each connection has a receive
+  budget (``receive_budget`` bytes of its messages waiting in the receive queue):
+  beyond it, it stops reading (TCP back-pressure) until ``receive()`` takes them.
+  A server's memory is bounded by ``max_clients * (receive_budget + 2 *
+  max_body_size)`` whatever the peers send, and returned when a client leaves (the
+  stored errors carry no traceback, so no frame keeps a buffer alive).
+* **Timeouts at message boundaries.**  A message must arrive whole within
+  ``stall_timeout`` of its first byte (one byte every few seconds does not keep a
+  connection); with ``idle_timeout`` a connection that completes no message for
+  that long is closed (counted in ``idle_timeouts``).  A message that cannot be
+  written whole within ``write_timeout`` (the peer stopped reading) closes the
+  connection (``write_timeouts``).
+* **Refusals are visible.**  A client beyond ``max_clients`` (or from an address
+  outside ``allowed_hosts``) is sent a STATUS message (code 6, BUSY / 5, ACCESS
+  DENIED) saying why, then closed; the server counts it in ``refused`` and logs it;
+  a :class:`Client` counts the refusal in its own ``refused`` and ``last_error``.
+* A server listening on anything but a loopback address says so in a warning.
 * Nothing starts on construction: threads start in ``start()`` (or ``with``) and
   stop in ``close()``; no signal handlers are installed.
 
@@ -37,22 +59,25 @@ exponential backoff; a server has one accept thread.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import select
 import socket
+import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, fields
 from typing import Generic, Literal, TypeVar
 
-from usacq.igtl.codec import Content, Message, decode_body, encode_message
+from usacq.igtl.codec import Content, Message, RawContent, decode_body, encode_message
 from usacq.igtl.framing import (
     DEFAULT_PORT,
     HEADER_SIZE,
     CrcMismatchError,
     DecodeError,
+    Header,
     ProtocolError,
     TruncatedMessageError,
     unpack_header,
@@ -62,18 +87,32 @@ __all__ = [
     "DEFAULT_MAX_BODY_SIZE",
     "Client",
     "ConnectionClosedError",
+    "IdleTimeoutError",
+    "RefusedError",
     "LinkStats",
     "NotConnectedError",
     "ReceivePolicy",
     "ReceivedMessage",
     "SendTimeoutError",
     "Server",
+    "is_loopback",
 ]
 
 logger = logging.getLogger(__name__)
 
 #: Default largest body accepted: 64 MiB (a 512 x 512 x 128 int16 volume).
 DEFAULT_MAX_BODY_SIZE = 64 * 1024 * 1024
+
+#: First size of a body's receive buffer; it doubles as the bytes arrive (never the
+#: header's word: a header announcing 64 MiB costs this much until the bytes come).
+FIRST_BODY_CHUNK = 64 * 1024
+
+#: STATUS codes of the OpenIGTLink specification sent with a refusal.
+STATUS_ACCESS_DENIED = 5
+STATUS_BUSY = 6
+#: STATUS ``error_name`` of a refusal (what a :class:`Client` recognises).
+REFUSAL_NAME = "ConnectionRefused"
+_STATUS_HEAD = struct.Struct(">Hq20s")
 
 #: What a full receive queue does with the next message: ``"block"`` stops reading
 #: (lossless, back-pressure to the sender), ``"drop_oldest"`` / ``"drop_newest"``
@@ -98,6 +137,18 @@ class ConnectionClosedError(ConnectionError):
     def __init__(self, text: str, reason: BaseException | None = None) -> None:
         super().__init__(text if reason is None else f"{text}: {reason}")
         self.reason = reason
+
+
+class IdleTimeoutError(ConnectionError):
+    """A connection completed no message within ``idle_timeout`` (closed, counted)."""
+
+
+class RefusedError(ConnectionError):
+    """The server refused the connection (client limit, address not allowed)."""
+
+
+class WriteTimeoutError(TimeoutError):
+    """A message could not be written whole within ``write_timeout`` (peer not reading)."""
 
 
 class NotConnectedError(ConnectionError):
@@ -180,10 +231,19 @@ class LinkStats:
     tx_messages, tx_bytes : int
         Messages written to the socket, and their bytes.
     tx_dropped : int
-        Queued for sending but not written when the connection closed.
+        Queued for sending but not written when the connection closed, or written on
+        a connection the server refused (it reads nothing of a refused one).
     connects, disconnects : int
     protocol_errors : int
-        Connections closed because the stream was malformed, oversize or truncated.
+        Connections closed because the stream was malformed, oversize, truncated or
+        stalled mid-message.
+    idle_timeouts : int
+        Connections closed because no message completed within ``idle_timeout``.
+    write_timeouts : int
+        Connections closed because a message could not be written in time.
+    refused : int
+        Server: connections refused (client limit, address not allowed).  Client:
+        refusals received from the server.
     last_error : str or None
         Text of the most recent error of any kind.
     """
@@ -199,6 +259,9 @@ class LinkStats:
     connects: int = 0
     disconnects: int = 0
     protocol_errors: int = 0
+    idle_timeouts: int = 0
+    write_timeouts: int = 0
+    refused: int = 0
     last_error: str | None = None
 
     @property
@@ -245,11 +308,14 @@ class _Closed(Exception):
 class _BoundedQueue(Generic[T]):
     """A deque with a bound, a full-queue policy, ``join`` and ``close``."""
 
-    def __init__(self, maxsize: int, policy: str) -> None:
+    def __init__(
+        self, maxsize: int, policy: str, on_remove: Callable[[T], None] | None = None
+    ) -> None:
         if maxsize < 1:
             raise ValueError(f"queue size: expected >= 1, got {maxsize!r}")
         if policy not in _POLICIES:
             raise ValueError(f"queue policy: expected one of {_POLICIES}, got {policy!r}")
+        self._on_remove = on_remove  # called for every item that leaves (or is refused)
         self._maxsize = maxsize
         self._policy = policy
         self._items: deque[T] = deque()
@@ -278,9 +344,10 @@ class _BoundedQueue(Generic[T]):
                 raise _Closed
             if len(self._items) >= self._maxsize:
                 if self._policy == "drop_newest":
+                    self._removed(item)
                     return 1
                 if self._policy == "drop_oldest":
-                    self._items.popleft()
+                    self._removed(self._items.popleft())
                     self._items.append(item)
                     self._cond.notify_all()
                     return 1
@@ -306,6 +373,7 @@ class _BoundedQueue(Generic[T]):
             if not self._items:
                 raise _Closed
             item = self._items.popleft()
+            self._removed(item)
             self._cond.notify_all()
             return item
 
@@ -315,8 +383,14 @@ class _BoundedQueue(Generic[T]):
             items = list(self._items)
             self._items.clear()
             self._unfinished -= len(items)
+            for item in items:
+                self._removed(item)
             self._cond.notify_all()
             return items
+
+    def _removed(self, item: T) -> None:
+        if self._on_remove is not None:
+            self._on_remove(item)
 
     def task_done(self) -> None:
         with self._cond:
@@ -344,18 +418,20 @@ class _BoundedQueue(Generic[T]):
             return self._closed
 
 
-def _wait_readable(sock: socket.socket, timeout: float) -> bool:
-    """True when ``sock`` has data (or EOF) within ``timeout`` s."""
+def _wait_readable(sock: socket.socket, timeout: float | None) -> bool:
+    """True when ``sock`` has data (or EOF) within ``timeout`` s (None: no limit)."""
     if hasattr(select, "poll"):
         poller = select.poll()
         poller.register(sock, select.POLLIN)
-        return bool(poller.poll(timeout * 1000.0))
+        return bool(poller.poll(None if timeout is None else max(0.0, timeout) * 1000.0))
     ready, _, _ = select.select([sock], [], [], timeout)
     return bool(ready)
 
 
-def _configure(sock: socket.socket) -> None:
-    sock.settimeout(None)
+def _configure(sock: socket.socket, write_timeout: float | None) -> None:
+    # The timeout bounds each sendall as a whole (Python >= 3.5); reads always wait
+    # in poll first, so it never fires on a read.
+    sock.settimeout(write_timeout)
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
     for name, value in (("TCP_KEEPIDLE", 5), ("TCP_KEEPINTVL", 2), ("TCP_KEEPCNT", 3)):
@@ -363,11 +439,43 @@ def _configure(sock: socket.socket) -> None:
             sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
 
 
-def _check_options(
-    max_body_size: int, receive_queue_size: int, receive_policy: str, send_queue_size: int
-) -> None:
-    if max_body_size < 0:
-        raise ValueError(f"max_body_size: expected >= 0 bytes, got {max_body_size!r}")
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _positive_or_none(name: str, value: float | None) -> None:
+    if value is not None and not (isinstance(value, int | float) and value > 0):
+        raise ValueError(f"{name}: expected seconds > 0 or None, got {value!r}")
+
+
+@dataclass(frozen=True)
+class _Options:
+    """What every connection of one endpoint shares (checked once)."""
+
+    max_body_size: int
+    send_queue_size: int
+    stall_timeout: float | None
+    idle_timeout: float | None
+    write_timeout: float | None
+    receive_budget: int
+
+    def __post_init__(self) -> None:
+        if self.max_body_size < 0:
+            raise ValueError(f"max_body_size: expected >= 0 bytes, got {self.max_body_size!r}")
+        if self.receive_budget < 1:
+            raise ValueError(f"receive_budget: expected >= 1 byte, got {self.receive_budget!r}")
+        _positive_or_none("stall_timeout", self.stall_timeout)
+        _positive_or_none("idle_timeout", self.idle_timeout)
+        _positive_or_none("write_timeout", self.write_timeout)
+
+
+def _check_options(receive_queue_size: int, receive_policy: str, send_queue_size: int) -> None:
     if receive_queue_size < 1 or send_queue_size < 1:
         raise ValueError(
             f"queue sizes: expected >= 1, got receive {receive_queue_size!r}, "
@@ -377,6 +485,82 @@ def _check_options(
         raise ValueError(f"receive_policy: expected one of {_POLICIES}, got {receive_policy!r}")
 
 
+def _options(
+    max_body_size: int,
+    send_queue_size: int,
+    stall_timeout: float | None,
+    idle_timeout: float | None,
+    write_timeout: float | None,
+    receive_budget: int | None,
+) -> _Options:
+    budget = max(max_body_size, 1 << 20) if receive_budget is None else receive_budget
+    return _Options(
+        max_body_size, send_queue_size, stall_timeout, idle_timeout, write_timeout, budget
+    )
+
+
+def _normal_host(host: str) -> str:
+    """An address in one spelling (``::ffff:127.0.0.1`` -> ``127.0.0.1``)."""
+    if host == "localhost":
+        return "127.0.0.1"
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return host
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        return str(address.ipv4_mapped)
+    return str(address)
+
+
+def _without_traceback(error: BaseException) -> BaseException:
+    """``error`` with the tracebacks of its whole chain cleared.
+
+    A stored exception's traceback holds the frames that raised it, and with them
+    every buffer they referenced (a half-read body): kept as a connection's error it
+    would keep that memory alive until the cycle collector runs."""
+    seen: set[int] = set()
+    e: BaseException | None = error
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        e.__traceback__ = None
+        e = e.__cause__ or e.__context__
+    return error
+
+
+@dataclass(frozen=True)
+class _Held:
+    """A received message in the receive queue, charged to its connection's budget."""
+
+    record: ReceivedMessage
+    conn: _Connection | None
+    size: int
+
+
+def _release(item: _Held) -> None:
+    if item.conn is not None:
+        item.conn.release(item.size)
+
+
+def _refusal_frame(code: int, text: str) -> bytearray:
+    """A STATUS message saying why a connection is refused."""
+    body = _STATUS_HEAD.pack(code, 0, REFUSAL_NAME.encode("ascii")) + text.encode("ascii") + b"\0"
+    return encode_message(Message("Server", RawContent("STATUS", body)))
+
+
+def _refusal_text(content: Content) -> str | None:
+    """The text of a refusal STATUS (see :func:`_refusal_frame`), else None."""
+    if not isinstance(content, RawContent) or content.type != "STATUS":
+        return None
+    data = content.data
+    if len(data) < _STATUS_HEAD.size:
+        return None
+    code, _, name = _STATUS_HEAD.unpack_from(data)
+    if name.split(b"\0", 1)[0] != REFUSAL_NAME.encode("ascii"):
+        return None
+    text = data[_STATUS_HEAD.size :].split(b"\0", 1)[0].decode("ascii", "replace")
+    return f"refused by the server (STATUS {code}): {text}"
+
+
 class _Connection:
     """One connected socket: a reader thread, a writer thread, a bounded send queue."""
 
@@ -384,13 +568,12 @@ class _Connection:
         self,
         sock: socket.socket,
         peer: Peer,
-        receive_queue: _BoundedQueue[ReceivedMessage],
+        receive_queue: _BoundedQueue[_Held],
         counters: _Counters,
+        options: _Options,
         *,
-        max_body_size: int,
-        send_queue_size: int,
-        stall_timeout: float | None,
         on_closed: Callable[[_Connection], None] | None = None,
+        is_client: bool = False,
     ) -> None:
         self.sock = sock
         self.peer = peer
@@ -398,13 +581,15 @@ class _Connection:
         self.error: BaseException | None = None
         self.closed = threading.Event()
         self._rx = receive_queue
-        self._tx: _BoundedQueue[bytes | bytearray] = _BoundedQueue(send_queue_size, "block")
-        self._max_body_size = max_body_size
-        self._stall_timeout = stall_timeout
+        self._tx: _BoundedQueue[bytes | bytearray] = _BoundedQueue(options.send_queue_size, "block")
+        self._options = options
         self._on_closed = on_closed
+        self._is_client = is_client
         self._lock = threading.Lock()
         self._finishing = False
         self._threads_left = 2
+        self._held = 0  # bytes of this connection's messages in the receive queue
+        self._held_cond = threading.Condition()
         self._threads = [
             threading.Thread(target=self._read_loop, name=f"igtl-read-{peer}", daemon=True),
             threading.Thread(target=self._write_loop, name=f"igtl-write-{peer}", daemon=True),
@@ -437,53 +622,123 @@ class _Connection:
                     frame = self._tx.get()
                 except _Closed:
                     break
+                size = len(frame)
                 try:
                     self.sock.sendall(frame)
+                except TimeoutError:
+                    self.counters.add("tx_dropped")
+                    self._finish(
+                        None
+                        if self._finishing
+                        else WriteTimeoutError(
+                            f"{self.peer} did not read a {size}-byte message within "
+                            f"{self._options.write_timeout} s (write_timeout)"
+                        )
+                    )
+                    break
                 except OSError as exc:
                     self.counters.add("tx_dropped")
                     self._finish(None if self._finishing else exc)
                     break
                 finally:
+                    del frame
                     self._tx.task_done()
                 self.counters.add("tx_messages")
-                self.counters.add("tx_bytes", len(frame))
+                self.counters.add("tx_bytes", size)
         finally:
             self._thread_exited()
 
     # ---------------------------------------------------------------- receiving
-    def _read_exact(self, view: memoryview, at_boundary: bool, what: str) -> bool:
-        """Fill ``view``; False on a clean end of stream before its first byte."""
-        got = 0
-        while got < len(view):
-            if (got or not at_boundary) and self._stall_timeout is not None:
-                if not _wait_readable(self.sock, self._stall_timeout):
-                    raise TruncatedMessageError(
-                        f"stream from {self.peer} stalled for {self._stall_timeout} s after "
-                        f"{got} of {len(view)} bytes of {what}"
-                    )
-            n = self.sock.recv_into(view[got:])
+    def release(self, size: int) -> None:
+        """A message of ``size`` bytes left the receive queue (taken or dropped)."""
+        with self._held_cond:
+            self._held -= size
+            self._held_cond.notify_all()
+
+    def _wait_for_budget(self) -> None:
+        """Before a message: stop reading while this connection's queued bytes exceed
+        its budget (TCP back-pressure), until ``receive()`` takes them or it closes."""
+        with self._held_cond:
+            while self._held >= self._options.receive_budget and not self._finishing:
+                self._held_cond.wait(0.5)
+
+    def _recv_some(self, view: memoryview, deadline: float | None, what: str, idle: bool) -> int:
+        """Wait until readable (or ``deadline``, ``time.monotonic()``), then read."""
+        wait = None if deadline is None else deadline - time.monotonic()
+        if wait is not None and wait <= 0 or not _wait_readable(self.sock, wait):
+            if idle:
+                raise IdleTimeoutError(
+                    f"{self.peer} completed no message for {self._options.idle_timeout} s "
+                    "(idle_timeout)"
+                )
+            raise TruncatedMessageError(
+                f"{what} from {self.peer} not complete within {self._options.stall_timeout} s "
+                "of its first byte (stall_timeout)"
+            )
+        if self._finishing:
+            raise ConnectionAbortedError("closing")
+        return self.sock.recv_into(view)
+
+    def _read_message(self, last: float) -> tuple[Header, bytearray] | None:
+        """One header and its body; None at a clean end of stream between messages.
+
+        ``last`` is when the previous message completed (``time.monotonic()``): the
+        idle deadline counts from there, the stall deadline from the first byte."""
+        opts = self._options
+        head = bytearray(HEADER_SIZE)
+        idle_deadline = None if opts.idle_timeout is None else last + opts.idle_timeout
+        with memoryview(head) as view:
+            n = self._recv_some(view, idle_deadline, "a header", idle=True)
             if n == 0:
-                if got == 0 and at_boundary:
-                    return False
+                return None
+            stall_deadline = (
+                None if opts.stall_timeout is None else time.monotonic() + opts.stall_timeout
+            )
+            got = n
+            while got < HEADER_SIZE:
+                n = self._recv_some(view[got:], stall_deadline, "a header", idle=False)
+                if n == 0:
+                    raise TruncatedMessageError(
+                        f"{self.peer} closed the connection after {got} of {HEADER_SIZE} "
+                        "bytes of a header"
+                    )
+                got += n
+        header = unpack_header(head, opts.max_body_size)
+        size = header.body_size
+        what = f"the {header.type} body from device {header.device_name!r}"
+        # Grown as the bytes arrive, never allocated on the header's word.
+        body = bytearray(min(size, FIRST_BODY_CHUNK))
+        got = 0
+        while got < size:
+            if got == len(body):
+                body.extend(bytes(min(size, 2 * len(body)) - len(body)))
+            with memoryview(body) as view, view[got:] as part:
+                n = self._recv_some(part, stall_deadline, what, idle=False)
+            if n == 0:
                 raise TruncatedMessageError(
-                    f"{self.peer} closed the connection after {got} of {len(view)} bytes of {what}"
+                    f"{self.peer} closed the connection after {got} of {size} bytes of {what}"
                 )
             got += n
-        return True
+        return header, body
 
     def _read_loop(self) -> None:
         error: BaseException | None = None
         sequence = 0
         try:
+            last = time.monotonic()
             while True:
-                head = bytearray(HEADER_SIZE)
-                if not self._read_exact(memoryview(head), True, "a header"):
+                waited = time.monotonic()
+                self._wait_for_budget()
+                if self._finishing:
                     break
-                header = unpack_header(head, self._max_body_size)
-                body = bytearray(header.body_size)
-                what = f"the {header.type} body from device {header.device_name!r}"
-                self._read_exact(memoryview(body), False, what)
+                last += time.monotonic() - waited  # waiting on our consumer is not idling
+                got = self._read_message(last)
+                if got is None:
+                    break
+                header, body = got
+                del got
                 receive_time = time.time()
+                last = time.monotonic()
                 index, sequence = sequence, sequence + 1
                 try:
                     message = decode_body(header, body)
@@ -495,6 +750,17 @@ class _Connection:
                     logger.warning("dropped message #%d from %s: %s", index, self.peer, exc)
                     self.counters.error(str(exc), "rx_decode_errors")
                     continue
+                finally:
+                    del body
+                if self._is_client:
+                    refusal = _refusal_text(message.content)
+                    if refusal is not None:
+                        self._count_received(header.body_size)
+                        self.counters.error(f"{self.peer}: {refusal}", "refused")
+                        # what it wrote on this connection was never read by the server
+                        self.counters.add("tx_dropped", self.counters.snapshot().tx_messages)
+                        error = RefusedError(f"{self.peer}: {refusal}")
+                        break
                 record = ReceivedMessage(
                     type=header.type,
                     device_name=header.device_name,
@@ -509,15 +775,24 @@ class _Connection:
                     sequence=index,
                     peer=self.peer,
                 )
+                del message
+                size = HEADER_SIZE + header.body_size
+                with self._held_cond:
+                    self._held += size
                 # Counted once its fate is known (queued or dropped), rx_messages last:
                 # whoever sees rx_messages == n also sees the n-th message in the queue
                 # and every drop before it.
                 try:
-                    dropped = self._rx.put(record, cancelled=lambda: self._finishing)
+                    dropped = self._rx.put(
+                        _Held(record, self, size), cancelled=lambda: self._finishing
+                    )
                 except _Closed:
+                    self.release(size)
                     self.counters.add("rx_dropped")
                     self._count_received(header.body_size)
                     break
+                del record
+                last = time.monotonic()  # a blocked put (our consumer) is not idling
                 if dropped:
                     self.counters.error(
                         f"receive queue full, policy dropped a message from {self.peer}",
@@ -531,6 +806,7 @@ class _Connection:
             error = exc
         finally:
             self._finish(None if self._finishing else error)
+            error = None
             self._thread_exited()
 
     def _count_received(self, body_size: int) -> None:
@@ -544,11 +820,21 @@ class _Connection:
             if self._finishing:
                 return
             self._finishing = True
-            self.error = error
+            self.error = None if error is None else _without_traceback(error)
         if error is not None:
-            name = "protocol_errors" if isinstance(error, ProtocolError) else None
-            self.counters.error(f"connection {self.peer}: {error}", name)
+            if isinstance(error, IdleTimeoutError):
+                name: str | None = "idle_timeouts"
+            elif isinstance(error, WriteTimeoutError):
+                name = "write_timeouts"
+            elif isinstance(error, ProtocolError):
+                name = "protocol_errors"
+            else:
+                name = None
+            if not isinstance(error, RefusedError):  # counted where it was read
+                self.counters.error(f"connection {self.peer}: {error}", name)
             logger.warning("closing connection %s: %s", self.peer, error)
+        with self._held_cond:
+            self._held_cond.notify_all()
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
@@ -588,7 +874,9 @@ class _Endpoint:
     """What Client and Server share: the receive queue and the counters."""
 
     def __init__(self, receive_queue_size: int, receive_policy: str) -> None:
-        self._rx: _BoundedQueue[ReceivedMessage] = _BoundedQueue(receive_queue_size, receive_policy)
+        self._rx: _BoundedQueue[_Held] = _BoundedQueue(
+            receive_queue_size, receive_policy, on_remove=_release
+        )
         self._counters = _Counters()
         self._end_reason: BaseException | None = None
         self._end_text = "closed"
@@ -611,7 +899,7 @@ class _Endpoint:
             says why (e.g. a truncated message).
         """
         try:
-            return self._rx.get(timeout)
+            return self._rx.get(timeout).record
         except TimeoutError:
             raise TimeoutError(f"no message within {timeout} s") from None
         except _Closed:
@@ -619,7 +907,7 @@ class _Endpoint:
 
     def drain(self) -> list[ReceivedMessage]:
         """Every message received so far and not yet returned, oldest first (no waiting)."""
-        return self._rx.drain()
+        return [item.record for item in self._rx.drain()]
 
     def pending(self) -> int:
         """Number of received messages waiting in the queue."""
@@ -653,7 +941,18 @@ class Client(_Endpoint):
     send_queue_size : int
         Frames queued per connection before ``send()`` blocks.
     stall_timeout : float or None, s
-        A message whose bytes stop arriving for this long closes the connection.
+        A message must arrive whole within this long of its first byte, else the
+        connection closes (a trickle of bytes does not keep it).
+    idle_timeout : float or None, s
+        A connection that completes no message for this long is closed (counted in
+        ``idle_timeouts``); None (default for a client): never.
+    write_timeout : float or None, s
+        A message not written whole within this long (the peer stopped reading)
+        closes the connection (``write_timeouts``).
+    receive_budget : int, bytes, optional
+        Bytes of received messages waiting in the receive queue beyond which the
+        connection stops reading until ``receive()`` takes them (back-pressure);
+        default ``max(max_body_size, 1 MiB)``.
 
     Examples
     --------
@@ -676,8 +975,21 @@ class Client(_Endpoint):
         receive_policy: ReceivePolicy = "block",
         send_queue_size: int = 32,
         stall_timeout: float | None = 10.0,
+        idle_timeout: float | None = None,
+        write_timeout: float | None = 10.0,
+        receive_budget: int | None = None,
+        on_disconnect: Callable[[BaseException | None], None] | None = None,
     ) -> None:
-        _check_options(max_body_size, receive_queue_size, receive_policy, send_queue_size)
+        _check_options(receive_queue_size, receive_policy, send_queue_size)
+        self._options = _options(
+            max_body_size,
+            send_queue_size,
+            stall_timeout,
+            idle_timeout,
+            write_timeout,
+            receive_budget,
+        )
+        self._on_disconnect = on_disconnect
         if not 0 < backoff_initial <= backoff_max:
             raise ValueError(
                 f"backoff: expected 0 < initial <= max, got {backoff_initial!r}, {backoff_max!r}"
@@ -688,9 +1000,6 @@ class Client(_Endpoint):
         self._reconnect = reconnect
         self._connect_timeout = connect_timeout
         self._backoff = (backoff_initial, backoff_max)
-        self._max_body_size = max_body_size
-        self._send_queue_size = send_queue_size
-        self._stall_timeout = stall_timeout
         self._stop = threading.Event()
         self._connected = threading.Event()
         self._conn: _Connection | None = None
@@ -736,16 +1045,15 @@ class Client(_Endpoint):
                     break
                 delay = min(2 * delay, self._backoff[1])
                 continue
-            _configure(sock)
+            _configure(sock, self._options.write_timeout)
             conn = _Connection(
                 sock,
                 (self.host, self.port),
                 self._rx,
                 _Counters(self._counters),
-                max_body_size=self._max_body_size,
-                send_queue_size=self._send_queue_size,
-                stall_timeout=self._stall_timeout,
+                self._options,
                 on_closed=self._lost,
+                is_client=True,
             )
             with self._lock:
                 if self._stop.is_set():
@@ -771,6 +1079,11 @@ class Client(_Endpoint):
             if self._conn is conn:
                 self._conn = None
         logger.info("disconnected from %s:%d (%s)", self.host, self.port, conn.error or "orderly")
+        if self._on_disconnect is not None:
+            try:
+                self._on_disconnect(conn.error)
+            except Exception:
+                logger.exception("on_disconnect callback of %s:%d failed", self.host, self.port)
 
     def send(self, message: Message, timeout: float | None = None) -> None:
         """Queue a message for sending, blocking while the send queue is full.
@@ -841,13 +1154,25 @@ class Server(_Endpoint):
     Parameters
     ----------
     host : str
-        Interface to listen on; 127.0.0.1 by default (use "0.0.0.0" for all).
+        Interface to listen on; 127.0.0.1 by default (use "0.0.0.0" for all: a
+        warning says the server is then reachable from other machines).
     port : int
         0 picks a free port (read it back from :attr:`port`).
     max_clients : int
-        Further connections are accepted and closed at once.
-    max_body_size, receive_queue_size, receive_policy, send_queue_size, stall_timeout
-        As for :class:`Client`; the receive queue is shared by all clients.
+        Further connections are refused visibly: sent a STATUS (BUSY) saying so,
+        closed, counted in ``refused`` and logged.
+    allowed_hosts : collection of str, optional
+        Only clients from these addresses are served; others are refused the same
+        way (STATUS ACCESS DENIED).  None: any address that can reach ``host``.
+    idle_timeout : float or None, s
+        A client that completes no message for this long is closed (counted in
+        ``idle_timeouts``), so silent connections cannot hold every slot; None for a
+        server whose clients only listen (a viewer sends nothing).
+    max_body_size, receive_queue_size, receive_policy, send_queue_size, stall_timeout, \
+write_timeout, receive_budget
+        As for :class:`Client`; the receive queue is shared by all clients, the
+        budget is per client.  Memory held for received data is bounded by
+        ``max_clients * (receive_budget + 2 * max_body_size)``.
     """
 
     def __init__(
@@ -856,28 +1181,45 @@ class Server(_Endpoint):
         port: int = DEFAULT_PORT,
         *,
         max_clients: int = 16,
+        allowed_hosts: Collection[str] | None = None,
         max_body_size: int = DEFAULT_MAX_BODY_SIZE,
         receive_queue_size: int = 128,
         receive_policy: ReceivePolicy = "block",
         send_queue_size: int = 32,
         stall_timeout: float | None = 10.0,
+        idle_timeout: float | None = 60.0,
+        write_timeout: float | None = 10.0,
+        receive_budget: int | None = None,
     ) -> None:
-        _check_options(max_body_size, receive_queue_size, receive_policy, send_queue_size)
+        _check_options(receive_queue_size, receive_policy, send_queue_size)
         if max_clients < 1:
             raise ValueError(f"max_clients: expected >= 1, got {max_clients!r}")
+        if isinstance(allowed_hosts, str):
+            raise ValueError(
+                f"allowed_hosts: expected a collection of addresses, got {allowed_hosts!r}"
+            )
+        self._options = _options(
+            max_body_size,
+            send_queue_size,
+            stall_timeout,
+            idle_timeout,
+            write_timeout,
+            receive_budget,
+        )
         super().__init__(receive_queue_size, receive_policy)
         self.host = host
         self._requested_port = int(port)
         self._max_clients = max_clients
-        self._max_body_size = max_body_size
-        self._send_queue_size = send_queue_size
-        self._stall_timeout = stall_timeout
+        self._allowed = (
+            None if allowed_hosts is None else frozenset(map(_normal_host, allowed_hosts))
+        )
         self._listener: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._conns: dict[Peer, _Connection] = {}
         self._cond = threading.Condition()
         self._closing = False
         self._end_text = "server closed"
+        self._refusing = threading.BoundedSemaphore(8)  # refusals being answered at once
 
     def __enter__(self) -> Server:
         return self.start()
@@ -905,6 +1247,13 @@ class Server(_Endpoint):
             listener.close()
             raise
         self._listener = listener
+        if not is_loopback(self.host):
+            logger.warning(
+                "OpenIGTLink server listening on %s:%d: reachable from other machines%s",
+                self.host,
+                self.port,
+                "" if self._allowed is None else f" (served: {', '.join(sorted(self._allowed))})",
+            )
         self._thread = threading.Thread(
             target=self._accept_loop, name=f"igtl-server-{self.port}", daemon=True
         )
@@ -920,21 +1269,24 @@ class Server(_Endpoint):
                 break  # closed
             peer: Peer = (str(address[0]), int(address[1]))
             with self._cond:
-                if self._closing or len(self._conns) >= self._max_clients:
-                    full = not self._closing
+                if self._closing:
                     sock.close()
-                    if full:
-                        self._counters.error(f"refused {peer}: {self._max_clients} clients already")
                     continue
-                _configure(sock)
+                if self._allowed is not None and _normal_host(peer[0]) not in self._allowed:
+                    self._refuse(sock, peer, STATUS_ACCESS_DENIED, "address not allowed")
+                    continue
+                if len(self._conns) >= self._max_clients:
+                    self._refuse(
+                        sock, peer, STATUS_BUSY, f"{self._max_clients} clients already connected"
+                    )
+                    continue
+                _configure(sock, self._options.write_timeout)
                 conn = _Connection(
                     sock,
                     peer,
                     self._rx,
                     _Counters(self._counters),
-                    max_body_size=self._max_body_size,
-                    send_queue_size=self._send_queue_size,
-                    stall_timeout=self._stall_timeout,
+                    self._options,
                     on_closed=self._forget,
                 )
                 self._conns[peer] = conn
@@ -942,6 +1294,39 @@ class Server(_Endpoint):
                 conn.start()
                 self._cond.notify_all()
             logger.info("client %s connected", peer)
+
+    def _refuse(self, sock: socket.socket, peer: Peer, code: int, why: str) -> None:
+        """Tell a refused client why (STATUS), count and log it, close (accept thread)."""
+        text = f"refused {peer[0]}:{peer[1]}: {why}"
+        self._counters.error(text, "refused")
+        refused = self._counters.snapshot().refused
+        if refused == 1 or refused % 100 == 0:
+            logger.warning(
+                "OpenIGTLink server on port %d %s (%d refused so far)", self.port, text, refused
+            )
+        if not self._refusing.acquire(blocking=False):  # a flood: no answer, just close
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            sock.close()
+            return
+        frame = _refusal_frame(code, why)
+
+        def answer() -> None:
+            try:
+                sock.settimeout(1.0)
+                sock.sendall(frame)
+                sock.shutdown(socket.SHUT_WR)
+                # Read what it sent until it closes (1 s at most), so that the close
+                # does not reset the connection before the client has read why.
+                deadline = time.monotonic() + 1.0
+                while time.monotonic() < deadline and sock.recv(65536):
+                    pass
+            except OSError:
+                pass
+            finally:
+                sock.close()
+                self._refusing.release()
+
+        threading.Thread(target=answer, name=f"igtl-refuse-{peer}", daemon=True).start()
 
     def _forget(self, conn: _Connection) -> None:
         with self._cond:
