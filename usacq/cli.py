@@ -81,11 +81,19 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
 
     try:
         log = read_alignment_log(args.log)
+        free_air = read_alignment_log(args.calibration) if args.calibration else None
     except AlignmentLogError as exc:
         print(f"usacq align-offline: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        cal = calibrate(log, args.method, seed=args.seed)
+        if free_air is not None:
+            try:
+                cal = calibrate(free_air, args.method, seed=args.seed)
+            except ValueError as exc:
+                print(f"usacq align-offline: {args.calibration}: {exc}", file=sys.stderr)
+                return EXIT_USAGE
+        else:
+            cal = calibrate(log, args.method, seed=args.seed)
         est = estimate_normal(
             log,
             args.method,
@@ -505,6 +513,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "--method",
         choices=["paper", "paper-phase", "improved", "reaction-force", "min-force"],
         default="improved",
+    )
+    a.add_argument(
+        "--calibration",
+        metavar="FREE_AIR_LOG",
+        help="alignment log whose free-air rotations calibrate the load (default: LOG's own)",
     )
     a.add_argument("--tilt", type=float, default=0.0, help="requested tilt from the normal, deg")
     a.add_argument("--tilt-axis", choices=["x", "y"], default="x")

@@ -37,6 +37,7 @@ from normal_align.improved import (
     ImprovedConfig,
     calibrate_load_and_latency,
     estimate_rotation_improved,
+    rotation_samples,
 )
 from normal_align.paper import PaperConfig, estimate_rotation_paper
 from normal_align.result import NormalEstimate, RotationEstimate
@@ -48,6 +49,7 @@ __all__ = [
     "Calibration",
     "aligned_pose",
     "calibrate",
+    "check_axial_reaction",
     "compose_normal",
     "estimate_normal",
     "estimate_rotation",
@@ -92,7 +94,8 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
     records = [r for r in log.rotations if r.command.kind == "free_air"]
     if not records:
         raise ValueError(
-            "log has no free_air rotation: pass a Calibration from a free-air log instead"
+            "log has no free_air rotation: calibrate from a free-air log instead "
+            "(usacq align-offline LOG --calibration FREE_AIR_LOG)"
         )
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
@@ -103,6 +106,33 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
         return Calibration(res.load, 0.0, "pso", res.fitness)
     res_l = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
     return Calibration(res_l.load, 0.0, "lstsq", res_l.fitness)
+
+
+def check_axial_reaction(
+    record: RotationRecord,
+    calibration: Calibration,
+    sensor2tcp: NDArray[np.float64],
+    sensor_clock_offset: float = 0.0,
+) -> None:
+    """Refuse a contact rotation whose compensated reaction pushes along ``+z_tcp``.
+
+    The tissue pushes the probe back along ``-z_tcp`` (``tcp F_z ~ -F_c``, eq. 15);
+    a median of ``tcp F_z`` above ``+0.3 F_c`` means that ``z_tcp`` points out of the
+    tissue (or the mounting is inverted), and every estimator would answer a normal
+    pointing into it.  Raises ValueError naming the rotation.
+    """
+    fc = record.command.force_setpoint
+    if fc <= 0:
+        return
+    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
+    s = rotation_samples(record, calibration.load, s2t, sensor_clock_offset, calibration.latency)
+    fz = float(np.median(s.reaction_tcp[:, 2]))
+    if fz > 0.3 * fc:
+        raise ValueError(
+            f"{record.where}: the compensated axial reaction pushes along +z_tcp "
+            f"(median {fz:+.2f} N, expected about {-fc:.2f} N): z_tcp must point into the "
+            "tissue (docs/frames.md)"
+        )
 
 
 def estimate_rotation(
@@ -275,8 +305,10 @@ def estimate_normal(
     for kind in ("out_of_plane", "in_plane"):
         if log.has(kind):
             say(f"estimating {kind} rotation")
+            rec = log.rotation(kind)
+            check_axial_reaction(rec, cal, log.sensor2tcp, log.sensor_clock_offset)
             estimates[kind] = estimate_rotation(
-                log.rotation(kind), cal, log.sensor2tcp, log.sensor_clock_offset, method
+                rec, cal, log.sensor2tcp, log.sensor_clock_offset, method
             )
     if not estimates:
         raise ValueError("log has no out_of_plane or in_plane rotation to estimate from")

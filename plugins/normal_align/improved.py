@@ -373,6 +373,12 @@ def estimate_rotation_improved(
             f"only {int(np.count_nonzero(use))} samples in contact (need {cfg.min_samples})"
         )
         use = axial > 1e-3
+    if np.count_nonzero(use) < 3:
+        raise ValueError(
+            f"{record.where}: no force sample pushes back along -z_tcp "
+            f"(median tcp F_z {float(np.median(-axial)):+.2f} N): the probe never touched, "
+            "or z_tcp points out of the tissue"
+        )
     ratio = lateral[use] / axial[use]
     angle = s.angle[use]
     speed = s.speed[use]

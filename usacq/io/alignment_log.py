@@ -50,6 +50,11 @@ FORMAT_VERSION = 1
 RotationKind = Literal["free_air", "out_of_plane", "in_plane"]
 _KINDS = ("free_air", "out_of_plane", "in_plane")
 _AXES = ("x", "y", "z")
+#: Fastest plausible fan rotation, rad/s (a protocol allows 0.5): a larger command is
+#: almost always deg/s written as rad/s.
+MAX_ANGULAR_VELOCITY = 2.0
+#: Commanded and measured rotation speeds must agree within this factor.
+_SPEED_FACTOR = 4.0
 
 
 class AlignmentLogError(ValueError):
@@ -101,6 +106,12 @@ class RotationCommand:
             raise _fail(
                 "command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}"
             )
+        if self.angular_velocity > MAX_ANGULAR_VELOCITY:
+            raise _fail(
+                "command.angular_velocity",
+                f"{self.angular_velocity:g} rad/s is implausible for a fan rotation "
+                f"(at most {MAX_ANGULAR_VELOCITY:g}; deg/s given as rad/s?)",
+            )
         object.__setattr__(self, "back_and_forth", bool(self.back_and_forth))
         if self.force_setpoint < 0:
             raise _fail("command.force_setpoint", f"expected >= 0 N, got {self.force_setpoint}")
@@ -124,6 +135,39 @@ def _times(value: ArrayLike, where: str, minimum: int) -> NDArray[np.float64]:
         i = int(np.argmax(d <= 0)) + 1
         raise _fail(where, f"timestamps not strictly increasing at sample {i}")
     return _readonly(t.copy())
+
+
+def rotation_angle(tcp2base: NDArray[np.float64], axis: str) -> NDArray[np.float64]:
+    """Rotation angle about a TCP axis from the first pose, (n,) rad (rotation vector
+    component of ``R_0^T R``)."""
+    from scipy.spatial.transform import Rotation
+
+    rel = np.einsum("ji,njk->nik", tcp2base[0, :3, :3], tcp2base[:, :3, :3])
+    return np.asarray(Rotation.from_matrix(rel).as_rotvec()[:, _AXES.index(axis)])
+
+
+def _check_speed(
+    cmd: RotationCommand, t: NDArray[np.float64], poses: NDArray[np.float64], where: str
+) -> None:
+    """The commanded speed against the one the poses show (units: deg/s vs rad/s).
+
+    The measured speed is the 90th percentile of ``|d phi / dt|`` over 0.1 s steps; a
+    record that hardly rotates (< 0.5 deg) is not checked.
+    """
+    phi = rotation_angle(poses, cmd.axis)
+    if float(np.ptp(phi)) < math.radians(0.5) or t[-1] - t[0] < 0.2:
+        return
+    grid = np.arange(t[0], t[-1], 0.1)
+    v = np.abs(np.diff(np.interp(grid, t, phi))) / 0.1
+    measured = float(np.percentile(v, 90))
+    ratio = cmd.angular_velocity / max(measured, 1e-9)
+    if not 1.0 / _SPEED_FACTOR <= ratio <= _SPEED_FACTOR:
+        hint = " (deg/s given as rad/s?)" if 30 < ratio < 120 else ""
+        raise _fail(
+            f"{where}.angular_velocity",
+            f"commanded {cmd.angular_velocity:.4g} rad/s but the poses rotate at "
+            f"{measured:.4g} rad/s about {cmd.axis}_tcp{hint}",
+        )
 
 
 @dataclass(frozen=True)
@@ -170,6 +214,7 @@ class RotationRecord:
         if not np.all(np.isfinite(wr)):
             bad = np.argwhere(~np.isfinite(wr))[0]
             raise _fail(f"{w}/wrench", f"non-finite value at sample {bad[0]}, column {bad[1]}")
+        _check_speed(self.command, pt, poses, w)
         object.__setattr__(self, "pose_time", pt)
         object.__setattr__(self, "tcp2base", _readonly(poses))
         object.__setattr__(self, "wrench_time", wt)
@@ -187,12 +232,14 @@ class AlignmentLog:
 
     Attributes
     ----------
-    probe : ProbeGeometry
+    probe : ProbeGeometry or None
+        ``None`` when unknown (no estimator reads it).
     sensor2tcp : (4, 4) float
         Sensor frame to TCP frame (rotation ``tcp_s R`` of the paper, translation = sensor
-        origin in the TCP frame).
-    tcp2flange : (4, 4) float
-        The TCP offset configured on the robot.
+        origin in the TCP frame, which lies behind the face: ``z <= 0``).
+    tcp2flange : (4, 4) float or None
+        The TCP offset configured on the robot (``None`` when unknown; no estimator
+        reads it).
     rotations : tuple of RotationRecord
         In the order they were performed.
     sensor_clock_offset : float, s
@@ -209,9 +256,9 @@ class AlignmentLog:
         Free-form extra metadata.
     """
 
-    probe: ProbeGeometry
+    probe: ProbeGeometry | None
     sensor2tcp: NDArray[np.float64]
-    tcp2flange: NDArray[np.float64]
+    tcp2flange: NDArray[np.float64] | None
     rotations: tuple[RotationRecord, ...]
     sensor_clock_offset: float = 0.0
     true_normal_base: NDArray[np.float64] | None = None
@@ -223,10 +270,20 @@ class AlignmentLog:
 
     def __post_init__(self) -> None:
         for key in ("sensor2tcp", "tcp2flange"):
+            if key == "tcp2flange" and self.tcp2flange is None:
+                continue
             try:
                 object.__setattr__(self, key, _readonly(as_transform(getattr(self, key), key)))
             except ValueError as exc:
                 raise AlignmentLogError(str(exc)) from None
+        z = float(self.sensor2tcp[2, 3])
+        if z > 0.0:
+            raise _fail(
+                "sensor2tcp",
+                f"the sensor origin lies at z = {z:+.4f} m in {{tcp}}, in front of the face; "
+                "z_tcp points into the tissue, so the sensor sits at z < 0 "
+                "(is this tcp2sensor?)",
+            )
         rots = tuple(self.rotations)
         if not rots:
             raise _fail("rotations", "a log needs at least one rotation")
@@ -268,6 +325,34 @@ class AlignmentLog:
         return any(r.command.kind == kind for r in self.rotations)
 
 
+def _check_axial_reaction(log: AlignmentLog) -> None:
+    """Refuse a log whose ``z_tcp`` points out of the tissue.
+
+    The tissue pushes the probe back along ``-z_tcp``: against the free-air reading
+    at a similar orientation, a contact rotation's force along ``z_tcp`` (sensor
+    reading turned into {tcp}) is about ``-F_c``.  Weight and offset cancel in the
+    difference up to ``m g (1 - cos tilt)``.  Needs a free-air rotation in the log
+    (``normal_align.estimate`` checks the compensated reaction otherwise).
+    """
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    if not free:
+        return
+    r_s2t = log.sensor2tcp[:3, :3]
+    ref = float(np.median(np.concatenate([r.forces @ r_s2t[2] for r in free])))
+    for i, r in enumerate(log.rotations):
+        fc = r.command.force_setpoint
+        if r.command.kind == "free_air" or fc <= 0:
+            continue
+        dz = float(np.median(r.forces @ r_s2t[2])) - ref
+        if dz > 0.3 * fc:
+            raise _fail(
+                f"rotations/{i:03d}",
+                f"the axial reaction pushes along +z_tcp ({dz:+.2f} N against the free-air "
+                f"reading, expected about {-fc:.2f} N): z_tcp must point into the tissue "
+                "(docs/frames.md)",
+            )
+
+
 # --------------------------------------------------------------------------- files
 
 _PROBE_FIELDS = (
@@ -279,6 +364,7 @@ _PROBE_FIELDS = (
     "edge_radius",
     "length",
 )
+_OPTIONAL = ("start_angle", "end_angle", "back_and_forth")
 _CMD_FIELDS = (
     "kind",
     "axis",
@@ -310,11 +396,13 @@ def write_alignment_log(path: str | os.PathLike[str], log: AlignmentLog) -> Path
             f.attrs["created"] = log.created
             f.attrs["source"] = log.source
             f.attrs["sensor_clock_offset"] = log.sensor_clock_offset
-            g = f.create_group("probe")
-            for k in _PROBE_FIELDS:
-                g.attrs[k] = getattr(log.probe, k)
+            if log.probe is not None:
+                g = f.create_group("probe")
+                for k in _PROBE_FIELDS:
+                    g.attrs[k] = getattr(log.probe, k)
             _dataset(f, "sensor2tcp", log.sensor2tcp, "m")
-            _dataset(f, "tcp2flange", log.tcp2flange, "m")
+            if log.tcp2flange is not None:
+                _dataset(f, "tcp2flange", log.tcp2flange, "m")
             gt = f.create_group("ground_truth")
             if log.true_normal_base is not None:
                 _dataset(gt, "normal_base", log.true_normal_base, "1")
@@ -412,19 +500,32 @@ def _read(f: Any, name: str) -> AlignmentLog:
         raise _fail(
             "format_version", f"unsupported version {ver} (this reader knows 1..{FORMAT_VERSION})"
         )
-    if "probe" not in f:
-        raise _fail("probe", "missing group")
-    try:
-        probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
-    except RigError as exc:
-        raise AlignmentLogError(str(exc)) from None
+    probe = None  # optional: no estimator reads it
+    if "probe" in f:
+        try:
+            probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
+        except RigError as exc:
+            raise AlignmentLogError(str(exc)) from None
     if "rotations" not in f or len(f["rotations"]) == 0:
         raise _fail("rotations", "missing or empty")
     rotations = []
     for key in sorted(f["rotations"].keys()):
         g = f["rotations"][key]
         where = f"rotations/{key}"
-        cmd_kw = {k: _attr(g, k, f"{where}.{k}") for k in _CMD_FIELDS}
+        # start_angle, end_angle and back_and_forth are optional (no estimator reads
+        # them): the range defaults to the one the poses show.
+        cmd_kw = {k: _attr(g, k, f"{where}.{k}") for k in _CMD_FIELDS if k not in _OPTIONAL}
+        cmd_kw["back_and_forth"] = bool(g.attrs.get("back_and_forth", False))
+        poses = _array(g, "tcp2base", where)
+        far = 0.0
+        if "end_angle" not in g.attrs and cmd_kw["axis"] in _AXES:
+            try:
+                phi = rotation_angle(as_transforms(poses, f"{where}/tcp2base"), cmd_kw["axis"])
+            except ValueError as exc:
+                raise _fail(where, str(exc)) from None
+            far = float(phi[int(np.argmax(np.abs(phi)))])
+        cmd_kw["start_angle"] = float(g.attrs.get("start_angle", 0.0))
+        cmd_kw["end_angle"] = float(g.attrs.get("end_angle", far))
         try:
             cmd = RotationCommand(**cmd_kw)
         except AlignmentLogError as exc:
@@ -433,7 +534,7 @@ def _read(f: Any, name: str) -> AlignmentLog:
             RotationRecord(
                 command=cmd,
                 pose_time=_array(g, "pose_time", where),
-                tcp2base=_array(g, "tcp2base", where),
+                tcp2base=poses,
                 wrench_time=_array(g, "wrench_time", where),
                 wrench=_array(g, "wrench", where),
                 where=where,
@@ -454,16 +555,18 @@ def _read(f: Any, name: str) -> AlignmentLog:
     if "attributes" in f:
         for k, v in f["attributes"].attrs.items():
             attrs[str(k)] = v.decode() if isinstance(v, bytes) else str(v)
-    return AlignmentLog(
+    log = AlignmentLog(
         probe=probe,
         sensor2tcp=_array(f, "sensor2tcp", ""),
-        tcp2flange=_array(f, "tcp2flange", ""),
+        tcp2flange=_array(f, "tcp2flange", "") if "tcp2flange" in f else None,
         rotations=tuple(rotations),
         sensor_clock_offset=float(_attr(f, "sensor_clock_offset", "sensor_clock_offset")),
         true_normal_base=normal,
         contact_point_base=contact,
-        source=str(_attr(f, "source", "source")),
-        software_version=str(_attr(f, "software_version", "software_version")),
-        created=str(_attr(f, "created", "created")),
+        source=str(f.attrs.get("source", "unknown")),
+        software_version=str(f.attrs.get("software_version", "unknown")),
+        created=str(f.attrs.get("created", "")),
         attributes=attrs,
     )
+    _check_axial_reaction(log)
+    return log
