@@ -113,9 +113,9 @@ def speed(images: np.ndarray, repeats: int, threads: int = 2) -> dict[str, Any]:
             t_net = _median_time(lambda x=x: det.model(x), repeats)
             t_base = _median_time(lambda x=x: base(x), repeats)
         if b == 1:
-            t_det = _median_time(lambda f=frames: det.detect(f[0], (1.5e-4, 1.5e-4)), repeats)
+            t_det = _median_time(lambda f=frames: det.detect(f[0], (1.5e-4, 1.5625e-4)), repeats)
         else:
-            t_det = _median_time(lambda f=frames: det.detect_batch(f), repeats)
+            t_det = _median_time(lambda f=frames: det.detect_batch(f, (1.5e-4, 1.5625e-4)), repeats)
         out[f"batch{b}"] = {
             "network_fps": b / t_net,
             "detector_fps": b / t_det,
@@ -130,9 +130,9 @@ def speed(images: np.ndarray, repeats: int, threads: int = 2) -> dict[str, Any]:
     if torch.cuda.is_available():  # pragma: no cover - no GPU on the development machine
         gdet = CNNDetector(device="cuda")
         frames = np.ascontiguousarray(images[:16])
-        gdet.detect_batch(frames)
+        gdet.detect_batch(frames, (1.5e-4, 1.5625e-4))
         torch.cuda.synchronize()
-        t = _median_time(lambda: (gdet.detect_batch(frames), torch.cuda.synchronize()), repeats)
+        t = _median_time(lambda: (gdet.detect_batch(frames, (1.5e-4, 1.5625e-4)), torch.cuda.synchronize()), repeats)
         out["cuda_batch16_detector_fps"] = 16 / t
         out["cuda_device"] = torch.cuda.get_device_name(0)
     return out
@@ -211,7 +211,7 @@ def evaluate(
     res: dict[str, Any] = {}
     for key, (data, info) in sets.items():
         t0 = time.perf_counter()
-        rows = det.detect_batch(data.images)
+        rows = det.detect_batch(data.images, data.spacing)
         t_cnn = time.perf_counter() - t0
         entry = {"set": info, "with_bone": int(np.isfinite(data.rows).any(axis=1).sum()),
                  "cnn": accuracy("cnn", data, rows, t_cnn)}
@@ -221,7 +221,7 @@ def evaluate(
             entry["classical"] = accuracy("classical", data, crow, time.perf_counter() - t0)
         if other is not None:
             t0 = time.perf_counter()
-            orow = other.detect_batch(data.images)
+            orow = other.detect_batch(data.images, data.spacing)
             entry["cnn_compare"] = accuracy("cnn_compare", data, orow, time.perf_counter() - t0)
         res[key] = entry
     return res

@@ -17,8 +17,13 @@ transposed convolutions with skip connections, and a 1 x 1 head whose logits are
 upsampled (bilinear) back to the input size. About 0.5 M parameters; the half-resolution
 trunk is what keeps it above 50 frames/s on two CPU cores (the bone band is 4 to 10 rows
 thick at 256 rows, so half resolution loses nothing the curve needs).
-Input normalisation: ``grey / 127.5 - 1``. Frames of another size are resized to the
-training size (256 x 256) for the network and the rows mapped back.
+Input on a physical grid: every frame is resampled by its pixel spacing to the grid the
+network was trained on (:data:`GRID_SPACING`, 0.15 x 0.156 mm, stored with the weights),
+never squeezed to a fixed size: a field of view of another width or depth stays that
+width or depth in mm, padded (zeros: no echo) to a multiple of the network's stride and
+cut into overlapping tiles when larger than :data:`MAX_TILE`; the rows are mapped back
+onto the frame's pixels. Input normalisation: stored with the weights (``grey / 127.5 -
+1``, or ``"percentile"``: the frame's 1st and 99.5th grey-level percentiles to -1 and 1).
 
 Weights ship in the package (``bone_eval/weights/unet_bone.pt``, a ``torch.save``
 dictionary loaded with ``weights_only=True``: the model configuration, the state dict
@@ -57,10 +62,13 @@ from scipy import ndimage as ndi
 from torch import nn
 
 from bone_eval.detectors import MissingWeightsError
-from bone_eval.metrics import as_spacing
+from bone_eval.image_input import check_spacing, rows_from_canonical, to_canonical
 
 __all__ = [
+    "GRID_SPACING",
     "INPUT_SIZE",
+    "MAX_TILE",
+    "NORMALISATIONS",
     "WEIGHTS_FORMAT",
     "WEIGHTS_RESOURCE",
     "CNNDetector",
@@ -70,6 +78,7 @@ __all__ = [
     "count_parameters",
     "create_detector",
     "default_device",
+    "grid_shape",
     "load_model",
     "load_weights",
     "normalise",
@@ -77,8 +86,15 @@ __all__ = [
     "surface_from_probability",
 ]
 
-#: (rows, columns) the network is trained and run at.
+#: (rows, columns) of the training frames.
 INPUT_SIZE: tuple[int, int] = (256, 256)
+#: (dx, dy), m: the pixel pitch the network runs at (the training frames': a 38.4 mm x
+#: 40 mm linear frame at 256 x 256), unless the weights file says otherwise.
+GRID_SPACING: tuple[float, float] = (1.5e-4, 1.5625e-4)
+#: Largest (rows, columns) run in one pass; larger grids are tiled with overlap.
+MAX_TILE: tuple[int, int] = (512, 512)
+#: Input normalisations a weights file may name.
+NORMALISATIONS = ("grey / 127.5 - 1", "percentile")
 #: Package-relative location of the shipped weights.
 WEIGHTS_RESOURCE: tuple[str, str] = ("weights", "unet_bone.pt")
 #: ``format`` entry of a weights file.
@@ -246,17 +262,36 @@ def count_parameters(model: nn.Module) -> int:
     return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
 
 
-def normalise(images: ArrayLike | torch.Tensor) -> torch.Tensor:
+def normalise(images: ArrayLike | torch.Tensor, mode: str = "grey / 127.5 - 1") -> torch.Tensor:
     """``(N, H, W)`` or ``(H, W)`` grey frames (uint8, 0..255) to ``(N, 1, H, W)`` float32.
 
-    ``grey / 127.5 - 1``, so black is -1 and white +1.
+    ``mode`` ``"grey / 127.5 - 1"``: black is -1 and white +1. ``"percentile"``: per
+    frame, the 1st percentile of the grey level maps to -1 and the 99.5th to +1 (values
+    beyond are kept, not clipped), so a gain or a display range other than the training
+    frames' does not move the input.
     """
     t = images if isinstance(images, torch.Tensor) else torch.from_numpy(np.asarray(images))
     if t.ndim == 2:
         t = t[None]
     if t.ndim != 3:
         raise ValueError(f"images: expected (N, H, W) or (H, W), got shape {tuple(t.shape)}")
-    return (t.to(torch.float32) / 127.5 - 1.0)[:, None]
+    x = t.to(torch.float32)
+    lo, span = _normalisation(x, mode)
+    return (2.0 * (x - lo) / span - 1.0)[:, None]
+
+
+def _normalisation(x: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-frame ``(low, span)`` of ``(N, H, W)`` grey levels: low -> -1, low + span -> 1."""
+    n = x.shape[0]
+    if mode == "grey / 127.5 - 1":
+        return torch.zeros(n, 1, 1), torch.full((n, 1, 1), 255.0)
+    if mode != "percentile":
+        raise ValueError(f"normalisation: expected one of {NORMALISATIONS}, got {mode!r}")
+    q = torch.quantile(
+        x.reshape(n, -1), torch.tensor([0.01, 0.995], dtype=torch.float32), dim=1
+    )
+    lo, hi = q[0][:, None, None], q[1][:, None, None]
+    return lo, torch.clamp(hi - lo, min=8.0)  # a blank frame stays blank, not amplified noise
 
 
 # --------------------------------------------------------------------------- weights
@@ -272,6 +307,8 @@ def save_weights(
     *,
     threshold: float = 0.5,
     summary: Mapping[str, Any] | None = None,
+    grid_spacing: tuple[float, float] = GRID_SPACING,
+    normalisation: str = "grey / 127.5 - 1",
 ) -> Path:
     """Write a weights file (float32 state dict + configuration) readable by :func:`load_weights`.
 
@@ -284,7 +321,14 @@ def save_weights(
         Default probability threshold of the surface extraction.
     summary : mapping, optional
         JSON-like training summary (numbers, strings, lists, dicts) stored alongside.
+    grid_spacing : (dx, dy), m
+        Pixel pitch of the training frames: the detector resamples every frame to it.
+    normalisation : str
+        One of :data:`NORMALISATIONS`, as the network was trained.
     """
+    if normalisation not in NORMALISATIONS:
+        raise ValueError(f"normalisation: expected one of {NORMALISATIONS}, got {normalisation!r}")
+    grid = check_spacing(grid_spacing, name="grid_spacing")
     if not isinstance(model, UNet):
         raise ValueError(f"model: expected a UNet, got {type(model).__name__}")
     out = Path(path)
@@ -295,7 +339,8 @@ def save_weights(
         "version": _WEIGHTS_VERSION,
         "config": model.config.to_dict(),
         "input_size": list(INPUT_SIZE),
-        "normalisation": "grey / 127.5 - 1",
+        "normalisation": normalisation,
+        "grid_spacing": [float(grid[0]), float(grid[1])],
         "threshold": float(threshold),
         "state_dict": state,
         "summary": dict(summary or {}),
@@ -485,8 +530,33 @@ def _as_frames(images: ArrayLike, name: str) -> NDArray[np.uint8]:
     raise ValueError(f"{name}: expected uint8 (or float in [0, 1]), got dtype {arr.dtype}")
 
 
+def grid_shape(
+    shape: tuple[int, int], spacing: tuple[float, float], grid: tuple[float, float]
+) -> tuple[int, int]:
+    """(rows, columns) of an ``(H, W)`` frame at ``spacing`` resampled to ``grid`` (m)."""
+    h, w = shape
+    return (
+        max(int(round(h * spacing[1] / grid[1])), 1),
+        max(int(round(w * spacing[0] / grid[0])), 1),
+    )
+
+
+def _tiles(n: int, size: int, overlap: int) -> list[int]:
+    """Origins of tiles of ``size`` covering ``n`` (``size`` >= n: one tile at 0)."""
+    if n <= size:
+        return [0]
+    step = size - overlap
+    starts = list(range(0, n - size, step))
+    starts.append(n - size)
+    return starts
+
+
 class CNNDetector:
     """U-Net bone detector (the :class:`bone_eval.detectors.Detector` protocol).
+
+    Frames are resampled by their spacing to the network's grid (:data:`GRID_SPACING`,
+    or the one stored with the weights), padded to a multiple of the network's stride
+    and tiled when larger than :data:`MAX_TILE` (module docstring).
 
     Parameters
     ----------
@@ -502,7 +572,7 @@ class CNNDetector:
     num_threads : int or None
         ``torch.set_num_threads`` on the CPU (process-wide); ``None`` leaves it.
     min_area, rel_area, smooth_columns
-        :func:`surface_from_probability`.
+        :func:`surface_from_probability` (``min_area`` in pixels of the network's grid).
     channels_last : bool
         Run the convolutions in channels-last memory format (oneDNN's native layout:
         faster on the CPU in most runs of ``benchmarks/bone_cnn.py``).
@@ -543,7 +613,13 @@ class CNNDetector:
         self.model = model.eval().fused().to(self.device)
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self.input_size = tuple(int(v) for v in payload.get("input_size", INPUT_SIZE))
+        self.multiple = model.config.multiple
+        self.grid_spacing = check_spacing(
+            payload.get("grid_spacing", GRID_SPACING), name="weights grid_spacing"
+        )
+        self.normalisation = str(payload.get("normalisation", "grey / 127.5 - 1"))
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(f"weights: unknown normalisation {self.normalisation!r}")
         th = float(payload.get("threshold", 0.5)) if threshold is None else threshold
         self.threshold = th
         self.batch_size = batch_size
@@ -559,48 +635,101 @@ class CNNDetector:
             f"batch_size={self.batch_size})"
         )
 
-    def _resize_in(self, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        h, w = self.input_size
-        if frames.shape[1:] == (h, w):
+    def _spacing(self, spacing: ArrayLike | None, frames: NDArray[np.uint8]) -> tuple[float, float]:
+        if spacing is None:
+            raise ValueError(
+                "spacing: (dx, dy) in m is required: the network runs on a "
+                f"{self.grid_spacing[0] * 1e3:g} x {self.grid_spacing[1] * 1e3:g} mm grid and "
+                "resamples every frame to it"
+            )
+        return check_spacing(spacing, frames[frames.shape[0] // 2])
+
+    def _to_grid(
+        self, frames: NDArray[np.uint8], spacing: tuple[float, float]
+    ) -> NDArray[np.uint8]:
+        """Frames resampled to the network's grid, ``(N, h, w)`` (not padded)."""
+        h, w = grid_shape(frames.shape[1:], spacing, self.grid_spacing)  # type: ignore[arg-type]
+        if (h, w) == frames.shape[1:]:
             return np.ascontiguousarray(frames)
-        shrink = frames.shape[1] >= h and frames.shape[2] >= w
+        shrink = h <= frames.shape[1] and w <= frames.shape[2]
         interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
         return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
 
-    def _probability(self, frames: NDArray[np.uint8]) -> NDArray[np.float32]:
-        """Probabilities at the model's input size, ``(N, h, w)``."""
-        small = self._resize_in(frames)
-        out = np.empty(small.shape, dtype=np.float32)
+    def _forward(self, grid: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """Probabilities of frames on the grid, same ``(N, h, w)``: padded and tiled."""
+        n, h, w = grid.shape
+        m = self.multiple
+        th = min(-(-h // m) * m, MAX_TILE[0])
+        tw = min(-(-w // m) * m, MAX_TILE[1])
+        ph, pw = max(h, th), max(w, tw)
+        g = torch.from_numpy(np.ascontiguousarray(grid)).to(torch.float32)
+        lo, span = _normalisation(g, self.normalisation)
+        # padding is "no echo": grey level 0 in each frame's normalisation
+        x_all = (-2.0 * lo / span - 1.0)[:, None].expand(n, 1, ph, pw).clone()
+        x_all[:, 0, :h, :w] = 2.0 * (g - lo) / span - 1.0
+        acc = np.zeros((n, ph, pw), dtype=np.float32)
+        cnt = np.zeros((ph, pw), dtype=np.float32)
+        overlap = 64
         with torch.inference_mode():
-            for a in range(0, small.shape[0], self.batch_size):
-                x = normalise(small[a : a + self.batch_size]).to(
-                    self.device, memory_format=self.memory_format
-                )
-                out[a : a + x.shape[0]] = torch.sigmoid(self.model(x))[:, 0].float().cpu().numpy()
-        return out
+            for r0 in _tiles(ph, th, overlap):
+                for c0 in _tiles(pw, tw, overlap):
+                    for a in range(0, n, self.batch_size):
+                        x = x_all[a : a + self.batch_size, :, r0 : r0 + th, c0 : c0 + tw]
+                        x = x.contiguous().to(self.device, memory_format=self.memory_format)
+                        p = torch.sigmoid(self.model(x))[:, 0].float().cpu().numpy()
+                        acc[a : a + p.shape[0], r0 : r0 + th, c0 : c0 + tw] += p
+                    cnt[r0 : r0 + th, c0 : c0 + tw] += 1.0
+        return np.asarray((acc / cnt)[:, :h, :w], dtype=np.float32)
 
-    def predict_proba(self, images: ArrayLike) -> NDArray[np.float32]:
+    def _probability(
+        self, frames: NDArray[np.uint8], spacing: tuple[float, float]
+    ) -> NDArray[np.float32]:
+        """Probabilities on the network's grid, ``(N, h, w)``."""
+        return self._forward(self._to_grid(frames, spacing))
+
+    def predict_proba(
+        self, images: ArrayLike, spacing: ArrayLike | None = None, *, orientation: str = "MF"
+    ) -> NDArray[np.float32]:
         """Bone-area probability of ``(N, H, W)`` (or one ``(H, W)``) frames, same size."""
         arr = np.asarray(images)
         single = arr.ndim == 2
         frames = _as_frames(arr[None] if single else arr, "images")
-        prob = self._probability(frames)
+        sp = self._spacing(spacing, frames)
+        canon = np.ascontiguousarray(to_canonical(frames, orientation))
+        prob = self._probability(canon, sp)
         h, w = frames.shape[1:]
         if (h, w) != prob.shape[1:]:
             prob = np.stack([cv2.resize(q, (w, h), interpolation=cv2.INTER_LINEAR) for q in prob])
+        prob = np.ascontiguousarray(to_canonical(prob, orientation), dtype=np.float32)
         return prob[0] if single else prob
 
     def detect_batch(
-        self, images: ArrayLike, spacing: ArrayLike | None = None
+        self, images: ArrayLike, spacing: ArrayLike | None = None, *, orientation: str = "MF"
     ) -> NDArray[np.float64]:
         """Surface rows of ``(N, H, W)`` frames: ``(N, W)`` float, ``nan`` = no bone.
 
-        ``spacing`` (dx, dy) in m is validated when given; the network does not need it.
+        ``spacing`` (dx, dy) in m, required (checked:
+        :func:`bone_eval.image_input.check_spacing`); ``orientation`` the frames' PLUS
+        ``UltrasoundImageOrientation`` (flipped to ``MF`` for the network, the rows
+        mapped back). ``spacing`` may also be ``(N, 2)``, one per frame (frames of
+        equal spacing run together).
         """
         frames = _as_frames(images, "images")
-        if spacing is not None:
-            as_spacing(spacing)
-        prob = self._probability(frames)
+        per = None if spacing is None else np.asarray(spacing, dtype=np.float64)
+        if per is not None and per.ndim == 2:
+            if per.shape != (frames.shape[0], 2):
+                raise ValueError(
+                    f"spacing: expected (dx, dy) or one per frame {(frames.shape[0], 2)}, "
+                    f"got shape {per.shape}"
+                )
+            out = np.empty((frames.shape[0], frames.shape[2]), dtype=np.float64)
+            for key in np.unique(per, axis=0):
+                sel = np.flatnonzero(np.all(per == key, axis=1))
+                out[sel] = self.detect_batch(frames[sel], tuple(key), orientation=orientation)
+            return out
+        sp = self._spacing(spacing, frames)
+        canon = np.ascontiguousarray(to_canonical(frames, orientation))
+        prob = self._probability(canon, sp)
         n, h, w = frames.shape
         scale = h / prob.shape[1]
         out = np.empty((n, w), dtype=np.float64)
@@ -609,17 +738,18 @@ class CNNDetector:
                 prob[i], self.threshold, self.min_area, self.rel_area, self.smooth_columns
             )
             out[i] = _resample_rows(rows, w, scale)
-        return out
+        return rows_from_canonical(out, h, orientation)
 
-    def detect(self, image: ArrayLike, spacing: ArrayLike | None = None) -> NDArray[np.float64]:
+    def detect(
+        self, image: ArrayLike, spacing: ArrayLike | None = None, *, orientation: str = "MF"
+    ) -> NDArray[np.float64]:
         """Surface rows of one ``(H, W)`` frame: ``(W,)`` float, ``nan`` = no bone."""
         arr = np.asarray(image)
         if arr.ndim != 2:
             raise ValueError(f"image: expected an (H, W) B-mode frame, got shape {arr.shape}")
-        return self.detect_batch(arr[None], spacing)[0]
+        return self.detect_batch(arr[None], spacing, orientation=orientation)[0]
 
 
 def create_detector(**kwargs: Any) -> CNNDetector:
     """``CNNDetector(**kwargs)``: the factory ``bone_eval.detectors.get_detector("cnn")`` uses."""
     return CNNDetector(**kwargs)
-

@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage as ndi
 
+from bone_eval.image_input import check_spacing, rows_from_canonical, to_canonical
 from bone_eval.metrics import as_spacing
 
 __all__ = [
@@ -82,7 +83,10 @@ class Detector(Protocol):
     detect(image, spacing) -> (W,) float
         ``image`` (H, W) uint8 B-mode (MF orientation: far rows at the bottom),
         ``spacing`` ``(dx, dy)`` m per column / per row. Returns the fractional row of
-        the bone surface in each column, ``nan`` where there is none.
+        the bone surface in each column, ``nan`` where there is none. The built-in
+        detectors also take ``orientation=`` (PLUS ``UltrasoundImageOrientation``) and
+        check the spacing (:mod:`bone_eval.image_input`); :func:`detect_frames` does both
+        for any detector.
 
     A detector may also provide ``detect_batch(images (N, H, W), spacing) -> (N, W)``
     (a CNN runs batches faster); :func:`detect_frames` uses it when present.
@@ -458,7 +462,7 @@ class ClassicalDetector:
     def features(self, image: ArrayLike, spacing: ArrayLike) -> BoneFeatures:
         """The feature maps and the bone probability of one frame."""
         img = _check_image(image)
-        dx, dy = as_spacing(spacing)
+        dx, dy = check_spacing(spacing)
         sigma = (self.smooth_axial_mm * 1e-3 / dy, self.smooth_lateral_mm * 1e-3 / dx)
         inten = ndi.gaussian_filter(img, sigma, mode="nearest")
         shadow = _shadow(
@@ -475,8 +479,23 @@ class ClassicalDetector:
         prob = inten * shadow * sym
         return BoneFeatures(inten, shadow, sym, prob)
 
-    def detect(self, image: NDArray[np.uint8], spacing: tuple[float, float]) -> NDArray[np.float64]:
-        """(W,) surface rows, ``nan`` where no bone is found."""
+    def detect(
+        self, image: NDArray[np.uint8], spacing: tuple[float, float], *, orientation: str = "MF"
+    ) -> NDArray[np.float64]:
+        """(W,) surface rows of the frame as given, ``nan`` where no bone is found.
+
+        ``spacing`` is checked (:func:`bone_eval.image_input.check_spacing`: plausible
+        size, not swapped where the speckle tells); a frame stored in another PLUS
+        ``orientation`` than ``"MF"`` is flipped for the detection and the rows mapped
+        back.
+        """
+        arr = np.asarray(image)
+        sp = check_spacing(spacing, arr if arr.ndim == 2 else None)
+        img = to_canonical(arr, orientation)
+        rows = self._detect_mf(img, sp)
+        return rows_from_canonical(rows, arr.shape[0], orientation)
+
+    def _detect_mf(self, image: ArrayLike, spacing: tuple[float, float]) -> NDArray[np.float64]:
         f = self.features(image, spacing)
         return extract_surface(
             f.probability,
@@ -494,16 +513,22 @@ def detect_frames(
     images: ArrayLike,
     spacing: ArrayLike,
     progress: Callable[[int], None] | None = None,
+    orientation: str = "MF",
 ) -> NDArray[np.float64]:
-    """Run a detector over ``(N, H, W)`` frames; ``(N, W)`` rows.
+    """Run a detector over ``(N, H, W)`` frames; ``(N, W)`` rows of the frames as stored.
 
-    Uses ``detector.detect_batch`` when the detector has one; ``progress(k)`` is called
-    with the number of frames just done.
+    The spacing is checked once against the middle frame
+    (:func:`bone_eval.image_input.check_spacing`); frames stored in another PLUS
+    ``orientation`` (a sweep's ``SequenceHeader.image_orientation``) are flipped to
+    ``"MF"`` for the detector and its rows mapped back. Uses ``detector.detect_batch``
+    when the detector has one; ``progress(k)`` is called with the number of frames just
+    done.
     """
-    imgs = np.asarray(images)
-    if imgs.ndim != 3:
-        raise ValueError(f"images: expected (N, H, W), got shape {imgs.shape}")
-    sp = as_spacing(spacing)
+    stored = np.asarray(images)
+    if stored.ndim != 3:
+        raise ValueError(f"images: expected (N, H, W), got shape {stored.shape}")
+    sp = check_spacing(spacing, stored[stored.shape[0] // 2] if stored.shape[0] else None)
+    imgs = np.ascontiguousarray(to_canonical(stored, orientation))
     batch = getattr(detector, "detect_batch", None)
     if callable(batch):
         out = np.asarray(batch(imgs, sp), dtype=np.float64)
@@ -520,7 +545,7 @@ def detect_frames(
             f"detector {getattr(detector, 'name', detector)!r} returned shape {out.shape}, "
             f"expected {(imgs.shape[0], imgs.shape[2])}"
         )
-    return out
+    return rows_from_canonical(out, imgs.shape[1], orientation)
 
 
 # --------------------------------------------------------------------------- registry

@@ -26,10 +26,13 @@ rightmost columns holding a ``GT`` pixel. Edge cases, decided here and tested:
   lambda_c);
 * the equation is kept as printed: the denominator is the column *difference*, so a
   perfect one-pixel line over ``n`` contiguous annotated columns scores
-  ``n / (n - 1)``, slightly above 1; a detection with several pixels per column inside
-  ``GT`` (a mask, a steep rasterised line) can score more. Histograms put values above
-  1 in the top bin ``[0.75, 1]``. Gaps in ``GT`` between ``G_l`` and ``G_r`` stay in
-  the denominator.
+  ``n / (n - 1)``, slightly above 1. Histograms put values above 1 in the top bin
+  ``[0.75, 1]``. Gaps in ``GT`` between ``G_l`` and ``G_r`` stay in the denominator;
+* ``|Omega|`` is counted per column (a column counts once when ``DET`` has a pixel in
+  ``GT`` there): ``DET`` is meant to be a curve, and a detection given as a mask
+  several pixels thick (a segmentation network's) would otherwise count its thickness
+  (a band mask against itself scored 12.8). The detection is passed either as rows or
+  as ``mask=``, never guessed from its shape.
 
 Precision / recall of a surface against the ground-truth surface use a distance
 tolerance (default 1 mm, the ground-truth band is 1.5 mm thick): a detected point is a
@@ -202,41 +205,68 @@ def surface_points_mm(rows: ArrayLike, spacing: ArrayLike) -> NDArray[np.float64
 # --------------------------------------------------------------------------- lambda_c
 
 
-def lambda_c(detection: ArrayLike, gt_mask: ArrayLike) -> float:
+def lambda_c(
+    rows: ArrayLike | None = None,
+    gt_mask: ArrayLike | None = None,
+    *,
+    mask: ArrayLike | None = None,
+) -> float:
     """Detected bone feature coefficient, eq. (1) of Jiang et al. 2021.
 
-    ``|DET ∩ GT| / (G_r - G_l)``; see the module docstring for the edge cases.
+    ``|DET ∩ GT| / (G_r - G_l)`` counted per column: a column counts once when the
+    detection has a pixel inside ``GT`` there (see the module docstring for the edge
+    cases). The detection is given in exactly one form::
+
+        lambda_c(rows, gt_mask)            # (W,) surface rows, nan = none
+        lambda_c(mask=det, gt_mask=gt)     # (H, W) detected pixels (e.g. a CNN's mask)
 
     Parameters
     ----------
-    detection : (W,) float or (H, W) bool
-        The detected surface, one row per column (``nan``: none), or its pixels.
+    rows : (W,) float, optional
+        The detected surface, one fractional row per column (``nan``: none).
     gt_mask : (H, W) bool
         The annotated bone area ``GT``.
+    mask : (H, W) bool, keyword only, optional
+        The detected pixels instead of ``rows``; a mask several pixels thick counts each
+        column once (so the thresholded mask of a segmentation network scores like the
+        surface read off it, not its pixel count).
 
     Returns
     -------
     float
-        ``nan`` when ``GT`` is empty ("no bone"); otherwise >= 0 (may exceed 1, see
-        the module docstring).
+        ``nan`` when ``GT`` is empty ("no bone"); otherwise in ``[0, n / (n - 1)]``
+        for ``n`` annotated columns.
 
     Raises
     ------
     ValueError
-        For shapes that do not match, a non-boolean mask, infinite rows.
+        An ambiguous call (an (H, W) array given as ``rows``; both or neither of
+        ``rows`` and ``mask``), shapes that do not match, a non-boolean mask, infinite
+        rows.
     """
+    if gt_mask is None:
+        raise ValueError("lambda_c: gt_mask (the (H, W) annotated bone area) is required")
     gt = _mask(gt_mask, "gt_mask")
-    det_arr = np.asarray(detection)
-    det = (
-        _mask(det_arr, "detection", gt.shape)
-        if det_arr.ndim == 2
-        else _rasterise(_rows(det_arr, "detection", gt.shape[1]), gt.shape)
-    )
+    if (rows is None) == (mask is None):
+        raise ValueError(
+            "lambda_c: give the detection exactly once, as rows ((W,) surface) or "
+            "mask= ((H, W) detected pixels)"
+        )
+    if rows is not None:
+        r = np.asarray(rows)
+        if r.ndim == 2:
+            raise ValueError(
+                f"rows: got an array of shape {r.shape}; rows are (W,) (one per column): "
+                "pass a detection mask as lambda_c(mask=..., gt_mask=...)"
+            )
+        det = _rasterise(_rows(r, "rows", gt.shape[1]), gt.shape)
+    else:
+        det = _mask(np.asarray(mask), "mask", gt.shape)
     g_l, g_r = column_extent(gt)
     if g_l is None or g_r is None:
         return math.nan
     denom = max(g_r - g_l, 1)
-    return int(np.count_nonzero(det & gt)) / denom
+    return int(np.count_nonzero((det & gt).any(axis=0))) / denom
 
 
 def lambda_histogram(values: ArrayLike) -> tuple[NDArray[np.float64], int, int]:

@@ -430,7 +430,16 @@ def tilt_study(
         for s in sweeps:
             bar.set_postfix_str(f"{s.name} ({s.tilt:g} deg)")
             spacing = s.seq.header.element_spacing
-            rows = detect_frames(det, s.seq.images[s.idx], spacing, progress=bar.update)
+            try:
+                rows = detect_frames(
+                    det,
+                    s.seq.images[s.idx],
+                    spacing,
+                    progress=bar.update,
+                    orientation=s.seq.header.image_orientation,
+                )
+            except ValueError as exc:
+                raise TiltStudyError(f"{s.path}: {exc}") from None
             res = [
                 _evaluate(s, int(i), rows[k], det_name, ground_truth, tolerance_mm)
                 for k, i in enumerate(s.idx)

@@ -1025,7 +1025,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the shipped inference path (fused batch norm) on the held-out set
     det = CNNDetector(weights=out, device="cpu", num_threads=a.threads)
     results["heldout"]["cnn_detector"] = evaluate_detector(
-        lambda im, sp: det.detect_batch(im), val
+        lambda im, sp: det.detect_batch(im, sp), val
     )
     report = {
         "command": " ".join(["python -m usacq.train_cnn", *(argv or sys.argv[1:])]),

@@ -53,8 +53,23 @@ def write_sim_sweep(
     frame_rate: float = 30.0,
     tilt_field: bool = False,
     gt: bool = True,
+    orientation: str = "MF",
 ) -> Path:
-    """Record ``frames`` simulated frames stepping ``step`` m along a TCP axis (1: ``y_tcp``)."""
+    """Record ``frames`` simulated frames stepping ``step`` m along a TCP axis (1: ``y_tcp``).
+
+    ``orientation``: the PLUS ``UltrasoundImageOrientation`` the frames (and their ground
+    truth) are stored in, flipped from the simulator's ``MF``.
+    """
+    flip_rows, flip_cols = orientation[1] == "N", orientation[0] == "U"
+
+    def stored(a: np.ndarray) -> np.ndarray:
+        a = a[::-1] if flip_rows else a
+        return np.ascontiguousarray(a[:, ::-1] if flip_cols else a)
+
+    def stored_rows(r: np.ndarray, h: int) -> np.ndarray:
+        r = (h - 1) - r if flip_rows else r
+        return np.ascontiguousarray(r[::-1] if flip_cols else r)
+
     from usacq.io.sequence import SequenceHeader, TrackedFrame, write_sequence
 
     sim = simulator()
@@ -75,21 +90,26 @@ def write_sim_sweep(
             fields["TiltSetpoint"] = [math.radians(tilt_deg)]
         tracked.append(
             TrackedFrame(
-                image=fr.image,
+                image=stored(fr.image),
                 timestamp=t,
                 frame_number=i,
                 transforms={"ProbeToReference": pose, "ImageToProbe": fr.image2tcp},
                 fields=fields,
             )
         )
-        truth["bone_mask"].append(fr.bone_mask)
-        truth["full_bone_mask"].append(fr.full_bone_mask)
-        truth["bone_rows"].append(fr.bone_rows)
-        truth["g_left"].append(-1 if fr.g_left is None else fr.g_left)
-        truth["g_right"].append(-1 if fr.g_right is None else fr.g_right)
+        truth["bone_mask"].append(stored(fr.bone_mask))
+        truth["full_bone_mask"].append(stored(fr.full_bone_mask))
+        truth["bone_rows"].append(stored_rows(fr.bone_rows, fr.image.shape[0]))
+        g_l = -1 if fr.g_left is None else fr.g_left
+        g_r = -1 if fr.g_right is None else fr.g_right
+        if flip_cols and g_l >= 0:
+            g_l, g_r = fr.image.shape[1] - 1 - g_r, fr.image.shape[1] - 1 - g_l
+        truth["g_left"].append(g_l)
+        truth["g_right"].append(g_r)
         truth["t"].append(t)
     out = Path(path)
-    write_sequence(out, tracked, SequenceHeader(element_spacing=spacing), overwrite=True)
+    header = SequenceHeader(image_orientation=orientation, element_spacing=spacing)
+    write_sequence(out, tracked, header, overwrite=True)
     if gt:
         masks = np.stack(truth["bone_mask"])
         np.savez_compressed(

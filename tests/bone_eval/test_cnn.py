@@ -107,11 +107,11 @@ def test_shipped_weights_load_and_are_deterministic(detector: CNNDetector) -> No
     assert count_parameters(model) == payload["summary"]["parameters"]
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (3, 256, 256), dtype=np.uint8)
-    p1 = detector.predict_proba(img)
-    p2 = CNNDetector(device="cpu").predict_proba(img)
+    p1 = detector.predict_proba(img, (1.5e-4, 1.5625e-4))
+    p2 = CNNDetector(device="cpu").predict_proba(img, (1.5e-4, 1.5625e-4))
     assert p1.shape == (3, 256, 256) and p1.dtype == np.float32
     np.testing.assert_array_equal(p1, p2)
-    np.testing.assert_array_equal(detector.predict_proba(img), p1)
+    np.testing.assert_array_equal(detector.predict_proba(img, (1.5e-4, 1.5625e-4)), p1)
 
 
 def test_registry_resolves_cnn() -> None:
@@ -260,7 +260,7 @@ def test_detector_finds_the_bone_line(detector: CNNDetector, sim_frame: Any) -> 
     assert np.median(err) < 2.0 and np.percentile(err, 95) < 4.0
     # no detection where the simulator sees no bone
     assert np.isfinite(rows[~np.isfinite(truth)]).sum() <= 0.05 * rows.size
-    batch = detector.detect_batch(np.stack([sim_frame.image] * 2))
+    batch = detector.detect_batch(np.stack([sim_frame.image] * 2), sim_frame.pixel_spacing)
     np.testing.assert_allclose(batch[0], rows)
     np.testing.assert_allclose(batch[1], rows)
 
@@ -274,13 +274,16 @@ def test_detector_input_validation(detector: CNNDetector) -> None:
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         detector.detect(np.zeros((2, 256, 256), dtype=np.uint8), (1e-4, 1e-4))
     with pytest.raises(ValueError, match="dtype"):
-        detector.detect_batch(np.zeros((1, 64, 64), dtype=np.int32))
+        detector.detect_batch(np.zeros((1, 64, 64), dtype=np.int32), (1e-4, 1e-4))
     with pytest.raises(ValueError, match="spacing"):
         detector.detect(np.zeros((64, 64), dtype=np.uint8), (1.0, -1.0))
     with pytest.raises(ValueError, match="batch_size"):
         CNNDetector(batch_size=0)
-    float_rows = detector.detect(np.zeros((64, 64)), None)
+    float_rows = detector.detect(np.zeros((64, 64)), (1e-4, 1e-4))
     assert float_rows.shape == (64,)
+    # the network needs the spacing to resample to its grid: none is an error, not a guess
+    with pytest.raises(ValueError, match="spacing: .* is required"):
+        detector.detect(np.zeros((64, 64), dtype=np.uint8), None)
 
 
 # --------------------------------------------------------------------------- training
@@ -324,7 +327,7 @@ def test_training_script_end_to_end(tmp_path: Path) -> None:
     assert set(report["results"]["heldout"]) >= {"cnn", "cnn_detector"}
     assert 0.0 <= report["results"]["heldout"]["cnn"]["dice"] <= 1.0
     det = CNNDetector(weights=out, device="cpu")
-    assert det.detect(np.zeros((256, 256), dtype=np.uint8)).shape == (256,)
+    assert det.detect(np.zeros((256, 256), dtype=np.uint8), (1.5e-4, 1.5625e-4)).shape == (256,)
 
 
 def test_training_is_reproducible() -> None:
@@ -385,3 +388,23 @@ def test_without_torch_the_cnn_detector_says_how_to_install_it(monkeypatch):
     with pytest.raises(DetectorUnavailableError, match=r"needs 'torch'.*usacq\[cnn\]"):
         get_detector("cnn")
     assert get_detector("classical") is not None
+
+
+def test_detector_runs_on_the_physical_grid_not_a_squeeze(
+    detector: CNNDetector, sim_frame: Any
+) -> None:
+    """Padding to 60 mm depth or cropping to 19.2 mm width used to give no bone at all."""
+    from bone_eval.metrics import lambda_c
+
+    img, gt, sp = sim_frame.image, sim_frame.full_bone_mask, sim_frame.pixel_spacing
+    h, w = img.shape
+    ref = lambda_c(detector.detect(img, sp), gt)
+    assert ref > 0.75
+    extra = int(round(0.02 / sp[1]))  # 20 mm more depth, no echo
+    deep = np.concatenate([img, np.zeros((extra, w), np.uint8)])
+    deep_gt = np.concatenate([gt, np.zeros((extra, w), bool)])
+    assert lambda_c(detector.detect(deep, sp), deep_gt) > ref - 0.1
+    a, b = w // 4, w // 4 + int(round(0.0192 / sp[0]))  # a 19.2 mm wide window
+    narrow = lambda_c(detector.detect(np.ascontiguousarray(img[:, a:b]), sp), gt[:, a:b])
+    assert narrow > 0.75
+    assert cnn.grid_shape((256, 512), sp, cnn.GRID_SPACING) == (256, 256)

@@ -68,7 +68,7 @@ def test_lambda_c_single_gt_column_uses_denominator_one() -> None:
 def test_lambda_c_empty_detection_is_zero() -> None:
     gt = band({c: (8, 12) for c in range(5, 25)})
     assert lambda_c(np.full(W, np.nan), gt) == 0.0
-    assert lambda_c(np.zeros((H, W), dtype=bool), gt) == 0.0
+    assert lambda_c(mask=np.zeros((H, W), dtype=bool), gt_mask=gt) == 0.0
 
 
 def test_lambda_c_pixels_outside_gt_do_not_count() -> None:
@@ -89,14 +89,34 @@ def test_lambda_c_gap_in_gt_stays_in_denominator() -> None:
     assert lambda_c(line(range(W), 10.0), gt) == pytest.approx(10 / 29)
 
 
-def test_lambda_c_mask_detection_counts_pixels() -> None:
+def test_lambda_c_mask_detection_counts_columns() -> None:
     gt = band({c: (8, 12) for c in range(5, 25)})
     det = np.zeros((H, W), dtype=bool)
-    det[9:12, 10] = True  # three pixels in one column: eq. 1 counts pixels
+    det[9:12, 10] = True  # three pixels in one column: one column detected
     det[0, 11] = True  # outside GT
-    assert lambda_c(det, gt) == pytest.approx(3 / 19)
+    assert lambda_c(mask=det, gt_mask=gt) == pytest.approx(1 / 19)
     # a (H, W) 0/1 integer mask is accepted as well
-    assert lambda_c(det.astype(np.uint8), gt.astype(np.uint8)) == pytest.approx(3 / 19)
+    assert lambda_c(mask=det.astype(np.uint8), gt_mask=gt.astype(np.uint8)) == pytest.approx(1 / 19)
+
+
+def test_lambda_c_of_a_band_mask_against_itself_is_one_not_its_thickness() -> None:
+    """The annotated band as the detection scored 12.8 (its pixel count); now n / (n - 1)."""
+    gt = band({c: (8, 12) for c in range(5, 25)})
+    assert lambda_c(mask=gt, gt_mask=gt) == pytest.approx(20 / 19)
+    # the same detection as rows scores the same
+    assert lambda_c(surface_from_mask(gt), gt) == pytest.approx(20 / 19)
+
+
+def test_lambda_c_refuses_an_ambiguous_call() -> None:
+    gt = band({c: (8, 12) for c in range(5, 25)})
+    with pytest.raises(ValueError, match=r"rows: got an array of shape \(20, 30\).*mask="):
+        lambda_c(gt, gt)  # a mask where rows are expected
+    with pytest.raises(ValueError, match="exactly once"):
+        lambda_c(surface_from_mask(gt), gt, mask=gt)
+    with pytest.raises(ValueError, match="exactly once"):
+        lambda_c(gt_mask=gt)
+    with pytest.raises(ValueError, match="gt_mask .* is required"):
+        lambda_c(surface_from_mask(gt))
 
 
 def test_lambda_c_rounding_to_pixel_rows() -> None:
@@ -114,16 +134,17 @@ def test_lambda_c_rounding_to_pixel_rows() -> None:
 @pytest.mark.parametrize(
     ("detection", "gt", "match"),
     [
-        (np.zeros(W + 1), np.zeros((H, W), bool), "detection: 31 columns, expected 30"),
-        (np.zeros((H, W + 1), bool), np.zeros((H, W), bool), r"detection: shape \(20, 31\)"),
+        (np.zeros(W + 1), np.zeros((H, W), bool), "rows: 31 columns, expected 30"),
         (np.zeros(W), np.zeros(W, bool), r"gt_mask: expected an \(H, W\) mask"),
         (np.zeros(W), np.full((H, W), 0.5), "gt_mask: expected a boolean"),
-        (np.full(W, np.inf), np.zeros((H, W), bool), "detection: infinite row"),
+        (np.full(W, np.inf), np.zeros((H, W), bool), "rows: infinite row"),
     ],
 )
 def test_lambda_c_validation_names_the_argument(detection, gt, match) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match=match):
         lambda_c(detection, gt)
+    with pytest.raises(ValueError, match=r"mask: shape \(20, 31\)"):
+        lambda_c(mask=np.zeros((H, W + 1), bool), gt_mask=np.zeros((H, W), bool))
 
 
 # ----------------------------------------------------------------------------- histogram
