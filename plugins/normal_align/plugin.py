@@ -111,6 +111,52 @@ class NormalAlignPlugin:
             text = str(exc)
             raise ValueError(text if text.startswith(where) else f"{where}: {text}") from None
 
+    @property
+    def calibration(self) -> Any:
+        """The free-air load calibration in use (``None`` before the first)."""
+        return self._calibration
+
+    def calibrate_load(
+        self,
+        robot: Any,
+        sensor: Any,
+        rig: Any,
+        lift: float = 0.03,
+        method: str = "improved",
+        on_progress: Callable[[str], None] | None = None,
+    ) -> Any:
+        """Identify the probe load in free air (eq. 16/17) and keep it for the alignments.
+
+        Lifts the probe ``lift`` m along ``-z_tcp``, rotates it +-20 deg about ``x_tcp``
+        and ``y_tcp``, and lowers it by 90 % of the lift.  Returns the
+        :class:`normal_align.estimate.Calibration`.
+        """
+        say = on_progress or (lambda _m: None)
+        say(
+            f"free-air load calibration: lift {lift * 1e3:.0f} mm, rotate +-20 deg about "
+            "x_tcp and y_tcp"
+        )
+        robot.exit_force_mode()
+        robot.move_linear(np.array([0.0, 0.0, -lift]), 0.02)
+        self._calibration, self._free_air = calibrate_in_free_air(
+            robot,
+            sensor,
+            rig.probe,
+            rig.sensor2tcp,
+            rig.tcp2flange,
+            rig.sensor_clock_offset,
+            method=method,
+        )
+        robot.move_linear(np.array([0.0, 0.0, lift * 0.9]), 0.02)
+        load = self._calibration.load
+        say(
+            f"  probe weight {np.linalg.norm(load.weight_base):.3f} N, sensor offset "
+            f"{np.linalg.norm(load.offset_sensor):.3f} N, force lag "
+            f"{self._calibration.latency * 1e3:.1f} ms, fit residual "
+            f"{self._calibration.fitness:.4f} N"
+        )
+        return self._calibration
+
     def before_sweep(self, context: Any) -> None:
         settings = dict(context.settings.get(self.name, {}))
         ex = context.extras
@@ -122,19 +168,14 @@ class NormalAlignPlugin:
         if "normal_align.calibration" in ex:
             self._calibration = ex["normal_align.calibration"]
         if self._calibration is None:
-            lift = float(settings.get("lift", 0.03))
-            robot.exit_force_mode()
-            robot.move_linear(np.array([0.0, 0.0, -lift]), 0.02)
-            self._calibration, self._free_air = calibrate_in_free_air(
+            self.calibrate_load(
                 robot,
                 sensor,
-                probe,
-                s2t,
-                t2f,
-                offset,
-                method="improved" if proto.method == "improved" else "lstsq",
+                rig,
+                float(settings.get("lift", 0.03)),
+                "improved" if proto.method == "improved" else "lstsq",
+                ex.get("progress"),
             )
-            robot.move_linear(np.array([0.0, 0.0, lift * 0.9]), 0.02)
         outcome = align(
             robot,
             sensor,

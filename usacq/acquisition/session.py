@@ -315,8 +315,13 @@ class Session:
         on_progress: Callable[[str], None] | None = None,
         *,
         overwrite: bool = False,
+        align: bool = True,
     ) -> SweepResult:
         """Align (plugins), sweep under force control, record; see the module docstring.
+
+        ``align=False`` skips the plugins' ``before_sweep`` hooks: the probe sweeps from
+        where it is, e.g. right after :meth:`align` (``on_frame`` and ``after_sweep``
+        still run).
 
         Without ``output`` the sweep is ``sweep_NNN.igs.mha`` in the output folder, the
         first number whose file (and partial recording) is not there yet: nothing
@@ -362,7 +367,8 @@ class Session:
         )
         self.plugins.validate_settings(self.config.plugin_settings, self.config.source)
         try:
-            self.plugins.call("before_sweep", ctx)
+            if align:
+                self.plugins.call("before_sweep", ctx)
             return self._record(plan, path, ctx, say)
         finally:
             self.plugins.call("after_sweep", ctx)
@@ -412,7 +418,9 @@ class Session:
                     robot.wait(0.2)
                 finally:
                     # Also after a fault mid-sweep: the frames before it are kept.
-                    recorder.feed(robot.drain_poses(), sensor.drain(), images.drain(), final=True)
+                    recorder.feed(
+                        robot.drain_poses(), sensor.drain(), _drain_images(images, say), final=True
+                    )
             else:
                 self._record_while_moving(recorder, displacement, plan.speed)
         except BaseException:
@@ -591,6 +599,26 @@ class _Recorder:
                 ),
             )
         return self.count, self.skipped, gt_path
+
+
+def _drain_images(images: ImageSource, say: Callable[[str], None]) -> list[ImageFrame]:
+    """The frames since the last drain; a source that renders them lazily (the simulator's:
+    ``due()`` then ``render(request)``) is rendered one by one, shown on a progress bar
+    when ``say`` can draw one (:class:`usacq.progress.Progress`)."""
+    due, render = getattr(images, "due", None), getattr(images, "render", None)
+    if due is None or render is None:
+        return images.drain()
+    requests = due()
+    make_bar = getattr(say, "bar", None)
+    if make_bar is None:
+        say(f"rendering {len(requests)} frames")
+        return [render(r) for r in requests]
+    out = []
+    with make_bar(len(requests), "render", "frame") as bar:
+        for r in requests:
+            out.append(render(r))
+            bar.update()
+    return out
 
 
 def _replace(cfg: SessionConfig, **changes: Any) -> SessionConfig:

@@ -15,7 +15,7 @@ import math
 import os
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -135,6 +135,19 @@ class CompoundedVolume:
     reference: str = "Reference"
 
 
+class _CallbackBar:
+    """A progress callable in the place of a tqdm bar (``update`` and ``close``)."""
+
+    def __init__(self, fn: Callable[[int], None]) -> None:
+        self.fn = fn
+
+    def update(self, n: int = 1) -> None:
+        self.fn(n)
+
+    def close(self) -> None:
+        pass
+
+
 @dataclass
 class _Placed:
     index: int
@@ -240,7 +253,7 @@ def compound(
     element_spacing: tuple[float, float] | None = None,
     batch_frames: int = 8,
     threads: int | None = None,
-    progress: bool = False,
+    progress: bool | Callable[[int], None] = False,
 ) -> CompoundedVolume:
     """Compound a tracked sweep into a volume.
 
@@ -285,8 +298,9 @@ def compound(
         CPU threads of the numpy engine for MEAN and MAXIMUM (frames alternate between
         per-thread accumulators, summed or maxed at the end: memory grows with them);
         default 1. LATEST always runs on one thread.
-    progress : bool
-        A tqdm bar on stderr.
+    progress : bool or callable
+        True: a tqdm bar on stderr; a callable: called with the number of frames just
+        compounded (e.g. :meth:`usacq.progress.Bar.update`).
 
     Returns
     -------
@@ -361,7 +375,9 @@ def compound(
     mode = MODE_CODES[compounding]
 
     bar: Any = None
-    if progress:
+    if callable(progress):
+        bar = _CallbackBar(progress)
+    elif progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(pmaps), desc="compound", unit="frame", leave=False)
