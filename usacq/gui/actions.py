@@ -1,0 +1,467 @@
+"""What the GUI's buttons do: one action at a time in a worker thread, and STOP.
+
+:class:`Acquisition` owns the session.  Each action (connect, calibrate the load, align,
+set a tilt, sweep, compound, evaluate) runs in its own worker thread, never in the page's
+event loop, and reports through :class:`~usacq.gui.state.LiveState`: progress lines and
+bars (a :class:`usacq.progress.Progress` drawn on the page), results, files.  A second
+action while one runs is refused.  Motion actions are refused until every device reports
+fresh data.
+
+STOP is :func:`stop_motion`, the one path from the button to the devices: it does not
+wait for the worker (which is blocked in the motion); the robot stops at once and the
+blocked motion raises, so the running sweep closes its recording with the frames so far.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from usacq.gui.feed import DeviceFeed
+from usacq.gui.state import LiveState, RotationCurve
+from usacq.progress import Progress
+
+__all__ = ["Acquisition", "GuiProgress", "SessionSource", "stop_motion"]
+
+MOTION_ACTIONS = ("calibrate", "align", "tilt", "sweep")
+
+
+@dataclass(frozen=True)
+class SessionSource:
+    """Where the devices come from: a lab configuration, or a simulated scene.
+
+    Attributes
+    ----------
+    config : path or None
+        ``lab.toml`` (real devices, or a served simulator).
+    scene : str or None
+        A simulated scene, served by ``usacq sim serve`` in its own process.
+    probe, seed : the simulated probe and seed
+    output_dir : path
+        Where recordings go (``--sim``; a configuration names its own).
+    """
+
+    config: str | None = None
+    scene: str | None = None
+    probe: str = "linear"
+    seed: int = 0
+    output_dir: str = "recordings"
+
+    def __post_init__(self) -> None:
+        if (self.config is None) == (self.scene is None):
+            raise ValueError("give exactly one of a configuration (lab.toml) or a scene")
+
+    @property
+    def label(self) -> str:
+        return f"simulated {self.scene}" if self.scene else f"devices of {self.config}"
+
+
+class GuiProgress(Progress):
+    """Progress lines and bars drawn on the page instead of a terminal."""
+
+    def __init__(self, state: LiveState, hook: Callable[[str], None] | None = None) -> None:
+        super().__init__(enabled=True, bars=False)
+        self.state = state
+        self.hook = hook
+
+    def say(self, message: str) -> None:
+        super().say(message)
+        if self.hook is not None:
+            self.hook(message)
+
+    __call__ = say
+
+    def write_line(self, line: str) -> None:
+        self.state.log(line)
+
+    def on_bar(self, desc: str, done: int, total: int) -> None:
+        self.state.set_progress(desc, done, total)
+
+
+def stop_motion(robot: Any) -> None:
+    """STOP: stop all motion now (from any thread; the blocked motion raises).
+
+    The one place the GUI stops the robot; a host-side emergency stop replaces this call.
+    """
+    robot.stop()
+
+
+def _rotate_onto(robot: Any, target: NDArray[np.float64], velocity: float) -> None:
+    """Rotate about the TCP onto the orientation ``target`` (3, 3): ``R^T R_t = Rx Ry Rz``
+    (intrinsic), one rotation about each TCP axis."""
+    cur = np.asarray(robot.current_pose())[:3, :3]
+    angles = Rotation.from_matrix(cur.T @ target).as_euler("XYZ")
+    for axis, ang in zip("xyz", angles, strict=True):
+        if abs(ang) > 5e-4:
+            robot.rotate(axis, float(ang), velocity)
+
+
+class Acquisition:
+    """The session behind the page (module docstring).
+
+    Parameters
+    ----------
+    source : SessionSource
+    state : LiveState, optional
+    """
+
+    def __init__(self, source: SessionSource, state: LiveState | None = None) -> None:
+        self.source = source
+        self.state = state or LiveState()
+        self.session: Any = None
+        self.feed: DeviceFeed | None = None
+        self.served: Any = None
+        self.truth: dict[str, Any] | None = None
+        self.alignment: Any = None
+        self.last_sweep: Any = None
+        self.last_volume: Path | None = None
+        self.tilt = (0.0, "x")
+        self._exclusive = threading.Lock()  # held by the running action
+        self._worker: threading.Thread | None = None
+        self.busy: str | None = None
+        self.state.set_value("busy", None)
+        self.state.set_value("source", source.label)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def connected(self) -> bool:
+        return self.session is not None
+
+    def devices_fresh(self) -> bool:
+        """Every device connected and delivering (motion is allowed)."""
+        if self.feed is None:
+            return False
+        return all(d.fresh for d in self.feed.status().values())
+
+    def can_run(self, action: str) -> str | None:
+        """Why ``action`` cannot start now, or ``None``."""
+        if self.busy is not None:
+            return f"{self.busy} is running"
+        if action == "connect":
+            return "connected" if self.connected else None
+        if not self.connected:
+            return "not connected"
+        if action in MOTION_ACTIONS and not self.devices_fresh():
+            return "waiting for fresh data from every device"
+        if action == "tilt" and self.alignment is None:
+            return "align first"
+        if action in ("compound", "evaluate") and self.last_sweep is None:
+            return "no sweep yet"
+        return None
+
+    # ------------------------------------------------------------------ running
+    def submit(self, action: str, **kw: Any) -> str | None:
+        """Start ``action`` in a worker thread; returns why not, or ``None``."""
+        why = self.can_run(action)
+        if why is not None:
+            return why
+        fn = getattr(self, f"_do_{action}")
+        self.busy = action
+        self.state.set_value("busy", action)
+        self._worker = threading.Thread(
+            target=self._run, args=(action, fn, kw), name=f"usacq-gui-{action}", daemon=True
+        )
+        self._worker.start()
+        return None
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the running action; True when none runs."""
+        w = self._worker
+        if w is not None:
+            w.join(timeout)
+        return self.busy is None
+
+    def _run(self, action: str, fn: Callable[..., None], kw: dict[str, Any]) -> None:
+        progress = GuiProgress(self.state, self._on_message)
+        t0 = time.perf_counter()
+        self.state.set_progress(action, 0, 1)
+        ok = False
+        try:
+            with self._exclusive:
+                fn(progress, **kw)
+            ok = True
+        except Exception as exc:  # noqa: BLE001 - every failure is shown, one line
+            progress(f"{action} failed: {type(exc).__name__}: {exc}")
+            self.state.set_value("error", f"{action}: {exc}")
+        finally:
+            self.state.set_progress(action, 1 if ok else 0, 1)
+            progress(f"{action}: {'done' if ok else 'stopped'} in {time.perf_counter() - t0:.1f} s")
+            self.busy = None
+            self.state.set_value("busy", None)
+
+    def _on_message(self, message: str) -> None:
+        if message.startswith("sweep ") and self.feed is not None:
+            pose = self.session.robot.current_pose()
+            self.state.set_value("sweep_origin", np.asarray(pose)[:3, 3].copy())
+
+    def stop(self) -> None:
+        """STOP (see :func:`stop_motion`)."""
+        if self.feed is not None:
+            stop_motion(self.feed.robot)
+            self.state.log("STOP pressed: motion stopped")
+
+    def close(self) -> None:
+        """Close the feed, the session and the simulator (idempotent)."""
+        if self.busy is not None:
+            self.stop()
+            self.wait(10.0)
+        if self.feed is not None:
+            self.feed.close()
+            self.feed = None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        if self.served is not None:
+            self.served.close()
+            self.served = None
+
+    # ------------------------------------------------------------------ actions
+    def _plugin(self) -> Any:
+        for p in self.session.plugins.plugins:
+            if p.name == "normal_align":
+                return p
+        raise RuntimeError("the normal_align plugin is not enabled in this configuration")
+
+    def _do_connect(self, progress: Progress) -> None:
+        from usacq.acquisition import Session
+
+        src = self.source
+        config = src.config
+        if src.scene is not None:
+            from usacq.gui.simulated import ServedSimulator, scene_truth
+
+            progress(f"starting the simulated {src.scene} (usacq sim serve)")
+            self.truth = scene_truth(src.scene)
+            self.served = ServedSimulator(src.scene, src.probe, src.seed, src.output_dir)
+            config = str(self.served.start())
+            self.state.set_file("simulator configuration", config)
+        assert config is not None
+        progress(f"connecting to the devices of {config}")
+        session = Session.from_config(config)
+        if self.truth is not None:
+            session.extras["true_normal_base"] = self.truth["true_normal"]
+            session.extras["source"] = f"sim:{src.scene} (served)"
+            sc = self.truth["scene"]
+            session.config = replace(
+                session.config, sweep=replace(session.config.sweep, direction=sc.sweep_direction)
+            )
+        self.session = session
+        self.state.set_setpoint(session.config.sweep.force)
+
+        def load() -> Any:
+            return getattr(self._plugin_or_none(), "calibration", None)
+
+        self.feed = DeviceFeed(
+            session, self.state, load, exclusive=self._exclusive if session.in_process else None
+        ).start()
+        self.state.set_value("connected", True)
+        self.state.set_value("sweep_defaults", session.config.sweep)
+        self.state.set_file("recordings", str(Path(session.config.output_dir).resolve()))
+        progress("connected: " + ", ".join(session.plugins.names) + " plugin(s)")
+
+    def _plugin_or_none(self) -> Any:
+        try:
+            return self._plugin()
+        except RuntimeError:
+            return None
+
+    def _do_calibrate(self, progress: Progress) -> None:
+        s = self.session
+        plugin = self._plugin()
+        settings = s.config.plugin_settings.get("normal_align", {})
+        method = "lstsq" if settings.get("protocol") == "paper" else "improved"
+        cal = plugin.calibrate_load(s.robot, s.sensor, s.rig, 0.03, method, progress)
+        self.state.set_value(
+            "calibration",
+            f"probe weight {np.linalg.norm(cal.load.weight_base):.3f} N, force lag "
+            f"{cal.latency * 1e3:.1f} ms, fit residual {cal.fitness:.4f} N",
+        )
+
+    def _do_align(self, progress: Progress, protocol: str = "fast", force: float = 5.0) -> None:
+        s = self.session
+        settings = s.config.plugin_settings.setdefault("normal_align", {})
+        settings["protocol"] = protocol
+        settings.setdefault("tilt_deg", 0.0)
+        self.state.clear_rotations()
+        self.state.set_value("estimate", None)
+        expected = 4 if protocol == "precise" else 2
+        done = [0]
+
+        def on_rotation(record: Any, estimate: Any, calibration: Any) -> None:
+            done[0] += 1
+            self.state.set_progress("align", min(done[0], expected), expected)
+            self.state.set_rotation(self._curve(record, estimate, calibration))
+
+        s.extras["normal_align.on_rotation"] = on_rotation
+        self.state.set_progress("align", 0, expected)
+        try:
+            results = s.align(force=force, on_progress=progress)
+        finally:
+            s.extras.pop("normal_align.on_rotation", None)
+        res = results["normal_align"]
+        outcome = res["outcome"]
+        self.alignment = outcome
+        self.tilt = (float(settings.get("tilt_deg", 0.0)), str(settings.get("tilt_axis", "x")))
+        est = outcome.estimate
+        out = {
+            "normal": [float(v) for v in est.normal_base],
+            "verdict": est.verdict,
+            "repeats": int(outcome.repeats),
+            "seconds": float(outcome.duration),
+        }
+        out.update(self._truth_at_probe(est.normal_base))
+        self.state.set_value("estimate", out)
+        if res.get("log_path"):
+            self.state.set_file("alignment log", str(Path(res["log_path"]).resolve()))
+
+    def _truth_at_probe(self, normal: NDArray[np.float64]) -> dict[str, float]:
+        """On the simulator: the estimate's true error and the tilt the probe reached,
+        against the skin's true normal under the probe now, deg."""
+        if self.truth is None:
+            return {}
+        from usacq.geometry import angle_between
+
+        pose = np.asarray(self.session.robot.current_pose())
+        true = self.truth["scene"].true_normal(pose[:3, 3])
+        return {
+            "true_error_deg": math.degrees(float(angle_between(normal, true))),
+            "tilt_reached_deg": math.degrees(float(angle_between(-pose[:3, 2], true))),
+        }
+
+    def _curve(self, record: Any, estimate: Any, calibration: Any) -> RotationCurve:
+        from normal_align.estimate import true_zero_crossing_angle
+        from normal_align.improved import rotation_samples
+
+        s = self.session
+        s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else s.rig.sensor2tcp
+        smp = rotation_samples(
+            record, calibration.load, s2t, s.rig.sensor_clock_offset, calibration.latency
+        )
+        idx, label = (1, "F_y") if record.command.axis == "x" else (0, "F_x")
+        ang, force = smp.angle, smp.reaction_tcp[:, idx]
+        step = max(1, len(ang) // 400)
+        fit_a, fit_f = np.zeros(0), np.zeros(0)
+        gain = estimate.details.get("lateral_gain_a")
+        if gain is not None and len(ang):
+            fz = float(np.mean(-smp.reaction_tcp[:, 2]))
+            fit_a = np.linspace(float(ang.min()), float(ang.max()), 100)
+            fit_f = float(gain) * np.tan(fit_a - estimate.angle) * fz  # eq. 11
+        true_zero = None
+        if self.truth is not None:
+            true_zero = math.degrees(
+                true_zero_crossing_angle(
+                    record.tcp2base[0], record.command.axis, self.truth["true_normal"]
+                )
+            )
+        return RotationCurve(
+            estimate.kind,
+            label,
+            np.degrees(ang[::step]),
+            force[::step],
+            np.degrees(fit_a),
+            fit_f,
+            math.degrees(estimate.angle),
+            estimate.quality.verdict,
+            true_zero,
+        )
+
+    def _do_tilt(self, progress: Progress, tilt_deg: float = 0.0, axis: str = "x") -> None:
+        from normal_align.estimate import aligned_pose
+
+        if axis not in ("x", "y"):
+            raise ValueError(f"tilt axis: expected 'x' or 'y', got {axis!r}")
+        if not (math.isfinite(tilt_deg) and 0.0 <= tilt_deg <= 30.0):
+            raise ValueError(f"tilt: expected 0 <= tilt <= 30 deg, got {tilt_deg}")
+        robot = self.session.robot
+        normal = self.alignment.estimate.normal_base
+        target = aligned_pose(robot.current_pose(), normal, math.radians(tilt_deg), axis)
+        progress(f"tilt {tilt_deg:g} deg about {axis}_tcp from the estimated normal")
+        _rotate_onto(robot, target[:3, :3], 0.15)
+        robot.wait(0.3)
+        self.tilt = (float(tilt_deg), axis)
+        settings = self.session.config.plugin_settings.setdefault("normal_align", {})
+        settings.update({"tilt_deg": float(tilt_deg), "tilt_axis": axis})
+        est = dict(self.state.snapshot()["values"].get("estimate") or {})
+        est.update(self._truth_at_probe(normal))
+        est["tilt_requested_deg"] = float(tilt_deg)
+        self.state.set_value("estimate", est)
+        if "tilt_reached_deg" in est:
+            progress(f"  tilt reached {est['tilt_reached_deg']:.2f} deg from the true normal")
+
+    def _do_sweep(
+        self,
+        progress: Progress,
+        length_mm: float = 50.0,
+        speed_mm_s: float = 5.0,
+        force: float = 5.0,
+        align: bool = False,
+    ) -> None:
+        from usacq.acquisition import SweepConfig
+
+        s = self.session
+        plan = SweepConfig(
+            length_mm / 1e3, speed_mm_s / 1e3, force, direction=s.config.sweep.direction
+        )
+        self.state.set_setpoint(force)
+        self.state.set_value("sweep_plan", {"length": plan.length})
+        self.last_sweep = None
+        try:
+            result = s.sweep(plan, on_progress=progress, align=align or self.alignment is None)
+        finally:
+            self._keep_partial_sweep()
+        self.last_sweep = Path(result.path)
+        self.state.set_file("sweep", str(self.last_sweep.resolve()))
+        self.state.set_value("sweep_result", f"{result.frames} frames, {result.skipped} skipped")
+
+    def _keep_partial_sweep(self) -> None:
+        """After a STOP or a fault the recording closed with the frames so far: the newest
+        sweep file in the output folder is the last sweep."""
+        out = Path(self.session.config.output_dir)
+        files = sorted(out.glob("*.igs.mha"), key=lambda p: p.stat().st_mtime)
+        if files:
+            self.last_sweep = files[-1]
+            self.state.set_file("sweep", str(files[-1].resolve()))
+
+    def _do_compound(self, progress: Progress) -> None:
+        from usacq.gui.evaluation import compound_sweep, slice_images
+
+        assert self.last_sweep is not None
+        out = self.last_sweep.with_name(self.last_sweep.name.replace(".igs.mha", "") + ".nrrd")
+        if out.exists():
+            raise FileExistsError(f"{out} exists (nothing is overwritten)")
+        vol = compound_sweep(self.last_sweep, out, progress)
+        self.last_volume = out
+        self.state.set_value("slices", slice_images(vol.values))
+        self.state.set_file("volume", str(out.resolve()))
+
+    def _do_evaluate(self, progress: Progress) -> None:
+        from usacq.gui.evaluation import evaluate_sweep, write_scene_ground_truth
+        from usacq.io.ground_truth import ground_truth_path
+
+        assert self.last_sweep is not None
+        gt = ground_truth_path(self.last_sweep)
+        if not gt.exists():
+            if self.source.scene is None:
+                raise FileNotFoundError(
+                    f"{gt}: no ground truth beside the sweep (lambda_c needs the true bone)"
+                )
+            write_scene_ground_truth(
+                self.last_sweep, self.source.scene, self.source.probe, self.source.seed, progress
+            )
+            self.state.set_file("ground truth", str(gt.resolve()))
+        out_dir = self.last_sweep.with_name(self.last_sweep.name.replace(".igs.mha", "") + "_eval")
+        if out_dir.exists():
+            raise FileExistsError(f"{out_dir} exists (nothing is overwritten)")
+        progress("lambda_c of every frame (classical detector)")
+        res = evaluate_sweep(self.last_sweep, out_dir, self.tilt[0], progress)
+        self.state.set_value("lambda", res)
+        self.state.set_file("evaluation", str(out_dir.resolve()))
