@@ -380,6 +380,8 @@ def _write_lab_toml(path: Path, tables: dict[str, dict[str, Any]], args: Any) ->
         lines.append("")
     lines += ["[plugins]", 'enabled = ["normal_align"]', ""]
     tmp = path.with_name(path.name + ".tmp")
+    tmp.touch(mode=0o600)  # it holds the motion token: readable by its owner only
+    tmp.chmod(0o600)
     tmp.write_text("\n".join(lines))
     tmp.replace(path)
 

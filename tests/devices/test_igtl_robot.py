@@ -86,7 +86,7 @@ def peer(world: SimWorld, stack: ExitStack) -> RobotPeer:
 
 @pytest.fixture
 def robot(peer: RobotPeer, stack: ExitStack) -> IGTLRobot:
-    return stack.enter_context(IGTLRobot(HOST, peer.port))
+    return stack.enter_context(IGTLRobot(HOST, peer.port, token=peer.token))
 
 
 def sim_time(peer: RobotPeer) -> float:
@@ -101,6 +101,7 @@ def test_command_grammar_round_trips() -> None:
     cases = [
         RobotCommand("PING"),
         RobotCommand("STOP"),
+        RobotCommand("AUTH", token="a-motion-token_0123456789"),
         RobotCommand("POSITION_MODE"),
         RobotCommand("WAIT", (0.25,)),
         RobotCommand("FORCE_MODE", (5.0, 500.0)),
@@ -154,7 +155,7 @@ def test_constructors_start_nothing_and_close_joins(world: SimWorld) -> None:
     assert threading.active_count() == before
     with pytest.raises(DeviceError, match="not started"):
         client.current_pose()
-    with peer, IGTLRobot(HOST, peer.port) as robot:
+    with peer, IGTLRobot(HOST, peer.port, token=peer.token) as robot:
         assert robot.connected
         assert threading.active_count() > before
     assert not robot.connected
@@ -213,7 +214,7 @@ def test_session_script_over_the_network(world: SimWorld, peer: RobotPeer, robot
     stats = robot.stats
     assert stats.link.rx_lost == 0 and stats.unexpected == 0
     assert stats.poses >= len(moved) + len(batch)
-    assert peer.stats.failed == 0 and peer.stats.done == 6
+    assert peer.stats.failed == 0 and peer.stats.done == 6 + 1  # the commands and AUTH
 
 
 def test_force_tracking_over_the_network(world: SimWorld, peer: RobotPeer, robot: IGTLRobot):
@@ -241,7 +242,7 @@ def test_now_tracks_the_robot_clock_while_idle(peer: RobotPeer, robot: IGTLRobot
 
 def test_wrench_stream_in_force_mode(world: SimWorld, stack: ExitStack) -> None:
     peer = stack.enter_context(RobotPeer(world.robot, speed=SPEED, stream_wrench=True))
-    robot = stack.enter_context(IGTLRobot(HOST, peer.port))
+    robot = stack.enter_context(IGTLRobot(HOST, peer.port, token=peer.token))
     robot.enter_force_mode(5.0)
     robot.wait(0.3)
     robot.drain_wrenches()
@@ -321,6 +322,7 @@ def test_peer_disconnect_mid_motion_raises_and_keeps_the_poses(
 def test_client_disconnect_mid_motion_stops_the_robot(peer: RobotPeer) -> None:
     with Client(HOST, peer.port, reconnect=False) as raw:
         assert raw.wait_connected(5.0)
+        _authenticate(raw, peer)
         raw.send(Message("CMD_1", String("MOVE_LINEAR 30 0 0 1")), 1.0)  # 30 s of robot time
         _replies(raw, 1)
         assert peer.busy
@@ -330,7 +332,9 @@ def test_client_disconnect_mid_motion_stops_the_robot(peer: RobotPeer) -> None:
 
 def test_command_timeout_sends_stop(world: SimWorld, stack: ExitStack) -> None:
     peer = stack.enter_context(RobotPeer(world.robot, speed=1.0))
-    robot = stack.enter_context(IGTLRobot(HOST, peer.port, timeout_factor=0.0, timeout_margin=0.3))
+    robot = stack.enter_context(
+        IGTLRobot(HOST, peer.port, timeout_factor=0.0, timeout_margin=0.3, token=peer.token)
+    )
     t0 = time.monotonic()
     with pytest.raises(DeviceError, match=r"WAIT \(command \d+\): no DONE or ERROR in time; STOP"):
         robot.wait(5.0)
@@ -372,9 +376,15 @@ def _replies(raw: Client, count: int, timeout: float = 5.0) -> list[tuple[str, s
     return out
 
 
+def _authenticate(raw: Client, peer: RobotPeer) -> None:
+    raw.send(Message("CMD_0", String(f"AUTH {peer.token}")), 1.0)
+    assert [n for n, _ in _replies(raw, 2)] == ["ACK_0", "DONE_0"]
+
+
 def test_malformed_commands_are_answered_with_error(peer: RobotPeer) -> None:
     with Client(HOST, peer.port, reconnect=False) as raw:
         assert raw.wait_connected(5.0)
+        _authenticate(raw, peer)
 
         def ask(name: str, text: str, count: int = 1) -> list[tuple[str, str]]:
             raw.send(Message(name, String(text)), 1.0)

@@ -12,6 +12,8 @@ Example (``docs/acquisition.md`` has the full reference)::
     backend = "sim"                   # "sim" or "igtl" (the bridge of docs/protocol.md)
     host = "127.0.0.1"
     port = 18945
+    token = ""                        # the motion token the robot side printed at start
+                                      #   (default: $USACQ_TOKEN; docs/safety.md)
 
     [force_sensor]
     backend = "sim"                   # "sim" or "netft"
@@ -88,6 +90,7 @@ from usacq.rig import (
     check_force_setpoint,
     nominal_mounting,
 )
+from usacq.security import validate_token
 
 __all__ = [
     "FORCE_CONTROLS",
@@ -221,6 +224,7 @@ class RobotConfig:
     backend: str = "sim"
     host: str = "127.0.0.1"
     port: int = 18945
+    token: str | None = field(default=None, repr=False)  # the motion token, never shown
 
 
 @dataclass(frozen=True)
@@ -386,6 +390,17 @@ class SessionConfig:
             raise ConfigError(f"{self.source}: {exc}") from None
 
 
+def _token(table: _Table) -> str | None:
+    """``[robot] token``: None when empty; checked without quoting it in the error."""
+    raw = table.string("token", "")
+    if not raw:
+        return None
+    try:
+        return validate_token(raw, f"{table.where}.token")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfig:
     """Validate a parsed TOML document; see the module docstring for the keys."""
     unknown = sorted(set(data) - _SECTIONS)
@@ -406,6 +421,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         r.string("backend", "sim", _backends()),
         r.string("host", "127.0.0.1"),
         r.integer("port", 18945, 1, 65535),
+        _token(r),
     )
     r.finish()
     f = table("force_sensor")

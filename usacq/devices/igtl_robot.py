@@ -54,6 +54,7 @@ from usacq.igtl import (
     Transform,
 )
 from usacq.igtl.bridge import (
+    AUTH_VERB,
     COMMAND_PREFIX,
     DEFAULT_ROBOT_PORT,
     ERROR_DEVICE,
@@ -61,6 +62,7 @@ from usacq.igtl.bridge import (
     WRENCH_DEVICE,
     RobotCommand,
 )
+from usacq.security import token_from_environment, validate_token
 
 __all__ = ["DEFAULT_ROBOT_PORT", "IGTLRobot", "IGTLRobotStats"]
 
@@ -140,6 +142,10 @@ class IGTLRobot:
         simulator and its default: 0.5 rad/s), for the nominal duration only.
     receive_queue_size : int
         Transport receive queue (lossless: a full queue back-pressures the robot side).
+    token : str, optional
+        The motion token (:mod:`usacq.security`), presented with ``AUTH`` right after
+        connecting; default ``USACQ_TOKEN`` from the environment; without one no AUTH
+        is sent and a robot side that requires it refuses every motion.
 
     Notes
     -----
@@ -163,9 +169,11 @@ class IGTLRobot:
         force_mode_time: float = 6.0,
         angular_speed: float = 0.5,
         receive_queue_size: int = 1024,
+        token: str | None = None,
     ) -> None:
         if not isinstance(port, int) or isinstance(port, bool) or not 0 < port < 65536:
             raise ValueError(f"port: expected an integer in 1..65535, got {port!r}")
+        self._token = token_from_environment() if token is None else validate_token(token)
         for name, value in (
             ("connect_timeout", connect_timeout),
             ("ack_timeout", ack_timeout),
@@ -254,6 +262,12 @@ class IGTLRobot:
             self.close()
             what = lost or f"no {POSE_DEVICE} pose within {self.connect_timeout:.3g} s"
             raise DeviceError(f"IGTL robot {self.address}: {what}")
+        if self._token is not None:
+            try:
+                self.execute(RobotCommand(AUTH_VERB, token=self._token))
+            except DeviceError:
+                self.close()
+                raise
         return self
 
     def close(self) -> None:

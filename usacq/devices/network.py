@@ -28,7 +28,7 @@ class IGTLBackend:
         if role == "robot":
             from usacq.devices.igtl_robot import IGTLRobot
 
-            return IGTLRobot(config.robot.host, config.robot.port)
+            return IGTLRobot(config.robot.host, config.robot.port, token=config.robot.token)
         if role == "image_source":
             from usacq.devices.igtl_images import IGTLImageSource
 

@@ -7,16 +7,18 @@ ROS bridge written after the same document).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 __all__ = [
     "ACK_PREFIX",
+    "AUTH_VERB",
     "COMMAND_PREFIX",
     "DEFAULT_ROBOT_PORT",
     "DONE_PREFIX",
     "ERROR_DEVICE",
     "ERROR_PREFIX",
     "MAX_ID_LENGTH",
+    "OPEN_VERBS",
     "POSE_DEVICE",
     "VERBS",
     "WRENCH_DEVICE",
@@ -43,8 +45,14 @@ ERROR_DEVICE = "ERROR"
 #: Longest command id: ``ERROR_<id>`` must fit OpenIGTLink's 20-byte device name.
 MAX_ID_LENGTH = 20 - len(ERROR_PREFIX)
 
-#: Verb -> number of numeric arguments (ROTATE also takes its axis first).
+#: The verb that presents the motion token (``AUTH <token>``, once per connection).
+AUTH_VERB = "AUTH"
+#: Verbs carried out without the token: none of them starts a motion (STOP ends one).
+OPEN_VERBS = frozenset({"PING", "STOP", AUTH_VERB})
+
+#: Verb -> number of numeric arguments (ROTATE also takes its axis first, AUTH its token).
 VERBS: dict[str, int] = {
+    "AUTH": 0,
     "PING": 0,
     "STOP": 0,
     "POSITION_MODE": 0,
@@ -74,11 +82,14 @@ class RobotCommand:
         The numeric arguments, finite, as many as ``VERBS[verb]``.
     axis : {"x", "y", "z"} or None
         ROTATE only.
+    token : str or None
+        AUTH only: the motion token (:mod:`usacq.security`); never in ``repr``.
     """
 
     verb: str
     numbers: tuple[float, ...] = ()
     axis: str | None = None
+    token: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.verb not in VERBS:
@@ -101,10 +112,16 @@ class RobotCommand:
             raise CommandSyntaxError(f"{self.verb}: an axis is for ROTATE only, got {self.axis!r}")
         if self.axis is not None and self.axis not in _AXES:
             raise CommandSyntaxError(f"ROTATE: axis must be x, y or z, got {self.axis!r}")
+        if (self.verb == AUTH_VERB) != (self.token is not None):
+            raise CommandSyntaxError(f"{self.verb}: a token is for AUTH only")
+        if self.token is not None and (not self.token or any(c.isspace() for c in self.token)):
+            raise CommandSyntaxError("AUTH: the token must be one word")
         object.__setattr__(self, "numbers", numbers)
 
     def encode(self) -> str:
         """The command text (numbers in Python's shortest round-trip form)."""
+        if self.token is not None:
+            return f"{AUTH_VERB} {self.token}"
         words = [self.verb] + ([self.axis] if self.axis is not None else [])
         return " ".join(words + [repr(v) for v in self.numbers])
 
@@ -120,6 +137,7 @@ def parse_command(text: str) -> RobotCommand:
     Grammar (ASCII, words separated by white space, verbs upper case)::
 
         PING | STOP | POSITION_MODE
+        AUTH <token>                                          (the motion token)
         WAIT <duration s>
         FORCE_MODE <force N> <stiffness N/m>
         FORCE_TRACK <force N> <normal tracking: 0 or 1>
@@ -138,7 +156,13 @@ def parse_command(text: str) -> RobotCommand:
         raise CommandSyntaxError("empty command")
     verb, rest = words[0], words[1:]
     if verb not in VERBS:
-        raise CommandSyntaxError(f"unknown command {verb!r} (known: {', '.join(sorted(VERBS))})")
+        raise CommandSyntaxError(
+            f"unknown command {verb[:20]!r} (known: {', '.join(sorted(VERBS))})"
+        )
+    if verb == AUTH_VERB:  # the token is never quoted back
+        if len(rest) != 1:
+            raise CommandSyntaxError(f"AUTH: expected 1 token, got {len(rest)} words")
+        return RobotCommand(AUTH_VERB, token=rest[0])
     axis = None
     if verb == "ROTATE":
         if not rest:

@@ -46,6 +46,16 @@ image frames due) runs in that thread through :meth:`RobotPeer.add_step_listener
 (quick work only); other threads reading the same world (ground truth) do it inside
 ``with peer.hold():``, which pauses the simulation between two servo steps.
 
+* **Who may move it** (``docs/safety.md``, "Threat model / network"): only clients
+  from ``allowed_peers`` (loopback by default) are served, others are refused at
+  connect; motion commands are carried out only on a connection that presented the
+  motion token (``AUTH <token>``, :mod:`usacq.security`): without it they are answered
+  ``ERROR_<id> ... not authorised``; a wrong token closes the connection; a
+  connection that has not authenticated within ``auth_timeout`` is closed, so
+  silent connections cannot hold the slots.  PING and STOP need no token.  The token
+  is :attr:`RobotPeer.token` (given, else ``USACQ_TOKEN``, else random); it is never
+  logged.
+
 Nothing starts in the constructor; :meth:`RobotPeer.start` binds (loopback only
 unless ``allow_remote``) and starts the threads, :meth:`RobotPeer.close` joins them.
 """
@@ -53,13 +63,12 @@ unless ``allow_remote``) and starts the threads, :meth:`RobotPeer.close` joins t
 from __future__ import annotations
 
 import collections
-import ipaddress
 import logging
 import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal, cast
@@ -80,9 +89,11 @@ from usacq.igtl import (
 )
 from usacq.igtl.bridge import (
     ACK_PREFIX,
+    AUTH_VERB,
     DONE_PREFIX,
     ERROR_DEVICE,
     ERROR_PREFIX,
+    OPEN_VERBS,
     POSE_DEVICE,
     WRENCH_DEVICE,
     CommandSyntaxError,
@@ -90,6 +101,8 @@ from usacq.igtl.bridge import (
     parse_command,
     parse_command_id,
 )
+from usacq.igtl.transport import is_loopback
+from usacq.security import MotionToken
 from usacq.sim.robot import SimRobot
 
 __all__ = ["RobotPeer", "RobotPeerStats"]
@@ -133,6 +146,12 @@ class RobotPeerStats:
         Messages that could not be queued for a client (gone, or its queue stayed full).
     late : int
         Times the simulation fell more than ``max_lag`` behind the wall clock.
+    unauthorised : int
+        Motion commands refused because their connection had not presented the token.
+    auth_failures : int
+        AUTH commands with a wrong token (each closes its connection).
+    auth_timeouts : int
+        Connections closed for not authenticating within ``auth_timeout``.
     """
 
     accepted: int = 0
@@ -143,6 +162,9 @@ class RobotPeerStats:
     poses_sent: int = 0
     send_failures: int = 0
     late: int = 0
+    unauthorised: int = 0
+    auth_failures: int = 0
+    auth_timeouts: int = 0
 
 
 class RobotPeer:
@@ -171,7 +193,16 @@ class RobotPeer:
     send_timeout : float, s
         Longest wait for room in a client's send queue.
     allow_remote : bool
-        Permit a non-loopback ``host``.
+        Permit a non-loopback ``host`` (then ``allowed_peers`` must name the hosts).
+    token : str, optional
+        The motion token; default ``USACQ_TOKEN`` from the environment, else a fresh
+        random one (read it from :attr:`token`, print it for the operator).
+    allowed_peers : collection of str, optional
+        Addresses served; default loopback only (127.0.0.1, ::1).
+    auth_timeout : float or None, s
+        A connection that has not presented the token within this long is closed;
+        None lets unauthenticated watchers (poses only) stay.
+    max_clients : int
     """
 
     def __init__(
@@ -187,11 +218,28 @@ class RobotPeer:
         send_timeout: float = 2.0,
         stream_delay: float = 0.0,
         allow_remote: bool = False,
+        token: str | None = None,
+        allowed_peers: Collection[str] | None = None,
+        auth_timeout: float | None = 10.0,
+        max_clients: int = 8,
     ) -> None:
-        if not allow_remote and not _is_loopback(host):
+        if not allow_remote and not is_loopback(host):
             raise ValueError(
                 f"host: {host!r} is not a loopback address (pass allow_remote=True to serve it)"
             )
+        if allowed_peers is None:
+            if not is_loopback(host):
+                raise ValueError(
+                    f"allowed_peers: serving {host!r} needs the addresses of the hosts that "
+                    "may command the robot"
+                )
+            allowed_peers = ("127.0.0.1", "::1")
+        if isinstance(allowed_peers, str) or not allowed_peers:
+            raise ValueError(f"allowed_peers: expected addresses, got {allowed_peers!r}")
+        if auth_timeout is not None and not (
+            isinstance(auth_timeout, int | float) and auth_timeout > 0
+        ):
+            raise ValueError(f"auth_timeout: expected seconds > 0 or None, got {auth_timeout!r}")
         if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port < 65536:
             raise ValueError(f"port: expected an integer in 0..65535, got {port!r}")
         for name, value in (("speed", speed), ("max_lag", max_lag), ("send_timeout", send_timeout)):
@@ -210,7 +258,24 @@ class RobotPeer:
         self._lock = threading.Lock()  # held by the simulation thread except in hold()
         self._holds = 0  # threads waiting in or running hold()
         self._hold_cond = threading.Condition()
-        self._server = Server(host, port, send_queue_size=256)
+        self._token = MotionToken.resolve(token)
+        self.allowed_peers = tuple(allowed_peers)
+        self.auth_timeout = None if auth_timeout is None else float(auth_timeout)
+        self._authorised: set[Peer] = set()  # connections that presented the token
+        self._first_seen: dict[Peer, float] = {}  # simulation thread: connect times
+        # Commands are short STRINGs: a body above 64 KiB is no command.  Watchers
+        # (and an idle commander) send nothing for long: the token, not an idle
+        # timeout, keeps silent connections from holding the slots.
+        self._server = Server(
+            host,
+            port,
+            max_clients=max_clients,
+            allowed_hosts=self.allowed_peers,
+            send_queue_size=256,
+            max_body_size=64 * 1024,
+            receive_budget=1 << 20,
+            idle_timeout=None,
+        )
         self._closing = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = False
@@ -241,6 +306,11 @@ class RobotPeer:
     def port(self) -> int:
         """The TCP port listened on."""
         return self._server.port
+
+    @property
+    def token(self) -> str:
+        """The motion token a client presents with ``AUTH <token>`` (never logged)."""
+        return self._token.secret
 
     @property
     def clients(self) -> list[Peer]:
@@ -469,6 +539,24 @@ class RobotPeer:
             return
         job = _Job(cid, command, rec.peer)
         t = f"{command.verb} {self._sim_time!r}"
+        if command.verb == AUTH_VERB:
+            self._authenticate(rec.peer, cid, command.token, t)
+            return
+        if command.verb not in OPEN_VERBS:
+            with self._state:
+                authorised = rec.peer in self._authorised
+                if not authorised:
+                    self._counts["unauthorised"] += 1
+                    self._counts["refused"] += 1
+            if not authorised:
+                self._reply(
+                    rec.peer,
+                    ERROR_PREFIX,
+                    cid,
+                    f"{command.verb}: not authorised: send AUTH <token> first "
+                    "(the motion token printed at start; docs/protocol.md)",
+                )
+                return
         if command.verb == "PING":
             self._count("accepted")
             self._reply(rec.peer, ACK_PREFIX, cid, t)
@@ -494,6 +582,22 @@ class RobotPeer:
             return
         self._reply(rec.peer, ACK_PREFIX, cid, t)  # before the job can send its DONE
         self._jobs.put(job)
+
+    def _authenticate(self, peer: Peer, cid: str, offered: str | None, t: str) -> None:
+        if self._token.check(offered):
+            with self._state:
+                self._authorised.add(peer)
+                self._counts["accepted"] += 1
+                self._counts["done"] += 1
+            self._reply(peer, ACK_PREFIX, cid, t)
+            self._reply(peer, DONE_PREFIX, cid, t)
+            return
+        with self._state:
+            self._counts["auth_failures"] += 1
+            self._counts["refused"] += 1
+        logger.warning("robot peer: wrong motion token from %s:%d; disconnecting it", *peer)
+        self._reply(peer, ERROR_PREFIX, cid, "AUTH: wrong token; disconnecting")
+        self._later(lambda: self._server.disconnect(peer, 0.5))
 
     # ------------------------------------------------------------------ simulation thread
     def _sim_loop(self) -> None:
@@ -634,8 +738,31 @@ class RobotPeer:
 
     def _watch_clients(self) -> None:
         clients = self._server.clients
+        now = time.monotonic()
         with self._state:
             busy = self._busy
+            self._authorised.intersection_update(clients)  # a new connection must AUTH again
+            authorised = set(self._authorised)
+        seen = self._first_seen
+        for gone in set(seen) - set(clients):
+            del seen[gone]
+        for peer in clients:
+            since = seen.setdefault(peer, now)
+            if (
+                self.auth_timeout is not None
+                and peer not in authorised
+                and now - since > self.auth_timeout
+            ):
+                del seen[peer]
+                self._count("auth_timeouts")
+                logger.warning(
+                    "robot peer: %s:%d sent no motion token within %.3g s; disconnecting it",
+                    *peer,
+                    self.auth_timeout,
+                )
+                threading.Thread(
+                    target=self._server.disconnect, args=(peer, 0.5), daemon=True
+                ).start()
         if busy is not None and busy.peer not in clients:
             raise _Interrupted(f"client {busy.peer[0]}:{busy.peer[1]} disconnected")
         if self._had_clients and not clients and self.robot.in_force_mode:
@@ -685,12 +812,3 @@ class RobotPeer:
         elif delay < -self.max_lag:
             self._count("late")
             self._anchor(t)
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False

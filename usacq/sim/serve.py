@@ -31,7 +31,7 @@ import logging
 import os
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,18 +50,24 @@ __all__ = ["SimServer", "SimServerPorts"]
 
 @dataclass(frozen=True)
 class SimServerPorts:
-    """Where the peers listen (all on ``host``)."""
+    """Where the peers listen (all on ``host``), and the robot's motion token."""
 
     host: str
     robot: int
     netft: int
     netft_http: int
     images: int
+    token: str = field(default="", repr=False)
 
     def as_config(self) -> dict[str, Any]:
         """The ``lab.toml`` tables that point a session at these peers."""
         return {
-            "robot": {"backend": "igtl", "host": self.host, "port": self.robot},
+            "robot": {
+                "backend": "igtl",
+                "host": self.host,
+                "port": self.robot,
+                "token": self.token,
+            },
             "force_sensor": {
                 "backend": "netft",
                 "host": self.host,
@@ -249,6 +255,7 @@ class SimServer:
             self.netft_peer.port,
             int(self.netft_peer.http_port or 0),
             self.image_peer.port,
+            self.robot_peer.token,
         )
 
     def start(self) -> SimServer:
