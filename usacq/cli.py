@@ -178,15 +178,17 @@ def _cmd_align_config(args: argparse.Namespace) -> int:
     import shutil
 
     from usacq.acquisition import ConfigError, Session
+    from usacq.acquisition.safety import PreflightError, stop_on_signals
+    from usacq.devices.base import DeviceError
     from usacq.plugins import PluginError
 
     say = None if args.json else (lambda m: print(m, file=sys.stderr))
     try:
         session = Session.from_config(args.config)
-    except (ConfigError, PluginError, ValueError) as exc:
+    except (ConfigError, PluginError, ValueError, DeviceError) as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    with session:
+    with session, stop_on_signals(session.emergency_stop) as signals:
         if "normal_align" not in session.plugins.names:
             print(
                 f"usacq align: {args.config}: the normal_align plugin is not enabled "
@@ -200,7 +202,15 @@ def _cmd_align_config(args: argparse.Namespace) -> int:
         na["tilt_axis"] = args.tilt_axis
         if args.method:
             na["method"] = args.method
-        results = session.align(on_progress=say)
+        try:
+            results = session.align(on_progress=say)
+        except (ConfigError, PluginError, ValueError, PreflightError) as exc:
+            if not isinstance(exc, PluginError) or not isinstance(exc.__cause__, DeviceError):
+                print(f"usacq align: {exc}", file=sys.stderr)  # before any motion
+                return EXIT_USAGE
+            return _stopped("usacq align", exc, signals)
+        except DeviceError as exc:
+            return _stopped("usacq align", exc, signals)
     res = results["normal_align"]
     est = res["outcome"].estimate
     out = {
@@ -415,6 +425,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     from usacq.acquisition import ConfigError, Session
     from usacq.acquisition.config import SweepConfig
+    from usacq.acquisition.safety import PreflightError, stop_on_signals
+    from usacq.devices.base import DeviceError
     from usacq.plugins import PluginError
 
     say = None if args.json else (lambda m: print(m, file=sys.stderr))
@@ -427,10 +439,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             session = Session.simulated(
                 args.sim, args.probe, args.seed, output_dir=args.out or "recordings"
             )
-    except (ConfigError, PluginError, ValueError) as exc:
+    except (ConfigError, PluginError, ValueError, DeviceError) as exc:
         print(f"usacq sweep: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    with session:
+    with session, stop_on_signals(session.emergency_stop) as signals:
         if args.protocol:
             na = session.config.plugin_settings.setdefault("normal_align", {})
             na["protocol"] = args.protocol
@@ -450,9 +462,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         try:
             result = session.sweep(plan, on_progress=say)
-        except FileExistsError as exc:  # checked before any motion
+        except (FileExistsError, ConfigError, PreflightError) as exc:  # before any motion
             print(f"usacq sweep: {exc}", file=sys.stderr)
             return EXIT_USAGE
+        except (DeviceError, PluginError) as exc:
+            return _stopped("usacq sweep", exc, signals)
     out: dict[str, Any] = {
         "sequence": str(result.path),
         "frames": result.frames,
@@ -469,6 +483,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         }
     print(json.dumps(out, indent=None if args.json else 2))
     return 0
+
+
+def _stopped(prog: str, exc: BaseException, signals: list[int]) -> int:
+    """A motion that ended on a fault or a stop: one line (the recording is closed and
+    the robot holding), exit 1, or 128 + the signal that stopped it."""
+    notes = getattr(exc, "__notes__", None) or getattr(exc.__cause__, "__notes__", None) or []
+    print(f"{prog}: stopped: {'; '.join([str(exc), *notes])}", file=sys.stderr)
+    return 128 + signals[0] if signals else 1
 
 
 def _cmd_datasets(args: argparse.Namespace) -> int:

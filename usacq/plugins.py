@@ -16,6 +16,8 @@ Hooks (all optional), called in discovery order:
 ``before_sweep(context)``   before the probe sweeps (normal_align aligns here)
 ``on_frame(context, frame)`` for every recorded frame
 ``after_sweep(context)``    when the sweep has ended, also after a failure
+``on_safety_stop(context, stop)`` the safety monitor stopped the robot (``stop``: a
+                            ``usacq.acquisition.safety.SafetyStop``), before ``after_sweep``
 ``validate_settings(settings)`` when the configuration is loaded, before any motion:
                             raise ``ValueError`` naming a bad ``[plugins.<name>]`` key
 
@@ -54,9 +56,10 @@ HOOK_SPECS: dict[str, tuple[str, ...]] = {
     "before_sweep": ("context",),
     "on_frame": ("context", "frame"),
     "after_sweep": ("context",),
+    "on_safety_stop": ("context", "stop"),
     "validate_settings": ("settings",),
 }
-HOOKS = ("before_sweep", "on_frame", "after_sweep")
+HOOKS = ("before_sweep", "on_frame", "after_sweep", "on_safety_stop")
 _HOOK_LIKE = re.compile(r"^(before|after|on|validate)_")
 
 

@@ -144,6 +144,12 @@ class AlignmentProtocol:
                 f"angular_velocity: expected 0 < w <= 0.5 rad/s, got {self.angular_velocity}"
             )
         check_force_setpoint(self.force, "force")
+        if not (math.isfinite(self.tilt) and abs(self.tilt) <= 30 * DEG):
+            # beyond it the arm seldom reaches the pose, and the host's safety monitor
+            # stops an alignment that tilts the probe more than 40 deg from where it touched
+            raise ValueError(
+                f"tilt: expected |tilt| <= 30 deg, got {math.degrees(self.tilt):g} deg"
+            )
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
         if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:

@@ -3,7 +3,8 @@
 Runs the example programs built by ``.ci/openigtlink_examples.sh`` on 127.0.0.1:
 their servers into our client, our server into their clients, IMAGE and
 TRANSFORM in both directions, and SENSOR through a small probe program.  Skipped,
-with the reason, only when the binaries have not been built.
+with the reason, only when the binaries have not been built, and failed instead when
+``CI`` is set (a CI run that could not build them must not pass).
 """
 
 from __future__ import annotations
@@ -43,10 +44,13 @@ TIMEOUT = 10.0
 def _binary(name: str) -> Path:
     path = EXAMPLES / "bin" / name
     if not path.is_file():
-        pytest.skip(
+        why = (
             f"reference OpenIGTLink program {path} not built; run .ci/openigtlink_examples.sh "
             "(or set USACQ_IGTL_EXAMPLES)"
         )
+        if os.environ.get("CI"):  # a CI run must not pass without the interop tests
+            pytest.fail(f"CI is set: {why}", pytrace=False)
+        pytest.skip(why)
     return path
 
 

@@ -59,6 +59,22 @@ Example (``docs/acquisition.md`` has the full reference)::
     volume_extent_mm = 60.0
     volume_every = 10                 # frames between two volumes sent
 
+    [safety]                          # the host's safety monitor (docs/safety.md)
+    max_force_n = 15.0                # |F - F_start| of the F/T reading
+    max_torque_nm = 1.5
+    force_samples = 2                 # consecutive samples beyond a limit that stop
+    max_speed_mm_s = 100.0
+    max_angular_speed_deg_s = 40.0
+    workspace_min_mm = [300, -300, 0] # optional box in the robot base (both or neither);
+    workspace_max_mm = [900, 300, 500]#   default: workspace_margin_mm about the start
+    workspace_margin_mm = 250.0
+    max_tilt_deg = 40.0               # in contact during an alignment, from the touch
+    pose_timeout_ms = 50.0            # watchdogs: the longest gap between new samples
+    force_timeout_ms = 50.0
+    image_timeout_ms = 250.0          #   (images: while recording)
+    clock_tolerance_ms = 250.0
+    preflight_timeout_s = 2.0         # every stream fresh before any motion
+
     [plugins]
     enabled = ["normal_align"]
 
@@ -81,6 +97,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from usacq.acquisition.safety import SafetyLimits
 from usacq.geometry import as_transform, transform_from_mm
 from usacq.rig import (
     FORCE_SETPOINT_MAX,
@@ -129,6 +146,7 @@ _SECTIONS = {
     "live",
     "sim",
     "sweep",
+    "safety",
     "plugins",
 }
 
@@ -193,6 +211,20 @@ class _Table:
         if not isinstance(v, bool):
             raise ConfigError(f"{self.where}.{key}: expected true or false, got {v!r}")
         return v
+
+    def vector_mm(self, key: str) -> tuple[float, float, float] | None:
+        """Three numbers in mm, in m; ``None`` when the key is absent."""
+        raw = self._get(key, None)
+        if raw is None:
+            return None
+        if not (
+            isinstance(raw, list)
+            and len(raw) == 3
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw)
+            and all(math.isfinite(v) for v in raw)
+        ):
+            raise ConfigError(f"{self.where}.{key}: expected 3 numbers (x, y, z mm), got {raw!r}")
+        return (raw[0] / 1e3, raw[1] / 1e3, raw[2] / 1e3)
 
     def transform_mm(self, key: str) -> NDArray[np.float64] | None:
         """A rigid 4x4 transform given as 16 numbers row by row, translation in mm, in
@@ -360,6 +392,7 @@ class SessionConfig:
     image_calibration: NDArray[np.float64] | None = None
     live_port: int = 0
     live_volume: LiveVolumeConfig = field(default_factory=lambda: LiveVolumeConfig())
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
     source: str = "<defaults>"
     sensor2tcp: NDArray[np.float64] | None = None
     tcp2flange: NDArray[np.float64] | None = None
@@ -482,6 +515,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         lv.integer("volume_every", 10, 1, 10000),
     )
     lv.finish()
+    safety = _parse_safety(table("safety"), source)
     g = table("plugins")
     enabled = g._get("enabled", None)
     if enabled is not None and (
@@ -510,11 +544,45 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         image_calibration=calibration,
         live_port=live_port,
         live_volume=live_volume,
+        safety=safety,
         source=source,
         sensor2tcp=sensor2tcp,
         tcp2flange=tcp2flange,
         sections=tuple(sorted(data)),
     )
+
+
+def _parse_safety(t: _Table, source: str) -> SafetyLimits:
+    """``[safety]``: the monitor's limits (mm, deg, ms here; SI in :class:`SafetyLimits`)."""
+    d = SafetyLimits()
+    deg, ms = math.radians, 1e-3
+    try:
+        limits = SafetyLimits(
+            max_force=t.number("max_force_n", d.max_force, 0.0, 200.0, strict_lo=True),
+            max_torque=t.number("max_torque_nm", d.max_torque, 0.0, 50.0, strict_lo=True),
+            force_samples=t.integer("force_samples", d.force_samples, 1, 100),
+            max_speed=t.number("max_speed_mm_s", 100.0, 0.0, 1000.0, strict_lo=True) / 1e3,
+            max_angular_speed=deg(
+                t.number("max_angular_speed_deg_s", 40.0, 0.0, 360.0, strict_lo=True)
+            ),
+            workspace_min=t.vector_mm("workspace_min_mm"),
+            workspace_max=t.vector_mm("workspace_max_mm"),
+            workspace_margin=t.number("workspace_margin_mm", 250.0, 0.0, 2000.0, strict_lo=True)
+            / 1e3,
+            max_tilt=deg(t.number("max_tilt_deg", 40.0, 0.0, 90.0, strict_lo=True)),
+            pose_timeout=t.number("pose_timeout_ms", 50.0, 0.0, 10000.0, strict_lo=True) * ms,
+            force_timeout=t.number("force_timeout_ms", 50.0, 0.0, 10000.0, strict_lo=True) * ms,
+            image_timeout=t.number("image_timeout_ms", 250.0, 0.0, 10000.0, strict_lo=True) * ms,
+            clock_tolerance=t.number("clock_tolerance_ms", 250.0, 0.0, 10000.0, strict_lo=True)
+            * ms,
+            preflight_timeout=t.number("preflight_timeout_s", 2.0, 0.0, 60.0, strict_lo=True),
+        )
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"{source}: safety: {exc}") from None
+    t.finish()
+    return limits
 
 
 def load_config(path: str | Path) -> SessionConfig:

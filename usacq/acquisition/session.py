@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from usacq.acquisition.config import ConfigError, SessionConfig, SweepConfig, load_config
+from usacq.acquisition.safety import GuardedRobot, SafetyMonitor, SafetyStop
 from usacq.backends import ROLES, BackendError, load_backend
 from usacq.devices.base import (
     DeviceError,
@@ -58,7 +59,7 @@ from usacq.io.ground_truth import GroundTruthFrames, ground_truth_path, write_gr
 from usacq.io.partial import partial_recording_dir
 from usacq.io.sequence import SequenceWriter
 from usacq.io.tracked_frame import SequenceHeader, TrackedFrame
-from usacq.plugins import PluginHost, SweepContext
+from usacq.plugins import PluginError, PluginHost, SweepContext
 from usacq.rig import ProbeGeometry, Rig
 
 __all__ = ["Session", "SweepResult"]
@@ -125,11 +126,23 @@ class Session:
         closers: list[Callable[[], None]] | None = None,
         in_process: bool = False,
     ) -> None:
-        self.robot = robot
-        self.sensor = sensor
-        self.images = images
         self.rig = rig
         self.config = config
+        # The host's safety monitor (docs/safety.md) watches the raw devices; motions go
+        # through the guard, so that a stop ends them and refuses the next.
+        self.safety = SafetyMonitor(
+            config.safety,
+            robot,
+            sensor,
+            images,
+            sensor_clock_offset=rig.sensor_clock_offset,
+            in_process=in_process,
+        )
+        self.robot: Any = GuardedRobot(robot, self.safety)
+        self.sensor = sensor
+        self.images = images
+        if hasattr(images, "buffering"):
+            images.buffering = False  # frames nobody records are not kept (see _record)
         self.plugins = (
             plugins if plugins is not None else PluginHost(enabled=config.plugins_enabled)
         )
@@ -146,6 +159,8 @@ class Session:
 
             self.live = SlicerLink(config.live_port).start()
             self._closers.append(self.live.close)
+        self.safety.start()
+        self._closers.append(self.safety.close)  # closed first (closers run in reverse)
 
     @property
     def probe(self) -> ProbeGeometry:
@@ -278,6 +293,64 @@ class Session:
         if errors:
             raise DeviceError("closing devices: " + "; ".join(errors))
 
+    # ------------------------------------------------------------------ safety
+    def emergency_stop(self, reason: str = "emergency stop", source: str = "api") -> None:
+        """Stop the robot now, from any thread (a GUI's STOP, a signal handler, a script).
+
+        Never blocks: the safety monitor commands the stop within one control period
+        (``Robot.stop``: the pose held, force mode off); the running sweep or alignment
+        then ends with :class:`~usacq.acquisition.safety.SafetyStop`, its recording
+        closed with every frame before the stop, the plugins told
+        (``on_safety_stop``).  Motions are refused until :meth:`reset_safety`.
+        ``self.safety.wait_stopped(timeout)`` waits for the stop to be commanded.
+        """
+        self.safety.trip(reason, source)
+
+    def reset_safety(self) -> None:
+        """Accept motions again after a safety stop (the operator checked the scene)."""
+        self.safety.reset()
+
+    def _check_plan(self, plan: SweepConfig) -> None:
+        """A sweep the safety limits would stop is refused before any motion."""
+        lim = self.config.safety
+        where = f"{self.config.source}: safety"
+        if plan.speed > lim.max_speed:
+            raise ConfigError(
+                f"sweep speed {plan.speed * 1e3:g} mm/s is above {where}.max_speed_mm_s "
+                f"{lim.max_speed * 1e3:g} (nothing was moved)"
+            )
+        if plan.force >= lim.max_force:
+            raise ConfigError(
+                f"force setpoint {plan.force:g} N is not below {where}.max_force_n "
+                f"{lim.max_force:g} (nothing was moved)"
+            )
+
+    def _guarded(self, ctx: SweepContext, phase: str, run: Callable[[], Any]) -> Any:
+        """Run ``run`` in a safety phase; on a stop tell the plugins; on any failure
+        after motion began leave the robot commanded to hold."""
+        self.safety.begin(phase)
+        try:
+            return run()
+        except (SafetyStop, PluginError) as exc:
+            stop = exc if isinstance(exc, SafetyStop) else exc.__cause__
+            if not isinstance(stop, SafetyStop):  # a plugin failed otherwise: hold
+                self._hold()
+                raise
+            self.plugins.call("on_safety_stop", ctx, stop)
+            raise stop from None
+        except BaseException:
+            self._hold()
+            raise
+        finally:
+            self.safety.begin("idle")
+
+    def _hold(self) -> None:
+        """Whatever failed, the robot is not left moving."""
+        try:
+            self.robot.stop()
+        except Exception:  # noqa: BLE001 - the original error is what matters
+            pass
+
     # ------------------------------------------------------------------ sweeps
     def align(
         self, force: float | None = None, on_progress: Callable[[str], None] | None = None
@@ -295,6 +368,8 @@ class Session:
         out_dir = Path(self.config.output_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.plugins.validate_settings(self.config.plugin_settings, self.config.source)
+        self.safety.check()
+        self.safety.preflight()  # every device delivering fresh data, before any motion
         ctx = SweepContext(
             robot=self.robot,
             sensor=self.sensor,
@@ -303,7 +378,7 @@ class Session:
             extras={"rig": self.rig, "force_setpoint": force, "progress": say, **self.extras},
         )
         try:
-            self.plugins.call("before_sweep", ctx)
+            self._guarded(ctx, "alignment", lambda: self.plugins.call("before_sweep", ctx))
         finally:
             self.plugins.call("after_sweep", ctx)
         return dict(ctx.results)
@@ -366,10 +441,13 @@ class Session:
             },
         )
         self.plugins.validate_settings(self.config.plugin_settings, self.config.source)
+        self._check_plan(plan)
+        self.safety.check()
+        self.safety.preflight()  # every device delivering fresh data, before any motion
         try:
             if align:
-                self.plugins.call("before_sweep", ctx)
-            return self._record(plan, path, ctx, say)
+                self._guarded(ctx, "alignment", lambda: self.plugins.call("before_sweep", ctx))
+            return self._guarded(ctx, "idle", lambda: self._record(plan, path, ctx, say))
         finally:
             self.plugins.call("after_sweep", ctx)
 
@@ -390,6 +468,9 @@ class Session:
             # the sweep runs along the aligned frame's axis, whatever normal tracking did
             displacement = robot.current_pose()[:3, :3].T @ (aligned @ displacement)
         # Discard what came before the sweep.
+        self.safety.begin("sweep")  # the image watchdog too, from here
+        if hasattr(images, "buffering"):
+            images.buffering = True
         robot.drain_poses()
         sensor.drain()
         if hasattr(images, "skip"):
@@ -423,9 +504,20 @@ class Session:
                     )
             else:
                 self._record_while_moving(recorder, displacement, plan.speed)
-        except BaseException:
-            recorder.abort()
+        except BaseException as exc:
+            failed = recorder.abort()
+            if isinstance(exc, DeviceError | OSError):
+                kept = (
+                    f"{recorder.count} frame(s) before it kept in {path}"
+                    if recorder.count
+                    else "no frame recorded"
+                )
+                exc.add_note(failed or kept)
+                exc.recorded = (path, recorder.count)  # type: ignore[union-attr]
             raise
+        finally:
+            if hasattr(images, "buffering"):
+                images.buffering = False
         duration = robot.now() - t0
         result = recorder.close()
         say(f"recorded {result[0]} frames to {path}")
@@ -525,9 +617,12 @@ class _Recorder:
     ) -> None:
         tcp2base = traj.interpolate([t])[0]
         fields: dict[str, Any] = {"ForceSetpoint": [self.plan.force]}
-        if w is not None and len(w) >= 2:
-            ts = w.times + self.rig.sensor_clock_offset
-            fields["SensorWrench"] = [float(np.interp(t, ts, w.wrench[:, k])) for k in range(6)]
+        finite = None if w is None else np.all(np.isfinite(w.wrench), axis=1)
+        if w is not None and finite is not None and int(finite.sum()) >= 2:
+            # a non-finite sample (a sensor fault) is left out, never interpolated into a frame
+            ts = w.times[finite] + self.rig.sensor_clock_offset
+            ww = w.wrench[finite]
+            fields["SensorWrench"] = [float(np.interp(t, ts, ww[:, k])) for k in range(6)]
         if frame.image2probe is not None:
             image2probe = frame.image2probe
         elif "image2reference" in frame.extras:
@@ -572,10 +667,24 @@ class _Recorder:
             self.live.send_transform("ProbeToReference", tcp2base, t)
         self.plugins.call("on_frame", self.ctx, tracked)
 
-    def abort(self) -> None:
-        """Keep what was written: close the writer so the file is complete and readable."""
-        if self.writer is not None:
+    def abort(self) -> str | None:
+        """Keep what was written: close the writer so the file is complete and readable.
+
+        Returns what became of the frames when the file could not be assembled (the
+        disk is full): they stay in the partial recording, for
+        ``usacq.io.recover_sequence``.
+        """
+        if self.writer is None:
+            return None
+        try:
             self.writer.close()
+        except OSError as exc:
+            return (
+                f"{self.path} not assembled ({exc.strerror or exc}): its {self.count} frame(s) "
+                f"stay in {partial_recording_dir(self.path)}, recover them with "
+                "usacq.io.recover_sequence"
+            )
+        return None
 
     def close(self) -> tuple[int, int, Path | None]:
         if self.writer is None:

@@ -214,6 +214,7 @@ class IGTLRobot:
         self._wrenches: list[NDArray[np.float64]] = []
         self._latest: NDArray[np.float64] | None = None
         self._latest_time = -math.inf
+        self._latest_pose_time = -math.inf
         self._acked: set[str] = set()
         self._final: dict[str, tuple[str, str]] = {}  # id -> ("DONE" | "ERROR", text)
         self._abandoned: set[str] = set()
@@ -332,6 +333,7 @@ class IGTLRobot:
                 self._pose_times.append(rec.timestamp)
                 self._poses.append(pose)
                 self._latest = pose
+                self._latest_pose_time = rec.timestamp
                 self._latest_time = max(self._latest_time, rec.timestamp)
                 self._counts["poses"] += 1
                 if self._counts["poses"] == 1:
@@ -498,6 +500,13 @@ class IGTLRobot:
         with self._lock:
             assert self._latest is not None  # start() waited for it
             return self._latest.copy()
+
+    def latest_pose(self) -> tuple[float, NDArray[np.float64]]:
+        """The latest pose received without draining it: (robot time s, ``tcp2base``)."""
+        self._check_alive()
+        with self._lock:
+            assert self._latest is not None  # start() waited for it
+            return self._latest_pose_time, self._latest.copy()
 
     def drain_poses(self) -> PoseBatch:
         """Every pose received since the previous call, oldest first, robot clock.

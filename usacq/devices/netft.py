@@ -613,6 +613,15 @@ class NetFTSensor:
             self._size = 0
         return batch
 
+    def latest_wrench(self) -> tuple[float, NDArray[np.float64]] | None:
+        """The latest record without draining it: (host monotonic receive time s, (6,)
+        wrench N and N m), or ``None`` before the first."""
+        with self._lock:
+            if self._received == 0 or self._scale is None:
+                return None
+            i = (self._head - 1) % self.buffer_size
+            return float(self._t[i]), self._c[i] * self._scale
+
     def wait(self, count: int = 1, timeout: float | None = None) -> int:
         """Block until at least ``count`` records are buffered; return how many are.
 

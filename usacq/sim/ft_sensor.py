@@ -40,7 +40,10 @@ from usacq.rig import ProbeGeometry
 from usacq.sim.effects import SimEffects
 from usacq.sim.history import StateHistory
 
-__all__ = ["GRAVITY", "FTSensorConfig", "ProbeLoad", "SimForceSensor"]
+__all__ = ["FT_FAULTS", "GRAVITY", "FTFault", "FTSensorConfig", "ProbeLoad", "SimForceSensor"]
+
+#: Sensor faults :meth:`SimForceSensor.inject` can simulate (``docs/safety.md``).
+FT_FAULTS = ("dropout", "spike", "nan", "bias")
 
 #: Standard gravity, m/s^2.
 GRAVITY = 9.81
@@ -80,6 +83,34 @@ class ProbeLoad:
     def weight_base(self) -> NDArray[np.float64]:
         """``bW = [0, 0, -m g]``, N."""
         return np.array([0.0, 0.0, -self.mass * GRAVITY])
+
+
+@dataclass(frozen=True)
+class FTFault:
+    """A sensor fault for tests, over the robot-clock window ``[start, start + duration)``.
+
+    Attributes
+    ----------
+    kind : {"dropout", "spike", "nan", "bias"}
+        ``dropout``: no samples; ``spike``: ``value`` added to the samples (a window
+        shorter than a sample period: the first sample at or after ``start`` alone);
+        ``nan``: every value NaN;
+        ``bias``: ``value`` added from ``start`` on (a jump of the offset).
+    start : float, s
+    duration : float, s
+    value : (6,) float, N and N m
+    """
+
+    kind: str
+    start: float
+    duration: float = math.inf
+    value: tuple[float, float, float, float, float, float] = (0.0, 0.0, 30.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in FT_FAULTS:
+            raise ValueError(f"FTFault.kind: expected one of {FT_FAULTS}, got {self.kind!r}")
+        if not (math.isfinite(self.start) and self.duration > 0):
+            raise ValueError(f"FTFault: expected a finite start and duration > 0, got {self}")
 
 
 @dataclass(frozen=True)
@@ -207,6 +238,8 @@ class SimForceSensor:
         self._next = 0  # next sample index
         self._last_stamp = -math.inf
         self._pending: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
+        self._latest: tuple[float, NDArray[np.float64]] | None = None
+        self._faults: list[FTFault] = []
         self._cursor = history.register(0.0)
 
     # ---- clocks
@@ -301,8 +334,35 @@ class SimForceSensor:
             stamps = stamps + jit
         noise = self._rng_noise.normal(size=(k.size, 6)) * self._noise_std
         w = self._digitise(self._reading(t_acq - e.latency, t_acq, noise)) - self._tare
-        self._pending.append((stamps, w))
+        if self._faults:
+            stamps, w = self._apply_faults(t_acq, stamps, w)
         self._hist.release(self._cursor, (k_end + 1) / self._rate_true - e.latency)
+        if not stamps.size:
+            return
+        self._pending.append((stamps, w))
+        self._latest = (float(stamps[-1]), w[-1].copy())
+
+    def inject(self, fault: FTFault) -> None:
+        """Simulate ``fault`` on the samples acquired in its window (tests, benchmarks)."""
+        if not isinstance(fault, FTFault):
+            raise ValueError(f"fault: expected an FTFault, got {fault!r}")
+        self._faults.append(fault)
+
+    def _apply_faults(
+        self, t: NDArray[np.float64], stamps: NDArray[np.float64], w: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        keep = np.ones(t.size, dtype=bool)
+        w = w.copy()
+        for f in self._faults:
+            inside = (t >= f.start) & (t < f.start + f.duration)
+            inside |= (t >= f.start) & (t - 1.0 / self._rate_true < f.start)  # the first one
+            if f.kind == "dropout":
+                keep &= ~inside
+            elif f.kind == "nan":
+                w[inside] = np.nan
+            else:  # spike, bias
+                w[inside] += np.asarray(f.value)
+        return stamps[keep], w[keep]
 
     # ---- ForceSensor protocol
     def drain(self) -> WrenchBatch:
@@ -314,6 +374,14 @@ class SimForceSensor:
         wrench = np.concatenate([p[1] for p in self._pending])
         self._pending.clear()
         return WrenchBatch(times, wrench)
+
+    def latest_wrench(self) -> tuple[float, NDArray[np.float64]] | None:
+        """The latest sample acquired by now without draining it: (sensor-clock stamp s,
+        (6,) wrench), or ``None`` before the first."""
+        self._generate_until(self._clock())
+        if self._latest is None:
+            return None
+        return self._latest[0], self._latest[1].copy()
 
     def bias(self) -> None:
         """Tare: subsequent samples read zero at the current load (like the Net F/T bias).

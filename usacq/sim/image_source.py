@@ -185,6 +185,19 @@ class SimImageSource:
         self._cursor = self._history.register(world.now())
         self._next_time = world.now()
         self._count = 0
+        self._stalls: list[tuple[float, float]] = []
+
+    def inject_stall(self, start: float, duration: float) -> None:
+        """Deliver no frame acquired in ``[start, start + duration)`` (robot clock, s): a
+        stalled image stream, for tests."""
+        if not (np.isfinite(start) and duration > 0):
+            raise ValueError(
+                f"stall: expected a finite start and duration > 0, got {start}, {duration}"
+            )
+        self._stalls.append((float(start), float(start) + float(duration)))
+
+    def _stalled(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self._stalls)
 
     def skip(self) -> None:
         """Forget the frames up to now (e.g. during the alignment, before a sweep)."""
@@ -213,6 +226,21 @@ class SimImageSource:
         """Acquisition time of the next frame, s (robot clock)."""
         return self._next_time
 
+    def latest_frame_time(self) -> float | None:
+        """Stamp of the latest frame acquired by now (rendered or not), s (robot clock
+        plus the latency); ``None`` before the first."""
+        now = self.world.now()
+        period = 1.0 / self.frame_rate
+        if now >= self._next_time:
+            t = self._next_time + period * np.floor((now - self._next_time) / period)
+        elif self._count:
+            t = self._next_time - period
+        else:
+            return None
+        while self._stalls and self._stalled(float(t)) and t >= self._next_time - period:
+            t -= period  # the last frame before the stall
+        return float(t) + self.latency
+
     def due(self) -> list[FrameRequest]:
         """The frames due since the last call, oldest first, without rendering them.
 
@@ -229,6 +257,8 @@ class SimImageSource:
         rot = Rotation.from_matrix(rot).as_matrix()  # re-orthonormalise the blend
         requests = []
         for k, t in enumerate(times):
+            if self._stalls and self._stalled(float(t)):
+                continue
             pose = np.eye(4)
             pose[:3, :3] = rot[k]
             pose[:3, 3] = pos[k]

@@ -45,6 +45,7 @@ in a :class:`~usacq.sim.history.StateHistory`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -382,6 +383,9 @@ class SimRobot:
         self._next_report = 0  # next servo step to report
         self._pending: list[PoseBatch] = []
         self._last_report = start.copy()
+        self._last_report_time = 0.0
+        self._clock_jumps: list[tuple[float, float]] = []
+        self._step_listeners: list[Callable[[float], None]] = []
         self._generate_reports()
 
     # ------------------------------------------------------------------ queries
@@ -454,14 +458,46 @@ class SimRobot:
             pos = pos + noise[:, :3] * e.pose_noise_position
         poses[:, :3, :3] = rot
         poses[:, :3, 3] = pos
-        self._pending.append(PoseBatch(rows[:, StateHistory.TIME].copy(), poses))
+        times = rows[:, StateHistory.TIME].copy()
+        for at, jump in self._clock_jumps:
+            times[times >= at] += jump
+        self._pending.append(PoseBatch(times, poses))
         self._last_report = poses[-1].copy()
+        self._last_report_time = float(times[-1])
         self._hist.release(self._cursor, self._next_report * self._dt)
 
     def current_pose(self) -> NDArray[np.float64]:
         """Latest measured ``tcp2base`` (noisy, 100 Hz), (4, 4)."""
         self._generate_reports()
         return self._last_report.copy()
+
+    def latest_pose(self) -> tuple[float, NDArray[np.float64]]:
+        """The latest pose report without draining it: (robot time s, ``tcp2base`` (4, 4))."""
+        self._generate_reports()
+        return self._last_report_time, self._last_report.copy()
+
+    def inject_clock_jump(self, at: float, jump: float) -> None:
+        """Stamp the pose reports from robot time ``at`` on ``jump`` s later (a clock jump
+        of the controller's time stamps, for tests); the servo loop is unaffected."""
+        if not (math.isfinite(at) and math.isfinite(jump)):
+            raise ValueError(f"clock jump: expected finite values, got {at}, {jump}")
+        self._clock_jumps.append((float(at), float(jump)))
+
+    def add_step_listener(self, listener: Callable[[float], None]) -> None:
+        """Call ``listener(t)`` after every servo step (``t``: the robot time reached).
+
+        The listener runs between two steps, in the thread that moves the robot; an
+        exception it raises ends the running motion and propagates out of the motion
+        command (a host-side safety monitor stops the robot this way).
+        """
+        if not callable(listener):
+            raise ValueError(f"listener: expected a callable listener(t), got {listener!r}")
+        self._step_listeners.append(listener)
+
+    def remove_step_listener(self, listener: Callable[[float], None]) -> None:
+        """Undo :meth:`add_step_listener` (no error when it is not there)."""
+        if listener in self._step_listeners:
+            self._step_listeners.remove(listener)
 
     def drain_poses(self) -> PoseBatch:
         """All pose reports since the previous call, oldest first (robot clock)."""
@@ -580,6 +616,8 @@ class SimRobot:
                 )
             if self._normal_tracking and mo is not None:
                 self._track_normal(mo, t, contact.wrench, fc, dt)
+        for listener in self._step_listeners:
+            listener(t)
 
     def _track_normal(
         self, mo: _Motion, t: float, wrench: NDArray[np.float64], fc: float, dt: float
