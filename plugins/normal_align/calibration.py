@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from normal_align.threads import single_blas_thread
 from usacq.geometry import PoseTrajectory, as_transform, as_transforms, as_vector3
 from usacq.io.alignment_log import RotationRecord
 
@@ -369,6 +370,7 @@ def identify_load_lstsq(
     )
 
 
+@single_blas_thread
 def identify_load_pso(
     tcp2base: ArrayLike,
     forces_sensor: ArrayLike,

@@ -41,10 +41,12 @@ from normal_align.improved import (
 )
 from normal_align.paper import PaperConfig, estimate_rotation_paper
 from normal_align.result import NormalEstimate, RotationEstimate
+from normal_align.threads import single_blas_thread
 from usacq.geometry import angle_between, as_transform, as_unit_vector, make_transform
 from usacq.io.alignment_log import AlignmentLog, RotationRecord
 
 __all__ = [
+    "LOAD_IDENTIFICATIONS",
     "METHODS",
     "Calibration",
     "aligned_pose",
@@ -54,10 +56,15 @@ __all__ = [
     "estimate_normal",
     "estimate_rotation",
     "partial_normal_error",
+    "refresh_offset",
     "true_zero_crossing_angle",
 ]
 
 METHODS = ("paper", "paper-phase", "improved", "reaction-force", "min-force")
+#: Load identifications (eq. 16/17) of the methods other than ``"improved"``.
+LOAD_IDENTIFICATIONS = ("lstsq", "pso")
+#: Largest sensor-offset change a static free-air reading may explain, N; more is contact.
+MAX_OFFSET_REFRESH = 0.5
 
 
 @dataclass(frozen=True)
@@ -85,11 +92,20 @@ class Calibration:
     sensor2tcp: NDArray[np.float64] | None = None
 
 
-def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Calibration:
+@single_blas_thread
+def calibrate(
+    log: AlignmentLog,
+    method: str = "improved",
+    seed: int = 0,
+    load_identification: str | None = None,
+) -> Calibration:
     """Identify the load (and latency) from the log's free-air rotations.
 
-    The paper's method uses PSO (as published); every other method uses the
-    closed-form least squares, ``"improved"`` with the latency search.
+    ``"improved"`` uses the closed-form least squares with the latency search.  The
+    other methods use ``load_identification``: ``"lstsq"`` or ``"pso"``; ``None``
+    takes the one the log was recorded with (its ``calibration_method`` attribute,
+    so that an offline estimate reproduces the online one), else the method's own
+    (PSO for the paper's, as published; least squares for the baselines).
     """
     records = [r for r in log.rotations if r.command.kind == "free_air"]
     if not records:
@@ -100,12 +116,55 @@ def calibrate(log: AlignmentLog, method: str = "improved", seed: int = 0) -> Cal
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
         return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness, cal.sensor2tcp)
+    if load_identification is None:
+        recorded = log.attributes.get("calibration_method")
+        if recorded in LOAD_IDENTIFICATIONS:
+            load_identification = recorded
+        else:
+            load_identification = "pso" if method in ("paper", "paper-phase") else "lstsq"
+    if load_identification not in LOAD_IDENTIFICATIONS:
+        raise ValueError(
+            f"load_identification: expected one of {LOAD_IDENTIFICATIONS}, "
+            f"got {load_identification!r}"
+        )
     data = calibration_data(records, log.sensor_clock_offset)
-    if method in ("paper", "paper-phase"):
+    if load_identification == "pso":
         res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)
         return Calibration(res.load, 0.0, "pso", res.fitness)
     res_l = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
     return Calibration(res_l.load, 0.0, "lstsq", res_l.fitness)
+
+
+def refresh_offset(
+    calibration: Calibration, record: RotationRecord, sensor2tcp: NDArray[np.float64]
+) -> tuple[Calibration, str]:
+    """The calibration with its sensor offset re-estimated from a static free-air reading.
+
+    F/T sensors drift; the paper re-biases with the probe pointing down.  With the
+    weight known from the calibration, ``F_off = mean(F_m - s_bR bW)`` (eq. 16 with
+    ``F_r = 0``) at whatever orientation the probe has (the middle pose of the
+    reading).  The calibration is returned unchanged when more than
+    :data:`MAX_OFFSET_REFRESH` is unexplained (contact).  Used online by the
+    procedure and replayed offline by :func:`estimate_normal` on the log's
+    ``static_free_air`` records.
+
+    Returns
+    -------
+    Calibration, str
+        The calibration and a line saying what was done.
+    """
+    pose = record.tcp2base[record.tcp2base.shape[0] // 2]
+    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
+    pred = calibration.load.predict_sensor(pose[None], s2t)[0]
+    resid = np.mean(record.wrench[:, :3], axis=0) - pred
+    if float(np.linalg.norm(resid)) > MAX_OFFSET_REFRESH:
+        return calibration, (
+            f"offset refresh skipped: {np.linalg.norm(resid):.2f} N unexplained (contact?)"
+        )
+    load = LoadModel(calibration.load.weight_base, calibration.load.offset_sensor + resid)
+    return replace(calibration, load=load), (
+        f"sensor offset refreshed by {np.linalg.norm(resid) * 1e3:.0f} mN"
+    )
 
 
 def check_axial_reaction(
@@ -135,6 +194,7 @@ def check_axial_reaction(
         )
 
 
+@single_blas_thread
 def estimate_rotation(
     record: RotationRecord,
     calibration: Calibration,
@@ -270,6 +330,7 @@ def true_zero_crossing_angle(
     raise ValueError(f"axis: expected 'x' or 'y', got {axis!r}")
 
 
+@single_blas_thread
 def estimate_normal(
     log: AlignmentLog,
     method: str = "improved",
@@ -301,20 +362,32 @@ def estimate_normal(
     if cal is None:
         say("calibrating load from free-air rotations")
         cal = calibrate(log, method, seed)
+    # Replay the log in order: each static free-air reading refreshes the sensor
+    # offset as it did online (procedure.align), and the last rotation of each kind
+    # (the final pass; a repeat replaces its attempt) is estimated with the
+    # calibration in force when it was recorded.
+    current = cal
+    last: dict[str, tuple[RotationRecord, Calibration]] = {}
+    for rec in log.rotations:
+        if rec.command.kind == "static_free_air":
+            current, message = refresh_offset(current, rec, log.sensor2tcp)
+            say(message)
+        elif rec.command.kind in ("out_of_plane", "in_plane"):
+            last[rec.command.kind] = (rec, current)
     estimates: dict[str, RotationEstimate] = {}
     for kind in ("out_of_plane", "in_plane"):
-        if log.has(kind):
+        if kind in last:
             say(f"estimating {kind} rotation")
-            rec = log.rotation(kind)
-            check_axial_reaction(rec, cal, log.sensor2tcp, log.sensor_clock_offset)
+            rec, rec_cal = last[kind]
+            check_axial_reaction(rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset)
             estimates[kind] = estimate_rotation(
-                rec, cal, log.sensor2tcp, log.sensor_clock_offset, method
+                rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset, method
             )
     if not estimates:
         raise ValueError("log has no out_of_plane or in_plane rotation to estimate from")
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), method)
-    last = estimates.get("in_plane") or estimates["out_of_plane"]
-    target = aligned_pose(last.tcp2base, normal, tilt, tilt_axis)
+    final = estimates.get("in_plane") or estimates["out_of_plane"]
+    target = aligned_pose(final.tcp2base, normal, tilt, tilt_axis)
     err = None
     if log.true_normal_base is not None:
         err = float(angle_between(normal, log.true_normal_base))

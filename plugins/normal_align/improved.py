@@ -54,7 +54,7 @@ from normal_align.calibration import (
     load_fitness,
 )
 from normal_align.result import FitQuality, RotationEstimate
-from usacq.geometry import PoseTrajectory, make_transform
+from usacq.geometry import make_transform
 from usacq.io.alignment_log import RotationRecord
 
 __all__ = [
@@ -285,6 +285,34 @@ class RotationSamples:
     first_pose: NDArray[np.float64]
 
 
+def _log_so3(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation vectors of rotation matrices, (n, 3, 3) -> (n, 3), for angles < pi.
+
+    ``w = vee(R - R^T) / 2 = sin(theta) k`` and ``cos(theta) = (tr R - 1) / 2``.
+    """
+    w = 0.5 * np.stack(
+        [r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1
+    )
+    sin = np.linalg.norm(w, axis=1)
+    cos = 0.5 * (r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2] - 1.0)
+    theta = np.arctan2(sin, cos)
+    scale = np.where(sin > 1e-12, theta / np.where(sin > 1e-12, sin, 1.0), 1.0)
+    return w * scale[:, None]
+
+
+def _exp_so3(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices of rotation vectors (Rodrigues), (n, 3) -> (n, 3, 3)."""
+    theta = np.linalg.norm(v, axis=1)
+    small = theta < 1e-12
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(theta) / safe)
+    b = np.where(small, 0.5, (1.0 - np.cos(theta)) / safe**2)
+    k = np.zeros((v.shape[0], 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)
+
+
 def rotation_samples(
     record: RotationRecord,
     load: LoadModel,
@@ -297,7 +325,6 @@ def rotation_samples(
     Samples outside the pose time span are dropped.
     """
     axis = record.command.axis
-    traj = PoseTrajectory(record.pose_time, record.tcp2base, name=f"{record.command.kind} poses")
     t = record.wrench_time + sensor_clock_offset - latency
     keep = (t >= record.pose_time[0]) & (t <= record.pose_time[-1])
     t = t[keep]
@@ -306,21 +333,33 @@ def rotation_samples(
             f"{record.command.kind}: only {t.shape[0]} force samples overlap the pose stream "
             "(check sensor_clock_offset)"
         )
-    poses = traj.interpolate(t)
-    reaction = load.compensate(record.wrench[keep, :3], poses, sensor2tcp)
+    # Slerp (geodesic interpolation, R_i exp(u log(R_i^T R_i+1))) in plain numpy: the
+    # record's poses are validated already, and scipy's Rotation objects cost more in
+    # overhead than the arithmetic of ~1,500 samples.
+    r_all = record.tcp2base[:, :3, :3]
+    step = _log_so3(np.einsum("nji,njk->nik", r_all[:-1], r_all[1:]))
+    i = np.clip(np.searchsorted(record.pose_time, t, side="right") - 1, 0, r_all.shape[0] - 2)
+    u = (t - record.pose_time[i]) / (record.pose_time[i + 1] - record.pose_time[i])
+    r_mat = np.einsum("nij,njk->nik", r_all[i], _exp_so3(u[:, None] * step[i]))
+    poses = np.zeros((t.shape[0], 4, 4))
+    poses[:, :3, :3] = r_mat
+    poses[:, 3, 3] = 1.0
+    for k in range(3):
+        poses[:, k, 3] = np.interp(t, record.pose_time, record.tcp2base[:, k, 3])
+    # Eq. (19): tcp_sR (sF_m - s_bR bW - sF_off) = tcp_sR (sF_m - sF_off) - R^T bW.
+    r_s2t = np.asarray(sensor2tcp, dtype=np.float64)[:3, :3]
+    reaction = (record.wrench[keep, :3] - load.offset_sensor) @ r_s2t.T - load.weight_base @ r_mat
     first = record.tcp2base[0]
-    rel = np.einsum("ji,njk->nik", first[:3, :3], poses[:, :3, :3])
-    angle = Rotation.from_matrix(rel).as_rotvec()[:, _AXIS_INDEX[axis]]
+    col = _AXIS_INDEX[axis]
+    angle = _log_so3(np.einsum("ji,njk->nik", first[:3, :3], r_mat))[:, col]
     # Pose-stream speed (smooth, 100 Hz) evaluated at the sample times.
-    pose_rel = np.einsum("ji,njk->nik", first[:3, :3], record.tcp2base[:, :3, :3])
-    pose_angle = Rotation.from_matrix(pose_rel).as_rotvec()[:, _AXIS_INDEX[axis]]
+    pose_angle = _log_so3(np.einsum("ji,njk->nik", first[:3, :3], r_all))[:, col]
     # Smoothed over ~0.25 s: pose noise (0.01 deg at 100 Hz) would otherwise make a
     # standing probe look as if it moved both ways.
-    window = int(max(5, (0.25 / np.median(np.diff(record.pose_time))) // 2 * 2 + 1))
+    dt = float(np.median(np.diff(record.pose_time)))
+    window = int(max(5, (0.25 / dt) // 2 * 2 + 1))
     if pose_angle.shape[0] > window:
-        pose_speed = savgol_filter(pose_angle, window, 2, deriv=1) / np.median(
-            np.diff(record.pose_time)
-        )
+        pose_speed = savgol_filter(pose_angle, window, 2, deriv=1) / dt
     else:
         pose_speed = np.gradient(pose_angle, record.pose_time)
     speed = np.interp(t, record.pose_time, pose_speed)
@@ -409,7 +448,14 @@ def estimate_rotation_improved(
         full[mask] = p
         return _model(full, angle, direction) - ratio
 
-    sol = least_squares(resid, x0[mask], loss="soft_l1", f_scale=cfg.f_scale, method="trf")
+    def jac(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        full = x0.copy()
+        full[mask] = p
+        tn = np.tan(angle - full[1])
+        cols = np.column_stack([tn, -full[0] * (1.0 + tn**2), direction])
+        return cols[:, mask]
+
+    sol = least_squares(resid, x0[mask], jac=jac, loss="soft_l1", f_scale=cfg.f_scale, method="trf")
     params = x0.copy()
     params[mask] = sol.x
     a, phi_f, b = (float(v) for v in params)

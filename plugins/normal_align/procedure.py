@@ -22,20 +22,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from normal_align.calibration import LoadModel
 from normal_align.estimate import (
+    LOAD_IDENTIFICATIONS,
     Calibration,
     aligned_pose,
     calibrate,
     compose_normal,
     estimate_rotation,
+    refresh_offset,
 )
 from normal_align.result import NormalEstimate, RotationEstimate
 from usacq.devices.base import ForceSensor, PoseBatch, Robot, WrenchBatch
@@ -100,6 +101,11 @@ class AlignmentProtocol:
     rotations : tuple of {"out_of_plane", "in_plane"}
         Which rotations to perform (both by default; one alone for experiments that
         study a single rotation, like the paper's Table I).
+    load_identification : {"lstsq", "pso"}
+        How the free-air calibration identifies the load (eq. 16/17) for the paper's
+        and the baseline methods: closed-form least squares (the optimum of the same
+        data, 500x faster) or the paper's PSO.  The improved method always uses least
+        squares with the latency search.
     """
 
     method: str = "improved"
@@ -121,8 +127,14 @@ class AlignmentProtocol:
     refine_velocity: float = 0.1
     lift: float = 0.003
     rotations: tuple[str, ...] = ("out_of_plane", "in_plane")
+    load_identification: str = "lstsq"
 
     def __post_init__(self) -> None:
+        if self.load_identification not in LOAD_IDENTIFICATIONS:
+            raise ValueError(
+                f"load_identification: expected one of {LOAD_IDENTIFICATIONS}, "
+                f"got {self.load_identification!r}"
+            )
         bad = [r for r in self.rotations if r not in ("out_of_plane", "in_plane")]
         if not self.rotations or bad:
             raise ValueError(
@@ -280,6 +292,7 @@ def calibrate_in_free_air(
     method: str = "improved",
     angle: float = 20 * DEG,
     angular_velocity: float = 0.2,
+    load_identification: str | None = "lstsq",
 ) -> tuple[Calibration, tuple[RotationRecord, ...]]:
     """Rotate the probe in free air about x and y and identify the load (eq. 16/17).
 
@@ -287,6 +300,8 @@ def calibrate_in_free_air(
     ``x_tcp`` and ``y_tcp``, and turned back.  It must not touch anything.  Returns
     the calibration and the records
     (kept in every alignment log so that it can be re-estimated offline).
+    ``load_identification``: ``"lstsq"`` (default) or ``"pso"`` for the methods
+    other than ``"improved"`` (``None``: the method's own, PSO for the paper's).
     """
     start = robot.current_pose()
     # Point the probe straight down first: the best-conditioned start (gravity along
@@ -301,7 +316,7 @@ def calibrate_in_free_air(
         robot.rotate(axis, -angle, angular_velocity)  # back to where it started
     _rotate_to(robot, start[:3, :3], angular_velocity)
     log = AlignmentLog(probe, sensor2tcp, tcp2flange, tuple(records), sensor_clock_offset)
-    return calibrate(log, method), tuple(records)
+    return calibrate(log, method, load_identification=load_identification), tuple(records)
 
 
 def _refresh_offset_in_air(
@@ -309,16 +324,15 @@ def _refresh_offset_in_air(
     sensor: ForceSensor,
     calibration: Calibration,
     sensor2tcp: NDArray[np.float64],
-    sensor_clock_offset: float,
+    records: list[RotationRecord],
     say: Callable[[str], None],
     duration: float = 0.3,
 ) -> Calibration:
     """Re-estimate the sensor offset from a short static reading in free air.
 
-    F/T sensors drift; the paper re-biases with the probe pointing down.  Here,
-    with the weight known from the calibration, ``F_off = mean(F_m - s_bR W)``
-    (eq. 16 with ``F_r = 0``) at whatever orientation the probe has.  Skipped
-    (calibration returned unchanged) when the reading shows contact.
+    The reading is kept in the log (a ``static_free_air`` record) and the offset
+    computed from it by :func:`normal_align.estimate.refresh_offset`, which the
+    offline estimate replays, so that both see the same calibration.
     """
     robot.drain_poses()
     sensor.drain()
@@ -327,16 +341,12 @@ def _refresh_offset_in_air(
     w = sensor.drain()
     if len(w) < 5 or len(poses) < 2:
         return calibration
-    pose = poses.tcp2base[len(poses) // 2]
-    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
-    pred = calibration.load.predict_sensor(pose[None], s2t)[0]
-    resid = np.mean(w.wrench[:, :3], axis=0) - pred
-    if float(np.linalg.norm(resid)) > 0.5:
-        say(f"  offset refresh skipped: {np.linalg.norm(resid):.2f} N unexplained (contact?)")
-        return calibration
-    load = LoadModel(calibration.load.weight_base, calibration.load.offset_sensor + resid)
-    say(f"  sensor offset refreshed by {np.linalg.norm(resid) * 1e3:.0f} mN")
-    return replace(calibration, load=load)
+    cmd = RotationCommand("static_free_air", "z", 0.0, 0.0, 0.0, 0.0)
+    rec = RotationRecord(cmd, poses.times, poses.tcp2base, w.times, w.wrench, "static_free_air")
+    records.append(rec)
+    refreshed, message = refresh_offset(calibration, rec, sensor2tcp)
+    say(f"  {message}")
+    return refreshed
 
 
 def _rotation_pass(
@@ -449,13 +459,13 @@ def align(
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
     cal = calibration
+    records: list[RotationRecord] = []
     if proto.refresh_offset:
-        cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, sensor_clock_offset, say)
+        cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, records, say)
     robot.enter_force_mode(proto.force)
     # The alignment time runs from the settled first contact (placing the probe on
     # the tissue is not part of it) to the final pose.
     t_start = robot.now()
-    records: list[RotationRecord] = []
     estimates, repeats = _rotation_pass(
         robot,
         sensor,
@@ -481,7 +491,7 @@ def align(
             robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity
         )
         if proto.refresh_offset:
-            cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, sensor_clock_offset, say)
+            cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, records, say)
         robot.enter_force_mode(proto.force)
         r = proto.refine_range
         fine, more = _rotation_pass(
@@ -520,6 +530,8 @@ def align(
             "method": proto.method,
             "protocol": repr(proto),
             "calibration_latency_s": f"{cal.latency:.6f}",
+            # What the offline estimate needs to reproduce this one (estimate_normal).
+            "calibration_method": calibration.method,
         },
     )
     final = robot.current_pose()

@@ -40,10 +40,14 @@ def _flipped(log: AlignmentLog, rotations=None) -> AlignmentLog:
 
 
 def _one_line_exit_2(argv, capsys) -> str:
+    """Exit 2 with the error as one line (the last on stderr, after any progress
+    lines), never a traceback."""
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and err.startswith("usacq align-offline: ")
-    return err
+    assert "Traceback" not in err
+    line = err.splitlines()[-1]
+    assert line.startswith("usacq align-offline: ")
+    return line
 
 
 @pytest.mark.parametrize("method", ["improved", "paper", "min-force"])

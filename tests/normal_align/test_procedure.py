@@ -160,7 +160,9 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
     assert res["outcome"].estimate.error < 2 * DEG
     assert (tmp_path / "alignment_001.h5").is_file()
     # the sweep's setpoint is the alignment's: one source
-    contact = [r for r in res["outcome"].log.rotations if r.command.kind != "free_air"]
+    contact = [
+        r for r in res["outcome"].log.rotations if r.command.kind in ("out_of_plane", "in_plane")
+    ]
     assert contact and all(r.command.force_setpoint == 4.0 for r in contact)
     with pytest.raises(ValueError, match=r"force: the contact force has one source.*force_n"):
         NormalAlignPlugin.protocol_from_settings({"force": 5.0})

@@ -275,3 +275,40 @@ def test_no_contact_in_the_air():
     cm = ContactModel(sample_probe_face(ProbeGeometry.linear_l14_5()), grid, ContactParams())
     r = cm.evaluate(_pose(DOWN, [0, 0, 0.01]))
     assert r.elements == 0 and np.all(r.wrench == 0)
+
+
+@pytest.mark.parametrize("deg", [-3.0, 2.0, 5.0])
+def test_tilted_flat_face_moment_matches_the_foundation_integral(deg):
+    """Hand-computed: a flat L x W face (no rounded edges) turned by theta about x_tcp on
+    the plane z = 0, pushed delta in: the penetration along N is d(y) = delta + y sin(theta),
+    the tissue area of a face strip L cos(theta) dy, the force p(d) L cos(theta) dy along
+    n_tcp = (0, -sin, -cos); about the TCP the moment is sum y e_y x f, i.e.
+    M_x = -cos(theta) L cos(theta) int p(d(y)) y dy, M_y = M_z = 0."""
+    probe = ProbeGeometry("flat", "linear", 0.040, 0.012, math.inf, 0.0, 0.2)
+    tissue = TissueProperties((TissueLayer("gel", math.inf, 150e3),), stiffening=1.0)
+    grid = SurfaceGrid.from_surface(
+        PlaneSurface(0.0, 0.0, (0.3, 0.3, 0.05)), tissue, (-0.06, 0.06), (-0.06, 0.06), 1e-3
+    )
+    face = sample_probe_face(probe, spacing=1e-4)
+    cm = ContactModel(face, grid, ContactParams(stiffening=1.0))
+    th, delta = math.radians(deg), 0.0015
+    rot = DOWN @ _rot("x", th)
+    r = cm.evaluate(_pose(rot, [0.0, 0.0, -delta]))
+    depth = float(grid.interpolate(*grid.locate_xy(np.zeros((2, 1))))[0, 4])
+    k0 = float(grid.interpolate(*grid.locate_xy(np.zeros((2, 1))))[0, 5])
+
+    def p(y: float) -> float:
+        d = max(delta + y * math.sin(th), 0.0)
+        return float(pressure_law(np.array([d]), np.array([depth]), np.array([k0]), 1.0)[0][0])
+
+    w, ln, c, s = probe.face_width / 2, probe.face_length, math.cos(th), math.sin(th)
+    fn = ln * c * quad(p, -w, w)[0]
+    m_x = -c * ln * c * quad(lambda y: p(y) * y, -w, w)[0]
+    assert r.force == pytest.approx([0.0, -s * fn, -c * fn], rel=1e-3, abs=1e-9)
+    assert r.torque[0] == pytest.approx(m_x, rel=2e-3)
+    assert abs(r.torque[1]) < 1e-9 and abs(r.torque[2]) < 1e-9
+    # Centre of pressure: where the axial force's line of action meets the face,
+    # y_c = -M_x / F_z (for a force along n through (0, y_c, 0): M_x = y_c n_z |F|).
+    y_c = quad(lambda y: p(y) * y, -w, w)[0] / quad(p, -w, w)[0]
+    assert r.torque[0] / r.force[2] == pytest.approx(y_c, rel=2e-3)
+    assert y_c * deg > 0  # the pressure moves to the side that dips in

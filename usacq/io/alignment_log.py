@@ -45,10 +45,12 @@ __all__ = [
 ]
 
 FORMAT_NAME = "usacq-alignment-log"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
-RotationKind = Literal["free_air", "out_of_plane", "in_plane"]
-_KINDS = ("free_air", "out_of_plane", "in_plane")
+RotationKind = Literal["free_air", "static_free_air", "out_of_plane", "in_plane"]
+#: ``static_free_air`` (version 2): a reading held still in free air, from which the
+#: sensor offset is refreshed before a contact.
+_KINDS = ("free_air", "static_free_air", "out_of_plane", "in_plane")
 _AXES = ("x", "y", "z")
 #: Fastest plausible fan rotation, rad/s (a protocol allows 0.5): a larger command is
 #: almost always deg/s written as rad/s.
@@ -71,7 +73,8 @@ class RotationCommand:
 
     Attributes
     ----------
-    kind : {"free_air", "out_of_plane", "in_plane"}
+    kind : {"free_air", "static_free_air", "out_of_plane", "in_plane"}
+        ``static_free_air``: held still in free air (angles and speed 0).
     axis : {"x", "y", "z"}
         TCP axis of the rotation (``x`` for out-of-plane, ``y`` for in-plane).
     start_angle, end_angle : float, rad
@@ -102,7 +105,8 @@ class RotationCommand:
             if not math.isfinite(v):
                 raise _fail(f"command.{key}", f"not finite: {v}")
             object.__setattr__(self, key, v)
-        if self.angular_velocity <= 0:
+        static = self.kind == "static_free_air"
+        if self.angular_velocity < 0 or (self.angular_velocity == 0 and not static):
             raise _fail(
                 "command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}"
             )
@@ -155,7 +159,7 @@ def _check_speed(
     record that hardly rotates (< 0.5 deg) is not checked.
     """
     phi = rotation_angle(poses, cmd.axis)
-    if float(np.ptp(phi)) < math.radians(0.5) or t[-1] - t[0] < 0.2:
+    if cmd.angular_velocity == 0 or float(np.ptp(phi)) < math.radians(0.5) or t[-1] - t[0] < 0.2:
         return
     grid = np.arange(t[0], t[-1], 0.1)
     v = np.abs(np.diff(np.interp(grid, t, phi))) / 0.1

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -25,8 +25,7 @@ import numpy as np
 from normal_align.estimate import (
     Calibration,
     calibrate,
-    compose_normal,
-    estimate_rotation,
+    estimate_normal,
     partial_normal_error,
 )
 from normal_align.procedure import AlignmentOutcome, AlignmentProtocol, align, calibrate_in_free_air
@@ -112,9 +111,11 @@ def reestimate(
 ) -> dict[str, dict[str, float | None]]:
     """Estimate the last out-of-plane and in-plane rotation of ``log`` with each method.
 
-    Each method gets the calibration it would use (PSO for the paper's, least
-    squares with latency for ours, least squares for the baselines), computed from
-    the log's free-air rotations.
+    Each method gets the calibration it would use (least squares with latency for
+    ours; for the paper's and the baselines the load identification the log was
+    recorded with, else PSO for the paper's and least squares for the baselines),
+    computed from the log's free-air rotations; the log's static free-air readings
+    refresh the offset as they did online (``estimate_normal``).
     """
     cals: dict[str, Calibration] = {}
     out: dict[str, dict[str, float | None]] = {}
@@ -122,19 +123,13 @@ def reestimate(
         key = "improved" if m == "improved" else ("paper" if m.startswith("paper") else "lstsq")
         if key not in cals:
             cals[key] = calibrate(log, key, seed=seed)
-        ests = {
-            kind: estimate_rotation(
-                log.rotation(kind), cals[key], log.sensor2tcp, log.sensor_clock_offset, m
-            )
-            for kind in ("out_of_plane", "in_plane")
-            if log.has(kind)
-        }
-        o, i = ests.get("out_of_plane"), ests.get("in_plane")
-        normal = compose_normal(o, i, m)
+        est = estimate_normal(log, m, calibration=cals[key], seed=seed)
+        rot = {r.kind: r for r in est.rotations}
+        o, i = rot.get("out_of_plane"), rot.get("in_plane")
         out[m] = {
             "e_out": _deg(partial_normal_error(o, true_normal)) if o else None,
             "e_in": _deg(partial_normal_error(i, true_normal)) if i else None,
-            "e_normal": _deg(float(angle_between(normal, true_normal))),
+            "e_normal": _deg(float(angle_between(est.normal_base, true_normal))),
         }
     return out
 
@@ -156,11 +151,6 @@ def run_trial(
         clearance=spec.clearance,
     )
     proto = spec.protocol
-    cal_method = (
-        "improved"
-        if proto.method == "improved"
-        else ("paper" if proto.method.startswith("paper") else "lstsq")
-    )
     cal, free = calibrate_in_free_air(
         world.robot,
         world.sensor,
@@ -168,9 +158,10 @@ def run_trial(
         world.sensor2tcp,
         world.tcp2flange,
         0.0,
-        method=cal_method,
+        method=proto.method,
+        load_identification=proto.load_identification,
     )
-    truth = world.scene.true_normal(world.contact_point_base)
+    truth_start = world.scene.true_normal(world.contact_point_base)
     outcome = align(
         world.robot,
         world.sensor,
@@ -181,14 +172,24 @@ def run_trial(
         proto,
         0.0,
         free,
-        true_normal_base=truth,
+        true_normal_base=truth_start,
         source=f"sim:{spec.scene} probe={spec.probe} seed={spec.seed}",
         on_progress=on_progress,
     )
     sim_time = world.now()
     wall_sim = time.perf_counter() - t0
-    # Truth at the final contact (curved scenes: the contact may have crept).
+    # Truth at the final contact (curved scenes: the contact may have crept); the log
+    # carries it too, so that an offline estimate reports the same error.
     truth = world.true_normal_base()
+    log = replace(
+        outcome.log,
+        true_normal_base=truth,
+        attributes={
+            **outcome.log.attributes,
+            "true_normal_at_first_contact": " ".join(f"{v:.9f}" for v in truth_start),
+        },
+    )
+    outcome = replace(outcome, log=log)
     rot = {r.kind: r for r in outcome.estimate.rotations}
     online = {
         "method": proto.method,
