@@ -418,6 +418,10 @@ class _BoundedQueue(Generic[T]):
             return self._closed
 
 
+#: recv flag for a read that does not block (0 where the platform has none).
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+
+
 def _wait_readable(sock: socket.socket, timeout: float | None) -> bool:
     """True when ``sock`` has data (or EOF) within ``timeout`` s (None: no limit)."""
     if hasattr(select, "poll"):
@@ -429,9 +433,14 @@ def _wait_readable(sock: socket.socket, timeout: float | None) -> bool:
 
 
 def _configure(sock: socket.socket, write_timeout: float | None) -> None:
-    # The timeout bounds each sendall as a whole (Python >= 3.5); reads always wait
-    # in poll first, so it never fires on a read.
-    sock.settimeout(write_timeout)
+    # A blocking socket (a Python-level timeout would poll before every recv and send);
+    # the kernel's SO_SNDTIMEO bounds each send instead: a peer that reads nothing for
+    # that long makes send fail with EAGAIN (reads always wait in poll first).
+    sock.settimeout(None)
+    if write_timeout is not None and hasattr(socket, "SO_SNDTIMEO"):
+        sec = int(write_timeout)
+        usec = int(round((write_timeout - sec) * 1e6))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("ll", sec, usec))
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
     for name, value in (("TCP_KEEPIDLE", 5), ("TCP_KEEPINTVL", 2), ("TCP_KEEPCNT", 3)):
@@ -625,7 +634,7 @@ class _Connection:
                 size = len(frame)
                 try:
                     self.sock.sendall(frame)
-                except TimeoutError:
+                except (TimeoutError, BlockingIOError):  # SO_SNDTIMEO expired
                     self.counters.add("tx_dropped")
                     self._finish(
                         None
@@ -663,7 +672,13 @@ class _Connection:
                 self._held_cond.wait(0.5)
 
     def _recv_some(self, view: memoryview, deadline: float | None, what: str, idle: bool) -> int:
-        """Wait until readable (or ``deadline``, ``time.monotonic()``), then read."""
+        """Read what is there; else wait until readable (or ``deadline``,
+        ``time.monotonic()``) and read."""
+        if _DONTWAIT and not self._finishing:
+            try:
+                return self.sock.recv_into(view, 0, _DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                pass  # nothing yet: wait below
         wait = None if deadline is None else deadline - time.monotonic()
         if wait is not None and wait <= 0 or not _wait_readable(self.sock, wait):
             if idle:
@@ -706,19 +721,30 @@ class _Connection:
         header = unpack_header(head, opts.max_body_size)
         size = header.body_size
         what = f"the {header.type} body from device {header.device_name!r}"
-        # Grown as the bytes arrive, never allocated on the header's word.
-        body = bytearray(min(size, FIRST_BODY_CHUNK))
+        # Allocated as the bytes arrive, never on the header's word: chunks that double
+        # the bytes held (64 KiB, 64 KiB, 128 KiB, ...), each filled in place, joined
+        # once at the end (one copy) when there is more than one.
+        chunks: list[bytearray] = []
         got = 0
         while got < size:
-            if got == len(body):
-                body.extend(bytes(min(size, 2 * len(body)) - len(body)))
-            with memoryview(body) as view, view[got:] as part:
-                n = self._recv_some(part, stall_deadline, what, idle=False)
-            if n == 0:
-                raise TruncatedMessageError(
-                    f"{self.peer} closed the connection after {got} of {size} bytes of {what}"
-                )
-            got += n
+            chunk = bytearray(min(size - got, max(FIRST_BODY_CHUNK, got)))
+            filled = 0
+            with memoryview(chunk) as view:
+                while filled < len(chunk):
+                    with view[filled:] as part:
+                        n = self._recv_some(part, stall_deadline, what, idle=False)
+                    if n == 0:
+                        raise TruncatedMessageError(
+                            f"{self.peer} closed the connection after {got + filled} of "
+                            f"{size} bytes of {what}"
+                        )
+                    filled += n
+            chunks.append(chunk)
+            got += filled
+        if len(chunks) == 1:
+            return header, chunks[0]
+        body = bytearray().join(chunks)
+        chunks.clear()
         return header, body
 
     def _read_loop(self) -> None:
