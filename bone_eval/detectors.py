@@ -9,7 +9,7 @@ A detector maps one frame to one surface row per image column (:class:`Detector`
 bone segmentation using dynamic programming", IEEE Ultrasonics Symposium 2007,
 pp. 2523-2526): a bone-probability map from what bone looks like in ultrasound, then
 the surface as the globally best path through it by dynamic programming, one row per
-column, with a smoothness penalty on row jumps. The map combines
+column, with a penalty on its curvature (not its slope). The map combines
 
 * **intensity**: the bone surface is a strong reflector (speckle-smoothed grey level);
 * **shadow**: nothing comes back from below the surface, so the mean intensity in a
@@ -254,25 +254,34 @@ def extract_surface(
     probability: ArrayLike,
     spacing: ArrayLike,
     threshold: float = 0.08,
-    smoothness: float = 0.5,
+    bend_cost: float = 0.25,
     gap_cost: float = 0.3,
-    max_slope: float = 1.5,
+    max_slope: float = 1.0,
     min_length_mm: float = 1.0,
+    slope_steps: int = 4,
 ) -> NDArray[np.float64]:
     """Best surface through a bone-probability map, one row per column (or none).
 
-    Maximises, over paths with one state per column (a row, or "off" = no bone),
+    Maximises, over paths with a depth and a slope per column (or "off" = no bone),
 
-    ``sum_c (P[r_c, c] - threshold) dx  -  smoothness sum_c |r_c - r_(c-1)| dy
+    ``sum_c (P[r_c, c] - threshold) dx  -  bend_cost sum_c |s_c - s_(c-1)|
     -  gap_cost (number of on/off switches)``
 
-    with lengths in mm: a column is on the surface only where the probability pays for
-    the threshold, a row jump costs ``smoothness`` per mm, and starting or ending a
-    segment costs ``gap_cost``. Adjacent on-columns may differ by at most
-    ``max_slope * dx`` in depth (at least one row); a steeper or broken surface goes
-    through "off". Rows are refined to sub-pixel by a parabola through the
-    probability of the chosen row and its neighbours; segments shorter than
-    ``min_length_mm`` are dropped.
+    with lengths in mm and ``s`` the surface's slope (depth per lateral distance). The
+    smoothness term penalises **curvature, not slope**: ``sum |ds|`` is the surface's
+    total turning (``integral |kappa| dx``, independent of the pixel size), so a
+    straight surface costs nothing at any inclination and a bone tilted in the image
+    plane pays nothing for its tilt. The depth is tracked in ``1 / slope_steps`` of a
+    row and the slope in ``1 / slope_steps`` of a row per column, so a straight line of
+    any slope is followed without the zig-zag of whole-row steps (the evidence is read
+    at the nearest row); the slope changes by at most one such step per column (a
+    sharper bend goes through "off"). A segment's first column has no slope yet and
+    pays none; starting or ending a segment costs ``gap_cost``. Slopes are limited to
+    ``max_slope`` (at least one row per column). Where the rows are much coarser than
+    the columns (``dy > 1.5 dx``) the map is max-pooled laterally for the programme to
+    about square cells and the path interpolated back. Rows are refined per column to
+    the best of the path's row and its neighbours, then to sub-pixel by a parabola;
+    segments shorter than ``min_length_mm`` are dropped.
 
     Parameters
     ----------
@@ -280,13 +289,15 @@ def extract_surface(
     spacing : (dx, dy), m
     threshold : float
         Evidence a column needs to be on the surface (probability units).
-    smoothness : float
-        Penalty per mm of row jump between adjacent columns (probability x mm per mm).
+    bend_cost : float
+        Penalty per unit change of slope (probability x mm).
     gap_cost : float
         Penalty for each start or end of a segment (probability x mm).
     max_slope : float
-        Largest depth change per lateral distance between adjacent columns.
+        Largest depth change per lateral distance.
     min_length_mm : float
+    slope_steps : int
+        Sub-row resolution of depth and slope.
 
     Returns
     -------
@@ -301,79 +312,131 @@ def extract_surface(
     dx, dy = as_spacing(spacing)
     for name, v in (
         ("threshold", threshold),
-        ("smoothness", smoothness),
+        ("bend_cost", bend_cost),
         ("gap_cost", gap_cost),
         ("max_slope", max_slope),
         ("min_length_mm", min_length_mm),
     ):
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
+    if isinstance(slope_steps, bool) or not isinstance(slope_steps, int) or slope_steps < 1:
+        raise ValueError(f"slope_steps: expected an integer >= 1, got {slope_steps!r}")
     h, w = p.shape
-    dx_mm, dy_mm = dx * 1e3, dy * 1e3
-    k = max(int(math.floor(max_slope * dx / dy + 1e-9)), 1)
-    unary = np.ascontiguousarray(((p - threshold) * dx_mm).T)  # (W, H): one row per column
+    pool = int(round(dy / dx)) if dy > 1.5 * dx else 1
+    wd = -(-w // pool)
+    if pool > 1:
+        padded_p = np.zeros((h, wd * pool))
+        padded_p[:, :w] = p
+        pd_map = padded_p.reshape(h, wd, pool).max(axis=2)
+    else:
+        pd_map = p
+    dxd = dx * pool
+    m = slope_steps
+    q = dy / dxd  # slope of one row per column
+    n_s = max(int(math.floor(m * max_slope / q + 1e-9)), m)  # slope states each side
+    ns = 2 * n_s + 1
+    hm = h * m
+    row_of = np.minimum((np.arange(hm) + m // 2) // m, h - 1)  # nearest row of each depth
+    unary = ((pd_map - threshold) * dxd * 1e3)[row_of].T  # (wd, hm)
+    step_cost = bend_cost * q / m  # one slope step
     neg = -np.inf
-    jumps = np.arange(-k, k + 1)
-    jump_cost = smoothness * np.abs(jumps) * dy_mm
-    back_row = np.zeros((w, h), dtype=np.int32)  # predecessor row of (c, r); -1 = from off
-    back_off = np.zeros(w, dtype=np.int32)  # predecessor of off at c: -1 = off, else row
-    score = unary[0].copy()
+    score = np.full((ns, hm), neg)
+    score[:] = unary[0] - gap_cost  # a segment starting at column 0, any slope
     score_off = 0.0
-    # column 0 starts a segment: the start costs gap_cost like any other
-    score -= gap_cost
-    back_row[0] = -1
-    back_off[0] = -1
-    padded = np.full(h + 2 * k, neg)
-    # window d + k of `padded` is the score of predecessor row r + d, for every row r
-    windows = np.lib.stride_tricks.sliding_window_view(padded, h)
-    cost = jump_cost[:, None]
-    cand = np.empty((jumps.size, h))
-    rr = np.arange(h)
-    for c in range(1, w):
-        padded[k : k + h] = score
-        np.subtract(windows, cost, out=cand)
-        best_j = cand.argmax(axis=0)
-        best = cand[best_j, rr]
+    # back[c, i, y]: 0, 1, 2 = slope step -1, 0, +1 from column c - 1; 3 = started from off
+    back = np.full((wd, ns, hm), 3, dtype=np.int8)
+    back_off = np.full((wd, 2), -1, dtype=np.int64)  # (slope, depth) held before off
+    # skewed views: new[i, y] = M[i, y - s_i], s_i = i - n_s, over M padded by n_s each side
+    width = hm + 2 * n_s
+    mp = np.full((ns, width), neg)
+    bp = np.zeros((ns, width), dtype=np.int8)
+
+    def skew(a: NDArray[Any]) -> NDArray[Any]:
+        flat = a.reshape(-1)
+        return np.lib.stride_tricks.as_strided(
+            flat[2 * n_s :],
+            shape=(ns, hm),
+            strides=((width - 1) * flat.itemsize, flat.itemsize),
+            writeable=False,
+        )
+
+    mv, bv = skew(mp), skew(bp)
+    best = np.empty((ns, hm))
+    arg = np.empty((ns, hm), dtype=np.int8)
+    for c in range(1, wd):
+        # best predecessor per (new slope, predecessor depth): slope step -1, 0 or +1
+        np.copyto(best, score)
+        arg.fill(1)
+        up = score[:-1] - step_cost  # new slope i from i - 1: step +1
+        better = up > best[1:]
+        best[1:][better] = up[better]
+        arg[1:][better] = 2
+        down = score[1:] - step_cost  # new slope i from i + 1: step -1
+        better = down > best[:-1]
+        best[:-1][better] = down[better]
+        arg[:-1][better] = 0
+        mp[:, n_s : n_s + hm] = best
+        bp[:, n_s : n_s + hm] = arg
+        new = np.array(mv)
+        b_new = np.array(bv)
         from_off = score_off - gap_cost
-        take_off = best < from_off
-        best[take_off] = from_off
-        prev = rr + jumps[best_j]
-        prev[take_off] = -1
-        back_row[c] = prev
-        prev_best = best
-        r_best = int(np.argmax(score))
-        end_score = score[r_best] - gap_cost
+        start = from_off > new
+        new[start] = from_off
+        b_new[start] = 3
+        back[c] = b_new
+        flat = int(np.argmax(score))
+        end_score = score.flat[flat] - gap_cost
         if end_score > score_off:
-            new_off, back_off[c] = end_score, r_best
+            new_off = end_score
+            back_off[c] = divmod(flat, hm)
         else:
-            new_off, back_off[c] = score_off, -1
-        score = prev_best + unary[c]
+            new_off = score_off
+        score = new + unary[c][None, :]
         score_off = new_off
     # backtrack from the better final state (ending on the surface costs the end too)
-    rows = np.full(w, -1, dtype=np.int64)
-    r_end = int(np.argmax(score))
-    state = r_end if score[r_end] - gap_cost > score_off else -1
-    for c in range(w - 1, -1, -1):
-        rows[c] = state
-        if state >= 0:
-            state = int(back_row[c, state])
-        else:
-            state = int(back_off[c]) if c > 0 else -1
-            # back_off[c] refers to the row held in column c - 1
+    depth = np.full(wd, -1, dtype=np.int64)
+    flat = int(np.argmax(score))
+    state: tuple[int, int] | None = None
+    if score.flat[flat] - gap_cost > score_off:
+        state = divmod(flat, hm)
+    for c in range(wd - 1, -1, -1):
+        if state is not None:
+            i, y = state
+            depth[c] = y
+            code = int(back[c, i, y])
+            if code == 3 or c == 0:
+                state = None
+            else:
+                state = (i - (code - 1), y - (i - n_s))
+        elif c > 0 and back_off[c, 0] >= 0:
+            state = (int(back_off[c, 0]), int(back_off[c, 1]))  # held in column c - 1
     out = np.full(w, np.nan)
-    on = rows >= 0
-    if not on.any():
+    on_d = depth >= 0
+    if not on_d.any():
         return out
-    cols = np.flatnonzero(on)
-    r = rows[cols]
+    rows_d = np.where(on_d, depth / m, np.nan)
+    if pool > 1:  # back to the frame's columns: linear within runs, nearest at their ends
+        centres = (np.arange(wd) + 0.5) * pool - 0.5
+        cols = np.arange(w)
+        lin = np.interp(cols, centres, np.where(on_d, rows_d, 0.0))
+        idx = np.minimum(cols // pool, wd - 1)
+        nb = np.clip(np.rint((cols - centres[idx]) / pool).astype(np.int64) + idx, 0, wd - 1)
+        ok = on_d[idx] & on_d[nb]
+        coarse = np.where(ok, lin, np.where(on_d[idx], rows_d[idx], np.nan))
+    else:
+        coarse = rows_d
+    cols = np.flatnonzero(np.isfinite(coarse))
+    r0 = np.clip(np.rint(coarse[cols]).astype(np.int64), 0, h - 1)
+    cand = np.stack([np.clip(r0 + d, 0, h - 1) for d in (-1, 0, 1)])
+    r = cand[np.argmax(p[cand, cols[None, :]], axis=0), np.arange(cols.size)]
     pc = p[r, cols]
     pu = p[np.maximum(r - 1, 0), cols]
-    pd = p[np.minimum(r + 1, h - 1), cols]
-    denom = pu - 2 * pc + pd
-    shift = np.where(denom < 0, 0.5 * (pu - pd) / np.where(denom < 0, denom, -1.0), 0.0)
+    pdn = p[np.minimum(r + 1, h - 1), cols]
+    denom = pu - 2 * pc + pdn
+    shift = np.where(denom < 0, 0.5 * (pu - pdn) / np.where(denom < 0, denom, -1.0), 0.0)
     out[cols] = r + np.clip(shift, -0.5, 0.5)
     if min_length_mm > 0:
-        out = _drop_short(out, min_length_mm / dx_mm)
+        out = _drop_short(out, min_length_mm / (dx * 1e3))
     return out
 
 
@@ -406,10 +469,24 @@ class ClassicalDetector:
     shadow_below_mm, shadow_above_mm : float
         Window lengths below and above.
     shadow_floor : float
-        Smallest tissue level (grey / 255) the window below is compared with.
+        Smallest level (normalised grey) the window below is compared with.
+    shadow_reference : float
+        Fraction of the frame's tissue level (the median of the pixels brighter than a
+        tenth of the bright percentile: neither standoff nor shadow) the window above is
+        floored at: where the tissue just above the bone is an anechoic standoff or a dark
+        layer, the shadow is judged against the frame's tissue instead (0: the window
+        above only).
+    bright_percentile, bright_level : float
+        Intensity normalisation: a frame whose ``bright_percentile``-th percentile of the
+        smoothed grey level is below ``bright_level`` is scaled up until it is there
+        (never down: a bright frame's evidence is already there, and scaling a saturated
+        frame down dims its bone line with its tissue), so a low gain does not starve the
+        evidence (``bright_level`` 0: no normalisation). The percentile is that of the
+        frame's brightest structures (bone, skin, fascia), not of its tissue: standoffs
+        and shadows can cover most of a frame.
     min_wavelength_mm, scales, mult, noise_k : float, int, float, float
         Phase symmetry filters (:func:`phase_symmetry`).
-    threshold, smoothness, gap_cost, max_slope, min_length_mm : float
+    threshold, bend_cost, gap_cost, max_slope, min_length_mm, slope_steps : float, int
         Dynamic programme (:func:`extract_surface`).
     name : str
     """
@@ -420,15 +497,19 @@ class ClassicalDetector:
     shadow_below_mm: float = 5.0
     shadow_above_mm: float = 4.0
     shadow_floor: float = 0.05
+    shadow_reference: float = 0.5
+    bright_percentile: float = 99.0
+    bright_level: float = 0.6
     min_wavelength_mm: float = 0.6
     scales: int = 3
     mult: float = 2.0
     noise_k: float = 2.0
     threshold: float = 0.08
-    smoothness: float = 0.5
+    bend_cost: float = 0.25
     gap_cost: float = 0.3
-    max_slope: float = 1.5
+    max_slope: float = 1.0
     min_length_mm: float = 1.0
+    slope_steps: int = 4
     name: str = "classical"
 
     def __post_init__(self) -> None:
@@ -439,11 +520,14 @@ class ClassicalDetector:
             "shadow_below_mm",
             "shadow_above_mm",
             "shadow_floor",
+            "shadow_reference",
+            "bright_percentile",
+            "bright_level",
             "min_wavelength_mm",
             "mult",
             "noise_k",
             "threshold",
-            "smoothness",
+            "bend_cost",
             "gap_cost",
             "max_slope",
             "min_length_mm",
@@ -456,6 +540,13 @@ class ClassicalDetector:
                 "shadow_below_mm and min_wavelength_mm must be > 0 and mult > 1, got "
                 f"{self.shadow_below_mm}, {self.min_wavelength_mm}, {self.mult}"
             )
+        if self.bright_percentile > 100 or self.shadow_reference > 1 or self.bright_level > 1:
+            raise ValueError(
+                "bright_percentile must be <= 100, bright_level and shadow_reference <= 1, "
+                f"got {self.bright_percentile}, {self.bright_level}, {self.shadow_reference}"
+            )
+        if not (isinstance(self.slope_steps, int) and self.slope_steps >= 1):
+            raise ValueError(f"slope_steps: expected an integer >= 1, got {self.slope_steps!r}")
         if not (isinstance(self.scales, int) and self.scales >= 1):
             raise ValueError(f"scales: expected an integer >= 1, got {self.scales!r}")
 
@@ -465,13 +556,19 @@ class ClassicalDetector:
         dx, dy = check_spacing(spacing)
         sigma = (self.smooth_axial_mm * 1e-3 / dy, self.smooth_lateral_mm * 1e-3 / dx)
         inten = ndi.gaussian_filter(img, sigma, mode="nearest")
+        bright = float(np.percentile(inten, self.bright_percentile))
+        if 1e-3 < bright < self.bright_level:
+            inten = np.clip(inten * (self.bright_level / bright), 0.0, 1.0)
+        # the frame's tissue level: the median of what is neither standoff nor shadow
+        lit = inten[inten > 0.1 * max(bright, 1e-3)]
+        tissue = float(np.median(lit)) if lit.size else 0.0
         shadow = _shadow(
             inten,
             dy,
             self.shadow_gap_mm,
             self.shadow_below_mm,
             self.shadow_above_mm,
-            self.shadow_floor,
+            max(self.shadow_floor, self.shadow_reference * tissue),
         )
         sym = phase_symmetry(
             inten, (dx, dy), self.min_wavelength_mm, self.scales, self.mult, self.noise_k
@@ -501,10 +598,11 @@ class ClassicalDetector:
             f.probability,
             spacing,
             self.threshold,
-            self.smoothness,
+            self.bend_cost,
             self.gap_cost,
             self.max_slope,
             self.min_length_mm,
+            self.slope_steps,
         )
 
 

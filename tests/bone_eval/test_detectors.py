@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import types
 from typing import Any
@@ -162,18 +163,38 @@ def test_dp_switching_cost_ignores_an_isolated_spike() -> None:
     assert rows0[25] == pytest.approx(10.0)
 
 
-def test_dp_smoothness_penalises_row_jumps() -> None:
-    sp = (1e-4, 0.5e-4)  # jumps of up to 3 rows allowed
+def test_dp_penalises_curvature_not_slope() -> None:
+    """A weak straight line tilted 15 deg in the image plane is followed end to end.
+
+    The programme used to charge 0.5 per mm of row jump, i.e. 0.13 per mm of a 15 deg
+    line, more than its evidence (0.07 per mm): the line was dropped.
+    """
+    w = 200
+    cols = np.arange(w)
+    line = 20.0 + math.tan(math.radians(15.0)) * cols
+    p = np.zeros((90, w))
+    for d in (-1, 0, 1):  # a line three rows thick, as an echo is
+        p[np.rint(line).astype(int) + d, cols] = 0.15
+    rows = extract_surface(p, SP)
+    assert np.isfinite(rows).all()
+    assert np.max(np.abs(rows - line)) <= 1.0
+    # a zig-zag of the maxima costs curvature: the path stays straight through it
+    sp = (1e-4, 0.5e-4)
     p = np.zeros((40, 60))
-    cols = np.arange(60)
-    hi = np.where(cols % 2 == 0, 20, 22)
-    lo = np.where(cols % 2 == 0, 22, 20)
-    p[hi, cols] = 0.6
-    p[lo, cols] = 0.55
-    smooth = extract_surface(p, sp, smoothness=10.0)
-    assert np.ptp(smooth) == 0  # one row throughout
-    rough = extract_surface(p, sp, smoothness=0.0)
-    assert np.array_equal(rough, hi)  # follows every maximum
+    hi = np.where(np.arange(60) % 2 == 0, 20, 22)
+    lo = np.where(np.arange(60) % 2 == 0, 22, 20)
+    p[hi, np.arange(60)] = 0.6
+    p[lo, np.arange(60)] = 0.55
+    assert np.ptp(extract_surface(p, sp, bend_cost=10.0)) == 0  # one row throughout
+    # a kink (a slope change of 1) costs bend_cost per unit of slope change
+    p = np.zeros((80, 100))
+    kinked = np.where(cols[:100] < 50, 20.0, 20.0 + (cols[:100] - 50))
+    p[kinked.astype(int), cols[:100]] = 0.2
+    soft = extract_surface(p, SP, bend_cost=0.01, max_slope=1.0, gap_cost=0.0, min_length_mm=0)
+    assert np.isfinite(soft).all()
+    # too stiff to bend: it breaks at the kink instead (through "off")
+    stiff = extract_surface(p, SP, bend_cost=10.0, max_slope=1.0, gap_cost=0.0, min_length_mm=0)
+    assert np.isnan(stiff[45:56]).any()
 
 
 def test_dp_slope_limit_and_threshold() -> None:
@@ -206,8 +227,8 @@ def test_dp_validation() -> None:
         extract_surface(np.zeros(5), SP)
     with pytest.raises(ValueError, match="probability: expected finite"):
         extract_surface(np.full((5, 5), np.nan), SP)
-    with pytest.raises(ValueError, match="smoothness"):
-        extract_surface(np.zeros((5, 5)), SP, smoothness=-1)
+    with pytest.raises(ValueError, match="bend_cost"):
+        extract_surface(np.zeros((5, 5)), SP, bend_cost=-1)
     with pytest.raises(ValueError, match="metres, not mm"):
         extract_surface(np.zeros((5, 5)), (0.1, 0.1))
 
@@ -304,3 +325,36 @@ def test_detect_frames_uses_batch_when_available() -> None:
 
     with pytest.raises(ValueError, match="returned shape"):
         detect_frames(Wrong(), imgs, SP)
+
+
+def _standoff_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 5 mm anechoic gel pad, 1.6 mm of tissue, the bone at 6.6 mm, a grey shadow."""
+    rng = np.random.default_rng(seed)
+    h, w = 200, 200
+    img = speckle((h, w), rng)
+    img[:50] = rng.random((50, w)) * 3  # the gel: no echo
+    r = np.arange(h)[:, None]
+    img = np.where(r > 68, 15.0 * (0.5 + rng.random((h, w))), img)  # shadow with noise
+    img = img + 150.0 * np.exp(-0.5 * ((r - 66.0) / 1.5) ** 2)
+    gt = (np.abs(r - 65.5) <= 7) & np.ones((1, w), bool)
+    return np.clip(img, 0, 255).astype(np.uint8), gt
+
+
+def test_shadow_holds_under_an_anechoic_standoff() -> None:
+    """The window above the bone is mostly gel: the shadow used to be judged against it."""
+    img, gt = _standoff_frame()
+    assert lambda_c(ClassicalDetector().detect(img, SP), gt) > 0.9
+    # judged against the 1-5 mm above only (the earlier shadow term), the bone is lost
+    assert lambda_c(ClassicalDetector(shadow_reference=0.0).detect(img, SP), gt) < 0.1
+
+
+def test_intensity_normalisation_makes_a_dim_frame_look_the_same() -> None:
+    img = synthetic_frame(np.full(240, 80.0), seed=4).astype(np.float64)
+    a = np.rint(img * 0.3).astype(np.uint8)
+    b = np.rint(img * 0.45).astype(np.uint8)
+    det = ClassicalDetector()
+    pa, pb = det.features(a, SP).probability, det.features(b, SP).probability
+    assert np.max(np.abs(pa - pb)) < 0.05 * pb.max()
+    raw = ClassicalDetector(bright_level=0.0)
+    qa, qb = raw.features(a, SP).probability, raw.features(b, SP).probability
+    assert np.max(np.abs(qa - qb)) > 0.2 * qb.max()
