@@ -700,10 +700,81 @@ def _build_parser() -> argparse.ArgumentParser:
     from usacq.registration.cli import add_parser as add_register
 
     add_register(sub)
+    from usacq.demo.cli import add_parser as add_demo
+
+    add_demo(sub).set_defaults(func=_cmd_demo)
     from usacq.gui.cli import add_parser as add_gui
 
     add_gui(sub)
     return p
+
+
+def _gui_demo(options: Any, args: argparse.Namespace) -> int:
+    """``usacq demo --gui``: the demo's steps run by the web GUI's own actions, visibly."""
+    try:
+        import nicegui  # noqa: F401 - the gui extra
+
+        from usacq.gui import serve
+    except ImportError as exc:
+        print(
+            f"usacq demo: --gui: the GUI is not available in this installation ({exc}); "
+            "install it with pip install -e \".[gui]\", or run 'usacq demo' without --gui",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    import threading
+    import time
+
+    from usacq.demo.steps import new_run_dir
+
+    out = new_run_dir(args.out)
+    plan: list[tuple[str, dict[str, Any]]] = [
+        ("connect", {}),
+        ("calibrate", {}),
+        ("align", {"protocol": options.protocol, "force": options.force}),
+        ("tilt", {"tilt_deg": options.tilt_deg, "axis": "x"}),
+        (
+            "sweep",
+            {
+                "length_mm": options.length * 1e3,
+                "speed_mm_s": options.speed * 1e3,
+                "force": options.force,
+            },
+        ),
+        ("compound", {}),
+        ("evaluate", {}),
+    ]
+
+    def drive(acq: Any) -> None:
+        def steps() -> None:
+            for action, kw in plan:
+                deadline = time.monotonic() + 120.0
+                while (why := acq.submit(action, **kw)) is not None:
+                    if time.monotonic() > deadline:
+                        print(f"usacq demo --gui: {action}: {why}", file=sys.stderr)
+                        return
+                    time.sleep(0.2)
+                acq.wait()
+                print(f"usacq demo --gui: {action} done", file=sys.stderr)
+
+        threading.Thread(target=steps, name="usacq-demo-gui", daemon=True).start()
+
+    print(f"usacq demo --gui: recordings in {out}; the page opens in a browser", file=sys.stderr)
+    serve(
+        options.scene,
+        probe=options.probe,
+        seed=options.seed,
+        output_dir=out,
+        show=True,
+        on_ready=drive,
+    )
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from usacq.demo.cli import run
+
+    return run(args, gui=_gui_demo)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,85 @@
+"""usacq demo: the main job end to end on the simulator (a short sweep, coarse voxels),
+its folder, its report, and what happens when a step fails."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from usacq.demo import DemoOptions, new_run_dir, run_demo
+from usacq.progress import Progress
+
+
+def test_every_run_gets_a_new_folder(tmp_path):
+    a = new_run_dir(tmp_path / "demo")
+    (a / "report.html").write_text("first")
+    b = new_run_dir(tmp_path / "demo")
+    assert (a.name, b.name) == ("run_001", "run_002")
+    assert (a / "report.html").read_text() == "first"
+
+
+def test_the_demo_runs_every_step_and_writes_its_report(tmp_path, monkeypatch, capsys):
+    from usacq.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    rc = main(["demo", "--quick", "--length", "6", "--out", "out"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    run = tmp_path / "out" / "run_001"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["ok"] is True
+    steps = {s["name"]: s for s in summary["steps"]}
+    assert list(steps) == [
+        "connect", "calibrate", "align", "sweep", "compound", "evaluate", "register"
+    ]
+    assert all(s["status"] == "ok" for s in steps.values())
+    # numbers that mean something, checked against the simulator's truth
+    assert steps["align"]["numbers"]["true_error_deg"] < 3.0
+    assert abs(steps["align"]["numbers"]["tilt_reached_deg"]) < 3.0
+    assert steps["sweep"]["numbers"]["frames"] > 10
+    assert abs(steps["sweep"]["numbers"]["contact_force_mean_N"] - 5.0) < 0.5
+    assert steps["evaluate"]["numbers"]["mean_lambda_c"] > 0.5
+    assert steps["register"]["numbers"]["points_to_true_surface_rms_mm"] < 2.0
+    for role in ("sweep", "volume", "alignment_log", "registration", "report"):
+        assert Path(summary["files"][role]).exists(), role
+    html = (run / "report.html").read_text()
+    assert "every step succeeded" in html and "data:image/png;base64," in html
+    assert "usacq demo --out out --scene forearm --quick --length 6" in html
+    # progress on stderr: a line per step with the elapsed time
+    for k in range(1, 8):
+        assert f"step {k}/7" in captured.err
+    assert "every step succeeded (7/7 steps ok)" in captured.out
+    # a second run never touches the first
+    assert not (tmp_path / "out" / "run_002").exists()
+
+
+def test_a_failed_step_is_reported_and_the_rest_skipped(tmp_path):
+    run = run_demo(DemoOptions(scene="no_such_scene"), tmp_path / "r", Progress(enabled=False))
+    assert not run.ok
+    assert run.step("connect").status == "failed"
+    assert "unknown scene 'no_such_scene'" in run.step("connect").error
+    assert all(s.status == "skipped" for s in run.steps[1:])
+    html = (tmp_path / "r" / "report.html").read_text()
+    assert "not every step succeeded" in html and "unknown scene" in html
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["ok"] is False
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--scene", "moon"], "--scene: unknown scene 'moon'"),
+        (["--length", "400"], "--length: expected 0 < length <= 300 mm, got 400"),
+        (["--speed", "-1"], "--speed: expected a positive number"),
+    ],
+)
+def test_bad_options_are_one_line_and_exit_2(argv, message, tmp_path, monkeypatch, capsys):
+    from usacq.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    rc = main(["demo", *argv, "--out", "out"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert message in err[-1] and len(err[-1]) < 200
+    assert not (tmp_path / "out").exists()  # checked before any folder is made
