@@ -1,6 +1,7 @@
 """The usacq command line on the committed sample logs."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,12 @@ from usacq.cli import main
 
 SAMPLES = Path(__file__).resolve().parents[1] / "datasets" / "samples"
 FIG5 = SAMPLES / "fig5_phantom5_linear.h5"
+PROGRESS = re.compile(r"^\[\s*\d+\.\d s\] ")
+
+
+def _error_lines(err: str) -> list[str]:
+    """stderr without the progress lines (``[  1.2 s] ...``): what went wrong."""
+    return [line for line in err.strip().splitlines() if not PROGRESS.match(line)]
 
 
 def test_align_offline_prints_normal_and_error(capsys):
@@ -48,9 +55,9 @@ def test_bad_log_gives_one_line_error_and_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.h5"
     bad.write_bytes(FIG5.read_bytes()[:5000])
     assert main(["align-offline", str(bad)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0
-    assert err.startswith("usacq align-offline: ") and "bad.h5" in err
+    err = _error_lines(capsys.readouterr().err)
+    assert len(err) == 1, err
+    assert err[0].startswith("usacq align-offline: ") and "bad.h5" in err[0]
 
 
 def test_missing_file_exit_2(tmp_path, capsys):
@@ -88,8 +95,8 @@ def test_datasets_list_and_make_errors(capsys):
 def test_sweep_options_are_checked_before_motion(tmp_path, capsys, args, message):
     out = tmp_path / "rec"
     assert main(["sweep", "--sim", "phantom_0", "--out", str(out), *args]) == 2
-    err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
+    err = _error_lines(capsys.readouterr().err)
+    assert len(err) == 1 and message in err[0], err
     assert not list(out.glob("*")) if out.exists() else True
 
 

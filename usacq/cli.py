@@ -50,6 +50,13 @@ def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
     return out
 
 
+_VERDICT_MEANING = {
+    "ok": "every rotation's fit is trusted",
+    "repeat": "a rotation's fit is not trusted: sweep it again (normal_align.md, quality)",
+    "fail": "a rotation's fit is not usable",
+}
+
+
 def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
 
     n = d["normal_base"]
@@ -72,19 +79,30 @@ def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
         print(line)
         for reason in q["reasons"]:
             print(f"{'':14}- {reason}")
-    print(f"verdict       {d['verdict']}")
+    print(f"verdict       {d['verdict']}: {_VERDICT_MEANING.get(d['verdict'], '')}".rstrip(": "))
 
 
 def _cmd_align_offline(args: argparse.Namespace) -> int:
+    from usacq.progress import Progress
+
+    progress = Progress(enabled=not args.quiet)
+    progress("usacq align-offline: loading normal_align")
     from normal_align.estimate import calibrate, estimate_normal, partial_normal_error
     from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
 
+    progress(f"reading {args.log}")
     try:
         log = read_alignment_log(args.log)
         free_air = read_alignment_log(args.calibration) if args.calibration else None
     except AlignmentLogError as exc:
         print(f"usacq align-offline: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    progress(
+        f"load calibration from the free-air rotations, then the {args.method} estimate of "
+        "both rotations"
+        + (" (the paper's PSO calibration is the slow part)" if args.method.startswith("paper")
+           else "")
+    )
     try:
         if free_air is not None:
             try:
@@ -106,12 +124,14 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
         print(f"usacq align-offline: {args.log}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     d = _estimate_to_dict(est, cal)
+    progress(f"estimated: verdict {est.verdict}")
     if log.true_normal_base is not None:
         for item, r in zip(d["rotations"], est.rotations, strict=True):
             item["partial_error_deg"] = math.degrees(partial_normal_error(r, log.true_normal_base))
     if args.plot:
         from normal_align.plots import plot_fit
 
+        progress(f"plotting the fit to {args.plot}")
         plot_fit(args.plot, log, cal, [est])
         d["plot"] = str(args.plot)
     if args.json:
@@ -170,10 +190,24 @@ def _cmd_identify_mounting(args: argparse.Namespace) -> int:
 
 
 def _cmd_align(args: argparse.Namespace) -> int:
-    return _cmd_align_config(args) if args.config else _cmd_align_sim(args)
+    from usacq.progress import Progress
+
+    progress = Progress(enabled=not args.quiet)
+    progress(
+        "usacq align: loading normal_align and "
+        + (f"the devices of {args.config}" if args.config else f"the simulated {args.sim}")
+    )
+    return _cmd_align_config(args, progress) if args.config else _cmd_align_sim(args, progress)
 
 
-def _cmd_align_config(args: argparse.Namespace) -> int:
+def _repeats_text(repeats: int) -> str:
+    """What the repeat count means, for the verdict line."""
+    if not repeats:
+        return "every rotation trusted at the first sweep"
+    return f"{repeats} rotation(s) swept again after a fit that was not trusted"
+
+
+def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
     """``usacq align --config lab.toml``: align on the configured devices (the robot)."""
     import shutil
 
@@ -182,7 +216,7 @@ def _cmd_align_config(args: argparse.Namespace) -> int:
     from usacq.devices.base import DeviceError
     from usacq.plugins import PluginError
 
-    say = None if args.json else (lambda m: print(m, file=sys.stderr))
+    say = progress
     try:
         session = Session.from_config(args.config)
     except (ConfigError, PluginError, ValueError, DeviceError) as exc:
@@ -212,13 +246,21 @@ def _cmd_align_config(args: argparse.Namespace) -> int:
         except DeviceError as exc:
             return _stopped("usacq align", exc, signals)
     res = results["normal_align"]
-    est = res["outcome"].estimate
+    outcome = res["outcome"]
+    est = outcome.estimate
+    axis = np.asarray(outcome.final_tcp2base)[:3, 2]
     out = {
         "config": str(args.config),
         "protocol": args.protocol,
         "normal_base": [float(v) for v in est.normal_base],
         "verdict": est.verdict,
         "error_deg": None if est.error is None else math.degrees(est.error),
+        "repeats": outcome.repeats,
+        "tilt_requested_deg": args.tilt,
+        # without a ground truth: the tilt reached from the estimated normal
+        "tilt_from_estimate_deg": math.degrees(
+            math.acos(float(np.clip(-axis @ est.normal_base / np.linalg.norm(axis), -1, 1)))
+        ),
         "log": res.get("log_path"),
     }
     if args.out and out["log"]:
@@ -230,14 +272,18 @@ def _cmd_align_config(args: argparse.Namespace) -> int:
         n = out["normal_base"]
         print(f"devices       {args.config} ({args.protocol} protocol)")
         print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
-        print(f"verdict       {out['verdict']}")
+        print(f"verdict       {out['verdict']} ({_repeats_text(out['repeats'])})")
+        print(
+            f"tilt          {out['tilt_from_estimate_deg']:.2f} deg from the estimated normal "
+            f"(requested {args.tilt:g} deg)"
+        )
         if out["error_deg"] is not None:
             print(f"true error    {out['error_deg']:.3f} deg")
         print(f"log           {out['log']}")
     return 0
 
 
-def _cmd_align_sim(args: argparse.Namespace) -> int:
+def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     from normal_align.procedure import AlignmentProtocol
     from usacq.io.alignment_log import write_alignment_log
     from usacq.sim.scenes import available_scenes
@@ -272,8 +318,7 @@ def _cmd_align_sim(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    say = None if args.json else (lambda m: print(m, file=sys.stderr))
-    result, outcome = run_trial(spec, on_progress=say, keep_log=True)
+    result, outcome = run_trial(spec, on_progress=progress, keep_log=True)
     assert outcome is not None
     out = {
         "scene": args.sim,
@@ -311,10 +356,12 @@ def _cmd_align_sim(args: argparse.Namespace) -> int:
             f"duration      {out['duration']:.1f} s robot time "
             f"({result.realtime_factor:.0f}x real time)"
         )
-        print(
-            f"verdict       {out['verdict']}"
-            + (f", {out['repeats']} repeat(s)" if out["repeats"] else "")
-        )
+        print(f"verdict       {out['verdict']} ({_repeats_text(out['repeats'])})")
+        if out.get("tilt_reached") is not None:
+            print(
+                f"tilt          {out['tilt_reached']:.2f} deg reached (probe axis to the true "
+                f"normal; requested {args.tilt:g} deg)"
+            )
         if args.out:
             print(f"log           {args.out}")
     return 0
@@ -428,8 +475,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from usacq.acquisition.safety import PreflightError, stop_on_signals
     from usacq.devices.base import DeviceError
     from usacq.plugins import PluginError
+    from usacq.progress import Progress
 
-    say = None if args.json else (lambda m: print(m, file=sys.stderr))
+    say = Progress(enabled=not args.quiet)
+    say("usacq sweep: opening " + (args.config if args.config else f"the simulated {args.sim}"))
     try:
         if args.config:
             session = Session.from_config(args.config)
@@ -537,6 +586,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "--method",
         choices=["paper", "paper-phase", "improved", "reaction-force", "min-force"],
         default="improved",
+        help="estimator (docs/normal_align.md): paper (the published chain), paper-phase, "
+        "improved (ours, default), reaction-force and min-force (the paper's baselines)",
     )
     a.add_argument(
         "--calibration",
@@ -544,9 +595,15 @@ def _build_parser() -> argparse.ArgumentParser:
         help="alignment log whose free-air rotations calibrate the load (default: LOG's own)",
     )
     a.add_argument("--tilt", type=float, default=0.0, help="requested tilt from the normal, deg")
-    a.add_argument("--tilt-axis", choices=["x", "y"], default="x")
+    a.add_argument(
+        "--tilt-axis",
+        choices=["x", "y"],
+        default="x",
+        help="TCP axis of the tilt: x out of the image plane (default), y in it",
+    )
     a.add_argument("--seed", type=int, default=0, help="seed of the paper's PSO")
-    a.add_argument("--json", action="store_true", help="print JSON")
+    a.add_argument("--json", action="store_true", help="print JSON on stdout")
+    a.add_argument("--quiet", action="store_true", help="no progress on stderr")
     a.add_argument("--plot", metavar="FILE", help="write a PNG of the fit (cf. the paper's Fig. 5)")
     a.set_defaults(func=_cmd_align_offline)
 
@@ -567,21 +624,34 @@ def _build_parser() -> argparse.ArgumentParser:
         metavar="LAB.TOML",
         help="the lab's devices (the real robot, or 'usacq sim serve --write-config')",
     )
-    s.add_argument("--probe", choices=["linear", "convex"], default="linear")
-    s.add_argument("--protocol", choices=["fast", "precise", "paper"], default="precise")
+    s.add_argument(
+        "--probe", choices=["linear", "convex"], default="linear", help="simulated probe (--sim)"
+    )
+    s.add_argument(
+        "--protocol",
+        choices=["fast", "precise", "paper"],
+        default="precise",
+        help="precise (default: ours, two passes), fast (ours, one pass), paper (published)",
+    )
     s.add_argument(
         "--method",
         choices=["paper", "paper-phase", "improved", "reaction-force", "min-force"],
         default=None,
         help="estimator (default: the protocol's own)",
     )
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="simulator seed (--sim)")
     s.add_argument("--tilt-in", type=float, default=-6.0, help="initial in-plane offset, deg")
     s.add_argument("--tilt-out", type=float, default=4.0, help="initial out-of-plane offset, deg")
     s.add_argument("--tilt", type=float, default=0.0, help="requested final tilt, deg")
-    s.add_argument("--tilt-axis", choices=["x", "y"], default="x")
+    s.add_argument(
+        "--tilt-axis",
+        choices=["x", "y"],
+        default="x",
+        help="TCP axis of the tilt: x out of the image plane (default), y in it",
+    )
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    s.add_argument("--quiet", action="store_true", help="no progress on stderr")
     s.set_defaults(func=_cmd_align)
 
     im = sub.add_parser(
@@ -592,21 +662,35 @@ def _build_parser() -> argparse.ArgumentParser:
         "lag; prints the [mounting] table for lab.toml (docs/acquisition.md).",
     )
     im.add_argument("log", metavar="LOG", help="alignment log (.h5) with free-air rotations")
-    im.add_argument("--json", action="store_true")
+    im.add_argument("--json", action="store_true", help="print JSON instead of the table")
     im.set_defaults(func=_cmd_identify_mounting)
 
-    w = sub.add_parser("sweep", help="align (normal_align) and record a sweep")
+    w = sub.add_parser(
+        "sweep",
+        help="align (normal_align) and record a sweep",
+        description="Align the probe (normal_align), sweep under force control and record "
+        "every B-mode frame with its pose and wrench to OUT/sweep_NNN.igs.mha (PLUS format, "
+        "opens in 3D Slicer; docs/formats.md); the result as JSON on stdout, progress on "
+        "stderr.",
+    )
     src = w.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", metavar="LAB.TOML", help="session configuration")
     src.add_argument("--sim", metavar="SCENE", help="the in-process simulator")
-    w.add_argument("--probe", choices=["linear", "convex"], default="linear")
-    w.add_argument("--seed", type=int, default=0)
+    w.add_argument(
+        "--probe", choices=["linear", "convex"], default="linear", help="simulated probe (--sim)"
+    )
+    w.add_argument("--seed", type=int, default=0, help="simulator seed (--sim)")
     w.add_argument(
         "--out",
         default=None,
         help="output folder (default: recordings, or the configuration's [session] output_dir)",
     )
-    w.add_argument("--protocol", choices=["fast", "precise", "paper"], default=None)
+    w.add_argument(
+        "--protocol",
+        choices=["fast", "precise", "paper"],
+        default=None,
+        help="alignment protocol (default: the configuration's, else precise)",
+    )
     w.add_argument("--length", type=float, default=None, help="sweep length, mm")
     w.add_argument("--speed", type=float, default=None, help="sweep speed, mm/s")
     w.add_argument("--force", type=float, default=None, help="contact force setpoint, N")
@@ -636,20 +720,41 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the probe's angle to the local normal during the sweep (lateral force)",
     )
-    w.add_argument("--json", action="store_true")
+    w.add_argument("--json", action="store_true", help="print the result JSON on one line")
+    w.add_argument("--quiet", action="store_true", help="no progress on stderr")
     w.set_defaults(func=_cmd_sweep)
 
-    sim = sub.add_parser("sim", help="the simulator as network peers")
+    sim = sub.add_parser(
+        "sim",
+        help="the simulator as network peers",
+        description="The simulator behind the lab's network protocols (robot bridge, Net F/T, "
+        "OpenIGTLink images): sessions reach it through a lab.toml as they reach real devices.",
+    )
     simsub = sim.add_subparsers(dest="sim_command", required=True)
-    sv = simsub.add_parser("serve", help="serve robot, F/T sensor and ultrasound on 127.0.0.1")
-    sv.add_argument("--scene", default="forearm")
-    sv.add_argument("--probe", choices=["linear", "convex"], default="linear")
-    sv.add_argument("--seed", type=int, default=0)
-    sv.add_argument("--host", default="127.0.0.1")
-    sv.add_argument("--robot-port", type=int, default=18945)
-    sv.add_argument("--netft-port", type=int, default=49152)
-    sv.add_argument("--netft-http-port", type=int, default=8080)
-    sv.add_argument("--image-port", type=int, default=18946)
+    sv = simsub.add_parser(
+        "serve",
+        help="serve robot, F/T sensor and ultrasound on 127.0.0.1",
+        description="Serve the simulated robot (OpenIGTLink bridge, docs/protocol.md), ATI "
+        "Net F/T (RDT over UDP and its HTTP calibration, docs/netft.md) and ultrasound machine "
+        "(OpenIGTLink IMAGE, docs/igtl.md); prints the ports as JSON. --write-config writes "
+        "the lab.toml that 'usacq align --config' and 'usacq sweep --config' use.",
+    )
+    sv.add_argument("--scene", default="forearm", help="simulated scene (default forearm)")
+    sv.add_argument(
+        "--probe", choices=["linear", "convex"], default="linear", help="probe (default linear)"
+    )
+    sv.add_argument("--seed", type=int, default=0, help="simulator seed")
+    sv.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    sv.add_argument(
+        "--robot-port", type=int, default=18945, help="robot bridge, OpenIGTLink TCP port"
+    )
+    sv.add_argument("--netft-port", type=int, default=49152, help="Net F/T RDT UDP port")
+    sv.add_argument(
+        "--netft-http-port", type=int, default=8080, help="Net F/T HTTP port (netftapi2.xml)"
+    )
+    sv.add_argument(
+        "--image-port", type=int, default=18946, help="ultrasound images, OpenIGTLink TCP port"
+    )
     sv.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
     sv.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sv.add_argument(
@@ -682,11 +787,24 @@ def _build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--overwrite", action="store_true", help="replace an existing --write-config")
     sv.set_defaults(func=_cmd_sim_serve)
 
-    d = sub.add_parser("datasets", help="simulated data sets: list, make")
+    d = sub.add_parser(
+        "datasets",
+        help="simulated data sets: list, make",
+        description="The simulated data sets (docs/datasets.md): list them, or generate one.",
+    )
     dsub = d.add_subparsers(dest="datasets_command", required=True)
-    ls = dsub.add_parser("list", help="the registered data sets (name, size, time, summary)")
+    ls = dsub.add_parser(
+        "list",
+        help="the registered data sets (name, size, time, summary)",
+        description="The registered data sets: name, size on disk, time to make, summary.",
+    )
     ls.add_argument("--json", action="store_true", help="everything, as JSON")
-    mk = dsub.add_parser("make", help="generate a data set into OUT/NAME/ (docs/datasets.md)")
+    mk = dsub.add_parser(
+        "make",
+        help="generate a data set into OUT/NAME/ (docs/datasets.md)",
+        description="Generate a data set into OUT/NAME/ with its manifest (docs/datasets.md); "
+        "an existing one is refused.",
+    )
     mk.add_argument("name", help="data set name (usacq datasets list)")
     mk.add_argument("--out", default="data", help="parent folder (default %(default)s)")
     mk.add_argument("--seed", type=int, default=None, help="seed (default: the data set's)")

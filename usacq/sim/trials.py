@@ -141,6 +141,8 @@ def run_trial(
 ) -> tuple[TrialResult, AlignmentOutcome | None]:
     """Run one trial; returns the result and, with ``keep_log``, the outcome (log)."""
     t0 = time.perf_counter()
+    say = on_progress or (lambda _m: None)
+    say(f"building the {spec.scene} scene ({spec.probe} probe, seed {spec.seed})")
     world = SimWorld.create(
         spec.scene,
         spec.probe,
@@ -151,6 +153,7 @@ def run_trial(
         clearance=spec.clearance,
     )
     proto = spec.protocol
+    say("free-air load calibration: rotate +-20 deg about x_tcp and y_tcp")
     cal, free = calibrate_in_free_air(
         world.robot,
         world.sensor,
@@ -160,6 +163,10 @@ def run_trial(
         0.0,
         method=proto.method,
         load_identification=proto.load_identification,
+    )
+    say(
+        f"  probe weight {np.linalg.norm(cal.load.weight_base):.3f} N, force lag "
+        f"{cal.latency * 1e3:.1f} ms; approaching the skin under force control"
     )
     truth_start = world.scene.true_normal(world.contact_point_base)
     outcome = align(
@@ -201,6 +208,8 @@ def run_trial(
         "duration": outcome.duration,
         "repeats": outcome.repeats,
         "verdict": outcome.estimate.verdict,
+        # the probe axis to the true normal at the end (the requested tilt, reached)
+        "tilt_reached": _deg(float(angle_between(world.robot.true_pose()[:3, 2], -truth))),
     }
     offline = (
         reestimate(outcome.log, spec.offline_methods, truth, seed=spec.seed)
