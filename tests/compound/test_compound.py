@@ -106,6 +106,34 @@ def test_numpy_and_torch_engines_agree(method: str, mode: str) -> None:
     assert a.report.covered > 1000
 
 
+def test_linear_runs_equal_pixel_by_pixel_splatting() -> None:
+    """The run-gathering trilinear MEAN kernel adds what the per-pixel one adds, masked
+    pixels and a frame that leaves the grid included."""
+    from usacq.compound import engine_numpy as en
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, size=(48, 64), dtype=np.uint8)
+    mask = rng.random((48, 64)) > 0.2
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    # the frame (15 x 15 voxels) centred in a 14 x 16 x 15 grid: a corner leaves it
+    centre = np.array([7.0, 8.0, 7.5]) - rot[:, 0] * 0.23 * 32 - rot[:, 1] * 0.31 * 24
+    p = np.column_stack([rot[:, 0] * 0.23, rot[:, 1] * 0.31, np.zeros(3), centre])
+    rc = np.stack(np.mgrid[0:48, 0:64], -1).reshape(-1, 2)
+    f = p[:, 3] + rc[:, :1] * p[:, 1] + rc[:, 1:] * p[:, 0]
+    outside = np.any((f <= -1) | (f >= [14, 16, 15]), axis=1)
+    assert 0.005 < outside.mean() < 0.7  # the frame leaves the grid
+    for use in (None, mask):
+        a = [np.zeros((14, 16, 15)) for _ in range(2)]
+        b = [np.zeros((14, 16, 15)) for _ in range(2)]
+        en.splat_frame(img, use, p, "linear", 0, 0, a[0], a[1], None)
+        m = np.ones((1, 1), dtype=bool) if use is None else use
+        en._linear(img, m, use is not None, p, 0, 0, b[0], b[1], np.zeros((1, 1, 1), np.int64))
+        assert (b[1] > 0).sum() > 200
+        np.testing.assert_array_equal(a[1] > 0, b[1] > 0)
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-12, atol=1e-12)
+
+
 def test_compounding_modes_differ_as_defined() -> None:
     c = ph.sweep_centre()
     rng = np.random.default_rng(0)

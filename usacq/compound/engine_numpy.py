@@ -3,7 +3,11 @@
 Every pixel of a frame is placed by the frame's affine map ``P`` (pixel ``(row, col)``
 to a fractional voxel index ``P[:, 3] + row P[:, 1] + col P[:, 0]``) computed
 incrementally, so no array of world coordinates is ever built: memory is the volume's
-accumulators and the frame being read.  The arithmetic (float64, the same order of
+accumulators and the frame being read.  Neighbouring pixels mostly fall into the same voxel
+(PNN) or the same cell of eight voxels (trilinear splatting): they are gathered in a run
+whose sums are written once when the voxel or cell changes (for trilinear MEAN that
+reads and writes each cell's eight voxels once per run of about five pixels instead of
+once per pixel; speed in ``docs/results/compound.md``).  The arithmetic (float64, the same order of
 operations, the same rounding) is the one :mod:`usacq.compound.engine_torch` does in
 batches, so both engines give the same volume.
 
@@ -90,8 +94,133 @@ def _pnn(img, mask, use_mask, p, mode, val, wgt):  # type: ignore[no-untyped-def
                 cnt += 1.0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _put_cell(val, wgt, ci, cj, ck, s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7):  # type: ignore[no-untyped-def]  # noqa: E501
+    # The eight voxels of cell (ci, cj, ck) get a run's sums (s: weighted values, q: weights);
+    # corners outside the grid, or that no pixel weighted, are left alone.
+    n0, n1, n2 = val.shape
+    if ci >= 0 and ci + 1 < n0 and cj >= 0 and cj + 1 < n1 and ck >= 0 and ck + 1 < n2:
+        val[ci, cj, ck] += s0
+        wgt[ci, cj, ck] += q0
+        val[ci, cj, ck + 1] += s1
+        wgt[ci, cj, ck + 1] += q1
+        val[ci, cj + 1, ck] += s2
+        wgt[ci, cj + 1, ck] += q2
+        val[ci, cj + 1, ck + 1] += s3
+        wgt[ci, cj + 1, ck + 1] += q3
+        val[ci + 1, cj, ck] += s4
+        wgt[ci + 1, cj, ck] += q4
+        val[ci + 1, cj, ck + 1] += s5
+        wgt[ci + 1, cj, ck + 1] += q5
+        val[ci + 1, cj + 1, ck] += s6
+        wgt[ci + 1, cj + 1, ck] += q6
+        val[ci + 1, cj + 1, ck + 1] += s7
+        wgt[ci + 1, cj + 1, ck + 1] += q7
+        return
+    ss = (s0, s1, s2, s3, s4, s5, s6, s7)
+    qq = (q0, q1, q2, q3, q4, q5, q6, q7)
+    for q in range(8):
+        i = ci + (q >> 2)
+        j = cj + ((q >> 1) & 1)
+        k = ck + (q & 1)
+        if i < 0 or j < 0 or k < 0 or i >= n0 or j >= n1 or k >= n2:
+            continue
+        if qq[q] > 0.0:
+            val[i, j, k] += ss[q]
+            wgt[i, j, k] += qq[q]
+
+
+@njit(cache=True, nogil=True)
+def _linear_mean(img, mask, use_mask, p, val, wgt):  # type: ignore[no-untyped-def]
+    # Trilinear splatting for MEAN, in runs: consecutive pixels (row, then column order)
+    # whose eight corners are the same cell (about five at 0.06 mm pixels into 0.3 mm
+    # voxels) sum their corner weights and weighted values in registers, and the cell's
+    # eight voxels are read and written once per run instead of once per pixel.  The sums
+    # are those of adding the pixels one by one (``_linear``), up to the order of addition.
+    h, w = img.shape
+    n0, n1, n2 = val.shape
+    ci = -2  # the open run's cell (-2: none)
+    cj = -2
+    ck = -2
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    q0 = q1 = q2 = q3 = q4 = q5 = q6 = q7 = 0.0
+    dx = p[0, 0]
+    dy = p[1, 0]
+    dz = p[2, 0]
+    for r in range(h):
+        bx = p[0, 3] + r * p[0, 1]
+        by = p[1, 3] + r * p[1, 1]
+        bz = p[2, 3] + r * p[2, 1]
+        for c in range(w):
+            if use_mask and not mask[r, c]:
+                continue
+            fx = bx + c * dx
+            fy = by + c * dy
+            fz = bz + c * dz
+            if fx <= -1.0 or fy <= -1.0 or fz <= -1.0 or fx >= n0 or fy >= n1 or fz >= n2:
+                continue
+            xf = np.floor(fx)
+            yf = np.floor(fy)
+            zf = np.floor(fz)
+            i0 = int(xf)
+            j0 = int(yf)
+            k0 = int(zf)
+            if i0 != ci or j0 != cj or k0 != ck:
+                if ci > -2:
+                    _put_cell(
+                        val, wgt, ci, cj, ck,
+                        s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7,
+                    )  # fmt: skip
+                ci = i0
+                cj = j0
+                ck = k0
+                s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+                q0 = q1 = q2 = q3 = q4 = q5 = q6 = q7 = 0.0
+            ax = fx - xf
+            ay = fy - yf
+            az = fz - zf
+            bx_ = 1.0 - ax
+            by_ = 1.0 - ay
+            bz_ = 1.0 - az
+            w00 = bx_ * by_
+            w01 = bx_ * ay
+            w10 = ax * by_
+            w11 = ax * ay
+            v = float(img[r, c])
+            t0 = w00 * bz_
+            t1 = w00 * az
+            t2 = w01 * bz_
+            t3 = w01 * az
+            t4 = w10 * bz_
+            t5 = w10 * az
+            t6 = w11 * bz_
+            t7 = w11 * az
+            q0 += t0
+            q1 += t1
+            q2 += t2
+            q3 += t3
+            q4 += t4
+            q5 += t5
+            q6 += t6
+            q7 += t7
+            s0 += t0 * v
+            s1 += t1 * v
+            s2 += t2 * v
+            s3 += t3 * v
+            s4 += t4 * v
+            s5 += t5 * v
+            s6 += t6 * v
+            s7 += t7 * v
+    if ci > -2:
+        _put_cell(
+            val, wgt, ci, cj, ck,
+            s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7,
+        )  # fmt: skip
+
+
 @njit(cache=True, nogil=True)
 def _linear(img, mask, use_mask, p, mode, frame_id, val, wgt, last):  # type: ignore[no-untyped-def]
+    # Trilinear splatting pixel by pixel, every mode (MAXIMUM and LATEST use it).
     h, w = img.shape
     n0, n1, n2 = val.shape
     for r in range(h):
@@ -183,5 +312,8 @@ def splat_frame(
     if method == "pnn":
         _pnn(img, m, use, p, mode, val, wgt)
     else:
+        if mode == 0:
+            _linear_mean(img, m, use, p, val, wgt)
+            return
         lst = last if last is not None else np.zeros((1, 1, 1), dtype=np.int64)
         _linear(img, m, use, p, mode, frame_id, val, wgt, lst)
