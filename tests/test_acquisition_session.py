@@ -216,3 +216,39 @@ def test_sweeps_never_overwrite_and_refuse_a_leftover_partial_before_motion(tmp_
         with pytest.raises(FileExistsError, match="partial recording of an interrupted sweep"):
             s.sweep(SweepConfig(length=0.003, speed=0.003), output=tmp_path / "x.igs.mha")
         assert s.robot.now() == t0  # refused before any motion
+
+
+def test_frames_carry_the_requested_tilt_and_the_alignment(recorded):
+    # What bone_eval reads from a real recording: the tilt asked of normal_align and the
+    # alignment's normal and verdict, on every frame (hook recording_fields).
+    result, _ = recorded
+    est = result.plugin_results["normal_align"]["outcome"].estimate
+    for f in read_sequence(result.path).frames:
+        assert f.fields["TiltSetpoint"].tolist() == [0.0] and f.fields["TiltAxis"] == "x"
+        assert f.fields["AlignmentVerdict"] == est.verdict == "ok"
+        assert np.allclose(f.fields["AlignmentNormal"], est.normal_base)
+
+
+def test_plugin_recording_fields_are_checked_before_any_motion(tmp_path):
+    class Fields:
+        def __init__(self, name, fields):
+            self.name, self.fields = name, fields
+
+        def recording_fields(self, ctx):
+            return self.fields
+
+    cases = [
+        ([Fields("a", {"Tilt": [1.0]}), Fields("b", {"Tilt": "x"})], "already given by plugin 'a'"),
+        ([Fields("a", {"ForceSetpoint": [1.0]})], "written by the session itself"),
+        ([Fields("a", {"Bad name": 1.0})], "a name of letters"),
+        ([Fields("a", {"Note": "two\nlines"})], "line break"),
+    ]
+    for plugins, message in cases:
+        with Session.simulated(
+            "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost(plugins=plugins)
+        ) as s:
+            start = s.robot.current_pose()
+            with pytest.raises(PluginError, match=message):
+                s.sweep(SweepConfig(length=0.004, speed=0.004), align=False)
+            assert np.allclose(s.robot.current_pose(), start)
+    assert not list(tmp_path.glob("*.igs.mha"))

@@ -20,6 +20,10 @@ Hooks (all optional), called in discovery order:
                             ``usacq.acquisition.safety.SafetyStop``), before ``after_sweep``
 ``validate_settings(settings)`` when the configuration is loaded, before any motion:
                             raise ``ValueError`` naming a bad ``[plugins.<name>]`` key
+``recording_fields(context)`` when a recording starts: a dict of custom per-frame
+                            fields (name -> text or numbers, SI units) that every frame of
+                            the recording carries (normal_align: the requested tilt and the
+                            alignment's normal and verdict, ``docs/formats.md``)
 
 The hook specification (:data:`HOOK_SPECS`, :class:`Plugin`) is checked when a plugin is
 registered: a hook that is not callable with its arguments, or a method that looks like a
@@ -58,6 +62,7 @@ HOOK_SPECS: dict[str, tuple[str, ...]] = {
     "after_sweep": ("context",),
     "on_safety_stop": ("context", "stop"),
     "validate_settings": ("settings",),
+    "recording_fields": ("context",),
 }
 HOOKS = ("before_sweep", "on_frame", "after_sweep", "on_safety_stop")
 _HOOK_LIKE = re.compile(r"^(before|after|on|validate)_")
@@ -237,6 +242,43 @@ class PluginHost:
     @property
     def names(self) -> list[str]:
         return [p.name for p in self.plugins]
+
+    def recording_fields(self, context: SweepContext) -> dict[str, Any]:
+        """The custom per-frame fields the plugins add to a recording (hook
+        ``recording_fields``), merged in discovery order.
+
+        Raises
+        ------
+        PluginError
+            A hook that raised, did not return a dict, or gave a field another plugin
+            gives too (each field has one owner).
+        """
+        out: dict[str, Any] = {}
+        owner: dict[str, str] = {}
+        for p in self.plugins:
+            fn = getattr(p, "recording_fields", None)
+            if fn is None:
+                continue
+            try:
+                got = fn(context)
+            except Exception as exc:
+                raise PluginError(
+                    f"plugin {p.name!r} failed in recording_fields: {exc}"
+                ) from exc
+            if not isinstance(got, dict):
+                raise PluginError(
+                    f"plugin {p.name!r}: recording_fields returned {type(got).__name__}, "
+                    "expected a dict of field name to text or numbers"
+                )
+            for name, value in got.items():
+                if name in owner:
+                    raise PluginError(
+                        f"plugin {p.name!r}: recording field {name!r} is already given by "
+                        f"plugin {owner[name]!r}"
+                    )
+                owner[name] = p.name
+                out[name] = value
+        return out
 
     def call(self, hook: str, *args: Any) -> None:
         """Call ``hook`` on every plugin that has it; wrap failures in PluginError."""

@@ -19,6 +19,11 @@ tissue along ``-z_tcp``) and reused; the session may also provide one in
 ``context.extras["normal_align.calibration"]``.  ``context.extras["normal_align.on_rotation"]``,
 when given, sees each contact rotation as soon as it is estimated
 (:data:`normal_align.procedure.RotationCallback`; the GUI draws it).
+
+Every frame of a recording carries the requested tilt and the last alignment's outcome
+(hook ``recording_fields``; ``docs/formats.md``): ``TiltSetpoint`` (rad), ``TiltAxis``
+(``x``/``y``), and after an alignment ``AlignmentNormal`` (the estimated outward normal in
+Reference, unit) and ``AlignmentVerdict`` (``ok``/``repeat``).
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ class NormalAlignPlugin:
         self._calibration: Any = None
         self._free_air: tuple[Any, ...] = tuple(free_air_records)
         self.alignments = 0
+        self.last_outcome: Any = None
 
     @staticmethod
     def protocol_from_settings(
@@ -192,9 +198,24 @@ class NormalAlignPlugin:
             on_rotation=ex.get("normal_align.on_rotation"),
         )
         self.alignments += 1
+        self.last_outcome = outcome
         result: dict[str, Any] = {"outcome": outcome}
         if context.output_dir:
             path = os.path.join(context.output_dir, f"alignment_{self.alignments:03d}.h5")
             write_alignment_log(path, outcome.log)
             result["log_path"] = path
         context.results[self.name] = result
+
+    def recording_fields(self, context: Any) -> dict[str, Any]:
+        """Hook: the fields every frame of a recording carries (module docstring).
+
+        The tilt is read from the settings when the recording starts, so a tilt applied
+        after the alignment (the GUI's) is the one recorded.
+        """
+        proto = self.protocol_from_settings(dict(context.settings.get(self.name, {})))
+        fields: dict[str, Any] = {"TiltSetpoint": [proto.tilt], "TiltAxis": proto.tilt_axis}
+        if self.last_outcome is not None:
+            est = self.last_outcome.estimate
+            fields["AlignmentNormal"] = [float(v) for v in est.normal_base]
+            fields["AlignmentVerdict"] = str(est.verdict)
+        return fields

@@ -16,8 +16,9 @@ the force holds where the surface falls away, or the spring of eq. 15 of Jiang e
 optionally with normal tracking, see ``SweepConfig``) while
 every B-mode frame is written to a PLUS sequence file (``.igs.mha``) with the probe
 pose interpolated (Slerp) to the frame time, the interpolated wrench as a custom
-field, and the image-to-probe calibration; ``on_frame`` hooks see each frame and
-``after_sweep`` hooks run at the end, also after a failure.
+field, the plugins' fields (hook ``recording_fields``: normal_align's requested tilt,
+estimated normal and verdict) and the image-to-probe calibration; ``on_frame`` hooks
+see each frame and ``after_sweep`` hooks run at the end, also after a failure.
 
 Clocks: poses are on the robot clock; image time + ``temporal_calibration`` and
 sensor time + ``clock_offset`` map the other streams onto it.
@@ -455,6 +456,7 @@ class Session:
         self, plan: SweepConfig, path: Path, ctx: SweepContext, say: Callable[[str], None]
     ) -> SweepResult:
         robot, sensor, images = self.robot, self.sensor, self.images
+        extra_fields = _recording_fields(self.plugins, ctx)  # checked before the motion
         if plan.force_control == "tracking":
             robot.enter_force_tracking(plan.force, normal_tracking=plan.normal_tracking)
         else:
@@ -491,7 +493,7 @@ class Session:
             # a fresh volume for every sweep, centred on its first frame
             self.live.attach_volume(LiveVolume(lvc.spacing, lvc.extent, every=lvc.every))
         t0 = robot.now()
-        recorder = _Recorder(path, self.rig, plan, self.plugins, ctx, self.live)
+        recorder = _Recorder(path, self.rig, plan, self.plugins, ctx, self.live, extra_fields)
         try:
             if self.in_process:
                 try:
@@ -557,8 +559,10 @@ class _Recorder:
         plugins: PluginHost,
         ctx: SweepContext,
         live: Any = None,
+        extra_fields: dict[str, Any] | None = None,
     ) -> None:
         self.rig = rig
+        self.extra_fields = dict(extra_fields or {})
         self.live = live
         self.path = path
         self.plan = plan
@@ -616,7 +620,7 @@ class _Recorder:
         self, frame: ImageFrame, t: float, traj: PoseTrajectory, w: WrenchBatch | None
     ) -> None:
         tcp2base = traj.interpolate([t])[0]
-        fields: dict[str, Any] = {"ForceSetpoint": [self.plan.force]}
+        fields: dict[str, Any] = {**self.extra_fields, "ForceSetpoint": [self.plan.force]}
         finite = None if w is None else np.all(np.isfinite(w.wrench), axis=1)
         if w is not None and finite is not None and int(finite.sum()) >= 2:
             # a non-finite sample (a sensor fault) is left out, never interpolated into a frame
@@ -708,6 +712,24 @@ class _Recorder:
                 ),
             )
         return self.count, self.skipped, gt_path
+
+
+#: The per-frame fields the recorder writes itself (a plugin may not give them).
+_SESSION_FIELDS = ("ForceSetpoint", "SensorWrench", "PixelSpacing")
+
+
+def _recording_fields(plugins: PluginHost, ctx: SweepContext) -> dict[str, Any]:
+    """The plugins' fields for every frame (hook ``recording_fields``), checked as a
+    frame would check them, so that a bad one is named before anything moves."""
+    fields = plugins.recording_fields(ctx)
+    taken = sorted(set(fields) & set(_SESSION_FIELDS))
+    if taken:
+        raise PluginError(f"recording fields {taken} are written by the session itself")
+    try:
+        TrackedFrame(np.zeros((1, 1), np.uint8), 0.0, 0, fields=fields)
+    except ValueError as exc:
+        raise PluginError(f"recording fields from the plugins: {exc}") from None
+    return fields
 
 
 def _drain_images(images: ImageSource, say: Callable[[str], None]) -> list[ImageFrame]:
