@@ -14,6 +14,8 @@ Example (``docs/acquisition.md`` has the full reference)::
     port = 18945
     token = ""                        # the motion token the robot side printed at start
                                       #   (default: $USACQ_TOKEN; docs/safety.md)
+    heartbeat_s = 1.0                 # the robot side stops when the host is silent this
+                                      #   long (docs/protocol.md); 0: no heartbeat
 
     [force_sensor]
     backend = "sim"                   # "sim" or "netft"
@@ -65,14 +67,14 @@ Example (``docs/acquisition.md`` has the full reference)::
     force_samples = 2                 # consecutive samples beyond a limit that stop
     max_speed_mm_s = 100.0
     max_angular_speed_deg_s = 40.0
-    workspace_min_mm = [300, -300, 0] # optional box in the robot base (both or neither);
-    workspace_max_mm = [900, 300, 500]#   default: workspace_margin_mm about the start
+    # workspace_min_mm = [300, -300, 0]   # a box in the robot base (both or neither);
+    # workspace_max_mm = [900, 300, 500]  #   default: workspace_margin_mm about the start
     workspace_margin_mm = 250.0
-    max_tilt_deg = 40.0               # in contact during an alignment, from the touch
+    max_tilt_deg = 40.0               # in contact during an alignment, from where it touched
     pose_timeout_ms = 50.0            # watchdogs: the longest gap between new samples
     force_timeout_ms = 50.0
     image_timeout_ms = 250.0          #   (images: while recording)
-    clock_tolerance_ms = 250.0
+    clock_tolerance_ms = 500.0        # a step between the robot and F/T clocks
     preflight_timeout_s = 2.0         # every stream fresh before any motion
 
     [plugins]
@@ -257,6 +259,7 @@ class RobotConfig:
     host: str = "127.0.0.1"
     port: int = 18945
     token: str | None = field(default=None, repr=False)  # the motion token, never shown
+    heartbeat: float | None = 1.0  # s; None: no heartbeat
 
 
 @dataclass(frozen=True)
@@ -455,6 +458,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         r.string("host", "127.0.0.1"),
         r.integer("port", 18945, 1, 65535),
         _token(r),
+        r.number("heartbeat_s", 1.0, 0.0, 10.0) or None,
     )
     r.finish()
     f = table("force_sensor")
@@ -573,7 +577,7 @@ def _parse_safety(t: _Table, source: str) -> SafetyLimits:
             pose_timeout=t.number("pose_timeout_ms", 50.0, 0.0, 10000.0, strict_lo=True) * ms,
             force_timeout=t.number("force_timeout_ms", 50.0, 0.0, 10000.0, strict_lo=True) * ms,
             image_timeout=t.number("image_timeout_ms", 250.0, 0.0, 10000.0, strict_lo=True) * ms,
-            clock_tolerance=t.number("clock_tolerance_ms", 250.0, 0.0, 10000.0, strict_lo=True)
+            clock_tolerance=t.number("clock_tolerance_ms", 500.0, 0.0, 3.6e6, strict_lo=True)
             * ms,
             preflight_timeout=t.number("preflight_timeout_s", 2.0, 0.0, 60.0, strict_lo=True),
         )

@@ -58,6 +58,8 @@ from usacq.igtl.bridge import (
     COMMAND_PREFIX,
     DEFAULT_ROBOT_PORT,
     ERROR_DEVICE,
+    HEARTBEAT_DEVICE,
+    MAX_HEARTBEAT,
     POSE_DEVICE,
     WRENCH_DEVICE,
     RobotCommand,
@@ -146,6 +148,11 @@ class IGTLRobot:
         The motion token (:mod:`usacq.security`), presented with ``AUTH`` right after
         connecting; default ``USACQ_TOKEN`` from the environment; without one no AUTH
         is sent and a robot side that requires it refuses every motion.
+    heartbeat : float or None, s
+        Announce this timeout with a STRING ``HEARTBEAT`` (``docs/protocol.md``) and
+        send one every fifth of it from a thread of its own: a robot side stops on its
+        own when this host falls silent longer (a hung process, a pulled cable that TCP
+        does not notice).  ``None`` sends none.
 
     Notes
     -----
@@ -170,10 +177,20 @@ class IGTLRobot:
         angular_speed: float = 0.5,
         receive_queue_size: int = 1024,
         token: str | None = None,
+        heartbeat: float | None = 1.0,
     ) -> None:
         if not isinstance(port, int) or isinstance(port, bool) or not 0 < port < 65536:
             raise ValueError(f"port: expected an integer in 1..65535, got {port!r}")
         self._token = token_from_environment() if token is None else validate_token(token)
+        if heartbeat is not None and not (
+            isinstance(heartbeat, int | float) and 0 < heartbeat <= MAX_HEARTBEAT
+        ):
+            raise ValueError(
+                f"heartbeat: expected 0 < timeout <= {MAX_HEARTBEAT:g} s or None, got {heartbeat!r}"
+            )
+        self.heartbeat = None if heartbeat is None else float(heartbeat)
+        self._beats = threading.Event()  # set: stop beating
+        self._beat_thread: threading.Thread | None = None
         for name, value in (
             ("connect_timeout", connect_timeout),
             ("ack_timeout", ack_timeout),
@@ -269,7 +286,23 @@ class IGTLRobot:
             except DeviceError:
                 self.close()
                 raise
+        if self.heartbeat is not None:
+            self._beat_thread = threading.Thread(
+                target=self._beat, name=f"igtl-robot-heartbeat-{self.address}", daemon=True
+            )
+            self._beat_thread.start()
         return self
+
+    def _beat(self) -> None:
+        """Send ``HEARTBEAT <timeout>`` every fifth of the timeout until closed."""
+        assert self.heartbeat is not None
+        beat = Message(HEARTBEAT_DEVICE, String(repr(self.heartbeat)))
+        while not self._beats.wait(self.heartbeat / 5.0):
+            try:
+                self._client.send(beat, self.heartbeat)
+            except (ConnectionError, SendTimeoutError):
+                if self._lost is not None or self._closing:
+                    return
 
     def close(self) -> None:
         """Disconnect and join the receive thread; idempotent.
@@ -278,6 +311,7 @@ class IGTLRobot:
         running on the robot side is stopped by the robot when the connection closes.
         """
         self._closing = True
+        self._beats.set()
         self._client.close(1.0)
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(5.0)

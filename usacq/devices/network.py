@@ -28,7 +28,8 @@ class IGTLBackend:
         if role == "robot":
             from usacq.devices.igtl_robot import IGTLRobot
 
-            return IGTLRobot(config.robot.host, config.robot.port, token=config.robot.token)
+            r = config.robot
+            return IGTLRobot(r.host, r.port, token=r.token, heartbeat=r.heartbeat)
         if role == "image_source":
             from usacq.devices.igtl_images import IGTLImageSource
 

@@ -17,6 +17,8 @@ __all__ = [
     "DONE_PREFIX",
     "ERROR_DEVICE",
     "ERROR_PREFIX",
+    "HEARTBEAT_DEVICE",
+    "MAX_HEARTBEAT",
     "MAX_ID_LENGTH",
     "OPEN_VERBS",
     "POSE_DEVICE",
@@ -42,6 +44,12 @@ DONE_PREFIX = "DONE_"
 ERROR_PREFIX = "ERROR_"
 #: Device name of an error that belongs to no command (bad device name, safety stop while idle).
 ERROR_DEVICE = "ERROR"
+#: STRING device name of the host's heartbeat, text ``<timeout s>``: once a client has
+#: sent one, the robot side stops on its own (holds, force mode off, ``ERROR``) when
+#: nothing comes from that client for ``timeout`` s (the host fell silent).
+HEARTBEAT_DEVICE = "HEARTBEAT"
+#: Longest heartbeat timeout a robot side accepts, s.
+MAX_HEARTBEAT = 10.0
 #: Longest command id: ``ERROR_<id>`` must fit OpenIGTLink's 20-byte device name.
 MAX_ID_LENGTH = 20 - len(ERROR_PREFIX)
 

@@ -35,6 +35,10 @@ any OpenIGTLink client speaking it, connects to).
   robot holds its pose with force mode off, then STOP is DONE.  When the client of
   the running command disconnects, the command is interrupted the same way; when
   the last client leaves, force mode is left.
+* **Heartbeat** (``docs/protocol.md``): a client that sent STRING ``HEARTBEAT <timeout>``
+  and then stays silent longer than its timeout has its running command interrupted
+  (or, idle in force mode, the robot stopped): the robot side stops on its own when
+  the host falls silent.
 * **Fault injection** for tests: :meth:`RobotPeer.disconnect_clients` and
   :meth:`RobotPeer.schedule_disconnect` (a cable pulled at a given robot time).
 
@@ -93,6 +97,8 @@ from usacq.igtl.bridge import (
     DONE_PREFIX,
     ERROR_DEVICE,
     ERROR_PREFIX,
+    HEARTBEAT_DEVICE,
+    MAX_HEARTBEAT,
     OPEN_VERBS,
     POSE_DEVICE,
     WRENCH_DEVICE,
@@ -152,6 +158,9 @@ class RobotPeerStats:
         AUTH commands with a wrong token (each closes its connection).
     auth_timeouts : int
         Connections closed for not authenticating within ``auth_timeout``.
+    heartbeats_lost : int
+        Times a client that sent a heartbeat fell silent beyond its timeout (the robot
+        stopped on its own).
     """
 
     accepted: int = 0
@@ -165,6 +174,7 @@ class RobotPeerStats:
     unauthorised: int = 0
     auth_failures: int = 0
     auth_timeouts: int = 0
+    heartbeats_lost: int = 0
 
 
 class RobotPeer:
@@ -263,6 +273,9 @@ class RobotPeer:
         self.auth_timeout = None if auth_timeout is None else float(auth_timeout)
         self._authorised: set[Peer] = set()  # connections that presented the token
         self._first_seen: dict[Peer, float] = {}  # simulation thread: connect times
+        # Under _state: each client's heartbeat timeout and when it was last heard.
+        self._heartbeat: dict[Peer, float] = {}
+        self._heard: dict[Peer, float] = {}
         # Commands are short STRINGs: a body above 64 KiB is no command.  Watchers
         # (and an idle commander) send nothing for long: the token, not an idle
         # timeout, keeps silent connections from holding the slots.
@@ -521,6 +534,11 @@ class RobotPeer:
                 logger.exception("robot peer: handling %r failed", record.device_name)
 
     def _on_message(self, rec: ReceivedMessage) -> None:
+        with self._state:
+            self._heard[rec.peer] = time.monotonic()  # any message is a sign of life
+        if rec.device_name == HEARTBEAT_DEVICE:
+            self._on_heartbeat(rec)
+            return
         try:
             cid = parse_command_id(rec.device_name)
         except CommandSyntaxError as exc:
@@ -582,6 +600,57 @@ class RobotPeer:
             return
         self._reply(rec.peer, ACK_PREFIX, cid, t)  # before the job can send its DONE
         self._jobs.put(job)
+
+    def _on_heartbeat(self, rec: ReceivedMessage) -> None:
+        """``HEARTBEAT <timeout s>``: from now on, stop when this client falls silent."""
+        text = rec.content.text if isinstance(rec.content, String) else ""
+        try:
+            timeout = float(text)
+        except ValueError:
+            timeout = math.nan
+        if not 0 < timeout <= MAX_HEARTBEAT:
+            self._reply(
+                rec.peer,
+                ERROR_PREFIX,
+                None,
+                f"{HEARTBEAT_DEVICE}: expected a STRING timeout in (0, {MAX_HEARTBEAT:g}] s, "
+                f"got {text[:40]!r}",
+            )
+            return
+        with self._state:
+            self._heartbeat[rec.peer] = timeout
+
+    def _check_heartbeats(self, clients: list[Peer]) -> None:
+        """Simulation thread: a client whose heartbeat stopped stops the robot."""
+        now = time.monotonic()
+        with self._state:
+            for gone in set(self._heard) - set(clients):
+                del self._heard[gone]
+                self._heartbeat.pop(gone, None)
+            silent = [
+                (p, now - self._heard.get(p, now))
+                for p, timeout in self._heartbeat.items()
+                if now - self._heard.get(p, now) > timeout
+            ]
+            for p, _ in silent:
+                del self._heartbeat[p]  # stopped once; a new heartbeat re-arms it
+            busy = self._busy
+        for p, quiet in silent:
+            self._count("heartbeats_lost")
+            what = f"heartbeat of {p[0]}:{p[1]} lost ({quiet:.2f} s silent)"
+            logger.error("robot peer: %s; robot stopped, force mode off", what)
+            moving = self.robot.in_force_mode or (busy is not None and busy.peer == p)
+            if busy is not None and busy.peer == p:
+                raise _Interrupted(what)
+            if moving:
+                self.robot.stop()
+                self._broadcast(
+                    Message(
+                        ERROR_DEVICE,
+                        String(f"{what}; robot stopped, force mode off"),
+                        timestamp=self._sim_time,
+                    )
+                )
 
     def _authenticate(self, peer: Peer, cid: str, offered: str | None, t: str) -> None:
         if self._token.check(offered):
@@ -765,6 +834,7 @@ class RobotPeer:
                 ).start()
         if busy is not None and busy.peer not in clients:
             raise _Interrupted(f"client {busy.peer[0]}:{busy.peer[1]} disconnected")
+        self._check_heartbeats(clients)
         if self._had_clients and not clients and self.robot.in_force_mode:
             logger.warning("robot peer: last client gone; leaving force mode")
             self.robot.stop()
