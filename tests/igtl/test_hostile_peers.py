@@ -22,6 +22,7 @@ from usacq.igtl import (
     ConnectionClosedError,
     Image,
     Message,
+    NotConnectedError,
     SendTimeoutError,
     Server,
     String,
@@ -154,8 +155,8 @@ def test_fifty_clients_at_once_lose_nothing_silently() -> None:
         for i, c in enumerate(clients):
             try:
                 c.send(Message(f"C{i}", String(str(i))), timeout=TIMEOUT)
-            except ConnectionClosedError:
-                pass  # refused before the send: visible in its stats
+            except (ConnectionClosedError, NotConnectedError):
+                pass  # refused before or during the send: visible in its stats
         heard: set[str] = set()
         deadline = time.monotonic() + TIMEOUT
         while time.monotonic() < deadline:

@@ -32,7 +32,8 @@ class ImageServer:
     slice_thickness : float, m
         The k column's length of a frame's IMAGE matrix (how thick Slicer draws it).
     server_options
-        Passed to :class:`~usacq.igtl.Server` (queue sizes, client limit...).
+        Passed to :class:`~usacq.igtl.Server` (queue sizes, client limit, timeouts...;
+        by default no idle timeout, 64 KiB bodies, a 256 KiB receive budget per client).
     """
 
     #: Name in error messages.
@@ -47,8 +48,18 @@ class ImageServer:
         **server_options: Any,
     ) -> None:
         self.slice_thickness = float(slice_thickness)
+        # Its clients are viewers: they send little (STATUS, a command) and nothing for
+        # long stretches, so no idle timeout; what they send is read and dropped, so a
+        # body above 64 KiB is refused and each client may hold 256 KiB unread.  A viewer
+        # that stops reading is closed by the write timeout.
+        options: dict[str, Any] = {
+            "max_body_size": 64 * 1024,
+            "receive_budget": 256 * 1024,
+            "idle_timeout": None,
+        }
+        options.update(server_options)
         self._server = Server(
-            host, port, receive_queue_size=16, receive_policy="drop_oldest", **server_options
+            host, port, receive_queue_size=16, receive_policy="drop_oldest", **options
         )
         self._started = False
 

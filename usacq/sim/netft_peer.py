@@ -44,6 +44,7 @@ only.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import math
 import select
 import socket
@@ -76,6 +77,8 @@ from usacq.devices.rdt import (
 )
 
 __all__ = ["NetFTPeer", "NetFTPeerStats", "WrenchFeed"]
+
+logger = logging.getLogger(__name__)
 
 _INT32_MIN = -(1 << 31)
 _INT32_MAX = (1 << 31) - 1
@@ -113,6 +116,9 @@ class NetFTPeerStats:
     biases : int
         Software-bias commands executed.
     http_requests : int
+    http_timeouts : int
+        HTTP connections closed because the request did not complete within
+        ``http_timeout`` (a silent or trickling client cannot hold the page).
     streaming : bool
         True while a request is being served.
     """
@@ -124,6 +130,7 @@ class NetFTPeerStats:
     dropped: int = 0
     biases: int = 0
     http_requests: int = 0
+    http_timeouts: int = 0
     streaming: bool = False
 
 
@@ -280,7 +287,11 @@ class NetFTPeer:
         Sensing range per axis, served as ``cfgmr`` in the configured units
         (default: the Gamma SI-32-2.5, 32, 32, 100 N and 2.5 N m).
     allow_remote : bool
-        Permit a non-loopback ``host``.
+        Permit a non-loopback ``host`` (a warning says the box is then reachable from
+        other machines).
+    http_timeout : float, s
+        An HTTP request must arrive whole within this long, else the connection is cut
+        (counted in ``http_timeouts``).
     """
 
     def __init__(
@@ -301,6 +312,7 @@ class NetFTPeer:
         stream_rate: float | None = None,
         max_rating: Any = (32.0, 32.0, 100.0, 2.5, 2.5, 2.5),
         allow_remote: bool = False,
+        http_timeout: float = 2.0,
     ) -> None:
         drain = getattr(source, "drain", None)
         if callable(drain):
@@ -351,6 +363,9 @@ class NetFTPeer:
         self.rate = float(rate)
         self.stream_rate = float(stream_rate)
         self.max_rating = mr
+        if not (isinstance(http_timeout, int | float) and 0 < http_timeout < 3600):
+            raise ValueError(f"http_timeout: expected seconds > 0, got {http_timeout!r}")
+        self.http_timeout = float(http_timeout)
         self._feed = source if isinstance(source, WrenchFeed) else None
         self.counts_per_force = float(counts_per_force)
         self.counts_per_torque = float(counts_per_torque)
@@ -411,10 +426,46 @@ class NetFTPeer:
             raise
         self._udp = udp
         self.port = int(udp.getsockname()[1])
+        if not _is_loopback(self.host):
+            logger.warning(
+                "simulated Net F/T on %s (RDT %d): reachable from other machines",
+                self.host,
+                self.port,
+            )
         if self.http_port is not None:
             peer = self
 
             class Handler(BaseHTTPRequestHandler):
+                # The whole connection is cut ``http_timeout`` after it opens (one
+                # request per connection, HTTP/1.0); each read waits at most twice that.
+                timeout = 2 * peer.http_timeout
+
+                def setup(self) -> None:
+                    super().setup()
+                    self._deadline = threading.Timer(peer.http_timeout, self._expire)
+                    self._deadline.daemon = True
+                    self._deadline.start()
+
+                def _expire(self) -> None:
+                    peer._count("http_timeouts")
+                    try:
+                        self.connection.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
+
+                def finish(self) -> None:
+                    self._deadline.cancel()
+                    try:
+                        super().finish()
+                    except OSError:
+                        pass
+
+                def handle(self) -> None:
+                    try:
+                        super().handle()
+                    except (TimeoutError, OSError):
+                        pass  # cut by the deadline or the client: nothing to answer
+
                 def do_GET(self) -> None:
                     peer._count("http_requests")
                     if self.path.split("?", 1)[0] != "/netftapi2.xml":
