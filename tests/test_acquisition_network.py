@@ -45,6 +45,13 @@ def served(tmp_path):
             pytest.fail(f"usacq sim serve did not start: {proc.stderr.read()}")
         cfg = json.loads(line)["config"]
         toml = [f'[session]\noutput_dir = "{tmp_path / "rec"}"\n', "[plugins]\nenabled = []\n"]
+        # The served simulator on a loaded test machine: gaps beyond the 50 ms watchdogs,
+        # and a robot clock that falls seconds behind the host's when its process is
+        # starved (a clock jump to the monitor, docs/safety.md): not what these test.
+        toml.append(
+            "[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\n"
+            "clock_tolerance_ms = 3600000\n"
+        )
         for section, table in cfg.items():
             toml.append(f"[{section}]")
             for k, v in table.items():
@@ -187,3 +194,62 @@ def test_align_on_the_configured_devices_from_the_written_config(tmp_path, capsy
     # an existing file is never overwritten without --overwrite
     assert main(["sim", "serve", "--write-config", str(lab)]) == 2
     assert "exists (--overwrite replaces it)" in capsys.readouterr().err
+
+
+def _lab_toml(path, ports, out):
+    """A lab.toml pointing at in-process peers; [safety] relaxed as for ``served`` (and
+    the image watchdog: the renderer shares this process and its two cores)."""
+    toml = [
+        f'[session]\noutput_dir = "{out}"\n',
+        "[plugins]\nenabled = []\n",
+        "[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\nimage_timeout_ms = 2000\n"
+        "clock_tolerance_ms = 3600000\n",
+    ]
+    for section, table in ports.as_config().items():
+        toml.append(f"[{section}]")
+        for k, v in table.items():
+            toml.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v}")
+        toml.append("")
+    path.write_text("\n".join(toml))
+    return path
+
+
+def test_robot_stream_lost_mid_sweep_then_a_new_session_reconnects(tmp_path):
+    # docs/safety.md, "Faults": the bridge connection drops mid-sweep (a cable pulled):
+    # the robot side interrupts the motion itself, the sweep ends with DeviceError, the
+    # recording reloads with every frame up to the loss; a new Session reconnects.
+    from usacq.sim.serve import SimServer
+
+    frame_period = 1 / 20.0
+    server = SimServer("phantom_5", speed=1.0, frame_rate=1 / frame_period)
+    cut: dict[str, float] = {}
+    sweeping = {"session": None}
+
+    def pull_the_cable(t: float) -> None:
+        s = sweeping["session"]
+        if "t" not in cut and s is not None and s.safety.phase == "sweep":
+            cut["t"] = t + 1.5
+            server.robot_peer.schedule_disconnect(cut["t"])
+
+    server.robot_peer.add_step_listener(pull_the_cable)
+    with server:  # starts it
+        lab = _lab_toml(tmp_path / "lab.toml", server.ports, tmp_path / "rec")
+        with Session.from_config(lab) as s:
+            sweeping["session"] = s
+            with pytest.raises(DeviceError) as info:
+                s.sweep(SweepConfig(length=0.03, speed=0.01, force=5.0))
+            sweeping["session"] = None
+        assert not server.robot_peer.busy and not server.world.robot.in_force_mode
+        path, count = info.value.recorded
+        seq = read_sequence(path)
+        assert len(seq.frames) == count >= 3
+        # Up to the loss, nothing missing in between: the renderer shares this process
+        # and a loaded machine's cores, so frames come at 5-20 Hz and the last ones may
+        # still be in the pipeline when the poses stop (no pose after them: not paired).
+        t = np.asarray(seq.timestamps)
+        assert np.all(np.diff(t) > 0) and np.all(np.diff(t) < 0.3)
+        assert cut["t"] - 0.5 <= t[-1] <= cut["t"] + 0.1
+        with Session.from_config(lab) as s:  # reconnecting: the robot side serves again
+            result = s.sweep(SweepConfig(length=0.004, speed=0.004, force=5.0))
+        assert result.frames >= 2 and result.path != path
+        assert len(read_sequence(result.path).frames) == result.frames

@@ -154,7 +154,7 @@ def test_force_sensor_faults_stop_the_sweep_and_keep_the_frames(fresh, kind, dur
     sensor = fresh.extras["world"].sensor
     state = fresh.at_sweep(0.3, lambda t: sensor.inject(FTFault(kind, t, duration)))
     stop = _stopped_sweep(fresh, match)
-    assert stop.source == "limit"
+    assert stop.source == ("watchdog" if kind in ("dropout", "nan") else "limit")
     _kept_before(stop, state["t"])
 
 
@@ -377,3 +377,49 @@ def test_sigint_stops_a_cli_sweep_with_one_line(tmp_path):
     last = err.strip().splitlines()[-1]
     assert last.startswith("usacq sweep: stopped: ") and "SIGINT" in last
     assert "Traceback" not in err
+
+
+class _Clocked:
+    """Fake devices on one hand-driven clock: the robot's poses and the F/T samples,
+    the F/T stamps ``lag`` s behind (a lag that grows with a starved process)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.lag = 0.0
+        self.stops = 0
+
+    def now(self) -> float:
+        return self.t
+
+    def latest_pose(self):
+        return self.t, np.eye(4)
+
+    def latest_wrench(self):
+        return self.t - self.lag, np.zeros(6)
+
+    def latest_frame_time(self):
+        return self.t
+
+    def stop(self) -> None:
+        self.stops += 1
+
+
+def test_a_slow_clock_drift_is_followed_and_a_step_stops():
+    from usacq.acquisition.safety import CLOCK_DRIFT, SafetyMonitor
+
+    dev = _Clocked()
+    monitor = SafetyMonitor(SafetyLimits(), dev, dev, dev, in_process=True)
+    monitor.poll()
+    # the F/T clock falls 2 s behind over 20 s (0.1 s per s, below CLOCK_DRIFT): far
+    # beyond the 0.5 s tolerance in all, never a step
+    assert 0.1 < CLOCK_DRIFT
+    for _ in range(2000):
+        dev.t += 0.01
+        dev.lag += 0.001
+        monitor.poll()
+    assert not monitor.tripped and dev.stops == 0
+    dev.t += 0.01
+    dev.lag += 1.0  # a step of 1 s
+    monitor.poll()
+    assert monitor.tripped and dev.stops == 1
+    assert monitor.source == "watchdog" and "clock jump" in (monitor.reason or "")

@@ -60,6 +60,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: Fastest drift of the robot clock against the F/T clock that is followed, s per s
+#: (a lag growing with the host's load); a faster change is a clock jump.
+CLOCK_DRIFT = 0.25
+
 #: Robot methods that command motion (refused after a stop, interrupted by one).
 MOTIONS = (
     "move_to",
@@ -70,6 +74,9 @@ MOTIONS = (
     "exit_force_mode",
     "wait",
 )
+
+
+_WATCHDOGS = ("watchdog", "clock jump", "stream lost")
 
 
 class SafetyStop(DeviceError):
@@ -112,9 +119,9 @@ class SafetyLimits:
     pose_timeout, force_timeout, image_timeout : float, s
         Watchdogs: the longest gap between two new samples (images: while recording).
     clock_tolerance : float, s
-        Largest disagreement between the robot clock and the F/T clock mapped onto it
-        (``robot_time = sensor_time + offset``), and the largest backward step of the
-        robot clock.
+        Largest step between the robot clock and the F/T clock mapped onto it
+        (``robot_time = sensor_time + offset``; a drift up to :data:`CLOCK_DRIFT` is
+        followed), and the largest backward step of the robot clock.
     preflight_timeout : float, s
         Before any motion every stream must deliver fresh data within this.
     period : float, s
@@ -133,7 +140,7 @@ class SafetyLimits:
     pose_timeout: float = 0.05
     force_timeout: float = 0.05
     image_timeout: float = 0.25
-    clock_tolerance: float = 0.25
+    clock_tolerance: float = 0.5
     preflight_timeout: float = 2.0
     period: float = 0.01
 
@@ -260,6 +267,8 @@ class SafetyMonitor:
         self._tilt_ref: NDArray[np.float64] | None = None
         self._box: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._last_wrench_time: float | None = None
+        self._skew_ref: float | None = 0.0  # the configured mapping, at the start
+        self._skew_at = self._clock()
         self.peaks = _Peaks()
         self._peek_pose = getattr(robot, "latest_pose", None)
         self._peek_wrench = getattr(sensor, "latest_wrench", None)
@@ -357,6 +366,7 @@ class SafetyMonitor:
                     s.arrival = now
             self._history.clear()
             self._last_wrench_time = None
+            self._skew_ref, self._skew_at = None, now
             self._poll_streams(now)
 
     def error(self) -> SafetyStop:
@@ -471,10 +481,11 @@ class SafetyMonitor:
             if self._request is None:
                 now = self._clock()
                 self._poll_streams(now)
-                reason = self._check(now)
+                reason = None if self._request is not None else self._check(now)
                 self.peaks.polls += 1
                 if reason is not None:
-                    self._request = (reason, "limit")
+                    kind = reason.split(":", 1)[0]
+                    self._request = (reason, "watchdog" if kind in _WATCHDOGS else "limit")
         if self._request is not None:
             self._carry_out()
 
@@ -510,7 +521,14 @@ class SafetyMonitor:
         return None if t is None else float(t)
 
     def _poll_streams(self, now: float) -> None:
-        """Read the latest sample of each stream; note what is new."""
+        """Read the latest sample of each stream; note what is new.  A device whose
+        connection is lost requests a stop (no data will come)."""
+        try:
+            self._read_streams(now)
+        except DeviceError as exc:
+            self._request = self._request or (f"stream lost: {exc}", "watchdog")
+
+    def _read_streams(self, now: float) -> None:
         lim = self.limits
         if self._peek_pose is not None:
             t, pose = self._peek_pose()
@@ -583,11 +601,18 @@ class SafetyMonitor:
                     f"(limit {timeout * 1e3:.0f} ms)"
                 )
         if self._pose.stamp is not None and self._wrench.stamp is not None:
+            # The robot clock against the F/T clock mapped onto it: a slow drift (a lag
+            # that grows with the load, up to CLOCK_DRIFT) is followed, a step is a jump.
             skew = self._pose.stamp - (self._wrench.stamp + self.sensor_clock_offset)
-            if abs(skew) > lim.clock_tolerance:
+            if self._skew_ref is None:
+                self._skew_ref = skew
+            step = CLOCK_DRIFT * max(0.0, now - self._skew_at)
+            self._skew_ref += min(max(skew - self._skew_ref, -step), step)
+            self._skew_at = now
+            if abs(skew - self._skew_ref) > lim.clock_tolerance:
                 return (
-                    f"clock jump: the robot clock and the F/T clock disagree by {skew:+.3f} s "
-                    f"(tolerance {lim.clock_tolerance:g} s)"
+                    f"clock jump: the robot clock and the F/T clock moved "
+                    f"{skew - self._skew_ref:+.3f} s apart (tolerance {lim.clock_tolerance:g} s)"
                 )
         if not self._history:
             return None
