@@ -1,7 +1,8 @@
 """bone_eval: bone surface detection and the lambda_c tilt study on recorded sweeps.
 
-Works on recorded files only (``.igs.mha`` sweeps with their ``.gt.npz`` ground truth);
-see ``docs/bone_eval.md``.
+Works on recorded files only (``.igs.mha`` sweeps with their ground truth: the simulator's
+``.gt.npz``, or annotations, :mod:`bone_eval.annotations`; without any, what needs none,
+:mod:`bone_eval.surface_stats`); see ``docs/bone_eval.md``.
 
 * :mod:`bone_eval.metrics`: lambda_c (Jiang et al. 2021, eq. 1), precision / recall / F1
   and mean surface distance;

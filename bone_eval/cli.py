@@ -3,11 +3,16 @@
 ::
 
     bone-eval tilt-study SWEEPS... [--detector classical|cnn] [--tilts 0,5,10,15,20]
+                                   [--annotations FILE,-,...] [--segment NAME]
                                    [--out DIR] [--middle 1.0] [--ground-truth full|visible]
-                                   [--tolerance-mm 1.0] [--quiet]
+                                   [--tolerance-mm 1.0] [--no-confidence] [--quiet]
+
+A sweep without ground truth (no ``.gt.npz``, no annotation) is evaluated on what needs
+none: detected length, echo along the surface, the detector's confidence, printed and
+reported apart from lambda_c.
 
 Exit status: 0 on success, 2 for a usage error or an input that cannot be evaluated
-(missing sweep or ground truth, malformed file, unknown tilt, unavailable detector),
+(missing sweep or annotation file, malformed file, unknown tilt, unavailable detector),
 with one ``bone-eval: error: ...`` line on stderr.
 """
 
@@ -33,13 +38,31 @@ def build_parser(prog: str = "bone-eval") -> argparse.ArgumentParser:
         description="Detect the bone in each sweep (or its middle part), compute lambda_c "
         "(eq. 1) per frame and tabulate it per tilt beside the paper's numbers.",
     )
-    ts.add_argument("sweeps", nargs="+", metavar="SWEEP", help=".igs.mha files (with .gt.npz)")
+    ts.add_argument(
+        "sweeps",
+        nargs="+",
+        metavar="SWEEP",
+        help=".igs.mha files (ground truth: a .gt.npz or an annotation file beside each, "
+        "or --annotations; without, only what needs no annotation)",
+    )
     ts.add_argument("--detector", default="classical", help="classical (default) or cnn")
     ts.add_argument(
         "--tilts",
         default=None,
         help="tilt per sweep in deg, comma-separated (default: from each sweep's "
         "TiltSetpoint field, its .gt.npz, or its name, e.g. forearm_tilt05)",
+    )
+    ts.add_argument(
+        "--annotations",
+        default=None,
+        help="annotation file per sweep, comma-separated, '-' to look beside the sweep: "
+        "Slicer .seg.nrrd / labelmap .nrrd, .mrk.json, or surface points .csv / .json",
+    )
+    ts.add_argument("--segment", default=None, help="the bone's segment name in a .seg.nrrd")
+    ts.add_argument(
+        "--no-confidence",
+        action="store_true",
+        help="skip the detector's confidence (saves a second pass of its probability)",
     )
     ts.add_argument("--out", default="bone_eval_out", help="output folder (default %(default)s)")
     ts.add_argument(
@@ -81,6 +104,9 @@ def _tilt_study(args: argparse.Namespace) -> int:
     from bone_eval.tilt_study import TiltStudyError, tilt_study
     from usacq.io.sequence import SequenceError
 
+    notes = None
+    if args.annotations is not None:
+        notes = [None if a.strip() in ("", "-") else a.strip() for a in args.annotations.split(",")]
     try:
         result = tilt_study(
             args.sweeps,
@@ -91,6 +117,9 @@ def _tilt_study(args: argparse.Namespace) -> int:
             ground_truth=args.ground_truth,
             tolerance_mm=args.tolerance_mm,
             progress=not args.quiet,
+            annotations=notes,
+            segment=args.segment,
+            confidence=not args.no_confidence,
         )
     except (
         FileNotFoundError,
@@ -102,11 +131,24 @@ def _tilt_study(args: argparse.Namespace) -> int:
         return _error(str(exc))
     except ValueError as exc:  # settings out of range (middle, tolerance)
         return _error(str(exc))
+    for s in result.sweeps:
+        if s.annotated == 0:
+            print(
+                f"{s.name}: no ground truth (no .gt.npz, no annotation): no lambda_c, only "
+                "what needs no annotation"
+            )
     for t in result.tilts:
+        if t.annotated:
+            print(
+                f"tilt {t.tilt_deg:>5g} deg: {t.with_bone:4d} frames (+{t.no_bone} no bone)  "
+                f"lambda_c < 0.25: {_pct(t.below_025)}   >= 0.75: {_pct(t.at_least_075)}   "
+                f"precision {_num(t.precision)}  recall {_num(t.recall)}"
+            )
         print(
-            f"tilt {t.tilt_deg:>5g} deg: {t.with_bone:4d} frames (+{t.no_bone} no bone)  "
-            f"lambda_c < 0.25: {_pct(t.below_025)}   >= 0.75: {_pct(t.at_least_075)}   "
-            f"precision {_num(t.precision)}  recall {_num(t.recall)}"
+            f"tilt {t.tilt_deg:>5g} deg, without annotation (not lambda_c): detection in "
+            f"{_pct(t.detection_rate)} of {t.evaluated} frames, length "
+            f"{_num(t.mean_detected_length_mm)} mm, echo {_num(t.mean_echo)}, confidence "
+            f"{_num(t.mean_confidence)}"
         )
     for key, path in result.outputs.items():
         print(f"{key}: {path}")

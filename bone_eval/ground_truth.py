@@ -1,12 +1,13 @@
-"""The ground truth of a recorded sweep for evaluation: its ``<name>.gt.npz`` sidecar
-(the format, its key list, reader and writer: :mod:`usacq.io.ground_truth`) as the
-annotation of eq. 1, visible or full.
+"""The ground truth of a recorded sweep for evaluation: the annotation of eq. 1, visible or
+full, from the simulator's ``<name>.gt.npz`` sidecar (the format, its key list, reader and
+writer: :mod:`usacq.io.ground_truth`) or from annotations made by hand
+(:mod:`bone_eval.annotations`, which builds the same :class:`GroundTruth`).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -28,6 +29,7 @@ __all__ = [
 #: only bone whose echo is visible (the simulator's annotator).
 GroundTruthKind = Literal["full", "visible"]
 
+
 @dataclass(frozen=True)
 class GroundTruth:
     """Per-frame bone ground truth of a sweep.
@@ -44,6 +46,11 @@ class GroundTruth:
     timestamp : (N,) float, s
     tilt_deg : float or None
         The sweep's requested tilt, when the sidecar records one.
+    annotated : (N,) bool
+        Frames that carry an annotation (default all): an annotated frame without bone
+        is "no bone", a frame nobody annotated is left out of lambda_c.
+    source : str
+        What the ground truth was read from (``"sidecar"``, or the annotation format).
     """
 
     path: Path
@@ -54,6 +61,17 @@ class GroundTruth:
     g_right: NDArray[np.int64]
     timestamp: NDArray[np.float64]
     tilt_deg: float | None = None
+    annotated: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    source: str = "sidecar"
+
+    def __post_init__(self) -> None:
+        n = int(np.shape(self.bone_mask)[0])
+        a = np.asarray(self.annotated, dtype=bool)
+        if a.size == 0 and n:
+            a = np.ones(n, dtype=bool)
+        if a.shape != (n,):
+            raise GroundTruthError(f"annotated: expected shape {(n,)}, got {a.shape}")
+        object.__setattr__(self, "annotated", a)
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -2,8 +2,10 @@
 
 Files written by :func:`write_report` into the output folder:
 
-``tilt_study.md``          the histogram table per tilt beside the paper's numbers, a
-                           table per sweep, the settings;
+``tilt_study.md``          the histogram table per tilt beside the paper's numbers (the
+                           annotated frames), the table of what needs no annotation per
+                           tilt (every frame; labelled as not lambda_c), a table per
+                           sweep, the settings;
 ``tilt_study.png``         grouped bars: the four lambda_c bins on x, one bar per tilt,
                            the paper's published fractions as black markers;
 ``tilt_study_frames.csv``  one row per evaluated frame (:data:`CSV_COLUMNS`).
@@ -43,6 +45,10 @@ CSV_COLUMNS: tuple[str, ...] = (
     "frame_number",
     "gt_columns",
     "detected_columns",
+    "annotated",
+    "detected_length_mm",
+    "echo",
+    "confidence",
 )
 
 
@@ -79,12 +85,23 @@ def format_report(result: TiltStudyResult, figure: str | None = "tilt_study.png"
         "195-frame sweeps, Salehi et al.'s CNN detector); '–' where the paper gives no number.",
         "",
     ]
-    lines += _header(
-        ["tilt (deg)", "sweeps", "frames (bone / none)", *LAMBDA_BIN_LABELS, "< 0.25 paper"]
-        + [">= 0.5", ">= 0.5 paper", ">= 0.75", ">= 0.75 paper", "mean lambda_c"]
-        + ["precision", "recall", "F1", "distance (mm)"]
-    )
-    for t in result.tilts:
+    unannotated = [s.name for s in result.sweeps if s.annotated == 0]
+    if unannotated:
+        lines += [
+            f"**No ground truth** for {len(unannotated)} of {len(result.sweeps)} sweep(s) "
+            f"({', '.join(unannotated)}): they have no lambda_c; see 'Without annotation'.",
+            "",
+        ]
+    annotated = [t for t in result.tilts if t.annotated]
+    if annotated:
+        lines += _header(
+            ["tilt (deg)", "sweeps", "frames (bone / none)", *LAMBDA_BIN_LABELS, "< 0.25 paper"]
+            + [">= 0.5", ">= 0.5 paper", ">= 0.75", ">= 0.75 paper", "mean lambda_c"]
+            + ["precision", "recall", "F1", "distance (mm)"]
+        )
+    else:
+        lines.append("No sweep has ground truth: no lambda_c.")
+    for t in annotated:
         lines.append(
             f"| {t.tilt_deg:g} | {t.sweeps} | {t.with_bone} / {t.no_bone} | "
             + " | ".join(_pct(f) for f in t.fractions)
@@ -95,28 +112,55 @@ def format_report(result: TiltStudyResult, figure: str | None = "tilt_study.png"
         )
     lines += [
         "",
+        "## Without annotation (not lambda_c)",
+        "",
+        "What the detection gives on every evaluated frame, annotated or not: these need no "
+        "ground truth and are **not lambda_c** (a detector that follows speckle has a length "
+        "and a confidence too). `detected`: frames with any detected column; `length`: the "
+        "detected surface's length, mean over the frames (0 without detection); `echo`: mean "
+        "grey level on the detected surface (fraction of full scale); `confidence`: the "
+        "detector's own bone probability on its surface (0-1); both over the frames with a "
+        "detection.",
+        "",
+    ]
+    lines += _header(
+        ["tilt (deg)", "sweeps", "frames", "annotated", "detected", "length (mm)", "echo"]
+        + ["confidence"]
+    )
+    for t in result.tilts:
+        lines.append(
+            f"| {t.tilt_deg:g} | {t.sweeps} | {t.evaluated} | {t.annotated} | "
+            f"{_pct(t.detection_rate)} | {_num(t.mean_detected_length_mm, 1)} | "
+            f"{_num(t.mean_echo)} | {_num(t.mean_confidence)} |"
+        )
+    lines += [
+        "",
         "## Sweeps",
         "",
         "`measured` is the mean angle of the probe axis to the true surface normal of the "
         "sweep's alignment log (`<name>.alignment.h5`, when there is one); `axis` the angle "
         "between the sweep's mean probe axis and that of the sweep with the smallest tilt (on "
-        "one contact point, the tilt difference actually recorded). `no contact`: evaluated "
+        "one contact point, the tilt difference actually recorded); `estimated` the mean angle "
+        "of the probe axis to the normal the alignment estimated (the recorded "
+        "`AlignmentNormal`), with its `verdict`. `no contact`: evaluated "
         "frames without any echo (mean grey level below 1 % of full scale: the probe did not "
-        "couple), counted, never cropped away.",
+        "couple), counted, never cropped away. `ground truth`: where it came from.",
         "",
     ]
     lines += _header(
-        ["sweep", "tilt (deg)", "from", "frames", "evaluated (by)", "no contact", "bone / none"]
-        + [*LAMBDA_BIN_LABELS, "mean lambda_c", "precision", "recall", "F1"]
-        + ["measured (deg)", "axis (deg)"]
+        ["sweep", "tilt (deg)", "from", "ground truth", "frames", "evaluated (by)"]
+        + ["no contact", "bone / none", *LAMBDA_BIN_LABELS, "mean lambda_c", "precision"]
+        + ["recall", "F1", "measured (deg)", "axis (deg)", "estimated (deg)", "verdict"]
     )
     for s in result.sweeps:
         lines.append(
-            f"| {s.name} | {s.tilt_deg:g} | {s.tilt_source} | {s.frames} | {s.evaluated} "
-            f"({s.selection}) | {s.no_contact} | {s.with_bone} / {s.no_bone} | "
+            f"| {s.name} | {s.tilt_deg:g} | {s.tilt_source} | {s.ground_truth_source} | "
+            f"{s.frames} | {s.evaluated} ({s.selection}) | {s.no_contact} | "
+            f"{s.with_bone} / {s.no_bone} | "
             + " | ".join(_pct(f) for f in s.fractions)
             + f" | {_num(s.mean_lambda_c)} | {_num(s.precision)} | {_num(s.recall)}"
-            f" | {_num(s.f1)} | {_num(s.measured_tilt_deg, 1)} | {_num(s.axis_angle_deg, 1)} |"
+            f" | {_num(s.f1)} | {_num(s.measured_tilt_deg, 1)} | {_num(s.axis_angle_deg, 1)}"
+            f" | {_num(s.estimated_tilt_deg, 1)} | {s.alignment_verdict or '–'} |"
         )
     if figure:
         lines += ["", f"![lambda_c histogram per tilt]({figure})"]
@@ -139,7 +183,7 @@ def plot_histogram(result: TiltStudyResult, path: str | os.PathLike[str]) -> Pat
     import matplotlib.pyplot as plt
     import numpy as np
 
-    tilts = result.tilts
+    tilts = [t for t in result.tilts if t.annotated]  # lambda_c needs ground truth
     n = max(len(tilts), 1)
     width = 0.8 / n
     x = np.arange(4)
@@ -170,9 +214,16 @@ def plot_histogram(result: TiltStudyResult, path: str | os.PathLike[str]) -> Pat
     ax.set_ylabel("frames (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"Bone detection vs probe tilt ({result.detector}, {result.ground_truth} GT)")
-    ax.legend(
-        fontsize=8, title="tilt θt", title_fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1)
-    )
+    if tilts:
+        ax.legend(
+            fontsize=8,
+            title="tilt θt",
+            title_fontsize=8,
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1),
+        )
+    else:
+        ax.text(1.5, 50, "no annotated sweep: no lambda_c", ha="center", va="center")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     out = Path(path)

@@ -1,16 +1,26 @@
 """The tilt study of Jiang et al. 2021, Sec. II-B and Fig. 3, on recorded sweeps.
 
-For each sweep (a ``.igs.mha`` sequence with its ``.gt.npz`` ground truth): take the
-whole sweep (or, as the paper did, its middle part), detect the bone in every frame,
-compute lambda_c (eq. 1, :func:`bone_eval.metrics.lambda_c`) and the surface scores per
-frame, and tabulate the fraction of frames in the four lambda_c bins per tilt angle,
-beside the paper's numbers.
+For each sweep (a ``.igs.mha`` sequence): take the whole sweep (or, as the paper did,
+its middle part), detect the bone in every frame, and tabulate per tilt angle
+
+* where the sweep has ground truth, lambda_c (eq. 1, :func:`bone_eval.metrics.lambda_c`)
+  and the surface scores per frame, the fraction of frames in the four lambda_c bins
+  beside the paper's numbers;
+* for every frame, annotated or not, what needs no annotation
+  (:mod:`bone_eval.surface_stats`, never lambda_c): the detected length, the echo along
+  the detected surface and the detector's confidence.
+
+Ground truth of a sweep, first that applies: the annotation file given for it
+(``annotations``; :mod:`bone_eval.annotations`: a Slicer segmentation or labelmap,
+markups curves, per-frame surface points), the simulator's ``<name>.gt.npz`` beside it,
+an annotation file beside it named after it (:func:`bone_eval.annotations.find_annotation`);
+otherwise none: the sweep is evaluated without annotation.
 
 Tilt of a sweep, first that applies:
 
 1. ``tilts`` given explicitly (one per sweep, deg);
 2. the per-frame field ``TiltSetpoint`` of the sequence (rad, SI like ``ForceSetpoint``;
-   the median over frames);
+   the median over frames), which a session with normal_align records;
 3. the key ``tilt_deg`` of the ground-truth sidecar;
 4. the file name: ``tilt`` followed by a number, e.g. ``forearm_tilt05.igs.mha`` -> 5 deg,
    ``tilt7.5`` or ``tilt7p5`` -> 7.5 deg.
@@ -24,7 +34,10 @@ recording, each sweep's summary also carries
   alignment log beside the sweep (``<name>.alignment.h5``, as the dataset generator writes
   it; simulated logs carry the true normal), ``nan`` without one;
 * ``axis_angle_deg``: the angle between its mean probe axis and that of the sweep with the
-  smallest tilt (on one contact point, the tilt difference actually recorded).
+  smallest tilt (on one contact point, the tilt difference actually recorded);
+* ``estimated_tilt_deg``: the mean angle between the probe axis and the inward normal the
+  alignment estimated (the recorded field ``AlignmentNormal``), with the alignment's
+  verdict (``AlignmentVerdict``): the tilt as the rig knew it, on a real recording too.
 
 Middle part: frames whose probe position, projected on the sweep's direction of travel,
 lies in the central ``middle`` fraction of the distance travelled (default 1: all of it;
@@ -46,6 +59,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bone_eval.annotations import find_annotation, load_annotations
 from bone_eval.detectors import Detector, detect_frames, get_detector
 from bone_eval.ground_truth import (
     GroundTruth,
@@ -56,6 +70,7 @@ from bone_eval.ground_truth import (
 )
 from bone_eval.metrics import lambda_c, lambda_histogram, surface_scores
 from bone_eval.results import FrameResult, SweepSummary, TiltStudyResult, TiltSummary
+from bone_eval.surface_stats import detected_length_mm, detector_confidence, echo_along
 from usacq.io.sequence import read_sequence
 from usacq.io.tracked_frame import TrackedSequence, frames_transform
 
@@ -70,6 +85,7 @@ __all__ = [
     "TiltStudyError",
     "TiltStudyResult",
     "TiltSummary",
+    "alignment_fields",
     "alignment_log_path",
     "count_no_contact",
     "measured_tilt",
@@ -127,6 +143,47 @@ def _tilt_from_field(seq: TrackedSequence) -> float | None:
     return math.degrees(float(np.median(vals))) if vals else None
 
 
+def alignment_fields(
+    sequence: TrackedSequence,
+) -> tuple[NDArray[np.float64] | None, str, str]:
+    """The alignment a sweep recorded: its normal, verdict and tilt axis.
+
+    Returns
+    -------
+    normal : (3,) float or None
+        ``AlignmentNormal``, unit outward normal in Reference (``None``: not recorded).
+    verdict : str
+        ``AlignmentVerdict`` (``"ok"``, ``"repeat"``; several joined by ``/``), ``""``
+        when not recorded.
+    axis : str
+        ``TiltAxis`` (``"x"``, ``"y"``), ``""`` when not recorded.
+
+    Raises
+    ------
+    TiltStudyError
+        An ``AlignmentNormal`` that is not three finite numbers of about unit length.
+    """
+    normal = None
+    verdicts: list[str] = []
+    axes: list[str] = []
+    for f in sequence.frames:
+        v = f.fields.get("AlignmentNormal")
+        if v is not None and normal is None:
+            n = np.asarray(v, dtype=np.float64) if not isinstance(v, str) else np.zeros(0)
+            norm = float(np.linalg.norm(n)) if n.shape == (3,) else math.nan
+            if not (n.shape == (3,) and np.all(np.isfinite(n)) and 0.5 < norm < 1.5):
+                raise TiltStudyError(
+                    f"{sequence.path}: frame {f.frame_number}: AlignmentNormal: expected a "
+                    f"unit vector of 3 numbers, got {v!r}"
+                )
+            normal = n / norm
+        for key, seen in (("AlignmentVerdict", verdicts), ("TiltAxis", axes)):
+            text = f.fields.get(key)
+            if isinstance(text, str) and text not in seen:
+                seen.append(text)
+    return normal, "/".join(verdicts), "/".join(axes)
+
+
 def resolve_tilt(
     path: str | os.PathLike[str],
     sequence: TrackedSequence | None = None,
@@ -156,9 +213,9 @@ def resolve_tilt(
         found.append(("file name", t_name))
     if not found:
         raise TiltStudyError(
-            f"{path}: cannot tell the tilt of this sweep: no TiltSetpoint field, no tilt_deg "
-            "in its .gt.npz, no 'tiltNN' in its name; pass the tilts explicitly "
-            "(--tilts 0,5,10,15,20)"
+            f"{path}: cannot tell the tilt of this sweep: no TiltSetpoint field (a session "
+            "with normal_align records one), no tilt_deg in its .gt.npz, no 'tiltNN' in its "
+            "name; pass the tilts explicitly (--tilts 0,5,10,15,20)"
         )
     source, value = found[0]
     for other, v in found[1:]:
@@ -186,7 +243,6 @@ def count_no_contact(sequence: TrackedSequence, indices: NDArray[np.int64]) -> i
     full = float(np.iinfo(images.dtype).max) if images.dtype.kind in "ui" else 1.0
     means = np.array([float(np.mean(images[int(i)])) for i in indices])
     return int(np.sum(means < NO_CONTACT_LEVEL * full))
-
 
 
 def select_middle(sequence: TrackedSequence, middle: float = 0.5) -> tuple[NDArray[np.int64], str]:
@@ -296,7 +352,8 @@ class _Sweep:
     path: Path
     name: str
     seq: TrackedSequence
-    gt: GroundTruth
+    gt: GroundTruth | None
+    gt_source: str
     tilt: float
     source: str
     idx: NDArray[np.int64]
@@ -304,27 +361,47 @@ class _Sweep:
     normal: NDArray[np.float64] | None = None
 
 
-def _load(path: Path, explicit: float | None) -> tuple[TrackedSequence, GroundTruth, float, str]:
+def _ground_truth(
+    path: Path,
+    seq: TrackedSequence,
+    annotation: str | os.PathLike[str] | None,
+    segment: str | None,
+) -> tuple[GroundTruth | None, str]:
+    """The sweep's ground truth and where it came from (module docstring)."""
+    if annotation is not None:
+        gt = load_annotations(annotation, seq, segment=segment)
+        return gt, f"annotation {Path(annotation).name}"
+    gt_path = ground_truth_path(path)
+    if gt_path.is_file():
+        gt = load_ground_truth(gt_path, expected_shape=tuple(seq.images.shape))  # type: ignore[arg-type]
+        ts = seq.timestamps
+        both = np.isfinite(ts) & np.isfinite(gt.timestamp)
+        if np.any(np.abs(ts[both] - gt.timestamp[both]) > 1e-3):
+            k = int(np.flatnonzero(np.abs(ts - gt.timestamp) > 1e-3)[0])
+            raise GroundTruthError(
+                f"{gt_path}: frame {k} is at {gt.timestamp[k]:.4f} s but the sweep's frame {k} "
+                f"at {ts[k]:.4f} s: the ground truth belongs to another recording"
+            )
+        return gt, "sidecar .gt.npz"
+    found = find_annotation(path)
+    if found is not None:
+        return load_annotations(found, seq, segment=segment), f"annotation {found.name}"
+    return None, "none"
+
+
+def _load(
+    path: Path,
+    explicit: float | None,
+    annotation: str | os.PathLike[str] | None,
+    segment: str | None = None,
+) -> tuple[TrackedSequence, GroundTruth | None, str, float, str]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such sweep file")
     seq = read_sequence(path)
-    gt_path = ground_truth_path(path)
-    if not gt_path.is_file():
-        raise FileNotFoundError(
-            f"{path}: no ground truth: expected {gt_path.name} beside it "
-            "(the simulator writes one per sweep; a real recording needs annotations)"
-        )
-    gt = load_ground_truth(gt_path, expected_shape=tuple(seq.images.shape))  # type: ignore[arg-type]
-    ts = seq.timestamps
-    both = np.isfinite(ts) & np.isfinite(gt.timestamp)
-    if np.any(np.abs(ts[both] - gt.timestamp[both]) > 1e-3):
-        k = int(np.flatnonzero(np.abs(ts - gt.timestamp) > 1e-3)[0])
-        raise GroundTruthError(
-            f"{gt_path}: frame {k} is at {gt.timestamp[k]:.4f} s but the sweep's frame {k} at "
-            f"{ts[k]:.4f} s: the ground truth belongs to another recording"
-        )
+    alignment_fields(seq)  # a malformed field is named before any detection
+    gt, gt_source = _ground_truth(path, seq, annotation, segment)
     tilt, source = resolve_tilt(path, seq, gt, explicit)
-    return seq, gt, tilt, source
+    return seq, gt, gt_source, tilt, source
 
 
 def _names(paths: Sequence[Path]) -> list[str]:
@@ -361,13 +438,17 @@ def tilt_study(
     ground_truth: GroundTruthKind = "full",
     tolerance_mm: float = 1.0,
     progress: bool = True,
+    annotations: Sequence[str | os.PathLike[str] | None] | None = None,
+    segment: str | None = None,
+    confidence: bool = True,
 ) -> TiltStudyResult:
     """Evaluate bone detection against probe tilt over recorded sweeps.
 
     Parameters
     ----------
     paths : sequence of path-like
-        ``.igs.mha`` sweeps, each with its ``.gt.npz`` beside it.
+        ``.igs.mha`` sweeps; their ground truth as in the module docstring (a sweep
+        without any is evaluated without annotation).
     detector : str or Detector
         ``"classical"``, ``"cnn"``, a registered name, or an instance.
     tilts : sequence of float or str, optional
@@ -388,13 +469,21 @@ def tilt_study(
         Of the precision / recall matching.
     progress : bool
         Show a tqdm bar (stderr).
+    annotations : sequence of path-like or None, optional
+        One annotation file per sweep (``None``: look for it as without), read by
+        :func:`bone_eval.annotations.load_annotations`.
+    segment : str, optional
+        The bone's segment in Slicer segmentations with several.
+    confidence : bool
+        Compute the detector's confidence on its surface (another pass of its
+        probability; ``nan`` when off).
 
     Raises
     ------
     FileNotFoundError
-        A sweep or its ground truth is missing.
+        A sweep or an annotation file given is missing.
     GroundTruthError, usacq.io.sequence.SequenceError
-        Malformed or mismatched files.
+        Malformed or mismatched files (annotations included).
     TiltStudyError
         No sweeps, or a sweep whose tilt cannot be determined.
     bone_eval.detectors.DetectorUnavailableError
@@ -408,14 +497,19 @@ def tilt_study(
         raise ValueError(f"middle: expected a fraction in (0, 1], got {middle!r}")
     plist = [Path(p) for p in paths]
     explicit = _parse_tilts(tilts, len(plist))
+    notes = list(annotations) if annotations is not None else [None] * len(plist)
+    if len(notes) != len(plist):
+        raise TiltStudyError(f"annotations: {len(notes)} file(s) given for {len(plist)} sweep(s)")
     det = get_detector(detector)
     det_name = str(getattr(det, "name", type(det).__name__))
     names = _names(plist)
     sweeps: list[_Sweep] = []
-    for p, name, t in zip(plist, names, explicit, strict=True):
-        seq, gt, tilt, source = _load(p, t)
+    for p, name, t, note in zip(plist, names, explicit, notes, strict=True):
+        seq, gt, gt_source, tilt, source = _load(p, t, note, segment)
         idx, selection = select_middle(seq, middle)
-        sweeps.append(_Sweep(p, name, seq, gt, tilt, source, idx, selection, _true_normal(p)))
+        sweeps.append(
+            _Sweep(p, name, seq, gt, gt_source, tilt, source, idx, selection, _true_normal(p))
+        )
 
     from tqdm import tqdm
 
@@ -430,18 +524,21 @@ def tilt_study(
         for s in sweeps:
             bar.set_postfix_str(f"{s.name} ({s.tilt:g} deg)")
             spacing = s.seq.header.element_spacing
+            images = s.seq.images[s.idx]
+            orientation = s.seq.header.image_orientation
             try:
                 rows = detect_frames(
-                    det,
-                    s.seq.images[s.idx],
-                    spacing,
-                    progress=bar.update,
-                    orientation=s.seq.header.image_orientation,
+                    det, images, spacing, progress=bar.update, orientation=orientation
+                )
+                conf = (
+                    detector_confidence(det, images, spacing, rows, orientation)
+                    if confidence
+                    else np.full(len(s.idx), math.nan)
                 )
             except ValueError as exc:
                 raise TiltStudyError(f"{s.path}: {exc}") from None
             res = [
-                _evaluate(s, int(i), rows[k], det_name, ground_truth, tolerance_mm)
+                _evaluate(s, int(i), rows[k], float(conf[k]), det_name, ground_truth, tolerance_mm)
                 for k, i in enumerate(s.idx)
             ]
             frames.extend(res)
@@ -464,13 +561,26 @@ def tilt_study(
 
 
 def _evaluate(
-    s: _Sweep, i: int, rows: NDArray[np.float64], det: str, kind: GroundTruthKind, tol: float
+    s: _Sweep,
+    i: int,
+    rows: NDArray[np.float64],
+    conf: float,
+    det: str,
+    kind: GroundTruthKind,
+    tol: float,
 ) -> FrameResult:
-    mask = s.gt.mask(kind, i)
-    lam = lambda_c(rows, mask)
-    sc = surface_scores(rows, s.gt.surface(kind, i), s.seq.header.element_spacing, tol)
-    cols = np.flatnonzero(mask.any(axis=0))
+    spacing = s.seq.header.element_spacing
     f = s.seq.frames[i]
+    annotated = s.gt is not None and bool(s.gt.annotated[i])
+    lam = precision = recall = f1 = dist = math.nan
+    gt_columns = 0
+    if s.gt is not None and annotated:
+        mask = s.gt.mask(kind, i)
+        lam = lambda_c(rows, mask)
+        sc = surface_scores(rows, s.gt.surface(kind, i), spacing, tol)
+        precision, recall, f1, dist = sc.precision, sc.recall, sc.f1, sc.mean_distance_mm
+        cols = np.flatnonzero(mask.any(axis=0))
+        gt_columns = int(cols[-1] - cols[0] + 1) if cols.size else 0
     return FrameResult(
         sweep=s.name,
         frame=i,
@@ -479,19 +589,30 @@ def _evaluate(
         tilt_deg=s.tilt,
         lambda_c=lam,
         detector=det,
-        precision=sc.precision,
-        recall=sc.recall,
-        f1=sc.f1,
-        mean_distance_mm=sc.mean_distance_mm,
-        gt_columns=int(cols[-1] - cols[0] + 1) if cols.size else 0,
+        precision=precision,
+        recall=recall,
+        f1=f1,
+        mean_distance_mm=dist,
+        gt_columns=gt_columns,
         detected_columns=int(np.isfinite(rows).sum()),
+        annotated=annotated,
+        detected_length_mm=detected_length_mm(rows, spacing),
+        echo=echo_along(f.image, rows),
+        confidence=conf,
     )
 
 
-def _scores(res: Sequence[FrameResult]) -> dict[str, Any]:
+def _scores(all_res: Sequence[FrameResult]) -> dict[str, Any]:
+    res = [r for r in all_res if r.annotated]
     lam = np.array([r.lambda_c for r in res])
     frac, with_bone, no_bone = lambda_histogram(lam)
+    found = [r for r in all_res if r.detected_columns > 0]
     return {
+        "annotated": len(res),
+        "detection_rate": len(found) / len(all_res) if all_res else math.nan,
+        "mean_detected_length_mm": _nanmean([r.detected_length_mm for r in all_res]),
+        "mean_echo": _nanmean([r.echo for r in all_res]),
+        "mean_confidence": _nanmean([r.confidence for r in all_res]),
         "fractions": tuple(float(x) for x in frac),
         "with_bone": with_bone,
         "no_bone": no_bone,
@@ -510,11 +631,16 @@ def _summarise(
     angle = math.nan
     if axis is not None and ref_axis is not None:
         angle = math.degrees(math.acos(float(np.clip(axis @ ref_axis, -1.0, 1.0))))
+    normal, verdict, axis_name = alignment_fields(s.seq)
     return SweepSummary(
         name=s.name,
         path=s.path,
         tilt_deg=s.tilt,
         tilt_source=s.source,
+        ground_truth_source=s.gt_source,
+        tilt_axis=axis_name,
+        alignment_verdict=verdict,
+        estimated_tilt_deg=math.nan if normal is None else measured_tilt(s.seq, normal, s.idx),
         frames=len(s.seq),
         evaluated=int(s.idx.size),
         selection=s.selection,
@@ -540,6 +666,7 @@ def _by_tilt(sweeps: Sequence[SweepSummary], frames: Sequence[FrameResult]) -> l
                 paper_below_025=paper(PAPER_FRACTION_BELOW_025),
                 paper_at_least_050=paper(PAPER_FRACTION_AT_LEAST_050),
                 paper_at_least_075=paper(PAPER_FRACTION_AT_LEAST_075),
+                evaluated=len(res),
                 **_scores(res),
             )
         )

@@ -222,12 +222,24 @@ def test_cli_missing_sweep(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
     assert err.startswith("bone-eval: error: ") and "no such sweep file" in err
 
 
-def test_cli_missing_ground_truth(sample_sweeps: list[Path], tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_cli_without_ground_truth_reports_what_needs_none(
+    sample_sweeps: list[Path], tmp_path: Path, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    # A real recording has no .gt.npz: no lambda_c, but the detection's length, echo and
+    # confidence, labelled as not lambda_c (it used to be an error).
     p = copy_sweep(sample_sweeps[0], tmp_path / "forearm_tilt00.igs.mha", gt=False)
     code = main(["tilt-study", str(p), "--quiet", "--out", str(tmp_path / "o")])
-    assert code == 2
-    err = capsys.readouterr().err
-    assert "no ground truth" in err and "forearm_tilt00.gt.npz" in err
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "forearm_tilt00: no ground truth" in out and "lambda_c <" not in out
+    assert "without annotation (not lambda_c): detection in 100.0 % of 6 frames" in out
+    md = (tmp_path / "o" / "tilt_study.md").read_text()
+    assert "## Without annotation (not lambda_c)" in md and "**No ground truth**" in md
+    with open(tmp_path / "o" / "tilt_study_frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["annotated"] for r in rows} == {"False"}
+    assert all(math.isnan(float(r["lambda_c"])) for r in rows)
+    assert all(float(r["detected_length_mm"]) > 20 for r in rows)
 
 
 def test_cli_unknown_tilt_detector_and_usage(
@@ -262,3 +274,88 @@ def test_frames_without_contact_are_counted_not_cropped(
     # the whole sweep is the default: nothing is left out of the evaluation
     res = tilt_study(sample_sweeps[:1], "classical", progress=False)
     assert res.middle == 1.0 and res.sweeps[0].evaluated == len(seq)
+
+
+def test_what_needs_no_annotation_falls_with_the_tilt(study) -> None:  # type: ignore[no-untyped-def]
+    # The bone echo fades out of plane: the echo along the detected surface and the
+    # detector's confidence in it fall from 0 to 15 deg, without any annotation.
+    res, out = study
+    t0, t15 = res.tilt(0.0), res.tilt(15.0)
+    assert t0.annotated == t0.evaluated == 2 and t0.detection_rate == 1.0
+    assert t0.mean_echo > 1.5 * t15.mean_echo
+    assert t0.mean_confidence > 1.5 * t15.mean_confidence
+    assert 20 < t0.mean_detected_length_mm < 60  # the frame is 38 mm wide
+    assert [s.ground_truth_source for s in res.sweeps] == ["sidecar .gt.npz"] * 2
+    md = (out / "tilt_study.md").read_text()
+    assert "not lambda_c" in md
+
+
+# ----------------------------------------------------------------------------- network
+
+
+@pytest.fixture
+def served_forearm(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """``usacq sim serve`` (forearm) in a subprocess and a lab.toml for its ports."""
+    import json
+    import subprocess
+    import sys
+
+    args = [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", "forearm"]
+    for port in ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"):
+        args += [port, "0"]
+    proc = subprocess.Popen(
+        [*args, "--duration", "300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        line = proc.stdout.readline() if proc.stdout else ""
+        if not line:
+            pytest.fail(
+                f"usacq sim serve did not start: {proc.stderr.read() if proc.stderr else ''}"
+            )
+        toml = [
+            f'[session]\noutput_dir = "{tmp_path / "rec"}"\n',
+            '[plugins]\nenabled = ["normal_align"]\n',
+            '[plugins.normal_align]\nprotocol = "fast"\ntilt_deg = 10.0\n',
+            # a loaded test machine: gaps beyond the 50 ms watchdogs are not what this tests
+            "[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\n"
+            "clock_tolerance_ms = 3600000\n",
+        ]
+        for section, table in json.loads(line)["config"].items():
+            toml.append(f"[{section}]")
+            for k, v in table.items():
+                toml.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v}")
+            toml.append("")
+        lab = tmp_path / "lab.toml"
+        lab.write_text("\n".join(toml))
+        yield lab
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+@pytest.mark.slow
+def test_sweep_recorded_over_the_network_with_a_tilt_evaluates(
+    served_forearm: Path, tmp_path: Path, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    # The network backends give no simulator's .gt.npz and the file is not named after
+    # its tilt: the tilt and the alignment come from the recorded fields.
+    from usacq.acquisition import Session, SweepConfig
+
+    with Session.from_config(served_forearm) as s:
+        result = s.sweep(SweepConfig(length=0.004, speed=0.004, force=5.0))
+    assert result.ground_truth is None and not ground_truth_path(result.path).exists()
+    seq = read_sequence(result.path)
+    f0 = seq.frames[0].fields
+    assert f0["TiltSetpoint"][0] == pytest.approx(math.radians(10.0))
+    assert f0["TiltAxis"] == "x" and f0["AlignmentVerdict"] == "ok"
+    assert np.linalg.norm(f0["AlignmentNormal"]) == pytest.approx(1.0)
+    res = tilt_study([result.path], "classical", progress=False, confidence=False)
+    (sw,) = res.sweeps
+    assert sw.tilt_deg == pytest.approx(10.0) and sw.tilt_source == "field TiltSetpoint"
+    assert sw.ground_truth_source == "none" and sw.annotated == 0 and sw.with_bone == 0
+    assert sw.alignment_verdict == "ok" and sw.tilt_axis == "x"
+    # the probe sat 10 deg off the normal the alignment estimated
+    assert sw.estimated_tilt_deg == pytest.approx(10.0, abs=1.0)
+    assert res.tilts[0].evaluated == len(seq) and res.tilts[0].detection_rate > 0.5
+    assert main(["tilt-study", str(result.path), "--quiet", "--no-confidence"]) == 0
+    assert "not lambda_c" in capsys.readouterr().out
