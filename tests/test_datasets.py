@@ -53,6 +53,8 @@ def test_registry_lists_every_dataset_with_a_card() -> None:
         "tilt_study_forearm_convex",
         "tilt_study_upper_arm",
         "tilt_study_leg",
+        "tilt_study_forearm_radius",
+        "tilt_study_forearm_radius_transverse",
         "bone_training",
         "bone_heldout",
     ):
@@ -80,6 +82,18 @@ def test_paper_protocol_parameters() -> None:
     assert p["frames"] == 195 and p["sweep_length_m"] == 0.05 and p["force_n"] == 5.0
     assert p["tilt_axis"] == "x" and p["protocol"] == "precise"
     assert datasets.get_dataset("tilt_study_forearm_convex").parameters["probe"] == "convex"
+
+
+def test_registration_study_views_share_their_middle() -> None:
+    """The two views of the registration study differ by the view and tilt axis only, so
+    both sweeps run through the same bone-facing middle point."""
+    a = dict(datasets.get_dataset("tilt_study_forearm_radius").parameters)
+    b = dict(datasets.get_dataset("tilt_study_forearm_radius_transverse").parameters)
+    assert a["region"] == b["region"] == "forearm_radius" and a["bone"] == "radius"
+    assert (a["tilt_axis"], b["tilt_axis"], b["view"]) == ("x", "y", "transverse")
+    for k in ("view", "tilt_axis"):
+        a.pop(k), b.pop(k)
+    assert a == b
 
 
 def test_unknown_name_lists_the_names(tmp_path: Path) -> None:

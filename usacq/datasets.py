@@ -202,8 +202,9 @@ def _tilt_study(
     summary: str,
     size: str,
     duration: str,
+    **changes: Any,
 ) -> DatasetInfo:
-    params = {
+    params: dict[str, Any] = {
         "region": region,
         "probe": probe,
         "bone": bone,
@@ -220,6 +221,7 @@ def _tilt_study(
         "initial_offsets_deg": [-6.0, 4.0],
         "middle_fraction": 1.0,
         "max_slope_deg": 45.0,
+        **changes,
     }
     # 10 frames at the speed of the full sweep (9 frame periods of 50 mm / 194)
     quick = {"tilts_deg": [0.0, 10.0], "frames": 10, "sweep_length_m": 0.05 * 9 / 194}
@@ -287,6 +289,30 @@ DATASETS: Mapping[str, DatasetInfo] = MappingProxyType(
                 "The Fig. 3 protocol with the convex probe (C5-2/60) on the forearm",
                 "133 MB",
                 "2 min",
+            ),
+            _tilt_study(
+                "tilt_study_forearm_radius",
+                "forearm_radius",
+                "linear",
+                "radius",
+                {"origin": [0.35, 0.0, 0.125], "yaw_deg": -90.0},
+                "The Fig. 3 protocol over the distal radius of the forearm_radius scene (an "
+                "anatomically shaped radius, not a cylinder), linear probe, longitudinal view",
+                "128 MB",
+                "2-5 min",
+            ),
+            _tilt_study(
+                "tilt_study_forearm_radius_transverse",
+                "forearm_radius",
+                "linear",
+                "radius",
+                {"origin": [0.35, 0.0, 0.125], "yaw_deg": -90.0},
+                "Transverse sweeps along the distal radius of the forearm_radius scene, "
+                "linear probe, tilted in plane by 0-20 deg (the registration study's second view)",
+                "128 MB",
+                "2-5 min",
+                view="transverse",
+                tilt_axis="y",
             ),
             _tilt_study(
                 "tilt_study_upper_arm",

@@ -27,6 +27,7 @@ def _around(scene, offsets):
 
 ALL = (
     "forearm",
+    "forearm_radius",
     "leg",
     "lower_back",
     "phantom_0",
@@ -99,6 +100,85 @@ def test_forearm_radius_is_shallow_and_stiffer():
     k0 = s.foundation_modulus(xy)
     order = np.argsort(depth)
     assert k0[order[0]] > 1.5 * k0[order[-1]]
+
+
+def _scene_dict(name):
+    import tomllib
+    from importlib import resources
+
+    text = resources.files("usacq.sim").joinpath("scenes", f"{name}.toml").read_text("utf-8")
+    return tomllib.loads(text)
+
+
+def _patch_information(mesh, centre, up, half):
+    """Point-to-plane information (6 x 6, rotation rows in metres) of the bone surface a
+    probe above ``centre`` sees: surface samples facing ``up`` within ``half`` (m) of it."""
+    import trimesh
+
+    p, face = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    n = mesh.face_normals[face]
+    keep = (n @ up > 0.3) & (np.linalg.norm((p - centre)[:, :2], axis=1) < half)
+    p, n = p[keep], n[keep]
+    q = p - p.mean(axis=0)
+    scale = float(np.sqrt(np.mean(np.sum(q * q, axis=1))))
+    j = np.concatenate([np.cross(q, n) / scale, n], axis=1)
+    return j.T @ j / len(j)
+
+
+def test_featured_radius_fixes_all_six_motions_where_the_cylinder_fixes_four():
+    """The forearm_radius scene's radius (long_bone) is oval, tapers, bows, carries its
+    crest and flares: the bone surface under the probe fixes every rigid motion; the
+    forearm scene's cylinder leaves the slide along and the roll about its axis free."""
+    ratios = {}
+    for name in ("forearm", "forearm_radius"):
+        s = load_scene(name)
+        bone = s.bone_meshes()["radius"]
+        assert bone.is_watertight
+        c = s.contact_point_base
+        top = c - np.array([0.0, 0.0, float(s.depth_to_bone(c[:2]))])
+        ev = np.linalg.eigvalsh(_patch_information(bone, top, np.array([0.0, 0.0, 1.0]), 0.03))
+        ratios[name] = ev[:2] / ev[-1]
+    # the slide is free, the roll held only by the mesh's 64 facets
+    assert ratios["forearm"][0] < 1e-6 and ratios["forearm"][1] < 1e-3
+    assert ratios["forearm_radius"][0] > 3e-3  # none free
+
+
+def test_long_bone_section_follows_its_parameters():
+    from usacq.sim.scenes import LongBone
+
+    b = LongBone(
+        center=(0.002, 0.0),
+        semi_axes=(0.0075, 0.006),
+        length=0.25,
+        taper=0.8,
+        bow=(0.005, -0.002),
+        bow_at=0.6,
+        flare=(0.009, 0.003),
+        flare_length=0.07,
+        crest_height=0.002,
+        crest_angle=math.radians(195.0),
+    )
+    phi = np.array([0.0, math.pi / 2, math.pi, 1.5 * math.pi])
+    # the bow peaks at 60 % of the length from the proximal end (x = +0.025 m here)
+    mid = b.section(np.array([0.025]), phi)[0]
+    assert mid[1, 1] == pytest.approx(0.002 + 0.005, abs=1e-9)  # phi = 90 deg: y is the axis
+    assert mid[3, 1] == pytest.approx(0.002 + 0.005, abs=1e-9)
+    # mid-shaft half-height, widened by the taper; the distal end adds the flare
+    assert 0.5 * (mid[1, 2] - mid[3, 2]) == pytest.approx(0.006 * (1 + 0.8 * 0.025), abs=1e-8)
+    end = b.section(np.array([0.125]), phi)[0]
+    assert 0.5 * (end[0, 1] - end[2, 1]) == pytest.approx(0.0075 * 1.1 + 0.009, abs=1e-9)
+    # the crest stands out towards 195 deg, away from the flare
+    on, off = b.section(np.array([-0.05]), np.radians([195.0, 165.0]))[0]
+    centre = b.section(np.array([-0.05]), np.radians([0.0, 180.0]))[0].mean(axis=0)
+    assert np.linalg.norm(on - centre) - np.linalg.norm(off - centre) > 0.0015
+    with pytest.raises(SceneError, match=r"bones\[0\].*bow_at"):
+        scene_from_dict(
+            {
+                **_scene_dict("forearm_radius"),
+                "bones": [{"name": "r", "type": "long_bone", "center": [0, 0],
+                           "semi_axes": [0.007, 0.006], "length": 0.2, "bow_at": 1.5}],
+            }
+        )  # fmt: skip
 
 
 def test_upper_arm_is_softest_and_humerus_deep():

@@ -23,7 +23,8 @@ the same thing in both frames.
 
 Available scenes (:func:`available_scenes`): ``phantom_0``, ``phantom_5``,
 ``phantom_10``, ``phantom_15`` (gel-wax block on a slope base of ``alpha_t`` deg),
-``forearm``, ``upper_arm``, ``leg``, ``lower_back``.
+``forearm``, ``forearm_radius`` (the forearm over a featured distal radius), ``upper_arm``,
+``leg``, ``lower_back``.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ __all__ = [
     "Bone",
     "Breathing",
     "LimbSurface",
+    "LongBone",
     "PlaneSurface",
     "Scene",
     "SceneError",
@@ -472,6 +474,118 @@ def _cylinder_x(
     return trimesh.creation.cylinder(radius=radius, height=length, sections=64, transform=rot)
 
 
+@dataclass(frozen=True)
+class LongBone:
+    """A long bone along the scene x axis with the shape features a registration needs.
+
+    A real radius is no cylinder: its shaft is oval, widens towards the wrist, bows
+    laterally and dorsally, carries the sharp interosseous crest towards the ulna and
+    flares into the distal metaphysis.  Station ``x`` (``u = (x - x0) / length + 1/2``
+    from the proximal end, 0 .. 1) has the section
+
+    ``c(x) + (a(x) cos phi, b(x) sin phi) + crest(x, phi) (cos phi, sin phi)``
+
+    with
+
+    * semi-axes ``a = a0 (1 + taper (x - x0)) + da s(x)``, ``b`` likewise with ``db``,
+      where ``s = 3 xi^2 - 2 xi^3`` rises from 0 to 1 as ``xi`` goes from 0 to 1 over the
+      distal ``flare_length`` (the flare starts and ends with zero slope, steepest half-way);
+    * the axis ``c(x) = center + bow sin(pi u^k)``, ``k`` such that the bow peaks at
+      ``u = bow_at``;
+    * the crest, a ridge of ``crest_height`` with a Gaussian profile (``crest_width``
+      standard deviation) about the angle ``crest_angle``, fading out over the flare.
+
+    Attributes
+    ----------
+    center : (2,) float, m
+        ``(y, z)`` of the axis at the bone's ends.
+    semi_axes : (2,) float, m
+        ``(a0, b0)``: half-width (scene y) and half-height (scene z) at ``x0``.
+    length, x0 : float, m
+    taper : float, 1/m
+    bow : (2,) float, m
+    bow_at : float
+    flare : (2,) float, m
+        ``(da, db)``.
+    flare_length : float, m
+    crest_height : float, m
+    crest_angle, crest_width : float, rad
+        ``phi`` is measured from scene +y towards +z (volar, the probe's side).
+    """
+
+    center: tuple[float, float]
+    semi_axes: tuple[float, float]
+    length: float
+    x0: float = 0.0
+    taper: float = 0.0
+    bow: tuple[float, float] = (0.0, 0.0)
+    bow_at: float = 0.5
+    flare: tuple[float, float] = (0.0, 0.0)
+    flare_length: float = 0.0
+    crest_height: float = 0.0
+    crest_angle: float = math.pi
+    crest_width: float = math.radians(15.0)
+
+    def __post_init__(self) -> None:
+        if not (self.length > 0 and min(self.semi_axes) > 0):
+            raise ValueError("length and semi_axes must be > 0")
+        if not 0.0 < self.bow_at < 1.0:
+            raise ValueError(f"bow_at: expected (0, 1), got {self.bow_at}")
+        if not 0.0 <= self.flare_length < self.length:
+            raise ValueError(f"flare_length: expected [0, length), got {self.flare_length}")
+
+    def section(self, x: NDArray[np.float64], phi: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Surface points ``(len(x), len(phi), 3)`` in the scene frame."""
+        x = np.asarray(x, dtype=np.float64)
+        phi = np.asarray(phi, dtype=np.float64)
+        u = np.clip((x - self.x0) / self.length + 0.5, 0.0, 1.0)
+        if self.flare_length > 0:
+            start = self.x0 + 0.5 * self.length - self.flare_length
+            xi = np.clip((x - start) / self.flare_length, 0.0, 1.0)
+            s = xi * xi * (3.0 - 2.0 * xi)
+        else:
+            s = np.zeros_like(x)
+        lin = 1.0 + self.taper * (x - self.x0)
+        a = self.semi_axes[0] * lin + self.flare[0] * s
+        b = self.semi_axes[1] * lin + self.flare[1] * s
+        k = math.log(0.5) / math.log(self.bow_at)
+        bowf = np.sin(math.pi * u**k)
+        cy = self.center[0] + self.bow[0] * bowf
+        cz = self.center[1] + self.bow[1] * bowf
+        d = np.angle(np.exp(1j * (phi[None, :] - self.crest_angle)))
+        ridge = self.crest_height * (1.0 - s)[:, None] * np.exp(-0.5 * (d / self.crest_width) ** 2)
+        out = np.empty((x.size, phi.size, 3))
+        out[..., 0] = x[:, None]
+        out[..., 1] = cy[:, None] + (a[:, None] + ridge) * np.cos(phi)[None, :]
+        out[..., 2] = cz[:, None] + (b[:, None] + ridge) * np.sin(phi)[None, :]
+        return out
+
+    def mesh(self, sections: int = 72, step: float = 0.0015) -> trimesh.Trimesh:
+        """Closed mesh in the scene frame: stations ``step`` apart, ``sections`` around."""
+        stations = max(2, int(math.ceil(self.length / step)) + 1)
+        xs = self.x0 + np.linspace(-0.5 * self.length, 0.5 * self.length, stations)
+        phi = np.linspace(0.0, 2.0 * math.pi, sections, endpoint=False)
+        ring = self.section(xs, phi)
+        verts = np.vstack([ring.reshape(-1, 3), ring[0].mean(axis=0), ring[-1].mean(axis=0)])
+        i, j = np.meshgrid(np.arange(stations - 1), np.arange(sections), indexing="ij")
+        p = (i * sections + j).ravel()
+        q = (i * sections + (j + 1) % sections).ravel()
+        r, t = p + sections, q + sections
+        side = np.vstack([np.column_stack([p, q, t]), np.column_stack([p, t, r])])
+        jj = np.arange(sections)
+        c0, c1 = len(verts) - 2, len(verts) - 1
+        last = (stations - 1) * sections
+        caps = np.vstack(
+            [
+                np.column_stack([np.full(sections, c0), (jj + 1) % sections, jj]),
+                np.column_stack([np.full(sections, c1), last + jj, last + (jj + 1) % sections]),
+            ]
+        )
+        m = trimesh.Trimesh(verts, np.vstack([side, caps]), process=True)
+        trimesh.repair.fix_normals(m)
+        return m
+
+
 def _concatenate(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
     out = trimesh.util.concatenate(meshes)
     if not isinstance(out, trimesh.Trimesh):  # pragma: no cover - trimesh returns a Trimesh
@@ -493,6 +607,32 @@ def _make_bone(spec: dict[str, Any], where: str) -> Bone:
                 float(spec.get("x0", 0.0)),
             ),
         )
+    if kind == "long_bone":  # a radius-like shaft: oval, tapering, bowed, crest, flare
+
+        def pair(key: str, default: tuple[float, float] | None = None) -> tuple[float, float]:
+            if default is not None and key not in spec:
+                return default
+            v = _vec(spec, key, 2, where)
+            return (v[0], v[1])
+
+        try:
+            shaft = LongBone(
+                center=pair("center"),
+                semi_axes=pair("semi_axes"),
+                length=_get(spec, "length", float, where),
+                x0=float(spec.get("x0", 0.0)),
+                taper=float(spec.get("taper", 0.0)),
+                bow=pair("bow", (0.0, 0.0)),
+                bow_at=float(spec.get("bow_at", 0.5)),
+                flare=pair("flare", (0.0, 0.0)),
+                flare_length=float(spec.get("flare_length", 0.0)),
+                crest_height=float(spec.get("crest_height", 0.0)),
+                crest_angle=math.radians(float(spec.get("crest_angle_deg", 180.0))),
+                crest_width=math.radians(float(spec.get("crest_width_deg", 15.0))),
+            )
+        except ValueError as exc:
+            raise SceneError(f"{where}: {exc}") from None
+        return Bone(name, shaft.mesh())
     if kind == "box":
         c = _vec(spec, "center", 3, where)
         e = _vec(spec, "extents", 3, where)
@@ -523,7 +663,8 @@ def _make_bone(spec: dict[str, Any], where: str) -> Bone:
             parts.append(trimesh.creation.box(extents=e, transform=t))
         return Bone(name, _concatenate(parts))
     raise SceneError(
-        f"{where}.type: expected 'cylinder', 'box', 'tilted_box' or 'boxes', got {kind!r}"
+        f"{where}.type: expected 'cylinder', 'long_bone', 'box', 'tilted_box' or 'boxes', "
+        f"got {kind!r}"
     )
 
 
