@@ -6,8 +6,9 @@ keeps the correspondences nearer than a gate that shrinks with the fit (``gate_s
 robust standard deviations, never below ``inlier_distance``) and, of those, the
 ``trim`` nearest share.  The initialisation does not rely on luck: a set of starts
 (rotations of ``start_angles_deg`` about each principal axis of the points, through
-their centroid, both ways, plus the given start) each runs a few iterations, and the
-best trimmed fit is refined to convergence.
+their centroid, both ways, plus the given start) each runs a few iterations on a
+subsample of the points (``start_points``: choosing the basin needs no precision), and
+the best trimmed fit is refined to convergence on all of them (``max_points``).
 
 The result carries the fit's information matrix (the point-to-plane normal equations):
 its near-zero eigenvalues are the motions the data cannot see (a straight bone is a
@@ -208,6 +209,7 @@ def register(
     inlier_distance: float = 1e-3,
     gate_sigmas: float = 3.0,
     max_points: int = 2000,
+    start_points: int = 500,
     tol: float = 1e-6,
     switch_margin: float = 0.1,
     prior: float = 1e-2,
@@ -238,6 +240,8 @@ def register(
         Gate in robust standard deviations (1.4826 MAD) of the point-to-plane distance.
     max_points : int
         Points are subsampled (evenly, seeded) to at most this many.
+    start_points : int
+        The starts run on at most this many of them (a seeded subsample).
     prior : float
         Weight of the pull towards the start, relative to the mean eigenvalue of the
         data's information: motions whose information is below it (the data hardly see
@@ -274,10 +278,14 @@ def register(
                 r[:3, :3] = Rotation.from_rotvec(sgn * math.radians(ang) * ax).as_matrix()
                 r[:3, 3] = c_ref - r[:3, :3] @ c_ref
                 starts.append(np.asarray(a0 @ r, dtype=np.float64))
+    ps = p
+    if p.shape[0] > start_points:
+        rng = np.random.default_rng(seed + 1)
+        ps = p[np.sort(rng.choice(p.shape[0], max(start_points, 12), replace=False))]
     best: tuple[float, int, NDArray[np.float64]] | None = None
     for i, s in enumerate(starts):
         a, cost, _ = _iterate(
-            m, p, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s
+            m, ps, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s
         )
         # Another start wins only if clearly better (by ``switch_margin``): where the
         # data leave a motion free, every start fits equally and the given one stays.
