@@ -217,6 +217,11 @@ def build_page(acq: Acquisition) -> None:
                 ui.label("Where the files went").classes("font-bold")
                 files = ui.markdown("").classes("text-xs break-all").mark("files")
 
+        # ------------------------------------------------------------ annotation
+        from usacq.gui.annotate import annotation_card
+
+        annotation_card(acq)
+
         # ------------------------------------------------------------ behaviour
         def _submit(action: str, **kw: Any) -> None:
             why = acq.submit(action, **kw)
