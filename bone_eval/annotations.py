@@ -248,7 +248,7 @@ def _segments(header: Mapping[str, Any]) -> list[dict[str, str]]:
             head, _, attr = key.partition("_")
             num = head[len("Segment") :]
             if num.isdigit():
-                found.setdefault(int(num), {})[attr] = str(value)
+                found.setdefault(int(num), {"_index": num})[attr] = str(value)
     return [found[k] for k in sorted(found)]
 
 
@@ -328,7 +328,8 @@ def read_segmentation(
     segs = _segments(header)
     if segs:
         seg = _pick_segment(segs, segment, where)
-        layer = int(seg.get("Layer", "0") or 0)
+        # files before Slicer 4.11 have no Layer / LabelValue: one layer per segment, 1
+        layer = int(seg.get("Layer") or (seg["_index"] if layers.shape[0] > 1 else 0))
         value = int(seg.get("LabelValue", "1") or 1)
         if not 0 <= layer < layers.shape[0]:
             raise AnnotationError(f"{where}: segment layer {layer} of {layers.shape[0]}")

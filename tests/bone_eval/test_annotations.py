@@ -150,6 +150,13 @@ def test_slicer_segmentation_with_layers_picks_the_bone(sweep: Any, tmp_path: Pa
     assert np.array_equal(load_annotations(seg, sweep, segment="skin").bone_mask, skin)
     with pytest.raises(AnnotationError, match="no segment 'ulna'"):
         load_annotations(seg, sweep, segment="ulna")
+    # as Slicer before 4.11 wrote it: no Layer, no LabelValue, one layer per segment
+    old = tmp_path / "old.seg.nrrd"
+    header = dict(nrrd.read_header(str(seg)))
+    for key in [k for k in header if k.endswith(("_Layer", "_LabelValue"))]:
+        del header[key]
+    nrrd.write(str(old), layers.astype(np.uint8), header)
+    assert np.array_equal(load_annotations(old, sweep).bone_mask, bone)
     seg2 = write_slicer_seg(
         tmp_path / "ambiguous.seg.nrrd", layers, [("a", 0, 1), ("b", 1, 1)], (0, 0, 0)
     )
