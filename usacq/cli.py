@@ -385,18 +385,33 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
-    server = SimServer(
-        args.scene,
-        args.probe,
-        args.seed,
-        args.host,
-        ports,
-        speed=args.speed,
-        stream_delay=args.stream_delay / 1000.0,
-        niceness=None if args.nice is None else args.nice,
-        realtime_priority=args.rt_priority or None,
-    )
-    with server:
+    for flag, port in zip(
+        ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"), ports, strict=True
+    ):
+        if not 0 <= port <= 65535:
+            print(f"usacq sim serve: {flag}: expected 0..65535, got {port}", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        server = SimServer(
+            args.scene,
+            args.probe,
+            args.seed,
+            args.host,
+            ports,
+            speed=args.speed,
+            stream_delay=args.stream_delay / 1000.0,
+            niceness=None if args.nice is None else args.nice,
+            realtime_priority=args.rt_priority or None,
+        )
+    except ValueError as exc:  # a remote --host (the simulator serves loopback only), ...
+        print(f"usacq sim serve: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        try:
+            server.start()
+        except OSError as exc:  # a port in use
+            print(f"usacq sim serve: cannot listen on {args.host}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         p = server.ports
         if args.write_config:
             _write_lab_toml(Path(args.write_config), p.as_config(), args)
@@ -405,6 +420,8 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
             server.wait(args.duration)
         except KeyboardInterrupt:
             pass
+    finally:
+        server.close()
     return 0
 
 
@@ -828,7 +845,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _gui_demo(options: Any, args: argparse.Namespace) -> int:
-    """``usacq demo --gui``: the demo's steps run by the web GUI's own actions, visibly."""
+    """``usacq demo --gui``: the demo's steps run by the web GUI, visibly (the same job and
+    report); the page stays up until Ctrl-C, the exit status is the demo's."""
     try:
         import nicegui  # noqa: F401 - the gui extra
 
@@ -841,52 +859,45 @@ def _gui_demo(options: Any, args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     import threading
-    import time
 
     from usacq.demo.steps import new_run_dir
 
-    out = new_run_dir(args.out)
-    plan: list[tuple[str, dict[str, Any]]] = [
-        ("connect", {}),
-        ("calibrate", {}),
-        ("align", {"protocol": options.protocol, "force": options.force}),
-        ("tilt", {"tilt_deg": options.tilt_deg, "axis": "x"}),
-        (
-            "sweep",
-            {
-                "length_mm": options.length * 1e3,
-                "speed_mm_s": options.speed * 1e3,
-                "force": options.force,
-            },
-        ),
-        ("compound", {}),
-        ("evaluate", {}),
-    ]
+    try:
+        out = new_run_dir(args.out)
+    except OSError as exc:
+        print(f"usacq demo: --out {args.out}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
     def drive(acq: Any) -> None:
-        def steps() -> None:
-            for action, kw in plan:
-                deadline = time.monotonic() + 120.0
-                while (why := acq.submit(action, **kw)) is not None:
-                    if time.monotonic() > deadline:
-                        print(f"usacq demo --gui: {action}: {why}", file=sys.stderr)
-                        return
-                    time.sleep(0.2)
-                acq.wait()
-                print(f"usacq demo --gui: {action} done", file=sys.stderr)
+        def run() -> None:
+            why = acq.submit("demo", options=options, out_dir=str(out))
+            if why is not None:
+                print(f"usacq demo --gui: {why}", file=sys.stderr)
+                return
+            acq.wait()
+            r = acq.demo_run
+            verdict = "every step succeeded" if r is not None and r.ok else "NOT every step"
+            report = r.files.get("report") if r is not None else None
+            print(f"usacq demo --gui: {verdict}; report {report}; Ctrl-C closes the page",
+                  file=sys.stderr)
 
-        threading.Thread(target=steps, name="usacq-demo-gui", daemon=True).start()
+        threading.Thread(target=run, name="usacq-demo-gui", daemon=True).start()
 
-    print(f"usacq demo --gui: recordings in {out}; the page opens in a browser", file=sys.stderr)
-    serve(
+    print(
+        f"usacq demo --gui: writing into {out}; the page is http://127.0.0.1:{args.port}/",
+        file=sys.stderr,
+    )
+    acq = serve(
         options.scene,
         probe=options.probe,
         seed=options.seed,
-        output_dir=out,
-        show=True,
+        output_dir=args.out,
+        port=args.port,
+        show=not args.no_browser,
         on_ready=drive,
     )
-    return 0
+    run = acq.demo_run
+    return 0 if run is not None and run.ok else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -77,6 +77,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="run the same steps visibly in the web GUI (usacq gui)",
     )
+    d.add_argument(
+        "--port", type=int, default=8080, help="with --gui: the page's port on 127.0.0.1"
+    )
+    d.add_argument(
+        "--no-browser", action="store_true", help="with --gui: do not open a browser"
+    )
     d.set_defaults(func=run)
     return d
 
@@ -138,6 +144,9 @@ def run(args: argparse.Namespace, gui: GuiLauncher | None = None) -> int:
         print(f"usacq demo: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.gui:
+        if not 0 < args.port < 65536:
+            print(f"usacq demo: --port: expected 1..65535, got {args.port}", file=sys.stderr)
+            return EXIT_USAGE
         if gui is None:
             print(
                 "usacq demo: --gui: the GUI is not available in this installation; run "

@@ -565,6 +565,7 @@ def run_demo(
     out_dir: str | Path,
     progress: Progress | None = None,
     only: Callable[[str], bool] | None = None,
+    observer: Callable[[str, DemoRun], None] | None = None,
 ) -> DemoRun:
     """Run every step into ``out_dir`` (created; use :func:`new_run_dir` for a fresh one)
     and write the report (``report.html``, ``summary.json``), also when a step fails.
@@ -577,6 +578,10 @@ def run_demo(
         Default: lines and bars on stderr.
     only : callable, optional
         ``only(name)`` False skips a step (marked ``skipped``).
+    observer : callable, optional
+        ``observer(name, run)`` after each step that succeeded, with ``"close"`` before the
+        session closes and ``"report"`` once the report is written (the GUI shows the
+        results as they come); what it raises is reported, never a step's failure.
     """
     from usacq.demo.report import write_report
 
@@ -614,7 +619,9 @@ def run_demo(
             res.numbers = numbers
             res.status = "ok"
             prog(f"step {k}/{n} {title}: done in {res.seconds:.1f} s; {res.summary}")
+            _notify(observer, name, run, prog)
     finally:
+        _notify(observer, "close", run, prog)
         run.close()
     t0 = time.perf_counter()
     report = write_report(run)
@@ -623,7 +630,19 @@ def run_demo(
     summary.write_text(json.dumps(summary_dict(run), indent=2, default=_json_default) + "\n")
     run.files["summary"] = summary
     prog(f"report written in {time.perf_counter() - t0:.1f} s: {report}")
+    _notify(observer, "report", run, prog)
     return run
+
+
+def _notify(
+    observer: Callable[[str, DemoRun], None] | None, name: str, run: DemoRun, prog: Progress
+) -> None:
+    if observer is None:
+        return
+    try:
+        observer(name, run)
+    except Exception as exc:  # noqa: BLE001 - a display fault never fails the job
+        prog(f"  (showing {name} failed: {type(exc).__name__}: {exc})")
 
 
 def _json_default(v: Any) -> Any:

@@ -32,8 +32,8 @@ def serve(
     connect: bool = False,
     show: bool = False,
     on_ready: Any = None,
-) -> None:
-    """Serve the GUI until interrupted (blocks).
+) -> Any:
+    """Serve the GUI until interrupted (blocks); returns the :class:`Acquisition` it served.
 
     Parameters
     ----------
@@ -72,12 +72,16 @@ def serve(
 
     app.on_startup(started)
     app.on_shutdown(acq.close)
-    ui.run(
-        host=host,
-        port=int(port),
-        title="usacq acquisition",
-        reload=False,
-        show=show,
-        favicon="🩻",
-        reconnect_timeout=10.0,
-    )
+    try:
+        ui.run(
+            host=host,
+            port=int(port),
+            title="usacq acquisition",
+            reload=False,
+            show=show,
+            favicon="🩻",
+            reconnect_timeout=10.0,
+        )
+    except KeyboardInterrupt:  # Ctrl-C: the server has shut down (and closed acq)
+        pass
+    return acq

@@ -1,8 +1,9 @@
 """What the GUI's buttons do: one action at a time in a worker thread, and STOP.
 
 :class:`Acquisition` owns the session.  Each action (connect, calibrate the load, align,
-set a tilt, sweep, compound, evaluate) runs in its own worker thread, never in the page's
-event loop, and reports through :class:`~usacq.gui.state.LiveState`: progress lines and
+set a tilt, sweep, compound, evaluate; or ``demo``, the steps of ``usacq demo`` on their
+own simulated session) runs in its own worker thread, never in the page's event loop,
+and reports through :class:`~usacq.gui.state.LiveState`: progress lines and
 bars (a :class:`usacq.progress.Progress` drawn on the page), results, files.  A second
 action while one runs is refused.  Motion actions are refused until every device reports
 fresh data.
@@ -33,6 +34,8 @@ from usacq.progress import Progress
 __all__ = ["Acquisition", "GuiProgress", "SessionSource", "stop_motion"]
 
 MOTION_ACTIONS = ("calibrate", "align", "tilt", "sweep")
+#: A library bar's name to the page's bar it fills.
+_BAR_OF = {"detect bone": "evaluate"}
 
 
 @dataclass(frozen=True)
@@ -84,15 +87,22 @@ class GuiProgress(Progress):
         self.state.log(line)
 
     def on_bar(self, desc: str, done: int, total: int) -> None:
-        self.state.set_progress(desc, done, total)
+        self.state.set_progress(_BAR_OF.get(desc, desc), done, total)
 
 
-def stop_motion(robot: Any) -> None:
-    """STOP: stop all motion now (from any thread; the blocked motion raises).
+def stop_motion(session: Any) -> None:
+    """STOP: the one path from the GUI to the robot's stop (from any thread, never blocks).
 
-    The one place the GUI stops the robot; a host-side emergency stop replaces this call.
+    The session's emergency stop (its safety monitor stops the robot within one control
+    period; the running motion ends with a ``SafetyStop``, its recording closed with
+    every frame before it; motions are refused until the safety is reset); a session
+    without a monitor stops the robot directly.
     """
-    robot.stop()
+    estop = getattr(session, "emergency_stop", None)
+    if estop is not None:
+        estop("STOP pressed in the GUI", "gui")
+    else:
+        session.robot.stop()
 
 
 def _rotate_onto(robot: Any, target: NDArray[np.float64], velocity: float) -> None:
@@ -125,6 +135,7 @@ class Acquisition:
         self.last_sweep: Any = None
         self.last_volume: Path | None = None
         self.tilt = (0.0, "x")
+        self.demo_run: Any = None  # the last run of usacq demo's steps (action "demo")
         self._exclusive = threading.Lock()  # held by the running action
         self._worker: threading.Thread | None = None
         self.busy: str | None = None
@@ -146,12 +157,14 @@ class Acquisition:
         """Why ``action`` cannot start now, or ``None``."""
         if self.busy is not None:
             return f"{self.busy} is running"
-        if action == "connect":
+        if action in ("connect", "demo"):
             return "connected" if self.connected else None
         if not self.connected:
             return "not connected"
         if action in MOTION_ACTIONS and not self.devices_fresh():
             return "waiting for fresh data from every device"
+        if action in MOTION_ACTIONS and self.safety_stop() is not None:
+            return "safety stop: reset the safety first"
         if action == "tilt" and self.alignment is None:
             return "align first"
         if action in ("compound", "evaluate") and self.last_sweep is None:
@@ -205,9 +218,22 @@ class Acquisition:
 
     def stop(self) -> None:
         """STOP (see :func:`stop_motion`)."""
-        if self.feed is not None:
-            stop_motion(self.feed.robot)
+        if self.session is not None:
+            stop_motion(self.session)
             self.state.log("STOP pressed: motion stopped")
+
+    def safety_stop(self) -> str | None:
+        """Why the safety monitor stopped the robot (until reset), or ``None``."""
+        safety = getattr(self.session, "safety", None)
+        if safety is None or not safety.tripped:
+            return None
+        return str(safety.reason or "stop requested")
+
+    def reset_safety(self) -> None:
+        """Accept motions again after a stop (the operator checked the scene)."""
+        if self.session is not None and hasattr(self.session, "reset_safety"):
+            self.session.reset_safety()
+            self.state.log("safety reset: motions accepted again")
 
     def close(self) -> None:
         """Close the feed, the session and the simulator (idempotent)."""
@@ -274,6 +300,132 @@ class Acquisition:
         except RuntimeError:
             return None
 
+    def _do_demo(
+        self, progress: Progress, options: Any = None, out_dir: str | None = None
+    ) -> None:
+        """``usacq demo``'s steps (:mod:`usacq.demo`) on their own simulated session, shown
+        here as they run: the same job and report as on the command line, with the live
+        image, forces, rotations, histogram, slices and files on the page."""
+        from usacq.demo.steps import DemoOptions, new_run_dir, run_demo
+
+        opts = options if options is not None else DemoOptions()
+        out = Path(out_dir) if out_dir is not None else new_run_dir(self.source.output_dir)
+        self.state.set_file("demo run", str(out.resolve()))
+        self.state.set_setpoint(opts.force)
+        self.state.set_value("sweep_plan", {"length": opts.length})
+        self.state.clear_rotations()
+        self.state.set_value("estimate", None)
+        run = run_demo(opts, out, progress, observer=self._show_demo_step)
+        self.demo_run = run
+        if not run.ok:
+            bad = next(s for s in run.steps if s.status != "ok")
+            raise RuntimeError(
+                f"step {bad.name} {bad.status}: {bad.error or bad.summary} "
+                f"(report {run.files.get('report')})"
+            )
+
+    def _show_demo_step(self, name: str, run: Any) -> None:
+        """What a finished demo step shows on the page (``run_demo``'s observer)."""
+        if name == "connect":
+            session = run.state["session"]
+            world = session.extras["world"]
+            sc = world.scene
+            self.truth = {
+                "skin": sc.skin_mesh,
+                "bones": sc.bone_meshes(),
+                "contact_point": world.contact_point_base,
+                "true_normal": sc.true_normal(world.contact_point_base),
+                "scene": sc,
+            }
+            self.session = session
+            self.feed = DeviceFeed(
+                session,
+                self.state,
+                lambda: getattr(self._plugin_or_none(), "calibration", None),
+                exclusive=self._exclusive,
+            ).start()
+            self.feed.pump()
+            self.state.set_value("connected", True)
+            expected = 4 if run.options.protocol == "precise" else 2
+            session.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
+            self.state.set_file("recordings", str(run.out_dir.resolve()))
+        elif name == "close":
+            if self.feed is not None:
+                self.feed.close()
+                self.feed = None
+            self.session = None
+            self.state.set_value("connected", False)
+        elif name in ("calibrate", "align", "sweep", "compound", "evaluate", "register"):
+            self._show_demo_result(name, run)
+        elif name == "report":
+            self.state.set_file("report", str(run.files["report"].resolve()))
+            self.state.set_file("summary", str(run.files["summary"].resolve()))
+        self.state.set_progress(name, 1, 1)
+
+    def _show_demo_result(self, name: str, run: Any) -> None:
+        step = run.step(name)
+        nums = step.numbers
+        if name == "calibrate":
+            self.state.set_value("calibration", step.summary)
+        elif name == "align":
+            self.alignment = run.state["alignment"]
+            self.tilt = (float(run.options.tilt_deg), "x")
+            self.state.set_value(
+                "estimate",
+                {
+                    "normal": nums["normal_base"],
+                    "verdict": nums["verdict"],
+                    "repeats": int(nums["repeated_rotations"]),
+                    "seconds": float(nums["robot_time_s"]),
+                    "true_error_deg": float(nums["true_error_deg"]),
+                    "tilt_reached_deg": float(nums["tilt_reached_deg"]),
+                    "tilt_requested_deg": float(nums["tilt_requested_deg"]),
+                },
+            )
+            if "alignment_log" in run.files:
+                self.state.set_file("alignment log", str(run.files["alignment_log"].resolve()))
+        elif name == "sweep":
+            self.last_sweep = run.files["sweep"]
+            self.state.set_file("sweep", str(self.last_sweep.resolve()))
+            self.state.set_value("sweep_result", step.summary)
+        elif name == "compound":
+            from usacq.gui.evaluation import slice_images
+
+            self.last_volume = run.files["volume"]
+            self.state.set_value("slices", slice_images(run.state["volume"].values))
+            self.state.set_file("volume", str(self.last_volume.resolve()))
+        elif name == "evaluate":
+            from bone_eval.metrics import lambda_histogram
+
+            lam = np.array([f.lambda_c for f in run.state["evaluation"].frames], dtype=float)
+            fractions, with_bone, no_bone = lambda_histogram(lam)
+            self.state.set_value(
+                "lambda",
+                {
+                    "lambda_c": lam,
+                    "histogram": [float(v) for v in fractions],
+                    "with_bone": int(with_bone),
+                    "no_bone": int(no_bone),
+                    "mean": float(nums["mean_lambda_c"]),
+                },
+            )
+            self.state.set_file("evaluation", str((run.out_dir / "evaluation").resolve()))
+        elif name == "register":
+            self.state.set_value("registration", step.summary)
+            self.state.set_file("registration", str(run.files["registration"].resolve()))
+
+    def _rotation_hook(self, expected: int) -> Callable[[Any, Any, Any], None]:
+        """``normal_align.on_rotation``: each rotation's curve and fit drawn as it comes."""
+        done = [0]
+
+        def on_rotation(record: Any, estimate: Any, calibration: Any) -> None:
+            done[0] += 1
+            self.state.set_progress("align", min(done[0], expected), expected)
+            self.state.set_rotation(self._curve(record, estimate, calibration))
+
+        self.state.set_progress("align", 0, expected)
+        return on_rotation
+
     def _do_calibrate(self, progress: Progress) -> None:
         s = self.session
         plugin = self._plugin()
@@ -294,15 +446,7 @@ class Acquisition:
         self.state.clear_rotations()
         self.state.set_value("estimate", None)
         expected = 4 if protocol == "precise" else 2
-        done = [0]
-
-        def on_rotation(record: Any, estimate: Any, calibration: Any) -> None:
-            done[0] += 1
-            self.state.set_progress("align", min(done[0], expected), expected)
-            self.state.set_rotation(self._curve(record, estimate, calibration))
-
-        s.extras["normal_align.on_rotation"] = on_rotation
-        self.state.set_progress("align", 0, expected)
+        s.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
         try:
             results = s.align(force=force, on_progress=progress)
         finally:

@@ -41,17 +41,20 @@ class _Rate:
 
     def __init__(self) -> None:
         self._events: deque[tuple[float, int]] = deque()
+        self._lock = threading.Lock()  # the pump adds, the page's thread reads
         self.last = -np.inf
 
     def add(self, n: int, now: float) -> None:
         if n:
-            self._events.append((now, n))
-            self.last = now
+            with self._lock:
+                self._events.append((now, n))
+                self.last = now
 
     def rate(self, now: float) -> float:
-        while self._events and self._events[0][0] < now - 1.0:
-            self._events.popleft()
-        return float(sum(n for _, n in self._events))
+        with self._lock:
+            while self._events and self._events[0][0] < now - 1.0:
+                self._events.popleft()
+            return float(sum(n for _, n in self._events))
 
 
 class _Tee:
@@ -63,6 +66,13 @@ class _Tee:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # own state and properties here; anything else is the device's setting
+        if name.startswith("_") or isinstance(getattr(type(self), name, None), property):
+            object.__setattr__(self, name, value)
+        else:
+            setattr(self._inner, name, value)
 
     @property
     def inner(self) -> Any:
@@ -89,6 +99,17 @@ class TeeImages(_Tee):
 
     def drain(self) -> list[ImageFrame]:
         return self._feed.take_frames()
+
+    @property
+    def buffering(self) -> bool:
+        """Whether frames are kept for :meth:`drain` (a session turns it off while nothing
+        is recorded); the device itself keeps buffering so that the page still sees
+        every frame, and the tee drops them instead."""
+        return self._feed.keep_frames
+
+    @buffering.setter
+    def buffering(self, keep: bool) -> None:
+        self._feed.set_keep_frames(bool(keep))
 
     def __getattr__(self, name: str) -> Any:
         if name == "skip" and hasattr(self._inner, "skip"):
@@ -147,6 +168,9 @@ class DeviceFeed:
         self._pose: NDArray[np.float64] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.keep_frames = bool(getattr(self.images, "buffering", True))
+        if hasattr(self.images, "buffering"):
+            self.images.buffering = True  # the pump drains it; the tee decides what is kept
         session.robot = TeeRobot(self.robot, self)
         session.sensor = TeeSensor(self.sensor, self)
         session.images = TeeImages(self.images, self)
@@ -167,6 +191,8 @@ class DeviceFeed:
             self._thread = None
         s = self.session
         s.robot, s.sensor, s.images = self.robot, self.sensor, self.images
+        if hasattr(self.images, "buffering"):
+            self.images.buffering = self.keep_frames
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
@@ -193,7 +219,8 @@ class DeviceFeed:
                 self._poses.append(poses)
             if len(wrenches):
                 self._wrenches.append(wrenches)
-            self._frames.extend(frames)
+            if self.keep_frames:
+                self._frames.extend(frames)
         now = time.monotonic()
         self._rates["robot"].add(len(poses), now)
         self._rates["force_sensor"].add(len(wrenches), now)
@@ -255,6 +282,13 @@ class DeviceFeed:
         with self._lock:
             out, self._frames = self._frames, []
         return out
+
+    def set_keep_frames(self, keep: bool) -> None:
+        """Keep frames for the acquisition's drains (recording) or drop them."""
+        with self._lock:
+            self.keep_frames = keep
+            if not keep:
+                self._frames = []
 
     def skip_frames(self) -> None:
         """Forget the frames so far (a lazily rendering source renders none of them)."""

@@ -9,6 +9,7 @@ which runs them in a worker thread.  STOP sits in the header, always visible.
 from __future__ import annotations
 
 import base64
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,18 @@ _ROLES = {"robot": "robot", "force_sensor": "F/T sensor", "image_source": "ultra
 _BARS = ("calibrate", "align", "sweep", "compound", "evaluate")
 
 
+def _plain(text: str) -> str:
+    """``text`` shown as written in markdown (``normal_align`` is not italics)."""
+    return re.sub(r"([\\`*_{}\[\]<>#|])", r"\\\1", str(text))
+
+
+def _repeats(n: int) -> str:
+    """What the alignment's repeat count means."""
+    if not n:
+        return "every rotation trusted at the first sweep"
+    return f"{n} rotation(s) swept again after a fit that was not trusted"
+
+
 def _data_url(data: bytes, kind: str) -> str:
     return f"data:image/{kind};base64," + base64.b64encode(data).decode("ascii")
 
@@ -31,8 +44,8 @@ def _line_chart(title: str, names: list[str], y_name: str, x_name: str) -> dict[
     return {
         "animation": False,
         "title": {"text": title, "textStyle": {"fontSize": 13}},
-        "legend": {"top": 22, "data": names},
-        "grid": {"left": 50, "right": 15, "top": 55, "bottom": 40},
+        "legend": {"top": 24, "data": names},
+        "grid": {"left": 50, "right": 15, "top": 60, "bottom": 40},
         "xAxis": {"type": "value", "name": x_name, "nameLocation": "middle", "nameGap": 25},
         "yAxis": {"type": "value", "name": y_name},
         "series": [],
@@ -64,25 +77,30 @@ def build_page(acq: Acquisition) -> None:
     @ui.page("/")
     def index() -> None:
         ui.page_title("usacq acquisition")
-        seen: dict[str, Any] = {"image": -1, "version": -1, "meshes": False}
+        seen: dict[str, Any] = {"image": -1, "version": -1, "meshes": False, "camera": False}
         controls: dict[str, Any] = {}
 
         # ------------------------------------------------------------ header
-        with ui.header().classes("items-center gap-4 bg-slate-800 py-2"):
+        with ui.header().classes("items-center gap-4 bg-slate-800 py-2 no-wrap"):
             ui.label("usacq").classes("text-xl font-bold")
-            ui.label(acq.source.label).classes("text-sm opacity-80")
+            ui.label(acq.source.label).classes("text-sm opacity-80 whitespace-nowrap")
             chips = {
                 r: ui.chip(f"{n}: -", icon="sensors")
                 .props("outline color=white")
-                .classes("text-xs")
+                .classes("text-xs whitespace-nowrap shrink-0")
                 .mark(f"device-{r}")
                 for r, n in _ROLES.items()
             }
             busy = ui.label("idle").classes("text-sm").mark("busy")
             ui.space()
+            safety = ui.label("").classes("text-sm font-bold text-red-300 truncate min-w-0")
+            safety.mark("safety")
+            reset = ui.button("Reset safety", on_click=lambda: acq.reset_safety(), color="orange")
+            reset.mark("reset-safety")
+            reset.classes("whitespace-nowrap shrink-0")
             ui.button("STOP", on_click=lambda: acq.stop(), color="red").props(
                 "size=lg icon=front_hand"
-            ).classes("font-bold").mark("stop")
+            ).classes("font-bold shrink-0").mark("stop")
 
         # ------------------------------------------------------------ live row
         with ui.row().classes("w-full no-wrap gap-2 items-stretch"):
@@ -106,7 +124,13 @@ def build_page(acq: Acquisition) -> None:
                 force_info = ui.label("").classes("text-xs").mark("force-info")
             with ui.card().classes("w-[380px]"):
                 ui.label("Probe over the tissue").classes("font-bold")
-                scene = ui.scene(width=350, height=270, grid=False, background_color="#f4f4f4")
+                scene = ui.scene(
+                    width=350,
+                    height=270,
+                    grid=False,
+                    background_color="#f4f4f4",
+                    camera=ui.scene.perspective_camera(fov=45, near=0.005, far=20),
+                ).mark("scene")
                 with scene:
                     probe = scene.group()
                     with probe:
@@ -128,8 +152,9 @@ def build_page(acq: Acquisition) -> None:
                 with ui.row().classes("items-center gap-2"):
                     protocol = ui.select(
                         ["fast", "precise", "paper"], value="fast", label="protocol"
-                    )
+                    ).classes("w-28")
                     align_force = ui.number("force N", value=5.0, min=0.5, max=20, step=0.5)
+                    align_force.classes("w-20")
                     controls["align"] = ui.button(
                         "Align",
                         on_click=lambda: _submit(
@@ -137,8 +162,9 @@ def build_page(acq: Acquisition) -> None:
                         ),
                     ).mark("align")
                 with ui.row().classes("items-center gap-2"):
-                    tilt = ui.number("tilt deg", value=0.0, min=0, max=30, step=1).mark("tilt-deg")
-                    tilt_axis = ui.select(["x", "y"], value="x", label="axis")
+                    tilt = ui.number("tilt deg", value=0.0, min=0, max=30, step=1).classes("w-20")
+                    tilt.mark("tilt-deg")
+                    tilt_axis = ui.select(["x", "y"], value="x", label="axis").classes("w-20")
                     controls["tilt"] = ui.button(
                         "Set tilt",
                         on_click=lambda: _submit(
@@ -146,9 +172,12 @@ def build_page(acq: Acquisition) -> None:
                         ),
                     ).mark("tilt")
                 with ui.row().classes("items-center gap-2"):
-                    length = ui.number("length mm", value=30.0, min=1, max=300).mark("length")
-                    speed = ui.number("speed mm/s", value=5.0, min=0.5, max=50).mark("speed")
+                    length = ui.number("length mm", value=30.0, min=1, max=300).classes("w-24")
+                    length.mark("length")
+                    speed = ui.number("speed mm/s", value=5.0, min=0.5, max=50).classes("w-24")
+                    speed.mark("speed")
                     sweep_force = ui.number("force N", value=5.0, min=0.5, max=20, step=0.5)
+                    sweep_force.classes("w-20")
                     controls["sweep"] = ui.button(
                         "Sweep",
                         on_click=lambda: _submit(
@@ -165,6 +194,14 @@ def build_page(acq: Acquisition) -> None:
                     controls["evaluate"] = ui.button(
                         "Evaluate last sweep", on_click=lambda: _submit("evaluate")
                     ).mark("evaluate")
+                if acq.source.scene is not None:
+                    with ui.row().classes("items-center gap-2"):
+                        controls["demo"] = ui.button(
+                            "Run the demo", on_click=lambda: _submit("demo"), color="teal"
+                        ).mark("demo")
+                        ui.label("usacq demo's steps on their own simulated session").classes(
+                            "text-xs"
+                        )
                 lock = ui.label("").classes("text-xs text-orange-700").mark("lock")
             with ui.card().classes("w-[300px]"):
                 ui.label("Progress").classes("font-bold")
@@ -176,7 +213,8 @@ def build_page(acq: Acquisition) -> None:
                     )
             with ui.card().classes("grow"):
                 ui.label("Log").classes("font-bold")
-                log = ui.log(max_lines=200).classes("w-full h-[230px] text-xs").mark("log")
+                log = ui.log(max_lines=200).classes("w-full h-[230px] text-xs whitespace-pre-wrap")
+                log.mark("log")
 
         # ------------------------------------------------------------ results
         with ui.row().classes("w-full no-wrap gap-2 items-stretch"):
@@ -184,7 +222,7 @@ def build_page(acq: Acquisition) -> None:
                 ui.label("Alignment").classes("font-bold")
                 curves = {
                     k: ui.echart(_line_chart(f"{k.replace('_', '-')} rotation", [], "N", "deg"))
-                    .classes("w-[390px] h-[190px]")
+                    .classes("w-[390px] h-[210px]")
                     .mark(f"rotation-{k}")
                     for k in ("out_of_plane", "in_plane")
                 }
@@ -237,9 +275,12 @@ def build_page(acq: Acquisition) -> None:
                 image_info.set_text(f"frame {snap['image_number']} ({w} x {h} px)")
             b = snap["values"].get("busy")
             busy.set_text(f"running: {b}" if b else "idle")
+            why = acq.safety_stop()
+            safety.set_text(f"SAFETY STOP: {why}" if why else "")
+            reset.set_visibility(why is not None)
             for name, bar in bars.items():
                 done, total = snap["progress"].get(name, (0, 1))
-                if name == "sweep" and b == "sweep":
+                if name == "sweep" and (b == "sweep" or (b == "demo" and done < total)):
                     done, total = _sweep_progress(snap), 1.0
                 bar.set_value(done / total if total else 0.0)
             for name, c in controls.items():
@@ -300,27 +341,30 @@ def build_page(acq: Acquisition) -> None:
                 pose_info.set_text(
                     f"TCP (mm): x {p[0] * 1e3:.1f}  y {p[1] * 1e3:.1f}  z {p[2] * 1e3:.1f}"
                 )
-                if not seen["meshes"] and acq.truth is not None:
-                    if served["meshes"] is None:
-                        served["meshes"] = _mesh_url(acq, mesh_dir)
-                    with scene:
-                        for name, url in served["meshes"].items():
-                            colour = "#e8b89a" if name == "skin" else "#f5f5dc"
-                            obj = scene.stl(url).material(colour, 0.45 if name == "skin" else 1.0)
-                            obj.move(0, 0, 0)
-                    c = acq.truth["contact_point"]
+                if not seen["camera"]:
+                    # look at the probe from the front right, 0.3 m away, z up
                     scene.move_camera(
-                        c[0] + 0.18,
-                        c[1] - 0.22,
-                        c[2] + 0.16,
-                        c[0],
-                        c[1],
-                        c[2],
+                        p[0] + 0.17,
+                        p[1] - 0.2,
+                        p[2] + 0.12,
+                        p[0],
+                        p[1],
+                        p[2] - 0.03,
                         up_x=0,
                         up_y=0,
                         up_z=1,
                         duration=0,
                     )
+                    seen["camera"] = True
+                if not seen["meshes"] and acq.truth is not None:
+                    if served["meshes"] is None:
+                        served["meshes"] = _mesh_url(acq, mesh_dir)
+                    with scene:
+                        for name, url in served["meshes"].items():
+                            skin = name == "skin"
+                            scene.stl(url).material(
+                                "#e0a080" if skin else "#f2eedc", 0.5 if skin else 1.0
+                            )
                     seen["meshes"] = True
 
         def slow() -> None:
@@ -354,34 +398,40 @@ def build_page(acq: Acquisition) -> None:
                             .tolist(),
                         }
                     )
-                marks = [{"xAxis": round(c.zero_deg, 3), "name": "estimate"}]
+                # the zero crossings as vertical lines, each a legend entry of its own
+                zeros = [("estimate", c.zero_deg, "#d62728", "solid")]
                 if c.true_zero_deg is not None:
-                    marks.append({"xAxis": round(c.true_zero_deg, 3), "name": "truth"})
-                series.append(
-                    {
-                        "type": "line",
-                        "name": "zero crossing",
-                        "data": [],
-                        "markLine": {
-                            "symbol": "none",
-                            "data": marks,
-                            "label": {"formatter": "{b}"},
-                        },
-                    }
-                )
+                    zeros.append(("truth", c.true_zero_deg, "#2ca02c", "dashed"))
+                for name, x, colour, style in zeros:
+                    series.append(
+                        {
+                            "type": "line",
+                            "name": name,
+                            "color": colour,
+                            "data": [],
+                            "markLine": {
+                                "symbol": "none",
+                                "silent": True,
+                                "label": {"show": False},
+                                "lineStyle": {"color": colour, "type": style, "width": 1.5},
+                                "data": [{"xAxis": round(x, 3)}],
+                            },
+                        }
+                    )
                 chart.options["series"] = series
                 chart.options["legend"]["data"] = [s["name"] for s in series]
-                chart.options["title"]["text"] = (
-                    f"{kind.replace('_', '-')} rotation: zero at {c.zero_deg:.2f} deg, {c.verdict}"
-                )
+                title = f"{kind.replace('_', '-')}: zero at {c.zero_deg:.2f} deg, {c.verdict}"
+                if c.true_zero_deg is not None:
+                    title += f" (truth {c.true_zero_deg:.2f})"
+                chart.options["title"]["text"] = title
                 chart.update()
             est = vals.get("estimate")
             if est:
                 n = est["normal"]
                 text = (
                     f"**normal** [{n[0]:.4f} {n[1]:.4f} {n[2]:.4f}]  \n"
-                    f"**verdict** {est['verdict']}, {est['repeats']} repeat(s), "
-                    f"{est['seconds']:.1f} s"
+                    f"**verdict** {est['verdict']} ({_repeats(est['repeats'])}), "
+                    f"{est['seconds']:.1f} s of robot time"
                 )
                 if "true_error_deg" in est:
                     text += f"  \n**true error** {est['true_error_deg']:.2f} deg"
@@ -407,9 +457,11 @@ def build_page(acq: Acquisition) -> None:
             err = vals.get("error")
             lines = [f"* **{role}**: `{path}`" for role, path in snap["files"].items()]
             if vals.get("sweep_result"):
-                lines.append(f"* last sweep: {vals['sweep_result']}")
+                lines.append(f"* last sweep: {_plain(vals['sweep_result'])}")
+            if vals.get("registration"):
+                lines.append(f"* registration: {_plain(vals['registration'])}")
             if err:
-                lines.append(f"* last error: {err}")
+                lines.append(f"* last error: {_plain(err)}")
             files.set_content("\n".join(lines))
 
         def _sweep_progress(snap: dict[str, Any]) -> float:

@@ -1,0 +1,68 @@
+"""The GUI's actions without a browser: motion locked until every device reports fresh
+data, STOP through the session's emergency stop and the safety monitor, the tees that
+keep every sample for the recording."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("cv2")
+
+
+@pytest.fixture
+def acq(tmp_path):
+    from usacq.acquisition import Session
+    from usacq.gui.actions import Acquisition, SessionSource
+    from usacq.gui.feed import DeviceFeed
+
+    a = Acquisition(SessionSource(scene="phantom_5", output_dir=str(tmp_path)))
+    assert a.can_run("align") == "not connected"
+    session = Session.simulated("phantom_5", output_dir=str(tmp_path))
+    a.session = session
+    a.feed = DeviceFeed(session, a.state, exclusive=a._exclusive)  # pump not started
+    yield a
+    a.close()
+
+
+def test_motion_is_locked_until_every_device_reports_fresh_data(acq):
+    assert not acq.devices_fresh()
+    for action in ("calibrate", "align", "tilt", "sweep"):
+        assert acq.can_run(action) == "waiting for fresh data from every device"
+    acq.session.robot.wait(0.2)  # simulated time runs: every device delivers
+    acq.feed.pump()
+    assert acq.devices_fresh()
+    assert acq.can_run("align") is None
+    assert acq.can_run("tilt") == "align first"
+    assert acq.can_run("compound") == "no sweep yet"
+
+
+def test_stop_is_the_sessions_emergency_stop_until_reset(acq):
+    acq.session.robot.wait(0.2)
+    acq.feed.pump()
+    assert acq.safety_stop() is None
+    acq.stop()
+    assert acq.safety_stop() is not None  # at once, before the monitor's next check
+    try:
+        acq.session.robot.wait(0.05)  # in-process: the monitor checks as time runs
+    except Exception as exc:  # noqa: BLE001 - the stop may end the wait
+        assert "STOP pressed in the GUI" in str(exc)
+    assert acq.session.safety.wait_stopped(1.0)
+    assert "STOP pressed in the GUI" in acq.safety_stop()
+    assert acq.session.safety.tripped
+    assert acq.can_run("sweep") == "safety stop: reset the safety first"
+    acq.reset_safety()
+    assert acq.safety_stop() is None and acq.can_run("sweep") is None
+
+
+def test_the_tees_keep_every_sample_for_the_acquisition(acq):
+    robot = acq.session.robot  # the tee
+    robot.wait(0.3)
+    acq.feed.pump()  # what the page sees ...
+    snap = acq.state.snapshot()
+    assert snap["pose"] is not None and len(snap["force_t"]) > 0
+    robot.wait(0.2)
+    poses = robot.drain_poses()  # ... and the acquisition still gets every pose
+    wrenches = acq.session.sensor.drain()
+    assert len(poses) >= 45 and len(wrenches) >= 35  # 0.5 s at ~100 Hz / ~84 Hz
+    t = poses.times
+    assert (t[1:] > t[:-1]).all()
