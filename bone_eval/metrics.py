@@ -61,6 +61,7 @@ __all__ = [
     "lambda_c",
     "lambda_histogram",
     "mean_surface_distance",
+    "shadow_detections",
     "surface_distances",
     "surface_from_mask",
     "surface_points_mm",
@@ -422,3 +423,38 @@ def surface_scores(
     f1 = 0.0 if p + r == 0 else 2 * p * r / (p + r)
     msd = float(np.concatenate([d_det, d_tru]).mean())
     return SurfaceScores(p, r, f1, msd, n_det, n_tru, tol)
+
+
+def shadow_detections(
+    detected_rows: ArrayLike,
+    truth_rows: ArrayLike,
+    spacing: ArrayLike,
+    tolerance_mm: float = 1.0,
+) -> int:
+    """Columns where the detected surface lies inside the acoustic shadow of the bone.
+
+    A detection more than ``tolerance_mm`` below the true bone surface of its column is
+    in the shadow: nothing there can be bone (the cortex reflects almost everything), so
+    each such column is a false detection however the rest of the frame is scored.
+
+    Parameters
+    ----------
+    detected_rows, truth_rows : (W,) float
+        One row per column, ``nan`` for none (``truth_rows``: every bone surface on the
+        image plane, visible or not, where known).
+    spacing : (dx, dy), m
+    tolerance_mm : float
+
+    Returns
+    -------
+    int
+        Number of such columns.
+    """
+    tol = float(tolerance_mm)
+    if not (math.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tolerance_mm: expected a finite distance >= 0 in mm, got {tol!r}")
+    det = _rows(detected_rows, "detected_rows")
+    tru = _rows(truth_rows, "truth_rows", det.shape[0])
+    _, dy = as_spacing(spacing)
+    both = np.isfinite(det) & np.isfinite(tru)
+    return int(np.sum((det[both] - tru[both]) * dy * 1e3 > tol))

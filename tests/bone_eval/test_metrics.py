@@ -257,3 +257,17 @@ def test_scores_validation() -> None:
         surface_scores(r, r[:-1], SP)
     with pytest.raises(ValueError, match=r"detected_rows: expected \(W,\) rows"):
         surface_scores(np.zeros((2, W)), r, SP)
+
+
+def test_shadow_detections_counts_columns_below_the_bone() -> None:
+    from bone_eval.metrics import shadow_detections
+
+    sp = (1e-4, 1e-4)  # 0.1 mm rows
+    truth = np.full(10, 50.0)
+    truth[:2] = np.nan  # no bone there: anything found is not in a shadow
+    det = np.array([90.0, 90.0, 50.0, 55.0, 61.0, 150.0, np.nan, 40.0, 59.9, 70.0])
+    # 6.1 mm, 10 mm, 2 mm below count; 0.5 mm, 0.99 mm below and above do not
+    assert shadow_detections(det, truth, sp) == 3
+    assert shadow_detections(det, truth, sp, tolerance_mm=0.0) == 5
+    with pytest.raises(ValueError, match="tolerance_mm"):
+        shadow_detections(det, truth, sp, tolerance_mm=-1)
