@@ -3,44 +3,41 @@
 Run::
 
     python -m usacq.train_cnn --out bone_eval/weights/unet_bone.pt
-        [--frames 2400 --epochs 6 --seed 0 --batch 16 --threads 2 --workers 2]
-        [--data frames.npz] [--val-data frames.npz] [--builtin-data] [--cache build/bone_cnn]
+        [--frames 1800 --epochs 6 --crop 160 --seed 0 --batch 16 --threads 2 --workers 2]
+        [--data frames.npz] [--val-data frames.npz] [--datasets] [--cache build/bone_cnn]
 
 writes the weights and, next to them, a JSON report (``unet_bone.json``: loss curve,
 data parameters, timings, per-epoch validation, Dice and surface precision / recall /
-F1 / mean distance of the CNN and of the classical detector on every evaluation set).
-The shipped weights: 2400 frames, 6 epochs, seed 0, 2 threads (22.5 min of training on
-the shared 2-core development machine, 11 min of data generation before it).
+F1 / mean distance of the CNN and of the classical detector on every evaluation set) and
+the training card (``unet_bone.md``, :func:`training_card`).
 
-Data (:func:`build_sets`), all at 256 x 256 (rendered 256 x 512 and resampled), targets
-the simulator's annotated bone area (``bone_mask``: the 1.5 mm band on the *visible*
-surface):
-
-* ``train``: ``usacq.datasets.make_training_set`` (``bone_training``: linear probe;
-  forearm, upper arm, leg, lower back; random poses around the bone-facing contact,
-  tilts up to 30 deg, gain +-6 dB, 6-9 MHz, speckle seeds ``[0, 1e6)``), generated in
-  parallel chunks;
-* ``heldout``: the same distribution, another seed and speckle seeds ``[2e6, 3e6)``;
-* ``robustness``: ``bone_heldout`` (the convex C5-2 probe, gains 6 to 12 dB from
-  nominal, speckle seeds ``[1e6, 2e6)``);
-* ``micro_convex``: :data:`ROBUST_SPEC` from the built-in generator (:func:`simulate_set`):
-  a probe no set trains on (:data:`ROBUST_PROBE`, 20 mm radius, 73 deg fan, 6.5 MHz),
-  gains 7 to 10 dB from nominal, phantoms included, tissue seeds ``[3e6, 4e6)``.
-
-The built-in generator draws sweeps of 12 frames, each a fresh simulator (scene, probe,
-imaging settings, tissue seed) and a probe path on the skin near the bone-facing point,
-sliding 0.5 to 1.5 mm per frame along or across the bone while the tilt drifts between
-two random values (out of plane +-20 deg, in plane +-12 deg). Without ``usacq.datasets``
-(or with ``--builtin-data``) it also stands in for the first three sets
-(:data:`TRAIN_SPEC`, :data:`HELDOUT_SPEC`, :data:`CONVEX_SPEC`). ``--data`` /
-``--val-data`` take ``frames.npz`` files (``images`` (N, 256, 256) uint8, ``masks`` bool,
-optional ``meta`` with ``dx_mm`` / ``dy_mm``) instead.
+Data (:func:`build_sets`): the built-in generator (:func:`simulate_set`) draws sweeps of
+12 frames, each a fresh simulator (scene, probe, imaging physics, tissue seed) and a
+probe path on the skin near the bone-facing point, sliding 0.5 to 1.5 mm per frame along
+or across the bone while the tilt drifts between two random values. :data:`TRAIN_SPEC`
+varies the physics far beyond the simulator's defaults (centre frequency, bandwidth,
+speckle cell, gain, dynamic range, TGC, noise, skin and fat or none, bone line thickness
+and tail, imaging depth, linear and convex probes, tilts in and out of plane), and every
+frame is resampled by its pixel spacing to the network's grid
+(:data:`bone_eval.cnn.GRID_SPACING`) and cut (around the bone) or padded to 256 x 256,
+as the detector sees frames: never squeezed. Targets are the simulator's annotated bone
+area (``bone_mask``: the 1.5 mm band on the *visible* surface). Evaluation sets at
+training time: ``heldout`` (:data:`HELDOUT_SPEC`, the same distribution, other sweeps
+and tissue seeds), ``robustness`` (:data:`CONVEX_SPEC`, the convex probe at gains
+outside the training range) and ``micro_convex`` (:data:`ROBUST_SPEC`, a probe no set
+trains on). The held-out sources (physics beyond every range, an independent
+simulator) are ``benchmarks/bone_cnn.py``'s, never this module's. ``--datasets`` trains on
+``usacq.datasets``' ``bone_training`` instead (the default physics, squeezed frames: the
+first release); ``--data`` / ``--val-data`` take ``frames.npz`` files (``images``
+(N, 256, 256) uint8, ``masks`` bool, optional ``meta`` with ``dx_mm`` / ``dy_mm``).
 
 Training: AdamW with a one-cycle learning rate, BCE + soft Dice on the bone-area
-logits, on-the-fly augmentation (horizontal flip, zoom / aspect / shift, gain, dynamic
-range, gamma, noise, blur). Everything is seeded (numpy, torch, the augmentation
-generator, the data); with the same arguments and thread count the weights are the
-same.
+logits, on-the-fly augmentation in torch (:func:`augment`: geometry, an anechoic
+standoff, reverberation, TGC, gain, dynamic range, gamma, PSF blur, noise, random
+crops), the input normalised per frame by its grey-level percentiles (what the detector
+does: ``normalisation = "percentile"`` in the weights). Everything is seeded (numpy,
+torch, the augmentation generator, the data); with the same arguments and thread count
+the weights are the same.
 """
 
 from __future__ import annotations
@@ -52,6 +49,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -73,7 +71,9 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from bone_eval.cnn import (
+    GRID_SPACING,
     INPUT_SIZE,
+    NORMALISATIONS,
     CNNDetector,
     UNet,
     UNetConfig,
@@ -85,10 +85,14 @@ from bone_eval.cnn import (
 from usacq.io.frame_set import read_frame_set
 
 __all__ = [
+    "BEYOND_SPEC",
+    "CONVEX_SPEC",
+    "DEFAULT_PHYSICS_SPEC",
     "HELDOUT_SPEC",
     "ROBUST_PROBE",
     "ROBUST_SPEC",
     "TRAIN_SPEC",
+    "GENERATOR_VERSION",
     "DataSpec",
     "SimulatedSet",
     "TrainConfig",
@@ -98,7 +102,9 @@ __all__ = [
     "load_frames_npz",
     "main",
     "simulate_set",
+    "tilt_series",
     "train",
+    "training_card",
 ]
 
 _SEED_BLOCK = 1_000_000
@@ -139,6 +145,26 @@ class DataSpec:
         Probe travel per frame.
     transverse : float
         Probability of a transverse view (heading + 90 deg).
+    fractional_bandwidth : (low, high)
+        Pulse bandwidth over the centre frequency (axial PSF length).
+    speckle_cell : (low, high), m
+        Size of the scatterer cells (speckle density); ``(0, 0)``: the simulator's default.
+    nominal_attenuation : (low, high), dB/(cm MHz)
+        Attenuation the TGC compensates (the tissue's own is the layers'): a residual
+        depth gradient of either sign.
+    noise_db : (low, high)
+        Electronic noise, dB re a perfect reflector.
+    bone_tail, bone_tail_level : (low, high)
+        Bone line thickness (decay length, m) and the level of its tail.
+    skin_db, fat_db : (low, high)
+        Echogenicity of the skin and fat layers, dB.
+    no_skin : float
+        Probability that skin and fat look like muscle (no visible layers).
+    grid : bool
+        Resample every frame by its pixel spacing to :data:`bone_eval.cnn.GRID_SPACING`
+        and cut or pad it to 256 x 256 there (rendered at about that pitch, its depth
+        kept: a deep frame is cut around the bone), instead of squeezing the whole
+        field of view to 256 x 256.
     """
 
     name: str
@@ -166,6 +192,16 @@ class DataSpec:
     indentation: tuple[float, float] = (0.001, 0.005)
     step: tuple[float, float] = (0.0005, 0.0015)
     transverse: float = 0.3
+    fractional_bandwidth: tuple[float, float] = (0.6, 0.6)
+    speckle_cell: tuple[float, float] = (0.0, 0.0)
+    nominal_attenuation: tuple[float, float] = (0.7, 0.7)
+    noise_db: tuple[float, float] = (-100.0, -100.0)
+    bone_tail: tuple[float, float] = (0.4e-3, 0.4e-3)
+    bone_tail_level: tuple[float, float] = (0.35, 0.35)
+    skin_db: tuple[float, float] = (6.0, 6.0)
+    fat_db: tuple[float, float] = (-10.0, -10.0)
+    no_skin: float = 0.0
+    grid: bool = False
 
     def __post_init__(self) -> None:
         if not self.probes or any(p not in _PROBES for p in self.probes):
@@ -175,7 +211,9 @@ class DataSpec:
         if self.frames_per_sweep < 1:
             raise ValueError(f"frames_per_sweep: expected >= 1, got {self.frames_per_sweep!r}")
         for key in ("dynamic_range_db", "frequency_scale", "depth_linear", "depth_convex",
-                    "indentation", "step"):
+                    "indentation", "step", "fractional_bandwidth", "speckle_cell",
+                    "nominal_attenuation", "noise_db", "bone_tail", "bone_tail_level",
+                    "skin_db", "fat_db"):
             lo, hi = getattr(self, key)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"{key}: expected (low, high) with low <= high, got {(lo, hi)}")
@@ -187,11 +225,12 @@ class DataSpec:
 
     def key(self, n_frames: int, seed: int) -> str:
         """Cache key of ``n_frames`` frames of this spec with ``seed``."""
-        blob = json.dumps([self.to_dict(), n_frames, seed, _GENERATOR_VERSION], sort_keys=True)
+        blob = json.dumps([self.to_dict(), n_frames, seed, GENERATOR_VERSION], sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-_GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
+"""Version of the built-in generator (part of every cache key)."""
 
 
 def _robust_probe() -> Any:
@@ -220,22 +259,68 @@ _PROBES: dict[str, Callable[[], Any]] = {
     ROBUST_PROBE: _robust_probe,
 }
 
-#: Built-in training distribution (used when ``usacq.datasets`` is not installed).
-TRAIN_SPEC = DataSpec(name="train", probes=("linear",), seed_block=0)
-#: Same distribution, other sweeps and tissue seeds.
-HELDOUT_SPEC = DataSpec(name="heldout", probes=("linear",), seed_block=1)
-#: Built-in stand-in for ``usacq.datasets``' ``bone_heldout``: convex probe, gains
-#: outside the training range, unseen tissue seeds.
-CONVEX_SPEC = DataSpec(
-    name="convex", probes=("convex",), seed_block=2, gain_db=((-12.0, -6.0), (6.0, 12.0))
+#: The training distribution: linear and convex probes on the physical grid, with the
+#: physics varied far beyond the simulator's defaults (centre frequency x0.6-1.45,
+#: bandwidth, speckle cell 0.08-0.35 mm, gain +-8 dB, dynamic range 45-75 dB, TGC
+#: compensating 0.4-1.1 dB/cm/MHz, noise, skin and fat echogenicity or no layers at all,
+#: bone line 0.1-1 mm thick with a tail of 0-0.6, imaging depth 25-70 mm linear and
+#: 50-90 mm convex, tilts up to 25 deg out of plane and 15 deg in plane). Standoffs,
+#: reverberation, depth shifts, in-plane rotation and blur are added by :func:`augment`.
+TRAIN_SPEC = DataSpec(
+    name="varied",
+    probes=("linear", "convex"),
+    seed_block=0,
+    gain_db=((-8.0, 8.0),),
+    dynamic_range_db=(45.0, 75.0),
+    frequency_scale=(0.6, 1.45),
+    depth_linear=(0.025, 0.07),
+    depth_convex=(0.05, 0.09),
+    out_of_plane_deg=25.0,
+    in_plane_deg=15.0,
+    fractional_bandwidth=(0.4, 0.9),
+    speckle_cell=(0.08e-3, 0.35e-3),
+    nominal_attenuation=(0.4, 1.1),
+    noise_db=(-100.0, -85.0),
+    bone_tail=(0.1e-3, 1.0e-3),
+    bone_tail_level=(0.0, 0.6),
+    skin_db=(-2.0, 10.0),
+    fat_db=(-16.0, -4.0),
+    no_skin=0.25,
+    grid=True,
 )
-#: The micro-convex robustness set (a probe no set trains on).
+#: Same distribution, other sweeps and tissue seeds.
+HELDOUT_SPEC = dataclasses.replace(TRAIN_SPEC, name="heldout", seed_block=1)
+#: The first shipped weights' training distribution (linear probe, the simulator's
+#: default physics, frames squeezed to 256 x 256).
+DEFAULT_PHYSICS_SPEC = DataSpec(name="train", probes=("linear",), seed_block=0)
+#: The convex probe with gains outside the training range, unseen tissue seeds.
+CONVEX_SPEC = dataclasses.replace(
+    TRAIN_SPEC, name="convex", probes=("convex",), seed_block=2,
+    gain_db=((-14.0, -9.0), (9.0, 14.0)),
+)
+#: The micro-convex robustness set (a probe no set trains on), the default physics.
 ROBUST_SPEC = DataSpec(
     name="micro_convex",
     probes=(ROBUST_PROBE,),
     seed_block=3,
     gain_db=((-10.0, -7.0), (7.0, 10.0)),
     depth_convex=(0.045, 0.07),
+    grid=True,
+)
+#: The physics beyond every training range (centre frequency x1.45-1.75, gain 8.5-12 dB
+#: off, dynamic range 76-85 dB, speckle cell 0.35-0.5 mm, bone line 1-1.5 mm thick
+#: with a tail level 0.6-0.8, louder noise), linear and convex, unseen tissue seeds.
+BEYOND_SPEC = dataclasses.replace(
+    TRAIN_SPEC,
+    name="beyond",
+    seed_block=4,
+    frequency_scale=(1.45, 1.75),
+    gain_db=((-12.0, -8.5), (8.5, 12.0)),
+    dynamic_range_db=(76.0, 85.0),
+    speckle_cell=(0.35e-3, 0.5e-3),
+    bone_tail=(1.0e-3, 1.5e-3),
+    bone_tail_level=(0.6, 0.8),
+    noise_db=(-85.0, -78.0),
 )
 
 
@@ -319,6 +404,178 @@ def _resample(
     return img, m
 
 
+def _physics(
+    spec: DataSpec, rng: np.random.Generator
+) -> tuple[dict[str, float], dict[str, Any]]:
+    """Draw the imaging physics of one sweep: settings and the layers' acoustics."""
+    from usacq.sim.bmode.config import DEFAULT_LAYER_ACOUSTICS
+
+    out = {
+        key: _uniform(rng, getattr(spec, key))
+        for key in ("fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",
+                    "bone_tail", "bone_tail_level")
+    }
+    layers = dict(DEFAULT_LAYER_ACOUSTICS)
+    skin_db, fat_db = _uniform(rng, spec.skin_db), _uniform(rng, spec.fat_db)
+    if spec.no_skin > 0 and rng.random() < spec.no_skin:
+        skin_db = fat_db = layers["muscle"].echogenicity_db
+        layers["fat"] = dataclasses.replace(layers["fat"], striation=0.0)
+    layers["skin"] = dataclasses.replace(layers["skin"], echogenicity_db=skin_db)
+    layers["fat"] = dataclasses.replace(layers["fat"], echogenicity_db=fat_db)
+    out["skin_db"], out["fat_db"] = skin_db, fat_db
+    return out, layers
+
+
+def _on_grid(
+    image: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    spacing: tuple[float, float],
+    rng: np.random.Generator,
+    *more: NDArray[np.bool_],
+) -> tuple[Any, ...]:
+    """A frame resampled by its spacing to the network's grid, cut or padded to 256 x 256.
+
+    A frame deeper than 256 grid rows is cut to a window holding the bone of ``mask``
+    and of the masks in ``more`` (random position), one wider than 256 columns to a
+    random window; a smaller one is padded with zeros (no echo) below and to the right.
+    Returns ``(image, mask, top, *more)``: ``top`` is the window's first row.
+    """
+    dx, dy = spacing
+    h = max(int(round(image.shape[0] * dy / GRID_SPACING[1])), 1)
+    w = max(int(round(image.shape[1] * dx / GRID_SPACING[0])), 1)
+    masks = [mask, *more]
+    if (h, w) != image.shape:
+        shrink = h <= image.shape[0] and w <= image.shape[1]
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        image = np.asarray(cv2.resize(image, (w, h), interpolation=interp), dtype=np.uint8)
+        masks = [
+            cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+            for m in masks
+        ]
+    th, tw = INPUT_SIZE
+    top = 0
+    if h > th:
+        lo, hi = 0, h - th
+        rr = np.flatnonzero(np.any([m.any(axis=1) for m in masks], axis=0))
+        if rr.size:  # keep the bone's rows and 2 mm of context above and below
+            lo = int(np.clip(rr[-1] + 13 - th, 0, hi))
+            hi = int(np.clip(rr[0] - 13, lo, hi))
+        top = int(rng.integers(lo, hi + 1))
+    left = int(rng.integers(0, w - tw + 1)) if w > tw else 0
+    img = np.zeros((th, tw), dtype=np.uint8)
+    cut_i = image[top : top + th, left : left + tw]
+    img[: cut_i.shape[0], : cut_i.shape[1]] = cut_i
+    outs = []
+    for m in masks:
+        msk = np.zeros((th, tw), dtype=bool)
+        msk[: cut_i.shape[0], : cut_i.shape[1]] = m[top : top + th, left : left + tw]
+        outs.append(msk)
+    return (img, outs[0], top, *outs[1:])
+
+
+def tilt_series(
+    spec: DataSpec,
+    tilts_deg: Sequence[float] = (0.0, 5.0, 10.0, 15.0, 20.0),
+    poses: int = 8,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Frames of ``spec``'s physics at controlled tilts from the bone-facing contact.
+
+    ``poses`` contacts (scene, probe, imaging physics and a point near the scene's
+    bone-facing point drawn from ``SeedSequence([seed, spec.seed_block, 10000 + k])``),
+    each imaged untilted and then tilted in the image plane and out of it by every
+    angle of ``tilts_deg`` (the untilted frame is rendered once and listed for both).
+
+    Returns
+    -------
+    list of dict
+        Per frame: ``image`` (256, 256) uint8 on the grid, ``mask`` (visible bone band),
+        ``full_mask`` (every bone surface on the plane, visible or not), ``spacing``
+        (dx, dy) m, ``echo_db`` (mean bone echo over tissue, dB, over the columns where
+        bone lies on the plane), and ``meta`` (scene, probe, axis, tilt_deg, settings,
+        bone_depth_mm).
+    """
+    from usacq.sim.ultrasound import BModeConfig, UltrasoundSimulator, contact_pose
+
+    out: list[dict[str, Any]] = []
+    for k in range(poses):
+        rng = np.random.default_rng(np.random.SeedSequence([seed, spec.seed_block, 10_000 + k]))
+        scene_name = str(spec.scenes[k % len(spec.scenes)])
+        probe_name = str(spec.probes[int(rng.integers(len(spec.probes)))])
+        convex = probe_name != "linear"
+        base_freq = 3.5e6 if probe_name == "convex" else 6.5e6 if convex else 7.5e6
+        g_lo, g_hi = spec.gain_db[int(rng.integers(len(spec.gain_db)))]
+        settings = {
+            "depth": _uniform(rng, spec.depth_convex if convex else spec.depth_linear),
+            "frequency": base_freq * _uniform(rng, spec.frequency_scale),
+            "gain_db": _uniform(rng, (g_lo, g_hi)),
+            "dynamic_range_db": _uniform(rng, spec.dynamic_range_db),
+        }
+        extra, layers = _physics(spec, rng)
+        settings.update(extra)
+        scene, p0 = _scene_and_point(scene_name)
+        shape = (
+            (int(min(round(settings["depth"] / GRID_SPACING[1]), 480)),
+             256 if probe_name == "linear" else 384)
+            if spec.grid else (int(spec.render_shape[0]), int(spec.render_shape[1]))
+        )
+        config = BModeConfig(
+            height=shape[0], width=shape[1], depth=settings["depth"],
+            frequency=settings["frequency"], gain_db=settings["gain_db"],
+            dynamic_range_db=settings["dynamic_range_db"],
+            fractional_bandwidth=settings["fractional_bandwidth"],
+            speckle_cell=settings["speckle_cell"] or None,
+            nominal_attenuation=settings["nominal_attenuation"], noise_db=settings["noise_db"],
+            bone_tail=settings["bone_tail"], bone_tail_level=settings["bone_tail_level"],
+            layers=layers,
+        )
+        sim = UltrasoundSimulator(
+            scene, _PROBES[probe_name](), config,
+            int(spec.seed_block * _SEED_BLOCK + rng.integers(_SEED_BLOCK)),
+        )
+        s2b = scene.scene2base[:3, :3]
+        h0 = scene.probe_heading
+        along = math.cos(h0) * s2b[:, 0] + math.sin(h0) * s2b[:, 1]
+        point = p0 + rng.uniform(-0.01, 0.01) * along
+        indent = _uniform(rng, spec.indentation)
+        crop_rng = np.random.default_rng(int(rng.integers(2**31)))
+        first: dict[str, Any] | None = None
+        for axis in ("in_plane", "out_of_plane"):
+            for t in tilts_deg:
+                if t == 0 and first is not None:
+                    out.append({**first, "meta": {**first["meta"], "axis": axis}})
+                    continue
+                a_in = math.radians(t) if axis == "in_plane" else 0.0
+                a_out = math.radians(t) if axis == "out_of_plane" else 0.0
+                try:
+                    pose = contact_pose(scene, indent, a_in, a_out, point[:2], h0)
+                except ValueError:
+                    continue
+                fr = sim.frame(pose, 0.0)
+                state = crop_rng.bit_generator.state
+                img, mask, top, full = _on_grid(
+                    fr.image, fr.bone_mask, fr.pixel_spacing, crop_rng, fr.full_bone_mask
+                )
+                crop_rng.bit_generator.state = state  # the same window at every tilt
+                contrast = fr.bone_contrast_db[np.isfinite(fr.bone_contrast_db)]
+                surf = _metrics().surface_from_mask(full)
+                depth_mm = (
+                    float(np.nanmedian(surf) + top) * GRID_SPACING[1] * 1e3
+                    if np.isfinite(surf).any() else None
+                )
+                rec = {
+                    "image": img, "mask": mask, "full_mask": full, "spacing": GRID_SPACING,
+                    "echo_db": float(contrast.mean()) if contrast.size else None,
+                    "meta": {"pose": k, "scene": scene_name, "probe": probe_name,
+                             "axis": axis, "tilt_deg": float(t), "bone_depth_mm": depth_mm,
+                             **{key: float(v) for key, v in settings.items()}},
+                }
+                if t == 0:
+                    first = rec
+                out.append(rec)
+    return out
+
+
 def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
     """One sweep of ``spec.frames_per_sweep`` frames; a pure function of its arguments."""
     from usacq.sim.ultrasound import BModeConfig, UltrasoundSimulator, contact_pose
@@ -338,13 +595,29 @@ def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
     }
     tissue_seed = int(spec.seed_block * _SEED_BLOCK + rng.integers(_SEED_BLOCK))
     scene, p0 = _scene_and_point(scene_name)
+    extra, layers = _physics(spec, rng)
+    settings.update(extra)
+    if spec.grid:  # render at about the grid's pitch: rows by depth, columns by aperture
+        shape = (
+            int(min(round(settings["depth"] / GRID_SPACING[1]), 480)),
+            256 if probe_name == "linear" else 384,
+        )
+    else:
+        shape = (int(spec.render_shape[0]), int(spec.render_shape[1]))
     config = BModeConfig(
-        height=int(spec.render_shape[0]),
-        width=int(spec.render_shape[1]),
+        height=shape[0],
+        width=shape[1],
         depth=settings["depth"],
         frequency=settings["frequency"],
         gain_db=settings["gain_db"],
         dynamic_range_db=settings["dynamic_range_db"],
+        fractional_bandwidth=settings["fractional_bandwidth"],
+        speckle_cell=settings["speckle_cell"] or None,
+        nominal_attenuation=settings["nominal_attenuation"],
+        noise_db=settings["noise_db"],
+        bone_tail=settings["bone_tail"],
+        bone_tail_level=settings["bone_tail_level"],
+        layers=layers,
     )
     sim = UltrasoundSimulator(scene, probe, config, tissue_seed)
     s2b = scene.scene2base[:3, :3]
@@ -376,13 +649,23 @@ def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
             break
         t = 0.04 * i
         fr = sim.frame(pose, t)
-        img, mask = _resample(fr.image, fr.bone_mask)
+        if spec.grid:
+            img, mask, top = _on_grid(fr.image, fr.bone_mask, fr.pixel_spacing, rng)[:3]
+            spacing.append(GRID_SPACING)
+        else:
+            img, mask = _resample(fr.image, fr.bone_mask)
+            top = 0
+            dx, dy = fr.pixel_spacing
+            spacing.append(
+                (dx * fr.image.shape[1] / img.shape[1], dy * fr.image.shape[0] / img.shape[0])
+            )
         images.append(img)
         masks.append(mask)
-        rows.append(_metrics().surface_from_mask(mask))
-        dx, dy = fr.pixel_spacing
-        spacing.append(
-            (dx * fr.image.shape[1] / img.shape[1], dy * fr.image.shape[0] / img.shape[0])
+        surf = _metrics().surface_from_mask(mask)
+        rows.append(surf)
+        depth_mm = (
+            float(np.nanmedian(surf) + top) * spacing[-1][1] * 1e3
+            if np.isfinite(surf).any() else None
         )
         meta.append(
             {
@@ -394,6 +677,7 @@ def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
                 "out_of_plane_deg": a_out,
                 "in_plane_deg": a_in,
                 "transverse": bool(abs(heading - scene.probe_heading) > math.pi / 4),
+                "bone_depth_mm": depth_mm,
                 **{key: float(v) for key, v in settings.items()},
             }
         )
@@ -591,7 +875,7 @@ def build_sets(
     dict
         ``name -> (set, description)``.
     """
-    ext = have_datasets() if use_datasets is None else use_datasets
+    ext = False if use_datasets is None else use_datasets
     jobs: dict[str, tuple[str, tuple[Any, ...], dict[str, Any], dict[str, Any]]] = {}
     chunks = max(1, min(workers, n_frames // 50 or 1)) if train else 0
     if ext:
@@ -618,13 +902,9 @@ def build_sets(
             {},
             {"source": "usacq.datasets", "name": "bone_heldout", "seed": rseed},
         )
-    elif train:
-        jobs["train:0"] = (
-            "sim",
-            (TRAIN_SPEC, n_frames, seed),
-            {"workers": 1, "progress": progress, "cache": cache},
-            {"source": "usacq.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
-        )
+    builtin_train: SimulatedSet | None = None
+    if not ext and train:  # its own pool of ``workers`` processes
+        builtin_train = simulate_set(TRAIN_SPEC, n_frames, seed, workers, progress, cache)
     if not ext:
         for key, spec in (("heldout", HELDOUT_SPEC), ("robustness", CONVEX_SPEC)):
             jobs[key] = (
@@ -649,7 +929,12 @@ def build_sets(
         results = {k: _job(kind, a, kw) for k, (kind, a, kw, _) in jobs.items()}
     train_parts = [results[k] for k in jobs if k.startswith("train:")]
     out: dict[str, tuple[SimulatedSet, dict[str, Any]]] = {}
-    if train_parts:
+    if builtin_train is not None:
+        out["train"] = (
+            builtin_train,
+            {"source": "usacq.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
+        )
+    elif train_parts:
         out["train"] = (
             _concat(train_parts),
             {"chunks": [jobs[k][3] for k in jobs if k.startswith("train:")]},
@@ -663,30 +948,45 @@ def build_sets(
 
 
 def augment(
-    images: torch.Tensor, masks: torch.Tensor, gen: torch.Generator
+    images: torch.Tensor,
+    masks: torch.Tensor,
+    gen: torch.Generator,
+    crop: int | None = None,
+    normalisation: str = "percentile",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random appearance and geometry changes of a training batch.
+    """Random appearance and geometry changes of a training batch (torch only).
 
     Parameters
     ----------
     images : (B, H, W) uint8
+        Frames on the network's grid (:data:`bone_eval.cnn.GRID_SPACING`).
     masks : (B, H, W) bool
     gen : torch.Generator
         All draws come from it (reproducible).
+    crop : int, optional
+        Cut a random ``crop x crop`` window of every frame (a multiple of the network's
+        stride); default the whole frame.
+    normalisation : str
+        :func:`bone_eval.cnn.normalise` mode applied last (as the detector does).
 
     Returns
     -------
-    x : (B, 1, H, W) float32, normalised (:func:`bone_eval.cnn.normalise`)
-    y : (B, 1, H, W) float32 in {0, 1}
+    x : (B, 1, h, w) float32, normalised
+    y : (B, 1, h, w) float32 in {0, 1}
 
     Notes
     -----
-    Geometry (image and mask together): horizontal flip (p 0.5); zoom 0.6-1.25 with an
-    aspect change of +-20 % and a shift (p 0.6; borders fill black as outside a fan).
-    Appearance, on pixels inside the imaged area (grey > 0): gain as a grey offset of
-    +-45 levels (about +-10 dB at 60 dB dynamic range), dynamic range (grey distance
-    from white x 0.75-1.3), gamma 0.7-1.5, Gaussian noise up to 12 levels (p 0.5),
-    Gaussian blur (p 0.25).
+    Geometry (image and mask together): horizontal flip (p 0.5); zoom 0.8-1.25, aspect
+    +-15 %, rotation +-12 deg (in-plane tilt) and a shift of +-30 % in depth (bones
+    shallower and deeper; p 0.7; borders fill black as outside a fan); an anechoic
+    standoff (gel pad) of 1.5-10 mm pushed in above the frame (p 0.3: rows of faint
+    noise, the frame moves down). Physics of appearance, inside the imaged area (grey >
+    0): reverberation (p 0.25: a copy of the frame at twice the depth of its brightest
+    shallow interface, 0.1-0.35 of its amplitude, added in linear amplitude), a TGC
+    mismatch (a depth ramp of +-40 grey levels, p 0.5), gain as a grey offset of +-45
+    levels, dynamic range (grey distance from white x 0.75-1.3), gamma 0.7-1.5, an
+    anisotropic Gaussian PSF blur (p 0.35, sigma up to 1.2 rows axially and 2.5
+    columns laterally), Gaussian noise up to 12 levels (p 0.5).
     """
     b, h, w = images.shape
     g = images.to(torch.float32)[:, None]
@@ -695,40 +995,84 @@ def augment(
     def u(lo: float, hi: float, *shape: int) -> torch.Tensor:
         return lo + (hi - lo) * torch.rand(*shape, generator=gen)
 
-    flip = torch.rand(b, generator=gen) < 0.5
+    def p(prob: float) -> torch.Tensor:
+        return torch.rand(b, generator=gen) < prob
+
+    flip = p(0.5)
     g = torch.where(flip[:, None, None, None], g.flip(-1), g)
     y = torch.where(flip[:, None, None, None], y.flip(-1), y)
-    geo = torch.rand(b, generator=gen) < 0.6
-    zoom = torch.where(geo, u(0.6, 1.25, b), torch.ones(b))
-    aspect = torch.where(geo, u(0.8, 1.2, b), torch.ones(b))
+    geo = p(0.7)
+    zoom = torch.where(geo, u(0.8, 1.25, b), torch.ones(b))
+    aspect = torch.where(geo, u(0.85, 1.15, b), torch.ones(b))
+    rot = torch.where(geo, u(-12.0, 12.0, b), torch.zeros(b)) * (math.pi / 180.0)
     sx, sy = 1.0 / (zoom * aspect.sqrt()), 1.0 / (zoom / aspect.sqrt())
-    tx = torch.where(geo, u(-0.25, 0.25, b), torch.zeros(b))
+    tx = torch.where(geo, u(-0.2, 0.2, b), torch.zeros(b))
     ty = torch.where(geo, u(-0.3, 0.3, b), torch.zeros(b))
     if bool(geo.any()):
         theta = torch.zeros(b, 2, 3)
-        theta[:, 0, 0], theta[:, 1, 1] = sx, sy
+        c, s_ = torch.cos(rot), torch.sin(rot)
+        theta[:, 0, 0], theta[:, 0, 1] = sx * c, -sy * s_ * (h / w)
+        theta[:, 1, 0], theta[:, 1, 1] = sx * s_ * (w / h), sy * c
         theta[:, 0, 2], theta[:, 1, 2] = tx, ty
         grid = F.affine_grid(theta, [b, 1, h, w], align_corners=False)
         g = F.grid_sample(g, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         y = (F.grid_sample(y, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
              >= 0.5).float()
+    standoff = p(0.3)
+    shift = (u(1.5e-3, 10e-3, b) / GRID_SPACING[1]).round().long()
+    for i in torch.nonzero(standoff).flatten().tolist():
+        k = int(shift[i])
+        g[i, :, k:] = g[i, :, : h - k].clone()
+        y[i, :, k:] = y[i, :, : h - k].clone()
+        y[i, :, :k] = 0.0
+        floor = float(u(1.0, 10.0, 1))
+        g[i, :, :k] = floor * torch.rand(1, k, w, generator=gen)
+        g[i, :, :k, :] *= (g[i, :, k : k + 1, :] > 0.5).float()  # only inside the fan
     inside = g > 0.5
-    shift = u(-45.0, 45.0, b, 1, 1, 1)
+    reverb = p(0.25)
+    for i in torch.nonzero(reverb).flatten().tolist():
+        amp = 10.0 ** ((g[i] / 255.0 - 1.0) * 3.0)  # 60 dB display: grey -> amplitude
+        prof = amp[0, : h // 4].mean(dim=1)
+        z0 = int(torch.argmax(prof)) + 1
+        if 2 * z0 >= h:
+            continue
+        echo = torch.zeros_like(amp)
+        echo[:, z0:] = amp[:, : h - z0]  # the interface's echo arrives again at 2 z0
+        amp = amp + float(u(0.1, 0.35, 1)) * echo
+        g[i] = torch.clamp(255.0 * (1.0 + torch.log10(amp) / 3.0), 0.0, 255.0)
+    ramp = torch.linspace(-0.5, 0.5, h)[None, None, :, None]
+    tgc = torch.where(p(0.5), u(-40.0, 40.0, b), torch.zeros(b))[:, None, None, None]
+    g = g + tgc * ramp
+    offset = u(-45.0, 45.0, b, 1, 1, 1)
     dr = u(0.75, 1.3, b, 1, 1, 1)
     gamma = u(0.7, 1.5, b, 1, 1, 1)
-    v = 255.0 - (255.0 - g) * dr + shift
+    v = 255.0 - (255.0 - g) * dr + offset
     v = 255.0 * (v.clamp(0.0, 255.0) / 255.0) ** gamma
+    for i in torch.nonzero(p(0.35)).flatten().tolist():
+        sa, sl = float(u(0.3, 1.2, 1)), float(u(0.3, 2.5, 1))
+        ka, kl = _gauss(sa), _gauss(sl)
+        vi = F.conv2d(F.pad(v[i : i + 1], (0, 0, ka.numel() // 2, ka.numel() // 2),
+                            mode="replicate"), ka[None, None, :, None])
+        v[i : i + 1] = F.conv2d(F.pad(vi, (kl.numel() // 2, kl.numel() // 2, 0, 0),
+                                      mode="replicate"), kl[None, None, None, :])
     noisy = (torch.rand(b, 1, 1, 1, generator=gen) < 0.5).float()
     sigma = u(0.0, 12.0, b, 1, 1, 1) * noisy
     v = v + sigma * torch.randn(v.shape, generator=gen)
-    blur = torch.rand(b, generator=gen) < 0.25
-    if bool(blur.any()):
-        k = torch.tensor([0.25, 0.5, 0.25])
-        kern = (k[:, None] * k[None, :])[None, None]
-        soft = F.conv2d(F.pad(v, (1, 1, 1, 1), mode="replicate"), kern)
-        v = torch.where(blur[:, None, None, None], soft, v)
     v = torch.where(inside, v.clamp(0.0, 255.0), torch.zeros_like(v))
-    return v / 127.5 - 1.0, y
+    if crop is not None and (crop < h or crop < w):
+        ch, cw = min(crop, h), min(crop, w)
+        r0 = torch.randint(0, h - ch + 1, (b,), generator=gen)
+        c0 = torch.randint(0, w - cw + 1, (b,), generator=gen)
+        v = torch.stack([v[i, :, r0[i] : r0[i] + ch, c0[i] : c0[i] + cw] for i in range(b)])
+        y = torch.stack([y[i, :, r0[i] : r0[i] + ch, c0[i] : c0[i] + cw] for i in range(b)])
+    return normalise(v[:, 0], normalisation), y
+
+
+def _gauss(sigma: float) -> torch.Tensor:
+    r = max(int(math.ceil(2.5 * sigma)), 1)
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
 
 
 def dice_bce_loss(logits: torch.Tensor, target: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
@@ -808,12 +1152,14 @@ def _dice(prob: NDArray[np.float32], masks: NDArray[np.bool_], threshold: float)
     return float(2 * inter / tot) if tot else 1.0
 
 
-def _predict(model: UNet, images: NDArray[np.uint8], batch: int = 32) -> NDArray[np.float32]:
+def _predict(
+    model: UNet, images: NDArray[np.uint8], batch: int = 32, normalisation: str = "percentile"
+) -> NDArray[np.float32]:
     model.eval()
     out = np.empty(images.shape, dtype=np.float32)
     with torch.inference_mode():
         for a in range(0, images.shape[0], batch):
-            x = normalise(images[a : a + batch])
+            x = normalise(images[a : a + batch], normalisation)
             out[a : a + x.shape[0]] = torch.sigmoid(model(x))[:, 0].numpy()
     return out
 
@@ -822,10 +1168,12 @@ def _cnn_rows(prob: NDArray[np.float32], threshold: float) -> NDArray[np.float64
     return np.stack([surface_from_probability(p, threshold) for p in prob])
 
 
-def validate(model: UNet, data: SimulatedSet, threshold: float = 0.5) -> dict[str, Any]:
+def validate(
+    model: UNet, data: SimulatedSet, threshold: float = 0.5, normalisation: str = "percentile"
+) -> dict[str, Any]:
     """Pixel Dice of the bone area and the surface scores of the model on a set."""
     t0 = time.perf_counter()
-    prob = _predict(model, data.images)
+    prob = _predict(model, data.images, normalisation=normalisation)
     dt = time.perf_counter() - t0
     rows = _cnn_rows(prob, threshold)
     m = _metrics()
@@ -849,9 +1197,17 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     log_every: int = 10
+    crop: int = 192
+    normalisation: str = "percentile"
 
     def __post_init__(self) -> None:
-        for key in ("epochs", "batch", "log_every"):
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(
+                f"normalisation: expected one of {NORMALISATIONS}, got {self.normalisation!r}"
+            )
+        if isinstance(self.crop, bool) or not isinstance(self.crop, int) or self.crop % 32:
+            raise ValueError(f"crop: expected a multiple of 32 pixels, got {self.crop!r}")
+        for key in ("epochs", "batch", "log_every", "crop"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{key}: expected an integer >= 1, got {v!r}")
@@ -904,7 +1260,7 @@ def train(
         run, ep_sum = [], 0.0
         for k in range(steps_per_epoch):
             idx = order[k * config.batch : (k + 1) * config.batch]
-            x, y = augment(images[idx], masks[idx], gen)
+            x, y = augment(images[idx], masks[idx], gen, config.crop, config.normalisation)
             loss = dice_bce_loss(model(x), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -923,7 +1279,7 @@ def train(
             bar.update(1)
         hist["epoch_loss"].append(ep_sum / steps_per_epoch)
         if val is not None:
-            res = validate(model, val)
+            res = validate(model, val, normalisation=config.normalisation)
             res["epoch"] = epoch + 1
             res["elapsed_s"] = time.perf_counter() - t0
             hist["val"].append({k: res[k] for k in ("epoch", "dice", "f1", "elapsed_s")})
@@ -964,7 +1320,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m usacq.train_cnn", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
-    ap.add_argument("--frames", type=int, default=2400, help="training frames (default 2400)")
+    ap.add_argument("--frames", type=int, default=1800, help="training frames (default 1800)")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, default=16)
@@ -975,8 +1331,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, help="training frames.npz instead of generating")
     ap.add_argument("--val-data", type=Path,
                     help="held-out frames.npz; then no other evaluation set is generated")
-    ap.add_argument("--builtin-data", action="store_true",
-                    help="use the built-in generator even when usacq.datasets is installed")
+    ap.add_argument("--datasets", action="store_true",
+                    help="train on usacq.datasets' bone_training (the default physics, "
+                         "frames squeezed to 256 x 256) instead of the varied built-in set")
+    ap.add_argument("--crop", type=int, default=192,
+                    help="training crop, pixels (a multiple of 32; default 192)")
     ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"),
                     help="folder for the generated sets (default build/bone_cnn)")
     ap.add_argument("--no-classical", action="store_true", help="skip the classical comparison")
@@ -992,12 +1351,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         sets = {"heldout": (load_frames_npz(a.val_data), {"source": str(a.val_data)})}
         if a.data is None:
             sets["train"] = build_sets(
-                a.frames, 1, a.seed, a.cache, 1, progress, False if a.builtin_data else None
+                a.frames, 1, a.seed, a.cache, 1, progress, True if a.datasets else None
             )["train"]
     else:
         sets = build_sets(
             a.frames, a.val_frames, a.seed, a.cache, a.workers, progress,
-            False if a.builtin_data else None, train=a.data is None,
+            True if a.datasets else None, train=a.data is None,
         )
     if a.data is not None:
         data, data_info = load_frames_npz(a.data), {"source": str(a.data)}
@@ -1005,10 +1364,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         data, data_info = sets.pop("train")
     val = sets["heldout"][0]
     t_data = time.perf_counter() - t0
-    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed)
+    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, crop=a.crop)
     mcfg = UNetConfig()
     model, hist = train(data, cfg, mcfg, val, progress)
-    results: dict[str, Any] = {k: {"cnn": validate(model, s)} for k, (s, _) in sets.items()}
+    norm = cfg.normalisation
+    results: dict[str, Any] = {
+        k: {"cnn": validate(model, s, normalisation=norm)} for k, (s, _) in sets.items()
+    }
     classical = None if a.no_classical else _classical()
     if classical is not None:
         for k, (s, _) in sets.items():
@@ -1021,7 +1383,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "seed": cfg.seed,
         **{f"{k}_f1": results[k]["cnn"]["f1"] for k in results},
     }
-    out = save_weights(a.out, model, threshold=0.5, summary=summary)
+    out = save_weights(a.out, model, threshold=0.5, summary=summary, normalisation=norm)
     # the shipped inference path (fused batch norm) on the held-out set
     det = CNNDetector(weights=out, device="cpu", num_threads=a.threads)
     results["heldout"]["cnn_detector"] = evaluate_detector(
@@ -1032,7 +1394,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "weights": str(out),
         "weights_bytes": out.stat().st_size,
         "model": {"architecture": "UNet", **mcfg.to_dict(), "parameters": n_params,
-                  "input_size": list(INPUT_SIZE), "normalisation": "grey / 127.5 - 1"},
+                  "input_size": list(INPUT_SIZE), "normalisation": norm,
+                  "grid_spacing_m": list(GRID_SPACING)},
         "training": {**asdict(cfg), "loss": "BCE + soft Dice (batch)",
                      "optimizer": "AdamW, one-cycle lr", "threads": a.threads,
                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
@@ -1057,8 +1420,75 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     rep = out.with_suffix(".json")
     rep.write_text(json.dumps(report, indent=2, allow_nan=False, default=_jsonable) + "\n")
+    out.with_suffix(".md").write_text(training_card(report))
     print(json.dumps({"weights": str(out), "report": str(rep), "results": results}, indent=2))
     return 0
+
+
+def training_card(report: dict[str, Any]) -> str:
+    """The weights' training card (markdown) from :func:`main`'s JSON report."""
+    tr, mo, data = report["training"], report["model"], report["data"]
+    spec = data["train"]
+    lines = [
+        "# Training card: bone U-Net (`bone_eval/weights/unet_bone.pt`)",
+        "",
+        f"Rebuilt with `{report['command']}` (torch {report['environment']['torch']}, "
+        f"{report['environment']['cpus']} CPUs, load {report['environment']['load_average']}).",
+        "",
+        "## Model",
+        f"- U-Net, channels {mo['channels']}, bottleneck {mo['bottleneck']}, stem stride "
+        f"{mo['stem_stride']}, {mo['norm']} norm, {mo['parameters']} parameters.",
+        f"- Input: one grey channel on a {mo['grid_spacing_m'][0] * 1e3:g} x "
+        f"{mo['grid_spacing_m'][1] * 1e3:g} mm grid (every frame is resampled there by its "
+        "spacing, padded and tiled), normalised per frame by "
+        f"`{mo['normalisation']}` (1st and 99.5th grey-level percentiles to -1 and +1).",
+        "- Output: the probability of the annotated bone band (1.5 mm centred on the visible "
+        "surface); the surface is the probability-weighted centre of the first run per column.",
+        "",
+        "## Data (only `usacq.sim`; no other image source is ever trained or tuned on)",
+        f"- {spec['frames']} frames ({spec['frames_with_bone']} with bone), sweeps of the "
+        "built-in generator `usacq.train_cnn.simulate_set` with `TRAIN_SPEC`:",
+    ]
+    for key in ("probes", "scenes", "gain_db", "dynamic_range_db", "frequency_scale",
+                "fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",
+                "bone_tail", "bone_tail_level", "skin_db", "fat_db", "no_skin",
+                "depth_linear", "depth_convex", "out_of_plane_deg", "in_plane_deg"):
+        if key in spec:
+            lines.append(f"  - `{key}`: {spec[key]}")
+    lines += [
+        "- Augmentation (`usacq.train_cnn.augment`, torch only, per batch): flip, zoom, "
+        "aspect, in-plane rotation +-12 deg, depth shift +-30 %, anechoic standoff 1.5-10 mm "
+        "(p 0.3), reverberation (p 0.25), TGC ramp, gain, dynamic range, gamma, anisotropic "
+        f"PSF blur, noise; random {tr.get('crop')} x {tr.get('crop')} crops.",
+        "",
+        "## Training",
+        f"- {tr['epochs']} epochs, batch {tr['batch']}, {tr['steps']} steps, {tr['optimizer']}, "
+        f"lr {tr['lr']}, weight decay {tr['weight_decay']}, loss {tr['loss']}, seed "
+        f"{tr['seed']}, {tr['threads']} threads: {tr['train_s'] / 60:.1f} min of training "
+        f"after {tr['data_s'] / 60:.1f} min of data generation.",
+        "",
+        "## Results at training time (same generator, unseen tissue seeds)",
+        "",
+        "| set | frames | CNN F1 | CNN Dice | classical F1 |",
+        "|---|---|---|---|---|",
+    ]
+    for k, r in report["results"].items():
+        c = r.get("classical", {}).get("f1")
+        lines.append(
+            f"| {k} | {r['cnn']['frames']} | {_fmt(r['cnn']['f1'])} | "
+            f"{_fmt(r['cnn'].get('dice'))} | {_fmt(c)} |"
+        )
+    lines += [
+        "",
+        "Held-out sources (physics beyond these ranges, another probe, an independent "
+        "simulator): `docs/results/bone_cnn.md` (`benchmarks/bone_cnn.py`).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _fmt(v: Any) -> str:
+    return "-" if v is None else f"{float(v):.3f}"
 
 
 def _with_bone(s: SimulatedSet) -> int:

@@ -324,6 +324,7 @@ def test_training_script_end_to_end(tmp_path: Path) -> None:
     assert len(report["loss_curve"]["loss"]) >= 1
     assert all(math.isfinite(v) for v in report["loss_curve"]["loss"])
     assert report["data"]["train"]["frames"] == 16
+    assert "Training card" in out.with_suffix(".md").read_text()
     assert set(report["results"]["heldout"]) >= {"cnn", "cnn_detector"}
     assert 0.0 <= report["results"]["heldout"]["cnn"]["dice"] <= 1.0
     det = CNNDetector(weights=out, device="cpu")
@@ -350,13 +351,15 @@ def test_augment_is_seeded_and_keeps_shapes() -> None:
     images, masks, _ = _synthetic_frames(4, 2)
     ti, tm = torch.from_numpy(images), torch.from_numpy(masks)
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
-    x1, y1 = augment(ti, tm, g1)
-    x2, y2 = augment(ti, tm, g2)
+    x1, y1 = augment(ti, tm, g1, normalisation="grey / 127.5 - 1")
+    x2, y2 = augment(ti, tm, g2, normalisation="grey / 127.5 - 1")
     assert x1.shape == (4, 1, 256, 256) and y1.shape == (4, 1, 256, 256)
     torch.testing.assert_close(x1, x2)
     torch.testing.assert_close(y1, y2)
     assert float(x1.min()) >= -1.0 and float(x1.max()) <= 1.0
     assert set(torch.unique(y1).tolist()) <= {0.0, 1.0}
+    xc, yc = augment(ti, tm, torch.Generator().manual_seed(1), crop=160)
+    assert xc.shape == (4, 1, 160, 160) and yc.shape == (4, 1, 160, 160)
     perfect = dice_bce_loss(torch.where(y1 > 0, 20.0, -20.0), y1)
     assert float(perfect) < 1e-3
 
@@ -408,3 +411,89 @@ def test_detector_runs_on_the_physical_grid_not_a_squeeze(
     narrow = lambda_c(detector.detect(np.ascontiguousarray(img[:, a:b]), sp), gt[:, a:b])
     assert narrow > 0.75
     assert cnn.grid_shape((256, 512), sp, cnn.GRID_SPACING) == (256, 256)
+
+
+def test_augmented_masks_stay_on_the_bone_line() -> None:
+    """Flip, rotation, zoom, depth shift, standoff and crops move image and mask together."""
+    from usacq.train_cnn import augment
+
+    rng = np.random.default_rng(0)
+    n = 32
+    images = (40 + 30 * rng.random((n, 256, 256))).astype(np.uint8)
+    masks = np.zeros((n, 256, 256), dtype=bool)
+    for i in range(n):
+        r = int(rng.integers(60, 200))
+        images[i, r - 2 : r + 3, 30:220] = 250
+        images[i, r + 3 :, 30:220] = 5  # the shadow
+        masks[i, r - 5 : r + 6, 30:220] = True
+    x, y = augment(torch.from_numpy(images), torch.from_numpy(masks),
+                   torch.Generator().manual_seed(3), crop=192)  # fmt: skip
+    shown = 0
+    for i in range(n):
+        on = y[i, 0] > 0
+        if int(on.sum()) < 200:
+            continue  # cropped away
+        shown += 1
+        assert float(x[i, 0][on].mean()) > float(x[i, 0][~on].mean()) + 0.3, i
+    assert shown >= n // 2
+    # a standoff was pushed in somewhere: the bone moved down with faint rows above
+    assert float(x.std()) > 0
+
+
+def test_frames_go_onto_the_physical_grid_cut_around_the_bone() -> None:
+    from usacq.train_cnn import _on_grid
+
+    img = np.full((600, 384), 60, dtype=np.uint8)  # 60 mm x 38.4 mm at 0.1 mm rows
+    mask = np.zeros_like(img, dtype=bool)
+    mask[450:465] = True  # the bone at 45 mm
+    out, m, top = _on_grid(img, mask, (1.0e-4, 1.0e-4), np.random.default_rng(0))[:3]
+    assert out.shape == (256, 256) and m.shape == (256, 256)
+    assert top > 0 and m.any()  # a window holding the bone, not the top 40 mm
+    rows = np.flatnonzero(m.any(axis=1)) + top
+    assert abs(rows.mean() * cnn.GRID_SPACING[1] - 0.0457) < 5e-4  # same depth in m
+    small = np.full((100, 100), 60, dtype=np.uint8)  # 15.6 mm deep: padded, not stretched
+    out, m, top = _on_grid(small, np.zeros_like(small, bool), cnn.GRID_SPACING,
+                           np.random.default_rng(0))[:3]  # fmt: skip
+    assert top == 0 and out[:100, :100].min() == 60 and out[100:].max() == 0
+
+
+def test_tilt_series_echo_falls_out_of_plane() -> None:
+    from usacq.train_cnn import DataSpec, tilt_series
+
+    spec = DataSpec("t", probes=("linear",), scenes=("forearm",), depth_linear=(0.03, 0.03),
+                    grid=True)  # fmt: skip
+    fr = tilt_series(spec, (0.0, 12.0), poses=1, seed=0)
+    assert [f["meta"]["tilt_deg"] for f in fr] == [0.0, 12.0, 0.0, 12.0]
+    assert fr[0]["image"].shape == (256, 256)
+    assert (fr[0]["full_mask"] >= fr[0]["mask"]).all()
+    out0, out12 = fr[2], fr[3]
+    assert out12["meta"]["axis"] == "out_of_plane"
+    assert out12["echo_db"] < out0["echo_db"] - 3.0
+
+
+def test_varied_physics_specs_validate() -> None:
+    from usacq.train_cnn import BEYOND_SPEC, TRAIN_SPEC, DataSpec
+
+    assert TRAIN_SPEC.grid and BEYOND_SPEC.frequency_scale[0] >= TRAIN_SPEC.frequency_scale[1]
+    assert BEYOND_SPEC.dynamic_range_db[0] > TRAIN_SPEC.dynamic_range_db[1]
+    with pytest.raises(ValueError, match="bone_tail"):
+        DataSpec("x", bone_tail=(1e-3, 1e-4))
+
+
+def test_shipped_weights_hold_under_a_dim_gain_and_an_anechoic_standoff(
+    detector: CNNDetector, sim_frame: Any
+) -> None:
+    """The first weights read the grey level as it came: a frame at 0.15 of its grey lost the
+    bone (lambda_c 0.32); the percentile normalisation and the varied training keep it."""
+    from bone_eval.metrics import lambda_c
+
+    img, gt, sp = sim_frame.image, sim_frame.full_bone_mask, sim_frame.pixel_spacing
+    assert detector.normalisation == "percentile"
+    dim = np.rint(img * 0.15).astype(np.uint8)
+    assert lambda_c(detector.detect(dim, sp), gt) > 0.75
+    k = int(round(0.005 / sp[1]))  # a 5 mm gel pad: no echo, the frame moves down
+    rng = np.random.default_rng(0)
+    pad = (rng.random((k, img.shape[1])) * 6).astype(np.uint8)
+    padded = np.concatenate([pad, img])
+    padded_gt = np.concatenate([np.zeros((k, img.shape[1]), bool), gt])
+    assert lambda_c(detector.detect(padded, sp), padded_gt) > 0.75
