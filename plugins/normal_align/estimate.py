@@ -39,6 +39,7 @@ from normal_align.improved import (
     estimate_rotation_improved,
     rotation_samples,
 )
+from normal_align.moments import TorqueLoad
 from normal_align.paper import PaperConfig, estimate_rotation_paper
 from normal_align.result import NormalEstimate, RotationEstimate
 from normal_align.threads import single_blas_thread
@@ -83,6 +84,9 @@ class Calibration:
     sensor2tcp : (4, 4) float or None
         The mounting as identified (its rotation error estimated); ``None``: the
         nominal one of the log or configuration.
+    torque_load : TorqueLoad or None
+        Centre of mass and torque offset (eq. 16 for moments, ``normal_align.moments``)
+        when the free-air rotations have torques (the improved method's calibration).
     """
 
     load: LoadModel
@@ -90,6 +94,7 @@ class Calibration:
     method: str
     fitness: float
     sensor2tcp: NDArray[np.float64] | None = None
+    torque_load: TorqueLoad | None = None
 
 
 @single_blas_thread
@@ -115,7 +120,9 @@ def calibrate(
         )
     if method == "improved":
         cal = calibrate_load_and_latency(records, log.sensor2tcp, log.sensor_clock_offset)
-        return Calibration(cal.load, cal.latency, "lstsq+latency", cal.fitness, cal.sensor2tcp)
+        return Calibration(
+            cal.load, cal.latency, "lstsq+latency", cal.fitness, cal.sensor2tcp, cal.torque_load
+        )
     if load_identification is None:
         recorded = log.attributes.get("calibration_method")
         if recorded in LOAD_IDENTIFICATIONS:
@@ -143,10 +150,11 @@ def refresh_offset(
     F/T sensors drift; the paper re-biases with the probe pointing down.  With the
     weight known from the calibration, ``F_off = mean(F_m - s_bR bW)`` (eq. 16 with
     ``F_r = 0``) at whatever orientation the probe has (the middle pose of the
-    reading).  The calibration is returned unchanged when more than
-    :data:`MAX_OFFSET_REFRESH` is unexplained (contact).  Used online by the
-    procedure and replayed offline by :func:`estimate_normal` on the log's
-    ``static_free_air`` records.
+    reading); the torque offset likewise when the calibration has a torque load
+    (``tau_off = mean(tau_m - s_c x s_bR bW)``).  The calibration is returned
+    unchanged when more than :data:`MAX_OFFSET_REFRESH` is unexplained (contact).
+    Used online by the procedure and replayed offline by :func:`estimate_normal` on
+    the log's ``static_free_air`` records.
 
     Returns
     -------
@@ -162,7 +170,15 @@ def refresh_offset(
             f"offset refresh skipped: {np.linalg.norm(resid):.2f} N unexplained (contact?)"
         )
     load = LoadModel(calibration.load.weight_base, calibration.load.offset_sensor + resid)
-    return replace(calibration, load=load), (
+    torque = calibration.torque_load
+    if torque is not None:
+        # Eq. (16) for moments with tau_r = 0 (normal_align.moments, M1): the torque
+        # offset drifts with the force offset.
+        weight_s = pred - calibration.load.offset_sensor
+        tau_pred = np.cross(torque.com_sensor, weight_s) + torque.offset_sensor
+        shift = np.mean(record.wrench[:, 3:], axis=0) - tau_pred
+        torque = replace(torque, offset_sensor=torque.offset_sensor + shift)
+    return replace(calibration, load=load, torque_load=torque), (
         f"sensor offset refreshed by {np.linalg.norm(resid) * 1e3:.0f} mN"
     )
 
@@ -216,7 +232,9 @@ def estimate_rotation(
     s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
     args = (record, calibration.load, s2t, sensor_clock_offset)
     if method == "improved":
-        return estimate_rotation_improved(*args, calibration.latency, ImprovedConfig())
+        return estimate_rotation_improved(
+            *args, calibration.latency, ImprovedConfig(), calibration.torque_load
+        )
     if method == "paper":
         return estimate_rotation_paper(*args, PaperConfig())
     if method == "paper-phase":

@@ -53,6 +53,15 @@ from normal_align.calibration import (
     identify_load_lstsq,
     load_fitness,
 )
+from normal_align.moments import (
+    TorqueLoad,
+    combine,
+    contact_moment_tcp,
+    fit_cop,
+    flat_band,
+    has_torques,
+    identify_torque_load,
+)
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import make_transform
 from usacq.io.alignment_log import RotationRecord
@@ -95,6 +104,25 @@ class ImprovedConfig:
         zero-crossing uncertainty is what decides.
     edge_margin : float, rad
         The zero crossing must lie at least this far inside the swept range.
+    use_moments : bool
+        Also fit the centre of pressure from the compensated moments
+        (``normal_align.moments``) when the log has torques and the calibration a
+        torque load, and merge the two zero crossings.
+    tcp_placement : float, m
+        How well the TCP is known on the face (the centre of pressure's zero moves
+        by ``tcp_placement / r``).
+    force_bias : float
+        Lateral-to-axial bias a one-way rotation cannot tell from a tilt (friction,
+        stored shear from the touch): the force's zero moves by ``force_bias / a``
+        (``normal_align.moments``, M5).
+    force_bias_both_ways : float
+        The same when the rotation goes forth and back (the direction bias is fitted,
+        only the stored shear is left).
+    max_total_std : float, rad
+        Largest merged uncertainty (systematic terms included) an ``"ok"`` may have.
+    max_disagreement : float
+        Force and moment crossings further apart than this many combined sigmas
+        (systematic terms included): a model that does not fit this contact, repeat.
     """
 
     f_scale: float = 0.01
@@ -105,6 +133,12 @@ class ImprovedConfig:
     max_zero_crossing_std: float = math.radians(0.3)
     min_r_squared: float = 0.5
     edge_margin: float = math.radians(1.0)
+    use_moments: bool = True
+    tcp_placement: float = 0.3e-3
+    force_bias: float = 0.05
+    force_bias_both_ways: float = 0.01
+    max_total_std: float = math.radians(1.0)
+    max_disagreement: float = 3.0
 
     def __post_init__(self) -> None:
         if self.fit_direction_bias not in ("auto", "never", "always"):
@@ -145,6 +179,7 @@ class LatencyCalibration:
     samples_used: int
     seconds: float
     sensor2tcp: NDArray[np.float64]
+    torque_load: TorqueLoad | None = None
 
 
 def calibrate_load_and_latency(
@@ -193,6 +228,13 @@ def calibrate_load_and_latency(
     load, s2t, rms = fit.load, np.asarray(sensor2tcp, dtype=np.float64), fit.rms
     if estimate_mounting:
         load, s2t, rms = _refine_mounting(data.tcp2base, data.forces_sensor, s2t, load)
+    torque_load = None
+    if all(has_torques(r) for r in records):
+        samples = []
+        for r in records:
+            smp = rotation_samples(r, load, s2t, sensor_clock_offset, tau)
+            samples.append((smp.tcp2base[:, :3, :3], smp.torque_sensor))
+        torque_load = identify_torque_load(samples, load.weight_base, s2t)
     return LatencyCalibration(
         load=load,
         latency=tau,
@@ -201,6 +243,7 @@ def calibrate_load_and_latency(
         samples_used=fit.n_samples,
         seconds=time.perf_counter() - t0,
         sensor2tcp=s2t,
+        torque_load=torque_load,
     )
 
 
@@ -275,6 +318,7 @@ class RotationSamples:
     reaction_tcp : (m, 3) float, N, eq. (19)
     tcp2base : (m, 4, 4) float, interpolated poses
     first_pose : (4, 4) float
+    torque_sensor : (m, 3) float, N m, raw torques in the sensor frame
     """
 
     time: NDArray[np.float64]
@@ -283,6 +327,7 @@ class RotationSamples:
     reaction_tcp: NDArray[np.float64]
     tcp2base: NDArray[np.float64]
     first_pose: NDArray[np.float64]
+    torque_sensor: NDArray[np.float64]
 
 
 def _log_so3(r: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -363,7 +408,7 @@ def rotation_samples(
     else:
         pose_speed = np.gradient(pose_angle, record.pose_time)
     speed = np.interp(t, record.pose_time, pose_speed)
-    return RotationSamples(t, angle, speed, reaction, poses, first.copy())
+    return RotationSamples(t, angle, speed, reaction, poses, first.copy(), record.wrench[keep, 3:])
 
 
 def _model(params: NDArray[np.float64], angle: NDArray[np.float64], d: NDArray[np.float64]):
@@ -378,6 +423,7 @@ def estimate_rotation_improved(
     sensor_clock_offset: float = 0.0,
     latency: float = 0.0,
     config: ImprovedConfig | None = None,
+    torque_load: TorqueLoad | None = None,
 ) -> RotationEstimate:
     """Estimate the zero crossing of one contact rotation (see module docstring).
 
@@ -391,12 +437,20 @@ def estimate_rotation_improved(
     sensor_clock_offset : float, s
     latency : float, s
     config : ImprovedConfig, optional
+    torque_load : TorqueLoad, optional
+        From the free-air calibration (``normal_align.moments``, M1): with it, and
+        torques in the record, the centre of pressure's zero crossing is merged with
+        the lateral force's.
 
     Returns
     -------
     RotationEstimate
-        ``method="improved"``; ``details`` holds ``a``, ``b``, the latency used and
-        whether the direction bias was fitted.
+        ``method="improved"``; ``details`` holds ``a``, ``b``, the latency used,
+        whether the direction bias was fitted, both zero crossings, which
+        signal decided (``"force"``, ``"moment"`` or ``"both"``) and ``wrong_shape``:
+        the data do not have the model's shape (an unresolved flat band, a crossing
+        outside the swept range, force and moment in conflict), so the closed loop
+        repeats the rotation differently (``normal_align.procedure``).
     """
     cfg = config or ImprovedConfig()
     axis = record.command.axis
@@ -419,6 +473,21 @@ def estimate_rotation_improved(
             "or z_tcp points out of the tissue"
         )
     ratio = lateral[use] / axial[use]
+    moments = cfg.use_moments and torque_load is not None and has_torques(record)
+    cop = np.zeros_like(ratio)
+    if moments:
+        assert torque_load is not None
+        m_tcp = contact_moment_tcp(
+            s.torque_sensor,
+            s.tcp2base[:, :3, :3],
+            s.reaction_tcp,
+            torque_load,
+            load.weight_base,
+            sensor2tcp,
+        )
+        # (M3): y_c = M_x / F_z about x_tcp, x_c = -M_y / F_z about y_tcp.
+        f_z = s.reaction_tcp[:, 2]
+        cop = (m_tcp[:, 0] / f_z if axis == "x" else -m_tcp[:, 1] / f_z)[use]
     angle = s.angle[use]
     speed = s.speed[use]
     moving = np.abs(speed) >= cfg.min_speed_fraction * record.command.angular_velocity
@@ -433,6 +502,7 @@ def estimate_rotation_improved(
     if fit_bias:
         # Stationary samples carry an undefined friction state: leave them out.
         angle, ratio, direction = angle[moving], ratio[moving], direction[moving]
+        cop = cop[moving]
     else:
         direction = np.zeros_like(angle)
 
@@ -469,24 +539,59 @@ def estimate_rotation_improved(
         phi_std = math.inf
     ss_tot = float(np.sum((ratio - ratio.mean()) ** 2))
     r2 = 1.0 - float(np.sum(r**2)) / ss_tot if ss_tot > 0 else 0.0
+    phi_force, std_force = phi_f, phi_std
+    band = flat_band(angle, ratio, phi_f, a)
+    cop_fit = fit_cop(angle, cop, direction, fit_bias) if moments else None
+    wrong_shape = False
+    fb = (cfg.force_bias_both_ways if fit_bias else cfg.force_bias) if cop_fit is not None else 0.0
+    phi_f, phi_std, source = combine(phi_f, phi_std, cop_fit, band, cfg.tcp_placement, fb, a)
+    if source == "both" and cop_fit is not None:
+        var_f = std_force**2 + (fb / max(abs(a), 1e-6)) ** 2
+        var_m = cop_fit.std**2 + (cfg.tcp_placement / abs(cop_fit.slope)) ** 2
+        gap = abs(phi_force - cop_fit.phi0)
+        if gap > cfg.max_disagreement * math.sqrt(var_f + var_m):
+            wrong_shape = True
+            reasons.append(
+                f"force and moment disagree: zero crossings {math.degrees(phi_force):.2f} and "
+                f"{math.degrees(cop_fit.phi0):.2f} deg (the contact is not the model's)"
+            )
+    if source == "moment" and cop_fit is not None:
+        r2 = cop_fit.r_squared  # the model that decided
+    if band and source == "force":
+        wrong_shape = True
+        reasons.append(
+            "flat band: the lateral force is flatter about its crossing than the tangent "
+            "model (a flat face rolling on a curved surface); no moments to place it"
+        )
 
     lo, hi = float(s.angle.min()), float(s.angle.max())
     if not sol.success:
         reasons.append(f"fit did not converge ({sol.message})")
     if not (lo + cfg.edge_margin <= phi_f <= hi - cfg.edge_margin):
+        wrong_shape = True  # a clipped sweep: the crossing is not seen from both sides
         reasons.append(
             f"zero crossing at {math.degrees(phi_f):.2f} deg is not inside the swept range "
             f"[{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg "
             f"by {math.degrees(cfg.edge_margin):.1f} deg"
         )
-    if phi_std > cfg.max_zero_crossing_std:
+    stat_std = {
+        "force": std_force,
+        "moment": cop_fit.std if cop_fit is not None else math.inf,
+        "both": min(std_force, cop_fit.std if cop_fit is not None else math.inf),
+    }[source]
+    if stat_std > cfg.max_zero_crossing_std:
         reasons.append(
-            f"zero-crossing uncertainty {math.degrees(phi_std):.2f} deg exceeds "
+            f"zero-crossing uncertainty {math.degrees(stat_std):.2f} deg exceeds "
             f"{math.degrees(cfg.max_zero_crossing_std):.2f} deg"
+        )
+    if phi_std > cfg.max_total_std:
+        reasons.append(
+            f"zero-crossing uncertainty with the systematic terms {math.degrees(phi_std):.2f} "
+            f"deg exceeds {math.degrees(cfg.max_total_std):.2f} deg"
         )
     if r2 < cfg.min_r_squared:
         reasons.append(f"R^2 = {r2:.3f} below {cfg.min_r_squared}")
-    if abs(a) < 0.1:
+    if abs(a) < 0.1 and source != "moment":
         reasons.append(f"lateral gain a = {a:.3f}: the contact barely responds to the rotation")
 
     # Pose at the zero crossing: rotate the first pose about its own axis (exact for a
@@ -517,5 +622,14 @@ def estimate_rotation_improved(
             "direction_bias_b": b,
             "direction_bias_fitted": fit_bias,
             "latency_s": latency,
+            "zero_crossing_force_deg": math.degrees(phi_force),
+            "zero_crossing_force_std_deg": math.degrees(std_force),
+            "zero_crossing_moment_deg": (
+                math.degrees(cop_fit.phi0) if cop_fit is not None else None
+            ),
+            "cop_slope_m_per_rad": cop_fit.slope if cop_fit is not None else None,
+            "flat_band": band,
+            "decided_by": source,
+            "wrong_shape": wrong_shape,
         },
     )

@@ -15,7 +15,10 @@ Sequence (Jiang et al. 2021, Section III-A, Fig. 1):
    requested tilt ``theta_t`` applied, and the probe rotated there about the contact.
 
 A rotation whose quality verdict is ``"repeat"`` is performed again (up to
-``max_repeats``), re-centred on its estimate, over ``repeat_range`` when set.
+``max_repeats``), re-centred on its estimate, over ``repeat_range`` when set; when the
+data did not have the model's shape (``wrong_shape``: a flat band, a clipped sweep,
+force and moment in conflict) it is repeated from where it started, 1.5x wider and
+the other way (:func:`repeat_differently`).
 """
 
 from __future__ import annotations
@@ -45,12 +48,14 @@ from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
 from usacq.rig import ProbeGeometry, check_force_setpoint
 
 __all__ = [
+    "MAX_REPEAT_RANGE",
     "AlignmentOutcome",
     "AlignmentProtocol",
     "RotationCallback",
     "align",
     "calibrate_in_free_air",
     "record_rotation",
+    "repeat_differently",
 ]
 
 DEG = math.pi / 180
@@ -349,6 +354,27 @@ def _refresh_offset_in_air(
     return refreshed
 
 
+#: Widest half-range a repeat sweeps (rad).
+MAX_REPEAT_RANGE = 20 * DEG
+
+
+def repeat_differently(rng: tuple[float, float], widen: float = 1.5) -> tuple[float, float]:
+    """The range of a repeat after a wrong-shape fit: ``widen`` times wider (each end at
+    most :data:`MAX_REPEAT_RANGE`) and swept the other way (start and end swapped).
+
+    Parameters
+    ----------
+    rng : (start, end) float, rad
+        Relative to the pose the rotation starts from.
+    """
+    start, end = rng
+    clip = MAX_REPEAT_RANGE
+    return (
+        float(np.clip(end * widen, -clip, clip)),
+        float(np.clip(start * widen, -clip, clip)),
+    )
+
+
 def _rotation_pass(
     robot: Robot,
     sensor: ForceSensor,
@@ -409,6 +435,11 @@ def _rotation_pass(
             else:
                 say(f"  estimate {offset / DEG:.1f} deg is beyond the range; back to start")
                 _rotate_to(robot, issued[:3, :3], proto.reposition_velocity)
+            if est.quality.verdict == "repeat" and est.details.get("wrong_shape"):
+                # The data did not have the model's shape (flat band, clipped sweep,
+                # force and moment in conflict): the same sweep would say the same.
+                rng = repeat_differently(rng)
+                say("  not the model's shape: the repeat sweeps wider, the other way")
             say(f"  zero crossing {est.angle / DEG:.2f} deg, verdict {est.quality.verdict}")
             if est.quality.verdict == "ok":
                 break

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from normal_align.plugin import NormalAlignPlugin
-from normal_align.procedure import AlignmentProtocol, align, calibrate_in_free_air
+from normal_align.procedure import (
+    AlignmentProtocol,
+    align,
+    calibrate_in_free_air,
+    repeat_differently,
+)
 from usacq.cli import main
 from usacq.plugins import PluginHost, SweepContext
 from usacq.rig import Rig
@@ -56,9 +61,10 @@ def test_fast_protocol_is_quick_and_within_the_papers_band():
     assert result.online["e_normal"] < 2.5 + 2 * 1.3
 
 
-def test_a_repeat_sweeps_the_narrow_range_about_the_estimate():
-    # 7.5 deg in plane is beyond the +-6 deg sweep: its zero crossing is extrapolated,
-    # the verdict asks for a repeat, and the repeat sweeps +-3 deg about the estimate.
+def test_a_clipped_sweep_is_repeated_wider_and_the_other_way_about_the_estimate():
+    # 7.5 deg in plane is beyond the +-6 deg sweep: its zero crossing is extrapolated
+    # (a clipped sweep, not the model's shape), the verdict asks for a repeat, and the
+    # repeat sweeps 1.5 x the +-3 deg repeat range about the estimate, the other way.
     spec = TrialSpec(
         "phantom_0",
         "linear",
@@ -73,8 +79,16 @@ def test_a_repeat_sweeps_the_narrow_range_about_the_estimate():
     in_plane = [r.command for r in outcome.log.rotations if r.command.kind == "in_plane"]
     assert len(in_plane) == 2
     assert (in_plane[0].start_angle, in_plane[0].end_angle) == pytest.approx((-6 * DEG, 6 * DEG))
-    assert (in_plane[1].start_angle, in_plane[1].end_angle) == pytest.approx((-3 * DEG, 3 * DEG))
+    assert (in_plane[1].start_angle, in_plane[1].end_angle) == pytest.approx(
+        (4.5 * DEG, -4.5 * DEG)
+    )
     assert result.online["e_normal"] < 1.5
+
+
+def test_repeat_differently_widens_and_reverses():
+    assert repeat_differently((-6 * DEG, 6 * DEG)) == pytest.approx((9 * DEG, -9 * DEG))
+    assert repeat_differently((-15 * DEG, 10 * DEG)) == pytest.approx((15 * DEG, -20 * DEG))
+    assert repeat_differently((2 * DEG, -4 * DEG), widen=2.0) == pytest.approx((-8 * DEG, 4 * DEG))
 
 
 def test_paper_protocol_lands_in_the_papers_error_band():

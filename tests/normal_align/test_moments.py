@@ -1,0 +1,100 @@
+"""The moment equations of ``normal_align.moments`` (M1-M4), each against a hand-built case."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from normal_align.moments import (
+    TorqueLoad,
+    combine,
+    contact_moment_tcp,
+    fit_cop,
+    flat_band,
+    identify_torque_load,
+)
+from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, make_transform
+
+S2T = make_transform(SENSOR2TCP_ROTATION_PAPER, [0.0, 0.0, -0.2])
+WEIGHT = np.array([0.0, 0.0, -3.05])
+COM = np.array([0.001, -0.002, 0.1])  # sensor frame, m
+OFFSET = np.array([0.01, -0.02, 0.005])  # N m
+
+
+def _raw_torques(rots, contact_moment_tcp_, contact_force_tcp):
+    """Eq. (16) for moments written out by hand: the contact moment about the TCP moved
+    to the sensor origin, plus the weight's moment about it, plus the offset."""
+    r = S2T[:3, :3]
+    t = S2T[:3, 3]  # sensor origin in {tcp}
+    m_s_tcp = contact_moment_tcp_ - np.cross(t, contact_force_tcp)  # about the sensor, {tcp}
+    w_s = (WEIGHT @ rots) @ r  # s_bR bW per sample
+    return m_s_tcp @ r + np.cross(COM, w_s) + OFFSET
+
+
+def test_torque_load_identified_exactly_from_free_air():
+    rots = Rotation.random(200, random_state=3).as_matrix()
+    tau = _raw_torques(rots, np.zeros((200, 3)), np.zeros((200, 3)))
+    load = identify_torque_load([(rots[:100], tau[:100]), (rots[100:], tau[100:])], WEIGHT, S2T)
+    assert np.allclose(load.com_sensor, COM, atol=1e-12)
+    assert np.allclose(load.offset_sensor, OFFSET, atol=1e-12)
+    assert load.rms < 1e-12
+
+
+def test_contact_moment_about_the_tcp_is_recovered():
+    """(M2): a known contact wrench at the face, read through the sensor, comes back."""
+    rng = np.random.default_rng(0)
+    rots = Rotation.random(50, random_state=4).as_matrix()
+    f = rng.normal(0.0, 1.0, (50, 3)) + [0.0, 0.0, -5.0]
+    cop = np.column_stack([rng.uniform(-0.01, 0.01, 50), rng.uniform(-0.005, 0.005, 50)])
+    m = np.cross(np.column_stack([cop, np.zeros(50)]), f)
+    tau = _raw_torques(rots, m, f)
+    got = contact_moment_tcp(tau, rots, f, TorqueLoad(COM, OFFSET, 0.0), WEIGHT, S2T)
+    assert np.allclose(got, m, atol=1e-12)
+    # (M3): the centre of pressure from the moments, tangential force irrelevant.
+    assert np.allclose(got[:, 0] / f[:, 2], cop[:, 1], atol=1e-12)
+    assert np.allclose(-got[:, 1] / f[:, 2], cop[:, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("phi0_deg", [-3.0, 0.5, 4.0])
+def test_cop_fit_finds_its_zero(phi0_deg):
+    rng = np.random.default_rng(1)
+    phi = np.linspace(-0.2, 0.15, 800)
+    phi0 = math.radians(phi0_deg)
+    c = 0.045 * np.sin(phi - phi0)
+    # the face's edge holds it: clipped at +-W/2 = 6.5 mm
+    c = np.clip(c, -0.0065, 0.0065) + rng.normal(0.0, 2e-4, phi.shape)
+    fit = fit_cop(phi, c, np.zeros_like(phi), False)
+    assert fit is not None
+    assert fit.phi0 == pytest.approx(phi0, abs=math.radians(0.05))
+    assert fit.slope == pytest.approx(0.045, rel=0.05)
+
+
+def test_cop_fit_refuses_a_centre_of_pressure_that_does_not_move():
+    phi = np.linspace(-0.2, 0.15, 800)
+    assert fit_cop(phi, np.full_like(phi, 1e-4), np.zeros_like(phi), False) is None
+
+
+def test_flat_band_detected_only_where_the_force_is_flat():
+    phi = np.linspace(-0.25, 0.2, 900)
+    tangent = 0.8 * np.tan(phi - 0.02)
+    assert not flat_band(phi, tangent, 0.02, 0.8)
+    rolled = np.where(np.abs(phi - 0.02) < 0.12, 0.0, tangent)  # flat face rolling on a limb
+    assert flat_band(phi, rolled, 0.02, 0.8)
+
+
+def test_combine_weights_by_inverse_variance_and_drops_a_flat_force():
+    from normal_align.moments import CopFit
+
+    cop = CopFit(phi0=0.01, std=0.001, slope=0.045, r_squared=0.99, samples=500)
+    phi, std, src = combine(0.0, 0.001, cop, False, 0.0)
+    assert src == "both" and phi == pytest.approx(0.005) and std == pytest.approx(0.001 / 2**0.5)
+    phi, _, src = combine(0.0, 0.001, cop, True, 0.0)
+    assert src == "moment" and phi == pytest.approx(0.01)
+    phi, std, src = combine(0.0, 0.001, None, True, 0.0)
+    assert src == "force" and std == math.inf
+    # the TCP's placement on the face limits what the moment can say
+    _, std, _ = combine(0.0, 1.0, cop, True, 0.45e-3)
+    assert std == pytest.approx(math.hypot(0.001, 0.01))
