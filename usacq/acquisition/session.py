@@ -572,6 +572,7 @@ class _Recorder:
         self.poses: list[PoseBatch] = []
         self.wrenches: list[WrenchBatch] = []
         self.pending: list[ImageFrame] = []
+        self.last_time: float | None = None  # robot time of the last frame written
         self.count = 0
         self.skipped = 0
         self.truth: dict[str, list[Any]] = {
@@ -614,7 +615,25 @@ class _Recorder:
                 self.skipped += 1
                 continue
             self._write(frame, t, traj, w)
+            self.last_time = t
         self.pending = keep
+        self._trim(p, w)
+
+    def _trim(self, p: PoseBatch, w: WrenchBatch | None) -> None:
+        """Forget the poses and wrenches no frame can need any more (frames come in time
+        order), so that a long sweep costs the same per frame at its end as at its start
+        and its memory stays bounded."""
+        cal = self.rig.image_temporal_calibration
+        needed = [f.timestamp + cal for f in self.pending]
+        needed.append(self.last_time if self.last_time is not None else p.times[-1] - 5.0)
+        lo = min(needed) - 0.1  # a margin: two finite wrench samples around a frame
+        i = max(0, int(np.searchsorted(p.times, lo)) - 1)
+        if i > 0 and len(p) - i >= 2:
+            self.poses = [PoseBatch(p.times[i:], p.tcp2base[i:])]
+        if w is not None:
+            j = max(0, int(np.searchsorted(w.times + self.rig.sensor_clock_offset, lo)) - 1)
+            if j > 0:
+                self.wrenches = [WrenchBatch(w.times[j:], w.wrench[j:])]
 
     def _write(
         self, frame: ImageFrame, t: float, traj: PoseTrajectory, w: WrenchBatch | None
