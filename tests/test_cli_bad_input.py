@@ -1,0 +1,63 @@
+"""Bad arguments and files on the command line (docs/safety.md, "Sessions and the command
+line"): one line naming the argument or the file and its field, exit 2, before anything
+moves or is written; an existing output is never overwritten."""
+
+from __future__ import annotations
+
+import pytest
+
+from usacq.cli import main
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "bad.h5").write_text("not a log")
+    (tmp_path / "bad.igs.mha").write_text("garbage")
+    (tmp_path / "port.toml").write_text('[robot]\nbackend = "igtl"\nport = "x"\n')
+    (tmp_path / "section.toml").write_text("[robt]\n")
+    (tmp_path / "exists.toml").write_text("")
+    return tmp_path
+
+
+CASES = [
+    (["align-offline", "{d}/missing.h5"], "{d}/missing.h5: no such file"),
+    (["align-offline", "{d}/bad.h5"], "{d}/bad.h5: not a readable HDF5 file"),
+    (["identify-mounting", "{d}/bad.h5"], "{d}/bad.h5"),
+    (["align", "--sim", "nosuch"], "unknown scene 'nosuch'"),
+    (["align", "--sim", "forearm", "--tilt", "40"], "tilt: expected |tilt| <= 30 deg"),
+    (["align", "--config", "{d}/missing.toml"], "{d}/missing.toml: cannot read"),
+    (["align", "--config", "{d}/port.toml"], "{d}/port.toml: robot.port: expected an integer"),
+    (["align", "--config", "{d}/section.toml"], "unknown section(s) ['robt']"),
+    (["sweep", "--sim", "forearm", "--speed", "-5", "--out", "{d}/new"], "--speed: expected"),
+    (["sweep", "--sim", "forearm", "--length", "500", "--out", "{d}/new"], "--length: expected"),
+    (["sweep", "--config", "{d}/port.toml"], "{d}/port.toml: robot.port"),
+    (["sim", "serve", "--robot-port", "70000"], "--robot-port: expected 0..65535, got 70000"),
+    (["sim", "serve", "--host", "0.0.0.0"], "'0.0.0.0' is not a loopback address"),
+    (["sim", "serve", "--scene", "nosuch"], "unknown scene 'nosuch'"),
+    (["sim", "serve", "--write-config", "{d}/exists.toml"], "exists (--overwrite replaces it)"),
+    (["datasets", "make", "nosuch"], "unknown data set 'nosuch'"),
+]
+# Each opens the simulated session (seconds): refused before any motion, not before the world.
+SLOW = [
+    (["sweep", "--sim", "forearm", "--speed", "1000", "--out", "{d}/new"], "--speed: expected"),
+    (["sweep", "--sim", "forearm", "--length", "-10", "--out", "{d}/new"], "--length: expected"),
+    (["sweep", "--sim", "forearm", "--force", "100", "--out", "{d}/new"], "--force: expected"),
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [pytest.param(a, e, id=" ".join(a[:5])) for a, e in CASES]
+    + [pytest.param(a, e, id=" ".join(a[:5]), marks=pytest.mark.slow) for a, e in SLOW],
+)
+def test_bad_input_is_one_line_and_exit_2(files, capsys, argv, expected):
+    d = str(files)
+    before = sorted(p.name for p in files.iterdir())
+    code = main([a.format(d=d) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("usacq ") and expected.format(d=d) in last
+    assert sorted(p.name for p in files.iterdir()) == before  # nothing written
+    assert (files / "exists.toml").read_text() == ""  # nothing overwritten
