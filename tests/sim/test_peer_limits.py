@@ -80,3 +80,39 @@ def test_live_output_keeps_silent_viewers_and_refuses_big_bodies() -> None:
 def test_sim_peers_refuse_remote_binds_without_permission() -> None:
     with pytest.raises(ValueError, match="loopback"):
         NetFTPeer(lambda t: np.zeros(6), host="0.0.0.0")
+
+
+def test_every_server_binds_loopback_by_default_and_warns_beyond_it(caplog) -> None:
+    import logging
+
+    from usacq.igtl import Server
+    from usacq.sim.robot_peer import RobotPeer
+    from usacq.sim.world import SimWorld
+
+    world = SimWorld.create("phantom_0", "linear", seed=0)
+    defaults = [
+        Server(port=0),
+        SlicerLink(port=0),
+        RobotPeer(world.robot, port=0),
+        NetFTPeer(lambda t: np.zeros(6)),
+    ]
+    for server in defaults:
+        with caplog.at_level(logging.WARNING), server:
+            listener = getattr(server, "_server", server)
+            if isinstance(listener, Server):
+                assert listener._listener.getsockname()[0] == "127.0.0.1"
+            else:  # the F/T box: its UDP and HTTP sockets
+                assert server._udp.getsockname()[0] == "127.0.0.1"
+                assert server._http.server_address[0] == "127.0.0.1"
+    assert "reachable from other machines" not in caplog.text
+    remote = [
+        Server("0.0.0.0", 0),
+        SlicerLink(port=0, host="0.0.0.0"),
+        RobotPeer(world.robot, "0.0.0.0", 0, allow_remote=True, allowed_peers=["127.0.0.1"]),
+        NetFTPeer(lambda t: np.zeros(6), host="0.0.0.0", allow_remote=True),
+    ]
+    for server in remote:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), server:
+            pass
+        assert "reachable from other machines" in caplog.text, type(server).__name__
