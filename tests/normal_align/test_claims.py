@@ -1,0 +1,82 @@
+"""The headline claims of docs/results/estimator.md, guarded near their values.
+
+On the independent distributed-contact simulator (benchmarks/independent_contact.py,
+no force model shared with the estimators), per case type: the improved estimator's
+mean error in the rotation plane is at most half the paper chain's on the identical
+rotations, and its "ok" verdict means an error below 1 deg.  Improved costs at most
+20 ms of CPU per rotation.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from normal_align.estimate import (
+    calibrate,
+    estimate_normal,
+    estimate_rotation,
+    partial_normal_error,
+)
+from normal_align.threads import single_blas_thread
+from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
+
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "independent_contact.py"
+_spec = importlib.util.spec_from_file_location("independent_contact", _PATH)
+assert _spec is not None and _spec.loader is not None
+ic = importlib.util.module_from_spec(_spec)
+sys.modules["independent_contact"] = ic
+_spec.loader.exec_module(ic)
+
+DEG = math.pi / 180
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case_type", ic.CASE_TYPES)
+def test_improved_halves_the_paper_chains_error_on_independent_contact(case_type):
+    errors: dict[str, list[float]] = {"paper": [], "improved": []}
+    ok_errors = []
+    for k in range(2):  # the benchmark's first two seeds of this case type
+        log = ic.simulate_log(ic.random_case(case_type, 1000 * ic.CASE_TYPES.index(case_type) + k))
+        for method in errors:
+            est = estimate_normal(log, method)
+            for rot in est.rotations:
+                e = partial_normal_error(rot, log.true_normal_base) / DEG
+                errors[method].append(e)
+                if method == "improved" and rot.quality.verdict == "ok":
+                    ok_errors.append(e)
+    paper, improved = statistics.mean(errors["paper"]), statistics.mean(errors["improved"])
+    assert improved <= 0.5 * paper, (case_type, improved, paper)
+    assert improved < 1.0, (case_type, errors["improved"])
+    assert all(e < 1.0 for e in ok_errors), (case_type, ok_errors)
+
+
+@single_blas_thread
+def _cpu_ms(fn, n: int = 9) -> float:
+    times = []
+    for _ in range(n):
+        t0 = time.process_time()
+        fn()
+        times.append(time.process_time() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def test_improved_costs_at_most_20_ms_of_cpu_per_rotation():
+    """CPU time, not wall time: the test machines are shared.  1469 force samples,
+    moments included (the synthetic log has torques)."""
+    log = synthesize_log(SyntheticLogConfig(latency=0.05), seed=0)
+    rec = log.rotation("out_of_plane")
+    cal = calibrate(log, "improved")
+    assert cal.torque_load is not None
+
+    def run() -> None:
+        estimate_rotation(rec, cal, log.sensor2tcp, log.sensor_clock_offset, "improved")
+
+    run()
+    assert _cpu_ms(run) <= 20.0
