@@ -116,3 +116,20 @@ def test_every_server_binds_loopback_by_default_and_warns_beyond_it(caplog) -> N
         with caplog.at_level(logging.WARNING), server:
             pass
         assert "reachable from other machines" in caplog.text, type(server).__name__
+
+
+def test_live_output_refuses_a_fifth_viewer_visibly() -> None:
+    from contextlib import ExitStack
+
+    with SlicerLink(port=0) as link, ExitStack() as stack:  # 4 viewers by default
+        viewers = [stack.enter_context(Client(port=link.port)) for _ in range(4)]
+        assert all(v.wait_connected(TIMEOUT) for v in viewers)
+        assert link.wait_for_clients(4, TIMEOUT)
+        extra = stack.enter_context(Client(port=link.port, reconnect=False))
+        deadline = time.monotonic() + TIMEOUT
+        while not extra.stats().refused and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert extra.stats().refused == 1 and "4 clients already connected" in (
+            extra.stats().last_error or ""
+        )
+        assert link.stats().link.refused == 1 and link.stats().clients == 4
