@@ -72,6 +72,7 @@ def test_a_failed_step_is_reported_and_the_rest_skipped(tmp_path):
         (["--scene", "moon"], "--scene: unknown scene 'moon'"),
         (["--length", "400"], "--length: expected 0 < length <= 300 mm, got 400"),
         (["--speed", "-1"], "--speed: expected a positive number"),
+        (["--gui", "--port", "0"], "--port: expected 1..65535, got 0"),
     ],
 )
 def test_bad_options_are_one_line_and_exit_2(argv, message, tmp_path, monkeypatch, capsys):

@@ -42,9 +42,10 @@ def compound_sweep(
     return vol
 
 
-def slice_images(values: NDArray[Any], width: int = 260) -> dict[str, bytes]:
-    """JPEGs of the middle slice across each axis of a volume (grey values scaled to its
-    range), keyed ``"i"``, ``"j"``, ``"k"``."""
+def slice_images(values: NDArray[Any], width: int = 260, height: int = 200) -> dict[str, bytes]:
+    """PNGs of the middle slice across each axis of a volume (grey values scaled to its
+    range), keyed ``"i"``, ``"j"``, ``"k"``, each scaled to fit ``width`` x ``height``
+    pixels (its aspect kept: a short sweep's slice is a narrow strip, not a tall image)."""
     v = np.asarray(values, dtype=np.float64)
     lo, hi = np.nanmin(v), np.nanmax(v)
     scale = 255.0 / (hi - lo) if hi > lo else 0.0
@@ -53,9 +54,12 @@ def slice_images(values: NDArray[Any], width: int = 260) -> dict[str, bytes]:
         sl = np.take(v, v.shape[axis] // 2, axis=axis)
         img = np.nan_to_num((sl - lo) * scale).clip(0, 255).astype(np.uint8).T
         h, w = img.shape
-        if w:
+        if w and h:
+            f = min(width / w, height / h)
             img = cv2.resize(
-                img, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_NEAREST
+                img,
+                (max(1, round(w * f)), max(1, round(h * f))),
+                interpolation=cv2.INTER_NEAREST,
             )
         ok, buf = cv2.imencode(".png", img)
         out[name] = bytes(buf) if ok else b""

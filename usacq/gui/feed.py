@@ -114,6 +114,10 @@ class TeeImages(_Tee):
     def __getattr__(self, name: str) -> Any:
         if name == "skip" and hasattr(self._inner, "skip"):
             return self._feed.skip_frames
+        if name in ("due", "render"):
+            # A lazily rendering source is rendered by the pump (every frame while a
+            # recording keeps them, the newest otherwise): the acquisition drains the tee.
+            raise AttributeError(name)
         return getattr(self._inner, name)
 
 
@@ -214,7 +218,7 @@ class DeviceFeed:
         with self._lock:
             poses = self.robot.drain_poses()
             wrenches = self.sensor.drain()
-            frames = self.images.drain()
+            frames, due = self._drain_images()
             if len(poses):
                 self._poses.append(poses)
             if len(wrenches):
@@ -224,7 +228,7 @@ class DeviceFeed:
         now = time.monotonic()
         self._rates["robot"].add(len(poses), now)
         self._rates["force_sensor"].add(len(wrenches), now)
-        self._rates["image_source"].add(len(frames), now)
+        self._rates["image_source"].add(due, now)
         if len(poses):
             self._pose = poses.tcp2base[-1]
             self.state.set_pose(self._pose)
@@ -234,6 +238,20 @@ class DeviceFeed:
             image = frames[-1].image
             self.state.set_image(_encode_jpeg(image), (int(image.shape[0]), int(image.shape[1])))
         self.state.set_devices(self.status(now))
+
+    def _drain_images(self) -> tuple[list[ImageFrame], int]:
+        """The frames since the last drain, and how many were due.  A lazily rendering
+        source (the in-process simulator: ``due()``, ``render()``) renders every frame
+        only while they are kept for a recording, else only the newest, for the page."""
+        due = getattr(self.images, "due", None)
+        render = getattr(self.images, "render", None)
+        if due is None or render is None:
+            frames = self.images.drain()
+            return frames, len(frames)
+        requests = due()
+        if self.keep_frames:
+            return [render(r) for r in requests], len(requests)
+        return ([render(requests[-1])] if requests else []), len(requests)
 
     def _publish_forces(self, w: WrenchBatch, now: float) -> None:
         rig = self.session.rig

@@ -248,7 +248,10 @@ def build_page(acq: Acquisition) -> None:
                 lam_info = ui.label("not evaluated").classes("text-xs").mark("lambda-info")
             with ui.card().classes("w-[300px]"):
                 ui.label("Last volume (middle slices)").classes("font-bold")
-                slices = {k: ui.image().classes("w-[260px]").mark(f"slice-{k}") for k in "ijk"}
+                slices = {
+                    k: ui.image().classes("w-[260px] h-[200px]").props("fit=contain")
+                    for k in "ijk"
+                }
                 for s in slices.values():
                     s.set_visibility(False)
             with ui.card().classes("grow"):
@@ -443,11 +446,14 @@ def build_page(acq: Acquisition) -> None:
                 estimate.set_content(text)
             lam = vals.get("lambda")
             if lam:
-                hist.options["series"][0]["data"] = [round(v, 3) for v in lam["histogram"]]
+                fractions = [0.0 if not np.isfinite(v) else round(v, 3) for v in lam["histogram"]]
+                hist.options["series"][0]["data"] = fractions
                 hist.update()
                 lam_info.set_text(
                     f"mean lambda_c {lam['mean']:.2f} over {lam['with_bone']} frames with bone "
                     f"({lam['no_bone']} without)"
+                    if lam["with_bone"]
+                    else f"no frame with bone in the scene ({lam['no_bone']} frames)"
                 )
             sl = vals.get("slices")
             if sl:

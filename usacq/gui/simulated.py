@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 __all__ = ["SIM_CLOCK_TOLERANCE_MS", "SIM_WATCHDOG_MS", "ServedSimulator", "scene_truth"]
 
-#: Pose and force watchdogs on the served simulator, ms (see :meth:`ServedSimulator.start`).
+#: Pose, force and image watchdogs on the served simulator, ms (see :meth:`ServedSimulator.start`).
 SIM_WATCHDOG_MS = 1000.0
 #: The step between the robot and F/T clocks the served simulator's monitor tolerates, ms.
 SIM_CLOCK_TOLERANCE_MS = 2000.0
@@ -105,10 +105,12 @@ class ServedSimulator:
         # The served peers share this host's CPUs with the page and the acquisition, not
         # the lab's dedicated controller: on a two-core host loaded by other work their
         # streams stall for up to a second, so the watchdogs here allow SIM_WATCHDOG_MS
-        # and the clocks SIM_CLOCK_TOLERANCE_MS (the lab's defaults: 50 ms and 500 ms,
-        # docs/safety.md; every other limit is the default).
+        # and the clocks SIM_CLOCK_TOLERANCE_MS (the lab's defaults: 50 ms for poses and
+        # forces, 250 ms for images, 500 ms; docs/safety.md; every other limit is the
+        # default).
         lines += ["[safety]", f"pose_timeout_ms = {SIM_WATCHDOG_MS}"]
         lines += [f"force_timeout_ms = {SIM_WATCHDOG_MS}"]
+        lines += [f"image_timeout_ms = {SIM_WATCHDOG_MS}"]
         lines += [f"clock_tolerance_ms = {SIM_CLOCK_TOLERANCE_MS}"]
         lines += ["[plugins]", 'enabled = ["normal_align"]']
         if self.plugin_settings:
