@@ -317,10 +317,12 @@ def served_forearm(tmp_path: Path):  # type: ignore[no-untyped-def]
             '[plugins]\nenabled = ["normal_align"]\n',
             '[plugins.normal_align]\nprotocol = "fast"\ntilt_deg = 10.0\n',
             # a loaded test machine: gaps beyond the 50 ms watchdogs are not what this tests
-            "[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\n"
+            "[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\nimage_timeout_ms = 5000\n"
             "clock_tolerance_ms = 3600000\n",
         ]
-        for section, table in json.loads(line)["config"].items():
+        config = json.loads(line)["config"]
+        config["robot"] = {**config.get("robot", {}), "heartbeat_s": 5.0}  # a loaded host
+        for section, table in config.items():
             toml.append(f"[{section}]")
             for k, v in table.items():
                 toml.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v}")
