@@ -1,30 +1,42 @@
-"""CNN bone detector benchmark: inference speed on 2 CPU threads, accuracy vs the classical detector.
+"""CNN bone detector benchmark: held-out image sources, per tilt and depth; inference speed.
 
 Run::
 
-    python benchmarks/bone_cnn.py [--out docs/results/bone_cnn.md] [--frames 200]
-                                  [--repeats 7] [--no-active]
+    python benchmarks/bone_cnn.py [--out docs/results/bone_cnn.md] [--frames 96]
+                                  [--poses 8] [--repeats 7] [--no-active] [--compare W.pt]
 
 Prints JSON to stdout; with ``--out`` also writes the markdown report.
 
-Speed: 256 x 256 frames of the held-out set, ``torch.set_num_threads(2)``, batch 1
-(``detect``) and batch 16 (``detect_batch``), for the network alone and for the whole
-detector (resize, network, surface extraction). Timings are medians of ``--repeats``
-runs; each is also given as a ratio to a baseline timed in the same process on the same
-input: one plain ``torch.nn.Conv2d(1, 16, 3)`` over the 256 x 256 frame (the first layer
-of a conventional full-resolution U-Net), so the ratios survive a busy machine better
-than the absolute numbers. OpenMP threads sleep while waiting (``OMP_WAIT_POLICY=
-PASSIVE``, what ``bone_eval.cnn`` sets); unless ``--no-active``, the speed part is also
-run in a child process with spinning threads (``ACTIVE``, the OpenMP default) to show
-what the policy is worth on a shared machine.
+Accuracy, per image source, of ``get_detector("cnn")`` and ``get_detector("classical")``
+(``bone_eval.metrics``: surface precision / recall / F1 at 1 mm, micro over columns,
+against the *visible* bone band; lambda_c of eq. 1 against every bone surface on the
+plane, visible or not; false detections in the acoustic shadow, more than 2 mm below
+the bone in their column; detections in frames without bone). Sources:
 
-Accuracy (``bone_eval.metrics.surface_scores``, 1 mm tolerance; micro-averaged over
-columns, frame-mean F1, symmetric mean surface distance; lambda_c of eq. 1) of the CNN
-and of ``bone_eval.detectors.ClassicalDetector`` on the evaluation sets of
-``usacq.train_cnn.build_sets`` (read from the training run's cache when present):
-``heldout`` (the training distribution, unseen poses and tissue), ``robustness``
-(``usacq.datasets`` ``bone_heldout``: convex probe, gain outside the training range,
-unseen speckle seeds) and ``micro_convex`` (a third probe), with F1 per tilt bin.
+* ``sim_heldout``: ``usacq.sim`` in the training distribution (``HELDOUT_SPEC``: unseen
+  sweeps and tissue seeds) -- the reference, not a held-out source;
+* ``sim_beyond``: ``usacq.sim`` with its physics beyond every training range
+  (``BEYOND_SPEC``: centre frequency, gain, dynamic range, speckle size, bone line);
+* ``sim_micro_convex``: ``usacq.sim`` with a probe never trained on (``ROBUST_SPEC``);
+* ``independent``: ``benchmarks/independent_bmode.py``, another simulator with other
+  physics, never used for training or tuning.
+
+Each ``usacq.sim`` source is ``--frames`` random frames (sweeps of the generator) and a
+tilt series (``usacq.train_cnn.tilt_series``: ``--poses`` contacts, each untilted and
+tilted 5-20 deg in and out of the image plane); the independent source is a tilt series
+of ``--poses`` phantoms per angle and axis and a depth series (bone at 5-60 mm, 0 deg).
+The echo's own fall with tilt is reported beside lambda_c: the simulator's
+``bone_contrast_db`` (mean bone echo over tissue speckle) and the independent
+simulator's specular amplitude, both as an amplitude ratio to the untilted frame.
+
+No source but the training distribution's own generator is trained on: training
+(``usacq.train_cnn``) never imports ``benchmarks``, and every source here is rendered
+from seeds disjoint from the training set's.
+
+Speed: 256 x 256 frames, ``torch.set_num_threads(2)``, batch 1 (``detect``) and 16
+(``detect_batch``), the network alone and the whole detector, each also as a ratio to a
+baseline timed in the same process (one ``torch.nn.Conv2d(1, 16, 3)`` over the frame);
+unless ``--no-active``, also with spinning OpenMP threads (``OMP_WAIT_POLICY=ACTIVE``).
 """
 
 from __future__ import annotations
@@ -39,8 +51,10 @@ if sys.path and os.path.realpath(sys.path[0]) == os.path.dirname(os.path.realpat
     sys.path.pop(0)
 
 import argparse
+import hashlib
 import json
 import math
+import pickle
 import platform
 import subprocess
 import time
@@ -50,15 +64,39 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
 
 from bone_eval import metrics
 from bone_eval.cnn import CNNDetector, count_parameters, normalise
-from usacq.train_cnn import SimulatedSet, build_sets
+from bone_eval.detectors import get_detector
+from usacq.train_cnn import (
+    BEYOND_SPEC,
+    GENERATOR_VERSION,
+    HELDOUT_SPEC,
+    ROBUST_SPEC,
+    DataSpec,
+    simulate_set,
+    tilt_series,
+)
 
-TILT_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, 20.0), (20.0, 25.0), (25.0, 30.5))
+sys.path.append(os.path.dirname(os.path.realpath(__file__)))
+import independent_bmode  # noqa: E402 - the held-out simulator next to this file
+
 TARGET_FPS = 50.0
-#: Detectors of a set entry, in report order (``cnn_compare`` only with ``--compare``).
+#: A detection this far below the bone (mm) is in its acoustic shadow: past the 1.5 mm
+#: annotated band's lower half (0.75 mm) and the 1 mm matching tolerance.
+SHADOW_MM = 2.0
+TILTS = (0.0, 5.0, 10.0, 15.0, 20.0)
+DEPTHS_MM = (5.0, 10.0, 20.0, 30.0, 45.0, 60.0)
+DEPTH_BINS = ((0.0, 7.5), (7.5, 15.0), (15.0, 25.0), (25.0, 37.5), (37.5, 52.5), (52.5, 70.0))
+#: Detectors, in report order (``cnn_compare`` only with ``--compare``).
 REPORTED = ("cnn", "cnn_compare", "classical")
+#: ``usacq.sim`` sources: name -> (spec, held out from training).
+SIM_SOURCES: dict[str, tuple[DataSpec, bool]] = {
+    "sim_heldout": (HELDOUT_SPEC, False),
+    "sim_beyond": (BEYOND_SPEC, True),
+    "sim_micro_convex": (ROBUST_SPEC, True),
+}
 
 
 def _median_time(fn: Any, repeats: int) -> float:
@@ -132,19 +170,96 @@ def speed(images: np.ndarray, repeats: int, threads: int = 2) -> dict[str, Any]:
         frames = np.ascontiguousarray(images[:16])
         gdet.detect_batch(frames, (1.5e-4, 1.5625e-4))
         torch.cuda.synchronize()
-        t = _median_time(lambda: (gdet.detect_batch(frames, (1.5e-4, 1.5625e-4)), torch.cuda.synchronize()), repeats)
+
+        def run_cuda() -> None:
+            gdet.detect_batch(frames, (1.5e-4, 1.5625e-4))
+            torch.cuda.synchronize()
+
+        t = _median_time(run_cuda, repeats)
         out["cuda_batch16_detector_fps"] = 16 / t
         out["cuda_device"] = torch.cuda.get_device_name(0)
     return out
 
 
-# --------------------------------------------------------------------------- accuracy
+# --------------------------------------------------------------------------- sources
 
 
-def _tilt(meta: dict[str, Any]) -> float:
-    if "tilt_deg" in meta:
-        return float(meta["tilt_deg"])
-    return math.hypot(float(meta.get("out_of_plane_deg", 0.0)), float(meta.get("in_plane_deg", 0.0)))
+def _record(image: np.ndarray, spacing: Any, mask: np.ndarray, full: np.ndarray,
+            meta: dict[str, Any]) -> dict[str, Any]:
+    """One evaluation frame; rows and columns of padding (no echo at all) cut off.
+
+    The generator pads a frame shallower than the training grid's 256 rows with zeros;
+    a recorded frame has no such padding, and its edge would look like a bright line
+    over a shadow to the classical detector.
+    """
+    lit_r = np.flatnonzero(image.any(axis=1))
+    lit_c = np.flatnonzero(image.any(axis=0))
+    if lit_r.size and lit_c.size:
+        h, w = lit_r[-1] + 1, lit_c[-1] + 1
+        image, mask, full = image[:h, :w], mask[:h, :w], full[:h, :w]
+    return {
+        "image": np.ascontiguousarray(image, dtype=np.uint8),
+        "spacing": (float(spacing[0]), float(spacing[1])),
+        "mask": mask,
+        "rows": metrics.surface_from_mask(mask),
+        "full_mask": full,
+        "full_rows": metrics.surface_from_mask(full),
+        "meta": meta,
+    }
+
+
+def sim_source(spec: DataSpec, n_frames: int, poses: int, seed: int,
+               cache: Path | None) -> list[dict[str, Any]]:
+    """Random frames of ``spec`` and its tilt series (echo as dB over tissue)."""
+    out = []
+    if n_frames > 0:
+        data = simulate_set(spec, n_frames, seed, workers=1, progress=False, cache=cache)
+        for i in range(len(data)):
+            m = data.meta[i]
+            out.append(_record(data.images[i], data.spacing[i], data.masks[i], data.masks[i], {
+                "part": "random", "in_plane_deg": m["in_plane_deg"],
+                "out_of_plane_deg": m["out_of_plane_deg"], "bone_depth_mm": m.get("bone_depth_mm"),
+            }))
+    for f in tilt_series(spec, TILTS, poses, seed):
+        m = f["meta"]
+        out.append(_record(f["image"], f["spacing"], f["mask"], f["full_mask"], {
+            "part": "tilt", "axis": m["axis"], "tilt_deg": m["tilt_deg"], "pose": m["pose"],
+            "bone_depth_mm": m["bone_depth_mm"], "echo_db": f["echo_db"],
+        }))
+    return out
+
+
+def independent_source(poses: int, seed: int) -> list[dict[str, Any]]:
+    """Tilt series (in and out of plane) and depth series of the independent simulator."""
+    out = []
+    for axis in ("in_plane", "out_of_plane"):
+        for t in TILTS:
+            for k, f in enumerate(independent_bmode.render_set(poses, seed, **{f"{axis}_deg": t})):
+                out.append(_record(f.image, f.spacing, f.mask, f.mask, {
+                    "part": "tilt", "axis": axis, "tilt_deg": t, "pose": k,
+                    "bone_depth_mm": f.settings.bone_depth_mm, "echo": f.echo,
+                }))
+    dy = independent_bmode.IndependentSettings().spacing_mm[1]
+    for j, d in enumerate(DEPTHS_MM):
+        rows = max(256, int(math.ceil((d + 12.0) / dy / 32.0)) * 32)
+        frames = independent_bmode.render_set(
+            poses, seed + 100 + j, bone_depth_mm=d, shape=(rows, 256),
+            standoff_mm=0.0 if d < 8 else 3.0,
+        )
+        for k, f in enumerate(frames):
+            out.append(_record(f.image, f.spacing, f.mask, f.mask, {
+                "part": "depth", "tilt_deg": 0.0, "pose": k, "bone_depth_mm": d, "echo": f.echo,
+            }))
+    return out
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def detect_all(det: Any, frames: list[dict[str, Any]]) -> tuple[list[np.ndarray], float]:
+    t0 = time.perf_counter()
+    rows = [np.asarray(det.detect(f["image"], f["spacing"]), dtype=np.float64) for f in frames]
+    return rows, time.perf_counter() - t0
 
 
 def _micro(scores: list[metrics.SurfaceScores]) -> dict[str, float | None]:
@@ -153,78 +268,193 @@ def _micro(scores: list[metrics.SurfaceScores]) -> dict[str, float | None]:
     p = sum(s.precision * s.detected for s in scores if s.detected) / det if det else math.nan
     r = sum(s.recall * s.truth for s in scores if s.truth) / tru if tru else math.nan
     f1 = 2 * p * r / (p + r) if det and tru and p + r > 0 else 0.0
-    msd = [s.mean_distance_mm for s in scores if math.isfinite(s.mean_distance_mm)]
-    f1s = [s.f1 for s in scores if math.isfinite(s.f1)]
 
     def fin(v: float) -> float | None:
         return float(v) if math.isfinite(v) else None
 
-    return {
-        "precision": fin(p),
-        "recall": fin(r),
-        "f1": fin(f1),
-        "frame_mean_f1": fin(float(np.mean(f1s))) if f1s else None,
-        "mean_distance_mm": fin(float(np.mean(msd))) if msd else None,
-    }
+    return {"precision": fin(p), "recall": fin(r), "f1": fin(f1)}
 
 
-def accuracy(name: str, data: SimulatedSet, rows: np.ndarray, seconds: float) -> dict[str, Any]:
-    scores = [metrics.surface_scores(rows[i], data.rows[i], data.spacing[i]) for i in range(len(data))]
-    lam = [metrics.lambda_c(rows[i], data.masks[i]) for i in range(len(data))]
-    lam_ok = [v for v in lam if math.isfinite(v)]
-    out: dict[str, Any] = {
-        "detector": name,
-        "frames": len(data),
-        **_micro(scores),
-        "mean_lambda_c": float(np.mean(lam_ok)) if lam_ok else None,
-        "false_frames": int(
-            sum(1 for s in scores if s.truth == 0 and s.detected > 0)
-        ),  # frames without bone where something was detected
-        "ms_per_frame": 1e3 * seconds / max(len(data), 1),
-    }
-    if data.meta:
-        tilts = np.array([_tilt(m) for m in data.meta])
-        by = {}
-        for lo, hi in TILT_BINS:
-            idx = np.flatnonzero((tilts >= lo) & (tilts < hi))
-            if idx.size:
-                by[_bin(lo, hi)] = {"frames": int(idx.size), **_micro([scores[i] for i in idx])}
-        out["by_tilt_deg"] = by
+def _mean(v: list[float]) -> float | None:
+    v = [x for x in v if x is not None and math.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
+def score(frames: list[dict[str, Any]], rows: list[np.ndarray]) -> list[dict[str, Any]]:
+    """Per frame: surface scores, lambda_c, shadow detections, false detection."""
+    out = []
+    for f, r in zip(frames, rows, strict=True):
+        s = metrics.surface_scores(r, f["rows"], f["spacing"])
+        has_full = bool(f["full_mask"].any())
+        out.append({
+            "scores": s,
+            "lambda_c": metrics.lambda_c(r, f["full_mask"]) if has_full else None,
+            "shadow_columns": metrics.shadow_detections(
+                r, f["full_rows"], f["spacing"], SHADOW_MM
+            ),
+            "below_1mm_columns": metrics.shadow_detections(r, f["full_rows"], f["spacing"], 1.0),
+            "false_frame": (not f["mask"].any()) and bool(np.isfinite(r).any()),
+        })
     return out
 
 
-def _bin(lo: float, hi: float) -> str:
-    return f"{lo:g}-{math.floor(hi):g}"
+def _zero_deg(frames: list[dict[str, Any]]) -> list[int]:
+    """Untilted frames with bone on the plane, each once (the tilt series lists them twice)."""
+    idx = []
+    for i, f in enumerate(frames):
+        m = f["meta"]
+        if m["part"] == "depth" or (m["part"] == "tilt" and m["tilt_deg"] == 0.0 and (
+            m["axis"] == "in_plane"
+        )):
+            if f["full_mask"].any():
+                idx.append(i)
+    return idx
 
 
-def evaluate(
-    sets: dict[str, tuple[SimulatedSet, dict[str, Any]]], compare: Path | None = None
-) -> dict[str, Any]:
-    det = CNNDetector(device="cpu")
-    other = CNNDetector(device="cpu", weights=compare) if compare is not None else None
-    try:
-        from bone_eval.detectors import ClassicalDetector
+def summarise(frames: list[dict[str, Any]], sc: list[dict[str, Any]], seconds: float
+              ) -> dict[str, Any]:
+    lam = [s["lambda_c"] for s in sc if s["lambda_c"] is not None]
+    zero = _zero_deg(frames)
+    z_ok = [sc[i]["lambda_c"] >= 0.75 for i in zero if sc[i]["lambda_c"] is not None]
+    out: dict[str, Any] = {
+        "frames": len(frames),
+        **_micro([s["scores"] for s in sc]),
+        "mean_lambda_c": _mean(lam),
+        "zero_deg_frames": len(z_ok),
+        "zero_deg_lambda_ge_075": (sum(z_ok) / len(z_ok)) if z_ok else None,
+        "shadow_columns": int(sum(s["shadow_columns"] for s in sc)),
+        "shadow_frames": int(sum(1 for s in sc if s["shadow_columns"] > 0)),
+        "below_1mm_columns": int(sum(s["below_1mm_columns"] for s in sc)),
+        "false_frames": int(sum(1 for s in sc if s["false_frame"])),
+        "frames_without_bone": int(sum(1 for f in frames if not f["mask"].any())),
+        "ms_per_frame": 1e3 * seconds / max(len(frames), 1),
+    }
+    # per tilt and axis (tilt series)
+    by_tilt: dict[str, dict[str, Any]] = {}
+    for axis in ("in_plane", "out_of_plane"):
+        for t in TILTS:
+            idx = [i for i, f in enumerate(frames) if f["meta"]["part"] == "tilt"
+                   and f["meta"]["axis"] == axis and f["meta"]["tilt_deg"] == t]
+            if not idx:
+                continue
+            by_tilt[f"{axis}:{t:g}"] = {
+                "frames": len(idx),
+                "mean_lambda_c": _mean([sc[i]["lambda_c"] for i in idx]),
+                **_micro([sc[i]["scores"] for i in idx]),
+            }
+    out["by_tilt"] = by_tilt
+    by_depth: dict[str, dict[str, Any]] = {}
+    for lo, hi in DEPTH_BINS:
+        idx = [i for i, f in enumerate(frames) if f["meta"].get("bone_depth_mm") is not None
+               and lo <= f["meta"]["bone_depth_mm"] < hi]
+        if idx:
+            by_depth[f"{lo:g}-{hi:g}"] = {
+                "frames": len(idx),
+                "mean_lambda_c": _mean([sc[i]["lambda_c"] for i in idx]),
+                **_micro([sc[i]["scores"] for i in idx]),
+            }
+    out["by_depth_mm"] = by_depth
+    return out
 
-        classical: Any = ClassicalDetector()
-    except ImportError:
-        classical = None
+
+def echo_by_tilt(frames: list[dict[str, Any]]) -> dict[str, float | None]:
+    """Mean echo amplitude at each tilt over the untilted one's, per axis (tilt series)."""
+    out: dict[str, float | None] = {}
+    for axis in ("in_plane", "out_of_plane"):
+        per_pose: dict[int, dict[float, float]] = {}
+        for f in frames:
+            m = f["meta"]
+            if m["part"] != "tilt" or m["axis"] != axis:
+                continue
+            if "echo" in m:
+                val = float(m["echo"])
+            elif m.get("echo_db") is not None:
+                val = 10.0 ** (float(m["echo_db"]) / 20.0)
+            else:
+                continue
+            per_pose.setdefault(int(m["pose"]), {})[float(m["tilt_deg"])] = val
+        for t in TILTS:
+            ratios = [d[t] / d[0.0] for d in per_pose.values() if t in d and d.get(0.0)]
+            out[f"{axis}:{t:g}"] = float(np.median(ratios)) if ratios else None
+    return out
+
+
+def _echo(meta: dict[str, Any]) -> float | None:
+    if "echo" in meta:
+        return float(meta["echo"])
+    if meta.get("echo_db") is not None:
+        return 10.0 ** (float(meta["echo_db"]) / 20.0)
+    return None
+
+
+def falls_with_echo(frames: list[dict[str, Any]], sc: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per axis: does lambda_c fall where the echo falls, frame by frame?
+
+    Spearman's rank correlation of lambda_c and the echo amplitude over the tilt series'
+    frames with bone on the plane (the echo as the source's physics measured it: a pose
+    whose untilted frame does not face the bone gains echo as it tilts, so the nominal
+    tilt alone is not the echo). ``falls``: rho >= 0.5.
+    """
+    out: dict[str, Any] = {}
+    for axis in ("in_plane", "out_of_plane"):
+        pairs = []
+        for f, s in zip(frames, sc, strict=True):
+            m = f["meta"]
+            e = _echo(m)
+            if m["part"] == "tilt" and m["axis"] == axis and e is not None \
+                    and s["lambda_c"] is not None:
+                pairs.append((s["lambda_c"], e))
+        if len(pairs) < 5:
+            out[axis] = {"spearman_rho": None, "frames": len(pairs), "falls": None}
+            continue
+        a, b = np.array(pairs).T
+        rho = float(spearmanr(a, b).statistic) if np.ptp(a) > 0 and np.ptp(b) > 0 else None
+        out[axis] = {"spearman_rho": rho, "frames": len(pairs),
+                     "falls": bool(rho is not None and rho >= 0.5)}
+    return out
+
+
+def evaluate(sources: dict[str, tuple[list[dict[str, Any]], bool]],
+             compare: Path | None = None) -> dict[str, Any]:
+    dets: dict[str, Any] = {
+        "cnn": get_detector("cnn", device="cpu"),
+        "classical": get_detector("classical"),
+    }
+    if compare is not None:
+        dets["cnn_compare"] = CNNDetector(device="cpu", weights=compare)
     res: dict[str, Any] = {}
-    for key, (data, info) in sets.items():
-        t0 = time.perf_counter()
-        rows = det.detect_batch(data.images, data.spacing)
-        t_cnn = time.perf_counter() - t0
-        entry = {"set": info, "with_bone": int(np.isfinite(data.rows).any(axis=1).sum()),
-                 "cnn": accuracy("cnn", data, rows, t_cnn)}
-        if classical is not None:
-            t0 = time.perf_counter()
-            crow = np.stack([classical.detect(data.images[i], tuple(data.spacing[i])) for i in range(len(data))])
-            entry["classical"] = accuracy("classical", data, crow, time.perf_counter() - t0)
-        if other is not None:
-            t0 = time.perf_counter()
-            orow = other.detect_batch(data.images, data.spacing)
-            entry["cnn_compare"] = accuracy("cnn_compare", data, orow, time.perf_counter() - t0)
-        res[key] = entry
+    for name, (frames, held_out) in sources.items():
+        echo = echo_by_tilt(frames)
+        entry: dict[str, Any] = {"held_out": held_out, "frames": len(frames), "echo": echo}
+        for key, det in dets.items():
+            rows, dt = detect_all(det, frames)
+            sc = score(frames, rows)
+            summ = summarise(frames, sc, dt)
+            summ["falls_with_echo"] = falls_with_echo(frames, sc)
+            entry[key] = summ
+        res[name] = entry
     return res
+
+
+def targets(acc: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets on every held-out source."""
+    out = {}
+    for name, e in acc.items():
+        if not e["held_out"]:
+            continue
+        c, k = e["cnn"], e["classical"]
+        out[name] = {
+            "cnn_f1_ge_classical": (c["f1"] or 0.0) >= (k["f1"] or 0.0),
+            "cnn_zero_deg_ge_90pct": (c["zero_deg_lambda_ge_075"] or 0.0) >= 0.9,
+            "cnn_no_shadow_detections": c["shadow_columns"] == 0,
+            "classical_no_shadow_detections": k["shadow_columns"] == 0,
+            "lambda_falls_with_echo": all(
+                bool(e[d]["falls_with_echo"][ax]["falls"])
+                for d in ("cnn", "classical") for ax in ("in_plane", "out_of_plane")
+                if e[d]["falls_with_echo"][ax]["falls"] is not None
+            ),
+        }
+    return out
 
 
 # --------------------------------------------------------------------------- report
@@ -234,100 +464,163 @@ def _fmt(v: Any, nd: int = 3) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
 
+def _pct(v: Any) -> str:
+    return "-" if v is None else f"{100 * v:.0f} %"
+
+
+def _yes(v: bool) -> str:
+    return "**met**" if v else "**not met**"
+
+
 def markdown(res: dict[str, Any], argv: list[str]) -> str:
-    sp, env = res["speed"], res["environment"]
+    env, acc = res["environment"], res["accuracy"]
+    dets = [d for d in REPORTED if any(d in e for e in acc.values())]
     lines = [
-        "# CNN bone detector benchmark",
+        "# CNN bone detector: held-out image sources, tilt and depth; speed",
         "",
         f"Run on {env['date']} with `python benchmarks/bone_cnn.py {' '.join(argv)}` "
         f"({env['machine']}, {env['cpu']}, {env['cpus']} CPUs, Python {env['python']}, torch "
-        f"{env['torch']}; shared machine, 1-min load average {sp['load_average_start'][0]:.1f} at "
-        f"the start of the speed runs and {sp['load_average_end'][0]:.1f} at their end).",
+        f"{env['torch']}; shared machine, load average {env['load_start'][0]:.1f} at the start "
+        f"and {env['load_end'][0]:.1f} at the end). Weights: `bone_eval/weights/unet_bone.pt` "
+        "(training card `bone_eval/weights/unet_bone.md`).",
         "",
-        f"Model: U-Net, {sp['parameters']:,} parameters, {sp['gmac_per_frame']:.3f} GMAC per "
-        "256 x 256 frame (stride-2 stem, 4 levels of 8-64 channels, 128-channel bottleneck; "
-        f"batch norm folded at load). Weights: `bone_eval/weights/unet_bone.pt`, "
-        f"{env['weights_bytes'] / 1e6:.2f} MB.",
+        "Sources (rows): `sim_heldout` is the training distribution (`usacq.sim`, unseen sweeps "
+        "and tissue seeds), the reference; the others are **held out**: `sim_beyond` "
+        "(`usacq.sim` with centre frequency, gain, dynamic range, speckle size and bone line "
+        "beyond every training range), `sim_micro_convex` (a probe never trained on) and "
+        "`independent` (`benchmarks/independent_bmode.py`: another simulator, other physics, "
+        "never used for training or tuning). Every source is held out from training; the "
+        "network is trained once, on `usacq.sim` only (no per-fold retraining: the independent "
+        "source may never be trained on).",
         "",
-        "## Inference speed, 256 x 256, CPU, 2 threads",
+        "Scores: surface precision / recall / F1 at 1 mm against the visible bone band "
+        "(micro over columns); lambda_c (eq. 1) against every bone surface on the plane; "
+        "`0 deg >= 0.75`: share of the untilted frames with lambda_c >= 0.75; `shadow`: "
+        "columns (frames) where the detection lies inside the bone's "
+        "acoustic shadow (more than 2 mm below: past the annotated band and the 1 mm "
+        "tolerance; `1-2 mm` counts the columns between 1 and 2 mm below, which are the "
+        "cortical tail, not the shadow); `false frames`: frames without visible bone where "
+        "something was detected.",
         "",
-        f"Baseline: {sp['baseline']}, timed in the same process. Medians of {env['repeats']} runs.",
-        "`detector` = resize check + network + surface extraction (the `detect` / `detect_batch` "
-        "call); `network` = the forward pass alone.",
+        "## Per source",
         "",
-        "| OMP wait policy | batch | network frames/s | detector frames/s | target | baseline frames/s | network x baseline | detector x baseline |",
-        "|---|---|---|---|---|---|---|---|",
+        "| source | held out | detector | frames | precision | recall | F1 | mean lambda_c | "
+        "0 deg >= 0.75 | shadow columns (frames) | 1-2 mm | false frames (of) | ms/frame |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    runs = [("PASSIVE (default of bone_eval.cnn)", sp)]
-    if res.get("speed_active"):
-        runs.append(("ACTIVE (OpenMP default)", res["speed_active"]))
-    for label, s in runs:
-        for b in (1, 16):
-            r = s[f"batch{b}"]
-            ok = "met" if r["detector_fps"] >= TARGET_FPS else "missed"
+    for name, e in acc.items():
+        for d in dets:
+            if d not in e:
+                continue
+            a = e[d]
             lines.append(
-                f"| {label} | {b} | {r['network_fps']:.1f} | {r['detector_fps']:.1f} | >= 50 ({ok}) | "
-                f"{r['baseline_fps']:.1f} | {r['network_x_baseline']:.2f} | {r['detector_x_baseline']:.2f} |"
+                f"| {name} | {'yes' if e['held_out'] else 'no'} | {d} | {a['frames']} | "
+                f"{_fmt(a['precision'])} | {_fmt(a['recall'])} | **{_fmt(a['f1'])}** | "
+                f"{_fmt(a['mean_lambda_c'])} | {_pct(a['zero_deg_lambda_ge_075'])} of "
+                f"{a['zero_deg_frames']} | {a['shadow_columns']} ({a['shadow_frames']}) | "
+                f"{a['below_1mm_columns'] - a['shadow_columns']} | "
+                f"{a['false_frames']} ({a['frames_without_bone']}) | {a['ms_per_frame']:.0f} |"
             )
-    if "cuda_batch16_detector_fps" in sp:
-        lines += ["", f"CUDA ({sp['cuda_device']}): {sp['cuda_batch16_detector_fps']:.0f} frames/s at batch 16."]
     lines += [
         "",
-        "## Accuracy: CNN vs classical",
+        "## Per tilt: lambda_c beside the echo's own fall",
         "",
-        "Surface scores of `bone_eval.metrics.surface_scores` (a point within 1 mm of the other "
-        "curve is matched): precision / recall micro-averaged over all columns of the set, F1 of "
-        "those, the mean of the per-frame F1, the symmetric mean surface distance (mm, frames "
-        "where both curves exist), the mean lambda_c (eq. 1) over frames with bone, and the "
-        "frames without bone where something was detected. Ground truth: the centre of the "
-        "annotated (visible) bone band per column.",
+        "Tilt series (untilted, then tilted in the image plane or out of it about the "
+        "contact). `echo`: the bone echo's amplitude over the untilted frame's, measured "
+        "by the source's own physics (`usacq.sim`: `bone_contrast_db`; independent: the "
+        "specular amplitude). Cells: mean lambda_c (F1).",
         "",
-        "| set | frames (with bone) | detector | precision | recall | F1 | frame-mean F1 | mean distance (mm) | lambda_c | false frames | ms/frame |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| source | axis | tilt (deg) | echo | "
+        + " | ".join(f"{d} lambda_c (F1)" for d in dets) + " |",
+        "|---|---|---|---|" + "---|" * len(dets),
     ]
-    for key, e in res["accuracy"].items():
-        for name in REPORTED:
-            if name not in e:
-                continue
-            a = e[name]
+    for name, e in acc.items():
+        for axis in ("in_plane", "out_of_plane"):
+            for t in TILTS:
+                k = f"{axis}:{t:g}"
+                if k not in e["cnn"]["by_tilt"]:
+                    continue
+                cells = [
+                    f"{_fmt(e[d]['by_tilt'][k]['mean_lambda_c'], 2)} "
+                    f"({_fmt(e[d]['by_tilt'][k]['f1'], 2)})" for d in dets
+                ]
+                lines.append(f"| {name} | {axis.replace('_', '-')} | {t:g} | "
+                             f"{_fmt(e['echo'].get(k), 2)} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Does lambda_c fall with tilt as the echo does? Spearman's rank correlation of "
+        "lambda_c and the echo amplitude over the tilt series' frames (frame by frame: a "
+        "contact whose untilted frame does not face the bone gains echo as it tilts); "
+        "`falls`: rho >= 0.5. The `echo` column above is the median over contacts.",
+        "",
+        "| source | detector | in-plane rho (frames) | in-plane falls | out-of-plane rho "
+        "(frames) | out-of-plane falls |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, e in acc.items():
+        for d in dets:
+            fw = e[d]["falls_with_echo"]
             lines.append(
-                f"| {key} | {a['frames']} ({e['with_bone']}) | {name} | {_fmt(a['precision'])} | "
-                f"{_fmt(a['recall'])} | **{_fmt(a['f1'])}** | {_fmt(a['frame_mean_f1'])} | "
-                f"{_fmt(a['mean_distance_mm'], 2)} | {_fmt(a['mean_lambda_c'])} | {a['false_frames']} | "
-                f"{a['ms_per_frame']:.1f} |"
+                f"| {name} | {d} | {_fmt(fw['in_plane']['spearman_rho'], 2)} "
+                f"({fw['in_plane']['frames']}) | {fw['in_plane']['falls']} | "
+                f"{_fmt(fw['out_of_plane']['spearman_rho'], 2)} ({fw['out_of_plane']['frames']}) "
+                f"| {fw['out_of_plane']['falls']} |"
             )
+    bins = [f"{lo:g}-{hi:g}" for lo, hi in DEPTH_BINS]
+    lines += [
+        "",
+        "## Per depth of the bone (mm): F1 (frames)",
+        "",
+        "| source | detector | " + " | ".join(bins) + " |",
+        "|---|---|" + "---|" * len(bins),
+    ]
+    for name, e in acc.items():
+        for d in dets:
+            by = e[d]["by_depth_mm"]
+            cells = [f"{_fmt(by[b]['f1'], 2)} ({by[b]['frames']})" if b in by else "-"
+                     for b in bins]
+            lines.append(f"| {name} | {d} | " + " | ".join(cells) + " |")
+    lines += ["", "## Targets (issue 13), on every held-out source", "",
+              "| source | CNN F1 >= classical | CNN 0 deg >= 0.75 on >= 90 % | CNN no shadow "
+              "detections | classical no shadow detections | lambda_c falls with the echo |",
+              "|---|---|---|---|---|---|"]
+    for name, t in res["targets"].items():
+        lines.append(
+            f"| {name} | {_yes(t['cnn_f1_ge_classical'])} | {_yes(t['cnn_zero_deg_ge_90pct'])} | "
+            f"{_yes(t['cnn_no_shadow_detections'])} | {_yes(t['classical_no_shadow_detections'])} | "
+            f"{_yes(t['lambda_falls_with_echo'])} |"
+        )
     if res.get("compare"):
+        lines += ["", f"`cnn_compare`: the same network with the weights `{res['compare']}`."]
+    sp = res.get("speed")
+    if sp:
         lines += [
             "",
-            f"`cnn_compare`: the same network with the weights `{res['compare']}`, on the same "
-            "frames.",
+            "## Inference speed, 256 x 256, CPU, 2 threads",
+            "",
+            f"U-Net, {sp['parameters']:,} parameters, {sp['gmac_per_frame']:.3f} GMAC per "
+            f"256 x 256 frame. Baseline: {sp['baseline']}, timed in the same process; medians "
+            f"of {env['repeats']} runs (load {sp['load_average_start'][0]:.1f} -> "
+            f"{sp['load_average_end'][0]:.1f}). `detector` = the `detect` / `detect_batch` call "
+            "(grid resampling, normalisation, network, surface); `network` = the forward pass.",
+            "",
+            "| OMP wait policy | batch | network frames/s | detector frames/s | target | "
+            "baseline frames/s | network x baseline | detector x baseline |",
+            "|---|---|---|---|---|---|---|---|",
         ]
-    lines += ["", "F1 by tilt of the probe from the bone-facing pose (deg):", ""]
-    bins = [_bin(lo, hi) for lo, hi in TILT_BINS]
-    lines += ["| set | detector | " + " | ".join(bins) + " |", "|---|---|" + "---|" * len(bins)]
-    for key, e in res["accuracy"].items():
-        for name in REPORTED:
-            by = e.get(name, {}).get("by_tilt_deg")
-            if not by:
-                continue
-            cells = [
-                f"{_fmt(by[b]['f1'])} ({by[b]['frames']})" if b in by else "-" for b in bins
-            ]
-            lines.append(f"| {key} | {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Sets:", ""]
-    for key, e in res["accuracy"].items():
-        info = {k: v for k, v in e["set"].items() if k in ("source", "name", "seed", "probes", "speckle_seeds", "gain_db", "seed_block")}
-        lines.append(f"* `{key}`: {json.dumps(info)}")
-    lines += [
-        "",
-        "`heldout` is the training distribution (linear probe; forearm, upper arm, leg, lower "
-        "back) with other poses and tissue seeds; `robustness` is the `usacq.datasets` held-out "
-        "split (convex C5-2 probe, gains 6-12 dB from nominal, disjoint speckle seeds); "
-        "`micro_convex` a third probe no set trains on (20 mm radius, 6.5 MHz, gains 7-10 dB "
-        "from nominal, phantoms included). The training report with the loss curve is "
-        "`bone_eval/weights/unet_bone.json`.",
-        "",
-    ]
+        runs = [("PASSIVE (default of bone_eval.cnn)", sp)]
+        if res.get("speed_active"):
+            runs.append(("ACTIVE (OpenMP default)", res["speed_active"]))
+        for label, s in runs:
+            for b in (1, 16):
+                r = s[f"batch{b}"]
+                ok = "met" if r["detector_fps"] >= TARGET_FPS else "missed"
+                lines.append(
+                    f"| {label} | {b} | {r['network_fps']:.1f} | {r['detector_fps']:.1f} | "
+                    f">= 50 ({ok}) | {r['baseline_fps']:.1f} | {r['network_x_baseline']:.2f} | "
+                    f"{r['detector_x_baseline']:.2f} |"
+                )
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -341,37 +634,75 @@ def _cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def build_sources(frames: int, poses: int, seed: int, cache: Path | None
+                  ) -> dict[str, tuple[list[dict[str, Any]], bool]]:
+    """Every source's frames; kept in ``cache`` under a key of everything they depend on."""
+    blob = json.dumps([frames, poses, seed, {k: v[0].to_dict() for k, v in SIM_SOURCES.items()},
+                       Path(independent_bmode.__file__).read_text(), TILTS, DEPTHS_MM,
+                       GENERATOR_VERSION], sort_keys=True, default=str)
+    path = None
+    if cache is not None:
+        path = cache / f"sources_{hashlib.sha1(blob.encode()).hexdigest()[:12]}.pkl"
+        if path.is_file():
+            with path.open("rb") as fh:
+                cached = pickle.load(fh)  # noqa: S301 - our own cache
+            return {k: ([_record(f["image"], f["spacing"], f["mask"], f["full_mask"], f["meta"])
+                         for f in fr], held) for k, (fr, held) in cached.items()}
+    out = {}
+    for name, (spec, held) in SIM_SOURCES.items():
+        out[name] = (sim_source(spec, frames, poses, seed, cache), held)
+    out["independent"] = (independent_source(poses, seed + 7), True)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".part")
+        with tmp.open("wb") as fh:
+            pickle.dump(out, fh)
+        tmp.replace(path)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None, help="markdown report")
-    ap.add_argument("--frames", type=int, default=200, help="frames per evaluation set")
+    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
+    ap.add_argument("--poses", type=int, default=8, help="contacts / phantoms per tilt series")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
+    ap.add_argument("--no-speed", action="store_true", help="skip the speed runs")
     ap.add_argument("--no-active", action="store_true", help="skip the ACTIVE wait-policy run")
     ap.add_argument("--speed-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--sources-only", action="store_true",
+                    help="render the sources into --cache and stop")
     ap.add_argument(
         "--compare", type=Path, default=None,
-        help="another CNN weights file scored on the same sets (e.g. an earlier release)",
+        help="another CNN weights file scored on the same frames (e.g. an earlier release)",
     )
     a = ap.parse_args(args)
-    sets = build_sets(1, a.frames, 0, a.cache, workers=2, progress=False, train=False)
-    images = sets["heldout"][0].images
-    sp = speed(images, a.repeats)
-    if a.speed_only:
-        print(json.dumps(sp))
+    if a.frames < 0 or a.poses < 1:
+        ap.error("--frames: expected >= 0 and --poses >= 1")
+    if a.sources_only:
+        build_sources(a.frames, a.poses, a.seed, a.cache)
         return 0
-    res: dict[str, Any] = {"speed": sp}
-    if not a.no_active:
-        env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
-        cmd = [sys.executable, __file__, "--speed-only", "--frames", str(a.frames),
-               "--repeats", str(a.repeats), "--cache", str(a.cache)]
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-        res["speed_active"] = json.loads(proc.stdout) if proc.returncode == 0 else None
-    res["accuracy"] = evaluate(sets, a.compare)
+    load_start = list(os.getloadavg())
+    speed_frames = simulate_set(HELDOUT_SPEC, 16, a.seed, progress=False, cache=a.cache).images
+    if a.speed_only:
+        print(json.dumps(speed(speed_frames, a.repeats)))
+        return 0
+    res: dict[str, Any] = {}
+    if not a.no_speed:
+        res["speed"] = speed(speed_frames, a.repeats)
+        if not a.no_active:
+            env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
+            cmd = [sys.executable, __file__, "--speed-only", "--repeats", str(a.repeats),
+                   "--cache", str(a.cache), "--seed", str(a.seed)]
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+            res["speed_active"] = json.loads(proc.stdout) if proc.returncode == 0 else None
+    sources = build_sources(a.frames, a.poses, a.seed, a.cache)
+    res["accuracy"] = evaluate(sources, a.compare)
+    res["targets"] = targets(res["accuracy"])
     res["compare"] = str(a.compare) if a.compare is not None else None
-    from bone_eval import cnn
-
     res["environment"] = {
         "date": date.today().isoformat(),
         "python": platform.python_version(),
@@ -380,7 +711,8 @@ def main(argv: list[str] | None = None) -> int:
         "cpu": _cpu_name(),
         "cpus": os.cpu_count(),
         "repeats": a.repeats,
-        "weights_bytes": len(cnn._resource_path().read_bytes()),
+        "load_start": load_start,
+        "load_end": list(os.getloadavg()),
     }
     print(json.dumps(res, indent=2))
     if a.out is not None:
