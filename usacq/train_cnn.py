@@ -856,7 +856,13 @@ def build_sets(
 ) -> dict[str, tuple[SimulatedSet, dict[str, Any]]]:
     """The training set and the three evaluation sets, generated in ``workers`` processes.
 
-    With ``usacq.datasets`` (``use_datasets`` None: when installed):
+    By default (``use_datasets`` None or False), from the built-in generator: ``train``
+    :data:`TRAIN_SPEC` (``simulate_set`` in ``workers`` processes), ``heldout``
+    :data:`HELDOUT_SPEC`, ``robustness`` :data:`CONVEX_SPEC` and ``micro_convex``
+    :data:`ROBUST_SPEC`, all on the network's grid.
+
+    With ``use_datasets=True`` (``--datasets``; the first release's data, the default
+    physics, squeezed frames):
 
     * ``train``: ``bone_training`` (linear probe; forearm, upper arm, leg, lower back;
       gain +-6 dB; speckle seeds ``[0, 1e6)``), in ``workers`` chunks of seeds
@@ -867,7 +873,6 @@ def build_sets(
       6 to 12 dB outside nominal, speckle seeds ``[1e6, 2e6)``;
     * ``micro_convex``: :data:`ROBUST_SPEC` from :func:`simulate_set` (a third probe).
 
-    Without it, :data:`TRAIN_SPEC`, :data:`HELDOUT_SPEC` and :data:`CONVEX_SPEC` stand in.
     ``train=False`` builds the evaluation sets only.
 
     Returns
