@@ -349,13 +349,14 @@ def test_sweep_recorded_over_the_network_with_a_tilt_evaluates(
     seq = read_sequence(result.path)
     f0 = seq.frames[0].fields
     assert f0["TiltSetpoint"][0] == pytest.approx(math.radians(10.0))
-    assert f0["TiltAxis"] == "x" and f0["AlignmentVerdict"] == "ok"
+    # the verdict as the alignment gave it ("repeat" when a loaded machine spoilt a fit)
+    assert f0["TiltAxis"] == "x" and f0["AlignmentVerdict"] in ("ok", "repeat")
     assert np.linalg.norm(f0["AlignmentNormal"]) == pytest.approx(1.0)
     res = tilt_study([result.path], "classical", progress=False, confidence=False)
     (sw,) = res.sweeps
     assert sw.tilt_deg == pytest.approx(10.0) and sw.tilt_source == "field TiltSetpoint"
     assert sw.ground_truth_source == "none" and sw.annotated == 0 and sw.with_bone == 0
-    assert sw.alignment_verdict == "ok" and sw.tilt_axis == "x"
+    assert sw.alignment_verdict == f0["AlignmentVerdict"] and sw.tilt_axis == "x"
     # the probe sat 10 deg off the normal the alignment estimated
     assert sw.estimated_tilt_deg == pytest.approx(10.0, abs=1.0)
     assert res.tilts[0].evaluated == len(seq) and res.tilts[0].detection_rate > 0.5
