@@ -64,6 +64,8 @@ def test_every_readme_command_parses(words, monkeypatch):
 def _matches(shown: str, actual: str) -> bool:
     pattern = re.escape(shown.rstrip()).replace(r"\ ", " ")
     pattern = re.sub(r"\d+(?=\\? frames/s)", r"\\d+", pattern)  # speed depends on the machine
+    # so do durations ("in 14 s", "  2.7 s" in a column)
+    pattern = re.sub(r" +\d+(?:\\\.\d+)?(?= s\b)", r" +\\d+(?:\\.\\d+)?", pattern)
     return re.fullmatch(pattern, actual.rstrip()) is not None
 
 
@@ -77,10 +79,12 @@ def _shipped(word: str) -> bool:
     [(c, o) for c, o in COMMANDS if o and all(_shipped(w) for w in c if "/" in w)],
     ids=lambda v: " ".join(v[:3]) if isinstance(v, list) and v and isinstance(v[0], str) else "",
 )
-def test_readme_outputs_are_what_the_commands_print(words, shown):
+def test_readme_outputs_are_what_the_commands_print(words, shown, tmp_path):
     exe = Path(sys.executable).with_name(words[0])
+    # in a fresh folder that sees the shipped inputs (what a command writes stays there)
+    (tmp_path / "datasets").symlink_to(ROOT / "datasets")
     run = subprocess.run(
-        [str(exe), *words[1:]], cwd=ROOT, capture_output=True, text=True, timeout=300
+        [str(exe), *words[1:]], cwd=tmp_path, capture_output=True, text=True, timeout=300
     )
     assert run.returncode == 0, run.stderr
     actual = run.stdout.splitlines()
