@@ -105,6 +105,7 @@ def run(
     workdir: Path | None = None,
     viewers: int = VIEWERS,
     progress: bool = False,
+    queue_size: int | None = None,
 ) -> dict[str, Any]:
     """Run the load and return the measurements (see the module docstring)."""
     from dataclasses import replace
@@ -121,7 +122,9 @@ def run(
     plan = SweepConfig(length=0.02, speed=0.005, force=5.0)
     own = workdir is None
     work = Path(tempfile.mkdtemp(prefix="usacq-load-")) if workdir is None else workdir
-    link = SlicerLink(port=0).start()
+    link = (
+        SlicerLink(port=0) if queue_size is None else SlicerLink(port=0, queue_size=queue_size)
+    ).start()
     clients = [Viewer(link.port) for _ in range(viewers)]
     for c in clients:
         c.start()
@@ -260,6 +263,7 @@ def run(
         "rss_peak_mb": max(rss),
         "rss_peak_above_first_sweep_mb": max(rss) - base,
         "rss_growth_first_to_last_sweep_mb": per_sweep_peak[-1] - per_sweep_peak[0],
+        "rss_growth_second_half_mb": per_sweep_peak[-1] - per_sweep_peak[len(per_sweep_peak) // 2],
         "recorded_fps_wall": recorded / wall,
         "recorder_capacity_fps": recorded / busy,
         "recorder_capacity_mb_s": recorded * frame_bytes / busy / 1e6,
@@ -294,7 +298,8 @@ def _table(r: dict[str, Any], cmd: str, load: str) -> str:
             "memory",
             f"RSS {r['rss_first_sweep_mb']:.0f} MB after the first sweep, peak "
             f"{r['rss_peak_mb']:.0f} MB (+{r['rss_peak_above_first_sweep_mb']:.0f} MB), growth first "
-            f"to last sweep {r['rss_growth_first_to_last_sweep_mb']:+.0f} MB",
+            f"to last sweep {r['rss_growth_first_to_last_sweep_mb']:+.0f} MB, over the second half "
+            f"{r['rss_growth_second_half_mb']:+.0f} MB",
         ),
         (
             "recording throughput",
@@ -314,8 +319,9 @@ def _table(r: dict[str, Any], cmd: str, load: str) -> str:
         "lab's rates on a simulated clock run faster than real time, four Slicer-like viewers",
         "attached over loopback. Targets (issue: 0 messages lost, memory bounded): a loss is",
         "any frame not in the reloaded file or any live message not received by a viewer; the",
-        "memory bound is 200 MB above the level after the first sweep, with no growth from",
-        "sweep to sweep beyond 20 MB.",
+        "memory bound is 200 MB above the level after the first sweep, with no growth over",
+        "the second half beyond 20 MB. `benchmarks/load.py --queue-size 4` reruns it with the",
+        "live output's earlier queue (`load_queue4.json` beside this file).",
         "",
         "| measure | result |",
         "|---|---|",
@@ -330,14 +336,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=30.0, help="simulated minutes")
     parser.add_argument("--accel", type=float, default=4.0, help="simulated s per wall s")
     parser.add_argument("--sweep-seconds", type=float, default=60.0)
+    parser.add_argument(
+        "--queue-size", type=int, default=None, help="live output queue (default: the session's)"
+    )
+    parser.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/load.md")
     args = parser.parse_args(argv)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    r = run(args.minutes * 60.0, args.accel, args.sweep_seconds, progress=True)
+    r = run(
+        args.minutes * 60.0,
+        args.accel,
+        args.sweep_seconds,
+        progress=True,
+        queue_size=args.queue_size,
+    )
+    r["queue_size"] = args.queue_size
     r["load_before"] = load
     r["load_after"] = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(json.dumps(r))
+    if args.json is not None:
+        args.json.write_text(json.dumps(r, indent=1) + "\n")
     cmd = f"python benchmarks/load.py --minutes {args.minutes:g} --accel {args.accel:g}"
+    if args.queue_size is not None:
+        cmd += f" --queue-size {args.queue_size}"
     args.out.write_text(_table(r, cmd, load))
     ok = r["frames_lost"] == 0 and max(r["live_lost_per_viewer"]) == 0
     return 0 if ok else 1

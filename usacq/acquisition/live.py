@@ -7,9 +7,13 @@ The acquisition loop calls :meth:`SlicerLink.send_frame` and
 
 * with no Slicer connected, each message is dropped and counted (the recording is
   the source of truth; this is only a view);
-* each client has a small bounded send queue (``queue_size``); when Slicer falls
-  behind, the *new* message is dropped for that client and counted, so the view
-  lags by at most ``queue_size`` messages and the loop does not wait.
+* each client has a bounded send queue (``queue_size``, 32 messages: 16 frames, 0.4 s
+  at 40 frames/s, about 4 MB of 256 x 512 frames); when Slicer falls behind, the *new*
+  message is dropped for that client and counted, so the view lags by at most
+  ``queue_size`` messages and the loop does not wait.  (With 4, the recording loop's
+  bursts, every frame of a 50 ms feed sent at once, were dropped now and then for
+  viewers that keep up on average: 841 of 576,008 messages over a 30-minute load,
+  ``docs/results/load.md``.)
 
 A compounded volume can ride along: :meth:`SlicerLink.attach_volume` takes a
 :class:`usacq.compound.live.LiveVolume`; each frame sent is then compounded into it too,
@@ -115,7 +119,7 @@ class SlicerLink(ImageServer):
         port: int = DEFAULT_PORT,
         host: str = "127.0.0.1",
         *,
-        queue_size: int = 4,
+        queue_size: int = 32,
         max_clients: int = 4,
         slice_thickness: float = 1e-3,
     ) -> None:
