@@ -276,22 +276,54 @@ def normalise(images: ArrayLike | torch.Tensor, mode: str = "grey / 127.5 - 1") 
     if t.ndim != 3:
         raise ValueError(f"images: expected (N, H, W) or (H, W), got shape {tuple(t.shape)}")
     x = t.to(torch.float32)
-    lo, span = _normalisation(x, mode)
+    lo, span = _normalisation(x, mode, grey_levels=t.dtype == torch.uint8)
     return (2.0 * (x - lo) / span - 1.0)[:, None]
 
 
-def _normalisation(x: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-frame ``(low, span)`` of ``(N, H, W)`` grey levels: low -> -1, low + span -> 1."""
+def _normalisation(
+    x: torch.Tensor, mode: str, grey_levels: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-frame ``(low, span)`` of ``(N, H, W)`` grey levels: low -> -1, low + span -> 1.
+
+    ``grey_levels``: ``x`` holds whole grey levels 0-255 (uint8 frames), so the
+    percentiles come from histograms (:func:`_grey_quantiles`, the same values).
+    """
     n = x.shape[0]
     if mode == "grey / 127.5 - 1":
         return torch.zeros(n, 1, 1), torch.full((n, 1, 1), 255.0)
     if mode != "percentile":
         raise ValueError(f"normalisation: expected one of {NORMALISATIONS}, got {mode!r}")
-    q = torch.quantile(
-        x.reshape(n, -1), torch.tensor([0.01, 0.995], dtype=torch.float32), dim=1
-    )
-    lo, hi = q[0][:, None, None], q[1][:, None, None]
+    flat = x.reshape(n, -1)
+    if grey_levels:
+        lo, hi = (v[:, None, None] for v in _grey_quantiles(flat, _PERCENTILES))
+    else:  # e.g. augmented training frames, which are not whole grey levels
+        q = torch.quantile(flat, torch.tensor(_PERCENTILES, dtype=torch.float32), dim=1)
+        lo, hi = q[0][:, None, None], q[1][:, None, None]
     return lo, torch.clamp(hi - lo, min=8.0)  # a blank frame stays blank, not amplified noise
+
+
+_PERCENTILES = (0.01, 0.995)
+
+
+def _grey_quantiles(flat: torch.Tensor, qs: tuple[float, ...]) -> list[torch.Tensor]:
+    """``torch.quantile(flat, q, dim=1)`` (linear interpolation) of whole grey levels 0-255.
+
+    From each row's histogram instead of a sort: the order statistics either side of
+    ``q (N - 1)`` are the first grey levels whose cumulative count passes their ranks, so
+    the result is the same, a few times faster than the sort on a 256 x 256 frame.
+    """
+    n, size = flat.shape
+    idx = flat.to(torch.int64) + 256 * torch.arange(n)[:, None]
+    cum = torch.bincount(idx.reshape(-1), minlength=256 * n).reshape(n, 256).cumsum(1)
+    out = []
+    for q in qs:
+        pos = torch.tensor(q, dtype=torch.float32) * (size - 1)
+        k = int(torch.floor(pos))
+        frac = pos - k
+        ranks = torch.tensor([[k, min(k + 1, size - 1)]], dtype=torch.int64).expand(n, 2)
+        v = torch.searchsorted(cum, ranks.contiguous(), right=True).to(torch.float32)
+        out.append(v[:, 0] + frac * (v[:, 1] - v[:, 0]))
+    return out
 
 
 # --------------------------------------------------------------------------- weights
@@ -663,7 +695,7 @@ class CNNDetector:
         tw = min(-(-w // m) * m, MAX_TILE[1])
         ph, pw = max(h, th), max(w, tw)
         g = torch.from_numpy(np.ascontiguousarray(grid)).to(torch.float32)
-        lo, span = _normalisation(g, self.normalisation)
+        lo, span = _normalisation(g, self.normalisation, grey_levels=True)
         # padding is "no echo": grey level 0 in each frame's normalisation
         x_all = (-2.0 * lo / span - 1.0)[:, None].expand(n, 1, ph, pw).clone()
         x_all[:, 0, :h, :w] = 2.0 * (g - lo) / span - 1.0

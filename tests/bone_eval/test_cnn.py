@@ -497,3 +497,22 @@ def test_shipped_weights_hold_under_a_dim_gain_and_an_anechoic_standoff(
     padded = np.concatenate([pad, img])
     padded_gt = np.concatenate([np.zeros((k, img.shape[1]), bool), gt])
     assert lambda_c(detector.detect(padded, sp), padded_gt) > 0.75
+
+
+def test_percentiles_from_histograms_equal_the_sorted_quantiles() -> None:
+    """The detector's fast path (whole grey levels) gives what training computed by sorting."""
+    from bone_eval.cnn import _grey_quantiles, _normalisation
+
+    rng = np.random.default_rng(4)
+    frames = rng.integers(0, 256, (4, 37, 53)).astype(np.uint8)
+    frames[1] = 0  # blank
+    frames[2, :30] = 0  # mostly no echo
+    frames[3] = np.rint((rng.random((37, 53)) ** 6) * 255).astype(np.uint8)  # skewed
+    x = torch.from_numpy(frames).to(torch.float32)
+    ref = torch.quantile(x.reshape(4, -1), torch.tensor([0.01, 0.995]), dim=1)
+    got = torch.stack(_grey_quantiles(x.reshape(4, -1), (0.01, 0.995)))
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-4)
+    for a, b in zip(_normalisation(x, "percentile", True), _normalisation(x, "percentile"),
+                    strict=True):  # fmt: skip
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
+    torch.testing.assert_close(normalise(frames, "percentile"), normalise(x, "percentile"))
