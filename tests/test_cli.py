@@ -114,7 +114,12 @@ def test_identify_mounting_recovers_the_simulated_mounting_error(tmp_path, capsy
 
     log = tmp_path / "a.h5"
     assert main(["align", "--sim", "phantom_0", "--protocol", "fast", "--out", str(log)]) == 0
-    capsys.readouterr()
+    out = capsys.readouterr().out
+    # results say what they mean: the verdict with the rotations swept again, the tilt
+    # actually reached against the one requested
+    verdict = r"^verdict +(ok|repeat|fail) \((no rotation|\d+ rotation\(s\)) swept again"
+    assert re.search(verdict, out, re.M), out
+    assert re.search(r"^tilt +[\d.]+ deg reached .*requested 0 deg\)$", out, re.M)
     assert main(["identify-mounting", str(log)]) == 0
     text = capsys.readouterr().out
     table = "\n".join(line for line in text.splitlines() if not line.startswith("#"))

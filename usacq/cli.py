@@ -203,7 +203,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
 def _repeats_text(repeats: int) -> str:
     """What the repeat count means, for the verdict line."""
     if not repeats:
-        return "every rotation trusted at the first sweep"
+        return "no rotation swept again"
     return f"{repeats} rotation(s) swept again after a fit that was not trusted"
 
 
@@ -869,6 +869,9 @@ def _gui_demo(options: Any, args: argparse.Namespace) -> int:
         return EXIT_USAGE
 
     def drive(acq: Any) -> None:
+        if not args.quiet:
+            acq.echo = lambda line: print(line, file=sys.stderr, flush=True)
+
         def run() -> None:
             why = acq.submit("demo", options=options, out_dir=str(out))
             if why is not None:

@@ -156,6 +156,19 @@ def _reset_a_stop_before_motion(page: Any) -> None:
         banner.wait_for(state="hidden", timeout=5_000)
 
 
+def _press_until(page: Any, button: str, started: re.Pattern[str], tries: int = 4) -> None:
+    """Press ``button`` until the log shows ``started``: a press while a device's data is
+    momentarily not fresh (a loaded host) is refused with a notice, as for a user."""
+    for _ in range(tries):
+        page.get_by_role("button", name=button, exact=True).click()
+        try:
+            page.get_by_text(started).first.wait_for(timeout=8_000)
+            return
+        except Exception:  # noqa: BLE001 - refused: press again
+            continue
+    raise AssertionError(f"{button} never started ({tries} presses)")
+
+
 def _shot(page: Any, name: str) -> None:
     """A screenshot of the page from its top (checks scroll the page down), kept."""
     page.evaluate(
@@ -208,7 +221,7 @@ def test_align_sweep_and_stop_in_the_browser(gui):
             _shot(page, "1_connected.png")
 
             _reset_a_stop_before_motion(page)
-            page.get_by_role("button", name="Align", exact=True).click()
+            _press_until(page, "Align", re.compile(r"free-air load calibration|rotation about"))
             page.get_by_text(re.compile(r"true error|align: stopped")).first.wait_for(
                 timeout=150_000
             )
@@ -226,8 +239,7 @@ def test_align_sweep_and_stop_in_the_browser(gui):
 
             page.get_by_label("length mm").fill(f"{SWEEP_MM:g}")
             page.get_by_label("speed mm/s").fill(f"{SPEED_MM_S:g}")
-            page.get_by_role("button", name="Sweep", exact=True).click()
-            page.get_by_text(re.compile(r"sweep 40 mm along")).wait_for(timeout=30_000)
+            _press_until(page, "Sweep", re.compile(r"sweep 40 mm along"))
             page.wait_for_timeout(2500)  # about a third of the sweep
             _shot(page, "3_sweeping.png")
             page.get_by_role("button", name="STOP", exact=True).click()
@@ -304,6 +316,9 @@ def test_usacq_demo_gui_runs_the_demo_on_the_page(tmp_path, browser_ready):
                 raise
         proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0, "usacq demo --gui: not every step succeeded"
+    terminal = (tmp_path / "demo_gui.log").read_text()  # progress in the terminal too
+    assert "step 1/7 open the simulated devices" in terminal
+    assert "step 7/7 register the bone: done" in terminal
     path = Path(re.search(r"report: (\S+\.html)", report).group(1))
     assert path.parent.parent == out and path.exists()
     assert "every step succeeded" in path.read_text()

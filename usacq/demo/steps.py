@@ -307,7 +307,7 @@ def step_align(run: DemoRun, progress: Progress) -> dict[str, Any]:
         + (
             f"{repeats} rotation(s) swept again after a fit that was not trusted"
             if repeats
-            else "every rotation trusted at the first sweep"
+            else "no rotation swept again"
         )
         + f"); tilt reached {reached:.2f} deg (requested {run.options.tilt_deg:g})",
     }

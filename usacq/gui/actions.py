@@ -71,10 +71,16 @@ class SessionSource:
 class GuiProgress(Progress):
     """Progress lines and bars drawn on the page instead of a terminal."""
 
-    def __init__(self, state: LiveState, hook: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        state: LiveState,
+        hook: Callable[[str], None] | None = None,
+        echo: Callable[[str], None] | None = None,
+    ) -> None:
         super().__init__(enabled=True, bars=False)
         self.state = state
         self.hook = hook
+        self.echo = echo  # also where each line goes (usacq demo --gui: the terminal)
 
     def say(self, message: str) -> None:
         super().say(message)
@@ -85,6 +91,8 @@ class GuiProgress(Progress):
 
     def write_line(self, line: str) -> None:
         self.state.log(line)
+        if self.echo is not None:
+            self.echo(line)
 
     def on_bar(self, desc: str, done: int, total: int) -> None:
         self.state.set_progress(_BAR_OF.get(desc, desc), done, total)
@@ -136,6 +144,7 @@ class Acquisition:
         self.last_volume: Path | None = None
         self.tilt = (0.0, "x")
         self.demo_run: Any = None  # the last run of usacq demo's steps (action "demo")
+        self.echo: Callable[[str], None] | None = None  # progress lines also go here
         self._exclusive = threading.Lock()  # held by the running action
         self._worker: threading.Thread | None = None
         self.busy: str | None = None
@@ -194,7 +203,7 @@ class Acquisition:
         return self.busy is None
 
     def _run(self, action: str, fn: Callable[..., None], kw: dict[str, Any]) -> None:
-        progress = GuiProgress(self.state, self._on_message)
+        progress = GuiProgress(self.state, self._on_message, self.echo)
         t0 = time.perf_counter()
         self.state.set_progress(action, 0, 1)
         ok = False

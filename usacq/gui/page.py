@@ -32,7 +32,7 @@ def _plain(text: str) -> str:
 def _repeats(n: int) -> str:
     """What the alignment's repeat count means."""
     if not n:
-        return "every rotation trusted at the first sweep"
+        return "no rotation swept again"
     return f"{n} rotation(s) swept again after a fit that was not trusted"
 
 
