@@ -119,7 +119,12 @@ class ImprovedConfig:
         The same when the rotation goes forth and back (the direction bias is fitted,
         only the stored shear is left).
     max_total_std : float, rad
-        Largest merged uncertainty (systematic terms included) an ``"ok"`` may have.
+        Largest merged uncertainty (systematic terms included) an ``"ok"`` may have:
+        0.5 deg, so that "ok" means an error below 1 deg (two sigma); calibrated on the
+        independent contact simulator's seeds 500-511 (96 rotations: every "ok" below
+        1 deg at 0.5 deg, 0.93 of them at 1 deg; ``docs/results/estimator.md``).  A
+        repeat cannot shrink the systematic terms: when this is the only reason,
+        ``details["repeat_helps"]`` is False and the closed loop keeps the estimate.
     max_disagreement : float
         Force and moment crossings further apart than this many combined sigmas
         (systematic terms included): a model that does not fit this contact, repeat.
@@ -137,7 +142,7 @@ class ImprovedConfig:
     tcp_placement: float = 0.3e-3
     force_bias: float = 0.05
     force_bias_both_ways: float = 0.01
-    max_total_std: float = math.radians(1.0)
+    max_total_std: float = math.radians(0.5)
     max_disagreement: float = 3.0
 
     def __post_init__(self) -> None:
@@ -584,6 +589,7 @@ def estimate_rotation_improved(
             f"zero-crossing uncertainty {math.degrees(stat_std):.2f} deg exceeds "
             f"{math.degrees(cfg.max_zero_crossing_std):.2f} deg"
         )
+    n_before = len(reasons)
     if phi_std > cfg.max_total_std:
         reasons.append(
             f"zero-crossing uncertainty with the systematic terms {math.degrees(phi_std):.2f} "
@@ -631,5 +637,8 @@ def estimate_rotation_improved(
             "flat_band": band,
             "decided_by": source,
             "wrong_shape": wrong_shape,
+            "repeat_helps": not (
+                len(reasons) == 1 and n_before == 0 and phi_std > cfg.max_total_std
+            ),
         },
     )

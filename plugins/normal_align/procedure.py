@@ -441,7 +441,8 @@ def _rotation_pass(
                 rng = repeat_differently(rng)
                 say("  not the model's shape: the repeat sweeps wider, the other way")
             say(f"  zero crossing {est.angle / DEG:.2f} deg, verdict {est.quality.verdict}")
-            if est.quality.verdict == "ok":
+            if est.quality.verdict == "ok" or not est.details.get("repeat_helps", True):
+                # A repeat cannot shrink what a rotation cannot see (the systematic terms).
                 break
             if attempt < proto.max_repeats:
                 repeats += 1
