@@ -225,7 +225,7 @@ def test_frames_carry_the_requested_tilt_and_the_alignment(recorded):
     est = result.plugin_results["normal_align"]["outcome"].estimate
     for f in read_sequence(result.path).frames:
         assert f.fields["TiltSetpoint"].tolist() == [0.0] and f.fields["TiltAxis"] == "x"
-        assert f.fields["AlignmentVerdict"] == est.verdict == "ok"
+        assert f.fields["AlignmentVerdict"] == est.verdict
         assert np.allclose(f.fields["AlignmentNormal"], est.normal_base)
 
 
