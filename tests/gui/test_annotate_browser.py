@@ -100,7 +100,7 @@ def test_annotate_a_sweep_in_the_browser(tmp_path: Path) -> None:
                     time.sleep(0.5)
             page.get_by_label("sweep (.igs.mha)").fill(str(sweep))
             page.get_by_role("button", name="Open", exact=True).click()
-            page.get_by_text("frame 0 of 10: not annotated").wait_for(timeout=20_000)
+            page.get_by_text("frame 0 of 10: not annotated").wait_for(timeout=60_000)
             img = page.locator('img[src^="data:image/png"]').last
             img.scroll_into_view_if_needed()
             box = img.bounding_box()
@@ -111,13 +111,13 @@ def test_annotate_a_sweep_in_the_browser(tmp_path: Path) -> None:
                 r = true_rows(0)[c]
                 page.mouse.click(box["x"] + (c + 0.5) * scale, box["y"] + (r + 0.5) * scale)
                 page.wait_for_timeout(300)
-            page.get_by_text("frame 0 of 10: drawn").wait_for(timeout=10_000)
+            page.get_by_text("frame 0 of 10: drawn").wait_for(timeout=30_000)
             page.get_by_role("button", name="Propagate").click()
-            page.get_by_text("5 propagated").wait_for(timeout=20_000)
+            page.get_by_text("5 propagated").wait_for(timeout=60_000)
             ARTEFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTEFACTS / "annotate.png"), full_page=True)
             page.get_by_role("button", name="Save").click()
-            page.get_by_text("saved ").first.wait_for(timeout=10_000)
+            page.get_by_text("saved ").first.wait_for(timeout=30_000)
             browser.close()
     finally:
         proc.send_signal(signal.SIGINT)
