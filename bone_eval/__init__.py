@@ -8,10 +8,14 @@ Works on recorded files only (``.igs.mha`` sweeps with their ground truth: the s
   and mean surface distance;
 * :mod:`bone_eval.detectors`: the :class:`Detector` protocol, :class:`ClassicalDetector`
   (intensity, shadow and phase symmetry, dynamic programming), :func:`get_detector`;
+* :mod:`bone_eval.annotations`: :func:`load_annotations`, ground truth of real sweeps
+  from Slicer segmentations, labelmaps and markups, or per-frame surface points;
+* :mod:`bone_eval.surface_stats`: what needs no annotation (not lambda_c);
 * :mod:`bone_eval.tilt_study`: :func:`tilt_study` (Sec. II-B, Fig. 3);
 * :mod:`bone_eval.report`, :mod:`bone_eval.cli` (``bone-eval tilt-study``).
 """
 
+from bone_eval.annotations import AnnotationError, load_annotations
 from bone_eval.detectors import (
     ClassicalDetector,
     Detector,
@@ -45,6 +49,7 @@ from bone_eval.tilt_study import (
 __all__ = [
     "LAMBDA_BIN_EDGES",
     "LAMBDA_BIN_LABELS",
+    "AnnotationError",
     "ClassicalDetector",
     "Detector",
     "DetectorUnavailableError",
@@ -63,6 +68,7 @@ __all__ = [
     "get_detector",
     "lambda_c",
     "lambda_histogram",
+    "load_annotations",
     "load_ground_truth",
     "mean_surface_distance",
     "register_detector",
