@@ -1,13 +1,21 @@
-"""Estimator benchmark: speed per rotation, LSQ vs PSO calibration, accuracy vs noise.
+"""Estimator benchmark: speed per rotation, LSQ vs PSO calibration, accuracy vs noise,
+and accuracy on an independent contact simulator.
 
 Run::
 
     python benchmarks/estimator.py [--seeds 8] [--out docs/results/estimator.md]
+    python benchmarks/estimator.py --independent 8   # only the independent section
 
 Prints JSON to stdout and writes a markdown table. Logs are synthesised from the
 paper's force model (``usacq.sim.analytic``), seeded, so the run is reproducible;
 timings are medians over repeats and are also given as ratios to the paper's chain
 measured in the same process (the machines are shared and noisy).
+
+``--independent N`` runs N seeded cases of each case type (plane / limb x linear /
+convex face) on ``benchmarks/independent_contact.py``, a distributed-contact simulator
+that shares no code and no force model with the estimators or ``usacq.sim``, and
+rewrites only that section of the results file (the other sections are kept, and a
+run without it keeps that section).
 """
 
 from __future__ import annotations
@@ -15,12 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
 import time
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -38,6 +48,10 @@ from usacq.geometry import angle_between
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
 DEG = math.pi / 180
+#: Heading of the section ``--independent`` writes into the same file.
+INDEPENDENT_MARK = "## Independent ground truth"
+#: The verdict's error bound (rad): "ok" should mean an error below it.
+VERDICT_BOUND = 1.0 * DEG
 NOISE_LEVELS = (0.02, 0.05, 0.1, 0.2)
 THETA_IN = (-10, -5, 0, 5, 10)
 
@@ -225,12 +239,237 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _independent_one(case_type: str, seed: int) -> dict[str, Any]:
+    """One independent-simulator log, every estimator on its identical rotations."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from independent_contact import random_case, simulate_log
+
+    from normal_align.improved import ImprovedConfig, estimate_rotation_improved
+
+    case = random_case(case_type, seed)
+    t0 = time.perf_counter()
+    log = simulate_log(case)
+    t_sim = time.perf_counter() - t0
+    truth = log.true_normal_base
+    assert truth is not None
+    out: dict[str, Any] = {
+        "case_type": case_type,
+        "seed": seed,
+        "sim_s": t_sim,
+        "case": repr(case),
+    }
+    methods: dict[str, object] = {}
+    for m in ("paper", "improved", "improved-force-only", "reaction-force"):
+        cal = calibrate(log, "improved" if m.startswith("improved") else m)
+        rots = {}
+        ests = {}
+        for kind in ("out_of_plane", "in_plane"):
+            rec = log.rotation(kind)
+            t1 = time.perf_counter()
+            if m == "improved-force-only":
+                est = estimate_rotation_improved(
+                    rec,
+                    cal.load,
+                    cal.sensor2tcp if cal.sensor2tcp is not None else log.sensor2tcp,
+                    log.sensor_clock_offset,
+                    cal.latency,
+                    ImprovedConfig(use_moments=False),
+                )
+            else:
+                est = estimate_rotation(rec, cal, log.sensor2tcp, log.sensor_clock_offset, m)
+            dt = time.perf_counter() - t1
+            ests[kind] = est
+            rots[kind] = {
+                "error_deg": math.degrees(partial_normal_error(est, truth)),
+                "verdict": est.quality.verdict,
+                "std_deg": math.degrees(est.quality.zero_crossing_std),
+                "decided_by": est.details.get("decided_by"),
+                "reasons": list(est.quality.reasons),
+                "seconds": dt,
+            }
+        normal = compose_normal(
+            ests["out_of_plane"],
+            ests["in_plane"],
+            m if not m.startswith("improved") else "improved",
+        )
+        methods[m] = {
+            "rotations": rots,
+            "normal_error_deg": math.degrees(angle_between(normal, truth)),
+        }
+    out["methods"] = methods
+    return out
+
+
+def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
+    """``n`` seeded cases per case type on the independent simulator (seeds
+    ``1000 * type + first_seed + k``)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from independent_contact import CASE_TYPES
+
+    trials = []
+    for ct in CASE_TYPES:
+        for seed in tqdm(range(first_seed, first_seed + n), desc=ct, file=sys.stderr):
+            trials.append(_independent_one(ct, 1000 * CASE_TYPES.index(ct) + seed))
+    methods = list(trials[0]["methods"])
+    summary: dict[str, dict[str, Any]] = {}
+    for ct in (*CASE_TYPES, "all"):
+        sel = [t for t in trials if ct in ("all", t["case_type"])]
+        row: dict[str, object] = {}
+        for m in methods:
+            rot_err = [r["error_deg"] for t in sel for r in t["methods"][m]["rotations"].values()]
+            normal = [t["methods"][m]["normal_error_deg"] for t in sel]
+            row[m] = {
+                "rotation_mean_deg": float(np.mean(rot_err)),
+                "rotation_max_deg": float(np.max(rot_err)),
+                "normal_mean_deg": float(np.mean(normal)),
+                "normal_max_deg": float(np.max(normal)),
+                "rotations": len(rot_err),
+            }
+        summary[ct] = row
+    # The verdict: per rotation, "ok" against the error bound.
+    verdict: dict[str, object] = {}
+    bound = math.degrees(VERDICT_BOUND)
+    for m in methods:
+        rows = [r for t in trials for r in t["methods"][m]["rotations"].values()]
+        ok = [r for r in rows if r["verdict"] == "ok"]
+        good = [r for r in rows if r["error_deg"] < bound]
+        tp = [r for r in ok if r["error_deg"] < bound]
+        verdict[m] = {
+            "rotations": len(rows),
+            "ok": len(ok),
+            "precision": len(tp) / len(ok) if ok else float("nan"),
+            "recall": len(tp) / len(good) if good else float("nan"),
+            "worst_ok_deg": max((r["error_deg"] for r in ok), default=float("nan")),
+        }
+    ms = [r["seconds"] for t in trials for r in t["methods"]["improved"]["rotations"].values()]
+    return {
+        "cases_per_type": n,
+        "first_seed": first_seed,
+        "trials": trials,
+        "summary": summary,
+        "verdict_bound_deg": bound,
+        "verdict": verdict,
+        "improved_ms_per_rotation_median": 1e3 * statistics.median(ms),
+    }
+
+
+def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
+    n = res["cases_per_type"]
+    summary = res["summary"]
+    assert isinstance(summary, dict)
+    methods = list(summary["all"])
+    lines = [
+        INDEPENDENT_MARK,
+        "",
+        f"Run on {date.today().isoformat()} with `{command}` ({platform.machine()}, "
+        f"Python {platform.python_version()}, load {load}): {n} seeded cases per case type "
+        f"({4 * n} logs, {8 * n} rotations) from `benchmarks/independent_contact.py`, a "
+        "distributed-contact simulator that shares no code or force model with the "
+        "estimators or `usacq.sim`: an elastic body with non-local (Boussinesq-kernel) "
+        "surface compliance, a soft layer of 5-15 mm over bone in half the cases, the "
+        "contact solved as a complementarity problem over the face sampled at 2 mm, Dahl "
+        "friction (mu 0.02-0.12), admittance force control at 5 N, limbs of 30-60 mm "
+        "(elliptic sections 0.7-1, any azimuth), planes tilted 0-15 deg, latency 0-40 ms, "
+        "the TCP 0.3 mm (sd) off the face centre, eq. (16) for forces and moments with "
+        "noise (0.03 N, 0.002 N m). The paper's one-way rotations at 0.05 rad/s, "
+        "out-of-plane [-15, 10] deg and in-plane [-13, 8] deg from a first pose 2-5 deg "
+        "off the normal on each axis. `improved-force-only` is the improved estimator "
+        "without the moments; every method sees the identical rotations.",
+        "",
+        "Mean (max) error in the rotation plane per rotation (e_out and e_in pooled), deg:",
+        "",
+        "| case type | " + " | ".join(methods) + " | improved / paper |",
+        "|---" * (len(methods) + 2) + "|",
+    ]
+    for ct, row in summary.items():
+        cells = [
+            f"{row[m]['rotation_mean_deg']:.2f} ({row[m]['rotation_max_deg']:.2f})" for m in methods
+        ]
+        ratio = row["improved"]["rotation_mean_deg"] / row["paper"]["rotation_mean_deg"]
+        lines.append(f"| {ct} | " + " | ".join(cells) + f" | {ratio:.2f} |")
+    lines += [
+        "",
+        "Normal error (both rotations composed), mean (max), deg:",
+        "",
+        "| case type | " + " | ".join(methods) + " |",
+        "|---" * (len(methods) + 1) + "|",
+    ]
+    for ct, row in summary.items():
+        cells = [
+            f"{row[m]['normal_mean_deg']:.2f} ({row[m]['normal_max_deg']:.2f})" for m in methods
+        ]
+        lines.append(f"| {ct} | " + " | ".join(cells) + " |")
+    verdict = res["verdict"]
+    assert isinstance(verdict, dict)
+    lines += [
+        "",
+        f"Verdicts per rotation against a {res['verdict_bound_deg']:.1f} deg bound: "
+        'precision = share of "ok" rotations with an error below the bound, recall = share '
+        'of rotations below the bound called "ok".',
+        "",
+        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, v in verdict.items():
+        lines.append(
+            f"| {m} | {v['rotations']} | {v['ok']} | {v['precision']:.2f} | "
+            f"{v['recall']:.2f} | {v['worst_ok_deg']:.2f} |"
+        )
+    lines += [
+        "",
+        f"improved: {res['improved_ms_per_rotation_median']:.1f} ms per rotation (median wall "
+        "time, moments included, this run's load).",
+        "",
+        "Targets (issue 12):",
+        "",
+    ]
+    for ct, row in summary.items():
+        ratio = row["improved"]["rotation_mean_deg"] / row["paper"]["rotation_mean_deg"]
+        met = "met" if ratio <= 0.5 else "**not met**"
+        lines.append(f"- {ct}: improved / paper {ratio:.2f} (target <= 0.5: {met})")
+    prec = verdict["improved"]["precision"]
+    met = "met" if prec >= 0.95 else "**not met**"
+    lines += [
+        f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg: precision {prec:.2f} on '
+        f"{verdict['improved']['ok']} rotations called ok (target >= 0.95: {met}); recall "
+        f"{verdict['improved']['recall']:.2f}",
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=8, help="theta_in values x 2 seeds per noise level")
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--out", default="docs/results/estimator.md")
+    p.add_argument(
+        "--independent",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only the independent-simulator section, N cases per case type",
+    )
+    p.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="first case seed of --independent (the verdict was calibrated on 500 on)",
+    )
     args = p.parse_args(argv)
+    out = Path(args.out)
+    if args.independent:
+        load = os.getloadavg()
+        res = independent(args.independent, args.first_seed)
+        print(json.dumps(res, indent=2))
+        text = out.read_text() if out.is_file() else "# Estimator benchmark\n"
+        head = text[: text.index(INDEPENDENT_MARK)] if INDEPENDENT_MARK in text else text
+        cmd = f"python benchmarks/estimator.py --independent {args.independent}"
+        if args.first_seed:
+            cmd += f" --first-seed {args.first_seed}"
+        section = independent_markdown(res, cmd, f"{load[0]:.1f} / {load[1]:.1f} (1 / 5 min)")
+        out.write_text(head.rstrip("\n") + "\n\n" + section)
+        return 0
     result = {
         "benchmark": "estimator",
         "date": date.today().isoformat(),
@@ -240,8 +479,12 @@ def main(argv: list[str] | None = None) -> int:
         "accuracy": accuracy(args.seeds),
     }
     print(json.dumps(result, indent=2))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(markdown(result))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # The independent-simulator section (--independent) is kept.
+    kept = ""
+    if out.is_file() and INDEPENDENT_MARK in out.read_text():
+        kept = out.read_text()[out.read_text().index(INDEPENDENT_MARK) :]
+    out.write_text(markdown(result) + ("\n" + kept if kept else ""))
     return 0
 
 
