@@ -5,10 +5,15 @@ Run::
     python benchmarks/registration.py                       # LocalCluster, writes docs/results/registration.md
     python benchmarks/registration.py --trials 10 --scheduler tcp://host:8786
 
-For each sweep of ``tilt_study_forearm_linear`` (the simulated forearm, linear probe,
-requested tilts 0-20 deg; generated with ``usacq.datasets`` if absent) one dask task:
+The bone is the radius of the ``forearm_radius`` scene (oval, tapering, bowed, with its
+crest and distal flare: a shape that fixes all six rigid motions, unlike a cylinder). For
+each requested tilt (0-20 deg) two sweeps over the same middle point, each 195 frames over
+50 mm along the bone: the longitudinal one of ``tilt_study_forearm_radius`` (probe along
+the bone, tilted out of plane) and the transverse one of
+``tilt_study_forearm_radius_transverse`` (probe across it, tilted in plane); both are
+generated with ``usacq.datasets`` if absent. One dask task per tilt:
 
-1. compounds the sweep (PNN, 0.3 mm) and takes the bone surface from the volume
+1. compounds each sweep (PNN, 0.3 mm) and takes the bone surface from the volume
    (``volume-peak``: brightest voxel per beam line; ``volume-shadow``: the onset of the
    acoustic shadow);
 2. detects the bone in every frame with each ``bone_eval`` detector (``classical``,
@@ -18,10 +23,11 @@ requested tilts 0-20 deg; generated with ``usacq.datasets`` if absent) one dask 
    ``--shift`` mm in a random direction): that displaced mesh is the "CT model" the
    registration gets, and its start is the identity, so the start is off by the
    perturbation and the truth is never shown to the algorithm;
-4. registers the points to the model and scores the result against the truth: TRE at 16
-   landmarks on the true bone within 20 mm of the sweep's centre, the registered model's
-   distance from the true bone surface at those landmarks, the points' distance from the
-   true surface, fitness, inlier ratio, the motions the points constrain, time.
+4. registers the points of each view (longitudinal, transverse, and both sweeps together)
+   to the model and scores the result against the truth: TRE at 16 landmarks on the true
+   bone within 20 mm of the sweeps' middle, the registered model's distance from the true
+   bone surface at those landmarks, the points' distance from the true surface, fitness,
+   inlier ratio, the motions the points constrain, time.
 
 Tasks run on dask.distributed (a LocalCluster, one single-threaded worker per core,
 unless ``--scheduler`` names a cluster). JSON on stdout; markdown and a PNG plot in
@@ -46,27 +52,63 @@ from dask_runner import run_on_dask
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-DATASET = "tilt_study_forearm_linear"
+DATASETS = {
+    "longitudinal": "tilt_study_forearm_radius",
+    "transverse": "tilt_study_forearm_radius_transverse",
+}
+VIEWS = ("longitudinal", "transverse", "both")
 SOURCES = ("classical", "cnn", "volume-peak", "volume-shadow")
 
 
-def run_sweep(spec: dict[str, Any]) -> dict[str, Any]:
-    """One sweep: compound, detect, register ``trials`` times. Runs on a dask worker."""
+def _sweep_points(
+    path: Path, bone: Any, sources: tuple[str, ...], frame_step: int
+) -> tuple[dict[str, Any], dict[str, float], Any]:
+    """Bone points of one sweep from each source; (points, timing, image2reference mid)."""
+    from usacq.compound import compound
+    from usacq.io.sequence import read_sequence
+    from usacq.registration import bone_points_from_sweep, bone_points_from_volume
+
+    seq = read_sequence(path)
+    timing: dict[str, float] = {}
+    mid = seq[len(seq) // 2]
+    m = mid.transforms["ProbeToReference"] @ mid.transforms["ImageToProbe"]
+    h, w = mid.shape
+    sx, sy = seq.header.element_spacing
+    points: dict[str, Any] = {}
+    for det in ("classical", "cnn"):
+        if det not in sources:
+            continue
+        try:
+            bp = bone_points_from_sweep(seq, det, frames=slice(None, None, frame_step))
+        except Exception as exc:  # a detector that cannot run here is reported
+            points[det] = f"{type(exc).__name__}: {exc}"
+            continue
+        points[det] = bp.points
+        timing[f"{det}_detect_s"] = bp.seconds
+    crits = [c for c in ("peak", "shadow") if f"volume-{c}" in sources]
+    if crits:
+        t0 = time.perf_counter()
+        vol = compound(seq, spacing=3e-4, method="pnn")
+        timing["compound_s"] = time.perf_counter() - t0
+    for crit in crits:
+        t1 = time.perf_counter()
+        points[f"volume-{crit}"] = bone_points_from_volume(vol, m[:3, 1], criterion=crit).points
+        timing[f"volume-{crit}_s"] = time.perf_counter() - t1
+    centre = (m @ np.array([w / 2 * sx, h / 2 * sy, 0.0, 1.0]))[:3]
+    return points, timing, (m, centre)
+
+
+def run_tilt(spec: dict[str, Any]) -> dict[str, Any]:
+    """One tilt: both sweeps' points, registered ``trials`` times per view. On a dask worker."""
     try:
         import torch
 
         torch.set_num_threads(1)
     except ImportError:
         pass
-    import trimesh
-
-    from usacq.compound import compound
     from usacq.datasets import study_scene
-    from usacq.io.sequence import read_sequence
     from usacq.registration import (
         MeshModel,
-        bone_points_from_sweep,
-        bone_points_from_volume,
         landmarks_near,
         random_rigid,
         register,
@@ -74,148 +116,133 @@ def run_sweep(spec: dict[str, Any]) -> dict[str, Any]:
         target_registration_error,
     )
 
-    path = Path(spec["path"])
-    scene = study_scene("forearm", spec["placement"])
+    scene = study_scene(spec["region"], spec["placement"])
     bone = scene.bone_meshes()["radius"]
-    seq = read_sequence(path)
-    t0 = time.perf_counter()
-    vol = compound(seq, spacing=3e-4, method="pnn")
-    t_comp = time.perf_counter() - t0
-    mid = seq[len(seq) // 2]
-    m = mid.transforms["ProbeToReference"] @ mid.transforms["ImageToProbe"]
-    h, w = mid.shape
-    sx, sy = seq.header.element_spacing
-    centre = (m @ np.array([w / 2 * sx, h / 2 * sy, 0.0, 1.0]))[:3]
-    # Landmarks on the true bone near the imaged region (reference frame).
+    per_view: dict[str, dict[str, Any]] = {}
+    timing: dict[str, dict[str, float]] = {}
+    frames: dict[str, Any] = {}
+    for view in ("longitudinal", "transverse"):
+        per_view[view], timing[view], frames[view] = _sweep_points(
+            Path(spec["paths"][view]), bone, tuple(spec["sources"]), spec["frame_step"]
+        )
+    per_view["both"] = {
+        src: (
+            np.vstack([per_view["longitudinal"][src], per_view["transverse"][src]])
+            if all(not isinstance(per_view[v][src], str) for v in ("longitudinal", "transverse"))
+            else per_view["longitudinal"][src]
+        )
+        for src in spec["sources"]
+    }
+    m, centre = frames["longitudinal"]
+    # Landmarks on the true bone within 20 mm of the sweeps' common middle (reference frame).
     lm_ref = landmarks_near(bone, centre, 0.02, count=16, seed=0)
-    # ... and on the bone surface the probe faced (the part a sweep can see).
-    lm_seen = landmarks_near(bone, centre, 0.02, count=16, seed=1, facing=-m[:3, 1])
-    # ... and on the imaged crest (normal within 6 deg of the beam), with their normals:
-    # the error along the normal there is what one longitudinal sweep does determine.
-    lm_crest = landmarks_near(bone, centre, 0.02, count=9, seed=2, facing=-m[:3, 1], min_cos=0.995)
-    _, _, tri = trimesh.proximity.closest_point(bone, lm_crest)
-    n_crest = bone.face_normals[tri]
-    points: dict[str, Any] = {}
-    timing: dict[str, float] = {"compound_s": t_comp}
-    for det in ("classical", "cnn"):
-        try:
-            bp = bone_points_from_sweep(seq, det)
-        except Exception as exc:  # a detector that cannot run here is reported
-            points[det] = f"{type(exc).__name__}: {exc}"
-            continue
-        points[det] = bp.points
-        timing[f"{det}_detect_s"] = bp.seconds
-    for crit in ("peak", "shadow"):
-        t1 = time.perf_counter()
-        points[f"volume-{crit}"] = bone_points_from_volume(vol, m[:3, 1], criterion=crit).points
-        timing[f"volume-{crit}_s"] = time.perf_counter() - t1
-    rows = []
-    for source in SOURCES:
-        pts = points.get(source)
-        if isinstance(pts, str) or pts is None:
-            rows.append({"source": source, "error": pts or "not run"})
-            continue
-        if pts.shape[0] < 12:
-            rows.append({"source": source, "error": f"only {pts.shape[0]} points"})
-            continue
-        sd = surface_distance(pts, bone)
-        for trial in range(spec["trials"]):
-            rng = np.random.default_rng([spec["seed"], trial])
-            truth = random_rigid(rng, spec["angle_deg"], spec["shift_mm"] * 1e-3, centre)
-            model_mesh = bone.copy()
-            model_mesh.apply_transform(np.linalg.inv(truth))  # the "CT" model frame
-            inv = np.linalg.inv(truth)
-            lm_model = lm_ref @ inv[:3, :3].T + inv[:3, 3]
-            seen_model = lm_seen @ inv[:3, :3].T + inv[:3, 3]
-            t2 = time.perf_counter()
-            reg = register(pts, MeshModel(model_mesh, seed=trial), seed=trial)
-            t_reg = time.perf_counter() - t2
-            tre = target_registration_error(reg.model2reference, truth, lm_model)
-            tre0 = target_registration_error(np.eye(4), truth, lm_model)
-            est_lm = lm_model @ reg.model2reference[:3, :3].T + reg.model2reference[:3, 3]
-            surf = surface_distance(est_lm, bone)
-            tre_seen = target_registration_error(reg.model2reference, truth, seen_model)
-            est_seen = seen_model @ reg.model2reference[:3, :3].T + reg.model2reference[:3, 3]
-            surf_seen = surface_distance(est_seen, bone)
-            start_seen = surface_distance(seen_model, bone)
-            crest_model = lm_crest @ inv[:3, :3].T + inv[:3, 3]
-            est_crest = crest_model @ reg.model2reference[:3, :3].T + reg.model2reference[:3, 3]
-            depth = np.einsum("ij,ij->i", est_crest - lm_crest, n_crest)
-            depth0 = np.einsum("ij,ij->i", crest_model - lm_crest, n_crest)
-            rows.append(
-                {
-                    "source": source,
-                    "trial": trial,
-                    "points": int(pts.shape[0]),
-                    "points_to_true_surface_rms_mm": sd["rms"] * 1e3,
-                    "points_to_true_surface_median_mm": sd["median"] * 1e3,
-                    "tre_mm": float(tre.mean() * 1e3),
-                    "tre_max_mm": float(tre.max() * 1e3),
-                    "tre_start_mm": float(tre0.mean() * 1e3),
-                    "surface_error_rms_mm": surf["rms"] * 1e3,
-                    "tre_seen_mm": float(tre_seen.mean() * 1e3),
-                    "depth_error_rms_mm": float(np.sqrt(np.mean(depth**2)) * 1e3),
-                    "depth_error_start_mm": float(np.sqrt(np.mean(depth0**2)) * 1e3),
-                    "surface_error_seen_rms_mm": surf_seen["rms"] * 1e3,
-                    "surface_error_seen_start_mm": start_seen["rms"] * 1e3,
-                    "fitness_mm": reg.fitness * 1e3,
-                    "inlier_ratio": reg.inlier_ratio,
-                    "constrained_dof": reg.observable_dof(),
-                    "register_s": t_reg,
-                    "start": reg.start,
-                }
-            )
-    return {"tilt_deg": spec["tilt_deg"], "file": path.name, "timing": timing, "rows": rows}
+    rows: list[dict[str, Any]] = []
+    for view in VIEWS:
+        for source in spec["sources"]:
+            pts = per_view[view].get(source)
+            if isinstance(pts, str) or pts is None:
+                rows.append({"view": view, "source": source, "error": pts or "not run"})
+                continue
+            if pts.shape[0] < 12:
+                rows.append(
+                    {"view": view, "source": source, "error": f"only {pts.shape[0]} points"}
+                )
+                continue
+            sd = surface_distance(pts, bone)
+            for trial in range(spec["trials"]):
+                rng = np.random.default_rng([spec["seed"], trial])
+                truth = random_rigid(rng, spec["angle_deg"], spec["shift_mm"] * 1e-3, centre)
+                inv = np.linalg.inv(truth)
+                model_mesh = bone.copy()
+                model_mesh.apply_transform(inv)  # the "CT" model frame
+                lm_model = lm_ref @ inv[:3, :3].T + inv[:3, 3]
+                t2, c2 = time.perf_counter(), time.thread_time()
+                reg = register(
+                    pts, MeshModel(model_mesh, seed=trial), seed=trial, prior=spec["prior"]
+                )
+                t_reg, c_reg = time.perf_counter() - t2, time.thread_time() - c2
+                tre = target_registration_error(reg.model2reference, truth, lm_model)
+                tre0 = target_registration_error(np.eye(4), truth, lm_model)
+                est_lm = lm_model @ reg.model2reference[:3, :3].T + reg.model2reference[:3, 3]
+                surf = surface_distance(est_lm, bone)
+                rows.append(
+                    {
+                        "view": view,
+                        "source": source,
+                        "tilt": spec["tilt_deg"],
+                        "trial": trial,
+                        "points": int(pts.shape[0]),
+                        "points_to_true_surface_rms_mm": sd["rms"] * 1e3,
+                        "points_to_true_surface_median_mm": sd["median"] * 1e3,
+                        "tre_mm": float(tre.mean() * 1e3),
+                        "tre_max_mm": float(tre.max() * 1e3),
+                        "tre_start_mm": float(tre0.mean() * 1e3),
+                        "surface_error_rms_mm": surf["rms"] * 1e3,
+                        "fitness_mm": reg.fitness * 1e3,
+                        "inlier_ratio": reg.inlier_ratio,
+                        "constrained_dof": reg.observable_dof(),
+                        "register_s": t_reg,
+                        "register_cpu_s": c_reg,
+                        "start": reg.start,
+                    }
+                )
+    return {
+        "tilt_deg": spec["tilt_deg"],
+        "true_tilt_deg": spec["true_tilt_deg"],
+        "files": {v: Path(p).name for v, p in spec["paths"].items()},
+        "timing": timing,
+        "rows": rows,
+    }
 
 
 def _run_all(specs: list[dict[str, Any]], scheduler: str | None, workers: int) -> list[dict]:
-    results = run_on_dask(run_sweep, specs, scheduler, workers, "sweeps")
+    results = run_on_dask(run_tilt, specs, scheduler, workers, "tilts")
     return sorted(results, key=lambda r: r["tilt_deg"])
 
 
 def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for res in results:
-        for source in SOURCES:
-            rows = [r for r in res["rows"] if r["source"] == source]
-            ok = [r for r in rows if "error" not in r]
-            if not ok:
+        for view in VIEWS:
+            for source in SOURCES:
+                rows = [r for r in res["rows"] if r["source"] == source and r["view"] == view]
+                ok = [r for r in rows if "error" not in r]
+                head = {"tilt_deg": res["tilt_deg"], "view": view, "source": source}
+                if not rows:
+                    continue  # a source left out of this run
+                if not ok:
+                    out.append({**head, "error": rows[0]["error"]})
+                    continue
+
+                def ms(key: str, rows: list[dict[str, Any]] = ok) -> tuple[float, float]:
+                    v = np.array([r[key] for r in rows], dtype=float)
+                    return float(v.mean()), float(v.std(ddof=1) if v.size > 1 else 0.0)
+
                 out.append(
                     {
-                        "tilt_deg": res["tilt_deg"],
-                        "source": source,
-                        "error": rows[0]["error"] if rows else "not run",
+                        **head,
+                        "true_tilt_deg": res["true_tilt_deg"].get(view),
+                        "trials": len(ok),
+                        "points": ok[0]["points"],
+                        "points_to_true_surface_rms_mm": ok[0]["points_to_true_surface_rms_mm"],
+                        "points_to_true_surface_median_mm": ok[0][
+                            "points_to_true_surface_median_mm"
+                        ],
+                        "tre_mm": ms("tre_mm"),
+                        "tre_max_mm": max(r["tre_max_mm"] for r in ok),
+                        "tre_start_mm": ms("tre_start_mm"),
+                        "surface_error_rms_mm": ms("surface_error_rms_mm"),
+                        "fitness_mm": ms("fitness_mm"),
+                        "inlier_ratio": ms("inlier_ratio"),
+                        "constrained_dof": sorted({r["constrained_dof"] for r in ok}),
+                        "register_s": ms("register_s"),
+                        "register_max_s": max(r["register_s"] for r in ok),
+                        "register_cpu_s": ms("register_cpu_s")
+                        if "register_cpu_s" in ok[0]
+                        else None,
+                        "register_cpu_max_s": max(r.get("register_cpu_s", np.nan) for r in ok),
                     }
                 )
-                continue
-
-            def ms(key: str, rows: list[dict[str, Any]] = ok) -> tuple[float, float]:
-                v = np.array([r[key] for r in rows], dtype=float)
-                return float(v.mean()), float(v.std(ddof=1) if v.size > 1 else 0.0)
-
-            out.append(
-                {
-                    "tilt_deg": res["tilt_deg"],
-                    "source": source,
-                    "trials": len(ok),
-                    "points": ok[0]["points"],
-                    "points_to_true_surface_rms_mm": ok[0]["points_to_true_surface_rms_mm"],
-                    "points_to_true_surface_median_mm": ok[0]["points_to_true_surface_median_mm"],
-                    "tre_mm": ms("tre_mm"),
-                    "tre_start_mm": ms("tre_start_mm"),
-                    "surface_error_rms_mm": ms("surface_error_rms_mm"),
-                    "tre_seen_mm": ms("tre_seen_mm"),
-                    "depth_error_rms_mm": ms("depth_error_rms_mm"),
-                    "depth_error_start_mm": ms("depth_error_start_mm"),
-                    "surface_error_seen_rms_mm": ms("surface_error_seen_rms_mm"),
-                    "surface_error_seen_start_mm": ms("surface_error_seen_start_mm"),
-                    "fitness_mm": ms("fitness_mm"),
-                    "inlier_ratio": ms("inlier_ratio"),
-                    "constrained_dof": sorted({r["constrained_dof"] for r in ok}),
-                    "register_s": ms("register_s"),
-                    "register_max_s": max(r["register_s"] for r in ok),
-                }
-            )
     return out
 
 
@@ -225,122 +252,214 @@ def _plot(summary: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    keys = [
-        ("points_to_true_surface_rms_mm", "bone points to the true surface, RMS (mm)", False),
-        (
-            "surface_error_rms_mm",
-            "registered bone to the true surface\nat the landmarks, RMS (mm)",
-            True,
-        ),
-        ("tre_mm", "TRE at 16 landmarks, mean (mm)", True),
-    ]
-    for ax, (key, title, has_sd) in zip(axes, keys, strict=True):
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0), sharey=True)
+    styles = {"classical": "o-", "cnn": "s-", "volume-peak": "^--", "volume-shadow": "v--"}
+    for ax, view in zip(axes, VIEWS, strict=True):
         for source in SOURCES:
-            s = [r for r in summary if r["source"] == source and "error" not in r]
+            s = [
+                r
+                for r in summary
+                if r["source"] == source and r["view"] == view and "error" not in r
+            ]
             if not s:
                 continue
-            x = [r["tilt_deg"] for r in s]
-            if has_sd:
-                y = [r[key][0] for r in s]
-                e = [r[key][1] for r in s]
-                ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=source)
-            else:
-                ax.plot(x, [r[key] for r in s], marker="o", label=source)
+            ax.errorbar(
+                [r["tilt_deg"] for r in s],
+                [r["tre_mm"][0] for r in s],
+                yerr=[r["tre_mm"][1] for r in s],
+                fmt=styles[source],
+                capsize=3,
+                label=source,
+            )
+        start = [r["tre_start_mm"][0] for r in summary if "error" not in r]
+        if start:
+            ax.axhline(float(np.mean(start)), color="grey", ls=":", lw=1, label="start")
+        ax.axhline(1.0, color="k", ls="-", lw=0.6, label="1 mm target")
+        ax.set_yscale("log")
         ax.set_xlabel("requested probe tilt (deg)")
-        ax.set_title(title, fontsize=9)
-        ax.grid(alpha=0.3)
-    start = [r["tre_start_mm"][0] for r in summary if "error" not in r]
-    if start:
-        axes[2].axhline(float(np.mean(start)), color="grey", ls="--", lw=1, label="start")
+        ax.set_title({"both": "both sweeps together"}.get(view, f"{view} sweep"), fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("TRE at 16 landmarks, mean over trials (mm)")
     axes[0].legend(fontsize=8)
-    axes[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
+def _f(v: float | None, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
 def _markdown(res: dict[str, Any], argv: list[str]) -> str:
+    ok = [r for r in res["summary"] if "error" not in r]
     rows = []
     for r in res["summary"]:
         if "error" in r:
-            rows.append(f"| {r['tilt_deg']} | {r['source']} | {r['error']} |||||||")
+            rows.append(f"| {r['tilt_deg']} | {r['view']} | {r['source']} | {r['error']} |||||||||")
             continue
         rows.append(
-            f"| {r['tilt_deg']} | {r['source']} | {r['points']} | "
+            f"| {r['tilt_deg']} | {r['view']} | {r['source']} | {r['points']} | "
             f"{r['points_to_true_surface_rms_mm']:.2f} ({r['points_to_true_surface_median_mm']:.2f}) | "
-            f"{r['surface_error_rms_mm'][0]:.2f} +- {r['surface_error_rms_mm'][1]:.2f} | "
-            f"{r['tre_mm'][0]:.2f} +- {r['tre_mm'][1]:.2f} | {r['fitness_mm'][0]:.3f} | "
-            f"{r['inlier_ratio'][0]:.2f} | {'/'.join(str(d) for d in r['constrained_dof'])} | "
-            f"{r['register_s'][0]:.2f} ({r['register_max_s']:.2f}) |"
+            f"{r['surface_error_rms_mm'][0]:.2f} | "
+            f"{r['tre_mm'][0]:.2f} +- {r['tre_mm'][1]:.2f} ({r['tre_max_mm']:.2f}) | "
+            f"{r['fitness_mm'][0]:.3f} | {r['inlier_ratio'][0]:.2f} | "
+            f"{'/'.join(str(d) for d in r['constrained_dof'])} | "
+            f"{r['register_s'][0]:.2f} ({r['register_max_s']:.2f}) | "
+            + (
+                f"{r['register_cpu_s'][0]:.2f} ({r['register_cpu_max_s']:.2f})"
+                if r.get("register_cpu_s")
+                else "-"
+            )
+            + " |"
         )
+    # TRE per tilt and detector, one line per tilt
+    cols = [(v, s) for v in VIEWS for s in ("classical", "cnn")]
+    compact = []
+    for t in sorted({r["tilt_deg"] for r in res["summary"]}):
+        cells = []
+        for v, src in cols:
+            hit = [r for r in ok if r["tilt_deg"] == t and r["view"] == v and r["source"] == src]
+            cells.append(f"{hit[0]['tre_mm'][0]:.2f}" if hit else "-")
+        tt = [r for r in ok if r["tilt_deg"] == t]
+        true_l = next((r["true_tilt_deg"] for r in tt if r["view"] == "longitudinal"), None)
+        true_t = next((r["true_tilt_deg"] for r in tt if r["view"] == "transverse"), None)
+        compact.append(f"| {t:g} | {_f(true_l)} / {_f(true_t)} | " + " | ".join(cells) + " |")
     p = res["parameters"]
+    steps = []
+    for view in ("longitudinal", "transverse"):
+        keys = sorted({k for t in res["tilts"] for k in t["timing"].get(view, {})})
+        steps.append(
+            f"{view}: "
+            + ", ".join(
+                f"{k.removesuffix('_s').replace('_', ' ')} "
+                f"{np.mean([t['timing'][view][k] for t in res['tilts'] if k in t['timing'][view]]):.1f} s"
+                for k in keys
+            )
+        )
     return "\n".join(
         [
             "# Registration error versus probe tilt",
             "",
             f"Measured {res['date']} on {res['machine']} ({res['cpus']} CPUs shared with other "
-            f"work, load average {res['load']:.1f} at the start), usacq {res['version']}; "
+            f"work, load average {res['load']:.1f} at the start, {res.get('load_end', float('nan')):.1f} "
+            f"at the end), usacq {res['version']}; "
             f"{res['wall_s']:.0f} s on dask ({res['cluster']}).",
             "",
             "Reproduce: `" + " ".join(["python", "benchmarks/registration.py", *argv]) + "`",
             "",
             "## Protocol",
             "",
-            f"The five sweeps of `{DATASET}` (`datasets/{DATASET}/README.md`: the simulated "
-            "forearm, linear probe, 5 N, aligned on the normal by normal_align then tilted "
-            "out of plane by the requested angle, 195 frames over 50 mm along the radius, "
-            "exact robot poses). For each sweep the bone points come from four sources: each "
-            "frame's bone curve from the `classical` and the `cnn` detector (every 4th "
-            "column), mapped through the frame's pose into the robot base; and the bone "
-            "surface of the compounded volume (PNN, 0.3 mm): `volume-peak` (the brightest "
-            "voxel per beam line) and `volume-shadow` (where the acoustic shadow starts).",
+            "The bone is the radius of the simulated `forearm_radius` scene "
+            "(`usacq/sim/scenes/forearm_radius.toml`: the forearm scene's limb and tissue "
+            "over a radius with an oval, tapering, bowed shaft, its interosseous crest and "
+            "the start of its distal flare). A straight cylinder, the `forearm` scene's "
+            "radius, slides along and rolls about its axis without moving a point of its "
+            "surface, so no sweep of it can fix a rigid registration; the featured radius "
+            "can. For each requested tilt two sweeps over the same middle point (where the "
+            "skin's inward normal meets the radius most nearly head-on), each aligned on "
+            "the normal by normal_align, tilted, then 195 frames over 50 mm along the bone "
+            "at 5 N under force control, exact robot poses, linear probe: the "
+            f"*longitudinal* one of `{DATASETS['longitudinal']}` (probe along the bone, tilt "
+            f"out of plane) and the *transverse* one of `{DATASETS['transverse']}` (probe "
+            "across the bone, tilt in plane); see their cards in `datasets/`. The true "
+            "tilts differ from the requested ones by the alignment's residual "
+            "(longitudinal / transverse in the first table). Views: each sweep alone, and "
+            "*both* (the two sweeps' points together, what a lab would acquire for a "
+            "registration). Bone point sources: "
+            + "; ".join(
+                {
+                    "classical": "`classical`",
+                    "cnn": "`cnn`",
+                    "volume-peak": "`volume-peak` (the compounded volume's brightest voxel "
+                    "per beam line, PNN at 0.3 mm)",
+                    "volume-shadow": "`volume-shadow` (where the volume's acoustic shadow starts)",
+                }[src]
+                for src in p.get("sources", SOURCES)
+            )
+            + "; a detector's points are each frame's bone curve (every 4th column), "
+            "mapped through the frame's pose into the robot base"
+            + (
+                f", in one frame in {p['frame_step']} of the sweep ({(194 // p['frame_step']) + 1} "
+                "of 195)"
+                if p.get("frame_step", 1) > 1
+                else ""
+            )
+            + ".",
             "",
-            f"Registration: {p['trials']} trials per sweep and source. In each, the scene's "
-            f"true radius mesh is displaced by a seeded random rigid transform ({p['angle_deg']:g} "
-            f"deg about a random axis through the sweep's centre, then {p['shift_mm']:g} mm in a "
-            "random direction); the displaced mesh is the model the registration gets, and it "
-            "starts from the identity. The truth (the displacement) is only used to score. "
-            "Scores: *TRE*, the mean distance between where the estimate and the truth put "
-            "16 landmarks on the bone within 20 mm of the sweep's centre; *surface error*, "
-            "the registered model's distance from the true bone surface at those landmarks "
+            *(
+                [
+                    "**Reduced run.** The host (2 cores) was shared with other work at a load "
+                    f"average of {res['load']:.0f}-{res.get('load_end', res['load']):.0f} "
+                    "while this ran; to finish, the run was cut to "
+                    + ", ".join(
+                        x
+                        for x in (
+                            "tilts " + ", ".join(f"{t:g}" for t in p["tilts"]) + " deg of the "
+                            "data sets' 0, 5, 10, 15, 20"
+                            if p.get("tilts")
+                            else "",
+                            "the detectors' points only (no volume sources)"
+                            if set(p.get("sources", SOURCES)) != set(SOURCES)
+                            else "",
+                            f"one frame in {p['frame_step']}" if p.get("frame_step", 1) > 1 else "",
+                            f"{p['trials']} trials",
+                        )
+                        if x
+                    )
+                    + ". `python benchmarks/registration.py` with no options runs all of it.",
+                    "",
+                ]
+                if p.get("tilts")
+                or p.get("frame_step", 1) > 1
+                or set(p.get("sources", SOURCES)) != set(SOURCES)
+                else []
+            ),
+            f"Registration: {p['trials']} trials per tilt, view and source. In each, the "
+            f"scene's true radius mesh is displaced by a seeded random rigid transform "
+            f"({p['angle_deg']:g} deg about a random axis through the sweeps' middle, then "
+            f"{p['shift_mm']:g} mm in a random direction); the displaced mesh is the model "
+            "the registration gets, and it starts from the identity. The truth (the "
+            "displacement) is only used to score. `register(..., prior="
+            f"{p['prior']:g})`: the pull towards the start acts only on motions whose "
+            f"information is below {p['prior']:g} of the mean (see *What it shows*). Scores: "
+            "*TRE*, the mean distance between where the estimate and the truth put 16 "
+            "landmarks on the bone within 20 mm of the sweeps' middle (mean +- SD over "
+            "trials, worst landmark of any trial in brackets); *surface error*, the "
+            "registered model's distance from the true bone surface at those landmarks "
             "(RMS); the bone points' own distance from the true surface (RMS, median in "
-            "brackets: how well the bone was found, before any registration); *fitness*, the "
-            "inliers' RMS distance to the model; the inlier ratio (within 1 mm); the motions "
-            "the points constrain (eigenvalues of the fit's information above 1 % of the "
-            "largest); the registration time with its worst trial in brackets (building the "
-            "model's samples and k-d tree included, detection excluded).",
+            "brackets: how well the bone was found, before any registration); *fitness*, "
+            "the inliers' RMS distance to the model; the inlier ratio (within 1 mm); the "
+            "motions the points constrain (eigenvalues of the fit's information above 1 % "
+            "of the largest); the registration's wall and CPU time (the CPU time of its "
+            "thread: what it costs, whatever else the host runs) with the worst trial in "
+            "brackets (building the model's samples and k-d tree included, detection "
+            "excluded).",
             "",
-            "| tilt, deg | source | points | points to true surface, mm | surface error, mm | "
-            "TRE, mm | fitness, mm | inliers | constrained DOF | time, s |",
-            "|---|---|---|---|---|---|---|---|---|---|",
-            *rows,
+            "Time per sweep before any registration (mean over the tilts, on a dask worker "
+            "sharing the loaded host): " + "; ".join(steps) + ".",
+            "",
+            "### TRE (mm) per tilt and detector",
+            "",
+            "| requested tilt, deg | true tilt, deg (long. / trans.) | "
+            + " | ".join(f"{v} {s}" for v, s in cols)
+            + " |",
+            "|---|---|" + "---|" * len(cols),
+            *compact,
             "",
             "![registration versus tilt](registration.png)",
+            "",
+            "### All sources",
+            "",
+            "| tilt, deg | view | source | points | points to true surface, mm | "
+            "surface error, mm | TRE, mm | fitness, mm | inliers | constrained DOF | time, s | "
+            "CPU time, s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            *rows,
             "",
             "## What it shows",
             "",
             *res["findings"],
             "",
-            "**The bone points degrade with tilt, the registration cannot show it as TRE.** "
-            "Each tilt-study sweep is longitudinal: the probe lies along the radius and moves "
-            "along it, so every frame is (nearly) the same plane and the bone points form a "
-            "thin strip along the crest of a straight bone, which the simulator models as a "
-            "cylinder. Points on a line along a cylinder fix only the line's height and pitch "
-            "(the *constrained DOF* column: 2, sometimes 3 of 6); sliding along the bone, "
-            "rolling about it and shifting across it move no point off the surface to first "
-            "order. The registration holds those motions at the start (its pull towards the "
-            "start) instead of letting them drift, so the TRE stays near the start's "
-            f"{res['start_tre']:.1f} mm whatever the points' quality, and the surface error at "
-            "landmarks around the bone follows the unconstrained roll and shift. What tilt "
-            "changes is the first measured column: how far the bone points are from the true "
-            "surface. That is the error a registration inherits in the directions the data do "
-            "constrain, and it is where normal alignment pays off.",
-            "",
-            "A registration that sees all six motions (an irregular bone, part of its surface, "
-            "15 deg and 8 mm off, 10 % outliers) recovers the transform to a TRE below 0.3 mm "
-            "(`tests/compound/test_registration.py`); on the simulated forearm's straight "
-            "radius no single sweep, and no combination of sweeps over the shaft, can fix "
-            "the slide along its axis.",
+            *_discussion(res["summary"]),
             "",
             "## Targets",
             "",
@@ -350,51 +469,166 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
     )
 
 
+def _discussion(summary: list[dict[str, Any]]) -> list[str]:
+    """The study's reading, its numbers taken from the summary."""
+    ok = [r for r in summary if "error" not in r]
+
+    def tre(view: str, src: str) -> str:
+        s = sorted(
+            (r for r in ok if r["view"] == view and r["source"] == src), key=lambda r: r["tilt_deg"]
+        )
+        return ", ".join(f"{r['tre_mm'][0]:.2f}" for r in s) + " mm"
+
+    def dof(view: str) -> str:
+        v = sorted({d for r in ok if r["view"] == view for d in r["constrained_dof"]})
+        return "-".join(str(d) for d in (v[0], v[-1])) if len(v) > 1 else str(v[0]) if v else "-"
+
+    tilts = ", ".join(f"{t:g}" for t in sorted({r["tilt_deg"] for r in ok}))
+    dets = [d for d in ("classical", "cnn") if any(r["source"] == d for r in ok)]
+    if not dets or not any(r["view"] == "both" for r in ok):
+        return []
+    return [
+        "**One sweep is not enough; two views are.** A longitudinal sweep images nearly one "
+        "line along the bone's top, which fixes that line's height and pitch (constrained "
+        f"DOF {dof('longitudinal')}); the rest is held only through the bone's shape along "
+        "the line (taper, bow, flare), weakly. A transverse sweep images a strip of the "
+        f"bone's curved top over 50 mm ({dof('transverse')}), which fixes the shift across "
+        "the bone and the roll; its slide along the bone only the taper and the flare hold. "
+        "Together the two views hold more than either alone (constrained DOF "
+        f"{dof('both')} by the 1 % criterion: some motions stay weakly held, by the bone's "
+        "shape rather than by the view). TRE over the tilts ("
+        + tilts
+        + " deg), both sweeps: "
+        + "; ".join(f"`{d}` {tre('both', d)}" for d in dets)
+        + "; longitudinal alone: "
+        + "; ".join(f"`{d}` {tre('longitudinal', d)}" for d in dets)
+        + "; transverse alone: "
+        + "; ".join(f"`{d}` {tre('transverse', d)}" for d in dets)
+        + ".",
+        "",
+        "**Tilt.** The bone points' distance from the true surface (the *points to true "
+        "surface* column) is what tilt changes first, and it differs by detector; the "
+        "registration inherits it, and a tilted longitudinal sweep's line moves from the "
+        "bone's top towards its side, where the visible bone also shrinks (the data set "
+        "cards give the visible share of each frame). A registration whose TRE exceeds the "
+        "start's has moved along motions its points do not hold: the weak pull towards the "
+        "start (`prior`) is no substitute for data. " + " ".join(_within(ok, d) for d in dets),
+    ]
+
+
+def _within(ok: list[dict[str, Any]], det: str) -> str:
+    """How far the tilt may go before both sweeps' TRE passes 1 mm, for one detector."""
+    s = sorted(
+        (r for r in ok if r["view"] == "both" and r["source"] == det), key=lambda r: r["tilt_deg"]
+    )
+    good = [r["tilt_deg"] for r in s if r["tre_mm"][0] <= 1.0]
+    first_bad = next((r for r in s if r["tre_mm"][0] > 1.0), None)
+    head = f"With the `{det}` detector's points both sweeps register "
+    if not good:
+        return head + "to more than 1 mm TRE at every tilt."
+    if first_bad is None:
+        return head + f"within 1 mm TRE at every tilt up to {s[-1]['tilt_deg']:g} deg."
+    return (
+        head + f"within 1 mm TRE up to {max(good):g} deg of requested tilt and to "
+        f"{first_bad['tre_mm'][0]:.2f} mm at {first_bad['tilt_deg']:g} deg "
+        f"({s[-1]['tre_mm'][0]:.2f} mm at {s[-1]['tilt_deg']:g} deg)."
+    )
+
+
 def _findings(summary: list[dict[str, Any]]) -> list[str]:
     ok = [r for r in summary if "error" not in r]
     out = []
-    for source in SOURCES:
-        s = sorted((r for r in ok if r["source"] == source), key=lambda r: r["tilt_deg"])
-        if not s:
-            continue
-        a, b = s[0], s[-1]
-        out.append(
-            f"* `{source}`: bone points {a['points_to_true_surface_rms_mm']:.2f} mm RMS from the "
-            f"true surface at {a['tilt_deg']} deg, {b['points_to_true_surface_rms_mm']:.2f} mm at "
-            f"{b['tilt_deg']} deg; registered surface error {a['surface_error_rms_mm'][0]:.2f} -> "
-            f"{b['surface_error_rms_mm'][0]:.2f} mm; TRE {a['tre_mm'][0]:.2f} -> "
-            f"{b['tre_mm'][0]:.2f} mm (start {a['tre_start_mm'][0]:.2f} mm)."
-        )
+    for view in VIEWS:
+        for source in SOURCES:
+            s = sorted(
+                (r for r in ok if r["source"] == source and r["view"] == view),
+                key=lambda r: r["tilt_deg"],
+            )
+            if not s:
+                continue
+            a, b = s[0], s[-1]
+            out.append(
+                f"* {view}, `{source}`: bone points {a['points_to_true_surface_rms_mm']:.2f} mm "
+                f"RMS from the true surface at {a['tilt_deg']:g} deg, "
+                f"{b['points_to_true_surface_rms_mm']:.2f} mm at {b['tilt_deg']:g} deg; TRE "
+                + " -> ".join(f"{r['tre_mm'][0]:.2f}" for r in s)
+                + f" mm over the tilts (start {a['tre_start_mm'][0]:.2f} mm); constrained DOF "
+                + ", ".join("/".join(str(d) for d in r["constrained_dof"]) for r in s)
+                + "."
+            )
     return out
 
 
-def _targets(
-    summary: list[dict[str, Any]], results: list[dict[str, Any]]
-) -> tuple[float, list[str]]:
-    """The start TRE (mean over every trial) and the target lines."""
+def _targets(summary: list[dict[str, Any]], results: list[dict[str, Any]]) -> list[str]:
     ok = [r for r in summary if "error" not in r]
-    start_tre = float(np.mean([r["tre_start_mm"][0] for r in ok])) if ok else float("nan")
-    all_times = [
-        row["register_s"] for res_ in results for row in res_["rows"] if "error" not in row
+    single = [
+        row
+        for res_ in results
+        for row in res_["rows"]
+        if "error" not in row and row["view"] != "both"
     ]
-    zero = [r for r in ok if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn")]
-    targets = [
-        f"* registration of one 195-frame sweep's points <= 2 s: mean "
-        f"{np.mean(all_times):.2f} s, worst {np.max(all_times):.2f} s over "
-        f"{len(all_times)} registrations (model sampling included, on a shared 2-core host): "
-        f"**{'met' if np.mean(all_times) <= 2 else 'not met'}** on average"
-        + ("" if np.max(all_times) <= 2 else ", not for every trial")
+    det = [r for r in single if r["source"] in ("classical", "cnn")]
+    wall = np.array([r["register_s"] for r in det])
+    cpu = np.array([r.get("register_cpu_s", np.nan) for r in det])
+    slow = max(det, key=lambda r: r.get("register_cpu_s", r["register_s"]))
+    if np.all(np.isfinite(cpu)):
+        speed = (
+            "* registration of one 195-frame sweep's points <= 2 s (building the model's "
+            f"samples included): CPU time mean {cpu.mean():.2f} s, worst {cpu.max():.2f} s "
+            f"({slow['view']} {slow['source']} at {slow['tilt']:g} deg) over {cpu.size} "
+            f"single-sweep registrations; wall time on the loaded host (the load above) mean "
+            f"{wall.mean():.2f} s, worst {wall.max():.2f} s: "
+            f"**{'met' if cpu.max() <= 2 else ('met on average' if cpu.mean() <= 2 else 'not met')}"
+            " in CPU time**" + ("" if wall.max() <= 2 else ", not in wall time on this host") + "."
+        )
+    else:
+        speed = (
+            "* registration of one 195-frame sweep's points <= 2 s: wall time mean "
+            f"{wall.mean():.2f} s, worst {wall.max():.2f} s over {wall.size} registrations: "
+            f"**{'met' if wall.max() <= 2 else 'not met'}**."
+        )
+    zero = [
+        r
+        for r in ok
+        if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn") and r["view"] != "both"
+    ]
+    met = [r for r in zero if r["tre_mm"][0] <= 1.0]
+    both0 = [
+        r
+        for r in ok
+        if r["tilt_deg"] == 0 and r["source"] in ("classical", "cnn") and r["view"] == "both"
+    ]
+    both_met = [r for r in both0 if r["tre_mm"][0] <= 1.0]
+    return [
+        speed,
+        "* TRE <= 1 mm at 0 deg on the simulated forearm, one sweep (mean over trials): "
+        + ", ".join(f"{r['view']} {r['source']} {r['tre_mm'][0]:.2f} mm" for r in zero)
+        + ": **"
+        + ("met by " + ", ".join(f"{r['view']} {r['source']}" for r in met) if met else "not met")
+        + "**"
+        + (
+            "; both sweeps together: "
+            + ", ".join(
+                f"{r['source']} {r['tre_mm'][0]:.2f} mm (worst landmark of any trial "
+                f"{r['tre_max_mm']:.2f} mm)"
+                for r in both0
+            )
+            + f": **{'met' if both_met else 'not met'}"
+            + (" by " + ", ".join(r["source"] for r in both_met) if both_met else "")
+            + "**"
+            if both0
+            else ""
+        )
         + ".",
-        "* TRE <= 1 mm at 0 deg on the simulated forearm: "
-        + ", ".join(f"{r['source']} {r['tre_mm'][0]:.2f} mm" for r in zero)
-        + f" (start, mean over all trials: {start_tre:.2f} mm): **"
-        + ("met" if zero and all(r["tre_mm"][0] <= 1 for r in zero) else "not met")
-        + "**: a longitudinal sweep over a straight bone does not determine the slide and "
-        "roll (see above); the bone points themselves are within "
-        + ", ".join(f"{r['points_to_true_surface_rms_mm']:.2f} mm" for r in zero)
-        + " RMS of the true surface at 0 deg.",
     ]
-    return start_tre, targets
+
+
+def _true_tilt(man: dict[str, Any], tilt: float) -> float | None:
+    for sw in man["details"]["sweeps"]:
+        if float(sw["tilt_deg"]) == tilt and sw.get("true_offsets_at_start_deg"):
+            o = sw["true_offsets_at_start_deg"]
+            return float(o["out_of_plane"] if sw["tilt_axis"] == "x" else o["in_plane"])
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -403,42 +637,76 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(ROOT / "data"))
     p.add_argument("--trials", type=int, default=5)
+    p.add_argument(
+        "--sources", nargs="+", choices=SOURCES, default=list(SOURCES), help="bone point sources"
+    )
+    p.add_argument("--frame-step", type=int, default=1, help="detect the bone in every N-th frame")
+    p.add_argument(
+        "--tilts", type=float, nargs="+", default=None, help="tilts to run, deg (default: all)"
+    )
     p.add_argument("--angle", type=float, default=5.0, help="start rotation, deg")
     p.add_argument("--shift", type=float, default=5.0, help="start translation, mm")
+    p.add_argument("--prior", type=float, default=1e-4, help="register(prior=...)")
     p.add_argument("--seed", type=int, default=2021)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--scheduler", default=None, help="dask scheduler address (default: local)")
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "registration.md"))
     p.add_argument("--no-write", action="store_true")
+    p.add_argument(
+        "--render", metavar="JSON", help="write the markdown and plot of a previous run's JSON"
+    )
     args = p.parse_args(argv)
-    folder = Path(args.data) / DATASET
-    if not (folder / "manifest.json").exists():
-        datasets.make(DATASET, args.data)
-    man = json.loads((folder / "manifest.json").read_text())
-    params = man["parameters"]
-    specs = [
-        {
-            "path": str(folder / f"forearm_tilt{int(t):02d}.igs.mha"),
-            "tilt_deg": float(t),
-            "placement": params["placement"],
-            "trials": args.trials,
-            "angle_deg": args.angle,
-            "shift_mm": args.shift,
-            "seed": args.seed,
-        }
-        for t in params["tilts_deg"]
-    ]
+    if args.render:
+        res = json.loads(Path(args.render).read_text())
+        res["findings"] = _findings(res["summary"])
+        res["targets"] = _targets(res["summary"], res["tilts"])
+        out = Path(args.out)
+        _plot(res["summary"], out.with_name("registration.png"))
+        out.write_text(_markdown(res, [a for a in res.get("argv", []) if a != "--no-write"]))
+        return 0
+    mans = {}
+    for view, name in DATASETS.items():
+        folder = Path(args.data) / name
+        if not (folder / "manifest.json").exists():
+            datasets.make(name, args.data)
+        mans[view] = json.loads((folder / "manifest.json").read_text())
+    params = mans["longitudinal"]["parameters"]
+    specs = []
+    for t in params["tilts_deg"]:
+        if args.tilts is not None and float(t) not in args.tilts:
+            continue
+        paths, true = {}, {}
+        for view, man in mans.items():
+            sw = next(s for s in man["details"]["sweeps"] if float(s["tilt_deg"]) == float(t))
+            paths[view] = str(Path(args.data) / DATASETS[view] / sw["files"]["sequence"])
+            true[view] = _true_tilt(man, float(t))
+        specs.append(
+            {
+                "paths": paths,
+                "tilt_deg": float(t),
+                "true_tilt_deg": true,
+                "region": params["region"],
+                "placement": params["placement"],
+                "trials": args.trials,
+                "angle_deg": args.angle,
+                "shift_mm": args.shift,
+                "prior": args.prior,
+                "seed": args.seed,
+                "sources": list(args.sources),
+                "frame_step": args.frame_step,
+            }
+        )
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     results = _run_all(specs, args.scheduler, args.workers)
     wall = time.perf_counter() - t0
     summary = summarise(results)
-    start_tre, targets = _targets(summary, results)
     res = {
         "date": date.today().isoformat(),
         "machine": platform.platform(),
         "cpus": os.cpu_count(),
         "load": load,
+        "load_end": os.getloadavg()[0],
         "version": __version__,
         "cluster": args.scheduler or f"LocalCluster, {args.workers} workers x 1 thread",
         "wall_s": wall,
@@ -446,14 +714,18 @@ def main(argv: list[str] | None = None) -> int:
             "trials": args.trials,
             "angle_deg": args.angle,
             "shift_mm": args.shift,
+            "prior": args.prior,
             "seed": args.seed,
-            "dataset": DATASET,
+            "datasets": DATASETS,
+            "sources": list(args.sources),
+            "frame_step": args.frame_step,
+            "tilts": args.tilts,
         },
         "summary": summary,
         "findings": _findings(summary),
-        "targets": targets,
-        "start_tre": start_tre,
-        "sweeps": results,
+        "targets": _targets(summary, results),
+        "tilts": results,
+        "argv": [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--no-write"],
     }
     print(json.dumps(res, indent=2))
     if not args.no_write:
