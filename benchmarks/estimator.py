@@ -189,7 +189,9 @@ def markdown(result: dict) -> str:
         "",
         "## Speed per rotation",
         "",
-        f"{sp['samples_per_rotation']} force samples per rotation; median of repeats.",
+        f"{sp['samples_per_rotation']} force samples per rotation; median of repeats (wall "
+        f"time, one BLAS thread); load average {result.get('load_at_speed', '?')} when it "
+        "started.",
         "",
         "| method | ms per rotation | ratio to paper | target |",
         "|---|---|---|---|",
@@ -475,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": date.today().isoformat(),
         "machine": f"{platform.machine()}, Python {platform.python_version()}",
         "seeds": args.seeds,
+        "load_at_speed": "{:.1f} / {:.1f} (1 / 5 min)".format(*os.getloadavg()[:2]),
         "speed": speed(args.repeats),
         "accuracy": accuracy(args.seeds),
     }
