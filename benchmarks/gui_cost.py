@@ -33,7 +33,9 @@ the load average is reported beside the numbers.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import os
 import platform
 import socket
@@ -152,6 +154,47 @@ def _phase(acq: Any, label: str, n: int, plan: dict[str, float], log: Any) -> li
     return rows
 
 
+def _watch(acq: Any, work: Any) -> dict[str, float]:
+    """The longest age of the newest pose and F/T record the host saw (ms, sampled every
+    10 ms from the feed the page reads) while ``work()`` runs."""
+    worst = {"robot": 0.0, "force_sensor": 0.0}
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(0.01):
+            status = acq.feed.status()
+            for role in worst:
+                worst[role] = max(worst[role], status[role].age * 1e3)
+
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    try:
+        work()
+    finally:
+        stop.set()
+        t.join(2.0)
+    return worst
+
+
+def _starvation(acq: Any, log: Any) -> dict[str, Any]:
+    """The host's streams while the page is open: idle, then while the GUI compounds and
+    evaluates the last sweep in its own process (CPU-bound work beside the readers)."""
+
+    def run(action: str) -> None:
+        why = acq.submit(action)
+        if why is not None:
+            raise RuntimeError(f"{action} refused: {why}")
+        acq.wait()
+
+    t0 = time.perf_counter()
+    busy = _watch(acq, lambda: (run("compound"), run("evaluate")))
+    seconds = time.perf_counter() - t0
+    idle = _watch(acq, lambda: time.sleep(seconds))
+    out = {"seconds": seconds, "idle_ms": idle, "busy_ms": busy, "stop": acq.safety_stop()}
+    log(json.dumps(out))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default="phantom_5", help="simulated scene (default phantom_5)")
@@ -173,8 +216,17 @@ def main() -> int:
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}/"
+    # what the devices report during the run (a robot side that lost our heartbeat...)
+    reports: list[str] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            reports.append(f"{time.strftime('%H:%M:%S')} {record.getMessage()}")
+
+    logging.getLogger("usacq").addHandler(_Keep(logging.WARNING))
     load0 = os.getloadavg()
     rows: list[dict] = []
+    starvation: dict[str, Any] = {}
     failure: list[str] = []
     plan = {"length_mm": args.length, "speed_mm_s": args.speed, "force": 5.0}
 
@@ -204,6 +256,7 @@ def main() -> int:
             log("browser attached")
             time.sleep(2.0)
             rows.extend(_phase(acq, "browser attached", args.sweeps, plan, log))
+            starvation.update(_starvation(acq, log))
         except Exception as exc:  # noqa: BLE001 - reported, the server still shuts down
             failure.append(f"{type(exc).__name__}: {exc}")
         finally:
@@ -212,7 +265,8 @@ def main() -> int:
                 browser.wait(10)
             app.shutdown()
 
-    with tempfile.TemporaryDirectory() as tmp:
+    # the server's own messages go to stderr: stdout is the JSON
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr):
         serve(
             args.scene,
             output_dir=Path(tmp) / "rec",
@@ -250,6 +304,8 @@ def main() -> int:
         "sweeps": rows,
         "summary": summary,
         "frame_rate_ratio": b["frame_rate_hz"] / a["frame_rate_hz"],
+        "starvation": starvation,
+        "device_reports": reports,
     }
     print(json.dumps(result, indent=2))
     if not args.no_write:
@@ -290,9 +346,32 @@ def _markdown(r: dict) -> str:
             f"| {title} | {fmt.format(s['no browser'][key])} | "
             f"{fmt.format(s['browser attached'][key])} |"
         )
+    st = r["starvation"]
     lines += [
         "",
         f"Frame rate with a browser attached / without: {r['frame_rate_ratio']:.2f}.",
+        "",
+        "The acquisition's streams while the GUI works in its own process (the page open): "
+        "the longest time the host went without a new pose or F/T record, sampled every "
+        f"10 ms from the live feed, while it compounded and evaluated the last sweep "
+        f"({st['seconds']:.1f} s of CPU-bound work beside the readers) and for as long "
+        "idle. The served simulator sends poses at 100 Hz and F/T records at about 84 Hz "
+        "(10 and 12 ms apart); the lab's watchdogs stop the robot after 50 ms.",
+        "",
+        "| | idle | compounding and evaluating |",
+        "|---|---|---|",
+        f"| longest without a new pose, ms | {st['idle_ms']['robot']:.0f} | "
+        f"{st['busy_ms']['robot']:.0f} |",
+        f"| longest without a new F/T record, ms | {st['idle_ms']['force_sensor']:.0f} | "
+        f"{st['busy_ms']['force_sensor']:.0f} |",
+        "",
+        f"Safety stop after this phase: {st['stop'] or 'none'} (the served simulator's "
+        "watchdogs allow 1 s, `docs/gui.md`). Where the idle column is as long as the busy "
+        "one, the shared host's load, not the GUI's work, made the gaps.",
+        "",
+        "Reported by the devices during the run (warnings and errors): "
+        + ("; ".join(f"`{m}`" for m in r.get("device_reports", [])) or "none")
+        + ".",
         "",
         "Per sweep:",
         "",
@@ -309,11 +388,13 @@ def _markdown(r: dict) -> str:
     lines += [
         "",
         "The frame rate is the simulated ultrasound machine's (nominally 20 Hz), rendered "
-        "in the served simulator's worker processes on the same two cores, so it falls "
-        "with the load and its skipped frames are the server's; what the GUI could cost "
-        "the acquisition is the host's drops (the counters above) and a lower rate with "
-        "the page open. The page reads only the snapshots the device tees publish "
-        "(`docs/gui.md`).",
+        "in the served simulator's worker processes on the same two cores as the GUI, the "
+        "browser and everything else on the host, so it falls with the load and its "
+        "skipped frames are the server's: a lower rate with the page open is chromium "
+        "taking CPU from those render workers (a lab's ultrasound machine renders on its "
+        "own hardware). What the GUI costs the acquisition itself is what the host drops "
+        "(the counters above: frames and records the clients accepted are all recorded; "
+        "the page reads only the snapshots the device tees publish, `docs/gui.md`).",
         "",
     ]
     return "\n".join(lines)
