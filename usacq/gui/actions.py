@@ -585,19 +585,20 @@ class Acquisition:
             self.state.set_file("sweep", str(files[-1].resolve()))
 
     def _do_compound(self, progress: Progress) -> None:
-        from usacq.gui.evaluation import compound_sweep, slice_images
+        from usacq.gui.worker import run_in_process
 
         assert self.last_sweep is not None
         out = self.last_sweep.with_name(self.last_sweep.name.replace(".igs.mha", "") + ".nrrd")
         if out.exists():
             raise FileExistsError(f"{out} exists (nothing is overwritten)")
-        vol = compound_sweep(self.last_sweep, out, progress)
+        # in a process of its own: the acquisition's threads here keep the interpreter
+        slices = run_in_process("compound", (str(self.last_sweep), str(out)), progress)
         self.last_volume = out
-        self.state.set_value("slices", slice_images(vol.values))
+        self.state.set_value("slices", slices)
         self.state.set_file("volume", str(out.resolve()))
 
     def _do_evaluate(self, progress: Progress) -> None:
-        from usacq.gui.evaluation import evaluate_sweep, write_scene_ground_truth
+        from usacq.gui.worker import run_in_process
         from usacq.io.ground_truth import ground_truth_path
 
         assert self.last_sweep is not None
@@ -607,14 +608,17 @@ class Acquisition:
                 raise FileNotFoundError(
                     f"{gt}: no ground truth beside the sweep (lambda_c needs the true bone)"
                 )
-            write_scene_ground_truth(
-                self.last_sweep, self.source.scene, self.source.probe, self.source.seed, progress
+            src = self.source
+            run_in_process(
+                "ground_truth", (str(self.last_sweep), src.scene, src.probe, src.seed), progress
             )
             self.state.set_file("ground truth", str(gt.resolve()))
         out_dir = self.last_sweep.with_name(self.last_sweep.name.replace(".igs.mha", "") + "_eval")
         if out_dir.exists():
             raise FileExistsError(f"{out_dir} exists (nothing is overwritten)")
         progress("lambda_c of every frame (classical detector)")
-        res = evaluate_sweep(self.last_sweep, out_dir, self.tilt[0], progress)
+        res = run_in_process(
+            "evaluate", (str(self.last_sweep), str(out_dir), float(self.tilt[0])), progress
+        )
         self.state.set_value("lambda", res)
         self.state.set_file("evaluation", str(out_dir.resolve()))
