@@ -24,7 +24,11 @@ and charts as a user's would.  Per sweep:
   (invalid, overflowed in the client's buffer, lost on the wire), F/T records lost
   (sequence numbers skipped) and overflowed; every frame and record the clients accept
   is kept for the recording by the GUI's tees;
-* the longest gap between F/T samples and between poses in the recording's streams.
+* the longest gap between two recorded frames.
+
+Then, with the page still open, the longest the host went without a new pose or F/T
+record while the GUI compounds and evaluates the last sweep (its worker process), against
+as long idle, and every warning the devices report during the run.
 
 JSON on stdout; the markdown table in ``docs/results/gui.md``.  The machine is shared:
 the load average is reported beside the numbers.
@@ -112,7 +116,6 @@ def _sweep_numbers(path: Path, before: dict[str, int], after: dict[str, int]) ->
     dt = np.diff(t)
     period = float(np.min(dt))  # the source's own period: its shortest step
     missing = int(sum(max(0, round(g / period) - 1) for g in dt if g > 1.5 * period))
-    streams = getattr(seq, "streams", None) or {}
     out: dict[str, Any] = {
         "frames": len(t),
         "frame_rate_hz": (len(t) - 1) / float(t[-1] - t[0]),
@@ -123,10 +126,6 @@ def _sweep_numbers(path: Path, before: dict[str, int], after: dict[str, int]) ->
     for key in ("images_lost", "ft_lost", "ft_overflow"):
         out[key] = after[key] - before[key]
     out["ft_received"] = after["ft_received"] - before["ft_received"]
-    for name, stream in streams.items():
-        ts = np.asarray(getattr(stream, "times", []), dtype=np.float64)
-        if ts.size > 1:
-            out[f"longest_{name}_gap_ms"] = _longest_gap(ts) * 1e3
     return out
 
 
@@ -177,8 +176,8 @@ def _watch(acq: Any, work: Any) -> dict[str, float]:
 
 
 def _starvation(acq: Any, log: Any) -> dict[str, Any]:
-    """The host's streams while the page is open: idle, then while the GUI compounds and
-    evaluates the last sweep in its own process (CPU-bound work beside the readers)."""
+    """The host's streams while the page is open: while the GUI compounds and evaluates
+    the last sweep (CPU-bound work, in its worker process), then for as long idle."""
 
     def run(action: str) -> None:
         why = acq.submit(action)
@@ -351,11 +350,11 @@ def _markdown(r: dict) -> str:
         "",
         f"Frame rate with a browser attached / without: {r['frame_rate_ratio']:.2f}.",
         "",
-        "The acquisition's streams while the GUI works in its own process (the page open): "
-        "the longest time the host went without a new pose or F/T record, sampled every "
-        f"10 ms from the live feed, while it compounded and evaluated the last sweep "
-        f"({st['seconds']:.1f} s of CPU-bound work beside the readers) and for as long "
-        "idle. The served simulator sends poses at 100 Hz and F/T records at about 84 Hz "
+        "The acquisition's streams while the GUI computes (the page open): the longest "
+        "time the host went without a new pose or F/T record, sampled every 10 ms from the "
+        "live feed, while the GUI compounded and evaluated the last sweep "
+        f"({st['seconds']:.1f} s, in its worker process, `usacq.gui.worker`) and for as "
+        "long idle. The served simulator sends poses at 100 Hz and F/T records at about 84 Hz "
         "(10 and 12 ms apart); the lab's watchdogs stop the robot after 50 ms.",
         "",
         "| | idle | compounding and evaluating |",
