@@ -117,7 +117,12 @@ def test_aligned_sweep_over_the_network(served):
     with Session.from_config(lab) as s:
         result = s.sweep(SweepConfig(length=0.003, speed=0.003, force=5.0))
     outcome = result.plugin_results["normal_align"]["outcome"]
-    assert outcome.estimate.verdict == "ok"
+    # the path, not the estimator's quality: since a7759ed 'ok' needs the uncertainty
+    # within 0.5 deg, which the fast protocol's one pass does not always reach
+    assert outcome.estimate.verdict in ("ok", "repeat")
+    truth = np.array([0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])  # phantom_5
+    n = np.asarray(outcome.estimate.normal_base)
+    assert np.degrees(np.arccos(abs(n @ truth))) < 2.0
     kinds = [r.command.kind for r in outcome.log.rotations]
     assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
     assert result.frames >= 5
@@ -179,6 +184,12 @@ def test_align_on_the_configured_devices_from_the_written_config(tmp_path, capsy
         text = lab.read_text()
         assert '[robot]\nbackend = "igtl"' in text and 'enabled = ["normal_align"]' in text
         text = text.replace("[probe]", f'[session]\noutput_dir = "{tmp_path / "rec"}"\n\n[probe]')
+        # as for ``served``: the real-time simulator on a loaded test machine misses the
+        # lab's 50 ms watchdogs now and then (docs/safety.md); not what this tests
+        text += (
+            "\n[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\n"
+            "image_timeout_ms = 2000\nclock_tolerance_ms = 3600000\n"
+        )
         lab.write_text(text)
         log = tmp_path / "a.h5"
         code = main(["align", "--config", str(lab), "--protocol", "fast", "--json",
