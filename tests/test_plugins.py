@@ -1,5 +1,7 @@
 """Plugin discovery through entry points, failure isolation, hook calls."""
 
+import re
+
 import pytest
 
 from usacq.plugins import PluginError, PluginHost, SweepContext
@@ -136,8 +138,14 @@ def test_session_from_config_names_plugin_and_device_mistakes(tmp_path, capsys):
     lab = tmp_path / "lab.toml"
     lab.write_text('[sim]\nscene = "phantom_0"\n[plugins]\nenabled = ["normal_allign"]\n')
     assert main(["sweep", "--config", str(lab), "--out", str(tmp_path / "rec")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "'normal_allign' is enabled but not installed" in err and len(err.splitlines()) == 1
+    # what went wrong is one line; the progress lines before it (``[  0.0 s] ...``) say
+    # what the command was doing
+    err = [
+        line
+        for line in capsys.readouterr().err.strip().splitlines()
+        if not re.match(r"^\[\s*\d+\.\d s\] ", line)
+    ]
+    assert len(err) == 1 and "'normal_allign' is enabled but not installed" in err[0]
     lab.write_text('[session]\noutput_dir = "rec"\n')  # no device at all: not the simulator
     with pytest.raises(ConfigError, match=r"no \[robot\], \[force_sensor\], \[image_source\]"):
         Session.from_config(lab)

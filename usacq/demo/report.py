@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from usacq.demo.steps import DemoRun
+from usacq.demo.run import DemoRun
 
 __all__ = ["write_report"]
 
