@@ -36,6 +36,7 @@ CASES = [
     (["sim", "serve", "--scene", "nosuch"], "unknown scene 'nosuch'"),
     (["sim", "serve", "--write-config", "{d}/exists.toml"], "exists (--overwrite replaces it)"),
     (["datasets", "make", "nosuch"], "unknown data set 'nosuch'"),
+    (["sweep", "--sim", "forearm", "--out", "{d}/exists.toml"], "--out {d}/exists.toml: exists"),
 ]
 # Each opens the simulated session (seconds): refused before any motion, not before the world.
 SLOW = [

@@ -495,6 +495,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from usacq.progress import Progress
 
     say = Progress(enabled=not args.quiet)
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        print(f"usacq sweep: --out {args.out}: exists and is not a folder", file=sys.stderr)
+        return EXIT_USAGE
     say("usacq sweep: opening " + (args.config if args.config else f"the simulated {args.sim}"))
     try:
         if args.config:
