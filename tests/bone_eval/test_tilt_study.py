@@ -360,5 +360,7 @@ def test_sweep_recorded_over_the_network_with_a_tilt_evaluates(
     # the probe sat 10 deg off the normal the alignment estimated
     assert sw.estimated_tilt_deg == pytest.approx(10.0, abs=1.0)
     assert res.tilts[0].evaluated == len(seq) and res.tilts[0].detection_rate > 0.5
-    assert main(["tilt-study", str(result.path), "--quiet", "--no-confidence"]) == 0
-    assert "not lambda_c" in capsys.readouterr().out
+    out = tmp_path / "evaluation"  # never the working directory's default bone_eval_out
+    argv = ["tilt-study", str(result.path), "--quiet", "--no-confidence", "--out", str(out)]
+    assert main(argv) == 0
+    assert "not lambda_c" in capsys.readouterr().out and (out / "tilt_study.md").exists()
