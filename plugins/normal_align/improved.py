@@ -61,6 +61,7 @@ from normal_align.moments import (
     flat_band,
     has_torques,
     identify_torque_load,
+    merge_variances,
 )
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import make_transform
@@ -118,6 +119,12 @@ class ImprovedConfig:
     force_bias_both_ways : float
         The same when the rotation goes forth and back (the direction bias is fitted,
         only the stored shear is left).
+    sensor_lateral : float
+        One-sigma lateral error of the sensor as a ratio to the axial force
+        (cross-talk, what the mounting estimate leaves): it moves the force's zero by
+        ``beta / a`` and, through the 0.2 m lever of M2, the centre of pressure's by
+        ``t_z beta / r`` (``normal_align.moments``, M6).  0 by default: no single
+        value serves both ground truths (``docs/normal_align.md``, "Known limitation").
     max_total_std : float, rad
         Largest merged uncertainty (systematic terms included) an ``"ok"`` may have:
         0.5 deg, so that "ok" means an error below 1 deg (two sigma); calibrated on the
@@ -142,6 +149,7 @@ class ImprovedConfig:
     tcp_placement: float = 0.3e-3
     force_bias: float = 0.05
     force_bias_both_ways: float = 0.01
+    sensor_lateral: float = 0.0
     max_total_std: float = math.radians(0.5)
     max_disagreement: float = 3.0
 
@@ -549,12 +557,17 @@ def estimate_rotation_improved(
     cop_fit = fit_cop(angle, cop, direction, fit_bias) if moments else None
     wrong_shape = False
     fb = (cfg.force_bias_both_ways if fit_bias else cfg.force_bias) if cop_fit is not None else 0.0
-    phi_f, phi_std, source = combine(phi_f, phi_std, cop_fit, band, cfg.tcp_placement, fb, a)
-    if source == "both" and cop_fit is not None:
-        var_f = std_force**2 + (fb / max(abs(a), 1e-6)) ** 2
-        var_m = cop_fit.std**2 + (cfg.tcp_placement / abs(cop_fit.slope)) ** 2
+    lever = float(np.asarray(sensor2tcp, dtype=np.float64)[2, 3])
+    sl = cfg.sensor_lateral if cop_fit is not None else 0.0
+    phi_f, phi_std, source = combine(
+        phi_f, phi_std, cop_fit, band, cfg.tcp_placement, fb, a, lever, sl
+    )
+    if not band and cop_fit is not None and math.isfinite(cop_fit.std):
+        var_f, var_m, cov_fm = merge_variances(
+            std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl
+        )
         gap = abs(phi_force - cop_fit.phi0)
-        if gap > cfg.max_disagreement * math.sqrt(var_f + var_m):
+        if gap > cfg.max_disagreement * math.sqrt(max(var_f + var_m - 2.0 * cov_fm, 0.0)):
             wrong_shape = True
             reasons.append(
                 f"force and moment disagree: zero crossings {math.degrees(phi_force):.2f} and "

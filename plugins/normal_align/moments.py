@@ -55,6 +55,14 @@ flat band (the lateral force flatter about its crossing than the tangent model: 
 crossing is undefined) gives the force no weight.  Where both exist and disagree by
 more than their uncertainties allow, the model is wrong for this contact and the
 verdict is ``"repeat"``.
+
+**(M6) The lever.** A lateral sensor error ``beta`` (a ratio to the axial force:
+cross-talk, what the mounting estimate leaves) moves the force's zero by ``-beta / a``
+and, through the ``t x F`` of M2, the centre of pressure by ``t_z beta`` and its zero by
+``-t_z beta / r``: the same error in both, ``|t_z a / r|`` times larger in the moment's.
+:func:`merge_variances` adds it to both variances with their covariance and
+:func:`combine` merges by generalised least squares, the moment's weight clipped to
+[0, 1].
 """
 
 from __future__ import annotations
@@ -75,6 +83,7 @@ __all__ = [
     "contact_moment_tcp",
     "fit_cop",
     "identify_torque_load",
+    "merge_variances",
 ]
 
 
@@ -254,6 +263,47 @@ def flat_band(
     return abs(local) < threshold * abs(gain)
 
 
+def merge_variances(
+    std_force: float,
+    cop: CopFit,
+    tcp_placement: float,
+    force_bias: float,
+    gain: float,
+    lever: float = 0.0,
+    sensor_lateral: float = 0.0,
+) -> tuple[float, float, float]:
+    """Variances and covariance of the two zero crossings (M5, M6), rad^2.
+
+    A lateral error ``beta`` of the sensor (a ratio to the axial force: cross-talk,
+    what is left of the mounting error) moves the force's zero by ``-beta / a`` and,
+    through the lever ``t_z`` of M2, the centre of pressure by ``t_z beta`` and its
+    zero by ``-t_z beta / r`` (M6): the same ``beta`` in both, hence the covariance.
+
+    Parameters
+    ----------
+    std_force : float, rad
+    cop : CopFit
+    tcp_placement : float, m
+    force_bias : float
+    gain : float
+        ``a``.
+    lever : float, m
+        ``t_z``, the sensor origin's z in {tcp} (signed; about -0.2 m).
+    sensor_lateral : float
+        One-sigma lateral sensor error as a ratio to the axial force.
+
+    Returns
+    -------
+    var_force, var_moment, cov : float
+    """
+    a = gain if abs(gain) > 1e-6 else math.copysign(1e-6, gain or 1.0)
+    k_f = -1.0 / a
+    k_m = -lever / cop.slope
+    var_f = std_force**2 + (force_bias / abs(a)) ** 2 + (k_f * sensor_lateral) ** 2
+    var_m = cop.std**2 + (tcp_placement / abs(cop.slope)) ** 2 + (k_m * sensor_lateral) ** 2
+    return var_f, var_m, k_f * k_m * sensor_lateral**2
+
+
 def combine(
     phi_force: float,
     std_force: float,
@@ -262,18 +312,26 @@ def combine(
     tcp_placement: float,
     force_bias: float = 0.0,
     gain: float = 1.0,
+    lever: float = 0.0,
+    sensor_lateral: float = 0.0,
 ) -> tuple[float, float, str]:
-    """Merge the two zero crossings by inverse variance (M5).
+    """Merge the two zero crossings by generalised least squares (M5, M6).
 
     Each variance holds what the fit's statistics do not see:
 
     * the moment's: the TCP's placement on the face (an offset ``e`` of the TCP moves
-      the centre of pressure's zero by ``e / |r|``);
+      the centre of pressure's zero by ``e / |r|``), and the lever: a lateral sensor
+      error ``beta`` moves it by ``t_z beta / r`` (:func:`merge_variances`);
     * the force's: a lateral bias ``force_bias`` (as a ratio to the axial force) that a
       rotation cannot tell from a tilt (stored shear from the touch, friction when the
       rotation goes one way), which moves its zero by ``force_bias / |a|``; tangential
-      forces at the face have no moment about the TCP, so the moment does not see it.
+      forces at the face have no moment about the TCP, so the moment does not see it;
+      and the same sensor error ``beta / a``, correlated with the moment's.
       A flat band leaves the force's crossing undefined (no weight).
+
+    The weights are those of the 2x2 covariance, clipped to [0, 1]: where the
+    moment's error is mostly the force's sensor error amplified by ``t_z a / r`` it
+    adds nothing, and the force alone is used.
 
     Parameters
     ----------
@@ -288,6 +346,10 @@ def combine(
         Lateral bias ratio the force's crossing cannot see.
     gain : float
         The fitted lateral gain ``a``.
+    lever : float, m
+        ``t_z`` of M2 (signed).
+    sensor_lateral : float
+        The sensor's lateral error as a ratio to the axial force (one sigma).
 
     Returns
     -------
@@ -295,15 +357,25 @@ def combine(
         The merged crossing and its one-sigma uncertainty, systematic terms included.
     source : {"force", "moment", "both"}
     """
-    var_f = std_force**2 + (force_bias / max(abs(gain), 1e-6)) ** 2
+    a = max(abs(gain), 1e-6)
+    var_f = std_force**2 + (force_bias / a) ** 2 + (sensor_lateral / a) ** 2
     if cop is None or not math.isfinite(cop.std):
         return phi_force, (math.inf if band else math.sqrt(var_f)), "force"
-    var_m = cop.std**2 + (tcp_placement / abs(cop.slope)) ** 2
+    var_f, var_m, cov = merge_variances(
+        std_force, cop, tcp_placement, force_bias, gain, lever, sensor_lateral
+    )
     if band or not math.isfinite(var_f):
         return cop.phi0, math.sqrt(var_m), "moment"
-    w_f, w_m = 1.0 / var_f, 1.0 / var_m
-    phi = (w_f * phi_force + w_m * cop.phi0) / (w_f + w_m)
-    return phi, math.sqrt(1.0 / (w_f + w_m)), "both"
+    # GLS weight of the moment: (var_f - cov) / (var_f + var_m - 2 cov), clipped.
+    den = var_f + var_m - 2.0 * cov
+    w_m = min(max((var_f - cov) / den, 0.0), 1.0) if den > 0 else 0.0
+    if w_m == 0.0:
+        return phi_force, math.sqrt(var_f), "force"
+    if w_m == 1.0:
+        return cop.phi0, math.sqrt(var_m), "moment"
+    phi = (1.0 - w_m) * phi_force + w_m * cop.phi0
+    var = (1.0 - w_m) ** 2 * var_f + w_m**2 * var_m + 2.0 * w_m * (1.0 - w_m) * cov
+    return phi, math.sqrt(max(var, 0.0)), "both"
 
 
 def has_torques(record: RotationRecord) -> bool:

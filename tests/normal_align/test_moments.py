@@ -98,3 +98,61 @@ def test_combine_weights_by_inverse_variance_and_drops_a_flat_force():
     # the TCP's placement on the face limits what the moment can say
     _, std, _ = combine(0.0, 1.0, cop, True, 0.45e-3)
     assert std == pytest.approx(math.hypot(0.001, 0.01))
+
+
+def test_lever_carries_a_lateral_sensor_error_into_the_centre_of_pressure():
+    """(M6): a lateral sensor error ``beta`` (a ratio to the axial force) read through
+    M2 moves the centre of pressure by ``t_z beta``: the shift ``merge_variances``
+    assumes, in sign and size."""
+    rots = np.repeat(np.eye(3)[None], 40, axis=0)
+    f = np.tile([0.0, 0.0, -5.0], (40, 1))
+    cop_y = np.linspace(-0.004, 0.004, 40)
+    m = np.cross(np.column_stack([np.zeros(40), cop_y, np.zeros(40)]), f)
+    tau = _raw_torques(rots, m, f)
+    beta = 0.01
+    f_read = f + np.array([0.0, beta * 5.0, 0.0])  # lateral / axial = F_y / -F_z = beta
+    got = contact_moment_tcp(tau, rots, f_read, TorqueLoad(COM, OFFSET, 0.0), WEIGHT, S2T)
+    shift = got[:, 0] / f[:, 2] - cop_y
+    assert np.allclose(shift, S2T[2, 3] * beta, atol=1e-12)  # t_z beta = -2 mm
+
+
+def test_combine_with_the_lever_matches_its_stated_uncertainty():
+    """(M6): draws of the sensor error (in both crossings, through the lever) and the
+    force's own bias: the merged crossing's spread is the stated one; the merge that
+    ignores the covariance states one too small."""
+    from normal_align.moments import CopFit, merge_variances
+
+    rng = np.random.default_rng(7)
+    a, r, t_z, sl, fb, e = -1.0, 0.05, -0.2, 0.01, 0.02, 0.3e-3
+    cop = CopFit(phi0=0.0, std=1e-4, slope=r, r_squared=0.99, samples=500)
+    var_f, var_m, cov = merge_variances(1e-4, cop, e, fb, a, t_z, sl)
+    assert cov == pytest.approx((-1.0 / a) * (-t_z / r) * sl**2)
+    errs, stds = [], []
+    for _ in range(4000):
+        beta, bias, place = rng.normal(0, sl), rng.normal(0, fb), rng.normal(0, e)
+        phi_f = -(beta + bias) / a
+        phi_m = -t_z * beta / r - place / r
+        c = CopFit(phi0=phi_m, std=1e-4, slope=r, r_squared=0.99, samples=500)
+        phi, std, src = combine(phi_f, 1e-4, c, False, e, fb, a, t_z, sl)
+        assert src == "both"
+        errs.append(phi)
+        stds.append(std)
+    rms = float(np.sqrt(np.mean(np.square(errs))))
+    assert rms == pytest.approx(stds[0], rel=0.05)
+    assert rms < 1.02 * min(math.sqrt(var_f), math.sqrt(var_m))
+    assert math.sqrt(1.0 / (1.0 / var_f + 1.0 / var_m)) < 0.9 * rms
+
+
+def test_combine_drops_a_moment_that_only_repeats_the_force_sensor_error():
+    """(M6): where the moment's error is the force's sensor error times ``t_z a / r``
+    (a narrow face: ``r`` of a few mm) and the force has no other bias, the GLS weight
+    of the moment is below zero; it is clipped and the force alone decides."""
+    from normal_align.moments import CopFit
+
+    cop = CopFit(phi0=0.05, std=1e-4, slope=0.006, r_squared=0.99, samples=500)
+    phi, std, src = combine(0.0, 1e-4, cop, False, 0.0, 0.0, -1.0, -0.2, 0.01)
+    assert src == "force" and phi == 0.0
+    assert std == pytest.approx(math.hypot(1e-4, 0.01))
+    # without the sensor error term the merge is the plain inverse-variance one
+    phi0, _, src0 = combine(0.0, 1e-4, cop, False, 0.0, 0.0, -1.0, -0.2, 0.0)
+    assert src0 == "both" and phi0 == pytest.approx(0.025)
