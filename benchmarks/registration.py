@@ -576,7 +576,7 @@ def _targets(summary: list[dict[str, Any]], results: list[dict[str, Any]]) -> li
             "* registration of one 195-frame sweep's points <= 2 s (building the model's "
             f"samples included): CPU time mean {cpu.mean():.2f} s, worst {cpu.max():.2f} s "
             f"({slow['view']} {slow['source']} at {slow['tilt']:g} deg) over {cpu.size} "
-            f"single-sweep registrations; wall time on the loaded host (the load above) mean "
+            f"single-sweep registrations of the detectors' points; wall time on the loaded host (the load above) mean "
             f"{wall.mean():.2f} s, worst {wall.max():.2f} s: "
             f"**{'met' if cpu.max() <= 2 else ('met on average' if cpu.mean() <= 2 else 'not met')}"
             " in CPU time**" + ("" if wall.max() <= 2 else ", not in wall time on this host") + "."
