@@ -158,7 +158,13 @@ def strict_rdt_client(
 
 
 def igtl_reader(
-    host: str, port: int, start: float, end: float, out: Any, niceness: int = 0
+    host: str,
+    port: int,
+    start: float,
+    end: float,
+    out: Any,
+    niceness: int = 0,
+    token: str | None = None,
 ) -> None:
     """Read an OpenIGTLink stream from raw TCP; arrival time of each message per type.
 
@@ -170,6 +176,13 @@ def igtl_reader(
     """
     _renice(niceness)
     sock = socket.create_connection((host, port), timeout=5.0)
+    if token:
+        # the robot bridge closes a connection that has not presented the motion token
+        # within 10 s (docs/safety.md): this reader stays as an authenticated client would
+        from usacq.igtl.bridge import AUTH_VERB, COMMAND_PREFIX
+        from usacq.igtl.codec import Message, String, encode_message
+
+        sock.sendall(encode_message(Message(f"{COMMAND_PREFIX}1", String(f"{AUTH_VERB} {token}"))))
     if SCM_TIMESTAMPNS is not None:
         sock.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)
     sock.setblocking(False)
@@ -329,7 +342,9 @@ def run_phase(
         if not line:
             err = server.stderr.read() if server.stderr else ""
             raise RuntimeError(f"usacq sim serve did not start: {err}")
-        ports = json.loads(line)["ports"]
+        served = json.loads(line)
+        ports = served["ports"]
+        token = served.get("config", {}).get("robot", {}).get("token") or None
         host = ports["host"]
         time.sleep(2.0)  # let the server settle (render workers loading the scene)
         hog_procs = [
@@ -349,7 +364,8 @@ def run_phase(
             ("images", igtl_reader, (host, ports["images"], start, end)),
         ):
             rx, tx = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=target, args=(*args, tx, reader_nice), daemon=True)
+            extra = (token,) if name == "robot" else ()
+            p = ctx.Process(target=target, args=(*args, tx, reader_nice, *extra), daemon=True)
             p.start()
             tx.close()
             clients.append(p)
