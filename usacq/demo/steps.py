@@ -322,6 +322,7 @@ def step_evaluate(run: DemoRun, progress: Progress) -> dict[str, Any]:
             tilts=[run.options.tilt_deg],
             out_dir=run.out_dir / "evaluation",
             progress=False,
+            confidence=False,  # lambda_c against the true bone; a second pass not reported
         )
     run.state["evaluation"] = result
     for role, p in result.outputs.items():

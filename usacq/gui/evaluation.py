@@ -114,7 +114,11 @@ def evaluate_sweep(
     from bone_eval import tilt_study
     from bone_eval.metrics import lambda_histogram
 
-    result = tilt_study([sweep], "classical", tilts=[tilt_deg], out_dir=out_dir, progress=False)
+    # lambda_c against the sidecar's bone: the detector's confidence (a second pass over
+    # every frame, for sweeps without ground truth) is not shown here
+    result = tilt_study(
+        [sweep], "classical", tilts=[tilt_deg], out_dir=out_dir, progress=False, confidence=False
+    )
     lam = np.array([f.lambda_c for f in result.frames], dtype=np.float64)
     fractions, with_bone, no_bone = lambda_histogram(lam)
     s = result.sweeps[0]
