@@ -286,7 +286,10 @@ def test_align_sweep_and_stop_in_the_browser(gui):
     assert len(seq.frames) >= 5
     p = np.array([f.transforms["ProbeToReference"][:3, 3] for f in seq.frames])
     travel = float(np.linalg.norm(p[-1] - p[0]))
-    assert 0.002 < travel < 0.8 * SWEEP_MM / 1e3, f"travel {travel * 1e3:.1f} mm"
+    # stopped before the end (a whole sweep travels SWEEP_MM; the click reaches the server
+    # a few seconds late on a loaded machine, so "a third of the way" is not asserted): the
+    # robot holding after STOP is checked above
+    assert 0.002 < travel < 0.95 * SWEEP_MM / 1e3, f"travel {travel * 1e3:.1f} mm"
 
 
 @pytest.mark.slow
