@@ -174,12 +174,24 @@ def ground_truth_from_rows(
         if n
         else np.zeros((0, h, w), bool)
     )
+    return _ground_truth(mask, r, sequence, annotated, source, path)
+
+
+def _ground_truth(
+    mask: np.ndarray,
+    rows: np.ndarray,
+    sequence: TrackedSequence,
+    annotated: ArrayLike,
+    source: str,
+    path: str | os.PathLike[str],
+) -> GroundTruth:
+    """The record of annotated bone: ``mask`` (N, H, W) bool, ``rows`` (N, W) its line."""
     left, right = _extents(mask)
     return GroundTruth(
         path=Path(path),
         bone_mask=mask,
         full_bone_mask=mask,
-        bone_rows=r,
+        bone_rows=rows,
         g_left=left,
         g_right=right,
         timestamp=np.asarray(sequence.timestamps, dtype=np.float64),
@@ -203,19 +215,8 @@ def ground_truth_from_masks(
             f"{path}: masks: expected the sweep's shape {tuple(sequence.images.shape)}, "
             f"got {m.shape}"
         )
-    left, right = _extents(m)
     rows = np.stack([surface_from_mask(f) for f in m]) if len(m) else np.zeros((0, m.shape[2]))
-    return GroundTruth(
-        path=Path(path),
-        bone_mask=m,
-        full_bone_mask=m,
-        bone_rows=rows,
-        g_left=left,
-        g_right=right,
-        timestamp=np.asarray(sequence.timestamps, dtype=np.float64),
-        annotated=np.asarray(annotated, dtype=bool),
-        source=source,
-    )
+    return _ground_truth(m, rows, sequence, annotated, source, path)
 
 
 # --------------------------------------------------------------------------- geometry
