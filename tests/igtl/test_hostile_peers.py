@@ -5,6 +5,7 @@ defaults' (each test says which default it stands for)."""
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import socket
@@ -264,3 +265,26 @@ def test_image_source_wait_wakes_when_the_connection_ends(reconnect: bool) -> No
             server.disconnect(server.clients[0])
             assert ended.wait(TIMEOUT), "wait() did not wake when the connection ended"
             assert time.monotonic() - start < 2.0 and result == [0]
+
+
+def test_a_client_refused_while_others_hold_their_refusals_is_told_why() -> None:
+    # The flaky finding behind it: with 8 refusals answered at once, 34 refused clients of
+    # a loaded host that read their refusals late left the 35th with a reset and no word.
+    # Here 20 refused raw connections never read nor close (each holds its answer 1 s).
+    with Server(port=0, max_clients=1, idle_timeout=None) as server, ExitStack() as stack:
+        stack.enter_context(Client(port=server.port, reconnect=False))
+        assert server.wait_for_clients(1, TIMEOUT)
+        for _ in range(20):
+            raw = stack.enter_context(socket.create_connection(("127.0.0.1", server.port)))
+            raw.sendall(b"x")  # unread: its close would reset, so the answer waits
+        deadline = time.monotonic() + TIMEOUT
+        while server.stats().refused < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        late = stack.enter_context(Client(port=server.port, reconnect=False))
+        with contextlib.suppress(ConnectionClosedError, NotConnectedError):
+            late.send(Message("late", String("late")), timeout=TIMEOUT)
+        deadline = time.monotonic() + TIMEOUT
+        while not late.stats().refused and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert late.stats().refused == 1, late.stats()
+        assert "1 clients already connected" in (late.stats().last_error or "")

@@ -123,6 +123,10 @@ _POLICIES = ("block", "drop_oldest", "drop_newest")
 Peer = tuple[str, int]
 T = TypeVar("T")
 
+#: Refused connections answered at once (STATUS, then up to 1 s for the client to read
+#: it); a flood beyond that is answered without the wait.
+_REFUSALS_ANSWERED = 64
+
 
 class ConnectionClosedError(ConnectionError):
     """The connection (or the client/server) is closed and nothing is left to receive.
@@ -1245,7 +1249,9 @@ write_timeout, receive_budget
         self._cond = threading.Condition()
         self._closing = False
         self._end_text = "server closed"
-        self._refusing = threading.BoundedSemaphore(8)  # refusals being answered at once
+        # refusals being answered at once (each a thread for up to 1 s): dozens of clients
+        # at once are each told why; beyond that, a flood, the answer is best effort
+        self._refusing = threading.BoundedSemaphore(_REFUSALS_ANSWERED)
 
     def __enter__(self) -> Server:
         return self.start()
@@ -1330,11 +1336,17 @@ write_timeout, receive_budget
             logger.warning(
                 "OpenIGTLink server on port %d %s (%d refused so far)", self.port, text, refused
             )
-        if not self._refusing.acquire(blocking=False):  # a flood: no answer, just close
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        frame = _refusal_frame(code, why)
+        if not self._refusing.acquire(blocking=False):
+            # a flood: the answer without waiting for the client to read it (what it sent
+            # unread, the close may reset the connection before the client reads why)
+            try:
+                sock.setblocking(False)
+                sock.send(frame)
+            except OSError:
+                pass
             sock.close()
             return
-        frame = _refusal_frame(code, why)
 
         def answer() -> None:
             try:
