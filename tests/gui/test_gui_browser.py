@@ -45,7 +45,7 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 ARTEFACTS = Path(os.environ.get("USACQ_TEST_ARTEFACTS", "test-artefacts")) / "gui"
-SWEEP_MM, SPEED_MM_S = 40.0, 5.0  # 8 s of sweep: STOP comes well before its end
+SWEEP_MM, SPEED_MM_S = 40.0, 2.5  # 16 s of sweep: STOP comes well before its end
 
 
 def _missing() -> str | None:
@@ -179,6 +179,22 @@ def _shot(page: Any, name: str) -> None:
     page.screenshot(path=str(ARTEFACTS / name))
 
 
+_T0 = [time.monotonic()]
+
+
+def _step(name: str) -> None:
+    """Print when a step was reached (pytest shows it when the test fails)."""
+    print(f"[{time.monotonic() - _T0[0]:6.1f} s] {name}")
+
+
+def _log_text(page: Any) -> str:
+    """The page's log as text, for a failure's message."""
+    try:
+        return "the page's log:\n" + page.locator(".nicegui-log").first.inner_text()
+    except Exception as exc:  # noqa: BLE001 - a failure message must not fail
+        return f"(the page's log could not be read: {exc})"
+
+
 def _tcp_mm(page: Any) -> np.ndarray:
     """The TCP position the page shows, mm."""
     text = page.get_by_text(re.compile(r"^TCP \(mm\)")).inner_text()
@@ -201,8 +217,10 @@ def test_align_sweep_and_stop_in_the_browser(gui):
     from usacq.io import read_sequence
 
     url, tmp = gui
+    _T0[0] = time.monotonic()
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     with _page(url, tmp) as page:
+        _step("page open")
         try:
             # every device fresh: the motion buttons unlock
             page.wait_for_function(
@@ -219,6 +237,7 @@ def test_align_sweep_and_stop_in_the_browser(gui):
             assert page.get_by_text(re.compile(r"^now Fx")).inner_text() != force_text
             assert plot.screenshot() != before, "the force plot did not update"
             _shot(page, "1_connected.png")
+            _step("connected")
 
             _reset_a_stop_before_motion(page)
             _press_until(page, "Align", re.compile(r"free-air load calibration|rotation about"))
@@ -236,14 +255,21 @@ def test_align_sweep_and_stop_in_the_browser(gui):
             for k in (1, 2):
                 assert _drawn(charts.nth(k).screenshot()) > 400, f"rotation chart {k} is empty"
             _shot(page, "2_aligned.png")
+            _step("aligned")
 
             page.get_by_label("length mm").fill(f"{SWEEP_MM:g}")
             page.get_by_label("speed mm/s").fill(f"{SPEED_MM_S:g}")
-            _press_until(page, "Sweep", re.compile(r"sweep 40 mm along"))
-            page.wait_for_timeout(2500)  # about a third of the sweep
-            _shot(page, "3_sweeping.png")
+            _press_until(page, "Sweep", re.compile(r"moving back|sweep 40 mm along"))
+            page.get_by_text(re.compile(r"sweep 40 mm along")).first.wait_for(timeout=60_000)
+            _step("sweep started")
+            page.wait_for_timeout(1500)
+            page.screenshot(path=str(ARTEFACTS / "3_sweeping.png"))  # as it is: no scrolling
             page.get_by_role("button", name="STOP", exact=True).click()
-            page.get_by_text(re.compile(r"sweep: stopped")).wait_for(timeout=20_000)
+            _step("STOP clicked")
+            ended = page.get_by_text(re.compile(r"sweep: (stopped|done) in"))
+            ended.first.wait_for(timeout=30_000)
+            # 'done': the sweep ended before the click reached the server
+            assert "stopped" in ended.first.inner_text(), _log_text(page)
             held = _tcp_mm(page)
             page.wait_for_timeout(1500)
             moved = float(np.linalg.norm(_tcp_mm(page) - held))
@@ -256,6 +282,7 @@ def test_align_sweep_and_stop_in_the_browser(gui):
             align = page.get_by_role("button", name="Align", exact=True)
             assert align.is_disabled()
             _shot(page, "4_stopped.png")
+            _step("stopped")
             page.get_by_role("button", name="Reset safety", exact=True).click()
             banner.wait_for(state="hidden", timeout=5_000)
             expect(align).to_be_enabled(timeout=10_000)
@@ -265,7 +292,8 @@ def test_align_sweep_and_stop_in_the_browser(gui):
                 page.get_by_role("button", name=f"{action.title()} last sweep", exact=True).click()
                 done = page.get_by_text(re.compile(rf"^\[.*\] {action}: (done|stopped) in"))
                 done.first.wait_for(timeout=90_000)
-                assert ": done in" in done.first.inner_text(), done.first.inner_text()
+                assert ": done in" in done.first.inner_text(), _log_text(page)
+                _step(f"{action} done")
             page.wait_for_timeout(1200)  # the slow timer draws the results
             lam = page.get_by_text(re.compile(r"^mean lambda_c [\d.]+ over \d+ frames"))
             assert lam.is_visible()
