@@ -105,29 +105,6 @@ def test_peer_disconnecting_mid_sweep_keeps_the_recording(served):
     assert len(read_sequence(files[0]).frames) >= 1
 
 
-def test_aligned_sweep_over_the_network(served):
-    # The whole path of a lab session on the real network peers, in real time:
-    # free-air calibration, the fast alignment protocol, then the sweep.
-    _, lab = served
-    text = lab.read_text().replace(
-        "[plugins]\nenabled = []\n",
-        '[plugins]\nenabled = ["normal_align"]\n\n[plugins.normal_align]\nprotocol = "fast"\n',
-    )
-    lab.write_text(text)
-    with Session.from_config(lab) as s:
-        result = s.sweep(SweepConfig(length=0.003, speed=0.003, force=5.0))
-    outcome = result.plugin_results["normal_align"]["outcome"]
-    # the path, not the estimator's quality: since a7759ed 'ok' needs the uncertainty
-    # within 0.5 deg, which the fast protocol's one pass does not always reach
-    assert outcome.estimate.verdict in ("ok", "repeat")
-    truth = np.array([0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])  # phantom_5
-    n = np.asarray(outcome.estimate.normal_base)
-    assert np.degrees(np.arccos(abs(n @ truth))) < 2.0
-    kinds = [r.command.kind for r in outcome.log.rotations]
-    assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
-    assert result.frames >= 5
-
-
 def test_network_session_takes_the_configured_mounting_and_calibration_file(served, tmp_path):
     # A real rig's mounting comes from [mounting], never from the simulator's constants;
     # the Net F/T calibration from a file when one is configured.

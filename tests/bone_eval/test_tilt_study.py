@@ -343,8 +343,15 @@ def test_sweep_recorded_over_the_network_with_a_tilt_evaluates(
     # its tilt: the tilt and the alignment come from the recorded fields.
     from usacq.acquisition import Session, SweepConfig
 
+    # Also the whole path of a lab session on the real network peers, in real time: the
+    # free-air calibration, the fast alignment protocol with its tilt, then the sweep
+    # (the accuracy over the network: tests/test_acquisition_network.py, 'usacq align')
     with Session.from_config(served_forearm) as s:
         result = s.sweep(SweepConfig(length=0.004, speed=0.004, force=5.0))
+    outcome = result.plugin_results["normal_align"]["outcome"]
+    kinds = [r.command.kind for r in outcome.log.rotations]
+    assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
+    assert result.frames >= 5
     assert result.ground_truth is None and not ground_truth_path(result.path).exists()
     seq = read_sequence(result.path)
     f0 = seq.frames[0].fields
