@@ -226,12 +226,59 @@ def igtl_reader(
 
 def _renice(niceness: int) -> None:
     """Run this measuring process at ``niceness`` (a lab's reader would run at the
-    server's priority); the default 0 leaves it as it is."""
-    if niceness:
+    server's priority); the default 0 leaves it as it is.  Below -100: the FIFO
+    real-time policy at priority ``-100 - niceness`` instead (a reader on a real-time
+    host, as an acquisition PC beside a robot would run it)."""
+    if niceness < -100:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(-100 - niceness))
+        except (OSError, AttributeError) as exc:
+            print(f"reader: cannot use the FIFO policy: {exc}", file=sys.stderr)
+    elif niceness:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, niceness)
         except OSError as exc:  # not permitted: measure at the default, and say so
             print(f"reader: cannot set niceness {niceness}: {exc}", file=sys.stderr)
+
+
+def host_stall_probe(start: float, end: float, out: Any) -> None:
+    """What the host does to any real-time task: a process of its own (nothing shared
+    with the server) under the FIFO policy at priority 11, above the server's threads,
+    that asks to wake every 1 ms and records how late it woke.  A late wake-up here is
+    the host's (kernel, hypervisor), not the server's.  Sends the stalls over 5 ms as
+    ``(seconds from start, ms late)`` and the longest lateness before and after
+    ``start``."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(11))
+        policy = "FIFO 11"
+    except (OSError, AttributeError):
+        policy = "normal (FIFO not permitted)"
+    stalls: list[tuple[float, float]] = []
+    worst_before = worst_after = 0.0
+    t = time.monotonic()
+    while t < end:
+        t += 0.001
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        now = time.monotonic()
+        late = now - t
+        if now < start:
+            worst_before = max(worst_before, late)
+        else:
+            worst_after = max(worst_after, late)
+        if late > 0.005:
+            stalls.append((round(now - start, 3), round(1e3 * late, 1)))
+            t = now
+    out.send(
+        {
+            "policy": policy,
+            "stalls": stalls,
+            "worst_warmup_ms": round(1e3 * worst_before, 2),
+            "worst_ms": round(1e3 * worst_after, 2),
+        }
+    )
+    out.close()
 
 
 # ---------------------------------------------------------------------------- phase
@@ -346,6 +393,17 @@ def run_phase(
         ports = served["ports"]
         token = served.get("config", {}).get("robot", {}).get("token") or None
         host = ports["host"]
+        ctx = mp.get_context("spawn")
+        probe_rx, probe_tx = ctx.Pipe(duplex=False)
+        t_served = time.monotonic()
+        probe = ctx.Process(
+            target=host_stall_probe,
+            args=(t_served + 2.0 + warmup, t_served + 2.0 + warmup + seconds, probe_tx),
+            daemon=True,
+        )
+        probe.start()
+        probe_tx.close()
+        clients.append(probe)
         time.sleep(2.0)  # let the server settle (render workers loading the scene)
         hog_procs = [
             subprocess.Popen(
@@ -354,9 +412,8 @@ def run_phase(
             )
             for _ in range(hogs)
         ]
-        start = time.monotonic() + warmup
+        start = t_served + 2.0 + warmup
         end = start + seconds
-        ctx = mp.get_context("spawn")
         pipes = {}
         for name, target, args in (
             ("ft", strict_rdt_client, (host, ports["netft"], start, end, STRICT_TIMEOUT)),
@@ -374,6 +431,7 @@ def run_phase(
         cpu0 = _cpu_seconds(server.pid) + _children_cpu(server.pid)
         load0 = os.getloadavg()
         results = {name: rx.recv() for name, rx in pipes.items()}
+        host_probe = probe_rx.recv()
         cpu1 = _cpu_seconds(server.pid) + _children_cpu(server.pid)
         load1 = os.getloadavg()
         for p in clients:
@@ -415,6 +473,7 @@ def run_phase(
             "socket_gaps": _gap_stats(pose_stamps),
         },
         "images": _stream_stats(images, seconds, IMAGE_NOMINAL),
+        "host_probe": host_probe,
         "netftapi2": {k: xml.get(k) for k in ("comrdtrate", "comrdtbsiz", "cfgcpf", "scfgfu")},
     }
     return out
@@ -448,8 +507,11 @@ def write_report(
             return "no hogs"
         where = p.get("hog_session", "same")
         text = f"{p['hogs']} hogs ({'server' if where == 'same' else 'own'} session)"
-        if p.get("reader_nice"):
-            text += f", readers at nice {p['reader_nice']}"
+        nice = p.get("reader_nice") or 0
+        if nice < -100:
+            text += f", readers FIFO {-100 - nice}"
+        elif nice:
+            text += f", readers at nice {nice}"
         return text
 
     labels = [label(p) for p in phases]
@@ -474,7 +536,10 @@ def write_report(
         "and the image server (IMAGE). Gaps are inter-arrival times at the client. "
         "Hogs are Python busy loops, one process each, in the server's session (on Linux "
         "with autogroup scheduling: in the server's CPU group, the harder case) or in "
-        "sessions of their own (as if started from another terminal).",
+        "sessions of their own (as if started from another terminal). The host probe is "
+        "a process of its own, sharing nothing with the server, under the FIFO policy "
+        "above the server's threads, waking every 1 ms: how late it wakes is what the "
+        "host (kernel, hypervisor) does to any real-time task, whatever the server does.",
         "",
         f"Load average before the run: {result['loadavg_before']} (1, 5, 15 min; "
         "the phases add their own hogs).",
@@ -513,6 +578,21 @@ def write_report(
     row("Image mean rate, Hz", "20 (may drop)", lambda p: p["images"]["rate_hz"])
     row("Image longest gap, ms", "", lambda p: p["images"]["gap_max_ms"])
     row("`comrdtrate` served, Hz", "= F/T rate", lambda p: p["netftapi2"]["comrdtrate"])
+
+    def probe(p: dict[str, Any], key: str) -> Any:
+        return p.get("host_probe", {}).get(key)
+
+    row(
+        "Host probe: longest late wake-up in the warm-up, ms",
+        "",
+        lambda p: probe(p, "worst_warmup_ms"),
+    )
+    row("Host probe: longest late wake-up while measured, ms", "", lambda p: probe(p, "worst_ms"))
+    row(
+        "Host probe: wake-ups > 5 ms late while measured",
+        "",
+        lambda p: sum(1 for t, _ in (probe(p, "stalls") or []) if t >= 0),
+    )
     row("Server CPU (all its processes), s", "", lambda p: p["server_cpu_s"])
     row("Load average at the end (1 min)", "", lambda p: p["loadavg_end"][0])
     lines.append("")
@@ -542,7 +622,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="measured seconds per phase")
     ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes in the load phase")
     ap.add_argument("--scene", default="forearm")
-    ap.add_argument("--warmup", type=float, default=3.0, help="s between connecting and measuring")
+    ap.add_argument(
+        "--warmup",
+        type=float,
+        default=15.0,
+        help="s between starting the hogs and measuring (the host probe shows why: in the "
+        "first seconds after a server starts, this host stalls every real-time task, a "
+        "process sharing nothing with the server included, for 10-21 ms every 2.1 s)",
+    )
     ap.add_argument("--no-baseline", action="store_true", help="skip the phase without hogs")
     ap.add_argument(
         "--hog-session",
@@ -557,6 +644,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also run each hog phase with the measuring clients at this niceness "
         "(e.g. -10, the server's; 0: only at the default)",
     )
+    ap.add_argument(
+        "--reader-rt",
+        type=int,
+        default=0,
+        help="also run each hog phase with the measuring clients under the FIFO policy at "
+        "this priority (e.g. 10, the server's: a reader on a real-time host; 0: not)",
+    )
     ap.add_argument("--note", default="", help="a line added to the report")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "realtime_peers.md")
     ap.add_argument(
@@ -568,6 +662,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seconds: expected > 0, got {args.seconds}")
     if args.hogs < 0:
         ap.error(f"--hogs: expected >= 0, got {args.hogs}")
+    if not 0 <= args.reader_rt <= 99:
+        ap.error(f"--reader-rt: expected a FIFO priority 1..99 (0: none), got {args.reader_rt}")
     if args.before is not None and not args.before.is_file():
         ap.error(f"--before: no such file: {args.before}")
     loadavg = [round(v, 2) for v in os.getloadavg()]
@@ -577,9 +673,11 @@ def main(argv: list[str] | None = None) -> int:
     plan += [(args.hogs, where, 0) for where in sessions]
     if args.reader_nice:
         plan += [(args.hogs, where, args.reader_nice) for where in sessions]
+    if args.reader_rt:
+        plan += [(args.hogs, where, -100 - args.reader_rt) for where in sessions]
     for hogs, where, nice in plan:
         print(
-            f"phase: {hogs} hogs ({where} session, readers at nice {nice}), "
+            f"phase: {hogs} hogs ({where} session, readers at {nice} (< -100: FIFO)), "
             f"{args.seconds:.0f} s ...",
             file=sys.stderr,
         )

@@ -330,3 +330,21 @@ def test_realtime_refused_falls_back_with_a_warning(monkeypatch, caplog) -> None
     assert "could not get real-time priority" in caplog.text
     with pytest.raises(ValueError, match="realtime_priority must be 1-99"):
         serve.SimServer(realtime_priority=0)
+
+
+def test_served_objects_are_out_of_the_collectors_reach_while_served(served: SimServer) -> None:
+    # A full collection scanned every object of the world (55 ms holding the interpreter
+    # lock: every stream stalled); frozen at start, it scans only what the streams make.
+    import gc
+
+    assert gc.get_freeze_count() > 10_000
+
+
+def test_closing_the_server_gives_the_objects_back_to_the_collector() -> None:
+    import gc
+
+    server = SimServer("phantom_5")
+    server.start()
+    assert gc.get_freeze_count() > 0
+    server.close()
+    assert gc.get_freeze_count() == 0

@@ -27,6 +27,7 @@ made a little late on a busy host does not show as a gap on the wire.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import sys
@@ -235,6 +236,7 @@ class SimServer:
         self._pump_period = min(0.01, 0.2 / frame_rate)
         self._stopped = threading.Event()
         self._switch_interval: float | None = None
+        self._gc_frozen = False
 
     def _after_step(self, t: float) -> None:
         """Simulation thread, between two servo steps: hand over what the step made."""
@@ -281,6 +283,13 @@ class SimServer:
         self.netft_peer.start()
         self.image_peer.start()
         self.image_peer.start_thread(self._pump_period)
+        # What exists now (the world, its meshes, the peers) lives as long as the server:
+        # moved out of the collector's reach, a full collection scans only what the
+        # streams make (under 0.2 ms) instead of every object (70-90 ms holding the
+        # interpreter lock, every thread stalled; benchmarks/served_gc.py)
+        gc.collect()
+        gc.freeze()
+        self._gc_frozen = True
         return self
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -293,6 +302,9 @@ class SimServer:
             peer.close()
         self.pooled_images.close()
         self.ft_feed.close()
+        if self._gc_frozen:
+            gc.unfreeze()
+            self._gc_frozen = False
         if self._switch_interval is not None:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
