@@ -122,8 +122,14 @@ def test_linear_runs_equal_pixel_by_pixel_splatting() -> None:
     f = p[:, 3] + rc[:, :1] * p[:, 1] + rc[:, 1:] * p[:, 0]
     outside = np.any((f <= -1) | (f >= [14, 16, 15]), axis=1)
     assert 0.005 < outside.mean() < 0.7  # the frame leaves the grid
-    for use in (None, mask):
-        a = [np.zeros((14, 16, 15)) for _ in range(2)]
+    for use, side_by_side in ((None, True), (mask, True), (None, False), (mask, False)):
+        # the engine's own accumulators (value and weight side by side), or two arrays
+        if side_by_side:
+            a = list(en.new_accumulators((14, 16, 15), "linear", 0)[:2])
+            assert en._interleaved(a[0], a[1]) is not None
+        else:
+            a = [np.zeros((14, 16, 15)) for _ in range(2)]
+            assert en._interleaved(a[0], a[1]) is None
         b = [np.zeros((14, 16, 15)) for _ in range(2)]
         en.splat_frame(img, use, p, "linear", 0, 0, a[0], a[1], None)
         m = np.ones((1, 1), dtype=bool) if use is None else use

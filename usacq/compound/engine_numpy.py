@@ -11,7 +11,10 @@ once per pixel; speed in ``docs/results/compound.md``).  The arithmetic (float64
 operations, the same rounding) is the one :mod:`usacq.compound.engine_torch` does in
 batches, so both engines give the same volume.
 
-Accumulators (``(nx, ny, nz)`` float64 each):
+Accumulators (``(nx, ny, nz)`` float64 each; for trilinear MEAN the two halves of one
+``(nx, ny, nz, 2)`` array, each voxel's value and weight side by side, from
+:func:`new_accumulators`: the kernel is bound by memory, and a cell's eight voxels then lie
+in half the cache lines):
 
 * ``val``: sum of (weighted) values for MEAN, the running maximum for MAXIMUM (starts at
   ``-inf``), the latest value (PNN) or the latest frame's weighted sum (linear) for LATEST;
@@ -22,10 +25,12 @@ Accumulators (``(nx, ny, nz)`` float64 each):
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["MODE_CODES", "splat_frame"]
+__all__ = ["MODE_CODES", "new_accumulators", "splat_frame"]
 
 #: Compounding mode codes shared by both engines.
 MODE_CODES = {"mean": 0, "max": 1, "latest": 2}
@@ -95,27 +100,30 @@ def _pnn(img, mask, use_mask, p, mode, val, wgt):  # type: ignore[no-untyped-def
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _put_cell(val, wgt, ci, cj, ck, s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7):  # type: ignore[no-untyped-def]  # noqa: E501
-    # The eight voxels of cell (ci, cj, ck) get a run's sums (s: weighted values, q: weights);
-    # corners outside the grid, or that no pixel weighted, are left alone.
-    n0, n1, n2 = val.shape
-    if ci >= 0 and ci + 1 < n0 and cj >= 0 and cj + 1 < n1 and ck >= 0 and ck + 1 < n2:
-        val[ci, cj, ck] += s0
-        wgt[ci, cj, ck] += q0
-        val[ci, cj, ck + 1] += s1
-        wgt[ci, cj, ck + 1] += q1
-        val[ci, cj + 1, ck] += s2
-        wgt[ci, cj + 1, ck] += q2
-        val[ci, cj + 1, ck + 1] += s3
-        wgt[ci, cj + 1, ck + 1] += q3
-        val[ci + 1, cj, ck] += s4
-        wgt[ci + 1, cj, ck] += q4
-        val[ci + 1, cj, ck + 1] += s5
-        wgt[ci + 1, cj, ck + 1] += q5
-        val[ci + 1, cj + 1, ck] += s6
-        wgt[ci + 1, cj + 1, ck] += q6
-        val[ci + 1, cj + 1, ck + 1] += s7
-        wgt[ci + 1, cj + 1, ck + 1] += q7
+def _put_cell(acc, ci, cj, ck, s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7):  # type: ignore[no-untyped-def]  # noqa: E501
+    # The eight voxels of cell (ci, cj, ck) get a run's sums (s: weighted values, q:
+    # weights).  ``acc`` holds each voxel's (value, weight) side by side: the 16 numbers
+    # of a cell's eight voxels lie in 4 cache lines instead of 8 (the kernel is bound by
+    # memory: about 1.3-1.5x faster than two separate arrays).  Corners outside the grid,
+    # or that no pixel weighted, are left alone.
+    g0, g1, g2, _ = acc.shape
+    if ci >= 0 and ci + 1 < g0 and cj >= 0 and cj + 1 < g1 and ck >= 0 and ck + 1 < g2:
+        acc[ci, cj, ck, 0] += s0
+        acc[ci, cj, ck, 1] += q0
+        acc[ci, cj, ck + 1, 0] += s1
+        acc[ci, cj, ck + 1, 1] += q1
+        acc[ci, cj + 1, ck, 0] += s2
+        acc[ci, cj + 1, ck, 1] += q2
+        acc[ci, cj + 1, ck + 1, 0] += s3
+        acc[ci, cj + 1, ck + 1, 1] += q3
+        acc[ci + 1, cj, ck, 0] += s4
+        acc[ci + 1, cj, ck, 1] += q4
+        acc[ci + 1, cj, ck + 1, 0] += s5
+        acc[ci + 1, cj, ck + 1, 1] += q5
+        acc[ci + 1, cj + 1, ck, 0] += s6
+        acc[ci + 1, cj + 1, ck, 1] += q6
+        acc[ci + 1, cj + 1, ck + 1, 0] += s7
+        acc[ci + 1, cj + 1, ck + 1, 1] += q7
         return
     ss = (s0, s1, s2, s3, s4, s5, s6, s7)
     qq = (q0, q1, q2, q3, q4, q5, q6, q7)
@@ -123,22 +131,23 @@ def _put_cell(val, wgt, ci, cj, ck, s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, 
         i = ci + (q >> 2)
         j = cj + ((q >> 1) & 1)
         k = ck + (q & 1)
-        if i < 0 or j < 0 or k < 0 or i >= n0 or j >= n1 or k >= n2:
+        if i < 0 or j < 0 or k < 0 or i >= g0 or j >= g1 or k >= g2:
             continue
         if qq[q] > 0.0:
-            val[i, j, k] += ss[q]
-            wgt[i, j, k] += qq[q]
+            acc[i, j, k, 0] += ss[q]
+            acc[i, j, k, 1] += qq[q]
 
 
 @njit(cache=True, nogil=True)
-def _linear_mean(img, mask, use_mask, p, val, wgt):  # type: ignore[no-untyped-def]
+def _linear_mean(img, mask, use_mask, p, acc):  # type: ignore[no-untyped-def]
     # Trilinear splatting for MEAN, in runs: consecutive pixels (row, then column order)
     # whose eight corners are the same cell (about five at 0.06 mm pixels into 0.3 mm
     # voxels) sum their corner weights and weighted values in registers, and the cell's
     # eight voxels are read and written once per run instead of once per pixel.  The sums
     # are those of adding the pixels one by one (``_linear``), up to the order of addition.
+    # ``acc``: (nx, ny, nz, 2), each voxel's value and weight side by side.
     h, w = img.shape
-    n0, n1, n2 = val.shape
+    g0, g1, g2, _ = acc.shape
     ci = -2  # the open run's cell (-2: none)
     cj = -2
     ck = -2
@@ -157,7 +166,7 @@ def _linear_mean(img, mask, use_mask, p, val, wgt):  # type: ignore[no-untyped-d
             fx = bx + c * dx
             fy = by + c * dy
             fz = bz + c * dz
-            if fx <= -1.0 or fy <= -1.0 or fz <= -1.0 or fx >= n0 or fy >= n1 or fz >= n2:
+            if fx <= -1.0 or fy <= -1.0 or fz <= -1.0 or fx >= g0 or fy >= g1 or fz >= g2:
                 continue
             xf = np.floor(fx)
             yf = np.floor(fy)
@@ -168,7 +177,7 @@ def _linear_mean(img, mask, use_mask, p, val, wgt):  # type: ignore[no-untyped-d
             if i0 != ci or j0 != cj or k0 != ck:
                 if ci > -2:
                     _put_cell(
-                        val, wgt, ci, cj, ck,
+                        acc, ci, cj, ck,
                         s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7,
                     )  # fmt: skip
                 ci = i0
@@ -213,7 +222,7 @@ def _linear_mean(img, mask, use_mask, p, val, wgt):  # type: ignore[no-untyped-d
             s7 += t7 * v
     if ci > -2:
         _put_cell(
-            val, wgt, ci, cj, ck,
+            acc, ci, cj, ck,
             s0, s1, s2, s3, s4, s5, s6, s7, q0, q1, q2, q3, q4, q5, q6, q7,
         )  # fmt: skip
 
@@ -276,6 +285,39 @@ def _linear(img, mask, use_mask, p, mode, frame_id, val, wgt, last):  # type: ig
                         wgt[i, j, k] += wt
 
 
+def new_accumulators(
+    shape: tuple[int, int, int], method: str, mode: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64] | None]:
+    """``(val, wgt, last)`` for :func:`splat_frame`, initialised for ``mode``.
+
+    For trilinear MEAN, ``val`` and ``wgt`` are the two halves of one
+    ``(nx, ny, nz, 2)`` array (each voxel's value and weight side by side, which the
+    kernel needs to be fast: ``docs/results/compound.md``); otherwise two arrays.
+    """
+    if method == "linear" and mode == 0:
+        acc = np.zeros((*shape, 2))
+        return acc[..., 0], acc[..., 1], None
+    val = np.full(shape, -np.inf if mode == 1 else 0.0)
+    last = np.full(shape, -1, dtype=np.int64) if (method == "linear" and mode == 2) else None
+    return val, np.zeros(shape), last
+
+
+def _interleaved(val: NDArray[np.float64], wgt: NDArray[np.float64]) -> Any:
+    """The ``(nx, ny, nz, 2)`` array whose halves ``val`` and ``wgt`` are, or ``None``."""
+    base = val.base
+    if (
+        base is None
+        or wgt.base is not base
+        or base.shape != (*val.shape, 2)
+        or base.dtype != np.float64
+        or not base.flags.c_contiguous
+        or val.ctypes.data != base.ctypes.data
+        or wgt.ctypes.data != base.ctypes.data + base.itemsize
+    ):
+        return None
+    return base
+
+
 def splat_frame(
     image: NDArray[np.generic],
     mask: NDArray[np.bool_] | None,
@@ -313,7 +355,14 @@ def splat_frame(
         _pnn(img, m, use, p, mode, val, wgt)
     else:
         if mode == 0:
-            _linear_mean(img, m, use, p, val, wgt)
+            acc = _interleaved(val, wgt)
+            if acc is not None:
+                _linear_mean(img, m, use, p, acc)
+            else:  # separate arrays: splat into a side-by-side pair, then add
+                tmp = np.zeros(val.shape + (2,))
+                _linear_mean(img, m, use, p, tmp)
+                val += tmp[..., 0]
+                wgt += tmp[..., 1]
             return
         lst = last if last is not None else np.zeros((1, 1, 1), dtype=np.int64)
         _linear(img, m, use, p, mode, frame_id, val, wgt, lst)

@@ -18,7 +18,7 @@ import threading
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from usacq.compound.engine_numpy import MODE_CODES, splat_frame
+from usacq.compound.engine_numpy import MODE_CODES, new_accumulators, splat_frame
 from usacq.compound.grid import VolumeGrid
 
 __all__ = ["VOLUME_DEVICE", "LiveVolume"]
@@ -74,8 +74,7 @@ class LiveVolume:
 
     def _allocate(self, grid: VolumeGrid) -> None:
         self.grid = grid
-        self._val = np.full(grid.shape, -np.inf if self.mode == 1 else 0.0)
-        self._wgt = np.zeros(grid.shape)
+        self._val, self._wgt, _ = new_accumulators(grid.shape, self.method, self.mode)
 
     def add(
         self, image: ArrayLike, spacing: tuple[float, float], image2reference: ArrayLike

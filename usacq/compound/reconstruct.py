@@ -23,7 +23,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from usacq.compound.engine_numpy import MODE_CODES, splat_frame
+from usacq.compound.engine_numpy import MODE_CODES, new_accumulators, splat_frame
 from usacq.compound.grid import VolumeGrid, grid_from_bounds
 from usacq.compound.holes import HoleFilling, fill_holes
 from usacq.compound.masks import ClipRect, Fan, fan_from_images, pixel_mask
@@ -388,16 +388,7 @@ def compound(
         if mode == 2:
             n_threads = 1  # LATEST depends on the order of all frames: one accumulator
         n_threads = max(1, n_threads)
-        accs = [
-            (
-                np.full(grid.shape, -np.inf if mode == 1 else 0.0),
-                np.zeros(grid.shape),
-                np.full(grid.shape, -1, dtype=np.int64)
-                if (method == "linear" and mode == 2)
-                else None,
-            )
-            for _ in range(n_threads)
-        ]
+        accs = [new_accumulators(grid.shape, method, mode) for _ in range(n_threads)]
         if n_threads == 1:
             val, wgt, last = accs[0]
             for i, f in enumerate(frames2):
