@@ -509,3 +509,31 @@ def test_invalid_inputs_raise_value_errors(plate):
         UltrasoundSimulator("forearm")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="striation"):
         LayerAcoustics(0.0, 1.0, 1.7e6, striation=-1.0)
+
+
+def test_corner_normals_follow_their_definition_around_a_pole_of_many_faces():
+    # A capped cylinder: each cap's centre vertex is shared by 48 faces, the others by 6.
+    # Each corner's normal is the area-weighted mean of the normals of the faces around its
+    # vertex within the crease angle of its own face's normal (computed here face by face).
+    import trimesh
+
+    from usacq.sim.bmode.raycast import corner_normals
+
+    mesh = trimesh.creation.cylinder(radius=0.01, height=0.03, sections=48)
+    crease = math.radians(30.0)
+    got = corner_normals(mesh, crease)
+    fn, area = mesh.face_normals, mesh.area_faces
+    around: dict[int, list[int]] = {}
+    for f, tri in enumerate(mesh.faces):
+        for v in tri:
+            around.setdefault(int(v), []).append(f)
+    assert max(len(a) for a in around.values()) >= 48
+    for f, tri in enumerate(mesh.faces):
+        for k, v in enumerate(tri):
+            near = [g for g in around[int(v)] if fn[g] @ fn[f] >= math.cos(crease)]
+            want = sum(area[g] * fn[g] for g in near)
+            want = want / np.linalg.norm(want)
+            np.testing.assert_allclose(got[f, k], want, atol=1e-12)
+    # a cap's corner is the cap's normal; a side corner leans only within the side
+    top = int(np.argmax(fn[:, 2]))
+    np.testing.assert_allclose(got[top], np.tile(fn[top], (3, 1)), atol=1e-12)

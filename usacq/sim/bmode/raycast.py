@@ -77,14 +77,26 @@ def corner_normals(
     """
     fn = np.asarray(mesh.face_normals, dtype=np.float64)
     area = np.asarray(mesh.area_faces, dtype=np.float64)
-    vf = np.asarray(mesh.vertex_faces)  # (V, deg), padded with -1
-    nb = vf[np.asarray(mesh.faces)]  # (F, 3, deg)
-    valid = nb >= 0
-    nbc = np.where(valid, nb, 0)
-    nn = fn[nbc]  # (F, 3, deg, 3)
-    cos = np.einsum("fkdi,fi->fkd", nn, fn)
-    w = np.where(valid & (cos >= math.cos(crease)), area[nbc], 0.0)
-    out = np.einsum("fkd,fkdi->fki", w, nn)
+    faces = np.asarray(mesh.faces, dtype=np.intp)
+    n_faces = faces.shape[0]
+    # Every (face, corner) slot paired with every face around the corner's vertex, without
+    # padding each vertex to the largest degree (a cap's pole has 160 faces, the mean is 6:
+    # the padded (F, 3, 160, 3) arrays did 60x the work).
+    slot_vertex = faces.ravel()  # (3F,) slot f * 3 + k holds vertex faces[f, k]
+    by_vertex = np.argsort(slot_vertex, kind="stable")  # slots grouped by vertex
+    count = np.bincount(slot_vertex, minlength=int(slot_vertex.max()) + 1)
+    first = np.cumsum(count) - count  # where each vertex's slots start in by_vertex
+    degree = count[slot_vertex]  # (3F,) faces around each slot's vertex
+    pair_slot = np.repeat(np.arange(3 * n_faces), degree)
+    within = np.arange(pair_slot.size) - np.repeat(np.cumsum(degree) - degree, degree)
+    pair_face = by_vertex[first[slot_vertex[pair_slot]] + within] // 3
+    nn = fn[pair_face]  # (P, 3)
+    cos = np.einsum("pi,pi->p", nn, fn[pair_slot // 3])
+    w = np.where(cos >= math.cos(crease), area[pair_face], 0.0)
+    out = np.empty((3 * n_faces, 3))
+    for i in range(3):
+        out[:, i] = np.bincount(pair_slot, weights=w * nn[:, i], minlength=3 * n_faces)
+    out = out.reshape(n_faces, 3, 3)
     norm = np.linalg.norm(out, axis=2, keepdims=True)
     bad = norm[..., 0] < 1e-12
     out = np.where(bad[..., None], fn[:, None, :], out / np.maximum(norm, 1e-300))
