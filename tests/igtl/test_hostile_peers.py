@@ -288,3 +288,43 @@ def test_a_client_refused_while_others_hold_their_refusals_is_told_why() -> None
             time.sleep(0.02)
         assert late.stats().refused == 1, late.stats()
         assert "1 clients already connected" in (late.stats().last_error or "")
+
+
+def test_a_message_that_goes_out_as_the_refusal_is_read_counts_as_dropped(monkeypatch) -> None:
+    # The race behind a flaky CI run: the writer put a message on the wire, the reader then
+    # read the server's refusal and counted as dropped what had been sent *so far* (0), and
+    # only then did the writer count its message as sent: sent, never read by the server,
+    # and not counted as dropped. Forced here: the server's refusal goes out once the
+    # client's message is on the wire, and the client's send returns only after the refusal.
+    with Server(port=0, max_clients=1, idle_timeout=None) as server, ExitStack() as stack:
+        stack.enter_context(Client(port=server.port, reconnect=False))
+        assert server.wait_for_clients(1, TIMEOUT)
+        late: list[Client] = []
+        sent = threading.Event()
+        real_sendall = socket.socket.sendall
+
+        def gated_sendall(sock, data, *args):  # type: ignore[no-untyped-def]
+            name = threading.current_thread().name
+            if name.startswith("igtl-refuse"):
+                sent.wait(TIMEOUT)  # the client's message first
+                return real_sendall(sock, data, *args)
+            real_sendall(sock, data, *args)
+            if name.startswith("igtl-write") and late:
+                sent.set()
+                deadline = time.monotonic() + TIMEOUT
+                while not late[0].stats().refused and time.monotonic() < deadline:
+                    time.sleep(0.005)
+            return None
+
+        monkeypatch.setattr(socket.socket, "sendall", gated_sendall)
+        client = Client(port=server.port, reconnect=False)
+        late.append(client)
+        stack.enter_context(client)
+        client.send(Message("late", String("late")), timeout=TIMEOUT)
+        deadline = time.monotonic() + TIMEOUT
+        while not client.stats().refused and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # the writer's accounting after its send
+        s = client.stats()
+        assert s.refused == 1 and s.tx_messages == 1, s
+        assert s.tx_dropped == 1, s  # sent on a refused connection: never read

@@ -600,6 +600,7 @@ class _Connection:
         self._is_client = is_client
         self._lock = threading.Lock()
         self._finishing = False
+        self._refused = False  # a client's connection the server refused
         self._threads_left = 2
         self._held = 0  # bytes of this connection's messages in the receive queue
         self._held_cond = threading.Condition()
@@ -656,7 +657,10 @@ class _Connection:
                 finally:
                     del frame
                     self._tx.task_done()
-                self.counters.add("tx_messages")
+                with self._lock:  # against a refusal read meanwhile (below)
+                    self.counters.add("tx_messages")
+                    if self._refused:  # it went out after the server had refused us
+                        self.counters.add("tx_dropped")
                 self.counters.add("tx_bytes", size)
         finally:
             self._thread_exited()
@@ -787,8 +791,12 @@ class _Connection:
                     if refusal is not None:
                         self._count_received(header.body_size)
                         self.counters.error(f"{self.peer}: {refusal}", "refused")
-                        # what it wrote on this connection was never read by the server
-                        self.counters.add("tx_dropped", self.counters.snapshot().tx_messages)
+                        # what it wrote on this connection was never read by the server,
+                        # and what the writer still puts out after this point neither
+                        with self._lock:
+                            self._refused = True
+                            sent = self.counters.snapshot().tx_messages
+                            self.counters.add("tx_dropped", sent)
                         error = RefusedError(f"{self.peer}: {refusal}")
                         break
                 record = ReceivedMessage(
