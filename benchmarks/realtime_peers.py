@@ -76,14 +76,21 @@ HOG = "import time, sys\nend = time.monotonic() + float(sys.argv[1])\nwhile time
 
 # ---------------------------------------------------------------------------- clients
 def strict_rdt_client(
-    host: str, port: int, start: float, end: float, timeout: float, out: Any, niceness: int = 0
+    host: str,
+    port: int,
+    start: float,
+    end: float,
+    timeout: float,
+    out: Any,
+    niceness: int = 0,
+    fifo: int = 0,
 ) -> None:
     """A strict third-party RDT client: 0.1 s of silence is a dead sensor; reconnect.
 
     Sends its result (arrival times within ``[start, end]``, reconnects, lost
     records) through the pipe ``out``.
     """
-    _renice(niceness)
+    _set_priority(niceness, fifo)
 
     def connect() -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -164,6 +171,7 @@ def igtl_reader(
     end: float,
     out: Any,
     niceness: int = 0,
+    fifo: int = 0,
     token: str | None = None,
 ) -> None:
     """Read an OpenIGTLink stream from raw TCP; arrival time of each message per type.
@@ -174,7 +182,7 @@ def igtl_reader(
     may have been merged into one, which then carries the latest arrival: the socket
     gaps are an upper bound of the gaps as sent, never an underestimate.
     """
-    _renice(niceness)
+    _set_priority(niceness, fifo)
     sock = socket.create_connection((host, port), timeout=5.0)
     if token:
         # the robot bridge closes a connection that has not presented the motion token
@@ -224,14 +232,14 @@ def igtl_reader(
     out.close()
 
 
-def _renice(niceness: int) -> None:
+def _set_priority(niceness: int, fifo: int) -> None:
     """Run this measuring process at ``niceness`` (a lab's reader would run at the
-    server's priority); the default 0 leaves it as it is.  Below -100: the FIFO
-    real-time policy at priority ``-100 - niceness`` instead (a reader on a real-time
-    host, as an acquisition PC beside a robot would run it)."""
-    if niceness < -100:
+    server's priority), or with ``fifo`` > 0 under the FIFO real-time policy at that
+    priority (a reader on a real-time host, as an acquisition PC beside a robot would run
+    it); the defaults leave it as it is."""
+    if fifo:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(-100 - niceness))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
         except (OSError, AttributeError) as exc:
             print(f"reader: cannot use the FIFO policy: {exc}", file=sys.stderr)
     elif niceness:
@@ -350,6 +358,7 @@ def run_phase(
     warmup: float,
     hog_session: str = "same",
     reader_nice: int = 0,
+    reader_fifo: int = 0,
 ) -> dict[str, Any]:
     """One phase: a fresh server, ``hogs`` CPU-bound processes, three clients.
 
@@ -422,7 +431,9 @@ def run_phase(
         ):
             rx, tx = ctx.Pipe(duplex=False)
             extra = (token,) if name == "robot" else ()
-            p = ctx.Process(target=target, args=(*args, tx, reader_nice, *extra), daemon=True)
+            p = ctx.Process(
+                target=target, args=(*args, tx, reader_nice, reader_fifo, *extra), daemon=True
+            )
             p.start()
             tx.close()
             clients.append(p)
@@ -456,6 +467,7 @@ def run_phase(
         "hogs": hogs,
         "hog_session": hog_session,
         "reader_nice": reader_nice,
+        "reader_fifo": reader_fifo,
         "seconds": seconds,
         "loadavg_start": [round(v, 2) for v in load0],
         "loadavg_end": [round(v, 2) for v in load1],
@@ -507,11 +519,10 @@ def write_report(
             return "no hogs"
         where = p.get("hog_session", "same")
         text = f"{p['hogs']} hogs ({'server' if where == 'same' else 'own'} session)"
-        nice = p.get("reader_nice") or 0
-        if nice < -100:
-            text += f", readers FIFO {-100 - nice}"
-        elif nice:
-            text += f", readers at nice {nice}"
+        if p.get("reader_fifo"):
+            text += f", readers FIFO {p['reader_fifo']}"
+        elif p.get("reader_nice"):
+            text += f", readers at nice {p['reader_nice']}"
         return text
 
     labels = [label(p) for p in phases]
@@ -668,20 +679,20 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--before: no such file: {args.before}")
     loadavg = [round(v, 2) for v in os.getloadavg()]
     phases = []
-    plan = [] if args.no_baseline else [(0, "same", 0)]
+    plan = [] if args.no_baseline else [(0, "same", 0, 0)]
     sessions = ("same", "own") if args.hog_session == "both" else (args.hog_session,)
-    plan += [(args.hogs, where, 0) for where in sessions]
+    plan += [(args.hogs, where, 0, 0) for where in sessions]
     if args.reader_nice:
-        plan += [(args.hogs, where, args.reader_nice) for where in sessions]
+        plan += [(args.hogs, where, args.reader_nice, 0) for where in sessions]
     if args.reader_rt:
-        plan += [(args.hogs, where, -100 - args.reader_rt) for where in sessions]
-    for hogs, where, nice in plan:
+        plan += [(args.hogs, where, 0, args.reader_rt) for where in sessions]
+    for hogs, where, nice, fifo in plan:
+        readers = f"FIFO {fifo}" if fifo else f"nice {nice}"
         print(
-            f"phase: {hogs} hogs ({where} session, readers at {nice} (< -100: FIFO)), "
-            f"{args.seconds:.0f} s ...",
+            f"phase: {hogs} hogs ({where} session, readers at {readers}), {args.seconds:.0f} s ...",
             file=sys.stderr,
         )
-        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup, where, nice))
+        phases.append(run_phase(args.seconds, hogs, args.scene, args.warmup, where, nice, fifo))
     result = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": platform.machine(),
