@@ -344,6 +344,9 @@ def splat_frame(
     frame_id : int
         Increasing over the sweep (LATEST).
     val, wgt : (nx, ny, nz) float64
+        From :func:`new_accumulators`: for trilinear MEAN the halves of one side-by-side
+        array, which the run kernel needs; two separate arrays are splatted pixel by
+        pixel (the same sums, slower).
     last : (nx, ny, nz) int64 or None
         Needed for LATEST with linear splatting.
     """
@@ -354,15 +357,9 @@ def splat_frame(
     if method == "pnn":
         _pnn(img, m, use, p, mode, val, wgt)
     else:
-        if mode == 0:
-            acc = _interleaved(val, wgt)
-            if acc is not None:
-                _linear_mean(img, m, use, p, acc)
-            else:  # separate arrays: splat into a side-by-side pair, then add
-                tmp = np.zeros(val.shape + (2,))
-                _linear_mean(img, m, use, p, tmp)
-                val += tmp[..., 0]
-                wgt += tmp[..., 1]
+        acc = _interleaved(val, wgt) if mode == 0 else None
+        if acc is not None:
+            _linear_mean(img, m, use, p, acc)
             return
         lst = last if last is not None else np.zeros((1, 1, 1), dtype=np.int64)
         _linear(img, m, use, p, mode, frame_id, val, wgt, lst)
