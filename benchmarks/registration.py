@@ -83,7 +83,7 @@ def _sweep_points(
         except Exception as exc:  # a detector that cannot run here is reported
             points[det] = f"{type(exc).__name__}: {exc}"
             continue
-        points[det] = bp.points
+        points[det] = (bp.points, bp.beams)
         timing[f"{det}_detect_s"] = bp.seconds
     crits = [c for c in ("peak", "shadow") if f"volume-{c}" in sources]
     if crits:
@@ -92,7 +92,8 @@ def _sweep_points(
         timing["compound_s"] = time.perf_counter() - t0
     for crit in crits:
         t1 = time.perf_counter()
-        points[f"volume-{crit}"] = bone_points_from_volume(vol, m[:3, 1], criterion=crit).points
+        vp = bone_points_from_volume(vol, m[:3, 1], criterion=crit)
+        points[f"volume-{crit}"] = (vp.points, vp.beams)
         timing[f"volume-{crit}_s"] = time.perf_counter() - t1
     centre = (m @ np.array([w / 2 * sx, h / 2 * sy, 0.0, 1.0]))[:3]
     return points, timing, (m, centre)
@@ -127,7 +128,10 @@ def run_tilt(spec: dict[str, Any]) -> dict[str, Any]:
         )
     per_view["both"] = {
         src: (
-            np.vstack([per_view["longitudinal"][src], per_view["transverse"][src]])
+            tuple(
+                np.vstack([per_view["longitudinal"][src][k], per_view["transverse"][src][k]])
+                for k in (0, 1)
+            )
             if all(not isinstance(per_view[v][src], str) for v in ("longitudinal", "transverse"))
             else per_view["longitudinal"][src]
         )
@@ -139,10 +143,11 @@ def run_tilt(spec: dict[str, Any]) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     for view in VIEWS:
         for source in spec["sources"]:
-            pts = per_view[view].get(source)
-            if isinstance(pts, str) or pts is None:
-                rows.append({"view": view, "source": source, "error": pts or "not run"})
+            got = per_view[view].get(source)
+            if isinstance(got, str) or got is None:
+                rows.append({"view": view, "source": source, "error": got or "not run"})
                 continue
+            pts, beams = got
             if pts.shape[0] < 12:
                 rows.append(
                     {"view": view, "source": source, "error": f"only {pts.shape[0]} points"}
@@ -157,11 +162,26 @@ def run_tilt(spec: dict[str, Any]) -> dict[str, Any]:
                 model_mesh.apply_transform(inv)  # the "CT" model frame
                 lm_model = lm_ref @ inv[:3, :3].T + inv[:3, 3]
                 t2, c2 = time.perf_counter(), time.thread_time()
+                model = MeshModel(model_mesh, seed=trial)
                 reg = register(
-                    pts, MeshModel(model_mesh, seed=trial), seed=trial, prior=spec["prior"]
+                    pts,
+                    model,
+                    beams=beams if spec["incidence_bias"] else None,
+                    seed=trial,
+                    prior=spec["prior"],
                 )
                 t_reg, c_reg = time.perf_counter() - t2, time.thread_time() - c2
                 tre = target_registration_error(reg.model2reference, truth, lm_model)
+                # The same points taken as exact (no incidence bias), for comparison.
+                plain = (
+                    target_registration_error(
+                        register(pts, model, seed=trial, prior=spec["prior"]).model2reference,
+                        truth,
+                        lm_model,
+                    )
+                    if spec["incidence_bias"]
+                    else None
+                )
                 tre0 = target_registration_error(np.eye(4), truth, lm_model)
                 est_lm = lm_model @ reg.model2reference[:3, :3].T + reg.model2reference[:3, 3]
                 surf = surface_distance(est_lm, bone)
@@ -176,10 +196,16 @@ def run_tilt(spec: dict[str, Any]) -> dict[str, Any]:
                         "points_to_true_surface_median_mm": sd["median"] * 1e3,
                         "tre_mm": float(tre.mean() * 1e3),
                         "tre_max_mm": float(tre.max() * 1e3),
+                        "tre_exact_points_mm": (
+                            float(plain.mean() * 1e3) if plain is not None else None
+                        ),
                         "tre_start_mm": float(tre0.mean() * 1e3),
                         "surface_error_rms_mm": surf["rms"] * 1e3,
                         "fitness_mm": reg.fitness * 1e3,
                         "inlier_ratio": reg.inlier_ratio,
+                        "incidence_bias_mm": (
+                            reg.incidence_bias * 1e3 if spec["incidence_bias"] else None
+                        ),
                         "constrained_dof": reg.observable_dof(),
                         "register_s": t_reg,
                         "register_cpu_s": c_reg,
@@ -230,6 +256,16 @@ def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         ],
                         "tre_mm": ms("tre_mm"),
                         "tre_max_mm": max(r["tre_max_mm"] for r in ok),
+                        "tre_exact_points_mm": (
+                            ms("tre_exact_points_mm")
+                            if ok[0].get("tre_exact_points_mm") is not None
+                            else None
+                        ),
+                        "incidence_bias_mm": (
+                            ms("incidence_bias_mm")
+                            if ok[0].get("incidence_bias_mm") is not None
+                            else None
+                        ),
                         "tre_start_mm": ms("tre_start_mm"),
                         "surface_error_rms_mm": ms("surface_error_rms_mm"),
                         "fitness_mm": ms("fitness_mm"),
@@ -294,7 +330,9 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
     rows = []
     for r in res["summary"]:
         if "error" in r:
-            rows.append(f"| {r['tilt_deg']} | {r['view']} | {r['source']} | {r['error']} |||||||||")
+            rows.append(
+                f"| {r['tilt_deg']} | {r['view']} | {r['source']} | {r['error']} ||||||||||"
+            )
             continue
         rows.append(
             f"| {r['tilt_deg']} | {r['view']} | {r['source']} | {r['points']} | "
@@ -302,7 +340,8 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             f"{r['surface_error_rms_mm'][0]:.2f} | "
             f"{r['tre_mm'][0]:.2f} +- {r['tre_mm'][1]:.2f} ({r['tre_max_mm']:.2f}) | "
             f"{r['fitness_mm'][0]:.3f} | {r['inlier_ratio'][0]:.2f} | "
-            f"{'/'.join(str(d) for d in r['constrained_dof'])} | "
+            + (f"{r['incidence_bias_mm'][0]:.2f} | " if r.get("incidence_bias_mm") else "- | ")
+            + f"{'/'.join(str(d) for d in r['constrained_dof'])} | "
             f"{r['register_s'][0]:.2f} ({r['register_max_s']:.2f}) | "
             + (
                 f"{r['register_cpu_s'][0]:.2f} ({r['register_cpu_max_s']:.2f})"
@@ -318,7 +357,10 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
         cells = []
         for v, src in cols:
             hit = [r for r in ok if r["tilt_deg"] == t and r["view"] == v and r["source"] == src]
-            cells.append(f"{hit[0]['tre_mm'][0]:.2f}" if hit else "-")
+            ex = hit[0].get("tre_exact_points_mm") if hit else None
+            cells.append(
+                (f"{hit[0]['tre_mm'][0]:.2f}" + (f" ({ex[0]:.2f})" if ex else "")) if hit else "-"
+            )
         tt = [r for r in ok if r["tilt_deg"] == t]
         true_l = next((r["true_tilt_deg"] for r in tt if r["view"] == "longitudinal"), None)
         true_t = next((r["true_tilt_deg"] for r in tt if r["view"] == "transverse"), None)
@@ -420,7 +462,18 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "the registration gets, and it starts from the identity. The truth (the "
             "displacement) is only used to score. `register(..., prior="
             f"{p['prior']:g})`: the pull towards the start acts only on motions whose "
-            f"information is below {p['prior']:g} of the mean (see *What it shows*). Scores: "
+            f"information is below {p['prior']:g} of the mean (see *What it shows*). "
+            + (
+                "Each point carries its frame's beam direction, and the registration "
+                "estimates the *incidence bias* with the motion (`register(..., beams=...)`: "
+                "ultrasound places a surface the beam meets obliquely too near the probe, by "
+                "`beta sin(incidence)` along its normal; `beta` is estimated per "
+                "registration, never given); the same points registered as exact (no "
+                "beams) are scored too, in brackets in the first table. "
+                if p.get("incidence_bias", False)
+                else "The points are registered as exact (`--no-incidence-bias`). "
+            )
+            + "Scores: "
             "*TRE*, the mean distance between where the estimate and the truth put 16 "
             "landmarks on the bone within 20 mm of the sweeps' middle (mean +- SD over "
             "trials, worst landmark of any trial in brackets); *surface error*, the "
@@ -439,6 +492,15 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "",
             "### TRE (mm) per tilt and detector",
             "",
+            *(
+                [
+                    "The incidence bias estimated; in brackets the same points registered "
+                    "as exact.",
+                    "",
+                ]
+                if p.get("incidence_bias", False)
+                else []
+            ),
             "| requested tilt, deg | true tilt, deg (long. / trans.) | "
             + " | ".join(f"{v} {s}" for v, s in cols)
             + " |",
@@ -450,9 +512,9 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
             "### All sources",
             "",
             "| tilt, deg | view | source | points | points to true surface, mm | "
-            "surface error, mm | TRE, mm | fitness, mm | inliers | constrained DOF | time, s | "
-            "CPU time, s |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "surface error, mm | TRE, mm | fitness, mm | inliers | incidence bias, mm | "
+            "constrained DOF | time, s | CPU time, s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
             *rows,
             "",
             "## What it shows",
@@ -487,13 +549,53 @@ def _discussion(summary: list[dict[str, Any]]) -> list[str]:
     dets = [d for d in ("classical", "cnn") if any(r["source"] == d for r in ok)]
     if not dets or not any(r["view"] == "both" for r in ok):
         return []
+
+    def exact(view: str, src: str) -> str:
+        s = sorted(
+            (
+                r
+                for r in ok
+                if r["view"] == view and r["source"] == src and r.get("tre_exact_points_mm")
+            ),
+            key=lambda r: r["tilt_deg"],
+        )
+        return ", ".join(f"{r['tre_exact_points_mm'][0]:.2f}" for r in s) + " mm"
+
+    beta = [
+        r["incidence_bias_mm"][0]
+        for r in ok
+        if r["view"] == "transverse" and r["source"] == "cnn" and r.get("incidence_bias_mm")
+    ]
+    bias = (
+        [
+            "",
+            "**The incidence bias.** A transverse sweep's weak motions are held so weakly "
+            "that the detectors' own error moved it: both place the bone too near the "
+            "probe where the beam meets it obliquely (the beam's width; docs/compound.md, "
+            "*Incidence bias*), a pattern of a tenth of a millimetre that a slide along the "
+            "flaring shaft absorbs. Registered as exact, the transverse points gave "
+            + "; ".join(f"`{d}` {exact('transverse', d)}" for d in dets)
+            + " over the tilts; with the bias estimated with the motion, "
+            + "; ".join(f"`{d}` {tre('transverse', d)}" for d in dets)
+            + (
+                f" (`cnn`: beta {min(beta):.2f}-{max(beta):.2f} mm, estimated per registration)"
+                if beta
+                else ""
+            )
+            + ". Points with gross outliers (`classical` beyond 10 deg, the *points to "
+            "true surface* RMS of several mm) can do worse with one more unknown.",
+        ]
+        if any(r.get("tre_exact_points_mm") for r in ok)
+        else []
+    )
     return [
-        "**One sweep is not enough; two views are.** A longitudinal sweep images nearly one "
+        "**Views.** A longitudinal sweep images nearly one "
         "line along the bone's top, which fixes that line's height and pitch (constrained "
         f"DOF {dof('longitudinal')}); the rest is held only through the bone's shape along "
-        "the line (taper, bow, flare), weakly. A transverse sweep images a strip of the "
-        f"bone's curved top over 50 mm ({dof('transverse')}), which fixes the shift across "
-        "the bone and the roll; its slide along the bone only the taper and the flare hold. "
+        "the line (taper, bow, flare), weakly, and no estimate of it is sound alone. A "
+        f"transverse sweep images a strip of the bone's curved top over 50 mm ({dof('transverse')}), "
+        "which fixes the shift across the bone and the roll; its slide along the bone only "
+        "the taper and the flare hold. "
         "Together the two views hold more than either alone (constrained DOF "
         f"{dof('both')} by the 1 % criterion: some motions stay weakly held, by the bone's "
         "shape rather than by the view). TRE over the tilts ("
@@ -505,6 +607,7 @@ def _discussion(summary: list[dict[str, Any]]) -> list[str]:
         + "; transverse alone: "
         + "; ".join(f"`{d}` {tre('transverse', d)}" for d in dets)
         + ".",
+        *bias,
         "",
         "**Tilt.** The bone points' distance from the true surface (the *points to true "
         "surface* column) is what tilt changes first, and it differs by detector; the "
@@ -576,7 +679,7 @@ def _targets(summary: list[dict[str, Any]], results: list[dict[str, Any]]) -> li
             "* registration of one 195-frame sweep's points <= 2 s (building the model's "
             f"samples included): CPU time mean {cpu.mean():.2f} s, worst {cpu.max():.2f} s "
             f"({slow['view']} {slow['source']} at {slow['tilt']:g} deg) over {cpu.size} "
-            f"single-sweep registrations of the detectors' points; wall time on the loaded host (the load above) mean "
+            f"single-sweep registrations of the detectors' points; wall time (the host's load above) mean "
             f"{wall.mean():.2f} s, worst {wall.max():.2f} s: "
             f"**{'met' if cpu.max() <= 2 else ('met on average' if cpu.mean() <= 2 else 'not met')}"
             " in CPU time**" + ("" if wall.max() <= 2 else ", not in wall time on this host") + "."
@@ -647,6 +750,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--angle", type=float, default=5.0, help="start rotation, deg")
     p.add_argument("--shift", type=float, default=5.0, help="start translation, mm")
     p.add_argument("--prior", type=float, default=1e-4, help="register(prior=...)")
+    p.add_argument(
+        "--no-incidence-bias",
+        action="store_true",
+        help="register the points as exact (no beams: the incidence bias not estimated)",
+    )
     p.add_argument("--seed", type=int, default=2021)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--scheduler", default=None, help="dask scheduler address (default: local)")
@@ -691,6 +799,7 @@ def main(argv: list[str] | None = None) -> int:
                 "angle_deg": args.angle,
                 "shift_mm": args.shift,
                 "prior": args.prior,
+                "incidence_bias": not args.no_incidence_bias,
                 "seed": args.seed,
                 "sources": list(args.sources),
                 "frame_step": args.frame_step,
@@ -715,6 +824,7 @@ def main(argv: list[str] | None = None) -> int:
             "angle_deg": args.angle,
             "shift_mm": args.shift,
             "prior": args.prior,
+            "incidence_bias": not args.no_incidence_bias,
             "seed": args.seed,
             "datasets": DATASETS,
             "sources": list(args.sources),

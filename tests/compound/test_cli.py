@@ -137,5 +137,12 @@ def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untype
     assert rc == 0
     d = json.loads(capsys.readouterr().out)
     assert d["inlier_ratio"] > 0.95 and d["fitness_mm"] < 0.05
+    # A flat top seen head-on: no incidence bias to find.
+    assert d["incidence_bias_mm"] is not None and abs(d["incidence_bias_mm"]) < 0.01
     assert (tmp_path / "r.h5").exists() and (tmp_path / "p.csv").exists()
+    rc = main(
+        ["register", str(path), "--mesh", str(mesh), "-o", str(tmp_path / "r2.h5")]
+        + ["--detector", "flat-test", "--exact-points", "--json"]
+    )
+    assert rc == 0 and json.loads(capsys.readouterr().out)["incidence_bias_mm"] is None
     assert main(["register", str(path), "--mesh", "none.stl", "-o", "r.h5"]) == 2

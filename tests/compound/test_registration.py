@@ -86,6 +86,62 @@ def test_cylinder_leaves_two_motions_free() -> None:
     assert reg.fitness < 1e-4
 
 
+def _shaft() -> trimesh.Trimesh:
+    """A bone shaft: oval, widening 15 % over its 100 mm (axis along x, m)."""
+    m = trimesh.creation.cylinder(radius=0.0075, height=0.1, sections=96)
+    v = m.vertices.copy()
+    v[:, :2] *= 1.0 + 1.5 * v[:, 2:3]
+    v[:, 0] *= 1.6
+    m = trimesh.Trimesh(v[:, [2, 0, 1]], m.faces)
+    return trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 1.5e-3))
+
+
+def test_incidence_bias_is_estimated_and_no_longer_drags_a_shaft() -> None:
+    """Points seen too near the probe where the beam meets the bone obliquely.
+
+    The error (``w tan(theta)`` along the beam, the beam's half width ``w``) is what a
+    detector reading the echo's onset makes; on a shaft the motions the points hardly
+    see (sliding along its gentle taper) absorb it and move the fit by millimetres from
+    the very truth it started at. Given the beams, it is estimated (``beta`` = ``w``)
+    and the fit stays; exact points give ``beta`` = 0.
+    """
+    rng = np.random.default_rng(3)
+    bone = _shaft()
+    pts, face = trimesh.sample.sample_surface(bone, 40000, seed=4)
+    beam = np.array([0.0, 0.0, -1.0])  # the probe above, looking down
+    cos = -(bone.face_normals[face] @ beam)
+    seen = (cos > np.cos(np.radians(45.0))) & (np.abs(pts[:, 0]) < 0.025)
+    pts, cos = np.asarray(pts[seen]), cos[seen]
+    w = 0.8e-3
+    noise = rng.normal(scale=3e-5, size=pts.shape)
+    biased = pts + (w * np.sqrt(1.0 - cos**2) / cos)[:, None] * -beam + noise
+    beams = np.broadcast_to(beam, pts.shape)
+    lm = pts[rng.choice(pts.shape[0], 16, replace=False)]
+
+    def tre(points: np.ndarray, b: np.ndarray | None) -> tuple[float, float]:
+        reg = register(points, bone, beams=b, start_angles_deg=(), prior=1e-4)
+        return (
+            float(target_registration_error(reg.model2reference, np.eye(4), lm).mean()),
+            reg.incidence_bias,
+        )
+
+    plain, beta_plain = tre(biased, None)
+    fixed, beta = tre(biased, beams)
+    exact, beta_exact = tre(pts + noise, beams)
+    assert np.isnan(beta_plain)
+    assert plain > 2e-3  # dragged by the bias
+    assert fixed < 2e-4 and abs(beta - w) < 0.1 * w
+    assert exact < 1e-4 and beta_exact < 2e-5
+
+
+def test_beams_must_be_one_direction_per_point() -> None:
+    pts = np.random.default_rng(0).normal(size=(50, 3)) * 0.01
+    with pytest.raises(ValueError, match="one direction per point"):
+        register(pts, _bone(), beams=np.zeros((49, 3)))
+    with pytest.raises(ValueError, match="non-zero"):
+        register(pts, _bone(), beams=np.zeros((50, 3)))
+
+
 def test_transform_file_round_trip_and_slicer_convention(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     t = random_rigid(rng, 20.0, 0.01, np.array([0.4, 0.0, 0.1]))
@@ -138,6 +194,9 @@ def test_bone_points_are_mapped_through_each_frame_pose() -> None:
     m = ph.image2reference(ph.probe_poses(6)[0])
     want = (m @ np.array([7 * 1e-4, 20 * 1e-4, 0.0, 1.0]))[:3]
     np.testing.assert_allclose(bp.points[2], want, atol=1e-12)
+    # Each point carries its frame's beam (the image's depth axis, unit length).
+    assert bp.beams is not None and bp.beams.shape == bp.points.shape
+    np.testing.assert_allclose(bp.beams[2], m[:3, 1] / np.linalg.norm(m[:3, 1]), atol=1e-12)
 
 
 def test_bone_surface_from_a_compounded_plane() -> None:

@@ -50,6 +50,8 @@ _MEANING = {
     "fitness_mm": "RMS point-to-surface distance of the inliers after registration",
     "inlier_ratio": "share of points within 1 mm of the registered model",
     "constrained_motions": "rigid motions (of 6) that the points constrain",
+    "incidence_bias_mm": "estimated shift of obliquely imaged bone towards the probe, per "
+    "unit sin(incidence)",
 }
 
 

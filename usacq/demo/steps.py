@@ -391,7 +391,9 @@ def step_register(run: DemoRun, progress: Progress) -> dict[str, Any]:
     landmarks = landmarks_near(bone, centre, 0.02, count=16, seed=0)
     lm_model = landmarks @ inv[:3, :3].T + inv[:3, 3]
     progress(f"  {pts.shape[0]} points on the {name}; ICP from several starts")
-    reg = register(pts, MeshModel(model, seed=run.options.seed), seed=run.options.seed)
+    reg = register(
+        pts, MeshModel(model, seed=run.options.seed), beams=bp.beams, seed=run.options.seed
+    )
     tre = target_registration_error(reg.model2reference, truth, lm_model)
     tre0 = target_registration_error(np.eye(4), truth, lm_model)
     sd = surface_distance(pts, bone)
@@ -411,6 +413,7 @@ def step_register(run: DemoRun, progress: Progress) -> dict[str, Any]:
         "fitness_mm": reg.fitness * 1e3,
         "inlier_ratio": reg.inlier_ratio,
         "constrained_motions": reg.observable_dof(),
+        "incidence_bias_mm": reg.incidence_bias * 1e3,
         "summary": f"{name}: mean TRE {tre.mean() * 1e3:.2f} mm at 16 landmarks (start "
         f"{tre0.mean() * 1e3:.2f} mm); points {sd['rms'] * 1e3:.2f} mm RMS from the true bone; "
         f"{reg.observable_dof()}/6 motions constrained by the sweep",

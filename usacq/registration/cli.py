@@ -54,6 +54,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument(
         "--inlier-distance", type=float, default=1.0, help="inlier distance, mm (default 1)"
     )
+    r.add_argument(
+        "--exact-points",
+        action="store_true",
+        help="take the bone points as exact (do not estimate the incidence bias: the "
+        "shift towards the probe of surfaces the beam meets obliquely)",
+    )
     r.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     r.add_argument("--json", action="store_true", help="print the report as JSON")
     r.set_defaults(func=run)
@@ -111,7 +117,13 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"{sweep}: {exc}".replace("\n", " "))
     if bp.points.shape[0] < 12:
         return _fail(f"{sweep}: only {bp.points.shape[0]} bone points detected")
-    reg = register(bp.points, mesh, initial, inlier_distance=args.inlier_distance / 1000.0)
+    reg = register(
+        bp.points,
+        mesh,
+        initial,
+        beams=None if args.exact_points else bp.beams,
+        inlier_distance=args.inlier_distance / 1000.0,
+    )
     write_transform(out, reg.model2reference, overwrite=args.overwrite)
     if args.points:
         write_points(args.points, bp.points, overwrite=args.overwrite)
@@ -128,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         "fitness_mm": reg.fitness * 1000.0,
         "inlier_ratio": reg.inlier_ratio,
         "constrained_dof": reg.observable_dof(),
+        "incidence_bias_mm": None if args.exact_points else reg.incidence_bias * 1000.0,
         "start": reg.start,
         "starts": reg.starts,
         "detect_s": bp.seconds,
@@ -146,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
             f"({bp.detector}, {bp.seconds:.1f} s); registered in {reg.seconds:.2f} s: "
             f"fitness {reg.fitness * 1e3:.3f} mm, inliers {reg.inlier_ratio:.0%}, "
             f"{reg.observable_dof()}/6 motions constrained"
+            + ("" if args.exact_points else f", incidence bias {reg.incidence_bias * 1e3:.2f} mm")
         )
         print(f"{out}: model -> reference")
     return 0

@@ -10,9 +10,21 @@ their centroid, both ways, plus the given start) each runs a few iterations on a
 subsample of the points (``start_points``: choosing the basin needs no precision), and
 the best trimmed fit is refined to convergence on all of them (``max_points``).
 
-The result carries the fit's information matrix (the point-to-plane normal equations):
-its near-zero eigenvalues are the motions the data cannot see (a straight bone is a
-cylinder: sliding along it and rolling about it move no point off its surface).
+Ultrasound places a bone surface that the beam meets obliquely too near the probe: the
+beam has a width, and the first echo of a sloped surface comes from its shallowest part
+within that width (both detectors, and any that reads the echo's onset, inherit it; on
+the simulated radius the error grows from 0 at normal incidence to about 0.5 mm at 45 deg).
+Along the surface normal that error is ``beta sin(theta)`` (theta: the angle between the
+beam and the normal; ``beta``: about the beam's half width). It is not a rigid motion,
+but on a shaft the motions the points hardly see (sliding along a gently flaring bone)
+absorb it: 0.1 mm of such a pattern moved a one-sweep registration by 2-3 mm. Given each
+point's beam direction, :func:`register` estimates ``beta`` with the motion (one more
+unknown, zero at normal incidence, so not a rigid motion in disguise) and reports it.
+
+The result carries the fit's information matrix (the point-to-plane normal equations,
+``beta`` eliminated): its near-zero eigenvalues are the motions the data cannot see (a
+straight bone is a cylinder: sliding along it and rolling about it move no point off its
+surface).
 """
 
 from __future__ import annotations
@@ -88,6 +100,9 @@ class Registration:
     n_points : int
         Points used (after subsampling).
     seconds : float
+    incidence_bias : float, m
+        ``beta``: the estimated shift of the points towards the probe, along the surface
+        normal, per unit ``sin(incidence)``; ``nan`` when no beam directions were given.
     """
 
     model2reference: NDArray[np.float64]
@@ -102,6 +117,7 @@ class Registration:
     scale: float
     n_points: int
     seconds: float
+    incidence_bias: float = math.nan
 
     def observable_dof(self, rel: float = 1e-2) -> int:
         """Motions the data constrain: eigenvalues of ``information`` above ``rel`` x max."""
@@ -126,27 +142,46 @@ def _step(
     n: NDArray[np.float64],
     moved: NDArray[np.float64],
     prior: float,
-) -> NDArray[np.float64]:
+    sin: NDArray[np.float64] | None = None,
+    beta: float = 0.0,
+) -> tuple[NDArray[np.float64], float]:
     """Point-to-plane Gauss-Newton step: (4, 4) increment moving ``src`` onto the planes.
 
     ``moved`` is the motion already made since the start; ``prior`` (relative to the
     data's mean information) pulls the total motion back towards zero, which holds the
     motions the points do not constrain at the start instead of letting them drift.
+    With ``sin`` ((k,) sine of each point's incidence angle) the incidence bias ``beta``
+    is a seventh unknown: the point lies ``beta * sin`` outside the plane; returns the
+    increment and the new ``beta``.
     """
     c = src.mean(axis=0)
     p = src - c
     scale = float(np.sqrt(np.mean(np.sum(p * p, axis=1)))) or 1.0
-    j = np.concatenate([np.cross(p, n) / scale, n], axis=1)
+    cols = [np.cross(p, n) / scale, n]
     r = np.einsum("ij,ij->i", q - src, n)
+    x0 = _twist(moved, c, scale)
+    if sin is not None:
+        cols.append(-sin[:, None])
+        r = r + beta * sin
+        x0 = np.append(x0, beta)
+    j = np.concatenate(cols, axis=1)
     k = src.shape[0]
     a = j.T @ j / k
-    lam = prior * float(np.trace(a)) / 6.0
-    x0 = _twist(moved, c, scale)
-    x = np.linalg.solve(a + (lam + 1e-15) * np.eye(6), j.T @ r / k - lam * x0)
+    lam = prior * float(np.trace(a)) / a.shape[0]
+    x = np.linalg.solve(a + (lam + 1e-15) * np.eye(a.shape[0]), j.T @ r / k - lam * x0)
     inc = np.eye(4)
     inc[:3, :3] = Rotation.from_rotvec(x[:3] / scale).as_matrix()
-    inc[:3, 3] = c + x[3:] - inc[:3, :3] @ c
-    return inc
+    inc[:3, 3] = c + x[3:6] - inc[:3, :3] @ c
+    # The bias is towards the probe (the echo's onset comes early, never late): beta >= 0.
+    return inc, (max(beta + float(x[6]), 0.0) if sin is not None else beta)
+
+
+def _incidence_sin(
+    a: NDArray[np.float64], beams: NDArray[np.float64], n: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(k,) sine of the angle between each beam (reference frame, moved by ``a``) and ``n``."""
+    cos = np.einsum("ij,ij->i", beams @ a[:3, :3].T, n)
+    return np.sqrt(np.clip(1.0 - cos * cos, 0.0, 1.0))
 
 
 def _iterate(
@@ -160,21 +195,25 @@ def _iterate(
     tol: float,
     prior: float,
     origin: NDArray[np.float64],
-) -> tuple[NDArray[np.float64], float, int]:
-    """ICP from ``a`` (reference -> model); returns (a, trimmed RMS, iterations).
+    beams: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], float, int, float]:
+    """ICP from ``a`` (reference -> model); returns (a, trimmed RMS, iterations, beta).
 
-    ``origin`` is the start the prior pulls towards.
+    ``origin`` is the start the prior pulls towards; with ``beams`` ((n, 3) unit beam
+    directions of the points) the incidence bias is estimated too.
     """
     cost = math.inf
     origin_inv = np.linalg.inv(origin)
     done = 0
+    beta = 0.0
     for it in range(1, iterations + 1):
         done = it
         src = _apply(a, pts)
         d, idx = model.tree.query(src, workers=1)
         q = model.points[idx]
         n = model.normals[idx]
-        dp = np.abs(np.einsum("ij,ij->i", src - q, n))
+        sin = _incidence_sin(a, beams, n) if beams is not None else None
+        dp = np.abs(np.einsum("ij,ij->i", src - q, n) + (beta * sin if sin is not None else 0.0))
         sigma = 1.4826 * float(np.median(dp)) + 1e-9
         gate = max(gate_min, gate_sigmas * sigma)
         keep = d < gate + 2 * gate_min
@@ -186,15 +225,19 @@ def _iterate(
             cut = np.quantile(dp[kd], trim)
             kd = kd[dp[kd] <= cut]
         cost = float(np.sqrt(np.mean(dp[kd] ** 2)))
-        inc = _step(src[kd], q[kd], n[kd], a @ origin_inv, prior)
+        inc, beta_new = _step(
+            src[kd], q[kd], n[kd], a @ origin_inv, prior, sin[kd] if sin is not None else None, beta
+        )
         a = inc @ a
         moved = (
             np.linalg.norm(inc[:3, 3])
             + np.linalg.norm(Rotation.from_matrix(inc[:3, :3]).as_rotvec()) * 0.01
+            + abs(beta_new - beta)
         )
+        beta = beta_new
         if moved < tol:
             break
-    return a, cost, done
+    return a, cost, done, beta
 
 
 def register(
@@ -202,6 +245,7 @@ def register(
     model: MeshModel | trimesh.Trimesh,
     initial: ArrayLike | None = None,
     *,
+    beams: ArrayLike | None = None,
     start_angles_deg: tuple[float, ...] = (8.0, 16.0),
     start_iterations: int = 6,
     max_iterations: int = 30,
@@ -225,6 +269,11 @@ def register(
         The bone, in its own (model) frame, metres.
     initial : (4, 4) float, optional
         Initial guess of ``model2reference`` (default identity).
+    beams : (n, 3) float, optional
+        Each point's beam direction in the reference frame (the image's depth axis of
+        its frame, :attr:`BonePoints.beams`). Given, the incidence bias ``beta`` (module
+        docstring) is estimated with the motion and reported as
+        :attr:`Registration.incidence_bias`; without it the points are taken as exact.
     start_angles_deg : tuple of float
         Extra starts: the initial guess rotated by each angle, both ways, about each of
         the points' principal axes through their centroid (``6 x len`` starts);
@@ -255,17 +304,33 @@ def register(
     Raises
     ------
     ValueError
-        Fewer than 12 finite points.
+        Fewer than 12 finite points; ``beams`` not one finite, non-zero direction per point.
     """
     t0 = time.perf_counter()
     m = model if isinstance(model, MeshModel) else MeshModel(model, seed=seed)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
+    b: NDArray[np.float64] | None = None
+    if beams is not None:
+        b = np.asarray(beams, dtype=np.float64)
+        if b.shape != p.shape:
+            raise ValueError(
+                f"registration: beams must be one direction per point, shape {p.shape}, "
+                f"got {b.shape}"
+            )
+        norm = np.linalg.norm(b, axis=1)
+        if not np.all(np.isfinite(norm) & (norm > 0)):
+            raise ValueError("registration: beams must be finite, non-zero directions")
+        b = b / norm[:, None]
+    ok = np.all(np.isfinite(p), axis=1)
+    p = p[ok]
+    b = b[ok] if b is not None else None
     if p.shape[0] < 12:
         raise ValueError(f"registration: need at least 12 finite points, got {p.shape[0]}")
     if p.shape[0] > max_points:
         rng = np.random.default_rng(seed)
-        p = p[np.sort(rng.choice(p.shape[0], max_points, replace=False))]
+        keep = np.sort(rng.choice(p.shape[0], max_points, replace=False))
+        p = p[keep]
+        b = b[keep] if b is not None else None
     t_init = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
     a0 = np.asarray(np.linalg.inv(t_init), dtype=np.float64)  # reference -> model
     starts = [a0]
@@ -278,21 +343,22 @@ def register(
                 r[:3, :3] = Rotation.from_rotvec(sgn * math.radians(ang) * ax).as_matrix()
                 r[:3, 3] = c_ref - r[:3, :3] @ c_ref
                 starts.append(np.asarray(a0 @ r, dtype=np.float64))
-    ps = p
+    ps, bs = p, b
     if p.shape[0] > start_points:
         rng = np.random.default_rng(seed + 1)
-        ps = p[np.sort(rng.choice(p.shape[0], max(start_points, 12), replace=False))]
+        sub = np.sort(rng.choice(p.shape[0], max(start_points, 12), replace=False))
+        ps, bs = p[sub], (b[sub] if b is not None else None)
     best: tuple[float, int, NDArray[np.float64]] | None = None
     for i, s in enumerate(starts):
-        a, cost, _ = _iterate(
-            m, ps, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s
+        a, cost, _, _ = _iterate(
+            m, ps, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s, bs
         )
         # Another start wins only if clearly better (by ``switch_margin``): where the
         # data leave a motion free, every start fits equally and the given one stays.
         if best is None or cost < best[0] * (1.0 - switch_margin):
             best = (cost, i, a)
     assert best is not None
-    a, cost, iters = _iterate(
+    a, cost, iters, beta = _iterate(
         m,
         p,
         best[2],
@@ -303,19 +369,30 @@ def register(
         tol,
         prior,
         starts[best[1]],
+        b,
     )
     src = _apply(a, p)
     d, idx = m.tree.query(src, workers=1)
     n = m.normals[idx]
-    dp = np.abs(np.einsum("ij,ij->i", src - m.points[idx], n))
+    sin = _incidence_sin(a, b, n) if b is not None else np.zeros(p.shape[0])
+    dp = np.abs(np.einsum("ij,ij->i", src - m.points[idx], n) + beta * sin)
     dist = np.minimum(d, dp + 0.5 * d)  # point-to-plane where the sample is near
     inl = dist <= inlier_distance
     fit = float(np.sqrt(np.mean(dp[inl] ** 2))) if inl.any() else math.inf
-    sel = src[inl] if inl.sum() >= 12 else src
-    nn = n[inl] if inl.sum() >= 12 else n
+    use = inl if inl.sum() >= 12 else np.ones(p.shape[0], dtype=bool)
+    sel, nn = src[use], n[use]
     centre = sel.mean(axis=0)
     scale = float(np.sqrt(np.mean(np.sum((sel - centre) ** 2, axis=1)))) or 1.0
     j = np.concatenate([np.cross(sel - centre, nn) / scale, nn], axis=1)
+    info = j.T @ j / sel.shape[0]
+    if b is not None:
+        # beta is estimated with the motion: what the points tell of the motion is
+        # what is left after it (the Schur complement of its row).
+        g = -sin[use]
+        jb = j.T @ g / sel.shape[0]
+        gg = float(g @ g) / sel.shape[0]
+        if gg > 1e-12:
+            info = info - np.outer(jb, jb) / gg
     return Registration(
         model2reference=np.asarray(np.linalg.inv(a), dtype=np.float64),
         fitness=fit,
@@ -324,9 +401,10 @@ def register(
         iterations=iters,
         start=best[1],
         starts=len(starts),
-        information=j.T @ j / sel.shape[0],
+        information=info,
         centre=centre,
         scale=scale,
         n_points=int(p.shape[0]),
         seconds=time.perf_counter() - t0,
+        incidence_bias=beta if b is not None else math.nan,
     )

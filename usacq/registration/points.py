@@ -41,6 +41,10 @@ class BonePoints:
     detector : str
     seconds : float
         Detection time.
+    beams : (n, 3) float64, optional
+        Each point's beam direction (its frame's image depth axis) in the reference
+        frame: what :func:`usacq.registration.register` needs to estimate the incidence
+        bias; ``None`` when not known.
     """
 
     points: NDArray[np.float64]
@@ -50,6 +54,7 @@ class BonePoints:
     skipped: Mapping[str, int]
     detector: str
     seconds: float = 0.0
+    beams: NDArray[np.float64] | None = None
 
 
 def bone_points_from_sweep(
@@ -105,6 +110,7 @@ def bone_points_from_sweep(
     sx, sy = seq.header.element_spacing
     pts: list[NDArray[np.float64]] = []
     fidx: list[NDArray[np.int64]] = []
+    beams: list[NDArray[np.float64]] = []
     t0 = time.perf_counter()
     for start in range(0, len(placed), batch):
         chunk = placed[start : start + batch]
@@ -120,13 +126,16 @@ def bone_points_from_sweep(
             local = np.stack([c * sx, rr[ok] * sy, np.zeros_like(c), np.ones_like(c)])
             pts.append((m @ local)[:3].T)
             fidx.append(np.full(c.size, i, dtype=np.int64))
+            depth = m[:3, 1] / np.linalg.norm(m[:3, 1])
+            beams.append(np.broadcast_to(depth, (c.size, 3)))
         if progress is not None:
             progress(len(chunk))
     seconds = time.perf_counter() - t0
     p = np.concatenate(pts) if pts else np.zeros((0, 3))
     f = np.concatenate(fidx) if fidx else np.zeros(0, dtype=np.int64)
+    b = np.concatenate(beams) if beams else np.zeros((0, 3))
     return BonePoints(
-        p, f, len(seq), len(placed), dict(reasons), str(getattr(det, "name", det)), seconds
+        p, f, len(seq), len(placed), dict(reasons), str(getattr(det, "name", det)), seconds, b
     )
 
 
@@ -174,7 +183,9 @@ def bone_points_from_volume(
     d = d / np.linalg.norm(d)
     grid = volume.grid
     known = volume.alpha > 0
-    empty = BonePoints(np.zeros((0, 3)), np.zeros(0, np.int64), 0, 0, {}, "volume")
+    empty = BonePoints(
+        np.zeros((0, 3)), np.zeros(0, np.int64), 0, 0, {}, "volume", beams=np.zeros((0, 3))
+    )
     if not known.any():
         return empty
     v = volume.values.astype(np.float64)
@@ -236,4 +247,12 @@ def bone_points_from_volume(
             )
         out.append(line[np.nonzero(ok)[0], best[ok]])
     p = np.concatenate(out) if out else np.zeros((0, 3))
-    return BonePoints(p, np.full(p.shape[0], -1, np.int64), 0, 0, {}, "volume")
+    return BonePoints(
+        p,
+        np.full(p.shape[0], -1, np.int64),
+        0,
+        0,
+        {},
+        "volume",
+        beams=np.broadcast_to(d, p.shape).copy(),
+    )
