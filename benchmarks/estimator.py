@@ -373,7 +373,11 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         "friction (mu 0.02-0.12), admittance force control at 5 N, limbs of 30-60 mm "
         "(elliptic sections 0.7-1, any azimuth), planes tilted 0-15 deg, latency 0-40 ms, "
         "the TCP 0.3 mm (sd) off the face centre, eq. (16) for forces and moments with "
-        "noise (0.03 N, 0.002 N m). The paper's one-way rotations at 0.05 rad/s, "
+        "noise (0.03 N, 0.002 N m), the sensor mounted up to 1 deg per axis off the "
+        "nominal mounting the log declares and its axes coupled by up to 0.7 % (a real "
+        "sensor's holder and calibration matrix; before 2026-12-24 the sensor was "
+        "ideal, and moments read through the 0.2 m lever looked better than they are). "
+        "The paper's one-way rotations at 0.05 rad/s, "
         "out-of-plane [-15, 10] deg and in-plane [-13, 8] deg from a first pose 2-5 deg "
         "off the normal on each axis. `improved-force-only` is the improved estimator "
         "without the moments; every method sees the identical rotations.",

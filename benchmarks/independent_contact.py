@@ -27,7 +27,12 @@ tangent law, no centre-of-pressure law): the reaction comes out of a contact pro
   fluctuates while the contact changes.
 * **Sensor**: eq. (16) for forces *and* moments (weight, its moment about the
   sensor, offsets, noise), 83 Hz with jitter and a latency of the force stream;
-  poses at 100 Hz.  The contact wrench is the sum of the face points' forces, its
+  poses at 100 Hz. Like a real one it is not where the log says nor ideal: its
+  mounting is turned from the nominal one the log declares by ``mount_error`` (a
+  printed holder, up to about a degree per axis), and its calibration matrix couples
+  the axes (``crosstalk``: each off-diagonal term of the force and of the torque
+  block up to that share, as a few tenths of a percent of full scale of an ATI
+  calibration are at our 5 N).  The contact wrench is the sum of the face points' forces, its
   moment taken about the TCP and moved to the sensor origin.
 
 The true normal is the undeformed surface's outward normal below the TCP at the
@@ -90,6 +95,12 @@ class ContactCase:
         Out-of-plane offset left when the in-plane rotation starts.
     tcp_error : (float, float), m
         Where the face's centre is in the TCP frame (x, y): the tool calibration's error.
+    mount_error : (float, float, float), rad
+        Rotation vector from the nominal sensor mounting (the log's ``sensor2tcp``) to
+        the true one.
+    crosstalk : float
+        Largest off-diagonal term of the sensor's force and torque coupling (the
+        terms are drawn per case from ``seed``, uniform in ``+-crosstalk``).
     seed : int
     """
 
@@ -107,6 +118,8 @@ class ContactCase:
     tilt_out: float = -4 * DEG
     residual_out: float = 0.5 * DEG
     tcp_error: tuple[float, float] = (0.0, 0.0)
+    mount_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    crosstalk: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -129,7 +142,9 @@ def random_case(case_type: str, seed: int) -> ContactCase:
     radius 30-60 mm, ellipse 0.7-1, any azimuth, plane tilt 0-15 deg, a soft layer of
     5-15 mm over bone in half the cases, friction 0.02-0.12, latency 0-40 ms, first pose
     2-5 deg off the normal on each axis, the TCP 0.3 mm (sd, per axis) off the face's
-    centre."""
+    centre, the sensor's mounting off the nominal by up to 1 deg per axis (uniform) and
+    its axes coupled by up to 0.7 %. (The sensor's terms are drawn last, so the other
+    parameters of a seed are those of the cases before they were added.)"""
     if case_type not in CASE_TYPES:
         raise ValueError(f"case_type: expected one of {CASE_TYPES}, got {case_type!r}")
     surface, face = case_type.split(" x ")
@@ -150,6 +165,8 @@ def random_case(case_type: str, seed: int) -> ContactCase:
         tilt_out=float(sign[1] * rng.uniform(2.0, 5.0)) * DEG,
         residual_out=float(rng.uniform(-1.0, 1.0)) * DEG,
         tcp_error=(float(rng.normal(0.0, 3e-4)), float(rng.normal(0.0, 3e-4))),
+        mount_error=tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * DEG),  # type: ignore[arg-type]
+        crosstalk=0.007,
         seed=seed,
     )
 
@@ -381,12 +398,27 @@ class _Robot:
 class _Sensor:
     """Eq. (16) for forces and moments: weight, its moment, offsets, noise, latency."""
 
-    def __init__(self, rng: np.random.Generator, latency: float) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        latency: float,
+        mount_error: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        crosstalk: float = 0.0,
+        seed: int = 0,
+    ) -> None:
         self.rng = rng
         self.latency = latency
+        # What the log declares (nominal) and what the sensor is (turned by the error).
         self.s2t = make_transform(SENSOR2TCP_ROTATION_PAPER, [0.0, 0.0, -PROBE_LENGTH])
+        self.r_s2t_true = SENSOR2TCP_ROTATION_PAPER @ Rotation.from_rotvec(mount_error).as_matrix()
         self.offset = np.concatenate([rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.02, 0.02, 3)])
         self.com_tcp = np.array([0.0, 0.0, -COM_BEHIND_TCP])
+        # Coupling of the calibration matrix, drawn from its own stream so that the
+        # noise and offsets of a seed stay those drawn before it was added.
+        xt = np.random.default_rng([seed, 7]).uniform(-crosstalk, crosstalk, (2, 3, 3))
+        for k in range(2):
+            np.fill_diagonal(xt[k], 0.0)
+        self.coupling = np.eye(3)[None] + xt  # (force, torque) blocks
 
     def record(
         self,
@@ -395,7 +427,7 @@ class _Sensor:
         poses: NDArray[np.float64],
         wrench_tcp: NDArray[np.float64],
     ) -> RotationRecord:
-        r_s2t, t_s = self.s2t[:3, :3], self.s2t[:3, 3]
+        r_s2t, t_s = self.r_s2t_true, self.s2t[:3, 3]
         pose_time = np.arange(times[0], times[-1], 0.01)
         pose_time = pose_time[pose_time <= times[-1]]
         robot_poses = np.empty((pose_time.shape[0], 4, 4))
@@ -415,8 +447,10 @@ class _Sensor:
         # About the sensor origin (at t_s in {tcp}): M_s = M_tcp - t_s x F.
         f_all = f_tcp + w_tcp
         m_all = m_tcp - np.cross(t_s, f_tcp) + np.cross(self.com_tcp - t_s, w_tcp)
-        f_s = f_all @ r_s2t + self.offset[:3] + self.rng.normal(0.0, 0.03, f_all.shape)
-        m_s = m_all @ r_s2t + self.offset[3:] + self.rng.normal(0.0, 0.002, m_all.shape)
+        f_s = (f_all @ r_s2t) @ self.coupling[0].T
+        m_s = (m_all @ r_s2t) @ self.coupling[1].T
+        f_s = f_s + self.offset[:3] + self.rng.normal(0.0, 0.03, f_all.shape)
+        m_s = m_s + self.offset[3:] + self.rng.normal(0.0, 0.002, m_all.shape)
         return RotationRecord(command, pose_time, robot_poses, st, np.concatenate([f_s, m_s], 1))
 
 
@@ -463,7 +497,7 @@ def simulate_log(
     ``N_o``, as after an imperfect first estimate.
     """
     rng = np.random.default_rng(case.seed)
-    sensor = _sensor = _Sensor(rng, case.latency)
+    sensor = _sensor = _Sensor(rng, case.latency, case.mount_error, case.crosstalk, case.seed)
     records = _free_air(sensor, 0.0)
     sim = ContactSim(case)
     robot = _Robot(sim, force)

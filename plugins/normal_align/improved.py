@@ -123,8 +123,10 @@ class ImprovedConfig:
         One-sigma lateral error of the sensor as a ratio to the axial force
         (cross-talk, what the mounting estimate leaves): it moves the force's zero by
         ``beta / a`` and, through the 0.2 m lever of M2, the centre of pressure's by
-        ``t_z beta / r`` (``normal_align.moments``, M6).  0 by default: no single
-        value serves both ground truths (``docs/normal_align.md``, "Known limitation").
+        ``t_z beta / r`` (``normal_align.moments``, M6).  0.0075 by default: a few
+        tenths of a degree left by the free-air mounting estimate and about 0.5 % of
+        coupling in a calibrated ATI sensor (an assumption to replace by the rig's
+        measured values; ``docs/normal_align.md``, "The lever").
     max_total_std : float, rad
         Largest merged uncertainty (systematic terms included) an ``"ok"`` may have:
         0.5 deg, so that "ok" means an error below 1 deg (two sigma); calibrated on the
@@ -149,7 +151,7 @@ class ImprovedConfig:
     tcp_placement: float = 0.3e-3
     force_bias: float = 0.05
     force_bias_both_ways: float = 0.01
-    sensor_lateral: float = 0.0
+    sensor_lateral: float = 0.0075
     max_total_std: float = math.radians(0.5)
     max_disagreement: float = 3.0
 

@@ -61,8 +61,10 @@ cross-talk, what the mounting estimate leaves) moves the force's zero by ``-beta
 and, through the ``t x F`` of M2, the centre of pressure by ``t_z beta`` and its zero by
 ``-t_z beta / r``: the same error in both, ``|t_z a / r|`` times larger in the moment's.
 :func:`merge_variances` adds it to both variances with their covariance and
-:func:`combine` merges by generalised least squares, the moment's weight clipped to
-[0, 1].
+:func:`combine` merges by generalised least squares. Where the moment's error is mostly
+the force's sensor error amplified, its GLS weight is *negative*: the difference of the
+two crossings measures ``beta``, and the merge removes it from the force's crossing
+(a weight clipped to [0, 1] threw that away and kept the force's share of ``beta``).
 """
 
 from __future__ import annotations
@@ -329,9 +331,10 @@ def combine(
       and the same sensor error ``beta / a``, correlated with the moment's.
       A flat band leaves the force's crossing undefined (no weight).
 
-    The weights are those of the 2x2 covariance, clipped to [0, 1]: where the
-    moment's error is mostly the force's sensor error amplified by ``t_z a / r`` it
-    adds nothing, and the force alone is used.
+    The weights are those of the 2x2 covariance, not clipped: where the moment's
+    error is mostly the force's sensor error amplified by ``t_z a / r``, the moment's
+    weight is negative, and the merge subtracts the sensor error the two crossings
+    share (their difference measures it) instead of keeping the force's share of it.
 
     Parameters
     ----------
@@ -366,13 +369,12 @@ def combine(
     )
     if band or not math.isfinite(var_f):
         return cop.phi0, math.sqrt(var_m), "moment"
-    # GLS weight of the moment: (var_f - cov) / (var_f + var_m - 2 cov), clipped.
+    # GLS weight of the moment: (var_f - cov) / (var_f + var_m - 2 cov); negative
+    # where the two share an error that is larger in the moment's (M6).
     den = var_f + var_m - 2.0 * cov
-    w_m = min(max((var_f - cov) / den, 0.0), 1.0) if den > 0 else 0.0
-    if w_m == 0.0:
+    if not den > 0:
         return phi_force, math.sqrt(var_f), "force"
-    if w_m == 1.0:
-        return cop.phi0, math.sqrt(var_m), "moment"
+    w_m = (var_f - cov) / den
     phi = (1.0 - w_m) * phi_force + w_m * cop.phi0
     var = (1.0 - w_m) ** 2 * var_f + w_m**2 * var_m + 2.0 * w_m * (1.0 - w_m) * cov
     return phi, math.sqrt(max(var, 0.0)), "both"

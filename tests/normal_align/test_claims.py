@@ -1,10 +1,11 @@
 """The headline claims of docs/results/estimator.md, guarded near their values.
 
 On the independent distributed-contact simulator (benchmarks/independent_contact.py,
-no force model shared with the estimators), per case type: the improved estimator's
-mean error in the rotation plane is at most half the paper chain's on the identical
-rotations, and its "ok" verdict means an error below 1 deg.  Improved costs at most
-20 ms of CPU per rotation.
+no force model shared with the estimators; its sensor mounted off the nominal and its
+axes coupled, as a real one), per case type: the improved estimator's mean error in the
+rotation plane is at most half the paper chain's on the identical rotations and below
+2.5 deg (the benchmark: 1.4-2.0 deg), and its "ok" verdict means an error below 1 deg.
+Improved costs at most 20 ms of CPU per rotation.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ DEG = math.pi / 180
 def test_improved_halves_the_paper_chains_error_on_independent_contact(case_type):
     errors: dict[str, list[float]] = {"paper": [], "improved": []}
     ok_errors = []
-    for k in range(2):  # the benchmark's first two seeds of this case type
+    for k in range(4):  # the benchmark's first four seeds of this case type
         log = ic.simulate_log(ic.random_case(case_type, 1000 * ic.CASE_TYPES.index(case_type) + k))
         for method in errors:
             est = estimate_normal(log, method)
@@ -53,7 +54,7 @@ def test_improved_halves_the_paper_chains_error_on_independent_contact(case_type
                     ok_errors.append(e)
     paper, improved = statistics.mean(errors["paper"]), statistics.mean(errors["improved"])
     assert improved <= 0.5 * paper, (case_type, improved, paper)
-    assert improved < 1.0, (case_type, errors["improved"])
+    assert improved < 2.5, (case_type, errors["improved"])
     assert all(e < 1.0 for e in ok_errors), (case_type, ok_errors)
 
 

@@ -134,6 +134,28 @@ def test_free_air_reading_is_the_weight_and_its_moment():
     assert rec.wrench[k, 3:] == pytest.approx(m, abs=0.012)
 
 
+def test_sensor_is_mounted_off_the_nominal_and_couples_its_axes():
+    """The mounting the log declares is nominal; the sensor reads through the true one
+    (turned by ``mount_error``) and a coupling matrix within ``+-crosstalk``."""
+    err = (0.8 * DEG, -0.5 * DEG, 0.3 * DEG)
+    sensor = ic._Sensor(np.random.default_rng(0), 0.0, err, 0.007, seed=3)
+    assert np.allclose(sensor.s2t[:3, :3], ic.SENSOR2TCP_ROTATION_PAPER)
+    turned = sensor.s2t[:3, :3].T @ sensor.r_s2t_true
+    assert Rotation.from_matrix(turned).as_rotvec() == pytest.approx(err, abs=1e-12)
+    off = sensor.coupling - np.eye(3)[None]
+    assert np.all(np.abs(off) <= 0.007) and np.abs(off).max() > 0.003
+    assert np.allclose(np.diagonal(off, axis1=1, axis2=2), 0.0)
+    rec = ic._free_air(sensor, 0.0)[0]
+    k = 200
+    pose = rec.tcp2base[np.searchsorted(rec.pose_time, rec.wrench_time[k])]
+    w_tcp = pose[:3, :3].T @ [0.0, 0.0, -ic.WEIGHT]
+    f = (w_tcp @ sensor.r_s2t_true) @ sensor.coupling[0].T + sensor.offset[:3]
+    assert rec.wrench[k, :3] == pytest.approx(f, abs=0.15)
+    # random_case draws them; the parameters drawn before them are unchanged
+    case = ic.random_case("plane x linear", 0)
+    assert case.crosstalk == 0.007 and max(abs(v) for v in case.mount_error) <= 1.0 * DEG
+
+
 def test_case_validation():
     with pytest.raises(ValueError, match="surface"):
         ic.ContactCase("sphere", "linear")

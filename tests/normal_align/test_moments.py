@@ -143,16 +143,23 @@ def test_combine_with_the_lever_matches_its_stated_uncertainty():
     assert math.sqrt(1.0 / (1.0 / var_f + 1.0 / var_m)) < 0.9 * rms
 
 
-def test_combine_drops_a_moment_that_only_repeats_the_force_sensor_error():
+def test_combine_removes_the_sensor_error_the_two_crossings_share():
     """(M6): where the moment's error is the force's sensor error times ``t_z a / r``
-    (a narrow face: ``r`` of a few mm) and the force has no other bias, the GLS weight
-    of the moment is below zero; it is clipped and the force alone decides."""
+    (a narrow face: ``r`` of a few mm) and the force has little else, the GLS weight of
+    the moment is negative and the merge removes the shared error: the merged crossing
+    is nearer the truth than either (a weight clipped to [0, 1] kept the force's
+    ``-beta / a``)."""
     from normal_align.moments import CopFit
 
-    cop = CopFit(phi0=0.05, std=1e-4, slope=0.006, r_squared=0.99, samples=500)
-    phi, std, src = combine(0.0, 1e-4, cop, False, 0.0, 0.0, -1.0, -0.2, 0.01)
-    assert src == "force" and phi == 0.0
-    assert std == pytest.approx(math.hypot(1e-4, 0.01))
+    a, r, t_z, sl = -1.0, 0.006, -0.2, 0.01
+    beta = 0.008  # the sensor's lateral error in this rotation
+    phi_f = -beta / a  # 0.46 deg
+    phi_m = -t_z * beta / r  # 15 deg
+    cop = CopFit(phi0=phi_m, std=1e-4, slope=r, r_squared=0.99, samples=500)
+    phi, std, src = combine(phi_f, 1e-4, cop, False, 0.0, 0.0, a, t_z, sl)
+    assert src == "both"
+    assert abs(phi) < 0.05 * abs(phi_f)
+    assert std < 0.1 * sl / abs(a)
     # without the sensor error term the merge is the plain inverse-variance one
     phi0, _, src0 = combine(0.0, 1e-4, cop, False, 0.0, 0.0, -1.0, -0.2, 0.0)
-    assert src0 == "both" and phi0 == pytest.approx(0.025)
+    assert src0 == "both" and phi0 == pytest.approx(phi_m / 2)
