@@ -132,6 +132,11 @@ def test_incidence_bias_is_estimated_and_no_longer_drags_a_shaft() -> None:
     assert plain > 2e-3  # dragged by the bias
     assert fixed < 2e-4 and abs(beta - w) < 0.1 * w
     assert exact < 1e-4 and beta_exact < 2e-5
+    # beta is bounded by a beam's half width (a fit that wants more explains outliers)
+    capped = register(biased, bone, beams=beams, start_angles_deg=(), max_incidence_bias=3e-4)
+    assert capped.incidence_bias == pytest.approx(3e-4)
+    with pytest.raises(ValueError, match="max_incidence_bias"):
+        register(biased, bone, beams=beams, max_incidence_bias=-1.0)
 
 
 def test_beams_must_be_one_direction_per_point() -> None:

@@ -144,6 +144,7 @@ def _step(
     prior: float,
     sin: NDArray[np.float64] | None = None,
     beta: float = 0.0,
+    beta_max: float = math.inf,
 ) -> tuple[NDArray[np.float64], float]:
     """Point-to-plane Gauss-Newton step: (4, 4) increment moving ``src`` onto the planes.
 
@@ -172,8 +173,9 @@ def _step(
     inc = np.eye(4)
     inc[:3, :3] = Rotation.from_rotvec(x[:3] / scale).as_matrix()
     inc[:3, 3] = c + x[3:6] - inc[:3, :3] @ c
-    # The bias is towards the probe (the echo's onset comes early, never late): beta >= 0.
-    return inc, (max(beta + float(x[6]), 0.0) if sin is not None else beta)
+    # The bias is towards the probe (the echo's onset comes early, never late), and no
+    # larger than a beam's half width: 0 <= beta <= beta_max.
+    return inc, (min(max(beta + float(x[6]), 0.0), beta_max) if sin is not None else beta)
 
 
 def _incidence_sin(
@@ -196,6 +198,7 @@ def _iterate(
     prior: float,
     origin: NDArray[np.float64],
     beams: NDArray[np.float64] | None = None,
+    beta_max: float = math.inf,
 ) -> tuple[NDArray[np.float64], float, int, float]:
     """ICP from ``a`` (reference -> model); returns (a, trimmed RMS, iterations, beta).
 
@@ -226,7 +229,14 @@ def _iterate(
             kd = kd[dp[kd] <= cut]
         cost = float(np.sqrt(np.mean(dp[kd] ** 2)))
         inc, beta_new = _step(
-            src[kd], q[kd], n[kd], a @ origin_inv, prior, sin[kd] if sin is not None else None, beta
+            src[kd],
+            q[kd],
+            n[kd],
+            a @ origin_inv,
+            prior,
+            sin[kd] if sin is not None else None,
+            beta,
+            beta_max,
         )
         a = inc @ a
         moved = (
@@ -246,6 +256,7 @@ def register(
     initial: ArrayLike | None = None,
     *,
     beams: ArrayLike | None = None,
+    max_incidence_bias: float = 2e-3,
     start_angles_deg: tuple[float, ...] = (8.0, 16.0),
     start_iterations: int = 6,
     max_iterations: int = 30,
@@ -274,6 +285,9 @@ def register(
         its frame, :attr:`BonePoints.beams`). Given, the incidence bias ``beta`` (module
         docstring) is estimated with the motion and reported as
         :attr:`Registration.incidence_bias`; without it the points are taken as exact.
+    max_incidence_bias : float, m
+        Upper bound of ``beta``: about the largest half width of a clinical probe's beam
+        at bone depth (a fit that wants more is explaining outliers, not the beam).
     start_angles_deg : tuple of float
         Extra starts: the initial guess rotated by each angle, both ways, about each of
         the points' principal axes through their centroid (``6 x len`` starts);
@@ -304,9 +318,14 @@ def register(
     Raises
     ------
     ValueError
-        Fewer than 12 finite points; ``beams`` not one finite, non-zero direction per point.
+        Fewer than 12 finite points; ``beams`` not one finite, non-zero direction per
+        point; ``max_incidence_bias`` negative.
     """
     t0 = time.perf_counter()
+    if not max_incidence_bias >= 0:
+        raise ValueError(
+            f"registration: max_incidence_bias must be >= 0 m, got {max_incidence_bias}"
+        )
     m = model if isinstance(model, MeshModel) else MeshModel(model, seed=seed)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     b: NDArray[np.float64] | None = None
@@ -343,21 +362,32 @@ def register(
                 r[:3, :3] = Rotation.from_rotvec(sgn * math.radians(ang) * ax).as_matrix()
                 r[:3, 3] = c_ref - r[:3, :3] @ c_ref
                 starts.append(np.asarray(a0 @ r, dtype=np.float64))
-    ps, bs = p, b
+    ps = p
     if p.shape[0] > start_points:
         rng = np.random.default_rng(seed + 1)
-        sub = np.sort(rng.choice(p.shape[0], max(start_points, 12), replace=False))
-        ps, bs = p[sub], (b[sub] if b is not None else None)
+        ps = p[np.sort(rng.choice(p.shape[0], max(start_points, 12), replace=False))]
     best: tuple[float, int, NDArray[np.float64]] | None = None
     for i, s in enumerate(starts):
         a, cost, _, _ = _iterate(
-            m, ps, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s, bs
+            m,
+            ps,
+            s,
+            start_iterations,
+            trim,
+            inlier_distance,
+            gate_sigmas,
+            tol,
+            prior,
+            s,
         )
         # Another start wins only if clearly better (by ``switch_margin``): where the
         # data leave a motion free, every start fits equally and the given one stays.
         if best is None or cost < best[0] * (1.0 - switch_margin):
             best = (cost, i, a)
     assert best is not None
+    # The points as exact first: choosing the basin and fitting the motions the points
+    # hold well need no bias, and a seventh unknown fitted from a rough start with
+    # outliers about can run away. Then, given the beams, the bias with the motion.
     a, cost, iters, beta = _iterate(
         m,
         p,
@@ -369,8 +399,23 @@ def register(
         tol,
         prior,
         starts[best[1]],
-        b,
     )
+    if b is not None:
+        a, cost, more, beta = _iterate(
+            m,
+            p,
+            a,
+            max_iterations,
+            trim,
+            inlier_distance,
+            gate_sigmas,
+            tol,
+            prior,
+            starts[best[1]],
+            b,
+            max_incidence_bias,
+        )
+        iters += more
     src = _apply(a, p)
     d, idx = m.tree.query(src, workers=1)
     n = m.normals[idx]
