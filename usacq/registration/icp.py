@@ -388,33 +388,19 @@ def register(
     # The points as exact first: choosing the basin and fitting the motions the points
     # hold well need no bias, and a seventh unknown fitted from a rough start with
     # outliers about can run away. Then, given the beams, the bias with the motion.
-    a, cost, iters, beta = _iterate(
-        m,
-        p,
-        best[2],
-        max_iterations,
-        trim,
-        inlier_distance,
-        gate_sigmas,
-        tol,
-        prior,
-        starts[best[1]],
-    )
+    origin = starts[best[1]]
+
+    def refine(
+        a: NDArray[np.float64], beams: NDArray[np.float64] | None
+    ) -> tuple[NDArray[np.float64], float, int, float]:
+        return _iterate(
+            m, p, a, max_iterations, trim, inlier_distance, gate_sigmas, tol, prior, origin,
+            beams, max_incidence_bias,
+        )  # fmt: skip
+
+    a, cost, iters, beta = refine(best[2], None)
     if b is not None:
-        a, cost, more, beta = _iterate(
-            m,
-            p,
-            a,
-            max_iterations,
-            trim,
-            inlier_distance,
-            gate_sigmas,
-            tol,
-            prior,
-            starts[best[1]],
-            b,
-            max_incidence_bias,
-        )
+        a, cost, more, beta = refine(a, b)
         iters += more
     src = _apply(a, p)
     d, idx = m.tree.query(src, workers=1)
