@@ -49,23 +49,18 @@ BINS = (0, 10, 20, 30, 40, 50)
 def _truth_points(seq: Any, gt_path: Path, step: int) -> tuple[np.ndarray, np.ndarray]:
     """The simulator's true surface rows, mapped as a detector's rows are."""
     from usacq.compound.poses import frame_pose, resolve_chain
+    from usacq.registration import points_from_rows
 
     gt = np.load(gt_path)
     chain = resolve_chain(seq.transform_names)
-    sx, sy = seq.header.element_spacing
+    spacing = seq.header.element_spacing
     pts, beams = [], []
     for i in range(len(seq)):
         m = frame_pose(seq[i], chain).image2reference
-        if m is None:
-            continue
-        r = gt["bone_rows"][i]
-        c = np.arange(0, r.size, step)
-        rr = r[c]
-        ok = np.isfinite(rr)
-        c = c[ok].astype(np.float64)
-        local = np.stack([c * sx, rr[ok] * sy, np.zeros_like(c), np.ones_like(c)])
-        pts.append((m @ local)[:3].T)
-        beams.append(np.broadcast_to(m[:3, 1] / np.linalg.norm(m[:3, 1]), (c.size, 3)))
+        if m is not None:
+            fp, fb = points_from_rows(gt["bone_rows"][i], m, spacing, step)
+            pts.append(fp)
+            beams.append(fb)
     return np.concatenate(pts), np.concatenate(beams)
 
 
@@ -225,8 +220,8 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
         "TRE (mm, mean over the 16 landmarks of the registration study) started at the "
         "truth and from displaced starts (5 deg, 5 mm; mean over the trials), with the "
         "points taken as exact and with the incidence bias estimated; the estimated bias "
-        "`beta` (mm, mean); the two weakest motions' information over the strongest's "
-        "(with the bias estimated).",
+        "`beta` (mm, mean over the displaced starts); the two weakest motions' information "
+        "over the strongest's (with the bias estimated).",
         "",
         "| view | source | points | TRE from the truth, exact / bias estimated | TRE from "
         "displaced starts, exact / bias estimated | beta, mm | weakest information |",
@@ -235,12 +230,11 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
     for r in res["results"]:
         regs = r["registrations"]
 
-        def mean(start: str, est: bool, key: str, regs: list[dict[str, Any]] = regs) -> float:
+        def mean(from_truth: bool, est: bool, key: str, regs: list[Any] = regs) -> float:
             v = [
                 x[key]
                 for x in regs
-                if x["incidence_bias_estimated"] == est
-                and (x["start"] == "truth") == (start == "truth")
+                if x["incidence_bias_estimated"] == est and (x["start"] == "truth") == from_truth
             ]
             return float(np.mean(v)) if v else float("nan")
 
@@ -249,9 +243,9 @@ def _markdown(res: dict[str, Any], argv: list[str]) -> str:
         )
         lines.append(
             f"| {r['view']} | {r['source']} | {r['points']} | "
-            f"{mean('truth', False, 'tre_mm'):.2f} / {mean('truth', True, 'tre_mm'):.2f} | "
-            f"{mean('displaced', False, 'tre_mm'):.2f} / {mean('displaced', True, 'tre_mm'):.2f} | "
-            f"{mean('any', True, 'incidence_bias_mm'):.2f} | {weak[0]:.1e}, {weak[1]:.1e} |"
+            f"{mean(True, False, 'tre_mm'):.2f} / {mean(True, True, 'tre_mm'):.2f} | "
+            f"{mean(False, False, 'tre_mm'):.2f} / {mean(False, True, 'tre_mm'):.2f} | "
+            f"{mean(False, True, 'incidence_bias_mm'):.2f} | {weak[0]:.1e}, {weak[1]:.1e} |"
         )
     lines += ["", "## What it shows", "", *_findings(res), ""]
     return "\n".join(lines)

@@ -416,8 +416,7 @@ class _Sensor:
         # Coupling of the calibration matrix, drawn from its own stream so that the
         # noise and offsets of a seed stay those drawn before it was added.
         xt = np.random.default_rng([seed, 7]).uniform(-crosstalk, crosstalk, (2, 3, 3))
-        for k in range(2):
-            np.fill_diagonal(xt[k], 0.0)
+        xt[:, range(3), range(3)] = 0.0
         self.coupling = np.eye(3)[None] + xt  # (force, torque) blocks
 
     def record(

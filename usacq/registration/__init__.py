@@ -19,7 +19,12 @@ from usacq.registration.metrics import (
     surface_distance,
     target_registration_error,
 )
-from usacq.registration.points import BonePoints, bone_points_from_sweep, bone_points_from_volume
+from usacq.registration.points import (
+    BonePoints,
+    bone_points_from_sweep,
+    bone_points_from_volume,
+    points_from_rows,
+)
 from usacq.registration.transform_io import read_transform, write_points, write_transform
 
 __all__ = [
@@ -30,6 +35,7 @@ __all__ = [
     "bone_points_from_volume",
     "landmarks_near",
     "observable_error",
+    "points_from_rows",
     "random_rigid",
     "read_transform",
     "register",

@@ -19,7 +19,9 @@ beam and the normal; ``beta``: about the beam's half width). It is not a rigid m
 but on a shaft the motions the points hardly see (sliding along a gently flaring bone)
 absorb it: 0.1 mm of such a pattern moved a one-sweep registration by 2-3 mm. Given each
 point's beam direction, :func:`register` estimates ``beta`` with the motion (one more
-unknown, zero at normal incidence, so not a rigid motion in disguise) and reports it.
+unknown, zero at normal incidence, so not a rigid motion in disguise; bounded by a beam's
+half width) in a second refinement from the one that takes the points as exact, and
+reports it.
 
 The result carries the fit's information matrix (the point-to-plane normal equations,
 ``beta`` eliminated): its near-zero eigenvalues are the motions the data cannot see (a
@@ -369,16 +371,7 @@ def register(
     best: tuple[float, int, NDArray[np.float64]] | None = None
     for i, s in enumerate(starts):
         a, cost, _, _ = _iterate(
-            m,
-            ps,
-            s,
-            start_iterations,
-            trim,
-            inlier_distance,
-            gate_sigmas,
-            tol,
-            prior,
-            s,
+            m, ps, s, start_iterations, trim, inlier_distance, gate_sigmas, tol, prior, s
         )
         # Another start wins only if clearly better (by ``switch_margin``): where the
         # data leave a motion free, every start fits equally and the given one stays.

@@ -22,7 +22,7 @@ from usacq.compound.poses import frame_pose, resolve_chain
 from usacq.compound.reconstruct import CompoundedVolume
 from usacq.io.sequence import TrackedSequence, read_sequence
 
-__all__ = ["BonePoints", "bone_points_from_sweep", "bone_points_from_volume"]
+__all__ = ["BonePoints", "bone_points_from_sweep", "bone_points_from_volume", "points_from_rows"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,6 +55,43 @@ class BonePoints:
     detector: str
     seconds: float = 0.0
     beams: NDArray[np.float64] | None = None
+
+
+def points_from_rows(
+    rows: ArrayLike,
+    image2reference: ArrayLike,
+    spacing: tuple[float, float],
+    column_step: int = 4,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One frame's surface rows as points in the reference frame, with their beams.
+
+    Parameters
+    ----------
+    rows : (W,) float
+        Fractional surface row per image column (pixel-centre convention), ``nan``
+        where there is none: a detector's output, or a ground truth's rows.
+    image2reference : (4, 4) float
+        The frame's pose (image pixels scaled by ``spacing`` -> reference, m).
+    spacing : (float, float), m
+        Column and row spacing of the image.
+    column_step : int
+        Keep every ``column_step``-th column.
+
+    Returns
+    -------
+    points, beams : (n, 3) float64
+        The points (m) and each one's beam direction (the image's depth axis, unit).
+    """
+    r = np.asarray(rows, dtype=np.float64)
+    m = np.asarray(image2reference, dtype=np.float64)
+    sx, sy = spacing
+    cols = np.arange(0, r.size, column_step)
+    rr = r[cols]
+    ok = np.isfinite(rr)
+    c = cols[ok].astype(np.float64)
+    local = np.stack([c * sx, rr[ok] * sy, np.zeros_like(c), np.ones_like(c)])
+    depth = m[:3, 1] / np.linalg.norm(m[:3, 1])
+    return (m @ local)[:3].T, np.broadcast_to(depth, (c.size, 3))
 
 
 def bone_points_from_sweep(
@@ -117,17 +154,12 @@ def bone_points_from_sweep(
         images = np.stack([np.asarray(seq.images[i]) for i, _ in chunk])
         rows = detect_frames(det, images, (sx, sy))
         for (i, m), r in zip(chunk, rows, strict=True):
-            cols = np.arange(0, r.size, column_step)
-            rr = r[cols]
-            ok = np.isfinite(rr)
-            if not ok.any():
+            fp, fb = points_from_rows(r, m, (sx, sy), column_step)
+            if fp.shape[0] == 0:
                 continue
-            c = cols[ok].astype(np.float64)
-            local = np.stack([c * sx, rr[ok] * sy, np.zeros_like(c), np.ones_like(c)])
-            pts.append((m @ local)[:3].T)
-            fidx.append(np.full(c.size, i, dtype=np.int64))
-            depth = m[:3, 1] / np.linalg.norm(m[:3, 1])
-            beams.append(np.broadcast_to(depth, (c.size, 3)))
+            pts.append(fp)
+            fidx.append(np.full(fp.shape[0], i, dtype=np.int64))
+            beams.append(fb)
         if progress is not None:
             progress(len(chunk))
     seconds = time.perf_counter() - t0
