@@ -158,6 +158,13 @@ class DataSpec:
         Bone line thickness (decay length, m) and the level of its tail.
     skin_db, fat_db : (low, high)
         Echogenicity of the skin and fat layers, dB.
+    tissue_backscatter_db : (low, high)
+        Mean speckle level of the reference tissue, dB re a perfect reflector: with the
+        bone's echo fixed by its impedance, this sets the bone's contrast over the tissue
+        (35 dB at the simulator's -40, 15 dB at -20).
+    bone_facet_slope : (low, high), rad
+        RMS micro-facet slope of the bone surface: how specular it is, i.e. how fast its
+        echo falls with the angle of incidence.
     no_skin : float
         Probability that skin and fat look like muscle (no visible layers).
     grid : bool
@@ -200,6 +207,8 @@ class DataSpec:
     bone_tail_level: tuple[float, float] = (0.35, 0.35)
     skin_db: tuple[float, float] = (6.0, 6.0)
     fat_db: tuple[float, float] = (-10.0, -10.0)
+    tissue_backscatter_db: tuple[float, float] = (-40.0, -40.0)
+    bone_facet_slope: tuple[float, float] = (math.radians(5.0), math.radians(5.0))
     no_skin: float = 0.0
     grid: bool = False
 
@@ -213,7 +222,7 @@ class DataSpec:
         for key in ("dynamic_range_db", "frequency_scale", "depth_linear", "depth_convex",
                     "indentation", "step", "fractional_bandwidth", "speckle_cell",
                     "nominal_attenuation", "noise_db", "bone_tail", "bone_tail_level",
-                    "skin_db", "fat_db"):
+                    "skin_db", "fat_db", "tissue_backscatter_db", "bone_facet_slope"):
             lo, hi = getattr(self, key)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"{key}: expected (low, high) with low <= high, got {(lo, hi)}")
@@ -263,8 +272,12 @@ _PROBES: dict[str, Callable[[], Any]] = {
 #: physics varied far beyond the simulator's defaults (centre frequency x0.6-1.45,
 #: bandwidth, speckle cell 0.08-0.35 mm, gain +-8 dB, dynamic range 45-75 dB, TGC
 #: compensating 0.4-1.1 dB/cm/MHz, noise, skin and fat echogenicity or no layers at all,
-#: bone line 0.1-1 mm thick with a tail of 0-0.6, imaging depth 25-70 mm linear and
-#: 50-90 mm convex, tilts up to 25 deg out of plane and 15 deg in plane). Standoffs,
+#: bone line 0.1-1 mm thick with a tail of 0-0.6, the bone's contrast over the tissue
+#: 17-37 dB (tissue backscatter -42 to -24 dB), imaging depth 25-70 mm linear and
+#: 50-90 mm convex, tilts up to 25 deg out of plane and 15 deg in plane). The bone
+#: surface's specularity (``bone_facet_slope``) stays at the simulator's: trained on 2-9 deg
+#: the network learnt that a bone's flanks fade, and marked fewer of the sloped points a
+#: transverse registration needs (docs/bone_eval.md). Standoffs,
 #: reverberation, depth shifts, in-plane rotation and blur are added by :func:`augment`.
 TRAIN_SPEC = DataSpec(
     name="varied",
@@ -285,6 +298,7 @@ TRAIN_SPEC = DataSpec(
     bone_tail_level=(0.0, 0.6),
     skin_db=(-2.0, 10.0),
     fat_db=(-16.0, -4.0),
+    tissue_backscatter_db=(-42.0, -24.0),
     no_skin=0.25,
     grid=True,
 )
@@ -413,7 +427,7 @@ def _physics(
     out = {
         key: _uniform(rng, getattr(spec, key))
         for key in ("fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",
-                    "bone_tail", "bone_tail_level")
+                    "bone_tail", "bone_tail_level", "tissue_backscatter_db", "bone_facet_slope")
     }
     layers = dict(DEFAULT_LAYER_ACOUSTICS)
     skin_db, fat_db = _uniform(rng, spec.skin_db), _uniform(rng, spec.fat_db)
@@ -424,6 +438,30 @@ def _physics(
     layers["fat"] = dataclasses.replace(layers["fat"], echogenicity_db=fat_db)
     out["skin_db"], out["fat_db"] = skin_db, fat_db
     return out, layers
+
+
+def _bmode_config(settings: dict[str, float], shape: tuple[int, int], layers: dict[str, Any]
+                  ) -> Any:
+    """The simulator's configuration of one sweep's drawn physics (:func:`_physics`)."""
+    from usacq.sim.ultrasound import BModeConfig
+
+    return BModeConfig(
+        height=shape[0],
+        width=shape[1],
+        depth=settings["depth"],
+        frequency=settings["frequency"],
+        gain_db=settings["gain_db"],
+        dynamic_range_db=settings["dynamic_range_db"],
+        fractional_bandwidth=settings["fractional_bandwidth"],
+        speckle_cell=settings["speckle_cell"] or None,
+        nominal_attenuation=settings["nominal_attenuation"],
+        noise_db=settings["noise_db"],
+        bone_tail=settings["bone_tail"],
+        bone_tail_level=settings["bone_tail_level"],
+        tissue_backscatter_db=settings["tissue_backscatter_db"],
+        bone_facet_slope=settings["bone_facet_slope"],
+        layers=layers,
+    )
 
 
 def _on_grid(
@@ -495,7 +533,7 @@ def tilt_series(
         bone lies on the plane), and ``meta`` (scene, probe, axis, tilt_deg, settings,
         bone_depth_mm).
     """
-    from usacq.sim.ultrasound import BModeConfig, UltrasoundSimulator, contact_pose
+    from usacq.sim.ultrasound import UltrasoundSimulator, contact_pose
 
     out: list[dict[str, Any]] = []
     for k in range(poses):
@@ -519,16 +557,7 @@ def tilt_series(
              256 if probe_name == "linear" else 384)
             if spec.grid else (int(spec.render_shape[0]), int(spec.render_shape[1]))
         )
-        config = BModeConfig(
-            height=shape[0], width=shape[1], depth=settings["depth"],
-            frequency=settings["frequency"], gain_db=settings["gain_db"],
-            dynamic_range_db=settings["dynamic_range_db"],
-            fractional_bandwidth=settings["fractional_bandwidth"],
-            speckle_cell=settings["speckle_cell"] or None,
-            nominal_attenuation=settings["nominal_attenuation"], noise_db=settings["noise_db"],
-            bone_tail=settings["bone_tail"], bone_tail_level=settings["bone_tail_level"],
-            layers=layers,
-        )
+        config = _bmode_config(settings, shape, layers)
         sim = UltrasoundSimulator(
             scene, _PROBES[probe_name](), config,
             int(spec.seed_block * _SEED_BLOCK + rng.integers(_SEED_BLOCK)),
@@ -578,7 +607,7 @@ def tilt_series(
 
 def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
     """One sweep of ``spec.frames_per_sweep`` frames; a pure function of its arguments."""
-    from usacq.sim.ultrasound import BModeConfig, UltrasoundSimulator, contact_pose
+    from usacq.sim.ultrasound import UltrasoundSimulator, contact_pose
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, spec.seed_block, index]))
     scene_name = str(spec.scenes[int(rng.integers(len(spec.scenes)))])
@@ -604,21 +633,7 @@ def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
         )
     else:
         shape = (int(spec.render_shape[0]), int(spec.render_shape[1]))
-    config = BModeConfig(
-        height=shape[0],
-        width=shape[1],
-        depth=settings["depth"],
-        frequency=settings["frequency"],
-        gain_db=settings["gain_db"],
-        dynamic_range_db=settings["dynamic_range_db"],
-        fractional_bandwidth=settings["fractional_bandwidth"],
-        speckle_cell=settings["speckle_cell"] or None,
-        nominal_attenuation=settings["nominal_attenuation"],
-        noise_db=settings["noise_db"],
-        bone_tail=settings["bone_tail"],
-        bone_tail_level=settings["bone_tail_level"],
-        layers=layers,
-    )
+    config = _bmode_config(settings, shape, layers)
     sim = UltrasoundSimulator(scene, probe, config, tissue_seed)
     s2b = scene.scene2base[:3, :3]
     heading = scene.probe_heading + float(rng.normal(0.0, math.radians(8.0)))
@@ -1456,8 +1471,9 @@ def training_card(report: dict[str, Any]) -> str:
     ]
     for key in ("probes", "scenes", "gain_db", "dynamic_range_db", "frequency_scale",
                 "fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",
-                "bone_tail", "bone_tail_level", "skin_db", "fat_db", "no_skin",
-                "depth_linear", "depth_convex", "out_of_plane_deg", "in_plane_deg"):
+                "bone_tail", "bone_tail_level", "skin_db", "fat_db", "tissue_backscatter_db",
+                "bone_facet_slope", "no_skin", "depth_linear", "depth_convex",
+                "out_of_plane_deg", "in_plane_deg"):
         if key in spec:
             lines.append(f"  - `{key}`: {spec[key]}")
     lines += [

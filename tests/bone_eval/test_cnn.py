@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -516,3 +517,32 @@ def test_percentiles_from_histograms_equal_the_sorted_quantiles() -> None:
                     strict=True):  # fmt: skip
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
     torch.testing.assert_close(normalise(frames, "percentile"), normalise(x, "percentile"))
+
+
+
+def test_training_varies_the_bone_contrast() -> None:
+    """The first varied training kept the bone 35 dB over the tissue, and the network lost
+    bones of lower contrast in bright frames, where the classical detector still found
+    them by their shadow. The contrast is drawn per sweep now and reaches the simulator,
+    as the surface's specularity does when a spec varies it (the training does not: a
+    specular bone loses the flanks' echo, and with it the points a transverse
+    registration needs, docs/bone_eval.md)."""
+    from usacq.train_cnn import TRAIN_SPEC, DataSpec, _bmode_config, _physics
+
+    lo, hi = TRAIN_SPEC.tissue_backscatter_db
+    assert hi - lo >= 15.0 and lo <= -40.0
+    spec = dataclasses.replace(TRAIN_SPEC, bone_facet_slope=(math.radians(2.0), math.radians(9.0)))
+    rng = np.random.default_rng(0)
+    drawn = [_physics(spec, rng) for _ in range(40)]
+    levels = [d[0]["tissue_backscatter_db"] for d in drawn]
+    assert min(levels) < lo + 4.0 and max(levels) > hi - 4.0
+    slopes = [d[0]["bone_facet_slope"] for d in drawn]
+    assert min(slopes) < math.radians(3.0) and max(slopes) > math.radians(8.0)
+    settings, layers = drawn[0]
+    settings = {**settings, "depth": 0.04, "frequency": 7.5e6, "gain_db": 0.0,
+                "dynamic_range_db": 60.0}  # fmt: skip
+    cfg = _bmode_config(settings, (256, 256), layers)
+    assert cfg.tissue_backscatter_db == settings["tissue_backscatter_db"]
+    assert cfg.bone_facet_slope == settings["bone_facet_slope"]
+    with pytest.raises(ValueError, match="tissue_backscatter_db"):
+        DataSpec("x", tissue_backscatter_db=(-20.0, -30.0))
