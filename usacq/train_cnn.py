@@ -113,6 +113,20 @@ _SEED_BLOCK = 1_000_000
 # --------------------------------------------------------------------------- data
 
 
+#: The ranges of :class:`DataSpec` that :func:`_physics` draws per sweep, in drawing order
+#: (the order fixes which random numbers each one takes: a seed's data depend on it).
+_DRAWN_PHYSICS = (
+    "fractional_bandwidth",
+    "speckle_cell",
+    "nominal_attenuation",
+    "noise_db",
+    "bone_tail",
+    "bone_tail_level",
+    "tissue_backscatter_db",
+    "bone_facet_slope",
+)
+
+
 @dataclass(frozen=True)
 class DataSpec:
     """Distribution of a simulated set (SI units; ranges are ``(low, high)``, uniform).
@@ -220,9 +234,7 @@ class DataSpec:
         if self.frames_per_sweep < 1:
             raise ValueError(f"frames_per_sweep: expected >= 1, got {self.frames_per_sweep!r}")
         for key in ("dynamic_range_db", "frequency_scale", "depth_linear", "depth_convex",
-                    "indentation", "step", "fractional_bandwidth", "speckle_cell",
-                    "nominal_attenuation", "noise_db", "bone_tail", "bone_tail_level",
-                    "skin_db", "fat_db", "tissue_backscatter_db", "bone_facet_slope"):
+                    "indentation", "step", *_DRAWN_PHYSICS, "skin_db", "fat_db"):
             lo, hi = getattr(self, key)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"{key}: expected (low, high) with low <= high, got {(lo, hi)}")
@@ -424,11 +436,7 @@ def _physics(
     """Draw the imaging physics of one sweep: settings and the layers' acoustics."""
     from usacq.sim.bmode.config import DEFAULT_LAYER_ACOUSTICS
 
-    out = {
-        key: _uniform(rng, getattr(spec, key))
-        for key in ("fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",
-                    "bone_tail", "bone_tail_level", "tissue_backscatter_db", "bone_facet_slope")
-    }
+    out = {key: _uniform(rng, getattr(spec, key)) for key in _DRAWN_PHYSICS}
     layers = dict(DEFAULT_LAYER_ACOUSTICS)
     skin_db, fat_db = _uniform(rng, spec.skin_db), _uniform(rng, spec.fat_db)
     if spec.no_skin > 0 and rng.random() < spec.no_skin:
