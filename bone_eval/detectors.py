@@ -634,8 +634,11 @@ def detect_frames(
             progress(imgs.shape[0])
     else:
         out = np.full((imgs.shape[0], imgs.shape[2]), np.nan)
+        # The spacing was checked once above: the classical detector's own detect()
+        # would estimate every frame's speckle again for that check (a sixth of its time)
+        one = detector._detect_mf if isinstance(detector, ClassicalDetector) else detector.detect
         for i in range(imgs.shape[0]):
-            out[i] = detector.detect(imgs[i], sp)
+            out[i] = one(imgs[i], sp)
             if progress is not None:
                 progress(1)
     if out.shape != (imgs.shape[0], imgs.shape[2]):

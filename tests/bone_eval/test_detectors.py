@@ -327,6 +327,24 @@ def test_detect_frames_uses_batch_when_available() -> None:
         detect_frames(Wrong(), imgs, SP)
 
 
+def test_detect_frames_checks_the_spacing_once_and_finds_what_detect_finds(monkeypatch) -> None:
+    import bone_eval.image_input as image_input
+
+    rows = np.full(160, 120.0)
+    rows[:30] = np.nan
+    imgs = np.stack([synthetic_frame(rows + k, seed=k).astype(np.uint8) for k in range(4)])
+    sp = SIM_SP  # anisotropic: check_spacing reads the speckle of the frame it is given
+    det = ClassicalDetector()
+    one_by_one = np.stack([det.detect(f, sp) for f in imgs])
+    calls: list[int] = []
+    real = image_input.speckle_size
+    monkeypatch.setattr(image_input, "speckle_size", lambda img: calls.append(1) or real(img))
+    out = detect_frames(det, imgs, sp)
+    np.testing.assert_array_equal(out, one_by_one)
+    assert np.isfinite(out).sum() > 300
+    assert len(calls) == 1  # once for the sweep, not once more per frame
+
+
 def _standoff_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A 5 mm anechoic gel pad, 1.6 mm of tissue, the bone at 6.6 mm, a grey shadow."""
     rng = np.random.default_rng(seed)
