@@ -23,7 +23,7 @@ Experiments (Jiang et al. 2021):
 ``invivo``    forearm, upper arm, leg, lower back: random starts, full alignment,
               the paper's protocol and ours.
 ``ours``      our fast and precise protocols and the paper's full protocol on the
-              phantoms: accuracy against total alignment time.
+              phantoms, 40 random starts: accuracy against total alignment time.
 
 Every recorded rotation is re-estimated offline with every method (Table II on
 identical data).
@@ -49,6 +49,8 @@ from dask_runner import run_on_dask
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
+#: Our protocols in the tables, in order.
+OURS = ("fast", "precise")
 METHODS = ("paper", "paper-phase", "improved", "reaction-force", "min-force")
 
 TABLE1_RANGES = [(-15, 10), (-10, 10), (-5, 10), (-15, 5), (-10, 5), (-5, 5)]
@@ -167,12 +169,14 @@ def _specs(experiments: list[str], reps: int, full: bool) -> list[dict[str, Any]
                         tags={"region": region},
                     )
     if "ours" in experiments:
-        n = 5 if full else max(2, reps)
+        # 40 starts in quick mode too: with 16 (two per phantom and probe) the fast
+        # protocol's mean e_out moved by 0.3 deg from one sample of starts to another
+        n = max(5, reps)
         for alpha in (0, 5, 10, 15):
             for probe in ("linear", "convex"):
                 for _ in range(n):
                     ti, to = rng.uniform(-8, 8, 2)
-                    for proto in ("paper", "fast", "precise"):
+                    for proto in ("paper", *OURS):
                         add(
                             exp="ours",
                             scene=f"phantom_{alpha}",
@@ -328,7 +332,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     if by_exp.get("ours"):
         rs = by_exp["ours"]
         ours: dict[str, Any] = {}
-        for proto in ("paper", "fast", "precise"):
+        for proto in ("paper", *OURS):
             for probe in ("linear", "convex", "both"):
                 sel = [
                     r
@@ -426,7 +430,7 @@ def _plots(results: list[dict[str, Any]], outdir: Path) -> list[str]:
             ax.legend(fontsize=8)
         if ours:
             ax = axes[1]
-            for k, proto in enumerate(("paper", "fast", "precise")):
+            for k, proto in enumerate(("paper", *OURS)):
                 sel = [r for r in ours if r["spec"]["protocol"] == proto]
                 ax.plot(
                     [r["online"]["duration"] for r in sel],
@@ -599,7 +603,7 @@ def targets(s: dict[str, Any], speed: dict[str, float]) -> list[str]:
         return "met" if ok else "**not met**"
 
     if "ours" in s:
-        for proto in ("fast", "precise"):
+        for proto in OURS:
             r = s["ours"][f"{proto} both"]
             eo, ei, d = r["online_out"]["mean"], r["online_in"]["mean"], r["duration"]["mean"]
             out.append(

@@ -103,7 +103,51 @@ def speed(repeats: int) -> dict[str, object]:
             "pso": float(np.linalg.norm(pso.load.weight_base - np.array([0, 0, -3.05]))),
         },
     }
+    out["pso_stalls"] = pso_stalls()
     return out
+
+
+def pso_stalls(seeds: int = 20) -> dict[str, object]:
+    """The paper's PSO from ``seeds`` seeds on one simulated free-air calibration (the
+    alignment benchmark's trial whose swarm stalled): runs that end above the stall
+    limit of ``normal_align.estimate`` (1.5 x the least-squares fitness + 0.01 N), and
+    calibrations (``calibrate``, which reruns a stalled swarm from the next seed) that
+    still fail."""
+    from normal_align.procedure import calibrate_in_free_air
+    from usacq.io.alignment_log import AlignmentLog
+    from usacq.sim.world import SimWorld
+
+    world = SimWorld.create(
+        "phantom_5",
+        "linear",
+        seed=234,
+        tilt_in=-7.4737 * DEG,
+        tilt_out=3.7849 * DEG,
+        clearance=0.03,
+    )
+    _, records = calibrate_in_free_air(
+        world.robot, world.sensor, world.probe, world.sensor2tcp, world.tcp2flange, 0.0
+    )
+    log = AlignmentLog(world.probe, world.sensor2tcp, world.tcp2flange, tuple(records), 0.0)
+    data = calibration_data(list(records))
+    lsq = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
+    limit = 1.5 * lsq.fitness + 0.01
+    fits, failed = [], 0
+    for k in tqdm(range(seeds), desc="PSO seeds", file=sys.stderr):
+        fits.append(
+            identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=k).fitness
+        )
+        try:
+            calibrate(log, "paper", seed=k, load_identification="pso")
+        except ValueError:
+            failed += 1
+    return {
+        "seeds": seeds,
+        "lstsq_fitness_N": lsq.fitness,
+        "stalled_runs": int(sum(f > limit for f in fits)),
+        "worst_fitness_N": float(max(fits)),
+        "calibrations_failed": failed,
+    }
 
 
 def accuracy(seeds: int) -> dict[str, object]:
@@ -218,6 +262,17 @@ def markdown(result: dict) -> str:
         ),
         "",
         f"PSO takes {c['time_ratio_pso_to_lstsq']:.0f}x the time of least squares.",
+        "",
+    ]
+    st = sp["pso_stalls"]
+    lines += [
+        f"PSO from {st['seeds']} seeds on one simulated free-air calibration (phantom_5, "
+        "linear probe, seed 234: the alignment benchmark's trial whose swarm stalled): "
+        f"{st['stalled_runs']} of {st['seeds']} runs stall (fitness up to "
+        f"{st['worst_fitness_N']:.2f} N where least squares reaches "
+        f"{st['lstsq_fitness_N']:.3f} N); `calibrate` reruns a stalled swarm from the next "
+        f"seed (up to 3 runs): {st['calibrations_failed']} of {st['seeds']} calibrations "
+        "still fail, with an error.",
         "",
         "## Accuracy (deg, mean +- sd, max) by force noise level",
         "",

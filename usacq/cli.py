@@ -100,8 +100,11 @@ def _cmd_align_offline(args: argparse.Namespace) -> int:
     progress(
         f"load calibration from the free-air rotations, then the {args.method} estimate of "
         "both rotations"
-        + (" (the paper's PSO calibration is the slow part)" if args.method.startswith("paper")
-           else "")
+        + (
+            " (the paper's PSO calibration is the slow part)"
+            if args.method.startswith("paper")
+            else ""
+        )
     )
     try:
         if free_air is not None:
@@ -164,9 +167,7 @@ def _cmd_identify_mounting(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     s2t = cal.sensor2tcp if cal.sensor2tcp is not None else log.sensor2tcp
     r0, r1 = np.asarray(log.sensor2tcp)[:3, :3], np.asarray(s2t)[:3, :3]
-    turn = max(
-        float(angle_between(r0[:, k], r1[:, k])) for k in range(3)
-    )
+    turn = max(float(angle_between(r0[:, k], r1[:, k])) for k in range(3))
     out = {
         "log": str(args.log),
         "sensor2tcp_mm": _mm_row(s2t),
@@ -179,10 +180,14 @@ def _cmd_identify_mounting(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
-    print(f"# identified from the free-air rotations of {args.log}: the sensor's axes turned "
-          f"{out['rotation_change_deg']:.2f} deg from the log's mounting;")
-    print(f"# probe weight {out['probe_weight_n']:.2f} N, force lag {out['latency_ms']:.1f} ms, "
-          f"fitness {out['fitness_n']:.4f} N. Paste into lab.toml:")
+    print(
+        f"# identified from the free-air rotations of {args.log}: the sensor's axes turned "
+        f"{out['rotation_change_deg']:.2f} deg from the log's mounting;"
+    )
+    print(
+        f"# probe weight {out['probe_weight_n']:.2f} N, force lag {out['latency_ms']:.1f} ms, "
+        f"fitness {out['fitness_n']:.4f} N. Paste into lab.toml:"
+    )
     print("[mounting]")
     print(f"sensor2tcp_mm = {out['sensor2tcp_mm']}")
     print(f"tcp2flange_mm = {out['tcp2flange_mm']}")
@@ -211,6 +216,7 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
     """``usacq align --config lab.toml``: align on the configured devices (the robot)."""
     import shutil
 
+    from normal_align.procedure import AlignmentError
     from usacq.acquisition import ConfigError, Session
     from usacq.acquisition.safety import PreflightError, stop_on_signals
     from usacq.devices.base import DeviceError
@@ -239,7 +245,8 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
         try:
             results = session.align(on_progress=say)
         except (ConfigError, PluginError, ValueError, PreflightError) as exc:
-            if not isinstance(exc, PluginError) or not isinstance(exc.__cause__, DeviceError):
+            moved = (DeviceError, AlignmentError)  # the probe moved, and holds
+            if not isinstance(exc, PluginError) or not isinstance(exc.__cause__, moved):
                 print(f"usacq align: {exc}", file=sys.stderr)  # before any motion
                 return EXIT_USAGE
             return _stopped("usacq align", exc, signals)
@@ -284,7 +291,8 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
 
 
 def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
-    from normal_align.procedure import AlignmentProtocol
+    from normal_align.procedure import AlignmentError, AlignmentProtocol
+    from usacq.devices.base import DeviceError
     from usacq.io.alignment_log import write_alignment_log
     from usacq.sim.scenes import available_scenes
     from usacq.sim.trials import TrialSpec, run_trial
@@ -318,7 +326,11 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     except ValueError as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    result, outcome = run_trial(spec, on_progress=progress, keep_log=True)
+    try:
+        result, outcome = run_trial(spec, on_progress=progress, keep_log=True)
+    except (AlignmentError, DeviceError) as exc:  # the simulated probe holds where it is
+        print(f"usacq align: {exc}", file=sys.stderr)
+        return 1
     assert outcome is not None
     out = {
         "scene": args.sim,
@@ -884,8 +896,10 @@ def _gui_demo(options: Any, args: argparse.Namespace) -> int:
             r = acq.demo_run
             verdict = "every step succeeded" if r is not None and r.ok else "NOT every step"
             report = r.files.get("report") if r is not None else None
-            print(f"usacq demo --gui: {verdict}; report {report}; Ctrl-C closes the page",
-                  file=sys.stderr)
+            print(
+                f"usacq demo --gui: {verdict}; report {report}; Ctrl-C closes the page",
+                file=sys.stderr,
+            )
 
         threading.Thread(target=run, name="usacq-demo-gui", daemon=True).start()
 

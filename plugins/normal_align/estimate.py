@@ -28,6 +28,8 @@ from scipy.spatial.transform import Rotation
 
 from normal_align.baselines import estimate_rotation_min_force, estimate_rotation_reaction_force
 from normal_align.calibration import (
+    CalibrationData,
+    LoadIdentification,
     LoadModel,
     calibration_data,
     identify_load_lstsq,
@@ -135,11 +137,43 @@ def calibrate(
             f"got {load_identification!r}"
         )
     data = calibration_data(records, log.sensor_clock_offset)
-    if load_identification == "pso":
-        res = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=seed)
-        return Calibration(res.load, 0.0, "pso", res.fitness)
     res_l = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
+    if load_identification == "pso":
+        res = _pso_checked(data, log.sensor2tcp, seed, res_l.fitness)
+        return Calibration(res.load, 0.0, "pso", res.fitness)
     return Calibration(res_l.load, 0.0, "lstsq", res_l.fitness)
+
+
+#: PSO runs (seeds ``seed``, ``seed + 1``, ...) before a stalled swarm is an error.
+PSO_RUNS = 3
+
+
+def _pso_checked(
+    data: CalibrationData, sensor2tcp: NDArray[np.float64], seed: int, optimum: float
+) -> LoadIdentification:
+    """The paper's PSO (eq. 17), checked against the optimum of the same problem.
+
+    Eq. (16) is linear in the unknowns, so least squares gives the fitness a converged
+    swarm reaches (``optimum``; PSO, minimising the mean norm instead of the squares,
+    may end a little below it).  A swarm can stall in the long valley along which a
+    weight component and the offset trade off over a +-20 deg rotation (one trial of
+    the alignment benchmark before this check: 3.5 N where 0.03 N was reachable, the
+    weight at the search bound), and every estimate from that load is wrong.  Such a run is
+    repeated from the next seed; after :data:`PSO_RUNS` stalled runs a ValueError says
+    so instead of handing on a wrong load.
+    """
+    limit = 1.5 * optimum + 0.01
+    fits = []
+    for k in range(PSO_RUNS):
+        res = identify_load_pso(data.tcp2base, data.forces_sensor, sensor2tcp, seed=seed + k)
+        if res.fitness <= limit:
+            return res
+        fits.append(res.fitness)
+    raise ValueError(
+        f"free-air load identification: PSO stalled in {PSO_RUNS} runs (seeds {seed} to "
+        f"{seed + PSO_RUNS - 1}; eq. 17 fitness {', '.join(f'{f:.3f}' for f in fits)} N where "
+        f"least squares reaches {optimum:.3f} N); use load_identification='lstsq'"
+    )
 
 
 def refresh_offset(

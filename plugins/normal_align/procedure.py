@@ -48,7 +48,9 @@ from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
 from usacq.rig import ProbeGeometry, check_force_setpoint
 
 __all__ = [
+    "MAX_NORMAL_CORRECTION",
     "MAX_REPEAT_RANGE",
+    "AlignmentError",
     "AlignmentOutcome",
     "AlignmentProtocol",
     "RotationCallback",
@@ -354,6 +356,33 @@ def _refresh_offset_in_air(
     return refreshed
 
 
+#: Farthest a composed normal may lie from the probe axis at the first contact (rad):
+#: the protocols' rotations sweep at most 30 deg, and a normal beyond that is the
+#: product of two rotations that disagree, not a direction to turn the probe to while
+#: it presses on the patient.
+MAX_NORMAL_CORRECTION = 30 * DEG
+
+
+class AlignmentError(RuntimeError):
+    """The alignment cannot go on; the probe holds where it is, in contact."""
+
+
+def _check_normal(
+    normal: NDArray[np.float64],
+    axis_at_contact: NDArray[np.float64],
+    estimates: dict[str, RotationEstimate],
+) -> None:
+    """Refuse to turn the probe onto a normal beyond :data:`MAX_NORMAL_CORRECTION`."""
+    off = float(angle_between(normal, axis_at_contact))
+    if off > MAX_NORMAL_CORRECTION:
+        verdicts = ", ".join(f"{k} {e.quality.verdict}" for k, e in estimates.items())
+        raise AlignmentError(
+            f"the estimated normal is {off / DEG:.1f} deg from the probe axis at the first "
+            f"contact (at most {MAX_NORMAL_CORRECTION / DEG:.0f} deg): the rotations "
+            f"disagree ({verdicts or 'no estimate'}); the probe was not turned onto it"
+        )
+
+
 #: Widest half-range a repeat sweeps (rad).
 MAX_REPEAT_RANGE = 20 * DEG
 
@@ -498,6 +527,7 @@ def align(
     # The alignment time runs from the settled first contact (placing the probe on
     # the tissue is not part of it) to the final pose.
     t_start = robot.now()
+    axis_at_contact = -robot.current_pose()[:3, 2]
     estimates, repeats = _rotation_pass(
         robot,
         sensor,
@@ -512,6 +542,7 @@ def align(
         on_rotation,
     )
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), proto.method)
+    _check_normal(normal, axis_at_contact, estimates)
     if proto.refine:
         # Lift off (the tissue lets go of the shear it stored since the first touch),
         # turn onto the coarse normal in the air, touch again along it, and sweep a
@@ -542,6 +573,7 @@ def align(
         repeats += more
         estimates = fine
         normal = compose_normal(fine.get("out_of_plane"), fine.get("in_plane"), proto.method)
+        _check_normal(normal, axis_at_contact, estimates)
     target = aligned_pose(robot.current_pose(), normal, proto.tilt, proto.tilt_axis)
     _rotate_to(robot, target[:3, :3], proto.reposition_velocity)
     robot.wait(proto.settle_time)

@@ -109,3 +109,52 @@ def test_unknown_method_and_missing_rotations():
     no_free = synthesize_log(SyntheticLogConfig(rotations=("out_of_plane",)), seed=0)
     with pytest.raises(ValueError, match="no free_air rotation"):
         estimate_normal(no_free, "improved")
+
+
+def _stalling_free_air_log():
+    """The free-air calibration of the alignment benchmark's trial whose PSO (seed 234)
+    stalled at the search bound: built the way ``usacq.sim.trials.run_trial`` builds it."""
+    from normal_align.procedure import calibrate_in_free_air
+    from usacq.io.alignment_log import AlignmentLog
+    from usacq.sim.world import SimWorld
+
+    world = SimWorld.create(
+        "phantom_5",
+        "linear",
+        seed=234,
+        tilt_in=-7.473699382796223 * DEG,
+        tilt_out=3.7848996686023266 * DEG,
+        clearance=0.03,
+    )
+    _, records = calibrate_in_free_air(
+        world.robot, world.sensor, world.probe, world.sensor2tcp, world.tcp2flange, 0.0
+    )
+    return AlignmentLog(world.probe, world.sensor2tcp, world.tcp2flange, tuple(records), 0.0)
+
+
+def test_a_stalled_pso_swarm_is_run_again_instead_of_handing_on_a_wrong_load():
+    from normal_align.calibration import calibration_data, identify_load_pso
+
+    log = _stalling_free_air_log()
+    data = calibration_data(list(log.rotations))
+    stalled = identify_load_pso(data.tcp2base, data.forces_sensor, log.sensor2tcp, seed=234)
+    assert stalled.fitness > 1.0  # the premise: this seed's swarm stalls
+    lstsq = calibrate(log, "paper", load_identification="lstsq")
+    pso = calibrate(log, "paper", seed=234, load_identification="pso")
+    assert pso.method == "pso"
+    assert pso.fitness < 1.5 * lstsq.fitness
+    assert np.linalg.norm(pso.load.weight_base - lstsq.load.weight_base) < 0.05
+
+
+def test_a_pso_that_stalls_every_time_is_a_clear_error(monkeypatch):
+    import normal_align.estimate as est
+    from normal_align.calibration import LoadIdentification, LoadModel
+
+    def stalled(*_args, seed=0, **_kw):
+        load = LoadModel(np.array([50.0, 50.0, -3.0]), np.array([50.0, -49.0, 0.2]))
+        return LoadIdentification(load, 3.5, 4.0, 2000, 0.1, "pso", 100, False)
+
+    monkeypatch.setattr(est, "identify_load_pso", stalled)
+    log = synthesize_log(SyntheticLogConfig(), seed=1)
+    with pytest.raises(ValueError, match=r"PSO stalled in 3 runs \(seeds 5 to 7.*least squares"):
+        est.calibrate(log, "paper", seed=5, load_identification="pso")

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -229,3 +230,45 @@ def test_mounting_error_is_estimated_in_free_air():
     paper, _ = run_trial(TrialSpec(**{**spec.__dict__, "protocol": AlignmentProtocol.paper()}))
     assert improved.online["e_normal"] < 0.3
     assert paper.online["e_normal"] > 2 * improved.online["e_normal"]
+
+
+def test_a_normal_far_from_where_the_probe_touched_is_refused_before_it_moves(monkeypatch):
+    import normal_align.procedure as procedure
+
+    # Two rotations that disagree compose to a normal 40 deg off (on the simulator a
+    # benchmark trial once turned the probe 32 deg on such a normal, pressing on the limb,
+    # before the arm's joint limits stopped it)
+    off = np.array([math.sin(40 * DEG), 0.0, math.cos(40 * DEG)])
+    monkeypatch.setattr(procedure, "_rotation_pass", lambda *_a, **_k: ({}, 0))
+    monkeypatch.setattr(procedure, "compose_normal", lambda *_a: off)
+    world = SimWorld.create("phantom_0", "linear", seed=1)
+    cal, free = calibrate_in_free_air(
+        world.robot, world.sensor, world.probe, world.sensor2tcp, world.tcp2flange
+    )
+    with pytest.raises(procedure.AlignmentError, match=r"40\.0 deg from the probe axis"):
+        align(
+            world.robot,
+            world.sensor,
+            cal,
+            world.probe,
+            world.sensor2tcp,
+            world.tcp2flange,
+            AlignmentProtocol.fast(),
+            0.0,
+            free,
+        )
+    axis = -world.robot.true_pose()[:3, 2]
+    assert math.degrees(math.acos(min(1.0, axis @ np.array([0.0, 0.0, 1.0])))) < 1.0
+
+
+def test_cli_align_says_in_one_line_why_it_stopped(monkeypatch, capsys):
+    import normal_align.procedure as procedure
+
+    off = np.array([math.sin(40 * DEG), 0.0, math.cos(40 * DEG)])
+    monkeypatch.setattr(procedure, "_rotation_pass", lambda *_a, **_k: ({}, 0))
+    monkeypatch.setattr(procedure, "compose_normal", lambda *_a: off)
+    assert main(["align", "--sim", "phantom_0", "--protocol", "fast"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    # 40 deg from vertical; the command's default start is tilted a few degrees
+    assert re.match(r"usacq align: the estimated normal is 3\d\.\d deg from the probe axis", err[-1])
+    assert not any("Traceback" in line for line in err)
