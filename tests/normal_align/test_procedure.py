@@ -270,5 +270,6 @@ def test_cli_align_says_in_one_line_why_it_stopped(monkeypatch, capsys):
     assert main(["align", "--sim", "phantom_0", "--protocol", "fast"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     # 40 deg from vertical; the command's default start is tilted a few degrees
-    assert re.match(r"usacq align: the estimated normal is 3\d\.\d deg from the probe axis", err[-1])
+    said = r"usacq align: the estimated normal is 3\d\.\d deg from the probe axis"
+    assert re.match(said, err[-1])
     assert not any("Traceback" in line for line in err)
