@@ -183,12 +183,12 @@ class AlignmentProtocol:
 
     @classmethod
     def fast(cls, **changes: Any) -> AlignmentProtocol:
-        """Ours, one pass: +-6 deg forth and back at 0.15 rad/s, offset refreshed in air;
+        """Ours, one pass: +-6 deg forth and back at 0.25 rad/s, offset refreshed in air;
         a rotation to repeat sweeps +-3 deg about the estimate it was moved onto."""
         base = {
             "out_of_plane_range": (-6 * DEG, 6 * DEG),
             "in_plane_range": (-6 * DEG, 6 * DEG),
-            "angular_velocity": 0.15,
+            "angular_velocity": 0.25,
             "back_and_forth": True,
             "refresh_offset": True,
             "repeat_range": 3 * DEG,
@@ -197,9 +197,13 @@ class AlignmentProtocol:
 
     @classmethod
     def precise(cls, **changes: Any) -> AlignmentProtocol:
-        """Ours, two passes: :meth:`fast`, then lift, re-contact on the coarse normal and
-        sweep +-3 deg forth and back at 0.1 rad/s."""
-        return cls.fast(**{"refine": True, **changes})
+        """Ours, two passes: :meth:`fast`'s sweeps at 0.15 rad/s, then lift, re-contact on
+        the coarse normal and sweep +-3 deg forth and back at 0.1 rad/s.
+
+        The first pass keeps 0.15 rad/s, the fast protocol's speed until 2026-12-24: a
+        faster first pass was measured for :meth:`fast` only, and every recording made
+        with this protocol (the datasets, the benchmarks' sources) would change."""
+        return cls.fast(**{"refine": True, "angular_velocity": 0.15, **changes})
 
 
 @dataclass(frozen=True)

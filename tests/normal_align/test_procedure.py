@@ -65,17 +65,29 @@ def test_fast_protocol_is_quick_and_within_the_papers_band():
     assert result.online["e_normal"] < 2.5 + 2 * 1.3
 
 
-def test_a_clipped_sweep_is_repeated_wider_and_the_other_way_about_the_estimate():
+@pytest.mark.parametrize(
+    "velocity, repeat",
+    [
+        # the clipped sweep's estimate lands within reach: the repeat sweeps 1.5 x the
+        # +-3 deg repeat range about it, the other way
+        (0.15, (4.5, -4.5)),
+        # faster, it is extrapolated beyond reach (-11.4 deg): back to the start, and the
+        # whole +-6 deg range again, 1.5 x wider, the other way
+        (None, (9.0, -9.0)),
+    ],
+)
+def test_a_clipped_sweep_is_repeated_wider_and_the_other_way(velocity, repeat):
     # 7.5 deg in plane is beyond the +-6 deg sweep: its zero crossing is extrapolated
-    # (a clipped sweep, not the model's shape), the verdict asks for a repeat, and the
-    # repeat sweeps 1.5 x the +-3 deg repeat range about the estimate, the other way.
+    # (a clipped sweep, not the model's shape) and the verdict asks for a repeat
     spec = TrialSpec(
         "phantom_0",
         "linear",
         seed=3,
         tilt_in=7.5 * DEG,
         tilt_out=0.0,
-        protocol=AlignmentProtocol.fast(),
+        protocol=AlignmentProtocol.fast(
+            **({"angular_velocity": velocity} if velocity is not None else {})
+        ),
         effects=TRUE_MOUNT,
     )
     result, outcome = run_trial(spec, keep_log=True)
@@ -84,7 +96,7 @@ def test_a_clipped_sweep_is_repeated_wider_and_the_other_way_about_the_estimate(
     assert len(in_plane) == 2
     assert (in_plane[0].start_angle, in_plane[0].end_angle) == pytest.approx((-6 * DEG, 6 * DEG))
     assert (in_plane[1].start_angle, in_plane[1].end_angle) == pytest.approx(
-        (4.5 * DEG, -4.5 * DEG)
+        (repeat[0] * DEG, repeat[1] * DEG)
     )
     assert result.online["e_normal"] < 1.5
 
