@@ -50,7 +50,9 @@ def test_precise_protocol_aligns_on_a_flat_phantom():
     assert outcome.log.true_normal_base is not None
 
 
-def test_fast_protocol_is_quick_and_within_the_papers_band():
+def test_fast_protocol_meets_its_time_target_near_its_claimed_accuracy():
+    # docs/results/alignment.md: 11.6 s on average (target 12 s), normal error 1.14 deg
+    # on average; this start needs no repeat
     spec = TrialSpec(
         "phantom_0",
         "linear",
@@ -61,8 +63,8 @@ def test_fast_protocol_is_quick_and_within_the_papers_band():
         effects=TRUE_MOUNT,
     )
     result, _ = run_trial(spec)
-    assert result.online["duration"] < 15.0
-    assert result.online["e_normal"] < 2.5 + 2 * 1.3
+    assert result.online["duration"] < 12.0
+    assert result.online["e_normal"] < 2.0
 
 
 @pytest.mark.parametrize(
