@@ -43,6 +43,7 @@ from normal_align.estimate import (
     compose_normal,
     estimate_rotation,
     partial_normal_error,
+    pso_stalled,
 )
 from usacq.geometry import angle_between
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
@@ -110,7 +111,7 @@ def speed(repeats: int) -> dict[str, object]:
 def pso_stalls(seeds: int = 20) -> dict[str, object]:
     """The paper's PSO from ``seeds`` seeds on one simulated free-air calibration (the
     alignment benchmark's trial whose swarm stalled): runs that end above the stall
-    limit of ``normal_align.estimate`` (1.5 x the least-squares fitness + 0.01 N), and
+    limit of ``normal_align.estimate.pso_stalled``, and
     calibrations (``calibrate``, which reruns a stalled swarm from the next seed) that
     still fail."""
     from normal_align.procedure import calibrate_in_free_air
@@ -131,7 +132,6 @@ def pso_stalls(seeds: int = 20) -> dict[str, object]:
     log = AlignmentLog(world.probe, world.sensor2tcp, world.tcp2flange, tuple(records), 0.0)
     data = calibration_data(list(records))
     lsq = identify_load_lstsq(data.tcp2base, data.forces_sensor, log.sensor2tcp)
-    limit = 1.5 * lsq.fitness + 0.01
     fits, failed = [], 0
     for k in tqdm(range(seeds), desc="PSO seeds", file=sys.stderr):
         fits.append(
@@ -144,7 +144,7 @@ def pso_stalls(seeds: int = 20) -> dict[str, object]:
     return {
         "seeds": seeds,
         "lstsq_fitness_N": lsq.fitness,
-        "stalled_runs": int(sum(f > limit for f in fits)),
+        "stalled_runs": int(sum(pso_stalled(f, lsq.fitness) for f in fits)),
         "worst_fitness_N": float(max(fits)),
         "calibrations_failed": failed,
     }

@@ -59,6 +59,7 @@ __all__ = [
     "estimate_normal",
     "estimate_rotation",
     "partial_normal_error",
+    "pso_stalled",
     "refresh_offset",
     "true_zero_crossing_angle",
 ]
@@ -148,6 +149,12 @@ def calibrate(
 PSO_RUNS = 3
 
 
+def pso_stalled(fitness: float, optimum: float) -> bool:
+    """Whether a PSO run's eq. (17) fitness (N) is a stall: above 1.5 times the
+    least-squares fitness ``optimum`` of the same data plus 0.01 N."""
+    return fitness > 1.5 * optimum + 0.01
+
+
 def _pso_checked(
     data: CalibrationData, sensor2tcp: NDArray[np.float64], seed: int, optimum: float
 ) -> LoadIdentification:
@@ -162,11 +169,10 @@ def _pso_checked(
     repeated from the next seed; after :data:`PSO_RUNS` stalled runs a ValueError says
     so instead of handing on a wrong load.
     """
-    limit = 1.5 * optimum + 0.01
     fits = []
     for k in range(PSO_RUNS):
         res = identify_load_pso(data.tcp2base, data.forces_sensor, sensor2tcp, seed=seed + k)
-        if res.fitness <= limit:
+        if not pso_stalled(res.fitness, optimum):
             return res
         fits.append(res.fitness)
     raise ValueError(
