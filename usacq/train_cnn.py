@@ -127,6 +127,19 @@ _DRAWN_PHYSICS = (
 )
 
 
+#: The scenes of the paper's experiments (its in-vivo regions and phantoms).
+PAPER_SCENES: tuple[str, ...] = (
+    "forearm",
+    "upper_arm",
+    "leg",
+    "lower_back",
+    "phantom_0",
+    "phantom_5",
+    "phantom_10",
+    "phantom_15",
+)
+
+
 @dataclass(frozen=True)
 class DataSpec:
     """Distribution of a simulated set (SI units; ranges are ``(low, high)``, uniform).
@@ -155,6 +168,8 @@ class DataSpec:
     out_of_plane_deg, in_plane_deg : float
         Largest tilt magnitudes.
     indentation : (low, high), m
+        Push of the probe face past the skin, at most :data:`MAX_PUSH_FRACTION` of the
+        depth to bone under the contact (thin tissue over bone gives little).
     step : (low, high), m
         Probe travel per frame.
     transverse : float
@@ -190,16 +205,7 @@ class DataSpec:
 
     name: str
     probes: tuple[str, ...] = ("linear", "convex")
-    scenes: tuple[str, ...] = (
-        "forearm",
-        "upper_arm",
-        "leg",
-        "lower_back",
-        "phantom_0",
-        "phantom_5",
-        "phantom_10",
-        "phantom_15",
-    )
+    scenes: tuple[str, ...] = PAPER_SCENES
     seed_block: int = 0
     frames_per_sweep: int = 12
     render_shape: tuple[int, int] = (256, 512)
@@ -250,8 +256,20 @@ class DataSpec:
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 4
 """Version of the built-in generator (part of every cache key)."""
+
+#: Largest push of the probe face as a fraction of the depth to bone under it: the soft
+#: tissue over a bone shortens by a third at most under a diagnostic contact force (the
+#: simulator's contact gives 3-4 mm at 5 N over 15-50 mm of tissue; over the 4 mm above
+#: a subcutaneous tibia a drawn 5 mm push would put the face into the bone).
+MAX_PUSH_FRACTION = 0.35
+
+
+def _push(scene: Any, indentation: float, xy: NDArray[np.float64]) -> float:
+    """The drawn push, capped at :data:`MAX_PUSH_FRACTION` of the depth to bone at ``xy``."""
+    depth = float(scene.depth_to_bone(np.asarray(xy, dtype=np.float64)[:2]))
+    return min(float(indentation), MAX_PUSH_FRACTION * depth)
 
 
 def _robust_probe() -> Any:
@@ -291,6 +309,10 @@ _PROBES: dict[str, Callable[[], Any]] = {
 #: the network learnt that a bone's flanks fade, and marked fewer of the sloped points a
 #: transverse registration needs (docs/bone_eval.md). Standoffs,
 #: reverberation, depth shifts, in-plane rotation and blur are added by :func:`augment`.
+#: The scenes are the paper's eight (bones 14-50 mm deep at the bone-facing contact;
+#: frames with bone shallower than 10 mm are 0.4 % of the set); ``--scenes`` trains on
+#: others, e.g. with ``shin`` (bone 3-6 mm deep), compared over training seeds by
+#: ``benchmarks/cnn_seeds.py``.
 TRAIN_SPEC = DataSpec(
     name="varied",
     probes=("linear", "convex"),
@@ -585,7 +607,9 @@ def tilt_series(
                 a_in = math.radians(t) if axis == "in_plane" else 0.0
                 a_out = math.radians(t) if axis == "out_of_plane" else 0.0
                 try:
-                    pose = contact_pose(scene, indent, a_in, a_out, point[:2], h0)
+                    pose = contact_pose(
+                        scene, _push(scene, indent, point), a_in, a_out, point[:2], h0
+                    )
                 except ValueError:
                     continue
                 fr = sim.frame(pose, 0.0)
@@ -666,7 +690,8 @@ def _simulate_sweep(spec: DataSpec, seed: int, index: int) -> dict[str, Any]:
         xy = start + i * step * direction
         try:
             pose = contact_pose(
-                scene, indent, math.radians(a_in), math.radians(a_out), xy[:2], heading
+                scene, _push(scene, indent, xy), math.radians(a_in), math.radians(a_out),
+                xy[:2], heading,
             )
         except ValueError:  # off the scene's skin: end the sweep here
             break
@@ -876,11 +901,13 @@ def build_sets(
     progress: bool = True,
     use_datasets: bool | None = None,
     train: bool = True,
+    train_spec: DataSpec | None = None,
 ) -> dict[str, tuple[SimulatedSet, dict[str, Any]]]:
     """The training set and the three evaluation sets, generated in ``workers`` processes.
 
     By default (``use_datasets`` None or False), from the built-in generator: ``train``
-    :data:`TRAIN_SPEC` (``simulate_set`` in ``workers`` processes), ``heldout``
+    ``train_spec`` (default :data:`TRAIN_SPEC`; ``simulate_set`` in ``workers``
+    processes), ``heldout``
     :data:`HELDOUT_SPEC`, ``robustness`` :data:`CONVEX_SPEC` and ``micro_convex``
     :data:`ROBUST_SPEC`, all on the network's grid.
 
@@ -930,9 +957,10 @@ def build_sets(
             {},
             {"source": "usacq.datasets", "name": "bone_heldout", "seed": rseed},
         )
+    tspec = TRAIN_SPEC if train_spec is None else train_spec
     builtin_train: SimulatedSet | None = None
     if not ext and train:  # its own pool of ``workers`` processes
-        builtin_train = simulate_set(TRAIN_SPEC, n_frames, seed, workers, progress, cache)
+        builtin_train = simulate_set(tspec, n_frames, seed, workers, progress, cache)
     if not ext:
         for key, spec in (("heldout", HELDOUT_SPEC), ("robustness", CONVEX_SPEC)):
             jobs[key] = (
@@ -960,7 +988,7 @@ def build_sets(
     if builtin_train is not None:
         out["train"] = (
             builtin_train,
-            {"source": "usacq.train_cnn.simulate_set", **TRAIN_SPEC.to_dict(), "seed": seed},
+            {"source": "usacq.train_cnn.simulate_set", **tspec.to_dict(), "seed": seed},
         )
     elif train_parts:
         out["train"] = (
@@ -1368,10 +1396,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="folder for the generated sets (default build/bone_cnn)")
     ap.add_argument("--no-classical", action="store_true", help="skip the classical comparison")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--scenes", help="comma-separated usacq.sim scenes to train on instead of "
+                    "TRAIN_SPEC's (e.g. to add shin)")
     a = ap.parse_args(argv)
     for key in ("frames", "epochs", "batch", "val_frames", "threads", "workers"):
         if getattr(a, key) < 1:
             ap.error(f"--{key.replace('_', '-')}: expected an integer >= 1")
+    train_spec = TRAIN_SPEC
+    if a.scenes is not None:
+        from usacq.sim.scenes import available_scenes
+
+        names = tuple(n.strip() for n in a.scenes.split(",") if n.strip())
+        bad = [n for n in names if n not in available_scenes()]
+        if not names or bad:
+            ap.error(f"--scenes: unknown {bad or a.scenes!r}; available: "
+                     f"{', '.join(available_scenes())}")
+        train_spec = dataclasses.replace(TRAIN_SPEC, scenes=names)
     torch.set_num_threads(a.threads)
     progress = not a.quiet
     t0 = time.perf_counter()
@@ -1379,12 +1419,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sets = {"heldout": (load_frames_npz(a.val_data), {"source": str(a.val_data)})}
         if a.data is None:
             sets["train"] = build_sets(
-                a.frames, 1, a.seed, a.cache, 1, progress, True if a.datasets else None
+                a.frames, 1, a.seed, a.cache, 1, progress, True if a.datasets else None,
+                train_spec=train_spec,
             )["train"]
     else:
         sets = build_sets(
             a.frames, a.val_frames, a.seed, a.cache, a.workers, progress,
-            True if a.datasets else None, train=a.data is None,
+            True if a.datasets else None, train=a.data is None, train_spec=train_spec,
         )
     if a.data is not None:
         data, data_info = load_frames_npz(a.data), {"source": str(a.data)}
@@ -1475,7 +1516,8 @@ def training_card(report: dict[str, Any]) -> str:
         "",
         "## Data (only `usacq.sim`; no other image source is ever trained or tuned on)",
         f"- {spec['frames']} frames ({spec['frames_with_bone']} with bone), sweeps of the "
-        "built-in generator `usacq.train_cnn.simulate_set` with `TRAIN_SPEC`:",
+        "built-in generator `usacq.train_cnn.simulate_set` with `TRAIN_SPEC` (its scenes "
+        "replaced where `--scenes` was given):",
     ]
     for key in ("probes", "scenes", "gain_db", "dynamic_range_db", "frequency_scale",
                 "fractional_bandwidth", "speckle_cell", "nominal_attenuation", "noise_db",

@@ -332,6 +332,17 @@ def test_training_script_end_to_end(tmp_path: Path) -> None:
     assert det.detect(np.zeros((256, 256), dtype=np.uint8), (1.5e-4, 1.5625e-4)).shape == (256,)
 
 
+def test_training_script_refuses_unknown_scenes(tmp_path: Path, capsys: Any) -> None:
+    from usacq import train_cnn
+
+    with pytest.raises(SystemExit) as exc:
+        train_cnn.main(["--out", str(tmp_path / "w.pt"), "--scenes", "forearm,tibia"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--scenes: unknown ['tibia']" in err and "shin" in err
+    assert not (tmp_path / "w.pt").exists()
+
+
 def test_training_is_reproducible() -> None:
     from usacq import train_cnn
 
@@ -470,6 +481,22 @@ def test_tilt_series_echo_falls_out_of_plane() -> None:
     out0, out12 = fr[2], fr[3]
     assert out12["meta"]["axis"] == "out_of_plane"
     assert out12["echo_db"] < out0["echo_db"] - 3.0
+
+
+def test_push_is_capped_over_a_subcutaneous_bone() -> None:
+    from usacq.sim.scenes import load_scene
+    from usacq.train_cnn import MAX_PUSH_FRACTION, DataSpec, _push, simulate_set
+
+    shin, fore = load_scene("shin"), load_scene("forearm")
+    p, q = shin.contact_point_base, fore.contact_point_base
+    assert _push(shin, 0.004, p) == pytest.approx(MAX_PUSH_FRACTION * 0.004, rel=0.02)
+    assert _push(fore, 0.004, q) == 0.004  # 20 mm of tissue: the drawn push stands
+    # a drawn 4 mm push over the 4 mm above the tibia would put the face on the bone
+    spec = DataSpec("t", probes=("linear",), scenes=("shin",), indentation=(0.004, 0.004),
+                    transverse=0.0, frames_per_sweep=3, grid=True)  # fmt: skip
+    s = simulate_set(spec, 3, 0, workers=1, progress=False)
+    depths = [m["bone_depth_mm"] for m in s.meta if m["bone_depth_mm"] is not None]
+    assert depths and min(depths) > 4.0 * (1 - MAX_PUSH_FRACTION) - 0.5
 
 
 def test_varied_physics_specs_validate() -> None:

@@ -34,6 +34,7 @@ ALL = (
     "phantom_10",
     "phantom_15",
     "phantom_5",
+    "shin",
     "upper_arm",
 )
 
@@ -189,6 +190,16 @@ def test_upper_arm_is_softest_and_humerus_deep():
     assert min(k, key=k.get) == "upper_arm"
     ua = load_scene("upper_arm")
     assert ua.depth_to_bone(ua.contact_point_base[:2]) > 0.025
+
+
+def test_shin_bone_is_subcutaneous_and_its_tissue_stiff():
+    shin = load_scene("shin")
+    xy = shin.contact_point_base[:2]
+    assert 0.003 <= shin.depth_to_bone(xy) <= 0.006
+    # thin tissue over bone is the stiffest foundation of all scenes
+    k = {n: float(load_scene(n).foundation_modulus(load_scene(n).contact_point_base[:2]))
+         for n in ALL}  # fmt: skip
+    assert max(k, key=k.get) == "shin"
 
 
 def test_breathing_moves_only_the_lower_back():

@@ -468,6 +468,32 @@ def test_numpy_and_trimesh_engines_agree():
         assert np.allclose(a.normals[hit], b.normals[hit], atol=1e-6)
 
 
+def test_a_ray_through_a_shared_edge_enters_and_leaves_once():
+    # a box's top face is two triangles split along a diagonal: a ray down through the
+    # diagonal meets both at the same distance; the second hit must be the bottom face
+    # (the numpy engine returned the entry twice, and a scan line along a limb's ridge
+    # lost all its tissue)
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.02, 0.02, 0.02))
+    o = np.array([[0.0, 0.0, 0.05], [0.003, 0.003, 0.05], [0.004, -0.002, 0.05]])
+    d = np.tile([0.0, 0.0, -1.0], (3, 1))
+    for engine in ("numpy", "trimesh"):
+        hits = MeshCaster(box, engine).cast(o, d, 0.2, n_hits=2)
+        assert np.all(hits.face >= 0), engine
+        assert np.allclose(hits.t[:, 0], 0.04, atol=1e-7), engine
+        assert np.allclose(hits.t[:, 1], 0.06, atol=1e-7), engine
+
+
+def test_the_shin_ridge_line_images_its_tissue_and_bone():
+    scene = load_scene("shin")  # contact on the limb's ridge, where the mesh has its edges
+    sim = UltrasoundSimulator(scene, "linear", BModeConfig(height=128, width=128), 0)
+    fr = sim.frame(contact_pose(scene, 0.0014), 0.0)
+    assert fr.coupled.all() and (fr.image.mean(axis=0) > 5).all()
+    rows = np.flatnonzero(fr.bone_mask.any(axis=1)) * fr.pixel_spacing[1]
+    assert rows.size and 0.0015 < rows.min() < 0.004  # 4 mm of tissue, 1.4 mm pushed
+
+
 def test_smooth_normals_hide_the_tessellation(forearm):
     scene, _, _ = forearm
     radius = scene.bone_meshes()["radius"]

@@ -24,7 +24,8 @@ the same thing in both frames.
 Available scenes (:func:`available_scenes`): ``phantom_0``, ``phantom_5``,
 ``phantom_10``, ``phantom_15`` (gel-wax block on a slope base of ``alpha_t`` deg),
 ``forearm``, ``forearm_radius`` (the forearm over a featured distal radius), ``upper_arm``,
-``leg``, ``lower_back``.
+``leg``, ``lower_back``, ``shin`` (the lower leg over the subcutaneous tibia: bone 4 mm
+under the skin; not one of the paper's regions, for images of shallow bone).
 """
 
 from __future__ import annotations

@@ -233,19 +233,25 @@ class MeshCaster:
             self._e2[keep].astype(f32),
         )
         tm32 = tmax.astype(f32)
+        # A ray through an edge or a vertex meets every face that shares it at the same
+        # distance: keep a few more candidates than hits and drop the repeats (a line
+        # along a limb's ridge crossed the skin "twice" at its entry and lost its tissue).
+        k_search = n_hits if n_hits == 1 else n_hits + _SHARED_FACES
         # Chunk the faces to bound the (rays x faces) temporaries.
         step = max(1, 400_000 // n)
         ts, fs = [], []
         for s in range(0, keep.size, step):
             sl = slice(s, s + step)
             tt = _moller_trumbore(o32, d32, v0[sl], e1[sl], e2[sl], tm32)
-            t_k, i_k = _smallest(tt, n_hits)
+            t_k, i_k = _smallest(tt, k_search)
             ts.append(t_k)
             fs.append(keep[sl][i_k])
         t_all = np.concatenate(ts, axis=1)
         f_all = np.concatenate(fs, axis=1)
-        t_k, i_k = _smallest(t_all, n_hits)
+        t_k, i_k = _smallest(t_all, k_search)
         f_k = np.take_along_axis(f_all, i_k, axis=1)
+        if n_hits > 1:
+            t_k, f_k = _distinct(t_k, f_k, n_hits, _SAME_HIT)
         m = t_k.shape[1]
         f_out[:, :m] = np.where(np.isfinite(t_k), f_k, -1)
         t_out[:, :m] = self._refine(o, d, f_out[:, :m], t_k)
@@ -312,6 +318,32 @@ class MeshCaster:
         )
         nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-300)
         return nrm
+
+
+#: Extra candidates kept per ray for the repeats of a hit on a shared edge or vertex.
+_SHARED_FACES = 6
+#: Hits closer than this along a ray (m) are one crossing of the surface.
+_SAME_HIT = 1e-6
+
+
+def _distinct(
+    t: NDArray[np.floating], face: NDArray[np.intp], k: int, eps: float
+) -> tuple[NDArray[np.floating], NDArray[np.intp]]:
+    """The first ``k`` hits of each row of sorted ``t`` that are more than ``eps`` apart."""
+    n = t.shape[0]
+    out_t = np.full((n, k), np.inf, dtype=t.dtype)
+    out_f = np.full((n, k), -1, dtype=np.intp)
+    prev = np.full(n, -np.inf)
+    count = np.zeros(n, dtype=np.intp)
+    for j in range(t.shape[1]):
+        tj = t[:, j].astype(np.float64)
+        take = np.isfinite(tj) & (tj - prev > eps) & (count < k)
+        rows = np.flatnonzero(take)
+        out_t[rows, count[rows]] = t[rows, j]
+        out_f[rows, count[rows]] = face[rows, j]
+        count[rows] += 1
+        prev[rows] = tj[rows]
+    return out_t, out_f
 
 
 def _smallest(t: NDArray[np.floating], k: int) -> tuple[NDArray[np.floating], NDArray[np.intp]]:
