@@ -1,0 +1,271 @@
+"""Bone CNN: how much of a held-out score is the training seed, and does a variant help?
+
+Run::
+
+    python benchmarks/cnn_seeds.py [--seeds 0,1,2] [--variants paper,shin]
+                                   [--out docs/results/cnn_seeds.md]
+
+Prints JSON to stdout; with ``--out`` also writes the markdown report.
+
+A held-out score of one trained network is one draw: the training seed picks the
+training frames (``usacq.train_cnn.simulate_set``) and the initial weights, and off the
+training distribution two seeds of the same recipe differ by more than most changes of
+the recipe do. This benchmark trains the shipped recipe (``bone_eval/weights/unet_bone.md``:
+``python -m usacq.train_cnn --frames 3200 --epochs 10 --crop 160 --val-frames 100``) once
+per seed and per variant, into ``build/cnn_seeds/<variant>_s<seed>.pt`` (a file there
+is reused; delete it to train again: about 8 minutes per network on 2 threads), and
+scores every network on the sources of ``benchmarks/bone_cnn.py`` (the same frames as
+``docs/results/bone_cnn.md``) with its scoring, plus ``sim_shallow``: the ``shin``
+scene (bone 3-6 mm under the skin) with the training distribution's physics and unseen
+tissue seeds. The shipped weights are scored beside them.
+
+Variants (``--variants``):
+
+* ``paper``: ``usacq.train_cnn.TRAIN_SPEC`` as shipped (the paper's eight scenes);
+* ``shin``: the same and the ``shin`` scene (``--scenes``).
+
+Rule for a variant (stated before it was run): it replaces the recipe if its mean F1
+over seeds is higher on at least one of our simulator's sources (``sim_heldout``,
+``sim_beyond``, ``sim_micro_convex``) and lower on none by more than the larger of the
+two seed spreads (standard deviations). The independent simulator's scores are reported
+and never decide (it is not used for training or tuning).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Run as a script, this folder is sys.path[0]: keep benchmarks/bone_eval.py (another
+# benchmark) from shadowing the bone_eval package.
+if sys.path and os.path.realpath(sys.path[0]) == os.path.dirname(os.path.realpath(__file__)):
+    sys.path.pop(0)
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import subprocess
+import time
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bone_eval.cnn import CNNDetector
+from usacq.train_cnn import HELDOUT_SPEC, PAPER_SCENES
+
+sys.path.append(os.path.dirname(os.path.realpath(__file__)))
+import bone_cnn  # noqa: E402 - the held-out sources and their scoring, next to this file
+
+#: Training variants: name -> scenes (``python -m usacq.train_cnn --scenes``; None: as shipped).
+VARIANTS: dict[str, tuple[str, ...] | None] = {
+    "paper": None,
+    "shin": (*PAPER_SCENES, "shin"),
+}
+#: The shipped recipe (``bone_eval/weights/unet_bone.md``).
+RECIPE = ("--frames", "3200", "--epochs", "10", "--crop", "160", "--val-frames", "100",
+          "--workers", "2", "--threads", "2", "--quiet", "--no-classical")
+OUR_SOURCES = ("sim_heldout", "sim_beyond", "sim_micro_convex")
+SHALLOW_SPEC = dataclasses.replace(HELDOUT_SPEC, name="shallow", scenes=("shin",), seed_block=5)
+SHIPPED = Path("bone_eval/weights/unet_bone.pt")
+
+
+def train(variant: str, seed: int, folder: Path) -> tuple[Path, float | None]:
+    """The network of ``variant`` and ``seed`` (trained unless already in ``folder``)."""
+    out = folder / f"{variant}_s{seed}.pt"
+    if out.is_file():
+        return out, None
+    folder.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "usacq.train_cnn", "--out", str(out), "--seed", str(seed),
+           *RECIPE]
+    scenes = VARIANTS[variant]
+    if scenes is not None:
+        cmd += ["--scenes", ",".join(scenes)]
+    print(f"training {out} ...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return out, time.perf_counter() - t0
+
+
+def sources(frames: int, poses: int, cache: Path) -> dict[str, list[dict[str, Any]]]:
+    """``benchmarks/bone_cnn.py``'s sources and ``sim_shallow``."""
+    out = {k: fr for k, (fr, _) in bone_cnn.build_sources(frames, poses, 0, cache).items()}
+    out["sim_shallow"] = bone_cnn.sim_source(SHALLOW_SPEC, frames, poses, 0, cache)
+    return out
+
+
+def score(weights: Path, srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Per source: F1, share of untilted frames with lambda_c >= 0.75, shadow columns."""
+    det = CNNDetector(device="cpu", weights=weights)
+    out = {}
+    for name, frames in srcs.items():
+        rows, dt = bone_cnn.detect_all(det, frames)
+        s = bone_cnn.summarise(frames, bone_cnn.score(frames, rows), dt)
+        out[name] = {"f1": s["f1"], "zero_deg": s["zero_deg_lambda_ge_075"],
+                     "shadow_columns": s["shadow_columns"]}
+    return out
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"mean": float("nan"), "sd": float("nan"), "min": float("nan"),
+                "max": float("nan")}
+    return {"mean": statistics.fmean(values),
+            "sd": statistics.stdev(values) if len(values) > 1 else 0.0,
+            "min": min(values), "max": max(values)}
+
+
+def summarise(runs: dict[str, dict[int, dict[str, Any]]], names: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for v, by_seed in runs.items():
+        out[v] = {
+            n: {key: _stats([r[n][key] for r in by_seed.values() if r[n][key] is not None])
+                for key in ("f1", "zero_deg")}
+            for n in names
+        }
+    return out
+
+
+def verdicts(summary: dict[str, Any]) -> dict[str, Any]:
+    """The rule of the module docstring, for every variant against ``paper``."""
+    base = summary.get("paper")
+    out = {}
+    for v, s in summary.items():
+        if v == "paper" or base is None:
+            continue
+        diffs = {n: s[n]["f1"]["mean"] - base[n]["f1"]["mean"] for n in OUR_SOURCES}
+        spread = {n: max(s[n]["f1"]["sd"], base[n]["f1"]["sd"]) for n in OUR_SOURCES}
+        better = [n for n in OUR_SOURCES if diffs[n] > 0]
+        worse = [n for n in OUR_SOURCES if diffs[n] < -spread[n]]
+        out[v] = {"f1_difference": diffs, "seed_spread": spread, "higher_on": better,
+                  "lower_beyond_spread_on": worse, "replaces_recipe": bool(better) and not worse}
+    return out
+
+
+def _f(v: float | None, nd: int = 3) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def markdown(res: dict[str, Any], argv: list[str]) -> str:
+    env = res["environment"]
+    names = res["sources"]
+    lines = [
+        "# Bone CNN: training seeds and a training variant on held-out sources",
+        "",
+        f"Run on {env['date']} with `python benchmarks/cnn_seeds.py {' '.join(argv)}` "
+        f"({env['machine']}, {env['cpus']} CPUs, Python {env['python']}, torch {env['torch']}). "
+        "Every network is the shipped recipe (`python -m usacq.train_cnn "
+        f"{' '.join(RECIPE)} --seed K`), trained once per seed; the seed picks the training "
+        "frames and the initial weights. Sources: those of `benchmarks/bone_cnn.py` (the "
+        "frames of `docs/results/bone_cnn.md`) and `sim_shallow` (the `shin` scene: bone 3-6 "
+        "mm deep, the training physics, unseen tissue seeds). Variants: `paper` = "
+        "`TRAIN_SPEC` as shipped (the paper's eight scenes), `shin` = the same and the `shin` "
+        "scene. The independent source is reported and never decides.",
+        "",
+        "## Every network: F1 (share of untilted frames with lambda_c >= 0.75)",
+        "",
+        "| network | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    rows = [("shipped (`bone_eval/weights/unet_bone.pt`)", res["shipped"])]
+    for v, by_seed in res["runs"].items():
+        rows += [(f"{v}, seed {k}", r) for k, r in sorted(by_seed.items())]
+    for label, r in rows:
+        cells = [f"{_f(r[n]['f1'])} ({_f(r[n]['zero_deg'], 2)})" for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Per variant over seeds: F1 mean +- sd [min, max]",
+        "",
+        "| variant | seeds | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
+    for v, s in res["summary"].items():
+        cells = [f"{s[n]['f1']['mean']:.3f} +- {s[n]['f1']['sd']:.3f} "
+                 f"[{s[n]['f1']['min']:.3f}, {s[n]['f1']['max']:.3f}]" for n in names]
+        lines.append(f"| {v} | {len(res['runs'][v])} | " + " | ".join(cells) + " |")
+    lines += ["", "Share of untilted frames with lambda_c >= 0.75, mean +- sd "
+              "[min, max] over seeds:", "",
+              "| variant | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for v, s in res["summary"].items():
+        cells = [f"{s[n]['zero_deg']['mean']:.2f} +- {s[n]['zero_deg']['sd']:.2f} "
+                 f"[{s[n]['zero_deg']['min']:.2f}, {s[n]['zero_deg']['max']:.2f}]"
+                 for n in names]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    lines += ["", "## Verdicts (rule of the benchmark's docstring)", ""]
+    for v, d in res["verdicts"].items():
+        diffs = ", ".join(f"{n} {d['f1_difference'][n]:+.3f} (spread {d['seed_spread'][n]:.3f})"
+                          for n in OUR_SOURCES)
+        lines.append(
+            f"- `{v}` against `paper`, mean F1 difference: {diffs}; "
+            f"{'replaces the recipe' if d['replaces_recipe'] else 'does not replace the recipe'}"
+            f" (higher on {', '.join(d['higher_on']) or 'none'}; lower beyond the seed spread "
+            f"on {', '.join(d['lower_beyond_spread_on']) or 'none'})."
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None, help="markdown report")
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help=f"training variants (default {','.join(VARIANTS)})")
+    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
+    ap.add_argument("--poses", type=int, default=8, help="contacts / phantoms per tilt series")
+    ap.add_argument("--folder", type=Path, default=Path("build/cnn_seeds"),
+                    help="where the trained networks are kept (reused when present)")
+    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
+    a = ap.parse_args(args)
+    try:
+        seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
+    except ValueError:
+        ap.error(f"--seeds: expected comma-separated integers, got {a.seeds!r}")
+    variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if not seeds or not variants or bad:
+        ap.error(f"--seeds / --variants: expected some of {list(VARIANTS)}, got {a.variants!r}")
+    if a.frames < 1 or a.poses < 1:
+        ap.error("--frames and --poses: expected >= 1")
+    torch.set_num_threads(2)
+    trained: dict[str, float] = {}
+    nets: dict[str, dict[int, Path]] = {v: {} for v in variants}
+    for v in variants:
+        for k in seeds:
+            path, seconds = train(v, k, a.folder)
+            nets[v][k] = path
+            if seconds is not None:
+                trained[str(path)] = seconds
+    srcs = sources(a.frames, a.poses, a.cache)
+    names = list(srcs)
+    runs = {v: {k: score(p, srcs) for k, p in by.items()} for v, by in nets.items()}
+    res: dict[str, Any] = {
+        "sources": names,
+        "shipped": score(SHIPPED, srcs),
+        "runs": runs,
+        "trained_now_s": trained,
+    }
+    res["summary"] = summarise(runs, names)
+    res["verdicts"] = verdicts(res["summary"])
+    res["environment"] = {
+        "date": date.today().isoformat(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
+    print(json.dumps(res, indent=2, default=str))
+    if a.out is not None:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(markdown(res, args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
