@@ -24,11 +24,14 @@ Variants (``--variants``):
 * ``paper``: ``usacq.train_cnn.TRAIN_SPEC`` as shipped (the paper's eight scenes);
 * ``shin``: the same and the ``shin`` scene (``--scenes``).
 
-Rule for a variant (stated before it was run): it replaces the recipe if its mean F1
-over seeds is higher on at least one of our simulator's sources (``sim_heldout``,
-``sim_beyond``, ``sim_micro_convex``) and lower on none by more than the larger of the
-two seed spreads (standard deviations). The independent simulator's scores are reported
-and never decide (it is not used for training or tuning).
+Rule for a variant: it replaces the recipe if, on at least one of our simulator's
+sources (``sim_heldout``, ``sim_beyond``, ``sim_micro_convex``), its mean F1 over seeds
+is higher by more than twice the standard error of the difference of the means
+(``sqrt(sd_a^2 / n_a + sd_b^2 / n_b)``), and lower by that much on none. (The first rule,
+written before the 3-seed run of 2026-12-24, asked only for "higher on one, lower on none
+by more than the larger seed spread", which a gain of one spread met; this one was
+written before seeds 3 and 4 were trained.) The independent simulator's scores are
+reported and never decide (it is not used for training or tuning).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ if sys.path and os.path.realpath(sys.path[0]) == os.path.dirname(os.path.realpat
 import argparse
 import dataclasses
 import json
+import math
 import platform
 import statistics
 import subprocess
@@ -112,9 +116,9 @@ def score(weights: Path, srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any
 
 def _stats(values: list[float]) -> dict[str, float]:
     if not values:
-        return {"mean": float("nan"), "sd": float("nan"), "min": float("nan"),
+        return {"n": 0, "mean": float("nan"), "sd": float("nan"), "min": float("nan"),
                 "max": float("nan")}
-    return {"mean": statistics.fmean(values),
+    return {"n": len(values), "mean": statistics.fmean(values),
             "sd": statistics.stdev(values) if len(values) > 1 else 0.0,
             "min": min(values), "max": max(values)}
 
@@ -138,11 +142,12 @@ def verdicts(summary: dict[str, Any]) -> dict[str, Any]:
         if v == "paper" or base is None:
             continue
         diffs = {n: s[n]["f1"]["mean"] - base[n]["f1"]["mean"] for n in OUR_SOURCES}
-        spread = {n: max(s[n]["f1"]["sd"], base[n]["f1"]["sd"]) for n in OUR_SOURCES}
-        better = [n for n in OUR_SOURCES if diffs[n] > 0]
-        worse = [n for n in OUR_SOURCES if diffs[n] < -spread[n]]
-        out[v] = {"f1_difference": diffs, "seed_spread": spread, "higher_on": better,
-                  "lower_beyond_spread_on": worse, "replaces_recipe": bool(better) and not worse}
+        se = {n: math.sqrt(s[n]["f1"]["sd"] ** 2 / s[n]["f1"]["n"]
+                           + base[n]["f1"]["sd"] ** 2 / base[n]["f1"]["n"]) for n in OUR_SOURCES}
+        better = [n for n in OUR_SOURCES if diffs[n] > 2.0 * se[n]]
+        worse = [n for n in OUR_SOURCES if diffs[n] < -2.0 * se[n]]
+        out[v] = {"f1_difference": diffs, "standard_error": se, "higher_on": better,
+                  "lower_on": worse, "replaces_recipe": bool(better) and not worse}
     return out
 
 
@@ -198,13 +203,15 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
     lines += ["", "## Verdicts (rule of the benchmark's docstring)", ""]
     for v, d in res["verdicts"].items():
-        diffs = ", ".join(f"{n} {d['f1_difference'][n]:+.3f} (spread {d['seed_spread'][n]:.3f})"
-                          for n in OUR_SOURCES)
+        diffs = ", ".join(
+            f"{n} {d['f1_difference'][n]:+.3f} (standard error {d['standard_error'][n]:.3f})"
+            for n in OUR_SOURCES
+        )
         lines.append(
             f"- `{v}` against `paper`, mean F1 difference: {diffs}; "
             f"{'replaces the recipe' if d['replaces_recipe'] else 'does not replace the recipe'}"
-            f" (higher on {', '.join(d['higher_on']) or 'none'}; lower beyond the seed spread "
-            f"on {', '.join(d['lower_beyond_spread_on']) or 'none'})."
+            f" (higher by more than two standard errors on {', '.join(d['higher_on']) or 'none'}"
+            f"; lower by that much on {', '.join(d['lower_on']) or 'none'})."
         )
     lines.append("")
     return "\n".join(lines)

@@ -312,7 +312,7 @@ _PROBES: dict[str, Callable[[], Any]] = {
 #: The scenes are the paper's eight (bones 14-50 mm deep at the bone-facing contact;
 #: frames with bone shallower than 10 mm are 0.4 % of the set); ``--scenes`` trains on
 #: others, e.g. with ``shin`` (bone 3-6 mm deep), compared over training seeds by
-#: ``benchmarks/cnn_seeds.py`` (``docs/bone_eval.md``: not adopted yet).
+#: ``benchmarks/cnn_seeds.py`` (``docs/bone_eval.md``: not adopted).
 TRAIN_SPEC = DataSpec(
     name="varied",
     probes=("linear", "convex"),
