@@ -634,6 +634,18 @@ def _cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def environment() -> dict[str, Any]:
+    """Date, Python, torch, machine, CPU and CPU count of this run (for the reports)."""
+    return {
+        "date": date.today().isoformat(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "cpu": _cpu_name(),
+        "cpus": os.cpu_count(),
+    }
+
+
 def build_sources(frames: int, poses: int, seed: int, cache: Path | None
                   ) -> dict[str, tuple[list[dict[str, Any]], bool]]:
     """Every source's frames; kept in ``cache`` under a key of everything they depend on."""
@@ -704,12 +716,7 @@ def main(argv: list[str] | None = None) -> int:
     res["targets"] = targets(res["accuracy"])
     res["compare"] = str(a.compare) if a.compare is not None else None
     res["environment"] = {
-        "date": date.today().isoformat(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "machine": platform.machine(),
-        "cpu": _cpu_name(),
-        "cpus": os.cpu_count(),
+        **environment(),
         "repeats": a.repeats,
         "load_start": load_start,
         "load_end": list(os.getloadavg()),

@@ -49,11 +49,9 @@ import argparse
 import dataclasses
 import json
 import math
-import platform
 import statistics
 import subprocess
 import time
-from datetime import date
 from pathlib import Path
 from typing import Any
 
@@ -260,13 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     res["summary"] = summarise(runs, names)
     res["verdicts"] = verdicts(res["summary"])
-    res["environment"] = {
-        "date": date.today().isoformat(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "machine": platform.machine(),
-        "cpus": os.cpu_count(),
-    }
+    res["environment"] = bone_cnn.environment()
     print(json.dumps(res, indent=2, default=str))
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -89,6 +89,8 @@ __all__ = [
     "CONVEX_SPEC",
     "DEFAULT_PHYSICS_SPEC",
     "HELDOUT_SPEC",
+    "MAX_PUSH_FRACTION",
+    "PAPER_SCENES",
     "ROBUST_PROBE",
     "ROBUST_SPEC",
     "TRAIN_SPEC",
