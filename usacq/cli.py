@@ -294,15 +294,13 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     from normal_align.procedure import AlignmentError, AlignmentProtocol
     from usacq.devices.base import DeviceError
     from usacq.io.alignment_log import write_alignment_log
-    from usacq.sim.scenes import available_scenes
+    from usacq.sim.scenes import SceneError, check_scenes
     from usacq.sim.trials import TrialSpec, run_trial
 
-    scenes = available_scenes()
-    if args.sim not in scenes:
-        print(
-            f"usacq align: unknown scene {args.sim!r}; available: {', '.join(scenes)}",
-            file=sys.stderr,
-        )
+    try:
+        check_scenes(args.sim)
+    except SceneError as exc:
+        print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
     makers = {
         "fast": AlignmentProtocol.fast,
@@ -380,15 +378,13 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
 
 
 def _cmd_sim_serve(args: argparse.Namespace) -> int:
-    from usacq.sim.scenes import available_scenes
+    from usacq.sim.scenes import SceneError, check_scenes
     from usacq.sim.serve import SimServer
 
-    if args.scene not in available_scenes():
-        print(
-            f"usacq sim serve: unknown scene {args.scene!r}; available: "
-            f"{', '.join(available_scenes())}",
-            file=sys.stderr,
-        )
+    try:
+        check_scenes(args.scene)
+    except SceneError as exc:
+        print(f"usacq sim serve: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.write_config and Path(args.write_config).exists() and not args.overwrite:
         print(

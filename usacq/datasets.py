@@ -754,10 +754,9 @@ def bone_contact_point(
 
 @functools.lru_cache(maxsize=8)
 def _placed_scene(region: str, origin: tuple[float, float, float], yaw_deg: float) -> Any:
-    from usacq.sim.scenes import SceneError, available_scenes, scene_from_dict
+    from usacq.sim.scenes import check_scenes, scene_from_dict
 
-    if region not in available_scenes():
-        raise SceneError(f"unknown scene {region!r}; available: {list(available_scenes())}")
+    check_scenes(region)
     text = resources.files("usacq.sim").joinpath("scenes", f"{region}.toml").read_text("utf-8")
     data = tomllib.loads(text)
     data["placement"] = {"origin": list(origin), "yaw_deg": float(yaw_deg)}
@@ -1118,7 +1117,7 @@ META_DTYPE = np.dtype(
 
 
 def _check_frames(p: dict[str, Any]) -> None:
-    from usacq.sim.scenes import available_scenes
+    from usacq.sim.scenes import SceneError, check_scenes
 
     if not (isinstance(p["n_frames"], int) and p["n_frames"] >= 1):
         raise ValueError(f"n_frames: expected an integer >= 1, got {p['n_frames']!r}")
@@ -1126,10 +1125,10 @@ def _check_frames(p: dict[str, Any]) -> None:
         raise ValueError(
             f"frames_per_config: expected an integer >= 1, got {p['frames_per_config']!r}"
         )
-    known = available_scenes()
-    bad = [s for s in p["scenes"] if s not in known]
-    if not p["scenes"] or bad:
-        raise ValueError(f"scenes: unknown {bad}; available: {list(known)}")
+    try:
+        check_scenes(p["scenes"])
+    except SceneError as exc:
+        raise ValueError(f"scenes: {exc}") from None
     badp = [q for q in p["probes"] if q not in ("linear", "convex")]
     if not p["probes"] or badp:
         raise ValueError(f"probes: expected a subset of ['linear', 'convex'], got {p['probes']!r}")

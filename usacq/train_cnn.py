@@ -1406,13 +1406,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"--{key.replace('_', '-')}: expected an integer >= 1")
     train_spec = TRAIN_SPEC
     if a.scenes is not None:
-        from usacq.sim.scenes import available_scenes
+        from usacq.sim.scenes import SceneError, check_scenes
 
-        names = tuple(n.strip() for n in a.scenes.split(",") if n.strip())
-        bad = [n for n in names if n not in available_scenes()]
-        if not names or bad:
-            ap.error(f"--scenes: unknown {bad or a.scenes!r}; available: "
-                     f"{', '.join(available_scenes())}")
+        try:
+            names = check_scenes(n.strip() for n in a.scenes.split(",") if n.strip())
+        except SceneError as exc:
+            ap.error(f"--scenes: {exc}")
         train_spec = dataclasses.replace(TRAIN_SPEC, scenes=names)
     torch.set_num_threads(a.threads)
     progress = not a.quiet

@@ -339,7 +339,7 @@ def test_training_script_refuses_unknown_scenes(tmp_path: Path, capsys: Any) -> 
         train_cnn.main(["--out", str(tmp_path / "w.pt"), "--scenes", "forearm,tibia"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "--scenes: unknown ['tibia']" in err and "shin" in err
+    assert "--scenes: unknown scene 'tibia'" in err and "shin" in err
     assert not (tmp_path / "w.pt").exists()
 
 

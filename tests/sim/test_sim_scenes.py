@@ -14,6 +14,7 @@ from usacq.sim.scenes import (
     TissueLayer,
     TissueProperties,
     available_scenes,
+    check_scenes,
     load_scene,
     scene_from_dict,
 )
@@ -251,6 +252,15 @@ def test_layered_modulus_is_series_springs():
 def test_unknown_scene_names_the_choices():
     with pytest.raises(SceneError, match="unknown scene 'elbow'.*forearm"):
         load_scene("elbow")
+
+
+def test_check_scenes_names_every_unknown_scene_and_refuses_none():
+    assert check_scenes("shin") == ("shin",)
+    assert check_scenes(n for n in ("forearm", "shin")) == ("forearm", "shin")
+    with pytest.raises(SceneError, match=r"unknown scenes \['elbow', 'knee'\]; available: .*shin"):
+        check_scenes(["forearm", "elbow", "knee"])
+    with pytest.raises(SceneError, match="no scene given"):
+        check_scenes([])
 
 
 def test_scene_file_errors_name_the_key():

@@ -129,14 +129,12 @@ def run(args: argparse.Namespace, gui: GuiLauncher | None = None) -> int:
 
     progress = Progress(enabled=not args.quiet)
     progress("usacq demo: loading the simulator, normal_align, compounding and bone_eval")
-    from usacq.sim.scenes import available_scenes
+    from usacq.sim.scenes import SceneError, check_scenes
 
-    if args.scene not in available_scenes():
-        print(
-            f"usacq demo: --scene: unknown scene {args.scene!r}; available: "
-            f"{', '.join(available_scenes())}",
-            file=sys.stderr,
-        )
+    try:
+        check_scenes(args.scene)
+    except SceneError as exc:
+        print(f"usacq demo: --scene: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
         opts = _options(args)

@@ -67,13 +67,10 @@ def step_connect(run: DemoRun, progress: Progress) -> dict[str, Any]:
     import dataclasses
 
     from usacq.acquisition import Session
-    from usacq.sim.scenes import available_scenes
+    from usacq.sim.scenes import check_scenes
 
     o = run.options
-    if o.scene not in available_scenes():
-        raise ValueError(
-            f"unknown scene {o.scene!r}; available: {', '.join(available_scenes())}"
-        )
+    check_scenes(o.scene)
     study = _study_setup(o.scene, o.probe)
     where = "at its bundled placement"
     if study is not None:

@@ -45,14 +45,12 @@ def _cmd_gui(args: argparse.Namespace) -> int:
         print(f"usacq gui: --config {args.config}: no such file", file=sys.stderr)
         return EXIT_USAGE
     if args.sim:
-        from usacq.sim.scenes import available_scenes
+        from usacq.sim.scenes import SceneError, check_scenes
 
-        if args.sim not in available_scenes():
-            print(
-                f"usacq gui: unknown scene {args.sim!r}; available: "
-                f"{', '.join(available_scenes())}",
-                file=sys.stderr,
-            )
+        try:
+            check_scenes(args.sim)
+        except SceneError as exc:
+            print(f"usacq gui: {exc}", file=sys.stderr)
             return EXIT_USAGE
     if not 0 < args.port < 65536:
         print(f"usacq gui: --port: expected 1..65535, got {args.port}", file=sys.stderr)

@@ -63,12 +63,9 @@ class ServedSimulator:
 
     def start(self, timeout: float = 60.0) -> Path:
         """Start the peers; returns the ``lab.toml`` path (raises RuntimeError if they fail)."""
-        from usacq.sim.scenes import available_scenes
+        from usacq.sim.scenes import check_scenes
 
-        if self.scene not in available_scenes():
-            raise ValueError(
-                f"unknown scene {self.scene!r}; available: {', '.join(available_scenes())}"
-            )
+        check_scenes(self.scene)
         args = [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", self.scene]
         args += ["--probe", self.probe, "--seed", str(self.seed)]
         for opt in ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"):

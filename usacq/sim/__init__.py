@@ -41,6 +41,7 @@ __all__ = [
     "UltrasoundPeer",
     "UltrasoundSimulator",
     "available_scenes",
+    "check_scenes",
     "load_scene",
     "run_trial",
 ]
@@ -64,6 +65,7 @@ _WHERE = {
     "UltrasoundSimulator": "ultrasound",
     "run_trial": "trials",
     "available_scenes": "scenes",
+    "check_scenes": "scenes",
     "load_scene": "scenes",
 }
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import math
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Protocol
@@ -55,6 +56,7 @@ __all__ = [
     "TissueProperties",
     "TorsoSurface",
     "available_scenes",
+    "check_scenes",
     "load_scene",
     "scene_from_dict",
 ]
@@ -1298,6 +1300,28 @@ def available_scenes() -> tuple[str, ...]:
     return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml")))
 
 
+def check_scenes(names: str | Iterable[str]) -> tuple[str, ...]:
+    """``names`` as a tuple, each checked against :func:`available_scenes`.
+
+    The one check of a scene name, for every command and API that takes one.
+
+    Raises
+    ------
+    SceneError
+        Naming the unknown scenes and the available ones (or that none was given).
+    """
+    listed = (names,) if isinstance(names, str) else tuple(names)
+    known = available_scenes()
+    if not listed:
+        raise SceneError(f"no scene given; available: {', '.join(known)}")
+    bad = [n for n in listed if n not in known]
+    if len(bad) == 1:
+        raise SceneError(f"unknown scene {bad[0]!r}; available: {', '.join(known)}")
+    if bad:
+        raise SceneError(f"unknown scenes {bad}; available: {', '.join(known)}")
+    return listed
+
+
 @functools.lru_cache(maxsize=16)
 def load_scene(name: str) -> Scene:
     """Load a bundled scene by name (cached: scenes are immutable).
@@ -1314,9 +1338,10 @@ def load_scene(name: str) -> Scene:
     """
     if not isinstance(name, str):
         raise SceneError(f"scene: expected a name, got {name!r}")
-    names = available_scenes()
-    if name not in names:
-        raise SceneError(f"scene: unknown scene {name!r}; available: {', '.join(names)}")
+    try:
+        check_scenes(name)
+    except SceneError as exc:
+        raise SceneError(f"scene: {exc}") from None
     text = (
         resources.files("usacq.sim").joinpath("scenes", f"{name}.toml").read_text(encoding="utf-8")
     )
