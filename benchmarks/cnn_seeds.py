@@ -32,6 +32,13 @@ written before the 3-seed run of 2026-12-24, asked only for "higher on one, lowe
 by more than the larger seed spread", which a gain of one spread met; this one was
 written before seeds 3 and 4 were trained.) The independent simulator's scores are
 reported and never decide (it is not used for training or tuning).
+
+Ensembles (``--ensembles``): for each variant, the mean of the bone probabilities of two
+networks (every pair of seeds) and of all of them, on the network's grid, then the
+surface extraction of :class:`bone_eval.cnn.CNNDetector` as for one network.  They ask
+whether averaging draws removes the seed lottery.  They are measured, not candidates
+for shipping: K networks cost K forward passes, and one already runs at about 1.5x
+the 50 frames/s target at batch 16 (``docs/results/bone_cnn.md``).
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ if sys.path and os.path.realpath(sys.path[0]) == os.path.dirname(os.path.realpat
 
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import statistics
@@ -55,7 +63,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from bone_eval.cnn import CNNDetector
 from usacq.train_cnn import HELDOUT_SPEC, PAPER_SCENES
@@ -100,9 +110,25 @@ def sources(frames: int, poses: int, cache: Path) -> dict[str, list[dict[str, An
     return out
 
 
-def score(weights: Path, srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+class EnsembleDetector(CNNDetector):
+    """Mean bone probability of several networks (same grid), one surface extraction."""
+
+    def __init__(self, weights: list[Path]) -> None:
+        super().__init__(device="cpu", weights=weights[0])
+        self.members = [CNNDetector(device="cpu", weights=w) for w in weights]
+        grids = {m.grid_spacing for m in self.members}
+        if len(grids) != 1:
+            raise ValueError(f"ensemble: the networks run on different grids {sorted(grids)}")
+
+    def _forward(self, grid: NDArray[np.uint8]) -> NDArray[np.float32]:
+        probs = [m._forward(grid) for m in self.members]
+        return np.asarray(np.mean(probs, axis=0), dtype=np.float32)
+
+
+def score(weights: Path | list[Path], srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """Per source: F1, share of untilted frames with lambda_c >= 0.75, shadow columns."""
-    det = CNNDetector(device="cpu", weights=weights)
+    det = (CNNDetector(device="cpu", weights=weights) if isinstance(weights, Path)
+           else EnsembleDetector(weights))
     out = {}
     for name, frames in srcs.items():
         rows, dt = bone_cnn.detect_all(det, frames)
@@ -110,6 +136,15 @@ def score(weights: Path, srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any
         out[name] = {"f1": s["f1"], "zero_deg": s["zero_deg_lambda_ge_075"],
                      "shadow_columns": s["shadow_columns"]}
     return out
+
+
+def ensembles(nets: dict[int, Path], srcs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Scores of every pair of seeds and of all seeds together (module docstring)."""
+    seeds = sorted(nets)
+    combos: list[tuple[int, ...]] = list(itertools.combinations(seeds, 2))
+    if len(seeds) > 2:
+        combos.append(tuple(seeds))
+    return {"+".join(map(str, c)): score([nets[k] for k in c], srcs) for c in combos}
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -199,6 +234,30 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
                  f"[{s[n]['zero_deg']['min']:.2f}, {s[n]['zero_deg']['max']:.2f}]"
                  for n in names]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    if res.get("ensembles"):
+        lines += [
+            "",
+            "## Ensembles: mean probability of several networks of one variant",
+            "",
+            "F1 (share of untilted frames with lambda_c >= 0.75). `pairs` = mean +- sd "
+            "[min, max] over every pair of seeds; beside it the single networks of the same "
+            "seeds.",
+            "",
+            "| variant | networks | " + " | ".join(names) + " |",
+            "|---|---|" + "---|" * len(names),
+        ]
+        for v, combos in res["ensembles"].items():
+            for c, r in combos.items():
+                cells = [f"{_f(r[n]['f1'])} ({_f(r[n]['zero_deg'], 2)})" for n in names]
+                lines.append(f"| {v} | seeds {c} | " + " | ".join(cells) + " |")
+            pairs = [r for c, r in combos.items() if c.count("+") == 1]
+            for label, group in (("pairs", pairs), ("single", list(res["runs"][v].values()))):
+                cells = []
+                for n in names:
+                    st = _stats([r[n]["f1"] for r in group if r[n]["f1"] is not None])
+                    cells.append(f"{st['mean']:.3f} +- {st['sd']:.3f} "
+                                 f"[{st['min']:.3f}, {st['max']:.3f}]")
+                lines.append(f"| {v} | {label} ({len(group)}) | " + " | ".join(cells) + " |")
     lines += ["", "## Verdicts (rule of the benchmark's docstring)", ""]
     for v, d in res["verdicts"].items():
         diffs = ", ".join(
@@ -227,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--folder", type=Path, default=Path("build/cnn_seeds"),
                     help="where the trained networks are kept (reused when present)")
     ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
+    ap.add_argument("--ensembles", action="store_true",
+                    help="also score every pair of seeds and all seeds as one ensemble")
     a = ap.parse_args(args)
     try:
         seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
@@ -255,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         "shipped": score(SHIPPED, srcs),
         "runs": runs,
         "trained_now_s": trained,
+        "ensembles": ({v: ensembles(by, srcs) for v, by in nets.items() if len(by) > 1}
+                      if a.ensembles else {}),
     }
     res["summary"] = summarise(runs, names)
     res["verdicts"] = verdicts(res["summary"])
