@@ -6,6 +6,8 @@ Run::
     python benchmarks/alignment.py --full               # the paper's repetition counts
     python benchmarks/alignment.py --experiments table1,velocity --reps 2
     python benchmarks/alignment.py --scheduler tcp://host:8786   # on a dask cluster
+    python benchmarks/alignment.py --sensor-calibration \
+        --out docs/results/alignment_calibrated.md          # the rig's sensor calibrated
 
 Trials run on dask.distributed (a LocalCluster with one single-threaded worker per
 core unless ``--scheduler`` names a cluster), seeded, with a progress bar; the
@@ -27,6 +29,11 @@ Experiments (Jiang et al. 2021):
 
 Every recorded rotation is re-estimated offline with every method (Table II on
 identical data).
+
+``--sensor-calibration``: each trial first identifies its sensor's mounting and axis
+coupling from static poses (``normal_align.sensor_calibration``, what a lab does once per
+mounting) and runs with them, for every method alike; the plots and the JSON are named
+after ``--out``.
 """
 
 from __future__ import annotations
@@ -210,6 +217,7 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
     if "rotations" in d:
         changes["rotations"] = tuple(d["rotations"])
     spec = TrialSpec(
+        sensor_calibration=bool(d.get("sensor_calibration", False)),
         scene=d["scene"],
         probe=d["probe"],
         seed=d["seed"],
@@ -355,7 +363,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- report
 
 
-def _plots(results: list[dict[str, Any]], outdir: Path) -> list[str]:
+def _plots(results: list[dict[str, Any]], outdir: Path, stem: str = "alignment") -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -401,7 +409,7 @@ def _plots(results: list[dict[str, Any]], outdir: Path) -> list[str]:
                 ax.legend(fontsize=8)
         fig.suptitle("Fig. 10 on the simulator: per-rotation error, identical data for each method")
         fig.tight_layout()
-        p = outdir / "alignment_fig10.png"
+        p = outdir / f"{stem}_fig10.png"
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(p.name)
@@ -448,7 +456,7 @@ def _plots(results: list[dict[str, Any]], outdir: Path) -> list[str]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         fig.tight_layout()
-        p = outdir / "alignment_speed.png"
+        p = outdir / f"{stem}_speed.png"
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(p.name)
@@ -462,7 +470,12 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         f"Run on {result['date']} with `{result['command']}` ({result['machine']}); "
         f"{s['trials']} trials, {s['failed']} failed, {result['wall_time_s']:.0f} s wall time on "
-        f"{result['workers']} dask workers. Simulator with every effect at its default "
+        f"{result['workers']} dask workers. "
+        + ("Every trial starts with the sensor calibration (`--sensor-calibration`: the "
+           "mounting and axis coupling identified from static poses, "
+           "`normal_align.sensor_calibration`), used by every method. "
+           if result.get("sensor_calibration") else "")
+        + "Simulator with every effect at its default "
         "(docs/simulator.md): distributed elastic-foundation contact with shear stiffness and "
         "friction, F/T noise, vibration, quantisation, offset and drift, 83 Hz sensor with "
         "jitter and 30 ms latency, 100 Hz noisy poses, servo lag. Errors in degrees, mean +- SD. "
@@ -665,10 +678,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scheduler", default=None, help="dask scheduler address (default: local)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "alignment.md"))
+    p.add_argument("--sensor-calibration", action="store_true",
+                   help="identify each trial's sensor mounting and coupling first")
     args = p.parse_args(argv)
     experiments = [e.strip() for e in args.experiments.split(",") if e.strip()]
     speed = sim_speed()
     specs = _specs(experiments, args.reps, args.full)
+    if args.sensor_calibration:
+        specs = [{**d, "sensor_calibration": True} for d in specs]
     t0 = time.perf_counter()
     results = _run_all(specs, args.scheduler, args.workers)
     wall = time.perf_counter() - t0
@@ -686,9 +703,10 @@ def main(argv: list[str] | None = None) -> int:
         "sim_speed": speed,
         "summary": summary,
         "targets": targets(summary, speed),
-        "plots": _plots(results, out.parent),
+        "sensor_calibration": args.sensor_calibration,
+        "plots": _plots(results, out.parent, out.stem),
     }
-    (out.parent / "alignment.json").write_text(
+    out.with_suffix(".json").write_text(
         json.dumps({**result, "trials": results}, indent=1, default=str)
     )
     out.write_text(markdown(result))

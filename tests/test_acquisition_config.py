@@ -109,3 +109,36 @@ def test_image_calibration_in_mm():
         parse_config({"image_calibration": {"image2probe_mm": [1, 2, 3]}})
     with pytest.raises(ConfigError, match="not orthonormal"):
         parse_config({"image_calibration": {"image2probe_mm": [2] + row[1:]}})
+
+
+def test_mounting_force_coupling_is_read_checked_and_read_through():
+    from usacq.acquisition import Session
+    from usacq.devices.force_coupling import CoupledForceSensor
+
+    p = [1, 0.002, -0.001, 0.002, 1, 0.003, -0.001, 0.003, 1]
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from usacq.rig import Rig
+
+    m = Rig.nominal("linear").sensor2tcp.copy()
+    m[:3, :3] = m[:3, :3] @ Rotation.from_rotvec([0.02, -0.03, 0.01]).as_matrix()
+    m[:3, 3] *= 1e3
+    s2t = [float(v) for v in np.ravel(m)]
+    cfg = parse_config({"mounting": {"force_coupling": p, "sensor2tcp_mm": s2t},
+                        "sim": {"scene": "phantom_0"}})
+    assert cfg.rig().force_coupling[0, 1] == pytest.approx(0.002)
+    with Session.simulated(config=cfg) as session:
+        # the simulator takes an identified [mounting] (usacq calibrate-sensor --sim)
+        assert isinstance(session.sensor, CoupledForceSensor)
+        assert session.rig.force_coupling[1, 2] == pytest.approx(0.003)
+        assert session.rig.sensor2tcp[0, 2] == pytest.approx(cfg.sensor2tcp[0, 2])
+        assert abs(session.rig.sensor2tcp[0, 2]) > 0.015  # not the nominal 0
+    with Session.simulated(config=parse_config({})) as session:
+        assert not isinstance(session.sensor, CoupledForceSensor)
+    with pytest.raises(ConfigError, match=r"mounting.force_coupling: expected 9 numbers"):
+        parse_config({"mounting": {"force_coupling": [1, 0, 0]}})
+    with pytest.raises(ConfigError, match=r"mounting.force_coupling: expected a symmetric"):
+        parse_config({"mounting": {"force_coupling": [1, 0.01, 0, 0, 1, 0, 0, 0, 1]}})
+    with pytest.raises(ConfigError, match=r"mounting.force_coupling: an entry is 0.200 off"):
+        parse_config({"mounting": {"force_coupling": [1.2, 0, 0, 0, 1, 0, 0, 0, 1]}})

@@ -147,3 +147,40 @@ def test_sweep_with_a_config_honours_out(tmp_path, capsys):
     assert main(["sweep", "--config", str(lab), "--out", str(out), "--length", "3",
                  "--speed", "3", "--json"]) == 0
     assert list(out.glob("sweep_001.igs.mha")) and not (tmp_path / "configured").exists()
+
+
+def test_calibrate_sensor_identifies_the_simulated_mounting_and_coupling(capsys):
+    # seed 2's sensor leaks 2.4 % / 3.4 % of the axial force (mounting and coupling);
+    # the printed [mounting] table, read back as a rig, removes all but 0.2 % of it
+    import tomllib
+
+    import numpy as np
+
+    from usacq.acquisition.config import parse_config
+    from usacq.sim.world import SimWorld
+
+    assert main(["calibrate-sensor", "--sim", "phantom_0", "--seed", "2", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"leaked 2\.\d\d % / 3\.\d\d % of the axial force", text), text
+    table = "\n".join(line for line in text.splitlines() if not line.startswith("#"))
+    rig = parse_config(tomllib.loads(table)).rig()
+    world = SimWorld.create("phantom_0", "linear", seed=2)
+    sensor = world.sensor
+    # the simulator reads C R^T f_tcp (R = the true sensor2tcp rotation); a rig maps a
+    # reading back by its sensor2tcp (and P^-1): the lateral part of an axial force is left
+    read = sensor._crosstalk @ sensor._r_s2t.T
+    nominal = world.sensor2tcp[:3, :3] @ read
+    identified = rig.sensor2tcp[:3, :3] @ np.linalg.inv(rig.force_coupling) @ read
+    assert np.abs(nominal[:2, 2]).max() > 0.03
+    assert np.abs(identified[:2, 2]).max() < 2e-3
+
+
+def test_calibrate_sensor_refuses_before_any_motion(tmp_path, capsys):
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text('[sim]\nscene = "phantom_0"\n')
+    assert main(["calibrate-sensor", "--config", str(cfg)]) == 2
+    assert "pass --clear" in capsys.readouterr().err
+    assert main(["calibrate-sensor", "--sim", "phantom_0", "--dwell", "0"]) == 2
+    assert "--dwell: expected 0-60 s, got 0.0" in capsys.readouterr().err
+    assert main(["calibrate-sensor", "--sim", "mars"]) == 2
+    assert "unknown scene 'mars'" in capsys.readouterr().err

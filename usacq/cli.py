@@ -194,6 +194,89 @@ def _cmd_identify_mounting(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
+    """``usacq calibrate-sensor``: the sensor's mounting and coupling from static poses."""
+    from normal_align.sensor_calibration import SensorCalibrationError, calibrate_sensor
+    from usacq.acquisition import ConfigError, Session
+    from usacq.devices.base import DeviceError
+    from usacq.devices.force_coupling import CoupledForceSensor
+    from usacq.plugins import PluginError
+    from usacq.progress import Progress
+    from usacq.sim.scenes import SceneError, check_scenes
+
+    say = Progress(enabled=not args.quiet)
+    where = args.config or f"sim:{args.sim} probe={args.probe} seed={args.seed}"
+    if args.dwell <= 0 or args.dwell > 60:
+        print(f"usacq calibrate-sensor: --dwell: expected 0-60 s, got {args.dwell}",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.config and not args.clear:
+        print(
+            "usacq calibrate-sensor: the probe turns up to 90 deg about its TCP: hang it in "
+            "free air, 0.15 m clear of everything, pointing down, and pass --clear",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    try:
+        if args.config:
+            session = Session.from_config(args.config)
+        else:
+            check_scenes(args.sim)
+            session = Session.simulated(args.sim, args.probe, args.seed)
+    except (ConfigError, PluginError, SceneError, ValueError, DeviceError) as exc:
+        print(f"usacq calibrate-sensor: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    with session:
+        robot = session.robot
+        sensor = session.sensor
+        raw = sensor.sensor if isinstance(sensor, CoupledForceSensor) else sensor
+        try:
+            if not args.config:
+                say("lifting the simulated probe 0.1 m clear of the skin")
+                lifted = robot.current_pose()
+                lifted[2, 3] += 0.1
+                robot.move_to(lifted, 0.05)
+            say(f"sensor calibration on {where}: static poses 45 and 90 deg from probe-down, "
+                f"{args.dwell:g} s each")
+            cal = calibrate_sensor(
+                robot, raw, session.rig.sensor2tcp, dwell=args.dwell, on_progress=say
+            )
+        except (SensorCalibrationError, DeviceError) as exc:
+            print(f"usacq calibrate-sensor: {where}: {exc}", file=sys.stderr)
+            return 1
+    out = {
+        "source": where,
+        "sensor2tcp_mm": _mm_row(cal.sensor2tcp),
+        "tcp2flange_mm": _mm_row(session.rig.tcp2flange),
+        "force_coupling": [float(v) for v in np.asarray(cal.force_coupling).ravel()],
+        "rotation_change_deg": cal.rotation_change_deg,
+        "leak_before": [float(v) for v in cal.leak],
+        "leak_std": [float(v) for v in cal.leak_std],
+        "probe_weight_n": cal.weight,
+        "residual_rms_n": cal.residual_rms,
+        "readings": cal.readings,
+        "skipped": list(cal.skipped),
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    lk = np.degrees(np.arctan(np.abs(cal.leak)))
+    print(
+        f"# sensor calibration on {where}: {cal.readings} static readings, "
+        f"{len(cal.skipped)} poses skipped; the mounting turned {cal.rotation_change_deg:.2f} "
+        f"deg; the configured mounting leaked {100 * abs(cal.leak[0]):.2f} % / "
+        f"{100 * abs(cal.leak[1]):.2f} % of the axial force into x / y (a tilt of "
+        f"{lk[0]:.2f} / {lk[1]:.2f} deg), known now to +-{100 * cal.leak_std.max():.2f} %;"
+    )
+    print(f"# probe weight {cal.weight:.3f} N, residual {cal.residual_rms * 1e3:.1f} mN. "
+          "Paste into lab.toml:")
+    print("[mounting]")
+    print(f"sensor2tcp_mm = {out['sensor2tcp_mm']}")
+    print(f"tcp2flange_mm = {out['tcp2flange_mm']}")
+    print("force_coupling = [" + ", ".join(f"{v:.6g}" for v in out["force_coupling"]) + "]")
+    return 0
+
+
 def _cmd_align(args: argparse.Namespace) -> int:
     from usacq.progress import Progress
 
@@ -692,6 +775,28 @@ def _build_parser() -> argparse.ArgumentParser:
     im.add_argument("log", metavar="LOG", help="alignment log (.h5) with free-air rotations")
     im.add_argument("--json", action="store_true", help="print JSON instead of the table")
     im.set_defaults(func=_cmd_identify_mounting)
+
+    cs = sub.add_parser(
+        "calibrate-sensor",
+        help="the F/T sensor's mounting and axis coupling from static poses in free air",
+        description="Hold the probe still in free air at 45 and 90 deg from probe-down about "
+        "both lateral axes and fit the readings to gravity: the sensor's mounting rotation and "
+        "its axis coupling (the leak of the axial force into the lateral one that the "
+        "alignment reads). Prints the [mounting] table for lab.toml (docs/acquisition.md).",
+    )
+    src_c = cs.add_mutually_exclusive_group(required=True)
+    src_c.add_argument("--sim", metavar="SCENE", help="simulated scene (its sensor's seed)")
+    src_c.add_argument("--config", metavar="LAB.TOML", help="the lab's devices")
+    cs.add_argument(
+        "--probe", choices=["linear", "convex"], default="linear", help="simulated probe (--sim)"
+    )
+    cs.add_argument("--seed", type=int, default=0, help="simulator seed (--sim)")
+    cs.add_argument("--dwell", type=float, default=3.0, help="seconds held at each pose")
+    cs.add_argument("--clear", action="store_true",
+                    help="(--config) the probe hangs in free air, 0.15 m clear of everything")
+    cs.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    cs.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    cs.set_defaults(func=_cmd_calibrate_sensor)
 
     w = sub.add_parser(
         "sweep",

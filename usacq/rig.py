@@ -23,7 +23,7 @@ The nominal mounting is the paper's set-up (:func:`nominal_mounting`): the senso
 the flange with its axes along the flange's, 35 mm out (ATI Gamma 33.3 mm plus an
 adapter), the TCP ``ProbeGeometry.length`` further along the probe axis, and
 ``sensor2tcp`` with the paper's rotation ``[0 1 0; -1 0 0; 0 0 1]``.  A real rig
-states its own in ``[mounting]`` (identified with ``usacq identify-mounting``,
+states its own in ``[mounting]`` (identified with ``usacq calibrate-sensor``,
 ``docs/acquisition.md``).
 """
 
@@ -41,10 +41,12 @@ from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, as_transform, invert_trans
 __all__ = [
     "FORCE_SETPOINT_MAX",
     "FRAMES",
+    "MAX_COUPLING",
     "SENSOR_MOUNT_HEIGHT",
     "ProbeGeometry",
     "Rig",
     "RigError",
+    "check_force_coupling",
     "check_force_setpoint",
     "nominal_mounting",
 ]
@@ -145,6 +147,34 @@ class ProbeGeometry:
         raise RigError(f"probe: expected 'linear' or 'convex', got {name!r}")
 
 
+#: Largest plausible deviation of a coupling entry from the identity: a sensor whose
+#: axes couple by more than 5 % is miscalibrated, not something to correct for.
+MAX_COUPLING = 0.05
+
+
+def check_force_coupling(value: ArrayLike, name: str = "force_coupling") -> NDArray[np.float64]:
+    """``value`` as a (3, 3) symmetric coupling near the identity (RigError otherwise).
+
+    The rig's force coupling ``P`` (``usacq.devices.force_coupling``): the sensor reads
+    ``P f`` for a force ``f`` along its own axes.
+    """
+    try:
+        p = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RigError(f"{name}: expected a 3 x 3 matrix of numbers, got {value!r}") from None
+    if p.shape != (3, 3) or not np.all(np.isfinite(p)):
+        raise RigError(f"{name}: expected a finite 3 x 3 matrix, got shape {p.shape}")
+    if not np.allclose(p, p.T, atol=1e-9):
+        raise RigError(f"{name}: expected a symmetric matrix (the rotation is in sensor2tcp)")
+    dev = float(np.abs(p - np.eye(3)).max())
+    if dev > MAX_COUPLING:
+        raise RigError(
+            f"{name}: an entry is {dev:.3f} off the identity (at most {MAX_COUPLING}): "
+            "not a coupling of a calibrated sensor"
+        )
+    return p
+
+
 def nominal_mounting(probe: ProbeGeometry) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``sensor2tcp`` and ``tcp2flange`` of the paper's set-up (module docstring), (4, 4)."""
     s2t = np.eye(4)
@@ -184,6 +214,9 @@ class Rig:
         ``robot_time = image_time + image_temporal_calibration``.
     netft_calibration_file : str or None
         A ``netftapi2.xml`` to read the Net F/T calibration from instead of the sensor.
+    force_coupling : (3, 3) float or None
+        The sensor's identified axis coupling (:func:`check_force_coupling`,
+        ``usacq calibrate-sensor``); the session reads the sensor through it.
     """
 
     probe: ProbeGeometry
@@ -193,6 +226,7 @@ class Rig:
     sensor_clock_offset: float = 0.0
     image_temporal_calibration: float = 0.0
     netft_calibration_file: str | None = None
+    force_coupling: NDArray[np.float64] | None = None
     _tm: TransformManager = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -202,6 +236,10 @@ class Rig:
         object.__setattr__(self, "tcp2flange", _rigid(self.tcp2flange, "tcp2flange"))
         if self.image2probe is not None:
             object.__setattr__(self, "image2probe", _rigid(self.image2probe, "image2probe"))
+        if self.force_coupling is not None:
+            p = check_force_coupling(self.force_coupling)
+            p.setflags(write=False)
+            object.__setattr__(self, "force_coupling", p)
         for key in ("sensor_clock_offset", "image_temporal_calibration"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):

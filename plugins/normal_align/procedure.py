@@ -58,6 +58,7 @@ __all__ = [
     "calibrate_in_free_air",
     "record_rotation",
     "repeat_differently",
+    "rotate_to",
 ]
 
 DEG = math.pi / 180
@@ -229,7 +230,7 @@ class AlignmentOutcome:
     final_tcp2base: NDArray[np.float64]
 
 
-def _rotate_to(robot: Robot, target_rot: NDArray[np.float64], velocity: float) -> None:
+def rotate_to(robot: Robot, target_rot: NDArray[np.float64], velocity: float) -> None:
     """Rotate about the TCP onto ``target_rot`` by successive x, y, z rotations.
 
     ``R_cur^T R_target = Rx(a) Ry(b) Rz(c)`` (intrinsic), so rotating by ``a`` about
@@ -317,7 +318,7 @@ def calibrate_in_free_air(
     start = robot.current_pose()
     # Point the probe straight down first: the best-conditioned start (gravity along
     # the probe axis) and the most room in the arm's workspace for the rotations.
-    _rotate_to(robot, aligned_pose(start, np.array([0.0, 0.0, 1.0]))[:3, :3], angular_velocity)
+    rotate_to(robot, aligned_pose(start, np.array([0.0, 0.0, 1.0]))[:3, :3], angular_velocity)
     records = []
     axes: tuple[Literal["x", "y"], ...] = ("x", "y")
     for axis in axes:
@@ -325,7 +326,7 @@ def calibrate_in_free_air(
             record_rotation(robot, sensor, "free_air", axis, -angle, angle, angular_velocity, 0.0)
         )
         robot.rotate(axis, -angle, angular_velocity)  # back to where it started
-    _rotate_to(robot, start[:3, :3], angular_velocity)
+    rotate_to(robot, start[:3, :3], angular_velocity)
     log = AlignmentLog(probe, sensor2tcp, tcp2flange, tuple(records), sensor_clock_offset)
     return calibrate(log, method, load_identification=load_identification), tuple(records)
 
@@ -462,12 +463,12 @@ def _rotation_pass(
             rel = Rotation.from_matrix(issued[:3, :3].T @ est.tcp2base[:3, :3]).as_rotvec()
             offset = float(rel[0 if axis == "x" else 1])
             if min(rng) - 5 * DEG <= offset <= max(rng) + 5 * DEG:
-                _rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
+                rotate_to(robot, est.tcp2base[:3, :3], proto.reposition_velocity)
                 if proto.repeat_range is not None:
                     rng = (-proto.repeat_range, proto.repeat_range)
             else:
                 say(f"  estimate {offset / DEG:.1f} deg is beyond the range; back to start")
-                _rotate_to(robot, issued[:3, :3], proto.reposition_velocity)
+                rotate_to(robot, issued[:3, :3], proto.reposition_velocity)
             if est.quality.verdict == "repeat" and est.details.get("wrong_shape"):
                 # The data did not have the model's shape (flat band, clipped sweep,
                 # force and moment in conflict): the same sweep would say the same.
@@ -554,7 +555,7 @@ def align(
         say(f"refine: lift {proto.lift * 1e3:.0f} mm, re-contact on the coarse normal")
         robot.exit_force_mode()
         robot.move_linear(np.array([0.0, 0.0, -proto.lift]), 0.05)
-        _rotate_to(
+        rotate_to(
             robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity
         )
         if proto.refresh_offset:
@@ -579,7 +580,7 @@ def align(
         normal = compose_normal(fine.get("out_of_plane"), fine.get("in_plane"), proto.method)
         _check_normal(normal, axis_at_contact, estimates)
     target = aligned_pose(robot.current_pose(), normal, proto.tilt, proto.tilt_axis)
-    _rotate_to(robot, target[:3, :3], proto.reposition_velocity)
+    rotate_to(robot, target[:3, :3], proto.reposition_velocity)
     robot.wait(proto.settle_time)
     duration = robot.now() - t_start
     robot.drain_poses()

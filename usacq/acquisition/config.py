@@ -31,10 +31,11 @@ Example (``docs/acquisition.md`` has the full reference)::
     frame_rate_hz = 20.0
     temporal_calibration_s = 0.0      # robot_time = image_time + offset
 
-    [mounting]                        # sensor and TCP (usacq identify-mounting); default:
+    [mounting]                        # sensor and TCP (usacq calibrate-sensor); default:
     # the paper's set-up, 4x4 row by row, translation in mm
     sensor2tcp_mm = [0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 1, -200, 0, 0, 0, 1]
     tcp2flange_mm = [0, -1, 0, 0, 1, 0, 0, 0, 0, 0, 1, 235, 0, 0, 0, 1]
+    # force_coupling = [1, 0, 0, 0, 1, 0, 0, 0, 1]   # 3x3 row by row (usacq calibrate-sensor)
 
     [image_calibration]               # when the source sends images without a probe pose
     image2probe_mm = [1, 0, 0, -19, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]   # 4x4 row by row
@@ -106,6 +107,7 @@ from usacq.rig import (
     ProbeGeometry,
     Rig,
     RigError,
+    check_force_coupling,
     check_force_setpoint,
     nominal_mounting,
 )
@@ -399,6 +401,7 @@ class SessionConfig:
     source: str = "<defaults>"
     sensor2tcp: NDArray[np.float64] | None = None
     tcp2flange: NDArray[np.float64] | None = None
+    force_coupling: NDArray[np.float64] | None = None
     sections: tuple[str, ...] = ()
 
     def rig(self, clock_offset: float | None = None) -> Rig:
@@ -421,6 +424,7 @@ class SessionConfig:
                 self.force_sensor.clock_offset if clock_offset is None else clock_offset,
                 self.image_source.temporal_calibration,
                 self.force_sensor.calibration_file,
+                self.force_coupling,
             )
         except RigError as exc:
             raise ConfigError(f"{self.source}: {exc}") from None
@@ -509,6 +513,25 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     mt = table("mounting")
     sensor2tcp = mt.transform_mm("sensor2tcp_mm")
     tcp2flange = mt.transform_mm("tcp2flange_mm")
+    coupling_raw = mt._get("force_coupling", None)
+    force_coupling = None
+    if coupling_raw is not None:
+        if not (
+            isinstance(coupling_raw, list)
+            and len(coupling_raw) == 9
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in coupling_raw)
+        ):
+            raise ConfigError(
+                f"{source}: mounting.force_coupling: expected 9 numbers (3x3 row by row), "
+                f"got {coupling_raw!r}"
+            )
+        try:
+            force_coupling = check_force_coupling(
+                np.reshape(np.asarray(coupling_raw, dtype=np.float64), (3, 3)),
+                "mounting.force_coupling",
+            )
+        except RigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
     mt.finish()
     lv = table("live")
     live_port = lv.integer("slicer_port", 0, 0, 65535)
@@ -552,6 +575,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
         source=source,
         sensor2tcp=sensor2tcp,
         tcp2flange=tcp2flange,
+        force_coupling=force_coupling,
         sections=tuple(sorted(data)),
     )
 

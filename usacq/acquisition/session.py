@@ -55,6 +55,7 @@ from usacq.devices.base import (
     Robot,
     WrenchBatch,
 )
+from usacq.devices.force_coupling import CoupledForceSensor
 from usacq.geometry import PoseTrajectory, invert_transform
 from usacq.io.ground_truth import GroundTruthFrames, ground_truth_path, write_ground_truth
 from usacq.io.partial import partial_recording_dir
@@ -140,7 +141,13 @@ class Session:
             in_process=in_process,
         )
         self.robot: Any = GuardedRobot(robot, self.safety)
-        self.sensor = sensor
+        # The rig's identified axis coupling (usacq calibrate-sensor): everything that
+        # reads forces, the alignment and the recordings, reads them corrected.
+        self.sensor: Any = (
+            CoupledForceSensor(sensor, rig.force_coupling)
+            if rig.force_coupling is not None
+            else sensor
+        )
         self.images = images
         if hasattr(images, "buffering"):
             images.buffering = False  # frames nobody records are not kept (see _record)

@@ -67,13 +67,17 @@ class SimBackend:
             # the scene knows which way a sweep stays on its anatomy (along a limb)
             changes["sweep"] = replace(config.sweep, direction=world.scene.sweep_direction)
         images = SimImageSource(world, frame_rate=config.image_source.frame_rate, seed=seed)
+        # The simulated sensor's true mounting is the seed's draw; the software uses the
+        # nominal one unless the configuration states an identified one (``[mounting]``
+        # from ``usacq calibrate-sensor`` on the same scene and seed).
         rig = Rig(
             world.probe,
-            world.sensor2tcp,
+            world.sensor2tcp if config.sensor2tcp is None else config.sensor2tcp,
             world.tcp2flange,
             config.image_calibration,
             config.force_sensor.clock_offset,
             config.image_source.temporal_calibration,
+            force_coupling=config.force_coupling,
         )
         extras = {
             "true_normal_base": world.scene.true_normal(world.contact_point_base),

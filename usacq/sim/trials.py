@@ -29,12 +29,19 @@ from normal_align.estimate import (
     partial_normal_error,
 )
 from normal_align.procedure import AlignmentOutcome, AlignmentProtocol, align, calibrate_in_free_air
+from normal_align.sensor_calibration import calibrate_sensor
+from usacq.devices.base import ForceSensor
+from usacq.devices.force_coupling import CoupledForceSensor
 from usacq.geometry import angle_between
 from usacq.io.alignment_log import AlignmentLog
 from usacq.sim.effects import SimEffects
 from usacq.sim.world import SimWorld
 
-__all__ = ["TrialResult", "TrialSpec", "reestimate", "run_trial"]
+__all__ = ["SENSOR_CALIBRATION_LIFT", "TrialResult", "TrialSpec", "reestimate", "run_trial"]
+
+#: How far above the trial's start the sensor calibration's poses are held, m: the
+#: probe turns 90 deg about its TCP, and its face's ends must stay clear of the skin.
+SENSOR_CALIBRATION_LIFT = 0.1
 
 
 @dataclass(frozen=True)
@@ -56,6 +63,11 @@ class TrialSpec:
     clearance : float, m
         Initial gap between the probe and the skin (the free-air calibration happens
         there; the alignment approaches under force control).
+    sensor_calibration : bool
+        First identify the sensor's mounting and coupling from static poses 0.1 m
+        higher (``normal_align.sensor_calibration``), as a lab does once per mounting,
+        and run the trial with them: the identified ``sensor2tcp`` as the rig's, the
+        forces read through the coupling (``usacq.devices.force_coupling``).
     tags : dict
         Free-form labels carried into the result (experiment, row, column...).
     """
@@ -69,6 +81,7 @@ class TrialSpec:
     effects: SimEffects | None = None
     offline_methods: tuple[str, ...] = ()
     clearance: float = 0.03
+    sensor_calibration: bool = False
     tags: dict[str, Any] = field(default_factory=dict)
 
 
@@ -153,12 +166,25 @@ def run_trial(
         clearance=spec.clearance,
     )
     proto = spec.protocol
+    sensor: ForceSensor = world.sensor
+    sensor2tcp = world.sensor2tcp
+    sensor_cal = None
+    if spec.sensor_calibration:
+        say("sensor calibration: static poses 0.1 m higher, tilted up to 90 deg")
+        start = world.robot.current_pose()
+        lifted = start.copy()
+        lifted[2, 3] += SENSOR_CALIBRATION_LIFT
+        world.robot.move_to(lifted, 0.05)
+        sensor_cal = calibrate_sensor(world.robot, world.sensor, world.sensor2tcp)
+        world.robot.move_to(start, 0.05)
+        sensor = CoupledForceSensor(world.sensor, sensor_cal.force_coupling)
+        sensor2tcp = sensor_cal.sensor2tcp
     say("free-air load calibration: rotate +-20 deg about x_tcp and y_tcp")
     cal, free = calibrate_in_free_air(
         world.robot,
-        world.sensor,
+        sensor,
         world.probe,
-        world.sensor2tcp,
+        sensor2tcp,
         world.tcp2flange,
         0.0,
         method=proto.method,
@@ -171,10 +197,10 @@ def run_trial(
     truth_start = world.scene.true_normal(world.contact_point_base)
     outcome = align(
         world.robot,
-        world.sensor,
+        sensor,
         cal,
         world.probe,
-        world.sensor2tcp,
+        sensor2tcp,
         world.tcp2flange,
         proto,
         0.0,
@@ -228,6 +254,7 @@ def run_trial(
             "in_plane_range_deg": [math.degrees(a) for a in proto.in_plane_range],
             "rotations": list(proto.rotations),
             "method": proto.method,
+            "sensor_calibration": spec.sensor_calibration,
             **spec.tags,
         },
         online=online,
