@@ -244,11 +244,12 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         except (SensorCalibrationError, DeviceError) as exc:
             print(f"usacq calibrate-sensor: {where}: {exc}", file=sys.stderr)
             return 1
-    out = {
+    coupling = [float(v) for v in np.asarray(cal.force_coupling).ravel()]
+    out: dict[str, object] = {
         "source": where,
         "sensor2tcp_mm": _mm_row(cal.sensor2tcp),
         "tcp2flange_mm": _mm_row(session.rig.tcp2flange),
-        "force_coupling": [float(v) for v in np.asarray(cal.force_coupling).ravel()],
+        "force_coupling": coupling,
         "rotation_change_deg": cal.rotation_change_deg,
         "leak_before": [float(v) for v in cal.leak],
         "leak_std": [float(v) for v in cal.leak_std],
@@ -273,7 +274,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     print("[mounting]")
     print(f"sensor2tcp_mm = {out['sensor2tcp_mm']}")
     print(f"tcp2flange_mm = {out['tcp2flange_mm']}")
-    print("force_coupling = [" + ", ".join(f"{v:.6g}" for v in out["force_coupling"]) + "]")
+    print("force_coupling = [" + ", ".join(f"{v:.6g}" for v in coupling) + "]")
     return 0
 
 
