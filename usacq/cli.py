@@ -203,6 +203,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     from usacq.plugins import PluginError
     from usacq.progress import Progress
     from usacq.sim.scenes import SceneError, check_scenes
+    from usacq.sim.trials import SENSOR_CALIBRATION_LIFT
 
     say = Progress(enabled=not args.quiet)
     where = args.config or f"sim:{args.sim} probe={args.probe} seed={args.seed}"
@@ -230,16 +231,13 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
         robot = session.robot
         sensor = session.sensor
         raw = sensor.sensor if isinstance(sensor, CoupledForceSensor) else sensor
+        # the simulated probe starts just above the skin: lifted clear for the turns
+        lift = 0.0 if args.config else SENSOR_CALIBRATION_LIFT
         try:
-            if not args.config:
-                say("lifting the simulated probe 0.1 m clear of the skin")
-                lifted = robot.current_pose()
-                lifted[2, 3] += 0.1
-                robot.move_to(lifted, 0.05)
             say(f"sensor calibration on {where}: static poses 45 and 90 deg from probe-down, "
                 f"{args.dwell:g} s each")
             cal = calibrate_sensor(
-                robot, raw, session.rig.sensor2tcp, dwell=args.dwell, on_progress=say
+                robot, raw, session.rig.sensor2tcp, dwell=args.dwell, on_progress=say, lift=lift
             )
         except (SensorCalibrationError, DeviceError) as exc:
             print(f"usacq calibrate-sensor: {where}: {exc}", file=sys.stderr)

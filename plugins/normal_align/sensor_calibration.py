@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
@@ -114,8 +114,8 @@ class SensorCalibration:
     sensor2tcp : (4, 4) float
         The mounting with its rotation identified (translation as given).
     force_coupling : (3, 3) float
-        ``P``: the sensor reads ``P`` times the force in its own axes; correct a
-        reading by ``P^-1`` (:meth:`correct`).
+        ``P``: the sensor reads ``P`` times the force in its own axes; a reading is
+        corrected by ``P^-1`` (``usacq.devices.force_coupling.CoupledForceSensor``).
     weight : float, N
         ``m g`` of probe and holder.
     rotation_change_deg : float
@@ -140,12 +140,6 @@ class SensorCalibration:
     residual_rms: float
     readings: int
     skipped: tuple[str, ...] = ()
-
-    def correct(self, wrench: ArrayLike) -> NDArray[np.float64]:
-        """``(n, 6)`` readings with the forces corrected by ``P^-1`` (torques as read)."""
-        w = np.array(wrench, dtype=np.float64, copy=True)
-        w[..., :3] = w[..., :3] @ np.linalg.inv(self.force_coupling).T
-        return w
 
 
 def identify_sensor(
@@ -305,13 +299,20 @@ def calibrate_sensor(
     tilts: Sequence[float] = CALIBRATION_TILTS,
     dwell: float = 3.0,
     on_progress: Callable[[str], None] | None = None,
+    lift: float = 0.0,
 ) -> SensorCalibration:
     """Record the static readings (:func:`record_static_readings`) and identify the sensor.
 
-    The probe must hang in free air, pointing down, clear of everything for the
-    turns about the TCP (60 deg).  Raises :class:`SensorCalibrationError`.
+    The probe must hang in free air, clear of everything for the turns about the TCP
+    (90 deg); it is turned to point down first and back to its pose at the end.
+    ``lift`` (m): first raise it this far along the base's ``z`` (and lower it back
+    after), for a start just above the skin.  Raises :class:`SensorCalibrationError`.
     """
     start = robot.current_pose()
+    if lift:
+        lifted = start.copy()
+        lifted[2, 3] += lift
+        robot.move_to(lifted, 0.05)
     rotate_to(robot, aligned_pose(start, np.array([0.0, 0.0, 1.0]))[:3, :3], 0.3)
     try:
         readings, skipped = record_static_readings(
@@ -319,5 +320,6 @@ def calibrate_sensor(
         )
     finally:
         rotate_to(robot, start[:3, :3], 0.3)
-    cal = identify_sensor(readings, sensor2tcp)
-    return SensorCalibration(**{**cal.__dict__, "skipped": tuple(skipped)})
+        if lift:
+            robot.move_to(start, 0.05)
+    return replace(identify_sensor(readings, sensor2tcp), skipped=tuple(skipped))

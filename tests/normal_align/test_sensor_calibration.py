@@ -63,7 +63,8 @@ def test_identify_recovers_mounting_rotation_and_coupling_exactly():
     assert cal.residual_rms < 1e-9 and cal.readings == 10
     f_nominal = np.array([0.4, -0.2, 5.0])  # a contact force in the nominal sensor frame
     read = c @ r_err.T @ f_nominal
-    corrected = cal.correct(np.r_[read, 1.0, 2.0, 3.0][None])[0]
+    sensor = CoupledForceSensor(_Fixed(np.r_[read, 1.0, 2.0, 3.0][None]), cal.force_coupling)
+    corrected = sensor.drain().wrench[0]
     assert corrected[3:] == pytest.approx([1.0, 2.0, 3.0])
     tcp_force = cal.sensor2tcp[:3, :3] @ corrected[:3]
     assert tcp_force == pytest.approx(S2T[:3, :3] @ f_nominal * scale, abs=1e-9)

@@ -249,6 +249,26 @@ class _Table:
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
 
+    def coupling(self, key: str) -> NDArray[np.float64] | None:
+        """A force coupling given as 9 numbers row by row (:func:`usacq.rig.check_force_coupling`);
+        ``None`` when the key is absent."""
+        raw = self._get(key, None)
+        if raw is None:
+            return None
+        if not (
+            isinstance(raw, list)
+            and len(raw) == 9
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw)
+        ):
+            raise ConfigError(
+                f"{self.where}.{key}: expected 9 numbers (3x3 row by row), got {raw!r}"
+            )
+        try:
+            return check_force_coupling(np.reshape(np.asarray(raw, dtype=np.float64), (3, 3)),
+                                        f"{self.where}.{key}")
+        except RigError as exc:
+            raise ConfigError(str(exc)) from None
+
     def finish(self, extra_ok: tuple[str, ...] = ()) -> None:
         unknown = sorted(set(self.data) - self.used - set(extra_ok))
         if unknown:
@@ -513,25 +533,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     mt = table("mounting")
     sensor2tcp = mt.transform_mm("sensor2tcp_mm")
     tcp2flange = mt.transform_mm("tcp2flange_mm")
-    coupling_raw = mt._get("force_coupling", None)
-    force_coupling = None
-    if coupling_raw is not None:
-        if not (
-            isinstance(coupling_raw, list)
-            and len(coupling_raw) == 9
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in coupling_raw)
-        ):
-            raise ConfigError(
-                f"{source}: mounting.force_coupling: expected 9 numbers (3x3 row by row), "
-                f"got {coupling_raw!r}"
-            )
-        try:
-            force_coupling = check_force_coupling(
-                np.reshape(np.asarray(coupling_raw, dtype=np.float64), (3, 3)),
-                "mounting.force_coupling",
-            )
-        except RigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+    force_coupling = mt.coupling("force_coupling")
     mt.finish()
     lv = table("live")
     live_port = lv.integer("slicer_port", 0, 0, 65535)

@@ -168,15 +168,11 @@ def run_trial(
     proto = spec.protocol
     sensor: ForceSensor = world.sensor
     sensor2tcp = world.sensor2tcp
-    sensor_cal = None
     if spec.sensor_calibration:
         say("sensor calibration: static poses 0.1 m higher, tilted up to 90 deg")
-        start = world.robot.current_pose()
-        lifted = start.copy()
-        lifted[2, 3] += SENSOR_CALIBRATION_LIFT
-        world.robot.move_to(lifted, 0.05)
-        sensor_cal = calibrate_sensor(world.robot, world.sensor, world.sensor2tcp)
-        world.robot.move_to(start, 0.05)
+        sensor_cal = calibrate_sensor(
+            world.robot, world.sensor, world.sensor2tcp, lift=SENSOR_CALIBRATION_LIFT
+        )
         sensor = CoupledForceSensor(world.sensor, sensor_cal.force_coupling)
         sensor2tcp = sensor_cal.sensor2tcp
     say("free-air load calibration: rotate +-20 deg about x_tcp and y_tcp")
