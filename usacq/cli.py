@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -202,8 +203,10 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     from usacq.devices.force_coupling import CoupledForceSensor
     from usacq.plugins import PluginError
     from usacq.progress import Progress
+    from usacq.rig import Rig
     from usacq.sim.scenes import SceneError, check_scenes
     from usacq.sim.trials import SENSOR_CALIBRATION_LIFT
+    from usacq.sim.world import SimWorld
 
     say = Progress(enabled=not args.quiet)
     where = args.config or f"sim:{args.sim} probe={args.probe} seed={args.seed}"
@@ -218,26 +221,31 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
+    stack = contextlib.ExitStack()
     try:
         if args.config:
-            session = Session.from_config(args.config)
+            session = stack.enter_context(Session.from_config(args.config))
+            sensor = session.sensor
+            robot, rig = session.robot, session.rig
+            raw = sensor.sensor if isinstance(sensor, CoupledForceSensor) else sensor
+            lift = 0.0
         else:
+            # only the arm and the F/T sensor (no ultrasound machine rendering meanwhile);
+            # the simulated probe starts just above the skin: lifted clear for the turns
             check_scenes(args.sim)
-            session = Session.simulated(args.sim, args.probe, args.seed)
+            world = SimWorld.create(args.sim, args.probe, seed=args.seed)
+            robot, raw, lift = world.robot, world.sensor, SENSOR_CALIBRATION_LIFT
+            rig = Rig(world.probe, world.sensor2tcp, world.tcp2flange)
     except (ConfigError, PluginError, SceneError, ValueError, DeviceError) as exc:
+        stack.close()
         print(f"usacq calibrate-sensor: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    with session:
-        robot = session.robot
-        sensor = session.sensor
-        raw = sensor.sensor if isinstance(sensor, CoupledForceSensor) else sensor
-        # the simulated probe starts just above the skin: lifted clear for the turns
-        lift = 0.0 if args.config else SENSOR_CALIBRATION_LIFT
+    with stack:
         try:
             say(f"sensor calibration on {where}: static poses 45 and 90 deg from probe-down, "
                 f"{args.dwell:g} s each")
             cal = calibrate_sensor(
-                robot, raw, session.rig.sensor2tcp, dwell=args.dwell, on_progress=say, lift=lift
+                robot, raw, rig.sensor2tcp, dwell=args.dwell, on_progress=say, lift=lift
             )
         except (SensorCalibrationError, DeviceError) as exc:
             print(f"usacq calibrate-sensor: {where}: {exc}", file=sys.stderr)
@@ -246,7 +254,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
     out: dict[str, object] = {
         "source": where,
         "sensor2tcp_mm": _mm_row(cal.sensor2tcp),
-        "tcp2flange_mm": _mm_row(session.rig.tcp2flange),
+        "tcp2flange_mm": _mm_row(rig.tcp2flange),
         "force_coupling": coupling,
         "rotation_change_deg": cal.rotation_change_deg,
         "leak_before": [float(v) for v in cal.leak],
