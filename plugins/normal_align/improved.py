@@ -134,6 +134,13 @@ class ImprovedConfig:
         1 deg at 0.5 deg, 0.93 of them at 1 deg; ``docs/results/estimator.md``).  A
         repeat cannot shrink the systematic terms: when this is the only reason,
         ``details["repeat_helps"]`` is False and the closed loop keeps the estimate.
+    max_moment_placement : float, rad
+        The centre of pressure's crossing is used only when the TCP's placement alone
+        leaves it within this (``tcp_placement / |r| <=`` it; 2 deg: 8.6 mm/rad with
+        0.3 mm).  Across a narrow face (a linear probe's 13 mm elevation width) the
+        centre of pressure moves ``w^2 / (12 d)``, a few mm/rad: its sine fit is then
+        noise, and a nonsense crossing reached the merge through the covariance weights
+        (a flat band made it decide alone: 8-11 deg misses on the forearm).
     max_disagreement : float
         Force and moment crossings further apart than this many combined sigmas
         (systematic terms included): a model that does not fit this contact, repeat.
@@ -154,6 +161,7 @@ class ImprovedConfig:
     sensor_lateral: float = 0.0075
     max_total_std: float = math.radians(0.5)
     max_disagreement: float = 3.0
+    max_moment_placement: float = math.radians(2.0)
 
     def __post_init__(self) -> None:
         if self.fit_direction_bias not in ("auto", "never", "always"):
@@ -163,6 +171,10 @@ class ImprovedConfig:
             )
         if not self.f_scale > 0:
             raise ValueError(f"f_scale: expected > 0, got {self.f_scale}")
+        if not self.max_moment_placement > 0:
+            raise ValueError(
+                f"max_moment_placement: expected > 0 rad, got {self.max_moment_placement}"
+            )
 
 
 @dataclass(frozen=True)
@@ -557,6 +569,8 @@ def estimate_rotation_improved(
     phi_force, std_force = phi_f, phi_std
     band = flat_band(angle, ratio, phi_f, a)
     cop_fit = fit_cop(angle, cop, direction, fit_bias) if moments else None
+    if cop_fit is not None and cfg.tcp_placement > cfg.max_moment_placement * abs(cop_fit.slope):
+        cop_fit = None  # the centre of pressure barely moves (a narrow face): no information
     wrong_shape = False
     fb = (cfg.force_bias_both_ways if fit_bias else cfg.force_bias) if cop_fit is not None else 0.0
     lever = float(np.asarray(sensor2tcp, dtype=np.float64)[2, 3])

@@ -128,6 +128,8 @@ def test_config_validation():
         ImprovedConfig(fit_direction_bias="sometimes")
     with pytest.raises(ValueError, match="f_scale: expected > 0"):
         ImprovedConfig(f_scale=0.0)
+    with pytest.raises(ValueError, match="max_moment_placement: expected > 0"):
+        ImprovedConfig(max_moment_placement=0.0)
     with pytest.raises(ValueError, match="need at least one free-air rotation"):
         calibrate_load_and_latency([], np.eye(4))
 
@@ -138,3 +140,31 @@ def test_clock_offset_error_is_reported():
     cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
     with pytest.raises(ValueError, match="overlap the pose stream"):
         estimate_rotation_improved(log.rotation("out_of_plane"), cal.load, log.sensor2tcp, 0.0)
+
+
+@pytest.mark.slow
+def test_a_centre_of_pressure_that_barely_moves_does_not_place_the_crossing():
+    """Across a linear probe's 13 mm elevation width the centre of pressure moves a few
+    mm/rad: on the forearm (seed 12, precise protocol) its sine fit, deciding alone
+    where the lateral force looked flat, ended the alignment 10.5 deg off.  Left out,
+    the lateral force places the refined out-of-plane rotation and the alignment ends
+    within 2 deg (the forearm's mean is 1.6, docs/results/alignment_calibrated.md)."""
+    from normal_align.estimate import calibrate
+    from normal_align.procedure import AlignmentProtocol
+    from usacq.geometry import angle_between
+    from usacq.sim.trials import TrialSpec, run_trial
+
+    spec = TrialSpec(scene="forearm", probe="linear", seed=12, tilt_in=math.radians(6.878),
+                     tilt_out=math.radians(6.532), protocol=AlignmentProtocol.precise(),
+                     sensor_calibration=True)
+    result, outcome = run_trial(spec, keep_log=True)
+    assert outcome is not None
+    log = outcome.log
+    cal = calibrate(log, "improved")
+    last = [r for r in log.rotations if r.command.kind == "out_of_plane"][-1]
+    est = estimate_rotation_improved(last, cal.load, cal.sensor2tcp, log.sensor_clock_offset,
+                                     cal.latency, ImprovedConfig(), cal.torque_load)
+    assert est.details["decided_by"] == "force"
+    error = math.degrees(angle_between(outcome.estimate.normal_base, log.true_normal_base))
+    assert error == pytest.approx(result.online["e_normal"])
+    assert error < 2.0
