@@ -23,9 +23,11 @@ Experiments (Jiang et al. 2021):
               [-13, 8] deg with theta_out in {-5, 0, 5}.
 ``velocity``  the velocity study, 0.015 .. 0.075 rad/s.
 ``invivo``    forearm, upper arm, leg, lower back: random starts, full alignment,
-              the paper's protocol and ours.
-``ours``      our fast and precise protocols and the paper's full protocol on the
-              phantoms, 40 random starts: accuracy against total alignment time.
+              the paper's protocol, our precise one, and our thorough one from the
+              precise trials' starts and seeds.
+``ours``      our fast, precise and thorough protocols and the paper's full protocol
+              on the phantoms, 40 random starts: accuracy against total alignment time
+              (thorough from the precise trials' starts and seeds).
 
 Every recorded rotation is re-estimated offline with every method (Table II on
 identical data).
@@ -57,7 +59,7 @@ from dask_runner import run_on_dask
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
 #: Our protocols in the tables, in order.
-OURS = ("fast", "precise")
+OURS = ("fast", "precise", "thorough")
 METHODS = ("paper", "paper-phase", "improved", "reaction-force", "min-force")
 
 TABLE1_RANGES = [(-15, 10), (-10, 10), (-5, 10), (-15, 5), (-10, 5), (-5, 5)]
@@ -93,10 +95,16 @@ def _specs(experiments: list[str], reps: int, full: bool) -> list[dict[str, Any]
     out: list[dict[str, Any]] = []
     seed = 0
 
-    def add(**kw: Any) -> None:
+    def add(same_seed_as: int | None = None, **kw: Any) -> int:
+        """Append a trial; ``same_seed_as`` reuses an earlier trial's seed (the same
+        simulated sensor and tissue) without moving the seeds of the trials after it."""
         nonlocal seed
+        if same_seed_as is not None:
+            out.append({"seed": same_seed_as, **kw})
+            return same_seed_as
         seed += 1
         out.append({"seed": seed, **kw})
+        return seed
 
     if "table1" in experiments:
         for lo, hi in TABLE1_RANGES:
@@ -162,37 +170,49 @@ def _specs(experiments: list[str], reps: int, full: bool) -> list[dict[str, Any]
     rng = np.random.default_rng(2021)
     if "invivo" in experiments:
         n = 10  # the paper's ten starts per region, in quick mode too (Sec. V-E)
+        later: list[dict[str, Any]] = []
         for region in REGIONS:
             for _ in range(n):
                 ti, to = rng.uniform(-8, 8, 2)
                 for proto in ("paper", "precise"):
-                    add(
-                        exp="invivo",
-                        scene=region,
-                        probe="linear",
-                        tilt_in=float(ti),
-                        tilt_out=float(to),
-                        protocol=proto,
-                        tags={"region": region},
-                    )
+                    trial = {
+                        "exp": "invivo",
+                        "scene": region,
+                        "probe": "linear",
+                        "tilt_in": float(ti),
+                        "tilt_out": float(to),
+                        "protocol": proto,
+                        "tags": {"region": region},
+                    }
+                    last = add(**trial)
+                later.append({**trial, "protocol": "thorough", "same_seed_as": last})
+        # thorough: the precise trials' starts and seeds (a paired comparison), added
+        # last so that the seeds of the other trials stay what they were
+        for trial in later:
+            add(**trial)
     if "ours" in experiments:
         # 40 starts in quick mode too: with 16 (two per phantom and probe) the fast
         # protocol's mean e_out moved by 0.3 deg from one sample of starts to another
         n = max(5, reps)
+        ours_later: list[dict[str, Any]] = []
         for alpha in (0, 5, 10, 15):
             for probe in ("linear", "convex"):
                 for _ in range(n):
                     ti, to = rng.uniform(-8, 8, 2)
-                    for proto in ("paper", *OURS):
-                        add(
-                            exp="ours",
-                            scene=f"phantom_{alpha}",
-                            probe=probe,
-                            tilt_in=float(ti),
-                            tilt_out=float(to),
-                            protocol=proto,
-                            tags={"alpha": alpha, "probe": probe},
-                        )
+                    for proto in ("paper", "fast", "precise"):
+                        trial = {
+                            "exp": "ours",
+                            "scene": f"phantom_{alpha}",
+                            "probe": probe,
+                            "tilt_in": float(ti),
+                            "tilt_out": float(to),
+                            "protocol": proto,
+                            "tags": {"alpha": alpha, "probe": probe},
+                        }
+                        last = add(**trial)
+                    ours_later.append({**trial, "protocol": "thorough", "same_seed_as": last})
+        for trial in ours_later:
+            add(**trial)
     return out
 
 
@@ -206,6 +226,7 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
         "paper": AlignmentProtocol.paper,
         "fast": AlignmentProtocol.fast,
         "precise": AlignmentProtocol.precise,
+        "thorough": AlignmentProtocol.thorough,
     }
     changes: dict[str, Any] = {}
     if "out_range" in d:
@@ -324,7 +345,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         rs = by_exp["invivo"]
         iv: dict[str, Any] = {}
         for region in REGIONS:
-            for proto in ("paper", "precise"):
+            for proto in ("paper", "precise", "thorough"):
                 sel = [
                     r
                     for r in rs
@@ -619,17 +640,24 @@ def targets(s: dict[str, Any], speed: dict[str, float]) -> list[str]:
         for proto in OURS:
             r = s["ours"][f"{proto} both"]
             eo, ei, d = r["online_out"]["mean"], r["online_in"]["mean"], r["duration"]["mean"]
+            # the time target is the fast protocol's (issue 12); the others report it
+            timing = (
+                f"total time {d:.1f} s (target <= 12: {verdict(d <= 12)})"
+                if proto == "fast"
+                else f"total time {d:.1f} s"
+            )
             out.append(
                 f"{proto} protocol on the phantoms: e_out {eo:.2f} deg (target <= 1.0: "
                 f"{verdict(eo <= 1.0)}), e_in {ei:.2f} deg (target <= 0.7: {verdict(ei <= 0.7)}), "
-                f"total time {d:.1f} s (target <= 12: {verdict(d <= 12)})"
+                + timing
             )
         p = s["ours"]["paper both"]["online_normal"]["mean"]
-        q = s["ours"]["precise both"]["online_normal"]["mean"]
-        out.append(
-            f"precise vs paper protocol, normal error {q:.2f} vs {p:.2f} deg "
-            f"(target at most half: {verdict(q <= p / 2)})"
-        )
+        for proto in ("precise", "thorough"):
+            q = s["ours"][f"{proto} both"]["online_normal"]["mean"]
+            out.append(
+                f"{proto} vs paper protocol, normal error {q:.2f} vs {p:.2f} deg "
+                f"(target at most half: {verdict(q <= p / 2)})"
+            )
     if "fig10" in s:
         for key, row in s["fig10"].items():
             pa, im = row["all"]["paper"]["mean"], row["all"]["improved"]["mean"]
@@ -638,11 +666,12 @@ def targets(s: dict[str, Any], speed: dict[str, float]) -> list[str]:
                 f"(at most half: {verdict(im <= pa / 2)})"
             )
     if "invivo" in s:
-        worst = max(s["invivo"][f"{r} precise"]["online_normal"]["mean"] for r in REGIONS)
-        out.append(
-            f"in-vivo-like regions, precise protocol: worst mean normal error {worst:.2f} deg "
-            f"(target <= 1.5: {verdict(worst <= 1.5)})"
-        )
+        for proto in ("precise", "thorough"):
+            worst = max(s["invivo"][f"{r} {proto}"]["online_normal"]["mean"] for r in REGIONS)
+            out.append(
+                f"in-vivo-like regions, {proto} protocol: worst mean normal error {worst:.2f} "
+                f"deg (target <= 1.5: {verdict(worst <= 1.5)})"
+            )
     rt = speed["realtime_factor"]
     out.append(
         f"simulation speed of the paper's two rotations ({speed['sim_time_s']:.0f} s simulated): "

@@ -395,6 +395,7 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     makers = {
         "fast": AlignmentProtocol.fast,
         "precise": AlignmentProtocol.precise,
+        "thorough": AlignmentProtocol.thorough,
         "paper": AlignmentProtocol.paper,
     }
     try:
@@ -747,9 +748,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--protocol",
-        choices=["fast", "precise", "paper"],
+        choices=["fast", "precise", "thorough", "paper"],
         default="precise",
-        help="precise (default: ours, two passes), fast (ours, one pass), paper (published)",
+        help="precise (default: ours, two passes), fast (ours, one pass), thorough (ours, "
+        "three passes, about 36 s), paper (published)",
     )
     s.add_argument(
         "--method",
@@ -827,7 +829,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument(
         "--protocol",
-        choices=["fast", "precise", "paper"],
+        choices=["fast", "precise", "thorough", "paper"],
         default=None,
         help="alignment protocol (default: the configuration's, else precise)",
     )

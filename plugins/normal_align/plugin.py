@@ -4,7 +4,7 @@ Registered in ``pyproject.toml`` under the ``usacq.plugins`` entry-point group.
 Settings (``[plugins.normal_align]`` in the session configuration)::
 
     method = "improved"       # or "paper", "reaction-force", "min-force"
-    protocol = "precise"      # "precise" or "fast" (ours), "paper" (published), "default"
+    protocol = "precise"      # "fast", "precise" or "thorough" (ours), "paper", "default"
     tilt_deg = 0.0            # requested tilt theta_t from the normal
     tilt_axis = "x"           # "x": out of the image plane, "y": in it
     lift = 0.03               # m, lift for the free-air calibration when none is stored
@@ -77,6 +77,7 @@ class NormalAlignPlugin:
         makers: dict[str, Callable[..., AlignmentProtocol]] = {
             "fast": AlignmentProtocol.fast,
             "precise": AlignmentProtocol.precise,
+            "thorough": AlignmentProtocol.thorough,
             "paper": AlignmentProtocol.paper,
             "default": AlignmentProtocol,
         }

@@ -72,8 +72,8 @@ RotationCallback = Callable[[RotationRecord, RotationEstimate, Calibration], Non
 class AlignmentProtocol:
     """How to run the alignment (SI units; ranges relative to the current pose).
 
-    Use :meth:`paper` for the published protocol, :meth:`fast` and :meth:`precise`
-    for ours.
+    Use :meth:`paper` for the published protocol, :meth:`fast`, :meth:`precise` and
+    :meth:`thorough` for ours.
 
     Attributes
     ----------
@@ -101,11 +101,18 @@ class AlignmentProtocol:
         Requested tilt ``theta_t`` from the normal at the end.
     tilt_axis : {"x", "y"}
     refresh_offset : bool
-        Re-estimate the sensor offset from a static free-air reading before touching.
+        Re-estimate the sensor offset from a static free-air reading before touching
+        (and before each re-contact of a refinement).
+    refresh_time : float, s
+        Duration of that reading.
     refine : bool
         After the first pass, lift off, turn onto the coarse normal, touch again and
         sweep ``+-refine_range`` at ``refine_velocity``.
+    refine_passes : int
+        How often the refinement is done, each from the estimate of the one before.
     lift : float, m
+        How far the probe leaves the skin before it turns (it must leave it: the
+        offset reading in the air takes whatever force is left for sensor offset).
     rotations : tuple of {"out_of_plane", "in_plane"}
         Which rotations to perform (both by default; one alone for experiments that
         study a single rotation, like the paper's Table I).
@@ -130,7 +137,9 @@ class AlignmentProtocol:
     tilt: float = 0.0
     tilt_axis: str = "x"
     refresh_offset: bool = False
+    refresh_time: float = 0.3
     refine: bool = False
+    refine_passes: int = 1
     refine_range: float = 3 * DEG
     refine_velocity: float = 0.1
     lift: float = 0.003
@@ -170,6 +179,14 @@ class AlignmentProtocol:
             raise ValueError(
                 f"tilt: expected |tilt| <= 30 deg, got {math.degrees(self.tilt):g} deg"
             )
+        if not (isinstance(self.refine_passes, int) and 1 <= self.refine_passes <= 5):
+            raise ValueError(f"refine_passes: expected an int 1..5, got {self.refine_passes!r}")
+        if not (math.isfinite(self.refresh_time) and 0.05 <= self.refresh_time <= 10.0):
+            raise ValueError(
+                f"refresh_time: expected 0.05 <= t <= 10 s, got {self.refresh_time!r}"
+            )
+        if not (math.isfinite(self.lift) and 0 < self.lift <= 0.1):
+            raise ValueError(f"lift: expected 0 < lift <= 0.1 m, got {self.lift!r}")
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
         if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:
@@ -205,6 +222,21 @@ class AlignmentProtocol:
         faster first pass was measured for :meth:`fast` only, and every recording made
         with this protocol (the datasets, the benchmarks' sources) would change."""
         return cls.fast(**{"refine": True, "angular_velocity": 0.15, **changes})
+
+    @classmethod
+    def thorough(cls, **changes: Any) -> AlignmentProtocol:
+        """Ours, three passes: :meth:`precise` with a second refinement, each re-contact
+        10 mm away in free air after a 1.5 s offset reading (about 36 s in all).
+
+        The shear a touch stores pulls a pass's estimate towards the orientation it
+        touched at, by about a quarter of the error left (``docs/normal_align.md``,
+        "Protocols"); a second lift-and-touch from the first refinement's estimate
+        leaves a quarter of that.  The longer reading halves the offset's noise (a 0.3 s
+        reading averages the sensor's vibration poorly), and 3 mm of lift (precise) is
+        not enough for the skin to let go of the convex probe: its offset reading took
+        0.1-0.2 N of contact for sensor offset."""
+        base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5}
+        return cls.precise(**{**base, **changes})
 
 
 @dataclass(frozen=True)
@@ -527,7 +559,9 @@ def align(
     cal = calibration
     records: list[RotationRecord] = []
     if proto.refresh_offset:
-        cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, records, say)
+        cal = _refresh_offset_in_air(
+            robot, sensor, cal, sensor2tcp, records, say, proto.refresh_time
+        )
     robot.enter_force_mode(proto.force)
     # The alignment time runs from the settled first contact (placing the probe on
     # the tissue is not part of it) to the final pose.
@@ -548,18 +582,25 @@ def align(
     )
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), proto.method)
     _check_normal(normal, axis_at_contact, estimates)
-    if proto.refine:
-        # Lift off (the tissue lets go of the shear it stored since the first touch),
-        # turn onto the coarse normal in the air, touch again along it, and sweep a
-        # narrow range: the stored shear, which biases the first pass, is now small.
-        say(f"refine: lift {proto.lift * 1e3:.0f} mm, re-contact on the coarse normal")
+    for k in range(proto.refine_passes if proto.refine else 0):
+        # Lift off (the tissue lets go of the shear it stored since the touch), turn
+        # onto the estimate in the air, touch again along it, and sweep a narrow range.
+        # The shear stored at a touch pulls a pass's estimate towards the orientation it
+        # touched at (by about a quarter of the remaining error on our tissues), so each
+        # pass leaves a fraction of the error of the one before.
+        say(
+            f"refine{f' {k + 1}' if proto.refine_passes > 1 else ''}: lift "
+            f"{proto.lift * 1e3:.0f} mm, re-contact on the estimated normal"
+        )
         robot.exit_force_mode()
         robot.move_linear(np.array([0.0, 0.0, -proto.lift]), 0.05)
         rotate_to(
             robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity
         )
         if proto.refresh_offset:
-            cal = _refresh_offset_in_air(robot, sensor, cal, sensor2tcp, records, say)
+            cal = _refresh_offset_in_air(
+                robot, sensor, cal, sensor2tcp, records, say, proto.refresh_time
+            )
         robot.enter_force_mode(proto.force)
         r = proto.refine_range
         fine, more = _rotation_pass(

@@ -50,6 +50,40 @@ def test_precise_protocol_aligns_on_a_flat_phantom():
     assert outcome.log.true_normal_base is not None
 
 
+@pytest.mark.slow
+def test_thorough_protocol_refines_twice_from_free_air_and_shrinks_the_error():
+    """Each refinement starts in free air (the offset reading after the 10 mm lift holds
+    no contact force) and leaves a fraction of the error of the pass before it; the
+    default simulator, sensor errors included, calibrated once (docs/results/
+    alignment_calibrated.md: 0.2 deg on average over the phantoms)."""
+    from normal_align.estimate import calibrate, partial_normal_error
+
+    spec = TrialSpec("phantom_10", "convex", seed=7, tilt_in=-6 * DEG, tilt_out=5 * DEG,
+                     protocol=AlignmentProtocol.thorough(), sensor_calibration=True)
+    result, outcome = run_trial(spec, keep_log=True)
+    assert outcome is not None
+    log = outcome.log
+    static = [r for r in log.rotations if r.command.kind == "static_free_air"]
+    assert len(static) == 3
+    cal = calibrate(log, "improved")
+    for rec in static:
+        pose = rec.tcp2base[rec.tcp2base.shape[0] // 2]
+        pred = cal.load.predict_sensor(pose[None], cal.sensor2tcp)[0]
+        # what is left is noise and drift (tens of mN), no contact (0.1-0.2 N at 3 mm)
+        assert np.linalg.norm(rec.wrench[:, :3].mean(axis=0) - pred) < 0.05
+        assert rec.wrench_time[-1] - rec.wrench_time[0] > 1.3  # the 1.5 s reading
+    # the first pass and the two refinements, repeats aside
+    per_pass = {}
+    for rec in log.rotations:
+        if rec.command.kind == "out_of_plane":
+            per_pass.setdefault(round(math.degrees(abs(rec.command.start_angle))), []).append(rec)
+    assert set(per_pass) == {3, 6} and len(per_pass[3]) >= 2
+    errors = [math.degrees(partial_normal_error(e, log.true_normal_base))
+              for e in outcome.estimate.rotations]
+    assert max(errors) < 0.5 and result.online["e_normal"] < 0.5
+    assert result.online["duration"] < 42.0  # under the paper protocol's time
+
+
 def test_fast_protocol_meets_its_time_target_near_its_claimed_accuracy():
     # docs/results/alignment.md: 11.6 s on average (target 12 s), normal error 1.14 deg
     # on average; this start needs no repeat
@@ -169,6 +203,12 @@ def test_protocol_validation():
         AlignmentProtocol(rotations=("sideways",))
     with pytest.raises(ValueError, match="repeat_range"):
         AlignmentProtocol(repeat_range=0.0)
+    with pytest.raises(ValueError, match="refine_passes: expected an int 1..5"):
+        AlignmentProtocol(refine=True, refine_passes=0)
+    with pytest.raises(ValueError, match="refresh_time: expected"):
+        AlignmentProtocol(refresh_time=0.0)
+    with pytest.raises(ValueError, match="lift: expected 0 < lift <= 0.1 m"):
+        AlignmentProtocol(lift=-0.01)
 
 
 def test_plugin_aligns_before_the_sweep(tmp_path):
@@ -202,6 +242,7 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
         NormalAlignPlugin.protocol_from_settings({"speed": 1})
     assert NormalAlignPlugin.protocol_from_settings({"protocol": "precise"}).refine
     assert NormalAlignPlugin.protocol_from_settings({}).refine  # precise by default
+    assert NormalAlignPlugin.protocol_from_settings({"protocol": "thorough"}).refine_passes == 2
 
 
 def test_cli_align_sim_json(tmp_path, capsys):

@@ -49,7 +49,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     d.add_argument(
         "--protocol",
-        choices=["fast", "precise", "paper"],
+        choices=["fast", "precise", "thorough", "paper"],
         default=None,
         help="alignment protocol (default precise; fast with --quick)",
     )

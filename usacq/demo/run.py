@@ -21,7 +21,7 @@ class DemoOptions:
         A simulated scene (``usacq.sim.scenes.available_scenes()``).
     probe : {"linear", "convex"}
     seed : int
-    protocol : {"fast", "precise", "paper"}
+    protocol : {"fast", "precise", "thorough", "paper"}
         The alignment protocol (normal_align).
     tilt_deg : float, deg
         Requested tilt from the normal after the alignment (out of the image plane).

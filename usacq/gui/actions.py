@@ -34,6 +34,8 @@ from usacq.progress import Progress
 __all__ = ["Acquisition", "GuiProgress", "SessionSource", "stop_motion"]
 
 MOTION_ACTIONS = ("calibrate", "align", "tilt", "sweep")
+#: Contact rotations each protocol draws (two per pass; repeats come on top).
+CONTACT_ROTATIONS = {"fast": 2, "paper": 2, "precise": 4, "thorough": 6}
 #: A library bar's name to the page's bar it fills.
 _BAR_OF = {"detect bone": "evaluate"}
 
@@ -355,7 +357,7 @@ class Acquisition:
             ).start()
             self.feed.pump()
             self.state.set_value("connected", True)
-            expected = 4 if run.options.protocol == "precise" else 2
+            expected = CONTACT_ROTATIONS.get(run.options.protocol, 2)
             session.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
             self.state.set_file("recordings", str(run.out_dir.resolve()))
         elif name == "close":
@@ -454,7 +456,7 @@ class Acquisition:
         settings.setdefault("tilt_deg", 0.0)
         self.state.clear_rotations()
         self.state.set_value("estimate", None)
-        expected = 4 if protocol == "precise" else 2
+        expected = CONTACT_ROTATIONS.get(protocol, 2)
         s.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
         try:
             results = s.align(force=force, on_progress=progress)

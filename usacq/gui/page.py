@@ -151,7 +151,7 @@ def build_page(acq: Acquisition) -> None:
                     ).mark("calibrate")
                 with ui.row().classes("items-center gap-2"):
                     protocol = ui.select(
-                        ["fast", "precise", "paper"], value="fast", label="protocol"
+                        ["fast", "precise", "thorough", "paper"], value="fast", label="protocol"
                     ).classes("w-28")
                     align_force = ui.number("force N", value=5.0, min=0.5, max=20, step=0.5)
                     align_force.classes("w-20")
