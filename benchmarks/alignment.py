@@ -219,15 +219,9 @@ def _specs(experiments: list[str], reps: int, full: bool) -> list[dict[str, Any]
 def run_one(d: dict[str, Any]) -> dict[str, Any]:
     """Worker: build the TrialSpec and run it (imports inside: runs in a dask worker)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from normal_align.procedure import AlignmentProtocol
+    from normal_align.procedure import PROTOCOLS
     from usacq.sim.trials import TrialSpec, run_trial
 
-    makers = {
-        "paper": AlignmentProtocol.paper,
-        "fast": AlignmentProtocol.fast,
-        "precise": AlignmentProtocol.precise,
-        "thorough": AlignmentProtocol.thorough,
-    }
     changes: dict[str, Any] = {}
     if "out_range" in d:
         changes["out_of_plane_range"] = tuple(a * DEG for a in d["out_range"])
@@ -244,7 +238,7 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
         seed=d["seed"],
         tilt_in=d["tilt_in"] * DEG,
         tilt_out=d["tilt_out"] * DEG,
-        protocol=makers[d["protocol"]](**changes),
+        protocol=PROTOCOLS[d["protocol"]](**changes),
         offline_methods=METHODS,
         tags={"exp": d["exp"], "protocol": d["protocol"], **d.get("tags", {})},
     )

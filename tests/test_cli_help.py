@@ -44,3 +44,19 @@ def test_every_command_says_what_it_does(path, parser):
     assert (parser.description or "").strip(), f"{' '.join(path)}: no description"
     # the help renders (no broken %-format in a help string)
     assert parser.format_help()
+
+
+def test_every_protocol_option_offers_the_protocols():
+    """The command lines spell the protocols out (parsing must not import the
+    estimators); they are normal_align's, all of them."""
+    from normal_align.procedure import PROTOCOLS
+
+    offered = {
+        " ".join(path): a.choices
+        for path, parser in PARSERS
+        for a in parser._actions
+        if "--protocol" in a.option_strings
+    }
+    assert {"usacq align", "usacq sweep", "usacq demo"} <= set(offered)
+    for where, choices in offered.items():
+        assert list(choices) == list(PROTOCOLS), where

@@ -381,7 +381,7 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
 
 
 def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
-    from normal_align.procedure import AlignmentError, AlignmentProtocol
+    from normal_align.procedure import PROTOCOLS, AlignmentError
     from usacq.devices.base import DeviceError
     from usacq.io.alignment_log import write_alignment_log
     from usacq.sim.scenes import SceneError, check_scenes
@@ -392,14 +392,8 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     except SceneError as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    makers = {
-        "fast": AlignmentProtocol.fast,
-        "precise": AlignmentProtocol.precise,
-        "thorough": AlignmentProtocol.thorough,
-        "paper": AlignmentProtocol.paper,
-    }
     try:
-        proto = makers[args.protocol](
+        proto = PROTOCOLS[args.protocol](
             **({"method": args.method} if args.method else {}),
             tilt=math.radians(args.tilt),
             tilt_axis=args.tilt_axis,

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from normal_align.procedure import AlignmentProtocol, align, calibrate_in_free_air
+from normal_align.procedure import PROTOCOLS, AlignmentProtocol, align, calibrate_in_free_air
 from usacq.io.alignment_log import write_alignment_log
 
 __all__ = ["NormalAlignPlugin"]
@@ -75,10 +75,7 @@ class NormalAlignPlugin:
             )
         kind = settings.get("protocol", "precise")
         makers: dict[str, Callable[..., AlignmentProtocol]] = {
-            "fast": AlignmentProtocol.fast,
-            "precise": AlignmentProtocol.precise,
-            "thorough": AlignmentProtocol.thorough,
-            "paper": AlignmentProtocol.paper,
+            **PROTOCOLS,
             "default": AlignmentProtocol,
         }
         if kind not in makers:

@@ -52,6 +52,7 @@ __all__ = [
     "MAX_REPEAT_RANGE",
     "AlignmentError",
     "AlignmentOutcome",
+    "PROTOCOLS",
     "AlignmentProtocol",
     "RotationCallback",
     "align",
@@ -194,6 +195,12 @@ class AlignmentProtocol:
                 f"repeat_range: expected 0 < r <= 30 deg (in rad) or None, got {self.repeat_range}"
             )
 
+    @property
+    def contact_rotations(self) -> int:
+        """Contact rotations the protocol performs, repeats aside (each pass sweeps its
+        rotations once: the first pass and ``refine_passes`` refinements)."""
+        return len(self.rotations) * (1 + (self.refine_passes if self.refine else 0))
+
     @classmethod
     def paper(cls, **changes: Any) -> AlignmentProtocol:
         """The published protocol: 0.025 rad/s, [-15, 10] and [-13, 8] deg, one way."""
@@ -237,6 +244,17 @@ class AlignmentProtocol:
         0.1-0.2 N of contact for sensor offset."""
         base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5}
         return cls.precise(**{**base, **changes})
+
+
+#: The protocols by name: what ``usacq align --protocol``, ``[plugins.normal_align]
+#: protocol`` and the GUI's list offer (the command lines spell the names out, so that
+#: parsing them does not import the estimators; tests/test_cli_help.py holds them equal).
+PROTOCOLS: dict[str, Callable[..., AlignmentProtocol]] = {
+    "fast": AlignmentProtocol.fast,
+    "precise": AlignmentProtocol.precise,
+    "thorough": AlignmentProtocol.thorough,
+    "paper": AlignmentProtocol.paper,
+}
 
 
 @dataclass(frozen=True)
@@ -370,7 +388,7 @@ def _refresh_offset_in_air(
     sensor2tcp: NDArray[np.float64],
     records: list[RotationRecord],
     say: Callable[[str], None],
-    duration: float = 0.3,
+    duration: float,
 ) -> Calibration:
     """Re-estimate the sensor offset from a short static reading in free air.
 

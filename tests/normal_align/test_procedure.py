@@ -209,6 +209,10 @@ def test_protocol_validation():
         AlignmentProtocol(refresh_time=0.0)
     with pytest.raises(ValueError, match="lift: expected 0 < lift <= 0.1 m"):
         AlignmentProtocol(lift=-0.01)
+    # what the GUI draws: two rotations per pass, repeats aside
+    assert [p.contact_rotations for p in (AlignmentProtocol.fast(), AlignmentProtocol.precise(),
+            AlignmentProtocol.thorough(), AlignmentProtocol.paper(rotations=("in_plane",)))] \
+        == [2, 4, 6, 1]
 
 
 def test_plugin_aligns_before_the_sweep(tmp_path):

@@ -34,8 +34,6 @@ from usacq.progress import Progress
 __all__ = ["Acquisition", "GuiProgress", "SessionSource", "stop_motion"]
 
 MOTION_ACTIONS = ("calibrate", "align", "tilt", "sweep")
-#: Contact rotations each protocol draws (two per pass; repeats come on top).
-CONTACT_ROTATIONS = {"fast": 2, "paper": 2, "precise": 4, "thorough": 6}
 #: A library bar's name to the page's bar it fills.
 _BAR_OF = {"detect bone": "evaluate"}
 
@@ -68,6 +66,13 @@ class SessionSource:
     @property
     def label(self) -> str:
         return f"simulated {self.scene}" if self.scene else f"devices of {self.config}"
+
+
+def _contact_rotations(protocol: str) -> int:
+    """Contact rotations an alignment with the named protocol draws, repeats aside."""
+    from normal_align.procedure import PROTOCOLS
+
+    return PROTOCOLS[protocol]().contact_rotations if protocol in PROTOCOLS else 2
 
 
 class GuiProgress(Progress):
@@ -357,7 +362,7 @@ class Acquisition:
             ).start()
             self.feed.pump()
             self.state.set_value("connected", True)
-            expected = CONTACT_ROTATIONS.get(run.options.protocol, 2)
+            expected = _contact_rotations(run.options.protocol)
             session.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
             self.state.set_file("recordings", str(run.out_dir.resolve()))
         elif name == "close":
@@ -456,7 +461,7 @@ class Acquisition:
         settings.setdefault("tilt_deg", 0.0)
         self.state.clear_rotations()
         self.state.set_value("estimate", None)
-        expected = CONTACT_ROTATIONS.get(protocol, 2)
+        expected = _contact_rotations(protocol)
         s.extras["normal_align.on_rotation"] = self._rotation_hook(expected)
         try:
             results = s.align(force=force, on_progress=progress)

@@ -150,9 +150,10 @@ def build_page(acq: Acquisition) -> None:
                         "Calibrate load", on_click=lambda: _submit("calibrate")
                     ).mark("calibrate")
                 with ui.row().classes("items-center gap-2"):
-                    protocol = ui.select(
-                        ["fast", "precise", "thorough", "paper"], value="fast", label="protocol"
-                    ).classes("w-28")
+                    from normal_align.procedure import PROTOCOLS
+
+                    protocol = ui.select(list(PROTOCOLS), value="fast", label="protocol")
+                    protocol.classes("w-28")
                     align_force = ui.number("force N", value=5.0, min=0.5, max=20, step=0.5)
                     align_force.classes("w-20")
                     controls["align"] = ui.button(
