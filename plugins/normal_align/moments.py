@@ -65,6 +65,20 @@ and, through the ``t x F`` of M2, the centre of pressure by ``t_z beta`` and its
 the force's sensor error amplified, its GLS weight is *negative*: the difference of the
 two crossings measures ``beta``, and the merge removes it from the force's crossing
 (a weight clipped to [0, 1] threw that away and kept the force's share of ``beta``).
+
+**(M7) Centring on the pressure.** The passes converge where the reaction has no
+lateral component, which is where the probe axis is the skin normal at the centre of
+pressure (M4: a face touches a convex surface where the normal is along the axis; an
+elastic foundation's springs act along the skin normal). On a curved limb whose
+stiffness is uneven under the face (a bone to one side) the pressure is not centred
+there: a centre of pressure ``c`` off the TCP on a limb of radius ``R`` leaves the axis
+``c / R`` off the normal under the TCP (on the simulated forearm 1.2 mm on 43 mm:
+1.6 deg, ``docs/results/refine_passes.md``), which no rotation can see.  Moving the
+TCP by ``(x_c, y_c)`` in the face plane, orientation held, puts it where the pressure
+acts, whose normal the axis already has; on a plane it changes nothing.
+:func:`centre_of_pressure` reads ``(x_c, y_c)`` from a reading held still in contact
+(M2, M3); its error is that of the TCP's placement on the face and the lever's
+(M6: ``t_z beta``, 0.2 mm per 0.1 % of lateral sensor error through 0.2 m).
 """
 
 from __future__ import annotations
@@ -81,6 +95,7 @@ from usacq.io.alignment_log import RotationRecord
 __all__ = [
     "CopFit",
     "TorqueLoad",
+    "centre_of_pressure",
     "combine",
     "contact_moment_tcp",
     "fit_cop",
@@ -169,6 +184,62 @@ def contact_moment_tcp(
     w = _weight_in_sensor(rots, s2t[:3, :3], np.asarray(weight_base, dtype=np.float64))
     tau_r = torques - np.cross(load.com_sensor, w) - load.offset_sensor
     return tau_r @ s2t[:3, :3].T + np.cross(s2t[:3, 3], reaction_tcp)
+
+
+#: Least axial force (N) a reading must hold for its centre of pressure to mean anything.
+MIN_CONTACT_FORCE = 0.5
+
+
+def centre_of_pressure(
+    record: RotationRecord,
+    offset_sensor: NDArray[np.float64],
+    weight_base: NDArray[np.float64],
+    load: TorqueLoad,
+    sensor2tcp: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(M3) The centre of pressure on the face from a reading held still in contact.
+
+    Parameters
+    ----------
+    record : RotationRecord
+        A ``static_contact`` reading (any record whose wrench has torques).
+    offset_sensor : (3,) float, N
+        The sensor's force offset in force (``LoadModel.offset_sensor``, refreshed).
+    weight_base : (3,) float, N
+    load : TorqueLoad
+        The torque load in force (its offset refreshed with the force's).
+    sensor2tcp : (4, 4) float
+        The mounting (as identified, where it was).
+
+    Returns
+    -------
+    (2,) float, m
+        ``(x_c, y_c)`` in {tcp}: ``y_c = M_x / F_z``, ``x_c = -M_y / F_z`` of the mean
+        compensated contact wrench about the TCP (M2).
+
+    Raises
+    ------
+    ValueError
+        If the reading has no torques or the probe does not press on the tissue.
+    """
+    wrench = np.asarray(record.wrench, dtype=np.float64)
+    if wrench.shape[0] < 2 or not np.any(wrench[:, 3:]):
+        raise ValueError(f"{record.where}: no torques in the reading (a force-only sensor)")
+    s2t = np.asarray(sensor2tcp, dtype=np.float64)
+    rot = np.asarray(record.tcp2base, dtype=np.float64)[record.tcp2base.shape[0] // 2, :3, :3]
+    w = np.asarray(weight_base, dtype=np.float64)
+    # Eq. (19) on the mean reading: the probe stands still.
+    reaction = (wrench[:, :3].mean(axis=0) - offset_sensor) @ s2t[:3, :3].T - w @ rot
+    f_z = float(reaction[2])
+    if -f_z < MIN_CONTACT_FORCE:
+        raise ValueError(
+            f"{record.where}: the probe presses with {-f_z:.2f} N along its axis "
+            f"(at least {MIN_CONTACT_FORCE} N for a centre of pressure)"
+        )
+    m = contact_moment_tcp(
+        wrench[:, 3:].mean(axis=0)[None], rot[None], reaction[None], load, w, s2t
+    )[0]
+    return np.array([-m[1] / f_z, m[0] / f_z])
 
 
 @dataclass(frozen=True)

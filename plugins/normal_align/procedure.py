@@ -14,6 +14,10 @@ Sequence (Jiang et al. 2021, Section III-A, Fig. 1):
 4. the final normal from both (``normal_align.estimate.compose_normal``), the
    requested tilt ``theta_t`` applied, and the probe rotated there about the contact.
 
+Ours add offset readings in the air before each touch, lift-and-touch refinements and,
+with ``centre_on_pressure``, a move of the TCP onto the centre of pressure before the
+tilt (``normal_align.moments``, M7).
+
 A rotation whose quality verdict is ``"repeat"`` is performed again (up to
 ``max_repeats``), re-centred on its estimate, over ``repeat_range`` when set; when the
 data did not have the model's shape (``wrong_shape``: a flat band, a clipped sweep,
@@ -41,6 +45,7 @@ from normal_align.estimate import (
     estimate_rotation,
     refresh_offset,
 )
+from normal_align.moments import centre_of_pressure
 from normal_align.result import NormalEstimate, RotationEstimate
 from usacq.devices.base import ForceSensor, PoseBatch, Robot, WrenchBatch
 from usacq.geometry import angle_between
@@ -114,6 +119,20 @@ class AlignmentProtocol:
     lift : float, m
         How far the probe leaves the skin before it turns (it must leave it: the
         offset reading in the air takes whatever force is left for sensor offset).
+    centre_on_pressure : bool
+        After the last pass, on the estimated normal: hold still for ``centre_time``,
+        read the centre of pressure from the moments (a ``static_contact`` record) and
+        move the TCP onto it in the face plane, force control on (M7 of
+        ``normal_align.moments``: the passes converge on the skin normal where the
+        pressure acts, 1-2 mm to one side of the TCP on a limb with a bone under one
+        side of the face).  Needs torques and the torque load (the improved method's
+        calibration); without them it is skipped, and says so.
+    centre_time : float, s
+        Duration of that reading: the lever of M2 (0.2 m) turns 5 mN of lateral force
+        noise into 0.2 mm of centre of pressure at 5 N.
+    max_centre_shift : float, m
+        A centre of pressure farther than this from the TCP is not followed (reported):
+        the face is lifting off at an edge, not lying on the skin.
     rotations : tuple of {"out_of_plane", "in_plane"}
         Which rotations to perform (both by default; one alone for experiments that
         study a single rotation, like the paper's Table I).
@@ -144,6 +163,9 @@ class AlignmentProtocol:
     refine_range: float = 3 * DEG
     refine_velocity: float = 0.1
     lift: float = 0.003
+    centre_on_pressure: bool = False
+    centre_time: float = 1.0
+    max_centre_shift: float = 0.004
     rotations: tuple[str, ...] = ("out_of_plane", "in_plane")
     load_identification: str = "lstsq"
 
@@ -188,6 +210,12 @@ class AlignmentProtocol:
             )
         if not (math.isfinite(self.lift) and 0 < self.lift <= 0.1):
             raise ValueError(f"lift: expected 0 < lift <= 0.1 m, got {self.lift!r}")
+        if not (math.isfinite(self.centre_time) and 0.1 <= self.centre_time <= 10.0):
+            raise ValueError(f"centre_time: expected 0.1 <= t <= 10 s, got {self.centre_time!r}")
+        if not (math.isfinite(self.max_centre_shift) and 0 < self.max_centre_shift <= 0.01):
+            raise ValueError(
+                f"max_centre_shift: expected 0 < shift <= 0.01 m, got {self.max_centre_shift!r}"
+            )
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
         if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:
@@ -223,12 +251,14 @@ class AlignmentProtocol:
     @classmethod
     def precise(cls, **changes: Any) -> AlignmentProtocol:
         """Ours, two passes: :meth:`fast`'s sweeps at 0.15 rad/s, then lift, re-contact on
-        the coarse normal and sweep +-3 deg forth and back at 0.1 rad/s.
+        the coarse normal and sweep +-3 deg forth and back at 0.1 rad/s; then the TCP
+        moved onto the centre of pressure (``centre_on_pressure``).
 
         The first pass keeps 0.15 rad/s, the fast protocol's speed until 2026-12-24: a
         faster first pass was measured for :meth:`fast` only, and every recording made
         with this protocol (the datasets, the benchmarks' sources) would change."""
-        return cls.fast(**{"refine": True, "angular_velocity": 0.15, **changes})
+        base = {"refine": True, "angular_velocity": 0.15, "centre_on_pressure": True}
+        return cls.fast(**{**base, **changes})
 
     @classmethod
     def thorough(cls, **changes: Any) -> AlignmentProtocol:
@@ -236,13 +266,13 @@ class AlignmentProtocol:
         10 mm away in free air after a 1.5 s offset reading (about 36 s in all).
 
         The shear a touch stores pulls a pass's estimate towards the orientation it
-        touched at, by about a quarter of the error left (``docs/normal_align.md``,
-        "Protocols"); a second lift-and-touch from the first refinement's estimate
-        leaves a quarter of that.  The longer reading halves the offset's noise (a 0.3 s
-        reading averages the sensor's vibration poorly), and 3 mm of lift (precise) is
-        not enough for the skin to let go of the convex probe: its offset reading took
-        0.1-0.2 N of contact for sensor offset."""
-        base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5}
+        touched at: a refinement leaves about a third of the error of the orientation it
+        touched at (``docs/results/refine_passes.md``), and a second lift-and-touch a
+        third of that.  The longer reading halves the offset's noise (a 0.3 s reading
+        averages the sensor's vibration poorly), and 3 mm of lift (precise) is often not
+        enough for the skin to let go of the face: its offset reading took a median
+        0.08-0.10 N of contact for sensor offset."""
+        base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5, "centre_time": 1.5}
         return cls.precise(**{**base, **changes})
 
 
@@ -409,6 +439,65 @@ def _refresh_offset_in_air(
     refreshed, message = refresh_offset(calibration, rec, sensor2tcp)
     say(f"  {message}")
     return refreshed
+
+
+#: Speed of the move onto the centre of pressure, m/s (a millimetre or two, in contact).
+CENTRE_SPEED = 0.005
+
+
+def _centre_on_pressure(
+    robot: Robot,
+    sensor: ForceSensor,
+    calibration: Calibration,
+    sensor2tcp: NDArray[np.float64],
+    normal: NDArray[np.float64],
+    proto: AlignmentProtocol,
+    records: list[RotationRecord],
+    say: Callable[[str], None],
+) -> None:
+    """On the estimated normal, read the centre of pressure and move the TCP onto it.
+
+    ``normal_align.moments`` (M7): the passes converge on the skin normal where the
+    pressure acts; moving the TCP there in the face plane, orientation held, leaves the
+    axis on the normal under the TCP.  The reading is kept in the log (a
+    ``static_contact`` record); no estimator reads it.
+    """
+    rotate_to(robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity)
+    robot.wait(proto.settle_time)
+    robot.drain_poses()
+    sensor.drain()
+    robot.wait(proto.centre_time)
+    poses = robot.drain_poses()
+    w = sensor.drain()
+    if len(w) < 5 or len(poses) < 2:
+        say("  centre of pressure: no reading; the TCP stays")
+        return
+    cmd = RotationCommand("static_contact", "z", 0.0, 0.0, 0.0, proto.force)
+    rec = RotationRecord(cmd, poses.times, poses.tcp2base, w.times, w.wrench, "static_contact")
+    records.append(rec)
+    if calibration.torque_load is None:
+        say("  centre of pressure: the calibration has no torque load; the TCP stays")
+        return
+    s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
+    try:
+        c = centre_of_pressure(
+            rec, calibration.load.offset_sensor, calibration.load.weight_base,
+            calibration.torque_load, s2t,
+        )
+    except ValueError as exc:
+        say(f"  centre of pressure: {exc}; the TCP stays")
+        return
+    dist = float(np.hypot(c[0], c[1]))
+    if dist > proto.max_centre_shift:
+        say(
+            f"  centre of pressure {c[0] * 1e3:+.2f}, {c[1] * 1e3:+.2f} mm from the TCP, "
+            f"beyond {proto.max_centre_shift * 1e3:.1f} mm (the face lifts at an edge); "
+            "the TCP stays"
+        )
+        return
+    say(f"  centring on the pressure: TCP moved {c[0] * 1e3:+.2f}, {c[1] * 1e3:+.2f} mm")
+    if dist > 1e-5:
+        robot.move_linear(np.array([c[0], c[1], 0.0]), CENTRE_SPEED)
 
 
 #: Farthest a composed normal may lie from the probe axis at the first contact (rad):
@@ -638,6 +727,8 @@ def align(
         estimates = fine
         normal = compose_normal(fine.get("out_of_plane"), fine.get("in_plane"), proto.method)
         _check_normal(normal, axis_at_contact, estimates)
+    if proto.centre_on_pressure:
+        _centre_on_pressure(robot, sensor, cal, sensor2tcp, normal, proto, records, say)
     target = aligned_pose(robot.current_pose(), normal, proto.tilt, proto.tilt_axis)
     rotate_to(robot, target[:3, :3], proto.reposition_velocity)
     robot.wait(proto.settle_time)

@@ -195,3 +195,25 @@ def test_rotation_lookup(log):
     only = AlignmentLog(log.probe, log.sensor2tcp, log.tcp2flange, log.rotations[:1])
     with pytest.raises(KeyError, match="no 'in_plane' rotation"):
         only.rotation("in_plane")
+
+
+def test_a_static_contact_reading_round_trips_and_a_version_2_file_still_reads(tmp_path, log):
+    """Version 3 adds ``static_contact`` (held still in contact: speed 0, the force set);
+    a version-2 file (no such record) is read as before."""
+    from dataclasses import replace
+
+    rec = log.rotations[-1]
+    held = RotationRecord(RotationCommand("static_contact", "z", 0.0, 0.0, 0.0, 5.0),
+                          rec.pose_time[:10], np.repeat(rec.tcp2base[:1], 10, axis=0),
+                          rec.wrench_time[:20], rec.wrench[:20])
+    p = tmp_path / "v3.h5"
+    write_alignment_log(p, replace(log, rotations=(*log.rotations, held)))
+    back = read_alignment_log(p)
+    assert back.rotations[-1].command == held.command
+    with h5py.File(p, "r+") as f:
+        assert int(f.attrs["format_version"]) == 3
+        del f[f"rotations/{len(log.rotations):03d}"]
+        f.attrs["format_version"] = 2
+    assert len(read_alignment_log(p).rotations) == len(log.rotations)
+    with pytest.raises(AlignmentLogError, match="angular_velocity"):
+        RotationCommand("out_of_plane", "x", 0.0, 0.0, 0.0, 5.0)

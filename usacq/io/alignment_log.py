@@ -45,12 +45,14 @@ __all__ = [
 ]
 
 FORMAT_NAME = "usacq-alignment-log"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
-RotationKind = Literal["free_air", "static_free_air", "out_of_plane", "in_plane"]
+RotationKind = Literal["free_air", "static_free_air", "static_contact", "out_of_plane", "in_plane"]
 #: ``static_free_air`` (version 2): a reading held still in free air, from which the
-#: sensor offset is refreshed before a contact.
-_KINDS = ("free_air", "static_free_air", "out_of_plane", "in_plane")
+#: sensor offset is refreshed before a contact.  ``static_contact`` (version 3): held
+#: still in contact on the estimated normal, from which the centre of pressure is read.
+_KINDS = ("free_air", "static_free_air", "static_contact", "out_of_plane", "in_plane")
+_STATIC_KINDS = ("static_free_air", "static_contact")
 _AXES = ("x", "y", "z")
 #: Fastest plausible fan rotation, rad/s (a protocol allows 0.5): a larger command is
 #: almost always deg/s written as rad/s.
@@ -73,8 +75,9 @@ class RotationCommand:
 
     Attributes
     ----------
-    kind : {"free_air", "static_free_air", "out_of_plane", "in_plane"}
-        ``static_free_air``: held still in free air (angles and speed 0).
+    kind : {"free_air", "static_free_air", "static_contact", "out_of_plane", "in_plane"}
+        ``static_free_air``: held still in free air (angles and speed 0);
+        ``static_contact``: held still in contact (angles and speed 0, the force set).
     axis : {"x", "y", "z"}
         TCP axis of the rotation (``x`` for out-of-plane, ``y`` for in-plane).
     start_angle, end_angle : float, rad
@@ -105,7 +108,7 @@ class RotationCommand:
             if not math.isfinite(v):
                 raise _fail(f"command.{key}", f"not finite: {v}")
             object.__setattr__(self, key, v)
-        static = self.kind == "static_free_air"
+        static = self.kind in _STATIC_KINDS
         if self.angular_velocity < 0 or (self.angular_velocity == 0 and not static):
             raise _fail(
                 "command.angular_velocity", f"expected > 0 rad/s, got {self.angular_velocity}"

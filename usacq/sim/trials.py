@@ -37,7 +37,14 @@ from usacq.io.alignment_log import AlignmentLog
 from usacq.sim.effects import SimEffects
 from usacq.sim.world import SimWorld
 
-__all__ = ["SENSOR_CALIBRATION_LIFT", "TrialResult", "TrialSpec", "reestimate", "run_trial"]
+__all__ = [
+    "SENSOR_CALIBRATION_LIFT",
+    "TrialResult",
+    "TrialSpec",
+    "final_contact",
+    "reestimate",
+    "run_trial",
+]
 
 #: How far above the trial's start the sensor calibration's poses are held, m: the
 #: probe turns 90 deg about its TCP, and its face's ends must stay clear of the skin.
@@ -105,6 +112,9 @@ class TrialResult:
     realtime_factor : float
         ``sim_time / wall_time`` of the simulation itself (offline re-estimation
         excluded).
+    final_contact : dict
+        The simulator's truth at the final pose (:func:`final_contact`): the centre of
+        pressure on the face, the skin normal there and the skin's radii.
     """
 
     spec: dict[str, Any]
@@ -113,10 +123,53 @@ class TrialResult:
     sim_time: float
     wall_time: float
     realtime_factor: float
+    final_contact: dict[str, Any] = field(default_factory=dict)
 
 
 def _deg(x: float | None) -> float | None:
     return None if x is None else math.degrees(x)
+
+
+def final_contact(world: SimWorld, step: float = 2e-3) -> dict[str, Any]:
+    """Where the contact's pressure acts at the probe's current pose (simulator truth).
+
+    A force-based alignment finds the orientation at which the reaction has no lateral
+    component; with the tissue's springs along the skin normal that is the skin normal
+    at the centre of pressure, which on a curved, unevenly stiff limb is not the normal
+    under the TCP (``docs/normal_align.md``, "Protocols").
+
+    Returns
+    -------
+    dict
+        ``cop_tcp_mm``: ``[x, y]`` of the centre of pressure on the face, {tcp}, mm
+        (``y = M_x / F_z``, ``x = -M_y / F_z`` of the true contact wrench about the TCP);
+        ``normal_at_cop_base``: the skin's outward normal at the skin point closest to
+        it, (3,); ``skin_radius_mm``: ``[R_x, R_y]``, the skin's radius of curvature
+        along ``x_tcp`` and ``y_tcp`` from the normals ``step`` either side of the TCP
+        (``None`` where flat).  Empty without contact.
+    """
+    wrench = world.true_contact_wrench()
+    f_z = float(wrench[2])
+    if abs(f_z) < 1e-6:
+        return {}
+    pose = world.robot.true_pose()
+    c_x, c_y = -float(wrench[4]) / f_z, float(wrench[3]) / f_z
+    t, breathing = world.now(), world.environment.breathing
+
+    def normal(p: np.ndarray) -> np.ndarray:
+        return world.scene.closest_point(p, t, breathing)[1]
+
+    cop = pose[:3, 3] + c_x * pose[:3, 0] + c_y * pose[:3, 1]
+    radii: list[float | None] = []
+    for col in (0, 1):
+        d = step * pose[:3, col]
+        ang = float(angle_between(normal(pose[:3, 3] + d), normal(pose[:3, 3] - d)))
+        radii.append(2 * step / ang * 1e3 if ang > 1e-9 else None)
+    return {
+        "cop_tcp_mm": [c_x * 1e3, c_y * 1e3],
+        "normal_at_cop_base": normal(cop).tolist(),
+        "skin_radius_mm": radii,
+    }
 
 
 def reestimate(
@@ -258,5 +311,6 @@ def run_trial(
         sim_time=sim_time,
         wall_time=time.perf_counter() - t0,
         realtime_factor=sim_time / wall_sim if wall_sim > 0 else math.inf,
+        final_contact=final_contact(world),
     )
     return result, (outcome if keep_log else None)

@@ -1,0 +1,106 @@
+"""Centring on the pressure (normal_align.moments M7): the reading, and the move it makes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from normal_align.moments import centre_of_pressure
+from normal_align.procedure import AlignmentProtocol, calibrate_in_free_air
+from usacq.io.alignment_log import RotationCommand, RotationRecord
+from usacq.sim.effects import SimEffects
+from usacq.sim.trials import TrialSpec, final_contact, run_trial
+from usacq.sim.world import SimWorld
+
+DEG = math.pi / 180
+#: A forearm start whose passes end 1.96 deg off the normal under the TCP without the
+#: centring (the pressure 1.2 mm to one side: docs/results/refine_passes.md).
+FOREARM = {"scene": "forearm", "probe": "linear", "seed": 5003,
+           "tilt_in": 5.896452164536795 * DEG, "tilt_out": -6.394418185708735 * DEG}
+
+
+def _static(world: SimWorld, duration: float, kind: str = "static_contact") -> RotationRecord:
+    world.robot.drain_poses()
+    world.sensor.drain()
+    world.robot.wait(duration)
+    p, w = world.robot.drain_poses(), world.sensor.drain()
+    return RotationRecord(RotationCommand(kind, "z", 0.0, 0.0, 0.0, 5.0), p.times, p.tcp2base,
+                          w.times, w.wrench, kind)
+
+
+@pytest.mark.parametrize("scene,tilt_out", [("forearm", 0.0), ("phantom_0", 3 * DEG)])
+def test_the_reading_finds_the_simulators_centre_of_pressure(scene, tilt_out):
+    """An ideal sensor: the compensated moments (M1, M2, M3) give the contact's own
+    centre of pressure (the simulator's truth, from its contact wrench) to 0.05 mm."""
+    w = SimWorld.create(scene, "linear", seed=1, effects=SimEffects.ideal(), tilt_out=tilt_out,
+                        clearance=0.03)
+    cal, _ = calibrate_in_free_air(w.robot, w.sensor, w.probe, w.sensor2tcp, w.tcp2flange, 0.0)
+    assert cal.torque_load is not None
+    w.robot.enter_force_mode(5.0)
+    w.robot.wait(0.5)
+    c = centre_of_pressure(_static(w, 0.5), cal.load.offset_sensor, cal.load.weight_base,
+                           cal.torque_load, w.sensor2tcp)
+    truth = np.array(final_contact(w)["cop_tcp_mm"]) * 1e-3
+    assert np.allclose(c, truth, atol=5e-5), (c, truth)
+    assert np.hypot(*truth) > 2e-4  # off centre: the test can tell
+
+
+def test_the_reading_refuses_a_probe_in_the_air_and_a_force_only_sensor():
+    w = SimWorld.create("phantom_0", "linear", seed=1, effects=SimEffects.ideal(),
+                        clearance=0.03)
+    cal, _ = calibrate_in_free_air(w.robot, w.sensor, w.probe, w.sensor2tcp, w.tcp2flange, 0.0)
+    assert cal.torque_load is not None
+    rec = _static(w, 0.3)
+    with pytest.raises(ValueError, match="presses with"):
+        centre_of_pressure(rec, cal.load.offset_sensor, cal.load.weight_base, cal.torque_load,
+                           w.sensor2tcp)
+    no_torque = RotationRecord(rec.command, rec.pose_time, rec.tcp2base, rec.wrench_time,
+                               np.column_stack([rec.wrench[:, :3], np.zeros((len(rec.wrench), 3))]),
+                               "static_contact")
+    with pytest.raises(ValueError, match="no torques"):
+        centre_of_pressure(no_torque, cal.load.offset_sensor, cal.load.weight_base,
+                           cal.torque_load, w.sensor2tcp)
+
+
+def test_protocol_validates_the_centring():
+    assert AlignmentProtocol.precise().centre_on_pressure
+    assert AlignmentProtocol.thorough().centre_on_pressure
+    assert not AlignmentProtocol.fast().centre_on_pressure  # its 12 s
+    assert not AlignmentProtocol.paper().centre_on_pressure  # the paper's chain, untouched
+    with pytest.raises(ValueError, match="max_centre_shift"):
+        AlignmentProtocol.precise(max_centre_shift=0.02)
+    with pytest.raises(ValueError, match="centre_time"):
+        AlignmentProtocol.precise(centre_time=0.0)
+
+
+def test_without_a_torque_load_the_tcp_stays_and_says_why():
+    """The paper's calibration has no torque load: the centring is skipped, with a line."""
+    lines: list[str] = []
+    spec = TrialSpec("phantom_0", "linear", seed=2, tilt_in=2 * DEG, tilt_out=-2 * DEG,
+                     protocol=AlignmentProtocol.paper(centre_on_pressure=True, max_repeats=0,
+                                                      out_of_plane_range=(-4 * DEG, 4 * DEG),
+                                                      in_plane_range=(-4 * DEG, 4 * DEG),
+                                                      angular_velocity=0.1))
+    _, outcome = run_trial(spec, on_progress=lines.append, keep_log=True)
+    assert outcome is not None
+    assert any("no torque load; the TCP stays" in s for s in lines), lines
+    assert [r.command.kind for r in outcome.log.rotations][-1] == "static_contact"
+
+
+@pytest.mark.slow
+def test_centring_puts_the_forearm_probe_on_the_normal_under_its_tcp():
+    """Without the centring the passes end on the normal where the pressure acts, 1.96 deg
+    from the one under the TCP; with it 0.45 deg (and the log keeps the reading)."""
+    lines: list[str] = []
+    on = TrialSpec(**FOREARM, protocol=AlignmentProtocol.precise(), sensor_calibration=True)
+    result, outcome = run_trial(on, on_progress=lines.append, keep_log=True)
+    off = TrialSpec(**FOREARM, protocol=AlignmentProtocol.precise(centre_on_pressure=False),
+                    sensor_calibration=True)
+    uncentred, _ = run_trial(off)
+    assert uncentred.online["e_normal"] > 1.5
+    assert result.online["e_normal"] < 0.8
+    assert outcome is not None
+    assert "static_contact" in [r.command.kind for r in outcome.log.rotations]
+    assert any("centring on the pressure: TCP moved" in s for s in lines)
