@@ -7,9 +7,10 @@ Run::
 
 Both protocols touch, sweep (the first pass, repeats included), then lift, turn onto the
 estimate, read the sensor offset in the air, touch again and sweep +-3 deg (a
-refinement; ``thorough`` does it twice), and last move the TCP onto the centre of
-pressure (``centre_on_pressure``, ``normal_align.moments`` M7).  This benchmark runs
-them, and each without the centring (``not centred``), from the same random starts and
+refinement; ``thorough`` does it twice), and ``thorough`` last moves the TCP onto the
+centre of pressure (``centre_on_pressure``, ``normal_align.moments`` M7).  This
+benchmark runs them as shipped and with the centring switched (``precise, centred``,
+``thorough, not centred``) or ungated (``no gate``), from the same random starts and
 seeds (sensor calibrated, as a lab runs them), and re-estimates every contact rotation
 from the log up to it (``normal_align.estimate.estimate_normal``, the online estimate),
 so that each pass's own result is seen, not only the last one:
@@ -28,8 +29,10 @@ so that each pass's own result is seen, not only the last one:
   the compensated force in ``{tcp}`` since the first reading before contact (contact
   that the lift did not break, plus the sensor's drift).
 
-Groups: ``phantoms`` (phantom_0/5/10/15, linear and convex probes) and ``forearm``
-(linear probe).  Results as JSON on stdout and in ``docs/results/refine_passes.md``.
+Groups: ``phantoms`` (phantom_0/5/10/15, linear and convex probes), ``forearm`` and
+``upper_arm`` (linear probe). ``no gate``: the centring follows every centre of pressure
+(``min_centre_shift = 0``), which shows what the gate keeps out: the reading's own error
+where the pressure is centred.  Results as JSON on stdout and in ``docs/results/refine_passes.md``.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import time
 from datetime import date
@@ -53,12 +57,13 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (row name, protocol, changes): each protocol as shipped and without the centring.
 VARIANTS = (
     ("precise", "precise", {}),
-    ("precise, not centred", "precise", {"centre_on_pressure": False}),
+    ("precise, centred", "precise", {"centre_on_pressure": True}),
     ("thorough", "thorough", {}),
     ("thorough, not centred", "thorough", {"centre_on_pressure": False}),
+    ("thorough, no gate", "thorough", {"min_centre_shift": 0.0}),
 )
 PROTOCOL_NAMES = tuple(v[0] for v in VARIANTS)
-GROUPS = ("phantoms", "forearm")
+GROUPS = ("phantoms", "forearm", "upper_arm")
 
 
 def _specs(starts: int) -> list[dict[str, Any]]:
@@ -72,7 +77,7 @@ def _specs(starts: int) -> list[dict[str, Any]]:
             if group == "phantoms":
                 scene, probe = f"phantom_{(0, 5, 10, 15)[k % 4]}", ("linear", "convex")[k // 4 % 2]
             else:
-                scene, probe = "forearm", "linear"
+                scene, probe = group, "linear"
             for name, _, _ in VARIANTS:
                 out.append({"group": group, "scene": scene, "probe": probe, "seed": seed,
                             "tilt_in": float(ti), "tilt_out": float(to), "protocol": name})
@@ -111,8 +116,9 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
         offline_methods=(),
         tags={},
     )
+    lines: list[str] = []
     try:
-        result, outcome = run_trial(spec, keep_log=True)
+        result, outcome = run_trial(spec, on_progress=lines.append, keep_log=True)
     except Exception as exc:  # noqa: BLE001 - a failed trial is data, reported in the table
         return {**d, "error": f"{type(exc).__name__}: {exc}"}
     assert outcome is not None
@@ -143,12 +149,13 @@ def run_one(d: dict[str, Any]) -> dict[str, Any]:
                           "cop_normal": _signed(rot, truth, cop_normal) if cop_normal is not None
                           else None})
     left = [float(np.linalg.norm(np.subtract(r, readings[0]))) for r in readings[1:]]
-    held = [r for r in log.rotations if r.command.kind == "static_contact"]
-    centred = None
-    if held:  # how far the TCP moved from the reading to the end (the centring move)
-        p0 = held[-1].tcp2base[-1]
-        moved = p0[:3, :3].T @ (outcome.final_tcp2base[:3, 3] - p0[:3, 3])
-        centred = float(np.hypot(moved[0], moved[1]) * 1e3)
+    centred = None  # the centring's move, from its progress line (0: the TCP stayed)
+    for line in lines:
+        if "centring on the pressure: TCP moved" in line:
+            x, y = (float(v) for v in re.findall(r"[+-]\d+\.\d+", line)[:2])
+            centred = math.hypot(x, y)
+        elif "centre of pressure" in line and "the TCP stays" in line:
+            centred = 0.0
     return {**d, "online": result.online, "rotations": rotations, "readings_tcp": readings,
             "contact_left": left, "final_contact": result.final_contact, "centred_mm": centred,
             "wall_time": result.wall_time}
@@ -160,6 +167,11 @@ def _pass_errors(trial: dict[str, Any]) -> dict[tuple[str, int], float]:
     for r in trial["rotations"]:
         out[(r["kind"], r["pass"])] = r["error"]
     return out
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    v = [x for x in values if x is not None]
+    return float(np.mean(v)) if len(v) == len(values) and v else None
 
 
 def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
@@ -192,7 +204,7 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
                 last = [[r for r in t["rotations"] if r["kind"] == kind][-1] for t in sel]
                 pairs = [(r["error_final"], r["cop_normal"]) for r in last
                          if r["cop_normal"] is not None]
-                if pairs and "not centred" in proto:
+                if pairs and all(t["centred_mm"] is None for t in sel):  # no centring
                     e, c = np.array(pairs).T
                     out.setdefault("cop", []).append({
                         "group": group, "protocol": proto, "kind": kind, "n": len(pairs),
@@ -200,6 +212,9 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
                         "rms_difference": float(np.sqrt(np.mean((e - c) ** 2))),
                         "cop_mm": float(np.mean([t["final_contact"]["cop_tcp_mm"][
                             1 if kind == "out_of_plane" else 0] for t in sel])),
+                        # the skin's radius across the rotation axis (None: flat)
+                        "radius_mm": _mean_or_none([t["final_contact"]["skin_radius_mm"][
+                            1 if kind == "out_of_plane" else 0] for t in sel]),
                     })
             left = [v for t in sel for v in t["contact_left"]]
             out.setdefault("contact_left", []).append({
@@ -213,6 +228,7 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
                 "mean": float(np.mean([t["online"]["e_normal"] for t in sel])),
                 "max": float(np.max([t["online"]["e_normal"] for t in sel])),
                 "centred_mm": float(np.mean(shifts)) if shifts else None,
+                "moved": sum(1 for v in shifts if v > 0),
                 "duration": float(np.mean([t["online"]["duration"] for t in sel])),
             })
     return out
@@ -222,15 +238,19 @@ def _f(v: float | None, nd: int = 2) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
 
+def _cen(c: dict[str, Any]) -> str:
+    return "-" if c["centred_mm"] is None else f"{c['centred_mm']:.2f}, {c['moved']} of {c['n']}"
+
+
 def markdown(res: dict[str, Any]) -> str:
     s = res["summary"]
     lines = [
-        "# Refinement passes: what each pass of precise and thorough leaves",
+        "# Refinement passes and the centring on the pressure (precise, thorough)",
         "",
         f"Run on {res['date']} with `{res['command']}` ({res['machine']}; wall time "
         f"{res['wall_time_s']:.0f} s, {res['workers']} workers). {s['trials']} trials "
         f"({s['failed']} failed): the same random starts (in-plane and out-of-plane offsets "
-        "uniform in +-8 deg) and seeds for both protocols, the sensor calibrated first. "
+        "uniform in +-8 deg) and seeds for every variant, the sensor calibrated first. "
         "Every contact rotation is re-estimated from the log up to it; a pass's error is the "
         "last estimate of each rotation kind it handed on (pass 0: the first pass, repeats "
         "included; 1, 2: the refinements), signed about the rotation axis, against the "
@@ -238,12 +258,16 @@ def markdown(res: dict[str, Any]) -> str:
         "",
         "`left`: the median over trials of |error of this pass| / |error of the pass before| "
         "(only where the pass before was more than 0.2 deg off: the orientation the probe "
-        "touched at), i.e. how much of the error a lift-and-touch leaves.",
+        "touched at), i.e. how much of the error a lift-and-touch leaves. The passes are "
+        "the same with and without the centring (it comes after them): the variants are "
+        "left out here.",
         "",
         "| group | protocol | rotation | pass | trials | mean signed (deg) | sd | mean abs | left |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in s["cells"]:
+        if "," in c["protocol"]:
+            continue
         left = "-" if c["left_of_previous_median"] is None else (
             f"{c['left_of_previous_median']:.2f} ({c['left_pairs']})")
         lines.append(
@@ -253,32 +277,35 @@ def markdown(res: dict[str, Any]) -> str:
     lines += [
         "",
         "Normal error at the end (online, deg: the probe axis against the truth under the "
-        "final TCP; `centred`: the move onto the centre of pressure, mean |x, y| in mm):",
+        "final TCP; `centred`: the move onto the centre of pressure, mean |x, y| in mm over "
+        "all trials, and in how many the TCP moved):",
         "",
-        "| group | protocol | trials | mean | max | centred (mm) | time (s) |",
+        "| group | protocol | trials | mean | max | centred (mm), moved | time (s) |",
         "|---|---|---|---|---|---|---|",
     ]
     for c in s["normal_error"]:
         lines.append(f"| {c['group']} | {c['protocol']} | {c['n']} | {c['mean']:.2f} | "
-                     f"{c['max']:.2f} | {_f(c['centred_mm'])} | {c['duration']:.1f} |")
+                     f"{c['max']:.2f} | {_cen(c)} | {c['duration']:.1f} |")
     lines += [
         "",
-        "Where the passes converge without the centring: the skin normal at the centre of "
+        "Where the passes converge without the centring (the variants that do not centre): "
+        "the skin normal at the centre of "
         "pressure (the simulator's truth at the final pose: "
         "`usacq.sim.trials.final_contact`) beside the last pass's error, both signed like "
         "the errors and against the truth under the final TCP (deg). `cop`: the centre of "
         "pressure's mean offset on the face across the rotation axis (y for out-of-plane, "
-        "x for in-plane), mm.",
+        "x for in-plane), mm; `radius`: the skin's mean radius across that axis under the "
+        "TCP (`-`: flat).",
         "",
         "| group | protocol | rotation | trials | last pass, mean signed | normal at the "
-        "centre of pressure, mean signed | rms difference | cop (mm) |",
-        "|---|---|---|---|---|---|---|---|",
+        "centre of pressure, mean signed | rms difference | cop (mm) | radius (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in s.get("cop", []):
         lines.append(
             f"| {c['group']} | {c['protocol']} | {c['kind'].replace('_', '-')} | {c['n']} | "
             f"{c['final_signed']:+.2f} | {c['cop_normal_signed']:+.2f} | "
-            f"{c['rms_difference']:.2f} | {c['cop_mm']:+.2f} |"
+            f"{c['rms_difference']:.2f} | {c['cop_mm']:+.2f} | {_f(c['radius_mm'], 0)} |"
         )
     lines += [
         "",

@@ -115,6 +115,7 @@ def test_hooks_are_checked_against_the_specification(register_plugins):
 
 def test_plugin_settings_are_validated_at_load():
     from normal_align.plugin import NormalAlignPlugin
+    from normal_align.procedure import AlignmentProtocol
 
     host = PluginHost(plugins=[NormalAlignPlugin()])
     host.validate_settings({"normal_align": {"protocol": "fast", "tilt_deg": 5}})
@@ -124,11 +125,19 @@ def test_plugin_settings_are_validated_at_load():
         ({"protocol": "quick"}, r"protocol: expected one of"),
         ({"tilt_axis": "z"}, r"tilt_axis: expected 'x' or 'y'"),
         ({"force": 5}, r"the contact force has one source"),
+        ({"centre_on_pressure": "yes"}, r"centre_on_pressure: expected true or false"),
     ]:
         with pytest.raises(PluginError, match=match):
             host.validate_settings({"normal_align": settings}, "lab.toml")
     with pytest.raises(PluginError, match=r"lab.toml: plugins.normal_alig: settings for a plugin"):
         host.validate_settings({"normal_alig": {}}, "lab.toml")
+    on = NormalAlignPlugin.protocol_from_settings({"centre_on_pressure": True})
+    assert on == AlignmentProtocol.precise(centre_on_pressure=True)
+    assert not NormalAlignPlugin.protocol_from_settings({}).centre_on_pressure
+    off = {"protocol": "thorough", "centre_on_pressure": False}
+    assert NormalAlignPlugin.protocol_from_settings(off) == AlignmentProtocol.thorough(
+        centre_on_pressure=False
+    )
 
 
 def test_session_from_config_names_plugin_and_device_mistakes(tmp_path, capsys):

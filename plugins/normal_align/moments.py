@@ -73,12 +73,13 @@ elastic foundation's springs act along the skin normal). On a curved limb whose
 stiffness is uneven under the face (a bone to one side) the pressure is not centred
 there: a centre of pressure ``c`` off the TCP on a limb of radius ``R`` leaves the axis
 ``c / R`` off the normal under the TCP (on the simulated forearm 1.2 mm on 43 mm:
-1.6 deg, ``docs/results/refine_passes.md``), which no rotation can see.  Moving the
+1.65 deg, ``docs/results/refine_passes.md``), which no rotation can see.  Moving the
 TCP by ``(x_c, y_c)`` in the face plane, orientation held, puts it where the pressure
 acts, whose normal the axis already has; on a plane it changes nothing.
 :func:`centre_of_pressure` reads ``(x_c, y_c)`` from a reading held still in contact
 (M2, M3); its error is that of the TCP's placement on the face and the lever's
-(M6: ``t_z beta``, 0.2 mm per 0.1 % of lateral sensor error through 0.2 m).
+(M6: ``t_z beta``, 0.2 mm per 0.1 % of lateral sensor error through 0.2 m), which is why
+the closed loop centres only with a calibrated sensor (``normal_align.procedure``).
 """
 
 from __future__ import annotations

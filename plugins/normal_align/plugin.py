@@ -40,7 +40,9 @@ from usacq.io.alignment_log import write_alignment_log
 
 __all__ = ["NormalAlignPlugin"]
 
-_SETTINGS = {"method", "protocol", "tilt_deg", "tilt_axis", "lift", "max_repeats"}
+_SETTINGS = {
+    "method", "protocol", "tilt_deg", "tilt_axis", "lift", "max_repeats", "centre_on_pressure",
+}
 
 
 class NormalAlignPlugin:
@@ -93,6 +95,8 @@ class NormalAlignPlugin:
             changes["tilt_axis"] = str(settings["tilt_axis"])
         if "max_repeats" in settings:
             changes["max_repeats"] = int(settings["max_repeats"])
+        if "centre_on_pressure" in settings:
+            changes["centre_on_pressure"] = bool(settings["centre_on_pressure"])
         return makers[kind](**changes)
 
     def validate_settings(self, settings: dict[str, Any]) -> None:
@@ -104,6 +108,13 @@ class NormalAlignPlugin:
                 ok = isinstance(v, int) if kind == "int" else isinstance(v, int | float)
                 if isinstance(v, bool) or not ok:
                     raise ValueError(f"{where}.{key}: expected a {kind}, got {v!r}")
+        if "centre_on_pressure" in settings and not isinstance(
+            settings["centre_on_pressure"], bool
+        ):
+            raise ValueError(
+                f"{where}.centre_on_pressure: expected true or false, "
+                f"got {settings['centre_on_pressure']!r}"
+            )
         axis = settings.get("tilt_axis", "x")
         if axis not in ("x", "y"):
             raise ValueError(f"{where}.tilt_axis: expected 'x' or 'y', got {axis!r}")
@@ -194,6 +205,8 @@ class NormalAlignPlugin:
             source=str(ex.get("source", "session")),
             on_progress=ex.get("progress"),
             on_rotation=ex.get("normal_align.on_rotation"),
+            # the sensor read through the rig's identified coupling (usacq calibrate-sensor)
+            sensor_calibrated=getattr(rig, "force_coupling", None) is not None,
         )
         self.alignments += 1
         self.last_outcome = outcome

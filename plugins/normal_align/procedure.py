@@ -130,6 +130,11 @@ class AlignmentProtocol:
     centre_time : float, s
         Duration of that reading: the lever of M2 (0.2 m) turns 5 mN of lateral force
         noise into 0.2 mm of centre of pressure at 5 N.
+    min_centre_shift : float, m
+        A centre of pressure closer than this to the TCP is not followed: the reading's
+        own error is about that large (lateral force error through M2's lever, the
+        TCP's placement on the face), and following it where the pressure is centred
+        made the upper arm and the leg worse (``docs/normal_align.md``).
     max_centre_shift : float, m
         A centre of pressure farther than this from the TCP is not followed (reported):
         the face is lifting off at an edge, not lying on the skin.
@@ -165,6 +170,7 @@ class AlignmentProtocol:
     lift: float = 0.003
     centre_on_pressure: bool = False
     centre_time: float = 1.0
+    min_centre_shift: float = 0.0008
     max_centre_shift: float = 0.004
     rotations: tuple[str, ...] = ("out_of_plane", "in_plane")
     load_identification: str = "lstsq"
@@ -216,6 +222,14 @@ class AlignmentProtocol:
             raise ValueError(
                 f"max_centre_shift: expected 0 < shift <= 0.01 m, got {self.max_centre_shift!r}"
             )
+        if not (
+            math.isfinite(self.min_centre_shift)
+            and 0 <= self.min_centre_shift < self.max_centre_shift
+        ):
+            raise ValueError(
+                f"min_centre_shift: expected 0 <= shift < max_centre_shift "
+                f"({self.max_centre_shift!r} m), got {self.min_centre_shift!r}"
+            )
         if self.max_repeats < 0:
             raise ValueError(f"max_repeats: expected >= 0, got {self.max_repeats}")
         if self.repeat_range is not None and not 0 < self.repeat_range <= 30 * DEG:
@@ -251,28 +265,35 @@ class AlignmentProtocol:
     @classmethod
     def precise(cls, **changes: Any) -> AlignmentProtocol:
         """Ours, two passes: :meth:`fast`'s sweeps at 0.15 rad/s, then lift, re-contact on
-        the coarse normal and sweep +-3 deg forth and back at 0.1 rad/s; then the TCP
-        moved onto the centre of pressure (``centre_on_pressure``).
+        the coarse normal and sweep +-3 deg forth and back at 0.1 rad/s.
+
+        It does not centre on the pressure (``centre_on_pressure``, :meth:`thorough`'s
+        last step) by default: its 3 mm lift leaves the face on the softer skin during
+        the offset reading (2.4 N on the upper arm), and centring on what it then reads
+        mended the forearm (1.54 -> 0.77 deg) but made the upper arm worse (1.02 -> 1.23
+        deg; ``docs/results/refine_passes.md``).
 
         The first pass keeps 0.15 rad/s, the fast protocol's speed until 2026-12-24: a
         faster first pass was measured for :meth:`fast` only, and every recording made
         with this protocol (the datasets, the benchmarks' sources) would change."""
-        base = {"refine": True, "angular_velocity": 0.15, "centre_on_pressure": True}
-        return cls.fast(**{**base, **changes})
+        return cls.fast(**{"refine": True, "angular_velocity": 0.15, **changes})
 
     @classmethod
     def thorough(cls, **changes: Any) -> AlignmentProtocol:
         """Ours, three passes: :meth:`precise` with a second refinement, each re-contact
-        10 mm away in free air after a 1.5 s offset reading (about 36 s in all).
+        10 mm away in free air after a 1.5 s offset reading, then, with a calibrated
+        sensor, the TCP moved onto the centre of pressure (``centre_on_pressure``; about
+        36 s in all, 2-3 s more with the centring).
 
         The shear a touch stores pulls a pass's estimate towards the orientation it
         touched at: a refinement leaves about a third of the error of the orientation it
-        touched at (``docs/results/refine_passes.md``), and a second lift-and-touch a
-        third of that.  The longer reading halves the offset's noise (a 0.3 s reading
+        touched at (``docs/results/refine_passes.md``), and a second lift-and-touch about
+        0.4 of that.  The longer reading halves the offset's noise (a 0.3 s reading
         averages the sensor's vibration poorly), and 3 mm of lift (precise) is often not
         enough for the skin to let go of the face: its offset reading took a median
-        0.08-0.10 N of contact for sensor offset."""
-        base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5, "centre_time": 1.5}
+        0.05-0.10 N of contact for sensor offset (2.4 N on the upper arm)."""
+        base = {"refine_passes": 2, "lift": 0.01, "refresh_time": 1.5,
+                "centre_on_pressure": True, "centre_time": 1.5}
         return cls.precise(**{**base, **changes})
 
 
@@ -411,6 +432,21 @@ def calibrate_in_free_air(
     return calibrate(log, method, load_identification=load_identification), tuple(records)
 
 
+def _hold_still(
+    robot: Robot, sensor: ForceSensor, kind: str, duration: float, force: float
+) -> RotationRecord | None:
+    """Hold the current command for ``duration`` and record it (``None``: too few samples)."""
+    robot.drain_poses()
+    sensor.drain()
+    robot.wait(duration)
+    poses = robot.drain_poses()
+    w = sensor.drain()
+    if len(w) < 5 or len(poses) < 2:
+        return None
+    cmd = RotationCommand(kind, "z", 0.0, 0.0, 0.0, force)
+    return RotationRecord(cmd, poses.times, poses.tcp2base, w.times, w.wrench, kind)
+
+
 def _refresh_offset_in_air(
     robot: Robot,
     sensor: ForceSensor,
@@ -426,15 +462,9 @@ def _refresh_offset_in_air(
     computed from it by :func:`normal_align.estimate.refresh_offset`, which the
     offline estimate replays, so that both see the same calibration.
     """
-    robot.drain_poses()
-    sensor.drain()
-    robot.wait(duration)
-    poses = robot.drain_poses()
-    w = sensor.drain()
-    if len(w) < 5 or len(poses) < 2:
+    rec = _hold_still(robot, sensor, "static_free_air", duration, 0.0)
+    if rec is None:
         return calibration
-    cmd = RotationCommand("static_free_air", "z", 0.0, 0.0, 0.0, 0.0)
-    rec = RotationRecord(cmd, poses.times, poses.tcp2base, w.times, w.wrench, "static_free_air")
     records.append(rec)
     refreshed, message = refresh_offset(calibration, rec, sensor2tcp)
     say(f"  {message}")
@@ -464,16 +494,10 @@ def _centre_on_pressure(
     """
     rotate_to(robot, aligned_pose(robot.current_pose(), normal)[:3, :3], proto.reposition_velocity)
     robot.wait(proto.settle_time)
-    robot.drain_poses()
-    sensor.drain()
-    robot.wait(proto.centre_time)
-    poses = robot.drain_poses()
-    w = sensor.drain()
-    if len(w) < 5 or len(poses) < 2:
+    rec = _hold_still(robot, sensor, "static_contact", proto.centre_time, proto.force)
+    if rec is None:
         say("  centre of pressure: no reading; the TCP stays")
         return
-    cmd = RotationCommand("static_contact", "z", 0.0, 0.0, 0.0, proto.force)
-    rec = RotationRecord(cmd, poses.times, poses.tcp2base, w.times, w.wrench, "static_contact")
     records.append(rec)
     if calibration.torque_load is None:
         say("  centre of pressure: the calibration has no torque load; the TCP stays")
@@ -495,9 +519,15 @@ def _centre_on_pressure(
             "the TCP stays"
         )
         return
+    if dist < proto.min_centre_shift:
+        say(
+            f"  centre of pressure {c[0] * 1e3:+.2f}, {c[1] * 1e3:+.2f} mm from the TCP, "
+            f"within {proto.min_centre_shift * 1e3:.1f} mm (the reading's own error); "
+            "the TCP stays"
+        )
+        return
     say(f"  centring on the pressure: TCP moved {c[0] * 1e3:+.2f}, {c[1] * 1e3:+.2f} mm")
-    if dist > 1e-5:
-        robot.move_linear(np.array([c[0], c[1], 0.0]), CENTRE_SPEED)
+    robot.move_linear(np.array([c[0], c[1], 0.0]), CENTRE_SPEED)
 
 
 #: Farthest a composed normal may lie from the probe axis at the first contact (rad):
@@ -636,6 +666,7 @@ def align(
     source: str = "robot",
     on_progress: Callable[[str], None] | None = None,
     on_rotation: RotationCallback | None = None,
+    sensor_calibrated: bool = False,
 ) -> AlignmentOutcome:
     """Run the two-rotation alignment with the probe in contact.
 
@@ -660,6 +691,13 @@ def align(
     on_rotation : callable, optional
         ``on_rotation(record, estimate, calibration)`` after each contact rotation, as
         soon as it is estimated (a GUI draws the lateral force and the fit from it).
+    sensor_calibrated : bool
+        The sensor's mounting and axis coupling were identified (``usacq
+        calibrate-sensor``: the rig's ``force_coupling``, the sensor read through it).
+        The protocol's ``centre_on_pressure`` needs it: with the nominal mounting the
+        sensor's leak (about 1 deg of mounting) reaches the centre of pressure through
+        the 0.2 m lever as millimetres, and moving the TCP by them is worse than not
+        moving it (``docs/normal_align.md``, "Centring on the pressure").
     """
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
@@ -727,7 +765,12 @@ def align(
         estimates = fine
         normal = compose_normal(fine.get("out_of_plane"), fine.get("in_plane"), proto.method)
         _check_normal(normal, axis_at_contact, estimates)
-    if proto.centre_on_pressure:
+    if proto.centre_on_pressure and not sensor_calibrated:
+        say(
+            "  centre of pressure: the sensor's mounting is not calibrated (usacq "
+            "calibrate-sensor); its leak would move the TCP by millimetres; the TCP stays"
+        )
+    elif proto.centre_on_pressure:
         _centre_on_pressure(robot, sensor, cal, sensor2tcp, normal, proto, records, say)
     target = aligned_pose(robot.current_pose(), normal, proto.tilt, proto.tilt_axis)
     rotate_to(robot, target[:3, :3], proto.reposition_velocity)

@@ -15,8 +15,8 @@ from usacq.sim.trials import TrialSpec, final_contact, run_trial
 from usacq.sim.world import SimWorld
 
 DEG = math.pi / 180
-#: A forearm start whose passes end 1.96 deg off the normal under the TCP without the
-#: centring (the pressure 1.2 mm to one side: docs/results/refine_passes.md).
+#: A forearm start whose passes end 1.56 deg off the normal under the TCP without the
+#: centring (thorough; the pressure 1.2 mm to one side: docs/results/refine_passes.md).
 FOREARM = {"scene": "forearm", "probe": "linear", "seed": 5003,
            "tilt_in": 5.896452164536795 * DEG, "tilt_out": -6.394418185708735 * DEG}
 
@@ -65,41 +65,58 @@ def test_the_reading_refuses_a_probe_in_the_air_and_a_force_only_sensor():
 
 
 def test_protocol_validates_the_centring():
-    assert AlignmentProtocol.precise().centre_on_pressure
     assert AlignmentProtocol.thorough().centre_on_pressure
+    assert not AlignmentProtocol.precise().centre_on_pressure  # its 3 mm lift: opt-in
     assert not AlignmentProtocol.fast().centre_on_pressure  # its 12 s
     assert not AlignmentProtocol.paper().centre_on_pressure  # the paper's chain, untouched
     with pytest.raises(ValueError, match="max_centre_shift"):
         AlignmentProtocol.precise(max_centre_shift=0.02)
     with pytest.raises(ValueError, match="centre_time"):
         AlignmentProtocol.precise(centre_time=0.0)
+    with pytest.raises(ValueError, match="min_centre_shift"):
+        AlignmentProtocol.precise(min_centre_shift=0.005)
+
+
+def _short(proto):
+    return proto(centre_on_pressure=True, max_repeats=0, angular_velocity=0.1,
+                 out_of_plane_range=(-4 * DEG, 4 * DEG), in_plane_range=(-4 * DEG, 4 * DEG))
 
 
 def test_without_a_torque_load_the_tcp_stays_and_says_why():
     """The paper's calibration has no torque load: the centring is skipped, with a line."""
     lines: list[str] = []
     spec = TrialSpec("phantom_0", "linear", seed=2, tilt_in=2 * DEG, tilt_out=-2 * DEG,
-                     protocol=AlignmentProtocol.paper(centre_on_pressure=True, max_repeats=0,
-                                                      out_of_plane_range=(-4 * DEG, 4 * DEG),
-                                                      in_plane_range=(-4 * DEG, 4 * DEG),
-                                                      angular_velocity=0.1))
+                     protocol=_short(AlignmentProtocol.paper), sensor_calibration=True)
     _, outcome = run_trial(spec, on_progress=lines.append, keep_log=True)
     assert outcome is not None
     assert any("no torque load; the TCP stays" in s for s in lines), lines
     assert [r.command.kind for r in outcome.log.rotations][-1] == "static_contact"
 
 
+def test_with_the_nominal_mounting_there_is_no_centring():
+    """An uncalibrated sensor's leak reaches the centre of pressure through the 0.2 m
+    lever as millimetres (docs/results/alignment.md: moving by it doubled the regions'
+    errors): no reading, no move, and a line that says why."""
+    lines: list[str] = []
+    spec = TrialSpec("phantom_0", "linear", seed=2, tilt_in=2 * DEG, tilt_out=-2 * DEG,
+                     protocol=_short(AlignmentProtocol.fast))
+    _, outcome = run_trial(spec, on_progress=lines.append, keep_log=True)
+    assert outcome is not None
+    assert any("mounting is not calibrated" in s for s in lines), lines
+    assert "static_contact" not in [r.command.kind for r in outcome.log.rotations]
+
+
 @pytest.mark.slow
 def test_centring_puts_the_forearm_probe_on_the_normal_under_its_tcp():
-    """Without the centring the passes end on the normal where the pressure acts, 1.96 deg
-    from the one under the TCP; with it 0.45 deg (and the log keeps the reading)."""
+    """Without the centring the passes end on the normal where the pressure acts, 1.56 deg
+    from the one under the TCP; with it 0.47 deg (and the log keeps the reading)."""
     lines: list[str] = []
-    on = TrialSpec(**FOREARM, protocol=AlignmentProtocol.precise(), sensor_calibration=True)
+    on = TrialSpec(**FOREARM, protocol=AlignmentProtocol.thorough(), sensor_calibration=True)
     result, outcome = run_trial(on, on_progress=lines.append, keep_log=True)
-    off = TrialSpec(**FOREARM, protocol=AlignmentProtocol.precise(centre_on_pressure=False),
+    off = TrialSpec(**FOREARM, protocol=AlignmentProtocol.thorough(centre_on_pressure=False),
                     sensor_calibration=True)
     uncentred, _ = run_trial(off)
-    assert uncentred.online["e_normal"] > 1.5
+    assert uncentred.online["e_normal"] > 1.3
     assert result.online["e_normal"] < 0.8
     assert outcome is not None
     assert "static_contact" in [r.command.kind for r in outcome.log.rotations]

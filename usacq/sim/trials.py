@@ -257,6 +257,7 @@ def run_trial(
         true_normal_base=truth_start,
         source=f"sim:{spec.scene} probe={spec.probe} seed={spec.seed}",
         on_progress=on_progress,
+        sensor_calibrated=spec.sensor_calibration,
     )
     sim_time = world.now()
     wall_sim = time.perf_counter() - t0
