@@ -91,6 +91,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from normal_align.calibration import LoadModel
 from usacq.io.alignment_log import RotationRecord
 
 __all__ = [
@@ -193,9 +194,8 @@ MIN_CONTACT_FORCE = 0.5
 
 def centre_of_pressure(
     record: RotationRecord,
-    offset_sensor: NDArray[np.float64],
-    weight_base: NDArray[np.float64],
-    load: TorqueLoad,
+    load: LoadModel,
+    torque_load: TorqueLoad,
     sensor2tcp: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """(M3) The centre of pressure on the face from a reading held still in contact.
@@ -204,10 +204,9 @@ def centre_of_pressure(
     ----------
     record : RotationRecord
         A ``static_contact`` reading (any record whose wrench has torques).
-    offset_sensor : (3,) float, N
-        The sensor's force offset in force (``LoadModel.offset_sensor``, refreshed).
-    weight_base : (3,) float, N
-    load : TorqueLoad
+    load : LoadModel
+        The force load in force (its offset refreshed).
+    torque_load : TorqueLoad
         The torque load in force (its offset refreshed with the force's).
     sensor2tcp : (4, 4) float
         The mounting (as identified, where it was).
@@ -227,10 +226,9 @@ def centre_of_pressure(
     if wrench.shape[0] < 2 or not np.any(wrench[:, 3:]):
         raise ValueError(f"{record.where}: no torques in the reading (a force-only sensor)")
     s2t = np.asarray(sensor2tcp, dtype=np.float64)
-    rot = np.asarray(record.tcp2base, dtype=np.float64)[record.tcp2base.shape[0] // 2, :3, :3]
-    w = np.asarray(weight_base, dtype=np.float64)
+    pose = np.asarray(record.tcp2base, dtype=np.float64)[record.tcp2base.shape[0] // 2]
     # Eq. (19) on the mean reading: the probe stands still.
-    reaction = (wrench[:, :3].mean(axis=0) - offset_sensor) @ s2t[:3, :3].T - w @ rot
+    reaction = load.compensate(wrench[None, :, :3].mean(axis=1), pose[None], s2t)[0]
     f_z = float(reaction[2])
     if -f_z < MIN_CONTACT_FORCE:
         raise ValueError(
@@ -238,7 +236,8 @@ def centre_of_pressure(
             f"(at least {MIN_CONTACT_FORCE} N for a centre of pressure)"
         )
     m = contact_moment_tcp(
-        wrench[:, 3:].mean(axis=0)[None], rot[None], reaction[None], load, w, s2t
+        wrench[:, 3:].mean(axis=0)[None], pose[None, :3, :3], reaction[None], torque_load,
+        load.weight_base, s2t,
     )[0]
     return np.array([-m[1] / f_z, m[0] / f_z])
 

@@ -504,10 +504,7 @@ def _centre_on_pressure(
         return
     s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
     try:
-        c = centre_of_pressure(
-            rec, calibration.load.offset_sensor, calibration.load.weight_base,
-            calibration.torque_load, s2t,
-        )
+        c = centre_of_pressure(rec, calibration.load, calibration.torque_load, s2t)
     except ValueError as exc:
         say(f"  centre of pressure: {exc}; the TCP stays")
         return

@@ -40,8 +40,7 @@ def test_the_reading_finds_the_simulators_centre_of_pressure(scene, tilt_out):
     assert cal.torque_load is not None
     w.robot.enter_force_mode(5.0)
     w.robot.wait(0.5)
-    c = centre_of_pressure(_static(w, 0.5), cal.load.offset_sensor, cal.load.weight_base,
-                           cal.torque_load, w.sensor2tcp)
+    c = centre_of_pressure(_static(w, 0.5), cal.load, cal.torque_load, w.sensor2tcp)
     truth = np.array(final_contact(w)["cop_tcp_mm"]) * 1e-3
     assert np.allclose(c, truth, atol=5e-5), (c, truth)
     assert np.hypot(*truth) > 2e-4  # off centre: the test can tell
@@ -54,14 +53,12 @@ def test_the_reading_refuses_a_probe_in_the_air_and_a_force_only_sensor():
     assert cal.torque_load is not None
     rec = _static(w, 0.3)
     with pytest.raises(ValueError, match="presses with"):
-        centre_of_pressure(rec, cal.load.offset_sensor, cal.load.weight_base, cal.torque_load,
-                           w.sensor2tcp)
+        centre_of_pressure(rec, cal.load, cal.torque_load, w.sensor2tcp)
     no_torque = RotationRecord(rec.command, rec.pose_time, rec.tcp2base, rec.wrench_time,
                                np.column_stack([rec.wrench[:, :3], np.zeros((len(rec.wrench), 3))]),
                                "static_contact")
     with pytest.raises(ValueError, match="no torques"):
-        centre_of_pressure(no_torque, cal.load.offset_sensor, cal.load.weight_base,
-                           cal.torque_load, w.sensor2tcp)
+        centre_of_pressure(no_torque, cal.load, cal.torque_load, w.sensor2tcp)
 
 
 def test_protocol_validates_the_centring():
