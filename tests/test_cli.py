@@ -25,7 +25,9 @@ def test_align_offline_prints_normal_and_error(capsys):
     out = capsys.readouterr().out
     assert "normal (base)" in out
     assert "deg to the ground truth" in out
-    assert "verdict       ok" in out
+    # A one-way rotation cannot tell friction from a tilt (normal_align.md, the verdict).
+    assert "verdict       repeat" in out
+    assert "one-way friction, which a rotation forth and back cancels" in out
 
 
 def test_align_offline_json_is_parseable_and_accurate(capsys):
@@ -73,7 +75,7 @@ def test_console_script_runs_as_a_process():
         timeout=120,
     )
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["verdict"] == "ok"
+    assert json.loads(r.stdout)["verdict"] == "repeat"
 
 
 def test_datasets_list_and_make_errors(capsys):

@@ -52,8 +52,11 @@ def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
 
 
 _VERDICT_MEANING = {
-    "ok": "every rotation's fit is trusted",
-    "repeat": "a rotation's fit is not trusted: sweep it again (normal_align.md, quality)",
+    "ok": "every rotation's fit is trusted, within 1 deg at two sigma of its error model",
+    "repeat": (
+        "a rotation's fit is not trusted, or not certain to 1 deg (normal_align.md, "
+        "the verdict)"
+    ),
     "fail": "a rotation's fit is not usable",
 }
 

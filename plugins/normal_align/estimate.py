@@ -36,6 +36,7 @@ from normal_align.calibration import (
     identify_load_pso,
 )
 from normal_align.improved import (
+    SENSOR_LATERAL_CALIBRATED,
     ImprovedConfig,
     calibrate_load_and_latency,
     estimate_rotation_improved,
@@ -257,6 +258,7 @@ def estimate_rotation(
     sensor2tcp: NDArray[np.float64],
     sensor_clock_offset: float = 0.0,
     method: str = "improved",
+    sensor_calibrated: bool = False,
 ) -> RotationEstimate:
     """One contact rotation with the chosen method.
 
@@ -268,13 +270,21 @@ def estimate_rotation(
     sensor_clock_offset : float, s
         ``robot_time = sensor_time + offset``.
     method : {"paper", "paper-phase", "improved", "reaction-force", "min-force"}
+    sensor_calibrated : bool
+        The sensor was read through its measured mounting and coupling (``usacq
+        calibrate-sensor``): the improved estimator's verdict then counts the lateral
+        error such a sensor leaves (:data:`SENSOR_LATERAL_CALIBRATED`) instead of the
+        prior for the nominal mounting.
     """
     s2t = calibration.sensor2tcp if calibration.sensor2tcp is not None else sensor2tcp
     args = (record, calibration.load, s2t, sensor_clock_offset)
     if method == "improved":
-        return estimate_rotation_improved(
-            *args, calibration.latency, ImprovedConfig(), calibration.torque_load
+        cfg = (
+            ImprovedConfig(verdict_sensor_lateral=SENSOR_LATERAL_CALIBRATED)
+            if sensor_calibrated
+            else ImprovedConfig()
         )
+        return estimate_rotation_improved(*args, calibration.latency, cfg, calibration.torque_load)
     if method == "paper":
         return estimate_rotation_paper(*args, PaperConfig())
     if method == "paper-phase":
@@ -425,6 +435,8 @@ def estimate_normal(
     # (the final pass; a repeat replaces its attempt) is estimated with the
     # calibration in force when it was recorded.
     current = cal
+    # Recorded by procedure.align since log format 3 (older logs: the nominal mounting).
+    calibrated = log.attributes.get("sensor_calibrated") == "true"
     last: dict[str, tuple[RotationRecord, Calibration]] = {}
     for rec in log.rotations:
         if rec.command.kind == "static_free_air":
@@ -439,7 +451,7 @@ def estimate_normal(
             rec, rec_cal = last[kind]
             check_axial_reaction(rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset)
             estimates[kind] = estimate_rotation(
-                rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset, method
+                rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset, method, calibrated
             )
     if not estimates:
         raise ValueError("log has no out_of_plane or in_plane rotation to estimate from")

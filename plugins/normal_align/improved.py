@@ -62,12 +62,16 @@ from normal_align.moments import (
     has_torques,
     identify_torque_load,
     merge_variances,
+    merged_std,
+    moment_weight,
+    stored_shear_bias,
 )
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import make_transform
 from usacq.io.alignment_log import RotationRecord
 
 __all__ = [
+    "SENSOR_LATERAL_CALIBRATED",
     "ImprovedConfig",
     "LatencyCalibration",
     "RotationSamples",
@@ -79,6 +83,13 @@ __all__ = [
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 #: Lateral force component that crosses zero for a rotation about each TCP axis.
 _LATERAL_INDEX = {"x": 1, "y": 0}
+
+
+#: The lateral error a sensor read through its measured mounting and coupling (``usacq
+#: calibrate-sensor``) is taken to leave, as a ratio to the axial force: three times the
+#: uncertainty of the leak that calibration reaches on the simulator's seeds (0.06 %).
+#: An assumption a rig should confirm (``docs/normal_align.md``, "The verdict").
+SENSOR_LATERAL_CALIBRATED = 0.002
 
 
 @dataclass(frozen=True)
@@ -128,12 +139,14 @@ class ImprovedConfig:
         coupling in a calibrated ATI sensor (an assumption to replace by the rig's
         measured values; ``docs/normal_align.md``, "The lever").
     max_total_std : float, rad
-        Largest merged uncertainty (systematic terms included) an ``"ok"`` may have:
-        0.5 deg, so that "ok" means an error below 1 deg (two sigma); calibrated on the
-        independent contact simulator's seeds 500-511 (96 rotations: every "ok" below
-        1 deg at 0.5 deg, 0.93 of them at 1 deg; ``docs/results/estimator.md``).  A
-        repeat cannot shrink the systematic terms: when this is the only reason,
-        ``details["repeat_helps"]`` is False and the closed loop keeps the estimate.
+        Largest uncertainty of the verdict's error model (M8: this rotation's own
+        systematic terms, propagated through the merge's weights) an ``"ok"`` may have:
+        0.5 deg, so that "ok" means an error below 1 deg at two sigma.  What that is
+        worth is measured, not assumed: precision and recall per protocol in
+        ``docs/results/alignment_calibrated.md`` and per rotation in
+        ``docs/results/estimator.md``.  A repeat cannot shrink the systematic terms:
+        when this is the only reason, ``details["repeat_helps"]`` is False and the
+        closed loop keeps the estimate.
     max_moment_placement : float, rad
         The centre of pressure's crossing is used only when the TCP's placement alone
         leaves it within this (``tcp_placement / |r| <=`` it; 2 deg: 8.6 mm/rad with
@@ -144,6 +157,24 @@ class ImprovedConfig:
     max_disagreement : float
         Force and moment crossings further apart than this many combined sigmas
         (systematic terms included): a model that does not fit this contact, repeat.
+    touch_shear : float
+        ``kappa`` of the verdict's stored-shear term (``normal_align.moments``, M8): the
+        share of the touch's lateral force the skin still holds while a back-and-forth
+        rotation sweeps through the normal, which pulls the crossing ``kappa delta``
+        towards the orientation it touched at, ``delta`` away.  0.5: on our simulator a
+        pass's error is about 0.55 of its correction on the phantoms
+        (``docs/results/refine_passes.md``); the independent contact simulator shows
+        none.  Only the verdict uses it; the merge keeps ``force_bias_both_ways``.
+    shear_floor : float
+        What the verdict's stored-shear term leaves when the probe touched on the normal
+        (a ratio to the axial force).
+    verdict_sensor_lateral : float, optional
+        The sensor's lateral error the verdict counts; None: ``sensor_lateral``.  A
+        calibrated sensor leaves less (:data:`SENSOR_LATERAL_CALIBRATED`,
+        ``normal_align.estimate.estimate_rotation``); the merge keeps
+        ``sensor_lateral``: with the calibrated value in its weights too, the
+        calibrated alignments' logs gave 0.60 instead of 0.62 deg (precise) and 0.33
+        instead of 0.29 deg (thorough), no gain worth moving every estimate for.
     """
 
     f_scale: float = 0.01
@@ -162,6 +193,9 @@ class ImprovedConfig:
     max_total_std: float = math.radians(0.5)
     max_disagreement: float = 3.0
     max_moment_placement: float = math.radians(2.0)
+    touch_shear: float = 0.5
+    shear_floor: float = 0.002
+    verdict_sensor_lateral: float | None = None
 
     def __post_init__(self) -> None:
         if self.fit_direction_bias not in ("auto", "never", "always"):
@@ -575,9 +609,36 @@ def estimate_rotation_improved(
     fb = (cfg.force_bias_both_ways if fit_bias else cfg.force_bias) if cop_fit is not None else 0.0
     lever = float(np.asarray(sensor2tcp, dtype=np.float64)[2, 3])
     sl = cfg.sensor_lateral if cop_fit is not None else 0.0
-    phi_f, phi_std, source = combine(
+    phi_f, merge_std, source = combine(
         phi_f, phi_std, cop_fit, band, cfg.tcp_placement, fb, a, lever, sl
     )
+    # The verdict's uncertainty (M8): this rotation's own error model, propagated
+    # through the weights the merge used.  Back and forth, the stored shear is what
+    # the touch left (it grows with how far from the crossing the rotation started);
+    # one way, the prior force bias (friction is not cancelled); the sensor's lateral
+    # error counts for the force alone too.
+    offset = phi_f  # the angle is measured from the rotation's first pose
+    fb_v = (
+        stored_shear_bias(cfg.touch_shear, a, offset, cfg.shear_floor)
+        if fit_bias
+        else cfg.force_bias
+    )
+    sl_v = cfg.sensor_lateral if cfg.verdict_sensor_lateral is None else cfg.verdict_sensor_lateral
+    var_fv = std_force**2 + (fb_v / max(abs(a), 1e-6)) ** 2 + (sl_v / max(abs(a), 1e-6)) ** 2
+    if source == "force":
+        w_m, var_mv, cov_v = 0.0, 0.0, 0.0
+    else:
+        assert cop_fit is not None
+        var_fv, var_mv, cov_v = merge_variances(
+            std_force, cop_fit, cfg.tcp_placement, fb_v, a, lever, sl_v
+        )
+        if source == "moment":
+            w_m = 1.0
+        else:
+            w_m = moment_weight(
+                *merge_variances(std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl)
+            ) or 0.0
+    phi_std = merged_std(w_m, var_fv, var_mv, cov_v) if math.isfinite(merge_std) else math.inf
     if not band and cop_fit is not None and math.isfinite(cop_fit.std):
         var_f, var_m, cov_fm = merge_variances(
             std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl
@@ -620,9 +681,19 @@ def estimate_rotation_improved(
         )
     n_before = len(reasons)
     if phi_std > cfg.max_total_std:
+        # Name the largest systematic term of the force's crossing, and what shrinks it.
+        if sl_v >= fb_v:
+            hint = "the sensor's lateral error; usacq calibrate-sensor measures it"
+        elif fit_bias:
+            hint = (
+                f"the shear stored where the rotation started, {abs(math.degrees(offset)):.1f} "
+                "deg from its crossing; a re-contact nearer the normal leaves less"
+            )
+        else:
+            hint = "one-way friction, which a rotation forth and back cancels"
         reasons.append(
             f"zero-crossing uncertainty with the systematic terms {math.degrees(phi_std):.2f} "
-            f"deg exceeds {math.degrees(cfg.max_total_std):.2f} deg"
+            f"deg exceeds {math.degrees(cfg.max_total_std):.2f} deg (mostly {hint})"
         )
     if r2 < cfg.min_r_squared:
         reasons.append(f"R^2 = {r2:.3f} below {cfg.min_r_squared}")
@@ -665,6 +736,11 @@ def estimate_rotation_improved(
             "cop_slope_m_per_rad": cop_fit.slope if cop_fit is not None else None,
             "flat_band": band,
             "decided_by": source,
+            "moment_weight": w_m,
+            "start_offset_deg": math.degrees(offset),
+            "zero_crossing_moment_std_deg": (
+                math.degrees(cop_fit.std) if cop_fit is not None else None
+            ),
             "wrong_shape": wrong_shape,
             "repeat_helps": not (
                 len(reasons) == 1 and n_before == 0 and phi_std > cfg.max_total_std

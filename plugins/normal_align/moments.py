@@ -80,6 +80,18 @@ acts, whose normal the axis already has; on a plane it changes nothing.
 (M2, M3); its error is that of the TCP's placement on the face and the lever's
 (M6: ``t_z beta``, 0.2 mm per 0.1 % of lateral sensor error through 0.2 m), which is why
 the closed loop centres only with a calibrated sensor (``normal_align.procedure``).
+
+**(M8) The verdict's error model.** The merge's weights use fixed priors (M5, M6); the
+verdict propagates this rotation's own error model through those weights
+(:func:`merged_std`).  Back and forth, the direction bias is fitted and what is left of
+the force's bias is the shear the tissue stored at the touch: touching ``delta`` away
+from the normal stores a lateral force of about ``a tan(delta)`` of the axial one, and
+the share ``kappa`` the skin still holds while the probe sweeps back pulls the crossing
+``kappa delta`` towards the orientation it touched at (:func:`stored_shear_bias`; the
+rotation starts where it touched, so ``delta`` is its crossing's angle).  A pass that
+touched near the normal has little of it, a first pass from a start degrees away much.
+One way, the prior force bias stays (friction is not cancelled).  The sensor's lateral
+error is the rig's: the nominal mounting's prior, or what a calibrated sensor leaves.
 """
 
 from __future__ import annotations
@@ -103,6 +115,9 @@ __all__ = [
     "fit_cop",
     "identify_torque_load",
     "merge_variances",
+    "merged_std",
+    "moment_weight",
+    "stored_shear_bias",
 ]
 
 
@@ -440,15 +455,58 @@ def combine(
     )
     if band or not math.isfinite(var_f):
         return cop.phi0, math.sqrt(var_m), "moment"
-    # GLS weight of the moment: (var_f - cov) / (var_f + var_m - 2 cov); negative
-    # where the two share an error that is larger in the moment's (M6).
+    w_m = moment_weight(var_f, var_m, cov)
+    if w_m is None:
+        return phi_force, math.sqrt(var_f), "force"
+    phi = (1.0 - w_m) * phi_force + w_m * cop.phi0
+    return phi, merged_std(w_m, var_f, var_m, cov), "both"
+
+
+def moment_weight(var_f: float, var_m: float, cov: float) -> float | None:
+    """GLS weight of the moment's crossing in the merge (M5, M6).
+
+    ``(var_f - cov) / (var_f + var_m - 2 cov)``: negative where the two share an error
+    that is larger in the moment's.  None when the difference of the two crossings
+    has no variance (the force alone then decides).
+    """
     den = var_f + var_m - 2.0 * cov
     if not den > 0:
-        return phi_force, math.sqrt(var_f), "force"
-    w_m = (var_f - cov) / den
-    phi = (1.0 - w_m) * phi_force + w_m * cop.phi0
+        return None
+    return (var_f - cov) / den
+
+
+def merged_std(w_m: float, var_f: float, var_m: float, cov: float) -> float:
+    """One-sigma uncertainty of ``(1 - w_m) phi_force + w_m phi_moment``, rad, for the
+    given variances and covariance of the two crossings (rad^2).
+
+    The weight need not be the GLS weight of these variances: the verdict propagates
+    the rotation's own error model (M8) through the weight the merge used.
+    """
     var = (1.0 - w_m) ** 2 * var_f + w_m**2 * var_m + 2.0 * w_m * (1.0 - w_m) * cov
-    return phi, math.sqrt(max(var, 0.0)), "both"
+    return math.sqrt(max(var, 0.0))
+
+
+def stored_shear_bias(touch_shear: float, gain: float, offset: float, floor: float) -> float:
+    """Lateral bias ratio the shear stored since the touch leaves in a rotation (M8).
+
+    ``sqrt(floor^2 + (kappa a offset)^2)``: the shear the tissue stored when the probe
+    touched ``offset`` away from the normal is a lateral force of about
+    ``a tan(offset)`` of the axial one; the share ``kappa`` of it the skin still holds
+    while the probe sweeps back through the normal moves the force's crossing by
+    ``kappa offset``, towards the orientation it touched at.
+
+    Parameters
+    ----------
+    touch_shear : float
+        ``kappa``, the share of the touch's lateral force still stored.
+    gain : float
+        The fitted lateral gain ``a``.
+    offset : float, rad
+        The crossing's angle from where the rotation started (the touch).
+    floor : float
+        What is left when the probe touched on the normal (a ratio to the axial force).
+    """
+    return math.hypot(floor, touch_shear * abs(gain) * abs(offset))
 
 
 def has_torques(record: RotationRecord) -> bool:

@@ -614,6 +614,7 @@ def _rotation_pass(
     records: list[RotationRecord],
     say: Callable[[str], None],
     on_rotation: RotationCallback | None = None,
+    sensor_calibrated: bool = False,
 ) -> tuple[dict[str, RotationEstimate], int]:
     """Out-of-plane then in-plane rotation, each followed by a move onto its estimate;
     ``on_rotation`` sees each rotation's record and estimate as soon as it is made."""
@@ -648,7 +649,9 @@ def _rotation_pass(
                 proto.tail_time,
             )
             records.append(rec)
-            est = estimate_rotation(rec, calibration, sensor2tcp, sensor_clock_offset, proto.method)
+            est = estimate_rotation(
+                rec, calibration, sensor2tcp, sensor_clock_offset, proto.method, sensor_calibrated
+            )
             estimates[kind] = est
             if on_rotation is not None:
                 on_rotation(rec, est, calibration)
@@ -721,7 +724,10 @@ def align(
         The protocol's ``centre_on_pressure`` needs it: with the nominal mounting the
         sensor's leak (about 1 deg of mounting) reaches the centre of pressure through
         the 0.2 m lever as millimetres, and moving the TCP by them is worse than not
-        moving it (``docs/normal_align.md``, "Centring on the pressure").
+        moving it (``docs/normal_align.md``, "Centring on the pressure").  The improved
+        estimator's verdict counts the lateral error a calibrated sensor leaves instead
+        of the nominal mounting's prior; the log records it (``sensor_calibrated``) so
+        that an offline estimate gives the same verdict.
     """
     proto = protocol or AlignmentProtocol()
     say = on_progress or (lambda _m: None)
@@ -748,6 +754,7 @@ def align(
         records,
         say,
         on_rotation,
+        sensor_calibrated,
     )
     normal = compose_normal(estimates.get("out_of_plane"), estimates.get("in_plane"), proto.method)
     _check_normal(normal, axis_at_contact, estimates)
@@ -790,6 +797,7 @@ def align(
             records,
             say,
             on_rotation,
+            sensor_calibrated,
         )
         repeats += more
         estimates = fine
@@ -824,6 +832,7 @@ def align(
             "calibration_latency_s": f"{cal.latency:.6f}",
             # What the offline estimate needs to reproduce this one (estimate_normal).
             "calibration_method": calibration.method,
+            "sensor_calibrated": "true" if sensor_calibrated else "false",
         },
     )
     final = robot.current_pose()

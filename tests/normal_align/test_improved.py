@@ -63,7 +63,13 @@ def test_improved_within_0p2_deg_of_truth(changes):
     for seed in (0, 1):
         log, _, ests = run(cfg, seed)
         for est in ests:
-            assert est.quality.verdict == "ok", est.quality.reasons
+            # One way, friction cannot be told from a tilt (the prior force_bias, 0.05:
+            # ~2.9 deg): the verdict cannot vouch for 1 deg, and says a repeat would not
+            # help; nothing else is wrong with these fits.
+            assert est.quality.verdict == "repeat"
+            assert len(est.quality.reasons) == 1, est.quality.reasons
+            assert "systematic" in est.quality.reasons[0]
+            assert est.details["repeat_helps"] is False
             assert partial_error(est, log.true_normal_base) < 0.2 * DEG
 
 
@@ -168,3 +174,40 @@ def test_a_centre_of_pressure_that_barely_moves_does_not_place_the_crossing():
     error = math.degrees(angle_between(outcome.estimate.normal_base, log.true_normal_base))
     assert error == pytest.approx(result.online["e_normal"])
     assert error < 2.0
+
+
+def test_the_verdict_counts_the_shear_stored_where_the_rotation_started():
+    """Back and forth the friction cancels, but the shear stored where the probe rested
+    before the sweep pulls the crossing towards it (M8): a rotation whose crossing is
+    8 deg from its first pose cannot vouch for 1 deg, even on data without that shear
+    and without moments (before M8 such a force-only rotation was "ok" with no
+    systematic term at all)."""
+    both = SyntheticLogConfig(
+        angular_velocity=0.1,
+        out_of_plane_range=(-8 * DEG, 8 * DEG),
+        in_plane_range=(-8 * DEG, 8 * DEG),
+        back_and_forth=True,
+    )
+    log, _, ests = run(both, 4)
+    for est in ests:
+        offset = abs(est.details["start_offset_deg"])
+        assert 6.0 < offset < 10.0
+        assert partial_error(est, log.true_normal_base) < 0.2 * DEG
+        assert est.details["decided_by"] == "force"
+        # kappa 0.5 of the offset, times a (about 1 on these logs), at least
+        assert math.degrees(est.quality.zero_crossing_std) > 0.45 * offset
+        assert est.quality.verdict == "repeat" and len(est.quality.reasons) == 1
+        assert "systematic" in est.quality.reasons[0]
+        assert est.details["repeat_helps"] is False
+    # the same rotation judged with no stored shear at all is "ok"
+    free = [r for r in log.rotations if r.command.kind == "free_air"]
+    cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
+    est = estimate_rotation_improved(
+        log.rotation("out_of_plane"),
+        cal.load,
+        log.sensor2tcp,
+        log.sensor_clock_offset,
+        cal.latency,
+        ImprovedConfig(touch_shear=0.0),
+    )
+    assert est.quality.verdict == "ok", est.quality.reasons

@@ -163,3 +163,41 @@ def test_combine_removes_the_sensor_error_the_two_crossings_share():
     # without the sensor error term the merge is the plain inverse-variance one
     phi0, _, src0 = combine(0.0, 1e-4, cop, False, 0.0, 0.0, -1.0, -0.2, 0.0)
     assert src0 == "both" and phi0 == pytest.approx(phi_m / 2)
+
+
+def test_the_verdict_propagates_its_own_error_model_through_the_merges_weight():
+    """(M8): the stored shear of a touch ``delta`` from the crossing, by hand; the
+    uncertainty of a merge made with a fixed weight under other variances, against
+    draws; the weight combine uses."""
+    from normal_align.moments import (
+        CopFit,
+        merge_variances,
+        merged_std,
+        moment_weight,
+        stored_shear_bias,
+    )
+
+    # a = -0.8, touched 2 deg away, kappa 0.5: 0.5 * 0.8 * 0.0349 = 0.01396, floor 0.002
+    assert stored_shear_bias(0.5, -0.8, math.radians(2.0), 0.002) == pytest.approx(
+        math.hypot(0.002, 0.5 * 0.8 * math.radians(2.0)), rel=1e-12
+    )
+    assert stored_shear_bias(0.5, -0.8, 0.0, 0.002) == 0.002
+    # its pull on the crossing alone (bias / |a|) is kappa delta
+    assert stored_shear_bias(0.5, -0.8, 0.1, 0.0) / 0.8 == pytest.approx(0.05)
+
+    rng = np.random.default_rng(3)
+    w, sf, sm, rho = -0.3, 0.004, 0.01, 0.6
+    cov = rho * sf * sm
+    draws = rng.multivariate_normal([0, 0], [[sf**2, cov], [cov, sm**2]], 20000)
+    spread = float(np.std((1 - w) * draws[:, 0] + w * draws[:, 1]))
+    assert merged_std(w, sf**2, sm**2, cov) == pytest.approx(spread, rel=0.03)
+    assert merged_std(0.0, sf**2, sm**2, cov) == pytest.approx(sf)
+    assert merged_std(1.0, sf**2, sm**2, cov) == pytest.approx(sm)
+    assert moment_weight(1.0, 1.0, 1.0) is None  # the difference has no variance
+
+    cop = CopFit(phi0=0.01, std=2e-4, slope=0.03, r_squared=0.99, samples=500)
+    args = (3e-4, cop, 0.3e-3, 0.01, -1.0, -0.2, 0.0075)
+    phi, std, src = combine(0.0, *args[:1], cop, False, *args[2:])
+    w_m = moment_weight(*merge_variances(*args))
+    assert src == "both" and phi == pytest.approx(w_m * cop.phi0)
+    assert std == pytest.approx(merged_std(w_m, *merge_variances(*args)))

@@ -87,12 +87,29 @@ def test_a_reading_that_shows_contact_is_not_used(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("protocol", "scene"),
-    [("paper", "phantom_5"), ("fast", "forearm"), ("precise", "forearm")],
+    ("protocol", "scene", "calibrated"),
+    [
+        ("paper", "phantom_5", False),
+        ("fast", "forearm", False),
+        ("precise", "forearm", False),
+        # the log says the sensor was calibrated: the verdict counts what such a sensor
+        # leaves, offline too
+        ("thorough", "phantom_10", True),
+    ],
 )
-def test_offline_estimate_of_our_own_log_equals_the_online_one(protocol, scene, tmp_path, capsys):
+def test_offline_estimate_of_our_own_log_equals_the_online_one(
+    protocol, scene, calibrated, tmp_path, capsys
+):
     proto = getattr(AlignmentProtocol, protocol)()
-    spec = TrialSpec(scene, "linear", seed=1, tilt_in=4 * DEG, tilt_out=-3 * DEG, protocol=proto)
+    spec = TrialSpec(
+        scene,
+        "linear",
+        seed=1,
+        tilt_in=4 * DEG,
+        tilt_out=-3 * DEG,
+        protocol=proto,
+        sensor_calibration=calibrated,
+    )
     result, outcome = run_trial(spec, keep_log=True)
     assert outcome is not None
     path = write_alignment_log(tmp_path / "log.h5", outcome.log)
@@ -101,6 +118,8 @@ def test_offline_estimate_of_our_own_log_equals_the_online_one(protocol, scene, 
     np.testing.assert_allclose(offline["normal_base"], outcome.estimate.normal_base, atol=1e-12)
     assert offline["error_deg"] == pytest.approx(result.online["e_normal"], abs=1e-9)
     assert offline["verdict"] == result.online["verdict"]
-    online_angles = {r.kind: r.angle for r in outcome.estimate.rotations}
+    online = {r.kind: r for r in outcome.estimate.rotations}
     for r in offline["rotations"]:
-        assert math.radians(r["angle_deg"]) == pytest.approx(online_angles[r["kind"]], abs=1e-12)
+        assert math.radians(r["angle_deg"]) == pytest.approx(online[r["kind"]].angle, abs=1e-12)
+        std = math.degrees(online[r["kind"]].quality.zero_crossing_std)
+        assert r["quality"]["zero_crossing_std_deg"] == pytest.approx(std, rel=1e-9)

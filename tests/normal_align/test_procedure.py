@@ -82,6 +82,9 @@ def test_thorough_protocol_refines_twice_from_free_air_and_shrinks_the_error():
               for e in outcome.estimate.rotations]
     assert max(errors) < 0.5 and result.online["e_normal"] < 0.5
     assert result.online["duration"] < 42.0  # under the paper protocol's time
+    # The last refinement touched within 0.4 deg of its crossings, and the sensor is
+    # calibrated: the verdict vouches for 1 deg (M8; before it, no alignment was "ok").
+    assert result.online["verdict"] == "ok", [r.quality.reasons for r in outcome.estimate.rotations]
 
 
 def test_fast_protocol_meets_its_time_target_near_its_claimed_accuracy():
