@@ -45,7 +45,9 @@ from normal_align.estimate import (
     partial_normal_error,
     pso_stalled,
 )
+from normal_align.result import NormalEstimate
 from usacq.geometry import angle_between
+from usacq.io.alignment_log import AlignmentLog
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
 DEG = math.pi / 180
@@ -115,7 +117,6 @@ def pso_stalls(seeds: int = 20) -> dict[str, object]:
     calibrations (``calibrate``, which reruns a stalled swarm from the next seed) that
     still fail."""
     from normal_align.procedure import calibrate_in_free_air
-    from usacq.io.alignment_log import AlignmentLog
     from usacq.sim.world import SimWorld
 
     world = SimWorld.create(
@@ -292,6 +293,13 @@ def markdown(result: dict) -> str:
         "measurement effects of the force model, so they bound what each estimator can do. "
         "The physical simulator's results are in `alignment.md`.",
         "",
+        "'repeat verdicts': share of runs with a rotation not called \"ok\". These "
+        "rotations go one way and the logs have no torques, so the improved estimator's "
+        "verdict counts one-way friction (`force_bias`, 0.05 of the axial force), which no "
+        "one-way rotation can tell from a tilt: every such fit is \"not certain to 1 deg\" "
+        "(`docs/normal_align.md`, the verdict), although these logs have no friction. "
+        "Before 2026-12-25 it counted nothing there.",
+        "",
     ]
     return "\n".join(lines)
 
@@ -301,22 +309,35 @@ def _independent_one(case_type: str, seed: int) -> dict[str, Any]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from independent_contact import random_case, simulate_log
 
-    from normal_align.improved import ImprovedConfig, estimate_rotation_improved
-
     case = random_case(case_type, seed)
     t0 = time.perf_counter()
     log = simulate_log(case)
     t_sim = time.perf_counter() - t0
-    truth = log.true_normal_base
-    assert truth is not None
     out: dict[str, Any] = {
         "case_type": case_type,
         "seed": seed,
         "sim_s": t_sim,
         "case": repr(case),
     }
+    out["methods"] = _methods_on(
+        log, ("paper", "improved", "improved-force-only", "reaction-force")
+    )
+    # The same case swept forth and back (the fast and precise protocols' rotations):
+    # the direction term is fitted, and the verdict counts the stored shear (M8).
+    out["forth_and_back"] = _methods_on(
+        simulate_log(case, back_and_forth=True), ("paper", "improved")
+    )
+    return out
+
+
+def _methods_on(log: AlignmentLog, names: tuple[str, ...]) -> dict[str, object]:
+    """Every named estimator on the identical rotations of one log."""
+    from normal_align.improved import ImprovedConfig, estimate_rotation_improved
+
+    truth = log.true_normal_base
+    assert truth is not None
     methods: dict[str, object] = {}
-    for m in ("paper", "improved", "improved-force-only", "reaction-force"):
+    for m in names:
         cal = calibrate(log, "improved" if m.startswith("improved") else m)
         rots = {}
         ests = {}
@@ -344,17 +365,15 @@ def _independent_one(case_type: str, seed: int) -> dict[str, Any]:
                 "reasons": list(est.quality.reasons),
                 "seconds": dt,
             }
-        normal = compose_normal(
-            ests["out_of_plane"],
-            ests["in_plane"],
-            m if not m.startswith("improved") else "improved",
-        )
+        family = m if not m.startswith("improved") else "improved"
+        normal = compose_normal(ests["out_of_plane"], ests["in_plane"], family)
+        whole = NormalEstimate(normal, family, (ests["out_of_plane"], ests["in_plane"]), np.eye(4))
         methods[m] = {
             "rotations": rots,
             "normal_error_deg": math.degrees(angle_between(normal, truth)),
+            "normal_verdict": whole.verdict,
         }
-    out["methods"] = methods
-    return out
+    return methods
 
 
 def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
@@ -384,20 +403,13 @@ def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
             }
         summary[ct] = row
     # The verdict: per rotation, "ok" against the error bound.
-    verdict: dict[str, object] = {}
     bound = math.degrees(VERDICT_BOUND)
-    for m in methods:
-        rows = [r for t in trials for r in t["methods"][m]["rotations"].values()]
-        ok = [r for r in rows if r["verdict"] == "ok"]
-        good = [r for r in rows if r["error_deg"] < bound]
-        tp = [r for r in ok if r["error_deg"] < bound]
-        verdict[m] = {
-            "rotations": len(rows),
-            "ok": len(ok),
-            "precision": len(tp) / len(ok) if ok else float("nan"),
-            "recall": len(tp) / len(good) if good else float("nan"),
-            "worst_ok_deg": max((r["error_deg"] for r in ok), default=float("nan")),
-        }
+    verdict = _verdicts(trials, "methods", methods, bound)
+    verdict_fb = _verdicts(trials, "forth_and_back", ("paper", "improved"), bound)
+    normal_verdict = {
+        "one way": _verdicts(trials, "methods", methods, bound, whole=True),
+        "forth and back": _verdicts(trials, "forth_and_back", ("paper", "improved"), bound, True),
+    }
     ms = [r["seconds"] for t in trials for r in t["methods"]["improved"]["rotations"].values()]
     return {
         "cases_per_type": n,
@@ -406,8 +418,37 @@ def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
         "summary": summary,
         "verdict_bound_deg": bound,
         "verdict": verdict,
+        "verdict_forth_and_back": verdict_fb,
+        "normal_verdict": normal_verdict,
         "improved_ms_per_rotation_median": 1e3 * statistics.median(ms),
     }
+
+
+def _verdicts(
+    trials: list[dict[str, Any]], key: str, methods: Any, bound: float, whole: bool = False
+) -> dict[str, object]:
+    """Per method: how many rotations (``whole``: normals, both rotations composed) were
+    called "ok", and how right that was."""
+    verdict: dict[str, object] = {}
+    for m in methods:
+        if whole:
+            rows = [
+                {"verdict": t[key][m]["normal_verdict"], "error_deg": t[key][m]["normal_error_deg"]}
+                for t in trials
+            ]
+        else:
+            rows = [r for t in trials for r in t[key][m]["rotations"].values()]
+        ok = [r for r in rows if r["verdict"] == "ok"]
+        good = [r for r in rows if r["error_deg"] < bound]
+        tp = [r for r in ok if r["error_deg"] < bound]
+        verdict[m] = {
+            "rotations": len(rows),
+            "ok": len(ok),
+            "precision": len(tp) / len(ok) if ok else None,
+            "recall": len(tp) / len(good) if good else None,
+            "worst_ok_deg": max((r["error_deg"] for r in ok), default=None),
+        }
+    return verdict
 
 
 def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
@@ -471,11 +512,45 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
         "|---|---|---|---|---|---|",
     ]
+    def cell(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
     for m, v in verdict.items():
         lines.append(
-            f"| {m} | {v['rotations']} | {v['ok']} | {v['precision']:.2f} | "
-            f"{v['recall']:.2f} | {v['worst_ok_deg']:.2f} |"
+            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
+            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
         )
+    lines += [
+        "",
+        "The same cases swept forth and back over the same ranges (the fast and precise "
+        "protocols' rotations; the direction term is fitted, and the improved verdict "
+        "counts the shear stored where the rotation started, M8 in `docs/normal_align.md`):",
+        "",
+        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        "|---|---|---|---|---|---|",
+    ]
+    verdict_fb = res["verdict_forth_and_back"]
+    assert isinstance(verdict_fb, dict)
+    for m, v in verdict_fb.items():
+        lines.append(
+            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
+            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
+        )
+    lines += [
+        "",
+        'Verdicts of whole normals (both rotations; "ok" when both are and, for the '
+        "improved estimator, twice their composed uncertainty is within the bound, "
+        "`normal_align.result.NormalEstimate.verdict`) against the normal error:",
+        "",
+        "| rotations | method | normals | ok | precision | recall | worst error called ok (deg) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for way, table in res["normal_verdict"].items():
+        for m, v in table.items():
+            lines.append(
+                f"| {way} | {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
+                f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
+            )
     lines += [
         "",
         f"improved: {res['improved_ms_per_rotation_median']:.1f} ms per rotation (median wall "
@@ -489,11 +564,11 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         met = "met" if ratio <= 0.5 else "**not met**"
         lines.append(f"- {ct}: improved / paper {ratio:.2f} (target <= 0.5: {met})")
     prec = verdict["improved"]["precision"]
-    met = "met" if prec >= 0.95 else "**not met**"
+    met = "met" if prec is not None and prec >= 0.95 else "**not met**"
     lines += [
-        f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg: precision {prec:.2f} on '
+        f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg: precision {cell(prec)} on '
         f"{verdict['improved']['ok']} rotations called ok (target >= 0.95: {met}); recall "
-        f"{verdict['improved']['recall']:.2f}",
+        f"{cell(verdict['improved']['recall'])}",
         "",
     ]
     return "\n".join(lines)

@@ -29,6 +29,7 @@ def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
         "normal_base": [float(v) for v in est.normal_base],
         "error_deg": _deg(est.error),
         "verdict": est.verdict,
+        "normal_std_deg": _deg(est.std) if math.isfinite(est.std) else None,
         "calibration": {
             "method": calibration.method,
             "latency_s": calibration.latency,
@@ -52,10 +53,13 @@ def _estimate_to_dict(est: Any, calibration: Any) -> dict[str, Any]:
 
 
 _VERDICT_MEANING = {
-    "ok": "every rotation's fit is trusted, within 1 deg at two sigma of its error model",
+    "ok": (
+        "every rotation's fit is trusted; improved: the normal within 1 deg at two sigma "
+        "of its error model"
+    ),
     "repeat": (
-        "a rotation's fit is not trusted, or not certain to 1 deg (normal_align.md, "
-        "the verdict)"
+        "a rotation's fit is not trusted, or the normal not certain to 1 deg "
+        "(normal_align.md, the verdict)"
     ),
     "fail": "a rotation's fit is not usable",
 }
@@ -83,6 +87,9 @@ def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
         print(line)
         for reason in q["reasons"]:
             print(f"{'':14}- {reason}")
+    std = d.get("normal_std_deg")
+    if std is not None:
+        print(f"normal std    +-{std:.3f} deg (the rotations' composed, one sigma)")
     print(f"verdict       {d['verdict']}: {_VERDICT_MEANING.get(d['verdict'], '')}".rstrip(": "))
 
 

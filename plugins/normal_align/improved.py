@@ -68,10 +68,11 @@ from normal_align.moments import (
 )
 from normal_align.result import FitQuality, RotationEstimate
 from usacq.geometry import make_transform
-from usacq.io.alignment_log import RotationRecord
+from usacq.io.alignment_log import RotationCommand, RotationRecord
 
 __all__ = [
     "SENSOR_LATERAL_CALIBRATED",
+    "SENSOR_LATERAL_NOMINAL",
     "ImprovedConfig",
     "LatencyCalibration",
     "RotationSamples",
@@ -90,6 +91,14 @@ _LATERAL_INDEX = {"x": 1, "y": 0}
 #: uncertainty of the leak that calibration reaches on the simulator's seeds (0.06 %).
 #: An assumption a rig should confirm (``docs/normal_align.md``, "The verdict").
 SENSOR_LATERAL_CALIBRATED = 0.002
+
+#: The lateral error the verdict counts for a sensor read through its nominal mounting:
+#: a holder good to about a degree (sin 1 deg) and an ATI calibration matrix that couples
+#: the axes by about 0.5 %, one sigma each.  The merge's prior (``sensor_lateral``,
+#: 0.0075) trusts the free-air mounting estimate more; the verdict does not: on the
+#: independent contact simulator a sensor 0.8 deg off left a rotation 2.5 deg off with
+#: 0.22 deg of merged uncertainty at that prior (``docs/results/estimator.md``).
+SENSOR_LATERAL_NOMINAL = round(math.hypot(math.sin(math.radians(1.0)), 0.005), 4)
 
 
 @dataclass(frozen=True)
@@ -168,13 +177,13 @@ class ImprovedConfig:
     shear_floor : float
         What the verdict's stored-shear term leaves when the probe touched on the normal
         (a ratio to the axial force).
-    verdict_sensor_lateral : float, optional
-        The sensor's lateral error the verdict counts; None: ``sensor_lateral``.  A
-        calibrated sensor leaves less (:data:`SENSOR_LATERAL_CALIBRATED`,
-        ``normal_align.estimate.estimate_rotation``); the merge keeps
-        ``sensor_lateral``: with the calibrated value in its weights too, the
-        calibrated alignments' logs gave 0.60 instead of 0.62 deg (precise) and 0.33
-        instead of 0.29 deg (thorough), no gain worth moving every estimate for.
+    verdict_sensor_lateral : float
+        The sensor's lateral error the verdict counts (a ratio to the axial force):
+        :data:`SENSOR_LATERAL_NOMINAL` for a sensor read through its nominal mounting,
+        :data:`SENSOR_LATERAL_CALIBRATED` for a calibrated one
+        (``normal_align.estimate.estimate_rotation``).  The merge keeps
+        ``sensor_lateral`` in its weights either way: the estimates do not depend on
+        what the verdict assumes.
     """
 
     f_scale: float = 0.01
@@ -195,7 +204,7 @@ class ImprovedConfig:
     max_moment_placement: float = math.radians(2.0)
     touch_shear: float = 0.5
     shear_floor: float = 0.002
-    verdict_sensor_lateral: float | None = None
+    verdict_sensor_lateral: float = SENSOR_LATERAL_NOMINAL
 
     def __post_init__(self) -> None:
         if self.fit_direction_bias not in ("auto", "never", "always"):
@@ -209,6 +218,10 @@ class ImprovedConfig:
             raise ValueError(
                 f"max_moment_placement: expected > 0 rad, got {self.max_moment_placement}"
             )
+        for name in ("touch_shear", "shear_floor", "verdict_sensor_lateral"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {value}")
 
 
 @dataclass(frozen=True)
@@ -472,6 +485,20 @@ def rotation_samples(
     return RotationSamples(t, angle, speed, reaction, poses, first.copy(), record.wrench[keep, 3:])
 
 
+def _first_pose_angle(command: RotationCommand, angle: NDArray[np.float64]) -> float:
+    """Angle (rad) of a rotation's first recorded pose from the pose where it was
+    commanded, where the probe touched (M8).
+
+    A recording that starts at one end of its range (all its angles on one side of the
+    first pose) started at ``start_angle``: the closed loop's one-way sweeps and the
+    sweeps whose range does not hold the commanded pose.  One centred on the commanded
+    pose (``normal_align.procedure.record_rotation``, forth and back) started there.
+    """
+    tol = math.radians(0.5)
+    one_sided = float(np.min(angle)) > -tol or float(np.max(angle)) < tol
+    return float(command.start_angle) if one_sided else 0.0
+
+
 def _model(params: NDArray[np.float64], angle: NDArray[np.float64], d: NDArray[np.float64]):
     a, phi0, b = params
     return a * np.tan(angle - phi0) + b * d
@@ -617,13 +644,13 @@ def estimate_rotation_improved(
     # the touch left (it grows with how far from the crossing the rotation started);
     # one way, the prior force bias (friction is not cancelled); the sensor's lateral
     # error counts for the force alone too.
-    offset = phi_f  # the angle is measured from the rotation's first pose
+    offset = phi_f + _first_pose_angle(record.command, s.angle)
     fb_v = (
         stored_shear_bias(cfg.touch_shear, a, offset, cfg.shear_floor)
         if fit_bias
         else cfg.force_bias
     )
-    sl_v = cfg.sensor_lateral if cfg.verdict_sensor_lateral is None else cfg.verdict_sensor_lateral
+    sl_v = cfg.verdict_sensor_lateral
     var_fv = std_force**2 + (fb_v / max(abs(a), 1e-6)) ** 2 + (sl_v / max(abs(a), 1e-6)) ** 2
     if source == "force":
         w_m, var_mv, cov_v = 0.0, 0.0, 0.0
@@ -638,7 +665,14 @@ def estimate_rotation_improved(
             w_m = moment_weight(
                 *merge_variances(std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl)
             ) or 0.0
-    phi_std = merged_std(w_m, var_fv, var_mv, cov_v) if math.isfinite(merge_std) else math.inf
+    # The merge removes the sensor's error the two crossings share by the covariance of
+    # M6 (a negative w_m); the verdict does not rely on that cancellation, which no
+    # rotation can check: it takes the larger of the spread with and without it.
+    phi_std = (
+        max(merged_std(w_m, var_fv, var_mv, cov_v), merged_std(w_m, var_fv, var_mv, 0.0))
+        if math.isfinite(merge_std)
+        else math.inf
+    )
     if not band and cop_fit is not None and math.isfinite(cop_fit.std):
         var_f, var_m, cov_fm = merge_variances(
             std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl

@@ -92,6 +92,9 @@ rotation starts where it touched, so ``delta`` is its crossing's angle).  A pass
 touched near the normal has little of it, a first pass from a start degrees away much.
 One way, the prior force bias stays (friction is not cancelled).  The sensor's lateral
 error is the rig's: the nominal mounting's prior, or what a calibrated sensor leaves.
+The verdict does not rely on the merge cancelling the sensor's error the two crossings
+share (M6): it takes the larger of the propagated spread with and without their
+covariance.
 """
 
 from __future__ import annotations

@@ -9,15 +9,33 @@ z component in {tcp} is about ``-F_c``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FitQuality", "NormalEstimate", "RotationEstimate", "Verdict"]
+__all__ = [
+    "NORMAL_BOUND",
+    "SYSTEMATIC_METHODS",
+    "FitQuality",
+    "NormalEstimate",
+    "RotationEstimate",
+    "Verdict",
+]
 
 Verdict = Literal["ok", "repeat"]
+
+#: The error an "ok" normal vouches for, at two sigma of its composed uncertainty (rad).
+NORMAL_BOUND = math.radians(1.0)
+
+#: Methods whose rotations' ``zero_crossing_std`` is their whole error model, systematic
+#: terms included (``normal_align.moments``, M8).  Their normal is "ok" only when the
+#: rotations' uncertainties composed are within :data:`NORMAL_BOUND` at two sigma; the
+#: other methods' uncertainties are statistical only, and their normal's verdict stays
+#: that of their rotations (the paper's own criterion for its chain).
+SYSTEMATIC_METHODS = ("improved",)
 
 
 @dataclass(frozen=True)
@@ -120,5 +138,19 @@ class NormalEstimate:
     error: float | None = None
 
     @property
+    def std(self) -> float:
+        """One-sigma uncertainty of the normal's direction, rad: the rotations'
+        ``zero_crossing_std`` composed (root sum of squares: the rotations constrain
+        orthogonal directions of the normal); nan where a rotation has none."""
+        return math.sqrt(sum(r.quality.zero_crossing_std**2 for r in self.rotations))
+
+    @property
     def verdict(self) -> Verdict:
-        return "repeat" if any(r.quality.verdict == "repeat" for r in self.rotations) else "ok"
+        """``"repeat"`` when a rotation's is; for :data:`SYSTEMATIC_METHODS` also when
+        twice the composed uncertainty (:attr:`std`) exceeds :data:`NORMAL_BOUND`: two
+        rotations each "ok" at 0.5 deg leave the normal 0.7 deg at one sigma."""
+        if any(r.quality.verdict == "repeat" for r in self.rotations):
+            return "repeat"
+        if self.method in SYSTEMATIC_METHODS and not 2.0 * self.std <= NORMAL_BOUND:
+            return "repeat"
+        return "ok"

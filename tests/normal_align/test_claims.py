@@ -4,7 +4,8 @@ On the independent distributed-contact simulator (benchmarks/independent_contact
 no force model shared with the estimators; its sensor mounted off the nominal and its
 axes coupled, as a real one), per case type: the improved estimator's mean error in the
 rotation plane is at most half the paper chain's on the identical rotations and below
-2.5 deg (the benchmark: 1.4-2.0 deg), and its "ok" verdict means an error below 1 deg.
+2.5 deg (the benchmark: 1.4-2.0 deg), and its "ok" verdict means an error below 1 deg,
+one way and forth and back.
 Improved costs at most 20 ms of CPU per rotation.
 """
 
@@ -56,6 +57,22 @@ def test_improved_halves_the_paper_chains_error_on_independent_contact(case_type
     assert improved <= 0.5 * paper, (case_type, improved, paper)
     assert improved < 2.5, (case_type, errors["improved"])
     assert all(e < 1.0 for e in ok_errors), (case_type, ok_errors)
+
+
+def test_a_sensor_off_its_nominal_mounting_leaves_no_rotation_ok_forth_and_back():
+    """The benchmark's one false "ok" before the verdict stopped relying on the merge's
+    cancellation of the sensor error the force and the moment share (M6, M8): a flat face
+    on a 48 mm limb swept forth and back, the sensor 0.8 deg off its nominal mounting;
+    the out-of-plane rotation ends 2.5 deg off and was "ok" with 0.22-0.35 deg."""
+    case = ic.random_case("limb x linear", 2010)
+    log = ic.simulate_log(case, back_and_forth=True)
+    cal = calibrate(log, "improved")
+    rec = log.rotation("out_of_plane")
+    est = estimate_rotation(rec, cal, log.sensor2tcp, log.sensor_clock_offset, "improved")
+    assert partial_normal_error(est, log.true_normal_base) > 2.0 * DEG  # still off
+    assert est.quality.verdict == "repeat"
+    assert est.quality.zero_crossing_std > 1.0 * DEG
+    assert "sensor's lateral error" in est.quality.reasons[0]
 
 
 @single_blas_thread

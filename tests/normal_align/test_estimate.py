@@ -158,3 +158,38 @@ def test_a_pso_that_stalls_every_time_is_a_clear_error(monkeypatch):
     log = synthesize_log(SyntheticLogConfig(), seed=1)
     with pytest.raises(ValueError, match=r"PSO stalled in 3 runs \(seeds 5 to 7.*least squares"):
         est.calibrate(log, "paper", seed=5, load_identification="pso")
+
+
+def _rotation(kind, method, std_deg, verdict="ok"):
+    from normal_align.result import FitQuality, RotationEstimate
+
+    q = FitQuality(0.01, 0.99, math.radians(std_deg), 500, verdict, ())
+    return RotationEstimate(kind, method, np.eye(4), 0.0, 0.0, q)
+
+
+@pytest.mark.parametrize(
+    ("method", "stds", "expected"),
+    [
+        # two rotations each within 0.5 deg leave the normal 0.57 deg at one sigma
+        ("improved", (0.40, 0.40), "repeat"),
+        ("improved", (0.35, 0.35), "ok"),
+        ("improved", (0.49,), "ok"),
+        # the paper chain's uncertainties are statistical only: its rotations decide
+        ("paper", (0.40, 0.40), "ok"),
+        ("paper", (float("nan"), float("nan")), "ok"),
+    ],
+)
+def test_the_normal_is_ok_only_when_the_rotations_composed_are_within_the_bound(
+    method, stds, expected
+):
+    from normal_align.result import NORMAL_BOUND, NormalEstimate
+
+    kinds = ("out_of_plane", "in_plane")
+    rots = tuple(_rotation(k, method, s) for k, s in zip(kinds, stds, strict=False))
+    est = NormalEstimate(np.array([0.0, 0.0, 1.0]), method, rots, np.eye(4))
+    assert est.verdict == expected
+    if method == "improved":
+        assert est.std == pytest.approx(math.radians(math.hypot(*stds)))
+        assert (2 * est.std <= NORMAL_BOUND) == (expected == "ok")
+    rots = (_rotation("out_of_plane", method, 0.1, "repeat"),)
+    assert NormalEstimate(np.array([0.0, 0.0, 1.0]), method, rots, np.eye(4)).verdict == "repeat"

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from normal_align.improved import (
+    SENSOR_LATERAL_CALIBRATED,
     ImprovedConfig,
     calibrate_load_and_latency,
     estimate_rotation_improved,
@@ -177,37 +178,60 @@ def test_a_centre_of_pressure_that_barely_moves_does_not_place_the_crossing():
 
 
 def test_the_verdict_counts_the_shear_stored_where_the_rotation_started():
-    """Back and forth the friction cancels, but the shear stored where the probe rested
-    before the sweep pulls the crossing towards it (M8): a rotation whose crossing is
-    8 deg from its first pose cannot vouch for 1 deg, even on data without that shear
-    and without moments (before M8 such a force-only rotation was "ok" with no
-    systematic term at all)."""
+    """Back and forth the friction cancels, but the shear stored where the probe touched
+    (the pose the rotation was commanded from) pulls the crossing towards it (M8): a
+    rotation commanded 8 deg off the normal cannot vouch for 1 deg, even on data without
+    that shear and without moments (before M8 such a force-only rotation was "ok" with
+    no systematic term at all); one commanded on the normal can.  Both sweeps are
+    recorded from one end of their range (the analytic generator's ``lo -> hi -> lo``),
+    so the offset is counted from the commanded pose, not from the first recorded one
+    (8 and 16 deg away here)."""
     both = SyntheticLogConfig(
         angular_velocity=0.1,
-        out_of_plane_range=(-8 * DEG, 8 * DEG),
-        in_plane_range=(-8 * DEG, 8 * DEG),
+        theta_out_initial=8 * DEG,
+        out_of_plane_range=(-8 * DEG, 16 * DEG),  # from the normal: -16..+8 commanded
+        in_plane_range=(-8 * DEG, 8 * DEG),  # the in-plane command is on N_o
         back_and_forth=True,
     )
-    log, _, ests = run(both, 4)
-    for est in ests:
-        offset = abs(est.details["start_offset_deg"])
-        assert 6.0 < offset < 10.0
-        assert partial_error(est, log.true_normal_base) < 0.2 * DEG
-        assert est.details["decided_by"] == "force"
-        # kappa 0.5 of the offset, times a (about 1 on these logs), at least
-        assert math.degrees(est.quality.zero_crossing_std) > 0.45 * offset
-        assert est.quality.verdict == "repeat" and len(est.quality.reasons) == 1
-        assert "systematic" in est.quality.reasons[0]
-        assert est.details["repeat_helps"] is False
-    # the same rotation judged with no stored shear at all is "ok"
+    log = synthesize_log(both, seed=4)
     free = [r for r in log.rotations if r.command.kind == "free_air"]
     cal = calibrate_load_and_latency(free, log.sensor2tcp, log.sensor_clock_offset)
-    est = estimate_rotation_improved(
-        log.rotation("out_of_plane"),
-        cal.load,
-        log.sensor2tcp,
-        log.sensor_clock_offset,
-        cal.latency,
-        ImprovedConfig(touch_shear=0.0),
+
+    def judged(kind, **changes):
+        # these logs' sensor has no error: judged as a calibrated one
+        cfg = ImprovedConfig(verdict_sensor_lateral=SENSOR_LATERAL_CALIBRATED, **changes)
+        return estimate_rotation_improved(
+            log.rotation(kind), cal.load, log.sensor2tcp, log.sensor_clock_offset,
+            cal.latency, cfg,
+        )
+
+    out, inp = judged("out_of_plane"), judged("in_plane")
+    for est in (out, inp):
+        assert partial_error(est, log.true_normal_base) < 0.2 * DEG
+        assert est.details["decided_by"] == "force"
+    assert 7.0 < abs(out.details["start_offset_deg"]) < 9.0
+    # kappa 0.5 of the offset, times a (about 1 on these logs), at least
+    assert math.degrees(out.quality.zero_crossing_std) > 0.45 * 7.0
+    assert out.quality.verdict == "repeat" and len(out.quality.reasons) == 1
+    assert "systematic" in out.quality.reasons[0] and "shear stored" in out.quality.reasons[0]
+    assert out.details["repeat_helps"] is False
+    assert abs(inp.details["start_offset_deg"]) < 1.0
+    assert inp.quality.verdict == "ok", inp.quality.reasons
+    # the same out-of-plane rotation judged with no stored shear at all is "ok"
+    assert judged("out_of_plane", touch_shear=0.0).quality.verdict == "ok"
+    # and the same in-plane one, its sensor read through the nominal mounting, is not
+    # (a holder good to a degree: SENSOR_LATERAL_NOMINAL)
+    nominal = estimate_rotation_improved(
+        log.rotation("in_plane"), cal.load, log.sensor2tcp, log.sensor_clock_offset, cal.latency
     )
-    assert est.quality.verdict == "ok", est.quality.reasons
+    assert nominal.angle == inp.angle  # the verdict's model does not move the estimate
+    assert nominal.quality.verdict == "repeat"
+    assert "sensor's lateral error" in nominal.quality.reasons[0]
+    assert nominal.details["repeat_helps"] is False
+
+
+@pytest.mark.parametrize("name", ["touch_shear", "shear_floor", "verdict_sensor_lateral"])
+@pytest.mark.parametrize("value", [-0.1, float("nan"), float("inf")])
+def test_the_verdicts_error_model_is_validated(name, value):
+    with pytest.raises(ValueError, match=name):
+        ImprovedConfig(**{name: value})
