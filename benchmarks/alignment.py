@@ -641,8 +641,10 @@ def markdown(result: dict[str, Any]) -> str:
             f"The final online verdict against the trial's normal error: precision = share of "
             f'"ok" below {VERDICT_BOUND_DEG:g} deg, recall = share of the alignments below '
             f'{VERDICT_BOUND_DEG:g} deg that were called "ok". The paper protocol\'s verdict '
-            "is the paper chain's (`normal_align.paper`), ours the improved estimator's "
-            "(`max_total_std`, systematic terms included: `docs/normal_align.md`).",
+            "is the paper chain's (`normal_align.paper`), ours the improved estimator's: "
+            "both rotations \"ok\" and twice their composed uncertainty within 1 deg, "
+            "each rotation's error model with the rig's sensor error (nominal mounting or "
+            "calibrated), `docs/normal_align.md`, \"The verdict\".",
             "",
             "| protocol | alignments | called ok | below the bound | precision | recall | "
             "worst error called ok (deg) |",
@@ -716,6 +718,17 @@ def targets(s: dict[str, Any], speed: dict[str, float]) -> list[str]:
                 f"in-vivo-like regions, {proto} protocol: worst mean normal error {worst:.2f} "
                 f"deg (target <= 1.5: {verdict(worst <= 1.5)})"
             )
+    if "verdicts" in s:
+        for proto in OURS:
+            v = s["verdicts"].get(proto)
+            if v and v["ok"]:
+                out.append(
+                    f'{proto} protocol, "ok" within {VERDICT_BOUND_DEG:g} deg: precision '
+                    f"{v['precision']:.2f} on {v['ok']} alignments called ok (target >= 0.95: "
+                    f"{verdict(v['precision'] >= 0.95)}), recall {v['recall']:.2f}"
+                )
+            elif v:
+                out.append(f'{proto} protocol: no alignment called "ok" (of {v["trials"]})')
     rt = speed["realtime_factor"]
     out.append(
         f"simulation speed of the paper's two rotations ({speed['sim_time_s']:.0f} s simulated): "

@@ -563,14 +563,23 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         ratio = row["improved"]["rotation_mean_deg"] / row["paper"]["rotation_mean_deg"]
         met = "met" if ratio <= 0.5 else "**not met**"
         lines.append(f"- {ct}: improved / paper {ratio:.2f} (target <= 0.5: {met})")
-    prec = verdict["improved"]["precision"]
-    met = "met" if prec is not None and prec >= 0.95 else "**not met**"
-    lines += [
-        f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg: precision {cell(prec)} on '
-        f"{verdict['improved']['ok']} rotations called ok (target >= 0.95: {met}); recall "
-        f"{cell(verdict['improved']['recall'])}",
-        "",
-    ]
+    for label, table in (("one way", verdict), ("forth and back", res["verdict_forth_and_back"])):
+        v = table["improved"]
+        if v["ok"]:
+            met = "met" if v["precision"] >= 0.95 else "**not met**"
+            lines.append(
+                f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg, {label}: precision '
+                f"{cell(v['precision'])} on {v['ok']} rotations called ok (target >= 0.95: "
+                f"{met}); recall {cell(v['recall'])}"
+            )
+        else:
+            lines.append(
+                f'- improved, {label}: no rotation called "ok" (no false "ok"; this '
+                "simulator's sensor is read through its nominal mounting, and the verdict "
+                "vouches for 1 deg only with a calibrated sensor: `docs/normal_align.md`, "
+                '"The verdict")'
+            )
+    lines.append("")
     return "\n".join(lines)
 
 
