@@ -41,8 +41,9 @@ def test_precise_protocol_aligns_on_a_flat_phantom():
     result, outcome = run_trial(spec, keep_log=True)
     assert result.online["e_normal"] < 1.0
     assert outcome is not None
-    # "ok", or "repeat" only for the systematic terms a repeat cannot shrink (the
-    # verdict's 0.5 deg bound on the merged uncertainty, calibrated for "ok" < 1 deg).
+    # "ok", or "repeat" only for the systematic terms a repeat cannot shrink (M8: the
+    # sensor is read through its nominal mounting, so the verdict counts a holder good
+    # to a degree and does not vouch for 1 deg).
     for rot in outcome.estimate.rotations:
         assert rot.quality.verdict == "ok" or not rot.details["repeat_helps"], rot.quality
     kinds = [r.command.kind for r in outcome.log.rotations]
