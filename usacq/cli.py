@@ -361,6 +361,7 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
         "protocol": args.protocol,
         "normal_base": [float(v) for v in est.normal_base],
         "verdict": est.verdict,
+        "reasons": list(est.reasons),
         "error_deg": None if est.error is None else math.degrees(est.error),
         "repeats": outcome.repeats,
         "tilt_requested_deg": args.tilt,
@@ -380,6 +381,8 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
         print(f"devices       {args.config} ({args.protocol} protocol)")
         print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
         print(f"verdict       {out['verdict']} ({_repeats_text(out['repeats'])})")
+        for reason in out["reasons"]:
+            print(f"{'':14}- {reason}")
         print(
             f"tilt          {out['tilt_from_estimate_deg']:.2f} deg from the estimated normal "
             f"(requested {args.tilt:g} deg)"
@@ -435,6 +438,7 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
         "sim_time_s": result.sim_time,
         "wall_time_s": result.wall_time,
         "realtime_factor": result.realtime_factor,
+        "reasons": list(outcome.estimate.reasons),
     }
     if args.out:
         write_alignment_log(args.out, outcome.log)
@@ -462,6 +466,8 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
             f"({result.realtime_factor:.0f}x real time)"
         )
         print(f"verdict       {out['verdict']} ({_repeats_text(out['repeats'])})")
+        for reason in out["reasons"]:
+            print(f"{'':14}- {reason}")
         if out.get("tilt_reached") is not None:
             print(
                 f"tilt          {out['tilt_reached']:.2f} deg reached (probe axis to the true "

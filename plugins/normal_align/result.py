@@ -145,6 +145,23 @@ class NormalEstimate:
         return math.sqrt(sum(r.quality.zero_crossing_std**2 for r in self.rotations))
 
     @property
+    def reasons(self) -> tuple[str, ...]:
+        """Why the verdict is ``"repeat"``: each rotation's reasons (``"kind: reason"``)
+        and, for :data:`SYSTEMATIC_METHODS`, the composed bound; empty when "ok"."""
+        out = [
+            f"{r.kind.replace('_', '-')}: {reason}"
+            for r in self.rotations
+            for reason in r.quality.reasons
+        ]
+        if self.method in SYSTEMATIC_METHODS and not 2.0 * self.std <= NORMAL_BOUND:
+            out.append(
+                f"normal: two sigma of the rotations' composed uncertainty "
+                f"{math.degrees(2.0 * self.std):.2f} deg exceeds "
+                f"{math.degrees(NORMAL_BOUND):.2f} deg"
+            )
+        return tuple(out)
+
+    @property
     def verdict(self) -> Verdict:
         """``"repeat"`` when a rotation's is; for :data:`SYSTEMATIC_METHODS` also when
         twice the composed uncertainty (:attr:`std`) exceeds :data:`NORMAL_BOUND`: two

@@ -191,5 +191,8 @@ def test_the_normal_is_ok_only_when_the_rotations_composed_are_within_the_bound(
     if method == "improved":
         assert est.std == pytest.approx(math.radians(math.hypot(*stds)))
         assert (2 * est.std <= NORMAL_BOUND) == (expected == "ok")
+    # the rotations have no reasons of their own: the composed bound is the only one
+    assert est.reasons == (() if expected == "ok" else (est.reasons[0],))
+    assert expected == "ok" or est.reasons[0].startswith("normal: two sigma")
     rots = (_rotation("out_of_plane", method, 0.1, "repeat"),)
     assert NormalEstimate(np.array([0.0, 0.0, 1.0]), method, rots, np.eye(4)).verdict == "repeat"
