@@ -186,3 +186,20 @@ def test_calibrate_sensor_refuses_before_any_motion(tmp_path, capsys):
     assert "--dwell: expected 0-60 s, got 0.0" in capsys.readouterr().err
     assert main(["calibrate-sensor", "--sim", "mars"]) == 2
     assert "unknown scene 'mars'" in capsys.readouterr().err
+
+
+def test_align_says_why_it_is_not_ok_and_a_calibrated_sensor_vouches(capsys):
+    # the simulator's sensor is mounted off its nominal mounting: read through the nominal
+    # one, the verdict cannot vouch for 1 deg and says what would (docs/normal_align.md,
+    # "The verdict"); calibrated first, the thorough protocol's normal is "ok"
+    args = ["align", "--sim", "phantom_5", "--protocol", "thorough", "--json", "--quiet"]
+    assert main(args) == 0
+    nominal = json.loads(capsys.readouterr().out)
+    assert nominal["verdict"] == "repeat"
+    assert any("usacq calibrate-sensor" in r for r in nominal["reasons"]), nominal["reasons"]
+    assert main([*args, "--sensor-calibration"]) == 0
+    calibrated = json.loads(capsys.readouterr().out)
+    assert calibrated["verdict"] == "ok" and calibrated["reasons"] == []
+    assert calibrated["e_normal"] < 1.0
+    assert main(["align", "--config", "lab.toml", "--sensor-calibration"]) == 2
+    assert "--sensor-calibration is for --sim" in capsys.readouterr().err

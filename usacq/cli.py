@@ -297,6 +297,13 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
 def _cmd_align(args: argparse.Namespace) -> int:
     from usacq.progress import Progress
 
+    if args.config and args.sensor_calibration:
+        print(
+            "usacq align: --sensor-calibration is for --sim; with --config the sensor is "
+            "read through lab.toml's [mounting] table (usacq calibrate-sensor prints it)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     progress = Progress(enabled=not args.quiet)
     progress(
         "usacq align: loading normal_align and "
@@ -418,6 +425,7 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
             tilt_in=math.radians(args.tilt_in),
             tilt_out=math.radians(args.tilt_out),
             protocol=proto,
+            sensor_calibration=args.sensor_calibration,
         )
     except ValueError as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
@@ -449,7 +457,8 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
         n = out["normal_base"]
         print(
             f"scene         {args.sim} ({args.probe} probe, seed {args.seed}, "
-            f"{args.protocol} protocol)"
+            f"{args.protocol} protocol"
+            + (", sensor calibrated)" if args.sensor_calibration else ")")
         )
         print(f"method        {out['method']}")
         print(f"normal (base) [{n[0]: .5f} {n[1]: .5f} {n[2]: .5f}]")
@@ -778,6 +787,13 @@ def _build_parser() -> argparse.ArgumentParser:
         choices=["x", "y"],
         default="x",
         help="TCP axis of the tilt: x out of the image plane (default), y in it",
+    )
+    s.add_argument(
+        "--sensor-calibration",
+        action="store_true",
+        help="(--sim) calibrate the simulated sensor's mounting and coupling first, as "
+        "usacq calibrate-sensor does once per mounting (with --config: lab.toml's "
+        "[mounting] table)",
     )
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
     s.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
