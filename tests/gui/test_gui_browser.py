@@ -248,6 +248,10 @@ def test_align_sweep_and_stop_in_the_browser(gui):
             estimate = page.locator(".nicegui-markdown").filter(has_text="true error")
             estimate = estimate.inner_text()
             assert re.search(r"verdict (ok|repeat|fail)", estimate), estimate
+            # a verdict that is not "ok" says why (the simulated sensor is read through
+            # its nominal mounting here: the reasons name usacq calibrate-sensor)
+            if "verdict ok" not in estimate:
+                assert "why not ok" in estimate and "calibrate-sensor" in estimate, estimate
             err = float(re.search(r"true error ([\d.]+) deg", estimate).group(1))
             assert err < 3.0, estimate
             charts = page.locator(".nicegui-echart")

@@ -475,6 +475,7 @@ class Acquisition:
         out = {
             "normal": [float(v) for v in est.normal_base],
             "verdict": est.verdict,
+            "reasons": list(est.reasons),
             "repeats": int(outcome.repeats),
             "seconds": float(outcome.duration),
         }

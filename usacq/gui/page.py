@@ -444,6 +444,10 @@ def build_page(acq: Acquisition) -> None:
                         f"  \n**tilt reached** {est['tilt_reached_deg']:.2f} deg from the true "
                         f"normal (requested {est.get('tilt_requested_deg', 0):g})"
                     )
+                if est.get("reasons"):
+                    text += "\n\n**why not ok**\n\n" + "\n".join(
+                        f"- {reason}" for reason in est["reasons"]
+                    )
                 estimate.set_content(text)
             lam = vals.get("lambda")
             if lam:
