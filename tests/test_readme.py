@@ -100,8 +100,13 @@ def test_readme_python_offline_example_runs(capsys, monkeypatch):
     block = next(b for b in _blocks("python") if "read_alignment_log" in b)
     monkeypatch.chdir(ROOT)
     exec(compile(block, "README.md", "exec"), {})
-    printed = capsys.readouterr().out
-    assert "ok" in printed and "[" in printed
+    printed = capsys.readouterr().out.splitlines()
+    # every print line shows what it prints in its comment ("..." stands for any text)
+    shown = [line.split("#", 1)[1].strip() for line in block.splitlines() if "print(" in line]
+    assert len(printed) == len(shown)
+    for out, comment in zip(printed, shown, strict=True):
+        pattern = ".*".join(re.escape(part.strip()) for part in comment.split("..."))
+        assert re.fullmatch(pattern, out.strip()), (out, comment)
 
 
 @pytest.mark.slow
