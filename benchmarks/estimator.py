@@ -599,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
         "--first-seed",
         type=int,
         default=0,
-        help="first case seed of --independent (the verdict was calibrated on 500 on)",
+        help="first case seed of --independent (e.g. 500: cases apart from the benchmark's own)",
     )
     args = p.parse_args(argv)
     out = Path(args.out)
