@@ -28,6 +28,7 @@ import platform
 import statistics
 import sys
 import time
+from dataclasses import replace
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,10 @@ from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 DEG = math.pi / 180
 #: Heading of the section ``--independent`` writes into the same file.
 INDEPENDENT_MARK = "## Independent ground truth"
+#: Half range of the refinement passes the independent benchmark replays (the precise and
+#: thorough protocols' ``refine_range``), deg.
+REFINE_RANGE_DEG = 3.0
+
 #: The verdict's error bound (rad): "ok" should mean an error below it.
 VERDICT_BOUND = 1.0 * DEG
 NOISE_LEVELS = (0.02, 0.05, 0.1, 0.2)
@@ -327,6 +332,24 @@ def _independent_one(case_type: str, seed: int) -> dict[str, Any]:
     out["forth_and_back"] = _methods_on(
         simulate_log(case, back_and_forth=True), ("paper", "improved")
     )
+    # ... and as the last pass of the precise and thorough protocols, with the sensor
+    # calibrated (what is left of its mounting and coupling:
+    # independent_contact.CALIBRATION_RESIDUAL_*): a re-contact within a degree of the
+    # normal, +-3 deg forth and back; the verdict counts SENSOR_LATERAL_CALIBRATED.
+    rng = np.random.default_rng([seed, 13])
+    near = replace(
+        case,
+        tilt_in=float(rng.uniform(-1.0, 1.0)) * DEG,
+        tilt_out=float(rng.uniform(-1.0, 1.0)) * DEG,
+        residual_out=float(rng.uniform(-0.5, 0.5)) * DEG,
+    )
+    refine = (-REFINE_RANGE_DEG * DEG, REFINE_RANGE_DEG * DEG)
+    out["calibrated"] = _methods_on(
+        simulate_log(
+            near, out_range=refine, in_range=refine, back_and_forth=True, calibrated=True
+        ),
+        ("paper", "improved"),
+    )
     return out
 
 
@@ -354,7 +377,14 @@ def _methods_on(log: AlignmentLog, names: tuple[str, ...]) -> dict[str, object]:
                     ImprovedConfig(use_moments=False),
                 )
             else:
-                est = estimate_rotation(rec, cal, log.sensor2tcp, log.sensor_clock_offset, m)
+                est = estimate_rotation(
+                    rec,
+                    cal,
+                    log.sensor2tcp,
+                    log.sensor_clock_offset,
+                    m,
+                    sensor_calibrated=log.attributes.get("sensor_calibrated") == "true",
+                )
             dt = time.perf_counter() - t1
             ests[kind] = est
             rots[kind] = {
@@ -380,6 +410,7 @@ def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
     """``n`` seeded cases per case type on the independent simulator (seeds
     ``1000 * type + first_seed + k``)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import independent_contact as ic
     from independent_contact import CASE_TYPES
 
     trials = []
@@ -409,7 +440,11 @@ def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
     normal_verdict = {
         "one way": _verdicts(trials, "methods", methods, bound, whole=True),
         "forth and back": _verdicts(trials, "forth_and_back", ("paper", "improved"), bound, True),
+        "last pass, sensor calibrated": _verdicts(
+            trials, "calibrated", ("paper", "improved"), bound, True
+        ),
     }
+    verdict_cal = _verdicts(trials, "calibrated", ("paper", "improved"), bound)
     ms = [r["seconds"] for t in trials for r in t["methods"]["improved"]["rotations"].values()]
     return {
         "cases_per_type": n,
@@ -417,9 +452,12 @@ def independent(n: int, first_seed: int = 0) -> dict[str, Any]:
         "trials": trials,
         "summary": summary,
         "verdict_bound_deg": bound,
+        "calibration_residual_mount_rad": ic.CALIBRATION_RESIDUAL_MOUNT,
+        "calibration_residual_coupling": ic.CALIBRATION_RESIDUAL_COUPLING,
         "verdict": verdict,
         "verdict_forth_and_back": verdict_fb,
         "normal_verdict": normal_verdict,
+        "verdict_calibrated": verdict_cal,
         "improved_ms_per_rotation_median": 1e3 * statistics.median(ms),
     }
 
@@ -538,6 +576,25 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         )
     lines += [
         "",
+        "As the precise and thorough protocols' last pass: the same cases re-contacted "
+        f"within 1 deg of the normal (per axis) and swept +-{REFINE_RANGE_DEG:g} deg forth "
+        "and back, with the sensor calibrated (the log declares the "
+        "measured mounting and the readings are decoupled, leaving up to "
+        f"{math.degrees(res['calibration_residual_mount_rad']):.2f} deg of mounting and "
+        f"{res['calibration_residual_coupling'] * 100:.2f} % of coupling per term (an "
+        "assumption of this simulator, about twice what `usacq calibrate-sensor` leaves on "
+        "ours); the verdict counts a calibrated sensor's lateral error):",
+        "",
+        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, v in res["verdict_calibrated"].items():
+        lines.append(
+            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
+            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
+        )
+    lines += [
+        "",
         'Verdicts of whole normals (both rotations; "ok" when both are and, for the '
         "improved estimator, twice their composed uncertainty is within the bound, "
         "`normal_align.result.NormalEstimate.verdict`) against the normal error:",
@@ -563,7 +620,11 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         ratio = row["improved"]["rotation_mean_deg"] / row["paper"]["rotation_mean_deg"]
         met = "met" if ratio <= 0.5 else "**not met**"
         lines.append(f"- {ct}: improved / paper {ratio:.2f} (target <= 0.5: {met})")
-    for label, table in (("one way", verdict), ("forth and back", res["verdict_forth_and_back"])):
+    for label, table in (
+        ("one way", verdict),
+        ("forth and back", res["verdict_forth_and_back"]),
+        ("last pass, sensor calibrated", res["verdict_calibrated"]),
+    ):
         v = table["improved"]
         if v["ok"]:
             met = "met" if v["precision"] >= 0.95 else "**not met**"
@@ -572,6 +633,8 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
                 f"{cell(v['precision'])} on {v['ok']} rotations called ok (target >= 0.95: "
                 f"{met}); recall {cell(v['recall'])}"
             )
+        elif "calibrated" in label:
+            lines.append(f'- improved, {label}: no rotation called "ok"')
         else:
             lines.append(
                 f'- improved, {label}: no rotation called "ok" (no false "ok"; this '

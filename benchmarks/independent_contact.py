@@ -60,6 +60,12 @@ CASE_TYPES = ("plane x linear", "plane x convex", "limb x linear", "limb x conve
 PROBE_LENGTH = 0.2
 #: Probe and fixture weight (N), centre of mass on the axis this far behind the TCP (m).
 WEIGHT, COM_BEHIND_TCP = 3.05, 0.1
+#: What a calibration of the sensor (``simulate_log(calibrated=True)``) leaves of its
+#: mounting error (rad, per axis, uniform) and of its axis coupling (per term): about
+#: twice the leak ``usacq calibrate-sensor`` reaches on our simulator (0.06 %, one
+#: sigma), an assumption of this simulator, not a measurement.
+CALIBRATION_RESIDUAL_MOUNT = 0.1 * DEG
+CALIBRATION_RESIDUAL_COUPLING = 0.001
 POISSON = 0.45
 #: Simulation step (s) and admittance time constant (s).
 DT, TAU_FORCE = 0.02, 0.06
@@ -405,6 +411,7 @@ class _Sensor:
         mount_error: tuple[float, float, float] = (0.0, 0.0, 0.0),
         crosstalk: float = 0.0,
         seed: int = 0,
+        calibrated: bool = False,
     ) -> None:
         self.rng = rng
         self.latency = latency
@@ -418,6 +425,18 @@ class _Sensor:
         xt = np.random.default_rng([seed, 7]).uniform(-crosstalk, crosstalk, (2, 3, 3))
         xt[:, range(3), range(3)] = 0.0
         self.coupling = np.eye(3)[None] + xt  # (force, torque) blocks
+        if calibrated:
+            # A lab that calibrated the sensor declares the measured mounting and reads
+            # through the measured coupling's inverse: what is left is the calibration's
+            # residual, up to CALIBRATION_RESIDUAL_MOUNT per axis and
+            # CALIBRATION_RESIDUAL_COUPLING per term (its own stream again).
+            cal = np.random.default_rng([seed, 11])
+            res = cal.uniform(-1.0, 1.0, 3) * CALIBRATION_RESIDUAL_MOUNT
+            declared = self.r_s2t_true @ Rotation.from_rotvec(res).as_matrix()
+            self.s2t = make_transform(declared, [0.0, 0.0, -PROBE_LENGTH])
+            xr = cal.uniform(-1.0, 1.0, (2, 3, 3)) * CALIBRATION_RESIDUAL_COUPLING
+            xr[:, range(3), range(3)] = 0.0
+            self.coupling = np.eye(3)[None] + xr
 
     def record(
         self,
@@ -486,6 +505,7 @@ def simulate_log(
     out_range: tuple[float, float] = (-15 * DEG, 10 * DEG),
     in_range: tuple[float, float] = (-13 * DEG, 8 * DEG),
     back_and_forth: bool = False,
+    calibrated: bool = False,
 ) -> AlignmentLog:
     """An alignment log of one case: free air, then the out-of-plane and the in-plane
     rotation, as the closed loop would record them.
@@ -493,10 +513,15 @@ def simulate_log(
     The rotations sweep ``out_range`` / ``in_range`` relative to the first pose (the
     paper's one-way ranges by default; ``back_and_forth``: there and back again), at
     ``omega`` rad/s; the in-plane rotation starts ``residual_out`` off the true
-    ``N_o``, as after an imperfect first estimate.
+    ``N_o``, as after an imperfect first estimate.  ``calibrated``: the sensor read as
+    after a calibration of its mounting and coupling (what is left of them: up to
+    :data:`CALIBRATION_RESIDUAL_MOUNT` and :data:`CALIBRATION_RESIDUAL_COUPLING`), and
+    the log says so (``sensor_calibrated``).
     """
     rng = np.random.default_rng(case.seed)
-    sensor = _sensor = _Sensor(rng, case.latency, case.mount_error, case.crosstalk, case.seed)
+    sensor = _sensor = _Sensor(
+        rng, case.latency, case.mount_error, case.crosstalk, case.seed, calibrated
+    )
     records = _free_air(sensor, 0.0)
     sim = ContactSim(case)
     robot = _Robot(sim, force)
@@ -542,5 +567,6 @@ def simulate_log(
             "generator": "benchmarks/independent_contact.py",
             "case": repr(case),
             "calibration_method": "lstsq",
+            "sensor_calibrated": "true" if calibrated else "false",
         },
     )

@@ -156,6 +156,30 @@ def test_sensor_is_mounted_off_the_nominal_and_couples_its_axes():
     assert case.crosstalk == 0.007 and max(abs(v) for v in case.mount_error) <= 1.0 * DEG
 
 
+def test_a_calibrated_sensor_declares_its_mounting_and_leaves_a_small_coupling():
+    """``calibrated``: the log declares the measured mounting (the true one up to
+    CALIBRATION_RESIDUAL_MOUNT per axis) and the readings keep only the calibration's
+    residual coupling; the noise and offsets of the seed are the uncalibrated ones."""
+    err = (0.8 * DEG, -0.5 * DEG, 0.3 * DEG)
+    plain = ic._Sensor(np.random.default_rng(0), 0.0, err, 0.007, seed=3)
+    cal = ic._Sensor(np.random.default_rng(0), 0.0, err, 0.007, seed=3, calibrated=True)
+    left = Rotation.from_matrix(cal.s2t[:3, :3].T @ cal.r_s2t_true).as_rotvec()
+    assert np.all(np.abs(left) <= ic.CALIBRATION_RESIDUAL_MOUNT + 1e-12)
+    assert np.abs(left).max() > 0.2 * ic.CALIBRATION_RESIDUAL_MOUNT
+    off = cal.coupling - np.eye(3)[None]
+    assert np.all(np.abs(off) <= ic.CALIBRATION_RESIDUAL_COUPLING)
+    assert np.allclose(np.diagonal(off, axis1=1, axis2=2), 0.0)
+    assert np.array_equal(cal.offset, plain.offset)
+    assert np.allclose(cal.s2t[:3, 3], plain.s2t[:3, 3])
+    log = ic.simulate_log(
+        ic.random_case("plane x convex", 3),
+        out_range=(-3 * DEG, 3 * DEG),
+        in_range=(-3 * DEG, 3 * DEG),
+        calibrated=True,
+    )
+    assert log.attributes["sensor_calibrated"] == "true"
+
+
 def test_case_validation():
     with pytest.raises(ValueError, match="surface"):
         ic.ContactCase("sphere", "linear")
