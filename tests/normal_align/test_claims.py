@@ -59,6 +59,43 @@ def test_improved_halves_the_paper_chains_error_on_independent_contact(case_type
     assert all(e < 1.0 for e in ok_errors), (case_type, ok_errors)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("case_type", ic.CASE_TYPES)
+def test_with_a_calibrated_sensor_an_ok_last_pass_is_within_1_deg(case_type):
+    """docs/results/estimator.md: replayed as the protocols' last pass (re-contact within
+    1 deg, +-3 deg forth and back) with the sensor calibrated, every "ok" rotation of the
+    48 cases is within 1 deg (34 called ok); here the benchmark's first three per type."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    called = 0
+    for k in range(3):
+        seed = 1000 * ic.CASE_TYPES.index(case_type) + k
+        case = ic.random_case(case_type, seed)
+        rng = np.random.default_rng([seed, 13])  # the benchmark's draw
+        near = replace(
+            case,
+            tilt_in=float(rng.uniform(-1.0, 1.0)) * DEG,
+            tilt_out=float(rng.uniform(-1.0, 1.0)) * DEG,
+            residual_out=float(rng.uniform(-0.5, 0.5)) * DEG,
+        )
+        log = ic.simulate_log(
+            near, out_range=(-3 * DEG, 3 * DEG), in_range=(-3 * DEG, 3 * DEG),
+            back_and_forth=True, calibrated=True,
+        )
+        cal = calibrate(log, "improved")
+        for kind in ("out_of_plane", "in_plane"):
+            est = estimate_rotation(
+                log.rotation(kind), cal, log.sensor2tcp, log.sensor_clock_offset, "improved",
+                sensor_calibrated=True,
+            )
+            if est.quality.verdict == "ok":
+                called += 1
+                assert partial_normal_error(est, log.true_normal_base) < 1.0 * DEG
+    assert called >= 1  # not vacuous: the claim is tested on some "ok"
+
+
 def test_a_sensor_off_its_nominal_mounting_leaves_no_rotation_ok_forth_and_back():
     """The benchmark's one false "ok" before the verdict stopped relying on the merge's
     cancellation of the sensor error the force and the moment share (M6, M8): a flat face
