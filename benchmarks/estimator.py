@@ -301,8 +301,9 @@ def markdown(result: dict) -> str:
         "'repeat verdicts': share of runs with a rotation not called \"ok\". These "
         "rotations go one way and the logs have no torques, so the improved estimator's "
         "verdict counts one-way friction (`force_bias`, 0.05 of the axial force), which no "
-        "one-way rotation can tell from a tilt: every such fit is \"not certain to 1 deg\" "
-        "(`docs/normal_align.md`, the verdict), although these logs have no friction. "
+        "one-way rotation can tell from a tilt, and the lateral error of a sensor read "
+        "through its nominal mounting: every such fit is \"not certain to 1 deg\" "
+        "(`docs/normal_align.md`, the verdict), although these logs have neither. "
         "Before 2026-12-25 it counted nothing there.",
         "",
     ]
