@@ -490,6 +490,23 @@ def _verdicts(
     return verdict
 
 
+VERDICT_HEADER = "| method | rotations | ok | precision | recall | worst error called ok (deg) |"
+
+
+def _cell(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _verdict_table(table: dict[str, Any], prefix: str = "") -> list[str]:
+    """Rows of a verdict table (``_verdicts``): method, count, ok, precision, recall,
+    worst error called ok; ``prefix`` adds leading cells."""
+    return [
+        f"| {prefix}{m} | {v['rotations']} | {v['ok']} | {_cell(v['precision'])} | "
+        f"{_cell(v['recall'])} | {_cell(v['worst_ok_deg'])} |"
+        for m, v in table.items()
+    ]
+
+
 def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
     n = res["cases_per_type"]
     summary = res["summary"]
@@ -548,33 +565,20 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         'precision = share of "ok" rotations with an error below the bound, recall = share '
         'of rotations below the bound called "ok".',
         "",
-        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        VERDICT_HEADER,
         "|---|---|---|---|---|---|",
     ]
-    def cell(x: float | None) -> str:
-        return "-" if x is None else f"{x:.2f}"
-
-    for m, v in verdict.items():
-        lines.append(
-            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
-            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
-        )
+    lines += _verdict_table(verdict)
     lines += [
         "",
         "The same cases swept forth and back over the same ranges (the fast and precise "
         "protocols' rotations; the direction term is fitted, and the improved verdict "
         "counts the shear stored where the rotation started, M8 in `docs/normal_align.md`):",
         "",
-        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        VERDICT_HEADER,
         "|---|---|---|---|---|---|",
     ]
-    verdict_fb = res["verdict_forth_and_back"]
-    assert isinstance(verdict_fb, dict)
-    for m, v in verdict_fb.items():
-        lines.append(
-            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
-            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
-        )
+    lines += _verdict_table(res["verdict_forth_and_back"])
     lines += [
         "",
         "As the precise and thorough protocols' last pass: the same cases re-contacted "
@@ -586,14 +590,10 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         "assumption of this simulator, about twice what `usacq calibrate-sensor` leaves on "
         "ours); the verdict counts a calibrated sensor's lateral error):",
         "",
-        "| method | rotations | ok | precision | recall | worst error called ok (deg) |",
+        VERDICT_HEADER,
         "|---|---|---|---|---|---|",
     ]
-    for m, v in res["verdict_calibrated"].items():
-        lines.append(
-            f"| {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
-            f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
-        )
+    lines += _verdict_table(res["verdict_calibrated"])
     lines += [
         "",
         'Verdicts of whole normals (both rotations; "ok" when both are and, for the '
@@ -604,11 +604,7 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for way, table in res["normal_verdict"].items():
-        for m, v in table.items():
-            lines.append(
-                f"| {way} | {m} | {v['rotations']} | {v['ok']} | {cell(v['precision'])} | "
-                f"{cell(v['recall'])} | {cell(v['worst_ok_deg'])} |"
-            )
+        lines += _verdict_table(table, f"{way} | ")
     lines += [
         "",
         f"improved: {res['improved_ms_per_rotation_median']:.1f} ms per rotation (median wall "
@@ -631,8 +627,8 @@ def independent_markdown(res: dict[str, Any], command: str, load: str) -> str:
             met = "met" if v["precision"] >= 0.95 else "**not met**"
             lines.append(
                 f'- improved "ok" within {res["verdict_bound_deg"]:.1f} deg, {label}: precision '
-                f"{cell(v['precision'])} on {v['ok']} rotations called ok (target >= 0.95: "
-                f"{met}); recall {cell(v['recall'])}"
+                f"{_cell(v['precision'])} on {v['ok']} rotations called ok (target >= 0.95: "
+                f"{met}); recall {_cell(v['recall'])}"
             )
         elif "calibrated" in label:
             lines.append(f'- improved, {label}: no rotation called "ok"')

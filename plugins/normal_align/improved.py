@@ -639,6 +639,13 @@ def estimate_rotation_improved(
     phi_f, merge_std, source = combine(
         phi_f, phi_std, cop_fit, band, cfg.tcp_placement, fb, a, lever, sl
     )
+    # The merge's prior variances of the two crossings (M5, M6), for its weight and the
+    # disagreement test.
+    priors = (
+        merge_variances(std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl)
+        if cop_fit is not None
+        else None
+    )
     # The verdict's uncertainty (M8): this rotation's own error model, propagated
     # through the weights the merge used.  Back and forth, the stored shear is what
     # the touch left (it grows with how far from the crossing the rotation started);
@@ -651,20 +658,14 @@ def estimate_rotation_improved(
         else cfg.force_bias
     )
     sl_v = cfg.verdict_sensor_lateral
-    var_fv = std_force**2 + (fb_v / max(abs(a), 1e-6)) ** 2 + (sl_v / max(abs(a), 1e-6)) ** 2
-    if source == "force":
+    if source == "force" or cop_fit is None or priors is None:
         w_m, var_mv, cov_v = 0.0, 0.0, 0.0
+        var_fv = std_force**2 + ((fb_v**2 + sl_v**2) / max(abs(a), 1e-6) ** 2)
     else:
-        assert cop_fit is not None
         var_fv, var_mv, cov_v = merge_variances(
             std_force, cop_fit, cfg.tcp_placement, fb_v, a, lever, sl_v
         )
-        if source == "moment":
-            w_m = 1.0
-        else:
-            w_m = moment_weight(
-                *merge_variances(std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl)
-            ) or 0.0
+        w_m = 1.0 if source == "moment" else (moment_weight(*priors) or 0.0)
     # The merge removes the sensor's error the two crossings share by the covariance of
     # M6 (a negative w_m); the verdict does not rely on that cancellation, which no
     # rotation can check: it takes the larger of the spread with and without it.
@@ -673,10 +674,8 @@ def estimate_rotation_improved(
         if math.isfinite(merge_std)
         else math.inf
     )
-    if not band and cop_fit is not None and math.isfinite(cop_fit.std):
-        var_f, var_m, cov_fm = merge_variances(
-            std_force, cop_fit, cfg.tcp_placement, fb, a, lever, sl
-        )
+    if not band and cop_fit is not None and priors is not None and math.isfinite(cop_fit.std):
+        var_f, var_m, cov_fm = priors
         gap = abs(phi_force - cop_fit.phi0)
         if gap > cfg.max_disagreement * math.sqrt(max(var_f + var_m - 2.0 * cov_fm, 0.0)):
             wrong_shape = True

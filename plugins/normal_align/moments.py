@@ -87,8 +87,9 @@ verdict propagates this rotation's own error model through those weights
 the force's bias is the shear the tissue stored at the touch: touching ``delta`` away
 from the normal stores a lateral force of about ``a tan(delta)`` of the axial one, and
 the share ``kappa`` the skin still holds while the probe sweeps back pulls the crossing
-``kappa delta`` towards the orientation it touched at (:func:`stored_shear_bias`; the
-rotation starts where it touched, so ``delta`` is its crossing's angle).  A pass that
+``kappa delta`` towards the orientation it touched at (:func:`stored_shear_bias`;
+``delta`` is the crossing's angle from the pose the rotation was commanded from, where the
+probe touched).  A pass that
 touched near the normal has little of it, a first pass from a start degrees away much.
 One way, the prior force bias stays (friction is not cancelled).  The sensor's lateral
 error is the rig's: the nominal mounting's prior, or what a calibrated sensor leaves.
@@ -505,7 +506,7 @@ def stored_shear_bias(touch_shear: float, gain: float, offset: float, floor: flo
     gain : float
         The fitted lateral gain ``a``.
     offset : float, rad
-        The crossing's angle from where the rotation started (the touch).
+        The crossing's angle from the pose the rotation was commanded from (the touch).
     floor : float
         What is left when the probe touched on the normal (a ratio to the axial force).
     """
