@@ -252,3 +252,25 @@ def test_plugin_recording_fields_are_checked_before_any_motion(tmp_path):
                 s.sweep(SweepConfig(length=0.004, speed=0.004), align=False)
             assert np.allclose(s.robot.current_pose(), start)
     assert not list(tmp_path.glob("*.igs.mha"))
+
+
+def test_an_identified_mounting_is_applied_to_the_session_or_refused_whole():
+    from usacq.devices.force_coupling import CoupledForceSensor
+    from usacq.rig import RigError
+
+    with Session.simulated("phantom_0", seed=1) as s:
+        raw = s.sensor
+        s2t = np.array(s.rig.sensor2tcp)
+        turned = s2t.copy()
+        c, sn = np.cos(0.01), np.sin(0.01)
+        turned[:3, :3] = s2t[:3, :3] @ np.array([[1, 0, 0], [0, c, -sn], [0, sn, c]])
+        with pytest.raises(RigError, match="force_coupling: expected a symmetric"):
+            s.apply_mounting(turned, [[1, 0.01, 0], [0, 1, 0], [0, 0, 1]])
+        assert s.sensor is raw and s.rig.force_coupling is None  # nothing changed
+        p = np.eye(3) + 0.002 * np.array([[0, 1, 0], [1, 0, 0], [0, 0, 0]])
+        s.apply_mounting(turned, p)
+        assert isinstance(s.sensor, CoupledForceSensor) and s.sensor.sensor is raw
+        np.testing.assert_allclose(s.rig.sensor2tcp, turned)
+        np.testing.assert_allclose(s.rig.force_coupling, p)
+        s.apply_mounting(turned, np.eye(3))  # again: the raw sensor, read once through P
+        assert s.sensor.sensor is raw

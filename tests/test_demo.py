@@ -3,12 +3,14 @@ its folder, its report, and what happens when a step fails."""
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import pytest
 
 from usacq.demo import DemoOptions, new_run_dir, run_demo
+from usacq.io.alignment_log import read_alignment_log
 from usacq.progress import Progress
 
 
@@ -32,9 +34,19 @@ def test_the_demo_runs_every_step_and_writes_its_report(tmp_path, monkeypatch, c
     assert summary["ok"] is True
     steps = {s["name"]: s for s in summary["steps"]}
     assert list(steps) == [
-        "connect", "calibrate", "align", "sweep", "compound", "evaluate", "register"
+        "connect", "sensor", "calibrate", "align", "sweep", "compound", "evaluate", "register"
     ]
     assert all(s["status"] == "ok" for s in steps.values())
+    # the sensor's mounting identified first (seed 0's sensor leaks 3.9 % into y through
+    # its nominal mounting), and the alignment read the sensor through it
+    sensor = steps["sensor"]["numbers"]
+    assert max(sensor["leak_before_percent"]) > 1.0 and sensor["leak_known_to_percent"] < 0.2
+    log = read_alignment_log(summary["files"]["alignment_log"])
+    assert log.attributes["sensor_calibrated"] == "true"
+    assert steps["align"]["numbers"]["verdict"] in ("ok", "repeat")
+    assert bool(steps["align"]["numbers"]["reasons"]) == (
+        steps["align"]["numbers"]["verdict"] == "repeat"
+    )
     # numbers that mean something, checked against the simulator's truth
     assert steps["align"]["numbers"]["true_error_deg"] < 3.0
     assert abs(steps["align"]["numbers"]["tilt_reached_deg"]) < 3.0
@@ -48,9 +60,9 @@ def test_the_demo_runs_every_step_and_writes_its_report(tmp_path, monkeypatch, c
     assert "every step succeeded" in html and "data:image/png;base64," in html
     assert "usacq demo --out out --scene forearm --quick --length 6" in html
     # progress on stderr: a line per step with the elapsed time
-    for k in range(1, 8):
-        assert f"step {k}/7" in captured.err
-    assert "every step succeeded (7/7 steps ok)" in captured.out
+    for k in range(1, 9):
+        assert f"step {k}/8" in captured.err
+    assert "every step succeeded (8/8 steps ok)" in captured.out
     # a second run never touches the first
     assert not (tmp_path / "out" / "run_002").exists()
 
@@ -84,3 +96,23 @@ def test_bad_options_are_one_line_and_exit_2(argv, message, tmp_path, monkeypatc
     assert rc == 2
     assert message in err[-1] and len(err[-1]) < 200
     assert not (tmp_path / "out").exists()  # checked before any folder is made
+
+
+def test_nominal_mounting_skips_the_sensor_calibration_and_is_reproduced(tmp_path):
+    from usacq.demo.cli import _options, add_parser
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    parser = add_parser(sub)
+    opts = _options(parser.parse_args(["--quick", "--nominal-mounting"]))
+    assert opts.sensor_calibration is False
+    assert opts.command("out") == "usacq demo --out out --scene forearm --quick --nominal-mounting"
+    assert DemoOptions().sensor_calibration is True
+    # the step says so and hands the load calibration the sensor as it is
+    run = run_demo(
+        opts, tmp_path / "r", Progress(enabled=False),
+        only=lambda name: name in ("connect", "sensor", "calibrate"),
+    )
+    assert run.step("sensor").status == "ok"
+    assert "nominal mounting" in run.step("sensor").summary
+    assert run.step("calibrate").status == "ok"
+    assert "force_coupling" not in run.state

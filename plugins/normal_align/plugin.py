@@ -172,6 +172,30 @@ class NormalAlignPlugin:
         )
         return self._calibration
 
+    def calibrate_sensor(
+        self,
+        robot: Any,
+        sensor: Any,
+        rig: Any,
+        lift: float = 0.0,
+        dwell: float = 3.0,
+        on_progress: Callable[[str], None] | None = None,
+    ) -> Any:
+        """Identify the sensor's mounting and axis coupling from static poses in free air.
+
+        :func:`normal_align.sensor_calibration.calibrate_sensor` (``usacq
+        calibrate-sensor``): the probe hangs in free air (``lift`` m above where it is)
+        and is held still at 45 and 90 deg from probe-down about both face axes.
+        ``sensor`` is the raw sensor (not read through a coupling).  Returns the
+        :class:`~normal_align.sensor_calibration.SensorCalibration`; raises its
+        ``SensorCalibrationError``.
+        """
+        from normal_align.sensor_calibration import calibrate_sensor
+
+        return calibrate_sensor(
+            robot, sensor, rig.sensor2tcp, dwell=dwell, on_progress=on_progress, lift=lift
+        )
+
     def before_sweep(self, context: Any) -> None:
         settings = dict(context.settings.get(self.name, {}))
         ex = context.extras

@@ -352,8 +352,9 @@ def test_usacq_demo_gui_runs_the_demo_on_the_page(tmp_path, browser_ready):
         proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0, "usacq demo --gui: not every step succeeded"
     terminal = (tmp_path / "demo_gui.log").read_text()  # progress in the terminal too
-    assert "step 1/7 open the simulated devices" in terminal
-    assert "step 7/7 register the bone: done" in terminal
+    assert "step 1/8 open the simulated devices" in terminal
+    assert "step 2/8 calibrate the F/T sensor's mounting (static poses): done" in terminal
+    assert "step 8/8 register the bone: done" in terminal
     path = Path(re.search(r"report: (\S+\.html)", report).group(1))
     assert path.parent.parent == out and path.exists()
     assert "every step succeeded" in path.read_text()

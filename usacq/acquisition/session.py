@@ -62,7 +62,7 @@ from usacq.io.partial import partial_recording_dir
 from usacq.io.sequence import SequenceWriter
 from usacq.io.tracked_frame import SequenceHeader, TrackedFrame
 from usacq.plugins import PluginError, PluginHost, SweepContext
-from usacq.rig import ProbeGeometry, Rig
+from usacq.rig import ProbeGeometry, Rig, check_force_coupling
 
 __all__ = ["Session", "SweepResult"]
 
@@ -280,6 +280,32 @@ class Session:
             closers,
             in_process=False,
         )
+
+    def apply_mounting(self, sensor2tcp: Any, force_coupling: Any) -> None:
+        """Read the sensor through an identified mounting from now on.
+
+        What ``usacq calibrate-sensor`` identifies (``[mounting]`` of ``lab.toml``), for
+        a session that calibrated its sensor after it opened (the demo on the
+        simulator): the rig gets ``sensor2tcp`` and ``force_coupling``, and every later
+        reading (load calibration, alignment, recordings) is corrected by the coupling.
+
+        Parameters
+        ----------
+        sensor2tcp : (4, 4) float
+            The identified mounting (its translation as measured).
+        force_coupling : (3, 3) float
+            ``P`` (:func:`usacq.rig.check_force_coupling`).
+
+        Raises
+        ------
+        usacq.rig.RigError
+            If either is not what it must be (nothing is changed then).
+        """
+        coupling = check_force_coupling(force_coupling)
+        rig = replace(self.rig, sensor2tcp=sensor2tcp, force_coupling=coupling)
+        raw = self.sensor.sensor if isinstance(self.sensor, CoupledForceSensor) else self.sensor
+        self.rig = rig
+        self.sensor = CoupledForceSensor(raw, coupling)
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Session:

@@ -24,9 +24,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "demo",
         help="the main job on the simulator: calibrate, align, sweep, compound, evaluate, "
         "register, report",
-        description="On a simulated scene (default: the forearm): calibrate the probe load in "
-        "free air, align the probe with the surface normal (normal_align), sweep and record "
-        "under force control, compound the sweep into a volume, evaluate bone visibility "
+        description="On a simulated scene (default: the forearm): calibrate the F/T sensor's "
+        "mounting from static poses and the probe load in free air, align the probe with the "
+        "surface normal (normal_align), sweep and record under force control, compound the "
+        "sweep into a volume, evaluate bone visibility "
         "(lambda_c, classical detector), register the bone, and write an HTML report. Every "
         "file goes into a new folder OUT/run_NNN. Progress on stderr; exit 0 only if every "
         "step succeeded (1: a step failed, the report says which; 2: bad options).",
@@ -70,6 +71,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="the short variant: 15 mm at 10 mm/s, fast protocol, 0.5 mm voxels",
     )
+    d.add_argument(
+        "--nominal-mounting",
+        action="store_true",
+        help="skip the sensor calibration: read the F/T sensor through its nominal mounting, "
+        "as an uncalibrated rig does (the alignment's verdict then says why it is not ok)",
+    )
     d.add_argument("--json", action="store_true", help="print the run's summary as JSON")
     d.add_argument("--quiet", action="store_true", help="no progress on stderr")
     d.add_argument(
@@ -96,6 +103,7 @@ def _options(args: argparse.Namespace) -> Any:
         "seed": args.seed,
         "tilt_deg": args.tilt,
         "force": args.force,
+        "sensor_calibration": not args.nominal_mounting,
     }
     if args.protocol:
         changes["protocol"] = args.protocol

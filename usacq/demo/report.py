@@ -25,7 +25,16 @@ _MEANING = {
     "offset_sensor_N": "the F/T sensor's offset (sensor frame)",
     "normal_base": "estimated surface normal, robot base frame",
     "true_error_deg": "angle between the estimate and the simulator's true skin normal",
-    "verdict": "quality verdict of the last rotation of each axis (ok: fit trusted)",
+    "verdict": "ok: both rotations' fits trusted and the normal certain to 1 deg at two "
+    "sigma (docs/normal_align.md, the verdict); repeat otherwise",
+    "reasons": "why the verdict is not ok",
+    "leak_before_percent": "axial force read as lateral through the nominal mounting, x and y "
+    "(what an uncalibrated rig's alignment reads as a tilt)",
+    "leak_known_to_percent": "one-sigma uncertainty of that leak after the calibration",
+    "rotation_change_deg": "angle between the nominal and the identified sensor mounting",
+    "readings": "static readings fitted to gravity",
+    "skipped_poses": "calibration poses the arm could not reach",
+    "residual_N": "RMS residual of the gravity fit",
     "repeated_rotations": "rotations swept again because the first fit was not trusted",
     "tilt_requested_deg": "tilt from the normal asked for after the alignment",
     "tilt_reached_deg": "angle between the probe axis and the true normal after the alignment",

@@ -31,6 +31,10 @@ class DemoOptions:
         Voxel size of the compounded volume.
     quick : bool
         The short variant (tests): a 15 mm sweep, the fast protocol, 0.5 mm voxels.
+    sensor_calibration : bool
+        Identify the F/T sensor's mounting and coupling first (``usacq calibrate-sensor``,
+        what a lab does once per mounting); False reads the sensor through its nominal
+        mounting, as an uncalibrated rig does.
     """
 
     scene: str = "forearm"
@@ -43,6 +47,7 @@ class DemoOptions:
     force: float = 5.0
     spacing: float = 3e-4
     quick: bool = False
+    sensor_calibration: bool = True
 
     @classmethod
     def quick_variant(cls, **changes: Any) -> DemoOptions:
@@ -61,6 +66,8 @@ class DemoOptions:
         words = ["usacq", "demo", "--out", str(out), "--scene", self.scene]
         if self.quick:
             words.append("--quick")
+        if not self.sensor_calibration:
+            words.append("--nominal-mounting")
         defaults = DemoOptions.quick_variant() if self.quick else DemoOptions()
         for name, flag, scale in (
             ("probe", "--probe", None),

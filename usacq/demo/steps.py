@@ -1,5 +1,5 @@
-"""The main job on the simulator, step by step: calibrate, align, sweep, compound, evaluate,
-register, report.
+"""The main job on the simulator, step by step: calibrate the sensor and the load, align,
+sweep, compound, evaluate, register, report.
 
 Each step is a function of the :class:`DemoRun` (what the steps before it produced) and a
 :class:`usacq.progress.Progress`; :func:`run_demo` runs them in order, each in its own
@@ -111,6 +111,49 @@ def _plugin(session: Any) -> Any:
     return next(p for p in session.plugins.plugins if p.name == "normal_align")
 
 
+def step_sensor(run: DemoRun, progress: Progress) -> dict[str, Any]:
+    """The F/T sensor's mounting and axis coupling from static poses in free air.
+
+    What a lab does once per mounting (``usacq calibrate-sensor``, the ``[mounting]``
+    table of ``lab.toml``): the probe hangs in free air and is held still at 45 and 90 deg
+    from probe-down about both face axes, and the readings are fitted to gravity
+    (normal_align, "Sensor calibration").  On the simulator it runs on the scene at its
+    bundled placement, 0.1 m above the skin, where the arm has room for the turns (the
+    sensor, its mounting error and its coupling are the seed's, as in the session); the
+    session then reads the sensor through what was identified, so that the alignment's
+    verdict counts what a calibrated sensor leaves instead of the nominal mounting's
+    degree.  ``DemoOptions.sensor_calibration`` False skips it (an uncalibrated rig).
+    """
+    from usacq.sim.trials import SENSOR_CALIBRATION_LIFT
+    from usacq.sim.world import SimWorld
+
+    session = run.state["session"]
+    o = run.options
+    if not o.sensor_calibration:
+        return {"summary": "not calibrated: the sensor is read through its nominal mounting "
+                "(--nominal-mounting), as on an uncalibrated rig"}
+    progress(f"  above the {o.scene} at its bundled placement, 0.1 m clear (room for the turns)")
+    air = SimWorld.create(o.scene, o.probe, seed=o.seed)
+    cal = _plugin(session).calibrate_sensor(
+        air.robot, air.sensor, session.rig, lift=SENSOR_CALIBRATION_LIFT, on_progress=progress
+    )
+    session.apply_mounting(cal.sensor2tcp, cal.force_coupling)
+    run.state["force_coupling"] = np.asarray(cal.force_coupling)
+    leak = [100.0 * abs(float(v)) for v in cal.leak]
+    left = 100.0 * float(np.max(cal.leak_std))
+    return {
+        "leak_before_percent": leak,
+        "leak_known_to_percent": left,
+        "rotation_change_deg": float(cal.rotation_change_deg),
+        "readings": int(cal.readings),
+        "skipped_poses": list(cal.skipped),
+        "residual_N": float(cal.residual_rms),
+        "summary": f"the nominal mounting leaked {leak[0]:.2f} % / {leak[1]:.2f} % of the "
+        f"axial force into x / y; the identified one turned {cal.rotation_change_deg:.2f} deg, "
+        f"the leak known to +-{left:.2f} % ({cal.readings} readings)",
+    }
+
+
 def step_calibrate(run: DemoRun, progress: Progress) -> dict[str, Any]:
     """Free-air load calibration (normal_align, eq. 16/17): probe weight, offset, lag."""
     session = run.state["session"]
@@ -125,8 +168,13 @@ def step_calibrate(run: DemoRun, progress: Progress) -> dict[str, Any]:
 
         progress(f"  above the {o.scene} at its bundled placement (room for the rotations)")
         air = SimWorld.create(o.scene, o.probe, seed=o.seed, clearance=0.05)
+        sensor: Any = air.sensor
+        if "force_coupling" in run.state:  # read as the session reads its own sensor
+            from usacq.devices.force_coupling import CoupledForceSensor
+
+            sensor = CoupledForceSensor(air.sensor, run.state["force_coupling"])
         cal = _plugin(session).calibrate_load(
-            air.robot, air.sensor, session.rig, 0.0, method, progress
+            air.robot, sensor, session.rig, 0.0, method, progress
         )
     else:
         cal = _plugin(session).calibrate_load(
@@ -162,10 +210,12 @@ def step_align(run: DemoRun, progress: Progress) -> dict[str, Any]:
     reached = math.degrees(float(angle_between(axis, -truth)))
     err = math.degrees(float(angle_between(est.normal_base, truth)))
     repeats = outcome.repeats
+    why = "; why not ok: " + "; ".join(est.reasons) if est.reasons else ""
     return {
         "normal_base": [float(v) for v in est.normal_base],
         "true_error_deg": err,
         "verdict": est.verdict,
+        "reasons": list(est.reasons),
         "repeated_rotations": repeats,
         "tilt_requested_deg": run.options.tilt_deg,
         "tilt_reached_deg": reached,
@@ -176,7 +226,8 @@ def step_align(run: DemoRun, progress: Progress) -> dict[str, Any]:
             if repeats
             else "no rotation swept again"
         )
-        + f"); tilt reached {reached:.2f} deg (requested {run.options.tilt_deg:g})",
+        + f"); tilt reached {reached:.2f} deg (requested {run.options.tilt_deg:g})"
+        + why,
     }
 
 
@@ -422,7 +473,8 @@ StepFn = Callable[[DemoRun, Progress], dict[str, Any]]
 #: (name, title, function, names of the steps it needs), in order.
 STEPS: tuple[tuple[str, str, StepFn, tuple[str, ...]], ...] = (
     ("connect", "open the simulated devices", step_connect, ()),
-    ("calibrate", "calibrate the probe load in free air", step_calibrate, ("connect",)),
+    ("sensor", "calibrate the F/T sensor's mounting (static poses)", step_sensor, ("connect",)),
+    ("calibrate", "calibrate the probe load in free air", step_calibrate, ("sensor",)),
     ("align", "align the probe with the surface normal", step_align, ("calibrate",)),
     ("sweep", "sweep and record", step_sweep, ("align",)),
     ("compound", "compound the sweep into a volume", step_compound, ("sweep",)),

@@ -371,7 +371,7 @@ class Acquisition:
                 self.feed = None
             self.session = None
             self.state.set_value("connected", False)
-        elif name in ("calibrate", "align", "sweep", "compound", "evaluate", "register"):
+        elif name in ("sensor", "calibrate", "align", "sweep", "compound", "evaluate", "register"):
             self._show_demo_result(name, run)
         elif name == "report":
             self.state.set_file("report", str(run.files["report"].resolve()))
@@ -381,7 +381,9 @@ class Acquisition:
     def _show_demo_result(self, name: str, run: Any) -> None:
         step = run.step(name)
         nums = step.numbers
-        if name == "calibrate":
+        if name == "sensor":
+            self.state.set_value("calibration", f"sensor: {step.summary}")
+        elif name == "calibrate":
             self.state.set_value("calibration", step.summary)
         elif name == "align":
             self.alignment = run.state["alignment"]
@@ -391,6 +393,7 @@ class Acquisition:
                 {
                     "normal": nums["normal_base"],
                     "verdict": nums["verdict"],
+                    "reasons": list(nums.get("reasons", [])),
                     "repeats": int(nums["repeated_rotations"]),
                     "seconds": float(nums["robot_time_s"]),
                     "true_error_deg": float(nums["true_error_deg"]),
