@@ -197,13 +197,17 @@ def _record(image: np.ndarray, spacing: Any, mask: np.ndarray, full: np.ndarray,
     if lit_r.size and lit_c.size:
         h, w = lit_r[-1] + 1, lit_c[-1] + 1
         image, mask, full = image[:h, :w], mask[:h, :w], full[:h, :w]
+    rows = metrics.surface_from_mask(mask)
     return {
         "image": np.ascontiguousarray(image, dtype=np.uint8),
         "spacing": (float(spacing[0]), float(spacing[1])),
         "mask": mask,
-        "rows": metrics.surface_from_mask(mask),
+        "rows": rows,
         "full_mask": full,
         "full_rows": metrics.surface_from_mask(full),
+        # what a detector that finds exactly the visible band scores (eq. 1 counts every
+        # bone surface on the plane, visible or not)
+        "ceiling_lambda_c": metrics.lambda_c(rows, full) if full.any() else None,
         "meta": meta,
     }
 
@@ -316,12 +320,18 @@ def summarise(frames: list[dict[str, Any]], sc: list[dict[str, Any]], seconds: f
     lam = [s["lambda_c"] for s in sc if s["lambda_c"] is not None]
     zero = _zero_deg(frames)
     z_ok = [sc[i]["lambda_c"] >= 0.75 for i in zero if sc[i]["lambda_c"] is not None]
+    # the untilted frames whose visible bone lets a detector reach 0.75 at all
+    reach = [i for i in zero if (frames[i]["ceiling_lambda_c"] or 0.0) >= 0.75]
+    r_ok = [sc[i]["lambda_c"] >= 0.75 for i in reach if sc[i]["lambda_c"] is not None]
     out: dict[str, Any] = {
         "frames": len(frames),
         **_micro([s["scores"] for s in sc]),
         "mean_lambda_c": _mean(lam),
         "zero_deg_frames": len(z_ok),
         "zero_deg_lambda_ge_075": (sum(z_ok) / len(z_ok)) if z_ok else None,
+        "zero_deg_visible_ge_075": (len(reach) / len(zero)) if zero else None,
+        "zero_deg_reachable_frames": len(r_ok),
+        "zero_deg_reachable_lambda_ge_075": (sum(r_ok) / len(r_ok)) if r_ok else None,
         "shadow_columns": int(sum(s["shadow_columns"] for s in sc)),
         "shadow_frames": int(sum(1 for s in sc if s["shadow_columns"] > 0)),
         "below_1mm_columns": int(sum(s["below_1mm_columns"] for s in sc)),
@@ -446,6 +456,9 @@ def targets(acc: dict[str, Any]) -> dict[str, Any]:
         out[name] = {
             "cnn_f1_ge_classical": (c["f1"] or 0.0) >= (k["f1"] or 0.0),
             "cnn_zero_deg_ge_90pct": (c["zero_deg_lambda_ge_075"] or 0.0) >= 0.9,
+            "cnn_zero_deg_reachable_ge_90pct": (
+                c["zero_deg_reachable_lambda_ge_075"] or 0.0
+            ) >= 0.9,
             "cnn_no_shadow_detections": c["shadow_columns"] == 0,
             "classical_no_shadow_detections": k["shadow_columns"] == 0,
             "lambda_falls_with_echo": all(
@@ -523,6 +536,33 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
             )
     lines += [
         "",
+        "## Untilted frames: what the visible bone allows",
+        "",
+        "lambda_c (eq. 1) counts every bone surface on the plane, visible or not; where a "
+        "bone's echo does not reach the probe even untilted (a flank turned away, a second "
+        "bone behind the first) no detector of the echo reaches 0.75. `visible band >= "
+        "0.75`: the share of the untilted frames where the annotated visible band itself "
+        "scores 0.75 (a detector that finds exactly what is visible); the detectors' share "
+        "is then given on all untilted frames and on those frames only.",
+        "",
+        "| source | untilted frames | visible band >= 0.75 | "
+        + " | ".join(f"{d}: all / where reachable (frames)" for d in dets) + " |",
+        "|---|---|---|" + "---|" * len(dets),
+    ]
+    for name, e in acc.items():
+        first = next(d for d in dets if d in e)
+        cells = [
+            f"{_pct(e[d]['zero_deg_lambda_ge_075'])} / "
+            f"{_pct(e[d]['zero_deg_reachable_lambda_ge_075'])} "
+            f"({e[d]['zero_deg_reachable_frames']})" if d in e else "-"
+            for d in dets
+        ]
+        lines.append(
+            f"| {name} | {e[first]['zero_deg_frames']} | "
+            f"{_pct(e[first]['zero_deg_visible_ge_075'])} | " + " | ".join(cells) + " |"
+        )
+    lines += [
+        "",
         "## Per tilt: lambda_c beside the echo's own fall",
         "",
         "Tilt series (untilted, then tilted in the image plane or out of it about the "
@@ -581,12 +621,17 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
                      for b in bins]
             lines.append(f"| {name} | {d} | " + " | ".join(cells) + " |")
     lines += ["", "## Targets (issue 13), on every held-out source", "",
-              "| source | CNN F1 >= classical | CNN 0 deg >= 0.75 on >= 90 % | CNN no shadow "
-              "detections | classical no shadow detections | lambda_c falls with the echo |",
-              "|---|---|---|---|---|---|"]
+              "`CNN 0 deg >= 0.75 on >= 90 %` on every untilted frame, and on those whose "
+              "visible bone lets a detector reach 0.75 (see the untilted frames' table).",
+              "",
+              "| source | CNN F1 >= classical | CNN 0 deg >= 0.75 on >= 90 % (all) | (where "
+              "reachable) | CNN no shadow detections | classical no shadow detections | "
+              "lambda_c falls with the echo |",
+              "|---|---|---|---|---|---|---|"]
     for name, t in res["targets"].items():
         lines.append(
             f"| {name} | {_yes(t['cnn_f1_ge_classical'])} | {_yes(t['cnn_zero_deg_ge_90pct'])} | "
+            f"{_yes(t['cnn_zero_deg_reachable_ge_90pct'])} | "
             f"{_yes(t['cnn_no_shadow_detections'])} | {_yes(t['classical_no_shadow_detections'])} | "
             f"{_yes(t['lambda_falls_with_echo'])} |"
         )
