@@ -274,3 +274,31 @@ def test_an_identified_mounting_is_applied_to_the_session_or_refused_whole():
         np.testing.assert_allclose(s.rig.force_coupling, p)
         s.apply_mounting(turned, np.eye(3))  # again: the raw sensor, read once through P
         assert s.sensor.sensor is raw
+
+
+def test_the_alignment_log_of_a_simulated_session_holds_the_truth_under_the_final_tcp(tmp_path):
+    # The protocols move the TCP (onto the centre of pressure; the contact creeps on a
+    # limb): the log is judged against the truth where the probe ended, as the online
+    # error is, so that align-offline reports the same error.
+    from normal_align.estimate import estimate_normal
+    from normal_align.plugin import NormalAlignPlugin
+    from usacq.geometry import angle_between
+    from usacq.io.alignment_log import read_alignment_log
+
+    host = PluginHost(plugins=[NormalAlignPlugin()])
+    with Session.simulated("forearm", seed=3, output_dir=str(tmp_path), plugins=host) as s:
+        s.config.plugin_settings["normal_align"] = {"protocol": "fast"}
+        res = s.align()["normal_align"]
+        world = s.extras["world"]
+        final = world.true_normal_base()
+        start = s.extras["true_normal_base"]
+    outcome = res["outcome"]
+    log = read_alignment_log(res["log_path"])
+    np.testing.assert_allclose(log.true_normal_base, final, atol=1e-12)
+    first = np.array(log.attributes["true_normal_at_first_contact"].split(), dtype=float)
+    np.testing.assert_allclose(first, start, atol=1e-8)
+    assert outcome.estimate.error == pytest.approx(
+        float(angle_between(outcome.estimate.normal_base, final))
+    )
+    offline = estimate_normal(log, method="improved")
+    assert offline.error == pytest.approx(outcome.estimate.error, abs=1e-6)

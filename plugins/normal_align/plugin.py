@@ -232,6 +232,7 @@ class NormalAlignPlugin:
             # the sensor read through the rig's identified coupling (usacq calibrate-sensor)
             sensor_calibrated=getattr(rig, "force_coupling", None) is not None,
         )
+        outcome = _with_final_truth(outcome, ex.get("true_normal_now"))
         self.alignments += 1
         self.last_outcome = outcome
         result: dict[str, Any] = {"outcome": outcome}
@@ -254,3 +255,30 @@ class NormalAlignPlugin:
             fields["AlignmentNormal"] = [float(v) for v in est.normal_base]
             fields["AlignmentVerdict"] = str(est.verdict)
         return fields
+
+
+def _with_final_truth(outcome: Any, truth_now: Callable[[], Any] | None) -> Any:
+    """The outcome judged against the ground truth under the final TCP, when known.
+
+    A simulated session knows the true normal where the TCP is after the alignment (the
+    ``true_normal_now`` extra); the protocols move the TCP (onto the centre of pressure,
+    and the contact creeps on a curved limb), so the truth at the first contact is not
+    the one the final normal is to be judged against.  The log records the final truth
+    (so that ``usacq align-offline`` reports the same error) and the first one as its
+    ``true_normal_at_first_contact`` attribute, as ``usacq.sim.trials`` does.
+    """
+    if truth_now is None:
+        return outcome
+    from dataclasses import replace
+
+    from usacq.geometry import angle_between
+
+    truth = np.asarray(truth_now(), dtype=np.float64)
+    log = outcome.log
+    attributes = dict(log.attributes)
+    if log.true_normal_base is not None:
+        first = np.asarray(log.true_normal_base, dtype=np.float64)
+        attributes["true_normal_at_first_contact"] = " ".join(f"{v:.9f}" for v in first)
+    log = replace(log, true_normal_base=truth, attributes=attributes)
+    est = replace(outcome.estimate, error=float(angle_between(outcome.estimate.normal_base, truth)))
+    return replace(outcome, log=log, estimate=est)

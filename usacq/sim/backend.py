@@ -81,6 +81,9 @@ class SimBackend:
         )
         extras = {
             "true_normal_base": world.scene.true_normal(world.contact_point_base),
+            # the truth under the TCP as it is now (after an alignment moved the TCP, e.g.
+            # onto the centre of pressure): what the alignment's log records
+            "true_normal_now": world.true_normal_base,
             "source": f"sim:{scene} probe={probe} seed={seed}",
             "world": world,
         }
