@@ -186,15 +186,20 @@ class NormalAlignPlugin:
         :func:`normal_align.sensor_calibration.calibrate_sensor` (``usacq
         calibrate-sensor``): the probe hangs in free air (``lift`` m above where it is)
         and is held still at 45 and 90 deg from probe-down about both face axes.
-        ``sensor`` is the raw sensor (not read through a coupling).  Returns the
+        ``sensor`` is the raw sensor (not read through a coupling).  The load calibration
+        kept for the alignments is dropped (it was made through the old mounting).  Returns the
         :class:`~normal_align.sensor_calibration.SensorCalibration`; raises its
         ``SensorCalibrationError``.
         """
         from normal_align.sensor_calibration import calibrate_sensor
 
-        return calibrate_sensor(
+        cal = calibrate_sensor(
             robot, sensor, rig.sensor2tcp, dwell=dwell, on_progress=on_progress, lift=lift
         )
+        # the load was identified through the old mounting: the next alignment
+        # calibrates again (through the new one, once the session applies it)
+        self._calibration, self._free_air = None, ()
+        return cal
 
     def before_sweep(self, context: Any) -> None:
         settings = dict(context.settings.get(self.name, {}))

@@ -66,3 +66,32 @@ def test_the_tees_keep_every_sample_for_the_acquisition(acq):
     assert len(poses) >= 45 and len(wrenches) >= 35  # 0.5 s at ~100 Hz / ~84 Hz
     t = poses.times
     assert (t[1:] > t[:-1]).all()
+
+
+def test_the_sensor_calibration_action_reads_the_sensor_through_what_it_found(acq):
+    from usacq.devices.force_coupling import CoupledForceSensor
+
+    raw = acq.session.sensor
+    plugin = acq._plugin()
+    acq.session.robot.wait(0.2)
+    acq.feed.pump()
+    assert acq.can_run("sensor") is None
+    assert acq.submit("sensor", dwell=0.5) is None
+    assert acq.wait(120.0)
+    assert acq.state.snapshot()["values"].get("error") is None
+    assert isinstance(acq.session.sensor, CoupledForceSensor) and acq.session.sensor.sensor is raw
+    assert acq.session.rig.force_coupling is not None
+    assert "sensor calibrated" in acq.state.snapshot()["values"]["calibration"]
+    assert plugin.calibration is None  # the load is identified again, through the new mounting
+    log = "\n".join(acq.state.snapshot()["log"])
+    assert "force_coupling = [" in log and "sensor2tcp_mm = [" in log
+
+
+def test_on_a_labs_devices_the_sensor_calibration_needs_the_operators_word(acq):
+    from usacq.gui.actions import SessionSource
+    from usacq.progress import Progress
+
+    acq.source = SessionSource(config="lab.toml")
+    with pytest.raises(RuntimeError, match="hang it in free air, 0.15 m clear"):
+        acq._do_sensor(Progress(enabled=False))
+    assert acq.session.rig.force_coupling is None  # nothing moved, nothing changed

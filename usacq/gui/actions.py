@@ -1,6 +1,7 @@
 """What the GUI's buttons do: one action at a time in a worker thread, and STOP.
 
-:class:`Acquisition` owns the session.  Each action (connect, calibrate the load, align,
+:class:`Acquisition` owns the session.  Each action (connect, calibrate the sensor's
+mounting, calibrate the load, align,
 set a tilt, sweep, compound, evaluate; or ``demo``, the steps of ``usacq demo`` on their
 own simulated session) runs in its own worker thread, never in the page's event loop,
 and reports through :class:`~usacq.gui.state.LiveState`: progress lines and
@@ -33,7 +34,7 @@ from usacq.progress import Progress
 
 __all__ = ["Acquisition", "GuiProgress", "SessionSource", "stop_motion"]
 
-MOTION_ACTIONS = ("calibrate", "align", "tilt", "sweep")
+MOTION_ACTIONS = ("sensor", "calibrate", "align", "tilt", "sweep")
 #: A library bar's name to the page's bar it fills.
 _BAR_OF = {"detect bone": "evaluate"}
 
@@ -444,6 +445,49 @@ class Acquisition:
 
         self.state.set_progress("align", 0, expected)
         return on_rotation
+
+    def _do_sensor(self, progress: Progress, clear: bool = False, dwell: float = 3.0) -> None:
+        """The sensor's mounting and coupling from static poses (``usacq calibrate-sensor``).
+
+        The probe turns up to 90 deg about its TCP: on a lab's devices it must hang in free
+        air, 0.15 m clear of everything (``clear``, the page's checkbox, says so); on the
+        simulator it is lifted 0.1 m off the skin first.  The session then reads the sensor
+        through what was identified, the load is calibrated again at the next alignment,
+        and the ``[mounting]`` table for ``lab.toml`` goes to the log.  ``dwell``: seconds
+        held still at each pose.
+        """
+        from usacq.devices.force_coupling import CoupledForceSensor
+
+        s = self.session
+        simulated = self.source.scene is not None
+        if not simulated and not clear:
+            raise RuntimeError(
+                "the probe turns up to 90 deg about its TCP: hang it in free air, 0.15 m clear "
+                "of everything, pointing down, and tick 'probe hangs clear'"
+            )
+        plugin = self._plugin()
+        raw = s.sensor.sensor if isinstance(s.sensor, CoupledForceSensor) else s.sensor
+        s.robot.exit_force_mode()
+        cal = plugin.calibrate_sensor(
+            s.robot, raw, s.rig, lift=0.1 if simulated else 0.0, dwell=dwell, on_progress=progress
+        )
+        s.apply_mounting(cal.sensor2tcp, cal.force_coupling)
+        leak = 100.0 * np.abs(np.asarray(cal.leak, dtype=float))
+        left = 100.0 * float(np.max(cal.leak_std))
+        summary = (
+            f"sensor calibrated: the nominal mounting leaked {leak[0]:.2f} % / {leak[1]:.2f} % "
+            f"into x / y, now known to +-{left:.2f} %; the load is calibrated again at the "
+            "next alignment"
+        )
+        self.state.set_value("calibration", summary)
+        progress(summary)
+        from usacq.geometry import transform_to_mm
+
+        progress("[mounting] for lab.toml (usacq calibrate-sensor prints the same):")
+        mm = transform_to_mm(cal.sensor2tcp).ravel()
+        progress("sensor2tcp_mm = [" + ", ".join(f"{float(v):.6g}" for v in mm) + "]")
+        coupling = ", ".join(f"{float(v):.6g}" for v in np.asarray(cal.force_coupling).ravel())
+        progress(f"force_coupling = [{coupling}]")
 
     def _do_calibrate(self, progress: Progress) -> None:
         s = self.session

@@ -18,9 +18,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="the acquisition GUI in a browser (live image, forces, 3D; align, sweep, STOP)",
         description="Serve the acquisition GUI on HOST:PORT (default 127.0.0.1:8080): the live "
         "B-mode image, the forces in the TCP frame, the probe over the tissue, each device's "
-        "rate; connect, calibrate the load, align, set a tilt, sweep, compound and evaluate "
-        "the last sweep; STOP. With --sim the simulated scene is served by 'usacq sim serve' "
-        "in its own process and reached over the network, like the lab's devices. Needs the "
+        "rate; connect, calibrate the sensor and the load, align, set a tilt, sweep, compound "
+        "and evaluate the last sweep; STOP. With --sim the simulated scene is served by "
+        "'usacq sim serve' in its own process and reached over the network, like the lab's "
+        "devices. Needs the "
         'gui extra (pip install ".[gui]"); see docs/gui.md.',
     )
     src = g.add_mutually_exclusive_group(required=True)

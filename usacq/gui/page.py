@@ -21,7 +21,7 @@ from usacq.gui.actions import Acquisition
 __all__ = ["build_page"]
 
 _ROLES = {"robot": "robot", "force_sensor": "F/T sensor", "image_source": "ultrasound"}
-_BARS = ("calibrate", "align", "sweep", "compound", "evaluate")
+_BARS = ("sensor", "calibrate", "align", "sweep", "compound", "evaluate")
 
 
 def _plain(text: str) -> str:
@@ -146,6 +146,17 @@ def build_page(acq: Acquisition) -> None:
                     controls["connect"] = ui.button(
                         "Connect", on_click=lambda: _submit("connect")
                     ).mark("connect")
+                    clear = None
+                    if acq.source.scene is None:  # a lab's devices: the operator confirms
+                        clear = ui.checkbox("probe hangs clear").mark("sensor-clear")
+                        clear.tooltip("in free air, pointing down, 0.15 m clear of everything: "
+                                      "the sensor calibration turns it up to 90 deg")
+                    controls["sensor"] = ui.button(
+                        "Calibrate sensor",
+                        on_click=lambda: _submit(
+                            "sensor", clear=bool(clear is None or clear.value)
+                        ),
+                    ).mark("sensor")
                     controls["calibrate"] = ui.button(
                         "Calibrate load", on_click=lambda: _submit("calibrate")
                     ).mark("calibrate")
