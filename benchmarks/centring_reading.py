@@ -36,19 +36,16 @@ Groups: ``phantoms`` (phantom_0/5/10/15, linear and convex probes), ``forearm``,
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import re
 import sys
 import time
-from datetime import date
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dask_runner import run_on_dask
+from dask_runner import run_header, run_on_dask, write_results
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -263,23 +260,12 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     trials.sort(key=lambda t: (t["group"], t["seed"], t["protocol"]))
     res = {
-        "benchmark": "centring_reading",
-        "date": date.today().isoformat(),
-        "command": "python benchmarks/centring_reading.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-        "workers": args.workers if not args.scheduler else args.scheduler,
-        "wall_time_s": wall,
+        **run_header("centring_reading", argv, args.workers, args.scheduler, wall),
         "trials": len(trials),
         "failed": sum(1 for t in trials if "error" in t),
         "summary": summarise(trials),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({**res, "trials": trials}, indent=1,
-                                                   default=str))
-    out.write_text(markdown(res))
-    print(json.dumps(res, indent=2, default=str))
+    write_results(args.out, res, trials, markdown)
     return 0
 
 

@@ -1,16 +1,25 @@
-"""Running a benchmark's independent cases on dask.distributed, with a progress bar.
+"""Running a benchmark's independent cases on dask.distributed, with a progress bar, and
+writing what the trial benchmarks report.
 
 A LocalCluster of single-threaded worker processes unless ``scheduler`` names a cluster
 (``tcp://host:8786``), as the alignment and registration benchmarks take it.
+:func:`run_header` and :func:`write_results` are the record every trial benchmark keeps
+(what ran, where, how long) and its three outputs (JSON with the trials beside the
+markdown page, the summary as JSON on stdout).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import platform
 import sys
 from collections.abc import Callable
+from datetime import date
+from pathlib import Path
 from typing import Any
 
-__all__ = ["run_on_dask"]
+__all__ = ["run_header", "run_on_dask", "write_results"]
 
 
 def run_on_dask(
@@ -38,3 +47,33 @@ def run_on_dask(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def run_header(
+    name: str, argv: list[str] | None, workers: int, scheduler: str | None, wall: float
+) -> dict[str, Any]:
+    """What ran (``python benchmarks/NAME.py ARGS``), when, on what, and for how long."""
+    return {
+        "benchmark": name,
+        "date": date.today().isoformat(),
+        "command": f"python benchmarks/{name}.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "
+        f"Python {platform.python_version()}",
+        "workers": workers if not scheduler else scheduler,
+        "wall_time_s": wall,
+    }
+
+
+def write_results(
+    out: str | Path, res: dict[str, Any], trials: list[Any], markdown: Callable[[Any], str]
+) -> None:
+    """``out`` (markdown of ``res``), ``out`` with ``.json`` (``res`` and every trial), and
+    ``res`` as JSON on stdout."""
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".json").write_text(
+        json.dumps({**res, "trials": trials}, indent=1, default=str)
+    )
+    path.write_text(markdown(res))
+    print(json.dumps(res, indent=2, default=str))

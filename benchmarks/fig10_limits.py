@@ -29,19 +29,16 @@ target: at most 0.5 on every row).  JSON on stdout and ``docs/results/fig10_limi
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
-from datetime import date
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dask_runner import run_on_dask
+from dask_runner import run_header, run_on_dask, write_results
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,23 +160,12 @@ def main(argv: list[str] | None = None) -> int:
     trials = run_on_dask(run_one, specs, args.scheduler, args.workers, "trials")
     wall = time.perf_counter() - t0
     res = {
-        "benchmark": "fig10_limits",
-        "date": date.today().isoformat(),
-        "command": "python benchmarks/fig10_limits.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-        "workers": args.workers if not args.scheduler else args.scheduler,
-        "wall_time_s": wall,
+        **run_header("fig10_limits", argv, args.workers, args.scheduler, wall),
         "trials": len(trials),
         "failed": sum(1 for t in trials if "error" in t),
         "summary": summarise(trials),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({**res, "trials": trials}, indent=1,
-                                                   default=str))
-    out.write_text(markdown(res))
-    print(json.dumps(res, indent=2, default=str))
+    write_results(args.out, res, trials, markdown)
     return 0
 
 

@@ -40,19 +40,16 @@ where the pressure is centred.  Results as JSON on stdout and in ``docs/results/
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import re
 import sys
 import time
-from datetime import date
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dask_runner import run_on_dask
+from dask_runner import run_header, run_on_dask, write_results
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -344,21 +341,10 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     trials.sort(key=lambda t: (t["group"], t["seed"], t["protocol"]))
     res = {
-        "benchmark": "refine_passes",
-        "date": date.today().isoformat(),
-        "command": "python benchmarks/refine_passes.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-        "workers": args.workers if not args.scheduler else args.scheduler,
-        "wall_time_s": wall,
+        **run_header("refine_passes", argv, args.workers, args.scheduler, wall),
         "summary": summarise(trials),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({**res, "trials": trials}, indent=1,
-                                                   default=str))
-    out.write_text(markdown(res))
-    print(json.dumps(res, indent=2, default=str))
+    write_results(args.out, res, trials, markdown)
     return 0
 
 
