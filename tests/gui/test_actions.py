@@ -95,3 +95,25 @@ def test_on_a_labs_devices_the_sensor_calibration_needs_the_operators_word(acq):
     with pytest.raises(RuntimeError, match="hang it in free air, 0.15 m clear"):
         acq._do_sensor(Progress(enabled=False))
     assert acq.session.rig.force_coupling is None  # nothing moved, nothing changed
+
+
+def test_a_sensor_read_through_the_configurations_coupling_is_not_calibrated_again(tmp_path):
+    # lab.toml's force_coupling is applied under the page's tee: a calibration through it
+    # would print a coupling relative to it, not the one to paste into lab.toml
+    import numpy as np
+
+    from usacq.acquisition import Session
+    from usacq.gui.actions import Acquisition, SessionSource
+    from usacq.gui.feed import DeviceFeed
+    from usacq.progress import Progress
+
+    a = Acquisition(SessionSource(scene="phantom_5", output_dir=str(tmp_path)))
+    session = Session.simulated("phantom_5", output_dir=str(tmp_path))
+    session.apply_mounting(session.rig.sensor2tcp, np.eye(3))  # as lab.toml's [mounting]
+    a.session = session
+    a.feed = DeviceFeed(session, a.state, exclusive=a._exclusive)
+    try:
+        with pytest.raises(RuntimeError, match="remove force_coupling from lab.toml"):
+            a._do_sensor(Progress(enabled=False))
+    finally:
+        a.close()

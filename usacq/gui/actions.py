@@ -465,6 +465,16 @@ class Acquisition:
                 "the probe turns up to 90 deg about its TCP: hang it in free air, 0.15 m clear "
                 "of everything, pointing down, and tick 'probe hangs clear'"
             )
+        under_tee = self.feed.sensor if self.feed is not None else None
+        if isinstance(under_tee, CoupledForceSensor):
+            # the configuration's coupling is applied under the page's tee: what the
+            # calibration would identify is relative to it, and the table it prints would
+            # not be the one to paste into lab.toml
+            raise RuntimeError(
+                "this session reads the sensor through lab.toml's [mounting] force_coupling: "
+                "to calibrate again, run usacq calibrate-sensor --config LAB.TOML --clear, or "
+                "remove force_coupling from lab.toml and connect again"
+            )
         plugin = self._plugin()
         raw = s.sensor.sensor if isinstance(s.sensor, CoupledForceSensor) else s.sensor
         s.robot.exit_force_mode()
