@@ -68,23 +68,39 @@ def test_the_tees_keep_every_sample_for_the_acquisition(acq):
     assert (t[1:] > t[:-1]).all()
 
 
-def test_the_sensor_calibration_action_reads_the_sensor_through_what_it_found(acq):
-    from usacq.devices.force_coupling import CoupledForceSensor
+def test_the_sensor_calibration_action_reads_the_sensor_through_what_it_found(tmp_path):
+    from dataclasses import replace
 
-    raw = acq.session.sensor
-    plugin = acq._plugin()
-    acq.session.robot.wait(0.2)
-    acq.feed.pump()
-    assert acq.can_run("sensor") is None
-    assert acq.submit("sensor", dwell=0.5) is None
-    assert acq.wait(120.0)
-    assert acq.state.snapshot()["values"].get("error") is None
-    assert isinstance(acq.session.sensor, CoupledForceSensor) and acq.session.sensor.sensor is raw
-    assert acq.session.rig.force_coupling is not None
-    assert "sensor calibrated" in acq.state.snapshot()["values"]["calibration"]
-    assert plugin.calibration is None  # the load is identified again, through the new mounting
-    log = "\n".join(acq.state.snapshot()["log"])
-    assert "force_coupling = [" in log and "sensor2tcp_mm = [" in log
+    from usacq.acquisition import Session, SessionConfig
+    from usacq.devices.force_coupling import CoupledForceSensor
+    from usacq.gui.actions import Acquisition, SessionSource
+    from usacq.gui.feed import DeviceFeed
+
+    # the static poses take about 100 s of robot time: B-mode at 5 Hz keeps the test short
+    cfg = SessionConfig()
+    cfg = replace(cfg, image_source=replace(cfg.image_source, frame_rate=5.0))
+    acq = Acquisition(SessionSource(scene="phantom_5", output_dir=str(tmp_path)))
+    acq.session = Session.simulated("phantom_5", config=cfg, output_dir=str(tmp_path))
+    acq.feed = DeviceFeed(acq.session, acq.state, exclusive=acq._exclusive)
+    try:
+        raw = acq.session.sensor  # the page's tee over the device
+        plugin = acq._plugin()
+        acq.session.robot.wait(0.3)
+        acq.feed.pump()
+        assert acq.can_run("sensor") is None
+        assert acq.submit("sensor", dwell=0.5) is None
+        assert acq.wait(120.0)
+        values = acq.state.snapshot()["values"]
+        assert values.get("error") is None
+        sensor = acq.session.sensor
+        assert isinstance(sensor, CoupledForceSensor) and sensor.sensor is raw
+        assert acq.session.rig.force_coupling is not None
+        assert "sensor calibrated" in values["calibration"]
+        assert plugin.calibration is None  # the load is identified again, through it
+        log = "\n".join(acq.state.snapshot()["log"])
+        assert "force_coupling = [" in log and "sensor2tcp_mm = [" in log
+    finally:
+        acq.close()
 
 
 def test_on_a_labs_devices_the_sensor_calibration_needs_the_operators_word(acq):
