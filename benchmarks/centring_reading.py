@@ -40,12 +40,11 @@ import math
 import os
 import re
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dask_runner import run_header, run_on_dask, write_results
+from dask_runner import add_cluster_arguments, run_header, run_timed, write_results
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -248,16 +247,13 @@ def markdown(res: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--starts", type=int, default=12, help="random starts per group")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
-    p.add_argument("--scheduler", default=None, help="dask scheduler address (default: local)")
+    add_cluster_arguments(p)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "centring_reading.md"))
     args = p.parse_args(argv)
     if args.starts < 2:
         p.error(f"--starts: expected at least 2, got {args.starts}")
     specs = _specs(args.starts)
-    t0 = time.perf_counter()
-    trials = run_on_dask(run_one, specs, args.scheduler, args.workers, "trials")
-    wall = time.perf_counter() - t0
+    trials, wall = run_timed(run_one, specs, args)
     trials.sort(key=lambda t: (t["group"], t["seed"], t["protocol"]))
     res = {
         **run_header("centring_reading", argv, args.workers, args.scheduler, wall),

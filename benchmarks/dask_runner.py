@@ -19,7 +19,7 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_header", "run_on_dask", "write_results"]
+__all__ = ["add_cluster_arguments", "run_header", "run_on_dask", "run_timed", "write_results"]
 
 
 def run_on_dask(
@@ -47,6 +47,24 @@ def run_on_dask(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def add_cluster_arguments(parser: Any) -> None:
+    """``--workers`` and ``--scheduler``, as every dask benchmark takes them."""
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 2)
+    parser.add_argument(
+        "--scheduler", default=None, help="dask scheduler address (default: local)"
+    )
+
+
+def run_timed(fn: Callable[[Any], Any], specs: list[Any], args: Any) -> tuple[list[Any], float]:
+    """:func:`run_on_dask` with ``args.scheduler`` and ``args.workers``; the trials and the
+    wall time, s."""
+    import time
+
+    t0 = time.perf_counter()
+    trials = run_on_dask(fn, specs, args.scheduler, args.workers, "trials")
+    return trials, time.perf_counter() - t0
 
 
 def run_header(

@@ -32,13 +32,12 @@ import argparse
 import math
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dask_runner import run_header, run_on_dask, write_results
+from dask_runner import add_cluster_arguments, run_header, run_timed, write_results
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,14 +150,11 @@ def markdown(res: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--reps", type=int, default=1, help="repetitions per cell (as alignment.py)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
-    p.add_argument("--scheduler", default=None, help="dask scheduler address (default: local)")
+    add_cluster_arguments(p)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "fig10_limits.md"))
     args = p.parse_args(argv)
     specs = _specs(args.reps)
-    t0 = time.perf_counter()
-    trials = run_on_dask(run_one, specs, args.scheduler, args.workers, "trials")
-    wall = time.perf_counter() - t0
+    trials, wall = run_timed(run_one, specs, args)
     res = {
         **run_header("fig10_limits", argv, args.workers, args.scheduler, wall),
         "trials": len(trials),
