@@ -115,4 +115,4 @@ def test_nominal_mounting_skips_the_sensor_calibration_and_is_reproduced(tmp_pat
     assert run.step("sensor").status == "ok"
     assert "nominal mounting" in run.step("sensor").summary
     assert run.step("calibrate").status == "ok"
-    assert "force_coupling" not in run.state
+    assert "leak_before_percent" not in run.step("sensor").numbers  # nothing identified

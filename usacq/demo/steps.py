@@ -138,7 +138,6 @@ def step_sensor(run: DemoRun, progress: Progress) -> dict[str, Any]:
         air.robot, air.sensor, session.rig, lift=SENSOR_CALIBRATION_LIFT, on_progress=progress
     )
     session.apply_mounting(cal.sensor2tcp, cal.force_coupling)
-    run.state["force_coupling"] = np.asarray(cal.force_coupling)
     leak = [100.0 * abs(float(v)) for v in cal.leak]
     left = 100.0 * float(np.max(cal.leak_std))
     return {
@@ -169,10 +168,10 @@ def step_calibrate(run: DemoRun, progress: Progress) -> dict[str, Any]:
         progress(f"  above the {o.scene} at its bundled placement (room for the rotations)")
         air = SimWorld.create(o.scene, o.probe, seed=o.seed, clearance=0.05)
         sensor: Any = air.sensor
-        if "force_coupling" in run.state:  # read as the session reads its own sensor
+        if session.rig.force_coupling is not None:  # read as the session reads its own
             from usacq.devices.force_coupling import CoupledForceSensor
 
-            sensor = CoupledForceSensor(air.sensor, run.state["force_coupling"])
+            sensor = CoupledForceSensor(air.sensor, session.rig.force_coupling)
         cal = _plugin(session).calibrate_load(
             air.robot, sensor, session.rig, 0.0, method, progress
         )
