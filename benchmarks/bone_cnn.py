@@ -19,15 +19,18 @@ the bone in their column; detections in frames without bone). Sources:
   (``BEYOND_SPEC``: centre frequency, gain, dynamic range, speckle size, bone line);
 * ``sim_micro_convex``: ``usacq.sim`` with a probe never trained on (``ROBUST_SPEC``);
 * ``independent``: ``benchmarks/independent_bmode.py``, another simulator with other
-  physics, never used for training or tuning.
+  physics, never trained on (its failures were probed once: no longer blind);
+* ``independent_rf``: ``benchmarks/independent_rf.py``, RF scan lines of point
+  scatterers, a third physics, never used for training or tuning (the blind source).
 
 Each ``usacq.sim`` source is ``--frames`` random frames (sweeps of the generator) and a
 tilt series (``usacq.train_cnn.tilt_series``: ``--poses`` contacts, each untilted and
-tilted 5-20 deg in and out of the image plane); the independent source is a tilt series
+tilted 5-20 deg in and out of the image plane); each independent source is a tilt series
 of ``--poses`` phantoms per angle and axis and a depth series (bone at 5-60 mm, 0 deg).
 The echo's own fall with tilt is reported beside lambda_c: the simulator's
-``bone_contrast_db`` (mean bone echo over tissue speckle) and the independent
-simulator's specular amplitude, both as an amplitude ratio to the untilted frame.
+``bone_contrast_db`` (mean bone echo over tissue speckle), the independent
+simulator's specular amplitude and the RF simulator's reflection law, each as an
+amplitude ratio to the untilted frame.
 
 No source but the training distribution's own generator is trained on: training
 (``usacq.train_cnn``) never imports ``benchmarks``, and every source here is rendered
@@ -81,6 +84,7 @@ from usacq.train_cnn import (
 
 sys.path.append(os.path.dirname(os.path.realpath(__file__)))
 import independent_bmode  # noqa: E402 - the held-out simulator next to this file
+import independent_rf  # noqa: E402 - the second held-out simulator (RF scan lines)
 
 TARGET_FPS = 50.0
 #: A detection this far below the bone (mm) is in its acoustic shadow: past the 1.5 mm
@@ -233,23 +237,33 @@ def sim_source(spec: DataSpec, n_frames: int, poses: int, seed: int,
     return out
 
 
-def independent_source(poses: int, seed: int) -> list[dict[str, Any]]:
-    """Tilt series (in and out of plane) and depth series of the independent simulator."""
+def independent_source(poses: int, seed: int, module: Any = None) -> list[dict[str, Any]]:
+    """Tilt series (in and out of plane) and depth series of an independent simulator.
+
+    ``module``: ``independent_bmode`` (default) or ``independent_rf``; both have
+    ``render_set(n, seed, **fixed)`` and frames with ``image, spacing, mask, echo,
+    settings.bone_depth_mm``.
+    """
+    mod = independent_bmode if module is None else module
     out = []
     for axis in ("in_plane", "out_of_plane"):
         for t in TILTS:
-            for k, f in enumerate(independent_bmode.render_set(poses, seed, **{f"{axis}_deg": t})):
+            for k, f in enumerate(mod.render_set(poses, seed, **{f"{axis}_deg": t})):
                 out.append(_record(f.image, f.spacing, f.mask, f.mask, {
                     "part": "tilt", "axis": axis, "tilt_deg": t, "pose": k,
                     "bone_depth_mm": f.settings.bone_depth_mm, "echo": f.echo,
                 }))
-    dy = independent_bmode.IndependentSettings().spacing_mm[1]
     for j, d in enumerate(DEPTHS_MM):
-        rows = max(256, int(math.ceil((d + 12.0) / dy / 32.0)) * 32)
-        frames = independent_bmode.render_set(
-            poses, seed + 100 + j, bone_depth_mm=d, shape=(rows, 256),
-            standoff_mm=0.0 if d < 8 else 3.0,
-        )
+        standoff = 0.0 if d < 8 else 3.0
+        if mod is independent_bmode:
+            dy = independent_bmode.IndependentSettings().spacing_mm[1]
+            size: dict[str, Any] = {
+                "shape": (max(256, int(math.ceil((d + 12.0) / dy / 32.0)) * 32), 256)
+            }
+        else:
+            size = {"depth_mm": max(38.4, d + 12.0)}
+        frames = mod.render_set(poses, seed + 100 + j, bone_depth_mm=d, standoff_mm=standoff,
+                                **size)
         for k, f in enumerate(frames):
             out.append(_record(f.image, f.spacing, f.mask, f.mask, {
                 "part": "depth", "tilt_deg": 0.0, "pose": k, "bone_depth_mm": d, "echo": f.echo,
@@ -500,11 +514,15 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "Sources (rows): `sim_heldout` is the training distribution (`usacq.sim`, unseen sweeps "
         "and tissue seeds), the reference; the others are **held out**: `sim_beyond` "
         "(`usacq.sim` with centre frequency, gain, dynamic range, speckle size and bone line "
-        "beyond every training range), `sim_micro_convex` (a probe never trained on) and "
+        "beyond every training range), `sim_micro_convex` (a probe never trained on), "
         "`independent` (`benchmarks/independent_bmode.py`: another simulator, other physics, "
-        "never used for training or tuning). Every source is held out from training; the "
-        "network is trained once, on `usacq.sim` only (no per-fold retraining: the independent "
-        "source may never be trained on).",
+        "never trained on; its failures were probed to find the CNN's pixel-scale speckle "
+        "weakness, so it is no longer blind) and `independent_rf` "
+        "(`benchmarks/independent_rf.py`: RF scan lines of point scatterers, a third physics, "
+        "written before any detector was run on it and never used for training or tuning: "
+        "the blind one). Every source is held out from training; the network is trained once, "
+        "on `usacq.sim` only (no per-fold retraining: the independent sources may never be "
+        "trained on).",
         "",
         "Scores: surface precision / recall / F1 at 1 mm against the visible bone band "
         "(micro over columns); lambda_c (eq. 1) against every bone surface on the plane; "
@@ -568,7 +586,8 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "Tilt series (untilted, then tilted in the image plane or out of it about the "
         "contact). `echo`: the bone echo's amplitude over the untilted frame's, measured "
         "by the source's own physics (`usacq.sim`: `bone_contrast_db`; independent: the "
-        "specular amplitude). Cells: mean lambda_c (F1).",
+        "specular amplitude; independent_rf: its reflection law at the incidence). Cells: mean "
+        "lambda_c (F1).",
         "",
         "| source | axis | tilt (deg) | echo | "
         + " | ".join(f"{d} lambda_c (F1)" for d in dets) + " |",
@@ -691,24 +710,16 @@ def environment() -> dict[str, Any]:
     }
 
 
-def build_sources(frames: int, poses: int, seed: int, cache: Path | None
-                  ) -> dict[str, tuple[list[dict[str, Any]], bool]]:
-    """Every source's frames; kept in ``cache`` under a key of everything they depend on."""
-    blob = json.dumps([frames, poses, seed, {k: v[0].to_dict() for k, v in SIM_SOURCES.items()},
-                       Path(independent_bmode.__file__).read_text(), TILTS, DEPTHS_MM,
-                       GENERATOR_VERSION], sort_keys=True, default=str)
+def _cached(cache: Path | None, name: str, key: list[Any], make: Any) -> Any:
+    """``make()``, kept in ``cache`` as ``name_<hash of key>.pkl``."""
     path = None
     if cache is not None:
-        path = cache / f"sources_{hashlib.sha1(blob.encode()).hexdigest()[:12]}.pkl"
+        blob = json.dumps(key, sort_keys=True, default=str)
+        path = cache / f"{name}_{hashlib.sha1(blob.encode()).hexdigest()[:12]}.pkl"
         if path.is_file():
             with path.open("rb") as fh:
-                cached = pickle.load(fh)  # noqa: S301 - our own cache
-            return {k: ([_record(f["image"], f["spacing"], f["mask"], f["full_mask"], f["meta"])
-                         for f in fr], held) for k, (fr, held) in cached.items()}
-    out = {}
-    for name, (spec, held) in SIM_SOURCES.items():
-        out[name] = (sim_source(spec, frames, poses, seed, cache), held)
-    out["independent"] = (independent_source(poses, seed + 7), True)
+                return pickle.load(fh)  # noqa: S301 - our own cache
+    out = make()
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".part")
@@ -716,6 +727,30 @@ def build_sources(frames: int, poses: int, seed: int, cache: Path | None
             pickle.dump(out, fh)
         tmp.replace(path)
     return out
+
+
+def build_sources(frames: int, poses: int, seed: int, cache: Path | None
+                  ) -> dict[str, tuple[list[dict[str, Any]], bool]]:
+    """Every source's frames; kept in ``cache`` under a key of everything they depend on
+    (the second independent simulator apart, so that adding it kept the others' frames)."""
+
+    def first() -> dict[str, Any]:
+        out = {}
+        for name, (spec, held) in SIM_SOURCES.items():
+            out[name] = (sim_source(spec, frames, poses, seed, cache), held)
+        out["independent"] = (independent_source(poses, seed + 7), True)
+        return out
+
+    key = [frames, poses, seed, {k: v[0].to_dict() for k, v in SIM_SOURCES.items()},
+           Path(independent_bmode.__file__).read_text(), TILTS, DEPTHS_MM, GENERATOR_VERSION]
+    cached = dict(_cached(cache, "sources", key, first))
+    rf_key = [poses, seed, Path(independent_rf.__file__).read_text(), TILTS, DEPTHS_MM]
+    cached["independent_rf"] = _cached(
+        cache, "independent_rf", rf_key,
+        lambda: (independent_source(poses, seed + 11, independent_rf), True),
+    )
+    return {k: ([_record(f["image"], f["spacing"], f["mask"], f["full_mask"], f["meta"])
+                 for f in fr], held) for k, (fr, held) in cached.items()}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,12 @@ Variants (``--variants``):
 * ``filter``: the same frames, and the network also takes the classical detector's
   filter maps (local phase symmetry and the shadow test) as input channels
   (``--inputs image,symmetry,shadow``; :func:`bone_eval.cnn.network_input`), the
-  filter-layer guidance that bone CNNs use to carry over to other ultrasound machines.
+  filter-layer guidance that bone CNNs use to carry over to other ultrasound machines;
+* ``grain``: ``paper`` with the pixel-scale speckle grain augmentation
+  (``--speckle-grain 0.5``, :func:`usacq.train_cnn.augment`).
+
+``paper``, ``shin`` and ``filter`` train with ``--speckle-grain 0``: the recipe as it was
+before the grain (bit for bit: no draw is made for it).
 
 Rule for a variant: it replaces the recipe if, on at least one of our simulator's
 sources (``sim_heldout``, ``sim_beyond``, ``sim_micro_convex``), its mean F1 over seeds
@@ -34,8 +39,12 @@ is higher by more than twice the standard error of the difference of the means
 (``sqrt(sd_a^2 / n_a + sd_b^2 / n_b)``), and lower by that much on none. (The first rule,
 written before the 3-seed run of 2026-12-24, asked only for "higher on one, lower on none
 by more than the larger seed spread", which a gain of one spread met; this one was
-written before seeds 3 and 4 were trained.) The independent simulator's scores are
-reported and never decide (it is not used for training or tuning).
+written before seeds 3 and 4 were trained.) Since 2026-12-25 the rule also reads the
+first independent simulator (``independent``): its failures were probed to find the
+grain weakness, so it is a development source now, written into the rule before the
+``grain`` networks were trained; the second, ``independent_rf``
+(``benchmarks/independent_rf.py``), is reported and never decides (it is not used for
+training or tuning).
 
 Ensembles (``--ensembles``): for each variant, the mean of the bone probabilities of two
 networks (every pair of seeds) and of all of them, on the network's grid, then the
@@ -79,14 +88,18 @@ import bone_cnn  # noqa: E402 - the held-out sources and their scoring, next to 
 
 #: Training variants: name -> extra ``python -m usacq.train_cnn`` arguments (none: as shipped).
 VARIANTS: dict[str, tuple[str, ...]] = {
-    "paper": (),
-    "shin": ("--scenes", ",".join((*PAPER_SCENES, "shin"))),
-    "filter": ("--inputs", "image,symmetry,shadow"),
+    "paper": ("--speckle-grain", "0"),
+    "shin": ("--scenes", ",".join((*PAPER_SCENES, "shin")), "--speckle-grain", "0"),
+    "filter": ("--inputs", "image,symmetry,shadow", "--speckle-grain", "0"),
+    "grain": ("--speckle-grain", "0.5"),
 }
 #: The shipped recipe (``bone_eval/weights/unet_bone.md``).
 RECIPE = ("--frames", "3200", "--epochs", "10", "--crop", "160", "--val-frames", "100",
           "--workers", "2", "--threads", "2", "--quiet", "--no-classical")
 OUR_SOURCES = ("sim_heldout", "sim_beyond", "sim_micro_convex")
+#: The sources the rule reads: ours and ``independent``, a development source since its
+#: failures were probed (2026-12-25); ``independent_rf`` is reported and never decides.
+DECIDING = (*OUR_SOURCES, "independent")
 SHALLOW_SPEC = dataclasses.replace(HELDOUT_SPEC, name="shallow", scenes=("shin",), seed_block=5)
 SHIPPED = Path("bone_eval/weights/unet_bone.pt")
 
@@ -177,11 +190,11 @@ def verdicts(summary: dict[str, Any]) -> dict[str, Any]:
     for v, s in summary.items():
         if v == "paper" or base is None:
             continue
-        diffs = {n: s[n]["f1"]["mean"] - base[n]["f1"]["mean"] for n in OUR_SOURCES}
+        diffs = {n: s[n]["f1"]["mean"] - base[n]["f1"]["mean"] for n in DECIDING}
         se = {n: math.sqrt(s[n]["f1"]["sd"] ** 2 / s[n]["f1"]["n"]
-                           + base[n]["f1"]["sd"] ** 2 / base[n]["f1"]["n"]) for n in OUR_SOURCES}
-        better = [n for n in OUR_SOURCES if diffs[n] > 2.0 * se[n]]
-        worse = [n for n in OUR_SOURCES if diffs[n] < -2.0 * se[n]]
+                           + base[n]["f1"]["sd"] ** 2 / base[n]["f1"]["n"]) for n in DECIDING}
+        better = [n for n in DECIDING if diffs[n] > 2.0 * se[n]]
+        worse = [n for n in DECIDING if diffs[n] < -2.0 * se[n]]
         out[v] = {"f1_difference": diffs, "standard_error": se, "higher_on": better,
                   "lower_on": worse, "replaces_recipe": bool(better) and not worse}
     return out
@@ -207,8 +220,10 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "`TRAIN_SPEC` as shipped (the paper's eight scenes), `shin` = the same and the `shin` "
         "scene, `filter` = the paper's frames and the classical detector's filter maps "
         "(phase symmetry, shadow) as input channels beside the B-mode "
-        "(`--inputs image,symmetry,shadow`). The independent source is reported and never "
-        "decides.",
+        "(`--inputs image,symmetry,shadow`), `grain` = `paper` with the pixel-scale speckle "
+        "grain augmentation (`--speckle-grain 0.5`; the others train with 0). The rule reads "
+        f"{', '.join(f'`{n}`' for n in DECIDING)} (`independent` is a development source since "
+        "its failures were probed); `independent_rf` is reported and never decides.",
         "",
         "## Every network: F1 (share of untilted frames with lambda_c >= 0.75)",
         "",
@@ -268,7 +283,7 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
     for v, d in res["verdicts"].items():
         diffs = ", ".join(
             f"{n} {d['f1_difference'][n]:+.3f} (standard error {d['standard_error'][n]:.3f})"
-            for n in OUR_SOURCES
+            for n in d["f1_difference"]
         )
         lines.append(
             f"- `{v}` against `paper`, mean F1 difference: {diffs}; "

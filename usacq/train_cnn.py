@@ -96,6 +96,7 @@ __all__ = [
     "ROBUST_SPEC",
     "TRAIN_SPEC",
     "GENERATOR_VERSION",
+    "SPECKLE_GRAIN",
     "DataSpec",
     "SimulatedSet",
     "TrainConfig",
@@ -261,6 +262,9 @@ class DataSpec:
 
 GENERATOR_VERSION = 4
 """Version of the built-in generator (part of every cache key)."""
+
+#: Probability per training frame of the pixel-scale speckle grain (:func:`augment`).
+SPECKLE_GRAIN = 0.5
 
 #: Largest push of the probe face as a fraction of the depth to bone under it: the soft
 #: tissue over a bone shortens by a third at most under a diagnostic contact force (the
@@ -1013,6 +1017,7 @@ def augment(
     crop: int | None = None,
     normalisation: str = "percentile",
     inputs: tuple[str, ...] = ("image",),
+    speckle_grain: float = SPECKLE_GRAIN,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Random appearance and geometry changes of a training batch (torch only).
 
@@ -1031,6 +1036,9 @@ def augment(
     inputs : tuple of str
         Input channels (:func:`bone_eval.cnn.network_input`), made last from the
         augmented frames (the filter maps see what the network sees).
+    speckle_grain : float
+        Probability of the pixel-scale speckle grain per frame; 0 draws nothing (the
+        recipe before it, bit for bit).
 
     Returns
     -------
@@ -1047,9 +1055,11 @@ def augment(
     0): reverberation (p 0.25: a copy of the frame at twice the depth of its brightest
     shallow interface, 0.1-0.35 of its amplitude, added in linear amplitude), a TGC
     mismatch (a depth ramp of +-40 grey levels, p 0.5), gain as a grey offset of +-45
-    levels, dynamic range (grey distance from white x 0.75-1.3), gamma 0.7-1.5, an
-    anisotropic Gaussian PSF blur (p 0.35, sigma up to 1.2 rows axially and 2.5
-    columns laterally), Gaussian noise up to 12 levels (p 0.5).
+    levels, dynamic range (grey distance from white x 0.75-1.3), gamma 0.7-1.5, a
+    pixel-scale speckle grain (p ``speckle_grain``: log-Rayleigh, 5.57 dB x 0.5-1 at a
+    display range of 45-75 dB, i.e. 9-32 grey levels, cell 0-0.8 px), an anisotropic
+    Gaussian PSF blur (p 0.35, sigma up to 1.2 rows axially and 2.5 columns laterally),
+    Gaussian noise up to 12 levels (p 0.5).
     """
     b, h, w = images.shape
     g = images.to(torch.float32)[:, None]
@@ -1111,6 +1121,26 @@ def augment(
     gamma = u(0.7, 1.5, b, 1, 1, 1)
     v = 255.0 - (255.0 - g) * dr + offset
     v = 255.0 * (v.clamp(0.0, 255.0) / 255.0) ** gamma
+    # speckle sampled at the pixel pitch: an envelope whose speckle cell is smaller than a
+    # pixel (a fine PSF, point-sampled envelope) carries a pixel-scale log-Rayleigh grain,
+    # 5.57 dB standard deviation (Burckhardt 1978), i.e. 255 * 5.57 / DR grey levels at a
+    # display dynamic range DR of 45-75 dB; its cell 0-0.8 px (Gaussian-correlated)
+    grain = p(speckle_grain) if speckle_grain > 0 else torch.zeros(b, dtype=torch.bool)
+    for i in torch.nonzero(grain).flatten().tolist():
+        ray = torch.sqrt(-torch.log(torch.rand(1, h, w, generator=gen).clamp_min(1e-12)))
+        field = 20.0 * torch.log10(ray.clamp_min(1e-6))
+        field = field - float(field.mean())
+        cell = float(u(0.0, 0.8, 1))
+        if cell > 0.2:
+            kg = _gauss(cell)
+            pad = kg.numel() // 2
+            field = F.conv2d(F.pad(field[None], (pad, pad, 0, 0), mode="replicate"),
+                             kg[None, None, None, :])
+            field = F.conv2d(F.pad(field, (0, 0, pad, pad), mode="replicate"),
+                             kg[None, None, :, None])[0]
+            field = field * (5.57 / float(field.std().clamp_min(1e-6)))
+        dr_db = float(u(45.0, 75.0, 1))
+        v[i] = v[i] + (255.0 / dr_db) * field * float(u(0.5, 1.0, 1))
     for i in torch.nonzero(p(0.35)).flatten().tolist():
         sa, sl = float(u(0.3, 1.2, 1)), float(u(0.3, 2.5, 1))
         ka, kl = _gauss(sa), _gauss(sl)
@@ -1268,6 +1298,7 @@ class TrainConfig:
     crop: int = 192
     normalisation: str = "percentile"
     inputs: tuple[str, ...] = ("image",)
+    speckle_grain: float = SPECKLE_GRAIN
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "inputs", check_inputs(self.inputs))
@@ -1285,6 +1316,10 @@ class TrainConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{key}: expected a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.speckle_grain) and 0.0 <= self.speckle_grain <= 1.0):
+            raise ValueError(
+                f"speckle_grain: expected a probability in [0, 1], got {self.speckle_grain!r}"
+            )
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -1336,7 +1371,7 @@ def train(
         for k in range(steps_per_epoch):
             idx = order[k * config.batch : (k + 1) * config.batch]
             x, y = augment(images[idx], masks[idx], gen, config.crop, config.normalisation,
-                           config.inputs)
+                           config.inputs, config.speckle_grain)
             loss = dice_bce_loss(model(x), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -1419,6 +1454,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--inputs", default="image",
                     help="comma-separated input channels, 'image' first, then any of "
                          "symmetry, shadow (the classical filter maps; default image)")
+    ap.add_argument("--speckle-grain", type=float, default=SPECKLE_GRAIN,
+                    help="probability of the pixel-scale speckle grain augmentation per frame "
+                         f"(default {SPECKLE_GRAIN:g}; 0: none)")
     ap.add_argument("--scenes", help="comma-separated usacq.sim scenes to train on instead of "
                     "TRAIN_SPEC's (e.g. to add shin)")
     a = ap.parse_args(argv)
@@ -1459,8 +1497,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         data, data_info = sets.pop("train")
     val = sets["heldout"][0]
     t_data = time.perf_counter() - t0
+    if not 0.0 <= a.speckle_grain <= 1.0:
+        ap.error(f"--speckle-grain: expected a probability in [0, 1], got {a.speckle_grain!r}")
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, crop=a.crop,
-                      inputs=inputs)
+                      inputs=inputs, speckle_grain=a.speckle_grain)
     mcfg = UNetConfig(in_channels=len(inputs))
     model, hist = train(data, cfg, mcfg, val, progress)
     norm = cfg.normalisation
@@ -1561,8 +1601,9 @@ def training_card(report: dict[str, Any]) -> str:
     lines += [
         "- Augmentation (`usacq.train_cnn.augment`, torch only, per batch): flip, zoom, "
         "aspect, in-plane rotation +-12 deg, depth shift +-30 %, anechoic standoff 1.5-10 mm "
-        "(p 0.3), reverberation (p 0.25), TGC ramp, gain, dynamic range, gamma, anisotropic "
-        f"PSF blur, noise; random {tr.get('crop')} x {tr.get('crop')} crops.",
+        "(p 0.3), reverberation (p 0.25), TGC ramp, gain, dynamic range, gamma, pixel-scale "
+        f"speckle grain (p {tr.get('speckle_grain', 0.0):g}), anisotropic PSF blur, noise; "
+        f"random {tr.get('crop')} x {tr.get('crop')} crops.",
         "",
         "## Training",
         f"- {tr['epochs']} epochs, batch {tr['batch']}, {tr['steps']} steps, {tr['optimizer']}, "
