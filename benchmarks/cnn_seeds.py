@@ -28,7 +28,11 @@ Variants (``--variants``):
   (``--inputs image,symmetry,shadow``; :func:`bone_eval.cnn.network_input`), the
   filter-layer guidance that bone CNNs use to carry over to other ultrasound machines;
 * ``grain``: ``paper`` with the pixel-scale speckle grain augmentation
-  (``--speckle-grain 0.5``, :func:`usacq.train_cnn.augment`).
+  (``--speckle-grain 0.5``, :func:`usacq.train_cnn.augment`);
+* ``blur``: ``paper`` with an input filter, a Gaussian low-pass of 0.2 mm before the
+  normalisation in training and at inference (``--input-blur-mm 0.2``,
+  :func:`bone_eval.cnn.low_pass`): the shipped network's misses on the development source
+  vanished under that blur at inference alone.
 
 ``paper``, ``shin`` and ``filter`` train with ``--speckle-grain 0``: the recipe as it was
 before the grain (bit for bit: no draw is made for it).
@@ -92,6 +96,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "shin": ("--scenes", ",".join((*PAPER_SCENES, "shin")), "--speckle-grain", "0"),
     "filter": ("--inputs", "image,symmetry,shadow", "--speckle-grain", "0"),
     "grain": ("--speckle-grain", "0.5"),
+    "blur": ("--speckle-grain", "0", "--input-blur-mm", "0.2"),
 }
 #: The shipped recipe (``bone_eval/weights/unet_bone.md``).
 RECIPE = ("--frames", "3200", "--epochs", "10", "--crop", "160", "--val-frames", "100",
@@ -221,7 +226,9 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
         "scene, `filter` = the paper's frames and the classical detector's filter maps "
         "(phase symmetry, shadow) as input channels beside the B-mode "
         "(`--inputs image,symmetry,shadow`), `grain` = `paper` with the pixel-scale speckle "
-        "grain augmentation (`--speckle-grain 0.5`; the others train with 0). The rule reads "
+        "grain augmentation (`--speckle-grain 0.5`; the others train with 0), `blur` = `paper` "
+        "with a 0.2 mm Gaussian input filter in training and at inference "
+        "(`--input-blur-mm 0.2`). The rule reads "
         f"{', '.join(f'`{n}`' for n in DECIDING)} (`independent` is a development source since "
         "its failures were probed); `independent_rf` is reported and never decides.",
         "",

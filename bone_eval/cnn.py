@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import copy
 import io
+import math
 import os
 
 # OpenMP threads that spin while waiting for work collapse throughput when other processes
@@ -87,6 +88,7 @@ __all__ = [
     "grid_shape",
     "load_model",
     "load_weights",
+    "low_pass",
     "network_input",
     "normalise",
     "save_weights",
@@ -355,6 +357,32 @@ def check_inputs(inputs: object) -> tuple[str, ...]:
     return names
 
 
+def low_pass(
+    grey: torch.Tensor, sigma_mm: float, spacing: tuple[float, float] = GRID_SPACING
+) -> torch.Tensor:
+    """``(N, H, W)`` grey frames low-passed by a Gaussian of ``sigma_mm`` (mm, both axes).
+
+    The network's input filter (weights' ``input_blur_mm``): detail finer than the
+    standard deviation (speckle sampled at the pixel pitch, a probe's fine PSF) is taken
+    off the frame before the normalisation, in training and at inference alike. Separable,
+    replicated edges, rounded to whole grey levels (the detector's normalisation counts
+    them); ``sigma_mm <= 0`` returns the frames unchanged.
+    """
+    if not sigma_mm > 0:
+        return grey
+    x = grey.to(torch.float32)[:, None]
+    for axis, pitch in ((3, spacing[0]), (2, spacing[1])):
+        s = float(sigma_mm) * 1e-3 / float(pitch)
+        r = max(int(math.ceil(3.0 * s)), 1)
+        k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float32) / s) ** 2)
+        k = k / k.sum()
+        if axis == 3:
+            x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
+        else:
+            x = F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
+    return torch.round(x[:, 0]).clamp(0.0, 255.0)
+
+
 def network_input(
     grey: ArrayLike | torch.Tensor,
     normalisation: str = "grey / 127.5 - 1",
@@ -413,6 +441,7 @@ def save_weights(
     grid_spacing: tuple[float, float] = GRID_SPACING,
     normalisation: str = "grey / 127.5 - 1",
     inputs: tuple[str, ...] = ("image",),
+    input_blur_mm: float = 0.0,
 ) -> Path:
     """Write a weights file (float32 state dict + configuration) readable by :func:`load_weights`.
 
@@ -431,7 +460,11 @@ def save_weights(
         One of :data:`NORMALISATIONS`, as the network was trained.
     inputs : tuple of str
         Input channels (:func:`network_input`), as many as the model's ``in_channels``.
+    input_blur_mm : float
+        The input filter the network was trained with (:func:`low_pass`; 0: none).
     """
+    if not (math.isfinite(input_blur_mm) and 0.0 <= input_blur_mm <= 2.0):
+        raise ValueError(f"input_blur_mm: expected 0 .. 2 mm, got {input_blur_mm!r}")
     if normalisation not in NORMALISATIONS:
         raise ValueError(f"normalisation: expected one of {NORMALISATIONS}, got {normalisation!r}")
     grid = check_spacing(grid_spacing, name="grid_spacing")
@@ -452,6 +485,7 @@ def save_weights(
         "input_size": list(INPUT_SIZE),
         "normalisation": normalisation,
         "inputs": list(names),
+        "input_blur_mm": float(input_blur_mm),
         "grid_spacing": [float(grid[0]), float(grid[1])],
         "threshold": float(threshold),
         "state_dict": state,
@@ -740,6 +774,12 @@ class CNNDetector:
             raise ValueError(
                 f"weights: inputs {self.inputs} for a model of {model.config.in_channels} channels"
             )
+        blur = payload.get("input_blur_mm", 0.0)
+        if isinstance(blur, bool) or not isinstance(blur, int | float) or not (
+            math.isfinite(blur) and 0.0 <= blur <= 2.0
+        ):
+            raise ValueError(f"weights: input_blur_mm {blur!r}, expected 0 .. 2 mm")
+        self.input_blur_mm = float(blur)
         th = float(payload.get("threshold", 0.5)) if threshold is None else threshold
         self.threshold = th
         self.batch_size = batch_size
@@ -809,7 +849,11 @@ class CNNDetector:
         self, frames: NDArray[np.uint8], spacing: tuple[float, float]
     ) -> NDArray[np.float32]:
         """Probabilities on the network's grid, ``(N, h, w)``."""
-        return self._forward(self._to_grid(frames, spacing))
+        grid = self._to_grid(frames, spacing)
+        if self.input_blur_mm > 0:
+            g = low_pass(torch.from_numpy(grid), self.input_blur_mm, self.grid_spacing)
+            grid = g.to(torch.uint8).numpy()
+        return self._forward(grid)
 
     def predict_proba(
         self, images: ArrayLike, spacing: ArrayLike | None = None, *, orientation: str = "MF"

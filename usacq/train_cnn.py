@@ -79,6 +79,7 @@ from bone_eval.cnn import (
     UNetConfig,
     check_inputs,
     count_parameters,
+    low_pass,
     network_input,
     save_weights,
     surface_from_probability,
@@ -1018,6 +1019,7 @@ def augment(
     normalisation: str = "percentile",
     inputs: tuple[str, ...] = ("image",),
     speckle_grain: float = SPECKLE_GRAIN,
+    input_blur_mm: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Random appearance and geometry changes of a training batch (torch only).
 
@@ -1039,6 +1041,9 @@ def augment(
     speckle_grain : float
         Probability of the pixel-scale speckle grain per frame; 0 draws nothing (the
         recipe before it, bit for bit).
+    input_blur_mm : float
+        The network's input filter (:func:`bone_eval.cnn.low_pass`), applied last to the
+        whole frame, before the crop, as the detector applies it (0: none).
 
     Returns
     -------
@@ -1152,6 +1157,8 @@ def augment(
     sigma = u(0.0, 12.0, b, 1, 1, 1) * noisy
     v = v + sigma * torch.randn(v.shape, generator=gen)
     v = torch.where(inside, v.clamp(0.0, 255.0), torch.zeros_like(v))
+    if input_blur_mm > 0:
+        v = low_pass(v[:, 0], input_blur_mm)[:, None]
     if crop is not None and (crop < h or crop < w):
         ch, cw = min(crop, h), min(crop, w)
         r0 = torch.randint(0, h - ch + 1, (b,), generator=gen)
@@ -1247,13 +1254,14 @@ def _dice(prob: NDArray[np.float32], masks: NDArray[np.bool_], threshold: float)
 
 def _predict(
     model: UNet, images: NDArray[np.uint8], batch: int = 32, normalisation: str = "percentile",
-    inputs: tuple[str, ...] = ("image",),
+    inputs: tuple[str, ...] = ("image",), input_blur_mm: float = 0.0,
 ) -> NDArray[np.float32]:
     model.eval()
     out = np.empty(images.shape, dtype=np.float32)
     with torch.inference_mode():
         for a in range(0, images.shape[0], batch):
-            x = network_input(images[a : a + batch], normalisation, inputs)
+            g = low_pass(torch.from_numpy(images[a : a + batch]), input_blur_mm)
+            x = network_input(g, normalisation, inputs)
             out[a : a + x.shape[0]] = torch.sigmoid(model(x))[:, 0].numpy()
     return out
 
@@ -1264,14 +1272,16 @@ def _cnn_rows(prob: NDArray[np.float32], threshold: float) -> NDArray[np.float64
 
 def validate(
     model: UNet, data: SimulatedSet, threshold: float = 0.5, normalisation: str = "percentile",
-    inputs: tuple[str, ...] = ("image",),
+    inputs: tuple[str, ...] = ("image",), input_blur_mm: float = 0.0,
 ) -> dict[str, Any]:
     """Pixel Dice of the bone area and the surface scores of the model on a set.
 
-    ``inputs``: the model's input channels (:func:`bone_eval.cnn.network_input`).
+    ``inputs``: the model's input channels (:func:`bone_eval.cnn.network_input`);
+    ``input_blur_mm``: its input filter (:func:`bone_eval.cnn.low_pass`).
     """
     t0 = time.perf_counter()
-    prob = _predict(model, data.images, normalisation=normalisation, inputs=inputs)
+    prob = _predict(model, data.images, normalisation=normalisation, inputs=inputs,
+                    input_blur_mm=input_blur_mm)
     dt = time.perf_counter() - t0
     rows = _cnn_rows(prob, threshold)
     m = _metrics()
@@ -1299,6 +1309,7 @@ class TrainConfig:
     normalisation: str = "percentile"
     inputs: tuple[str, ...] = ("image",)
     speckle_grain: float = SPECKLE_GRAIN
+    input_blur_mm: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "inputs", check_inputs(self.inputs))
@@ -1316,6 +1327,8 @@ class TrainConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{key}: expected a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.input_blur_mm) and 0.0 <= self.input_blur_mm <= 2.0):
+            raise ValueError(f"input_blur_mm: expected 0 .. 2 mm, got {self.input_blur_mm!r}")
         if not (math.isfinite(self.speckle_grain) and 0.0 <= self.speckle_grain <= 1.0):
             raise ValueError(
                 f"speckle_grain: expected a probability in [0, 1], got {self.speckle_grain!r}"
@@ -1371,7 +1384,7 @@ def train(
         for k in range(steps_per_epoch):
             idx = order[k * config.batch : (k + 1) * config.batch]
             x, y = augment(images[idx], masks[idx], gen, config.crop, config.normalisation,
-                           config.inputs, config.speckle_grain)
+                           config.inputs, config.speckle_grain, config.input_blur_mm)
             loss = dice_bce_loss(model(x), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -1390,7 +1403,8 @@ def train(
             bar.update(1)
         hist["epoch_loss"].append(ep_sum / steps_per_epoch)
         if val is not None:
-            res = validate(model, val, normalisation=config.normalisation, inputs=config.inputs)
+            res = validate(model, val, normalisation=config.normalisation, inputs=config.inputs,
+                           input_blur_mm=config.input_blur_mm)
             res["epoch"] = epoch + 1
             res["elapsed_s"] = time.perf_counter() - t0
             hist["val"].append({k: res[k] for k in ("epoch", "dice", "f1", "elapsed_s")})
@@ -1454,6 +1468,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--inputs", default="image",
                     help="comma-separated input channels, 'image' first, then any of "
                          "symmetry, shadow (the classical filter maps; default image)")
+    ap.add_argument("--input-blur-mm", type=float, default=0.0,
+                    help="the network's input filter: Gaussian low-pass of this standard "
+                         "deviation (mm) before the normalisation, in training and at "
+                         "inference (stored in the weights; default 0: none)")
     ap.add_argument("--speckle-grain", type=float, default=SPECKLE_GRAIN,
                     help="probability of the pixel-scale speckle grain augmentation per frame "
                          f"(default {SPECKLE_GRAIN:g}; 0: none)")
@@ -1463,6 +1481,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for key in ("frames", "epochs", "batch", "val_frames", "threads", "workers"):
         if getattr(a, key) < 1:
             ap.error(f"--{key.replace('_', '-')}: expected an integer >= 1")
+    if not 0.0 <= a.input_blur_mm <= 2.0:
+        ap.error(f"--input-blur-mm: expected 0 .. 2 mm, got {a.input_blur_mm!r}")
+    if not 0.0 <= a.speckle_grain <= 1.0:
+        ap.error(f"--speckle-grain: expected a probability in [0, 1], got {a.speckle_grain!r}")
     try:
         inputs = check_inputs([n.strip() for n in a.inputs.split(",") if n.strip()])
     except ValueError as exc:
@@ -1497,15 +1519,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         data, data_info = sets.pop("train")
     val = sets["heldout"][0]
     t_data = time.perf_counter() - t0
-    if not 0.0 <= a.speckle_grain <= 1.0:
-        ap.error(f"--speckle-grain: expected a probability in [0, 1], got {a.speckle_grain!r}")
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, crop=a.crop,
-                      inputs=inputs, speckle_grain=a.speckle_grain)
+                      inputs=inputs, speckle_grain=a.speckle_grain,
+                      input_blur_mm=a.input_blur_mm)
     mcfg = UNetConfig(in_channels=len(inputs))
     model, hist = train(data, cfg, mcfg, val, progress)
     norm = cfg.normalisation
     results: dict[str, Any] = {
-        k: {"cnn": validate(model, s, normalisation=norm, inputs=cfg.inputs)}
+        k: {"cnn": validate(model, s, normalisation=norm, inputs=cfg.inputs,
+                            input_blur_mm=cfg.input_blur_mm)}
         for k, (s, _) in sets.items()
     }
     classical = None if a.no_classical else _classical()
@@ -1521,7 +1543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         **{f"{k}_f1": results[k]["cnn"]["f1"] for k in results},
     }
     out = save_weights(a.out, model, threshold=0.5, summary=summary, normalisation=norm,
-                       inputs=cfg.inputs)
+                       inputs=cfg.inputs, input_blur_mm=cfg.input_blur_mm)
     # the shipped inference path (fused batch norm) on the held-out set
     det = CNNDetector(weights=out, device="cpu", num_threads=a.threads)
     results["heldout"]["cnn_detector"] = evaluate_detector(
@@ -1533,7 +1555,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "weights_bytes": out.stat().st_size,
         "model": {"architecture": "UNet", **mcfg.to_dict(), "parameters": n_params,
                   "input_size": list(INPUT_SIZE), "normalisation": norm, "inputs": list(cfg.inputs),
-                  "grid_spacing_m": list(GRID_SPACING)},
+                  "input_blur_mm": cfg.input_blur_mm, "grid_spacing_m": list(GRID_SPACING)},
         "training": {**asdict(cfg), "loss": "BCE + soft Dice (batch)",
                      "optimizer": "AdamW, one-cycle lr", "threads": a.threads,
                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
@@ -1578,7 +1600,10 @@ def training_card(report: dict[str, Any]) -> str:
         f"{mo['stem_stride']}, {mo['norm']} norm, {mo['parameters']} parameters.",
         f"- Input: one grey channel on a {mo['grid_spacing_m'][0] * 1e3:g} x "
         f"{mo['grid_spacing_m'][1] * 1e3:g} mm grid (every frame is resampled there by its "
-        "spacing, padded and tiled), normalised per frame by "
+        "spacing, padded and tiled), "
+        + (f"low-passed by a Gaussian of {mo['input_blur_mm']:g} mm (`bone_eval.cnn.low_pass`), "
+           if mo.get("input_blur_mm", 0.0) > 0 else "")
+        + "normalised per frame by "
         f"`{mo['normalisation']}` (1st and 99.5th grey-level percentiles to -1 and +1)"
         + ("." if list(mo.get("inputs", ["image"])) == ["image"] else
            f"; beside it the classical detector's filter maps {mo['inputs'][1:]} of the same "

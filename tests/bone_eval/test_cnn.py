@@ -619,3 +619,91 @@ def test_training_varies_the_bone_contrast() -> None:
     assert cfg.bone_facet_slope == settings["bone_facet_slope"]
     with pytest.raises(ValueError, match="tissue_backscatter_db"):
         DataSpec("x", tissue_backscatter_db=(-20.0, -30.0))
+
+
+def test_low_pass_is_a_gaussian_in_mm_and_keeps_grey_levels() -> None:
+    from bone_eval.cnn import low_pass
+
+    flat = torch.full((2, 40, 50), 117.0)
+    torch.testing.assert_close(low_pass(flat, 0.0), flat)  # 0 mm: unchanged
+    torch.testing.assert_close(low_pass(flat, 0.3), flat)  # a flat frame stays flat
+    step = torch.zeros(1, 80, 80)
+    step[:, :, 40:] = 200.0
+    got = low_pass(step, 0.3, (1.5e-4, 1.5625e-4))
+    assert torch.equal(got, torch.round(got)) and float(got.min()) >= 0.0
+    # across a vertical edge (between columns 39 and 40) the profile is the Gaussian's
+    # integral: sigma 0.3 mm = 2 columns of 0.15 mm, so column 38 (1.5 px before the edge)
+    # holds Phi(-0.75) of the step and column 41 Phi(0.75)
+    row = got[0, 40]
+    phi = 0.5 * (1 + math.erf(0.75 / math.sqrt(2)))
+    assert abs(float(row[38]) - 200 * (1 - phi)) <= 1.0
+    assert abs(float(row[41]) - 200 * phi) <= 1.0
+    # along the depth the same sigma in mm is 1.92 rows of 0.15625 mm
+    down = low_pass(step.transpose(1, 2), 0.3, (1.5e-4, 1.5625e-4))[0, :, 40]
+    phi_r = 0.5 * (1 + math.erf(1.5 / (0.3 / 0.15625) / math.sqrt(2)))
+    assert abs(float(down[38]) - 200 * (1 - phi_r)) <= 1.0
+
+
+def test_weights_carry_their_input_filter_and_the_detector_applies_it(tmp_path: Path) -> None:
+    from bone_eval.cnn import low_pass
+
+    torch.manual_seed(2)
+    model = UNet(UNetConfig(channels=(4, 8), bottleneck=8))
+    plain = CNNDetector(weights=save_weights(tmp_path / "a.pt", model), device="cpu")
+    blurred = CNNDetector(
+        weights=save_weights(tmp_path / "b.pt", model, input_blur_mm=0.25), device="cpu"
+    )
+    assert plain.input_blur_mm == 0.0 and blurred.input_blur_mm == 0.25
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (256, 256)).astype(np.uint8)
+    pre = low_pass(torch.from_numpy(frame)[None], 0.25).to(torch.uint8).numpy()[0]
+    sp = cnn.GRID_SPACING
+    np.testing.assert_allclose(blurred.predict_proba(frame, sp), plain.predict_proba(pre, sp),
+                               atol=1e-6)
+    assert not np.allclose(plain.predict_proba(frame, sp), plain.predict_proba(pre, sp))
+    with pytest.raises(ValueError, match="input_blur_mm"):
+        save_weights(tmp_path / "c.pt", model, input_blur_mm=-0.1)
+    payload = torch.load(tmp_path / "b.pt", weights_only=False)
+    payload["input_blur_mm"] = float("nan")
+    torch.save(payload, tmp_path / "d.pt")
+    with pytest.raises(ValueError, match="weights: input_blur_mm nan"):
+        CNNDetector(weights=tmp_path / "d.pt", device="cpu")
+
+
+def test_speckle_grain_and_input_filter_in_augment() -> None:
+    """The grain roughens a smooth frame at the pixel scale; at probability 0 it draws
+    nothing, so the recipe before it is unchanged bit for bit; the input filter smooths
+    what the network sees."""
+    from usacq.train_cnn import augment
+
+    smooth = torch.full((6, 256, 256), 140, dtype=torch.uint8)
+    masks = torch.zeros(6, 256, 256, dtype=torch.bool)
+
+    def pixel_roughness(x: torch.Tensor) -> float:
+        return float((x[..., 1:, :] - x[..., :-1, :]).abs().mean())
+
+    kw = {"normalisation": "grey / 127.5 - 1"}
+    g0, g1 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    x0, _ = augment(smooth, masks, g0, speckle_grain=0.0, **kw)
+    x1, _ = augment(smooth, masks, g1, speckle_grain=1.0, **kw)
+    assert pixel_roughness(x1) > 2.0 * pixel_roughness(x0)
+    xb, _ = augment(smooth, masks, torch.Generator().manual_seed(3), speckle_grain=1.0,
+                    input_blur_mm=0.3, **kw)
+    assert pixel_roughness(xb) < 0.5 * pixel_roughness(x1)
+    with pytest.raises(ValueError, match="speckle_grain"):
+        from usacq.train_cnn import TrainConfig
+
+        TrainConfig(speckle_grain=1.5)
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--input-blur-mm", "5"), ("--speckle-grain", "-1")])
+def test_training_script_refuses_an_input_filter_or_grain_out_of_range(
+    tmp_path: Path, capsys: Any, flag: str, value: str
+) -> None:
+    from usacq import train_cnn
+
+    with pytest.raises(SystemExit) as exc:
+        train_cnn.main(["--out", str(tmp_path / "w.pt"), flag, value])
+    assert exc.value.code == 2
+    assert f"{flag}: expected" in capsys.readouterr().err
+    assert not (tmp_path / "w.pt").exists()
