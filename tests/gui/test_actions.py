@@ -133,3 +133,33 @@ def test_a_sensor_read_through_the_configurations_coupling_is_not_calibrated_aga
             a._do_sensor(Progress(enabled=False))
     finally:
         a.close()
+
+
+def test_the_force_plot_reads_through_a_coupling_applied_after_the_page_opened(tmp_path):
+    # the page's sensor calibration wraps the tee in the identified coupling: the session
+    # reads corrected forces, and the plot must show the same (it drew the raw ones)
+    import time
+
+    import numpy as np
+
+    from usacq.acquisition import Session
+    from usacq.devices.base import WrenchBatch
+    from usacq.gui.feed import DeviceFeed
+    from usacq.gui.state import LiveState
+
+    session = Session.simulated("phantom_5", output_dir=str(tmp_path))
+    state = LiveState()
+    feed = DeviceFeed(session, state)  # pump not started
+    try:
+        coupling = np.array([[1.0, 0.004, 0.03], [0.004, 1.0, -0.02], [0.03, -0.02, 1.0]])
+        session.apply_mounting(session.rig.sensor2tcp, coupling)
+        raw = np.array([[0.0, 0.0, -5.0, 0.0, 0.0, 0.0]])
+        feed._publish_forces(WrenchBatch(np.array([1.0]), raw), now=time.monotonic())
+        shown = state.snapshot()["force_tcp"][-1]
+        r = np.asarray(session.rig.sensor2tcp)[:3, :3]
+        expected = -(np.linalg.solve(coupling, raw[0, :3]) @ r.T)
+        np.testing.assert_allclose(shown, expected, atol=1e-12)
+        assert abs(shown[0] - -(raw[0, :3] @ r.T)[0]) > 0.1  # the raw x would be 0.15 N off
+    finally:
+        feed.close()
+        session.close()

@@ -36,12 +36,16 @@ class CoupledForceSensor:
         self.force_coupling = check_force_coupling(force_coupling)
         self._inverse_t = np.linalg.inv(self.force_coupling).T
 
+    def correct(self, forces: ArrayLike) -> np.ndarray:
+        """Raw force samples ``(N, 3)`` of the wrapped sensor, corrected by ``P^-1``."""
+        return np.asarray(forces, dtype=np.float64) @ self._inverse_t
+
     def drain(self) -> WrenchBatch:
         batch = self.sensor.drain()
         if len(batch) == 0:
             return batch
         w = np.array(batch.wrench, dtype=np.float64, copy=True)
-        w[:, :3] = w[:, :3] @ self._inverse_t
+        w[:, :3] = self.correct(w[:, :3])
         return WrenchBatch(batch.times, w)
 
     def bias(self) -> None:

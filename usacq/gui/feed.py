@@ -254,10 +254,17 @@ class DeviceFeed:
         return ([render(requests[-1])] if requests else []), len(requests)
 
     def _publish_forces(self, w: WrenchBatch, now: float) -> None:
+        from usacq.devices.force_coupling import CoupledForceSensor
+
         rig = self.session.rig
         cal = self.load()
         s2t = rig.sensor2tcp
         force = w.wrench[:, :3]
+        over = self.session.sensor
+        if isinstance(over, CoupledForceSensor) and isinstance(over.sensor, TeeSensor):
+            # a coupling applied over the tee (the page's sensor calibration,
+            # Session.apply_mounting): the plot shows what the session reads
+            force = over.correct(force)
         if cal is not None and self._pose is not None:
             s2t = cal.sensor2tcp if cal.sensor2tcp is not None else s2t
             force = force - cal.load.predict_sensor(self._pose[None], s2t)[0]
