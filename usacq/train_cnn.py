@@ -264,8 +264,9 @@ class DataSpec:
 GENERATOR_VERSION = 4
 """Version of the built-in generator (part of every cache key)."""
 
-#: Probability per training frame of the pixel-scale speckle grain (:func:`augment`).
-SPECKLE_GRAIN = 0.5
+#: Probability per training frame of the pixel-scale speckle grain (:func:`augment`); 0 in
+#: the shipped recipe (the variant ``grain`` of ``benchmarks/cnn_seeds.py`` uses 0.5).
+SPECKLE_GRAIN = 0.0
 
 #: Largest push of the probe face as a fraction of the depth to bone under it: the soft
 #: tissue over a bone shortens by a third at most under a diagnostic contact force (the
