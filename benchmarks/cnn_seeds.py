@@ -48,7 +48,8 @@ first independent simulator (``independent``): its failures were probed to find 
 grain weakness, so it is a development source now, written into the rule before the
 ``grain`` networks were trained; the second, ``independent_rf``
 (``benchmarks/independent_rf.py``), is reported and never decides (it is not used for
-training or tuning).
+training or tuning). With one seed on either side there is no standard error and the
+rule decides nothing (the report says "not decided").
 
 Ensembles (``--ensembles``): for each variant, the mean of the bone probabilities of two
 networks (every pair of seeds) and of all of them, on the network's grid, then the
@@ -198,6 +199,11 @@ def verdicts(summary: dict[str, Any]) -> dict[str, Any]:
         diffs = {n: s[n]["f1"]["mean"] - base[n]["f1"]["mean"] for n in DECIDING}
         se = {n: math.sqrt(s[n]["f1"]["sd"] ** 2 / s[n]["f1"]["n"]
                            + base[n]["f1"]["sd"] ** 2 / base[n]["f1"]["n"]) for n in DECIDING}
+        if min(min(s[n]["f1"]["n"], base[n]["f1"]["n"]) for n in DECIDING) < 2:
+            # one network per side: no standard error, the rule cannot decide
+            out[v] = {"f1_difference": diffs, "standard_error": None, "higher_on": [],
+                      "lower_on": [], "replaces_recipe": None}
+            continue
         better = [n for n in DECIDING if diffs[n] > 2.0 * se[n]]
         worse = [n for n in DECIDING if diffs[n] < -2.0 * se[n]]
         out[v] = {"f1_difference": diffs, "standard_error": se, "higher_on": better,
@@ -288,6 +294,14 @@ def markdown(res: dict[str, Any], argv: list[str]) -> str:
                 lines.append(f"| {v} | {label} ({len(group)}) | " + " | ".join(cells) + " |")
     lines += ["", "## Verdicts (rule of the benchmark's docstring)", ""]
     for v, d in res["verdicts"].items():
+        if d["standard_error"] is None:
+            diffs = ", ".join(f"{n} {x:+.3f}" for n, x in d["f1_difference"].items())
+            lines.append(
+                f"- `{v}` against `paper`, F1 difference: {diffs}; **not decided**: one seed "
+                "per variant gives no standard error (the rule needs two or more; one "
+                "training run is one draw)."
+            )
+            continue
         diffs = ", ".join(
             f"{n} {d['f1_difference'][n]:+.3f} (standard error {d['standard_error'][n]:.3f})"
             for n in d["f1_difference"]
