@@ -1,23 +1,17 @@
-"""The second independent B-mode source (benchmarks/independent_rf.py): its physics
+"""The blind B-mode source (benchmarks/independent_rf.py, the third physics): its physics
 against hand-computed cases (speckle statistics, the bone's contrast and reflection law,
 the shadow, the ground truth's rows)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "independent_rf.py"
-_spec = importlib.util.spec_from_file_location("independent_rf", _PATH)
-assert _spec is not None and _spec.loader is not None
-ir = importlib.util.module_from_spec(_spec)
-sys.modules["independent_rf"] = ir
-_spec.loader.exec_module(ir)
+from tests.benchmark_modules import load as load_benchmark
+
+ir = load_benchmark("independent_rf")
 
 #: A flat, smooth bone at normal incidence, no noise, a linear grey scale.
 FLAT = ir.RFSettings(

@@ -11,12 +11,9 @@ Improved costs at most 20 ms of CPU per rotation.
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -27,14 +24,10 @@ from normal_align.estimate import (
     partial_normal_error,
 )
 from normal_align.threads import single_blas_thread
+from tests.benchmark_modules import load as load_benchmark
 from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
 
-_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "independent_contact.py"
-_spec = importlib.util.spec_from_file_location("independent_contact", _PATH)
-assert _spec is not None and _spec.loader is not None
-ic = importlib.util.module_from_spec(_spec)
-sys.modules["independent_contact"] = ic
-_spec.loader.exec_module(ic)
+ic = load_benchmark("independent_contact")
 
 DEG = math.pi / 180
 

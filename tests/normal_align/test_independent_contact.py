@@ -3,21 +3,15 @@ its contact solve and its resultant force and moment against hand-computed cases
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "independent_contact.py"
-_spec = importlib.util.spec_from_file_location("independent_contact", _PATH)
-assert _spec is not None and _spec.loader is not None
-ic = importlib.util.module_from_spec(_spec)
-sys.modules["independent_contact"] = ic
-_spec.loader.exec_module(ic)
+from tests.benchmark_modules import load as load_benchmark
+
+ic = load_benchmark("independent_contact")
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 DEG = math.pi / 180
