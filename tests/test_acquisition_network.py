@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,17 +142,28 @@ def test_missing_calibration_file_is_a_one_line_config_error(served, tmp_path):
         Session.from_config(path)
 
 
-@pytest.mark.slow  # the fast protocol in real time: about 45 s
-def test_align_on_the_configured_devices_from_the_written_config(tmp_path, capsys):
+@pytest.mark.slow  # the free-air calibration, the fast protocol and a sweep in real time: ~50 s
+def test_tilted_sweep_on_the_configured_devices_from_the_written_config(tmp_path, capsys):
     # hardware first-class in the CLI: 'usacq sim serve --write-config' writes the lab.toml
-    # that 'usacq align --config' (no --sim) uses, as it would on the real robot
+    # that 'usacq sweep --config' (no --sim) uses, as it would on the real robot; the whole
+    # path of a lab session on the real network peers in real time: the free-air
+    # calibration, the fast protocol with a tilt, the sweep.  The recording then evaluates
+    # in the tilt study from its recorded fields alone: the network gives no simulator's
+    # .gt.npz and the file is not named after its tilt.  ('usacq align --config' and its
+    # output: tests/test_cli.py, on the in-process simulator.)
+    import math
+
+    from bone_eval import tilt_study
     from usacq.cli import main
+    from usacq.io.alignment_log import read_alignment_log
+    from usacq.io.ground_truth import ground_truth_path
+    from usacq.sim.scenes import load_scene
 
     lab = tmp_path / "lab.toml"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", "phantom_5",
+        [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", "forearm",
          "--robot-port", "0", "--netft-port", "0", "--netft-http-port", "0",
-         "--image-port", "0", "--duration", "180", "--write-config", str(lab)],
+         "--image-port", "0", "--duration", "240", "--write-config", str(lab)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -162,23 +174,48 @@ def test_align_on_the_configured_devices_from_the_written_config(tmp_path, capsy
         assert '[robot]\nbackend = "igtl"' in text and 'enabled = ["normal_align"]' in text
         text = text.replace("[probe]", f'[session]\noutput_dir = "{tmp_path / "rec"}"\n\n[probe]')
         # as for ``served``: the real-time simulator on a loaded test machine misses the
-        # lab's 50 ms watchdogs now and then (docs/safety.md); not what this tests
+        # lab's 50 ms watchdogs (and the 1 s heartbeat) now and then (docs/safety.md); not
+        # what this tests
+        text = text.replace("[force_sensor]", "heartbeat_s = 5.0\n\n[force_sensor]")
         text += (
+            '\n[plugins.normal_align]\ntilt_deg = 10.0\n'
             "\n[safety]\npose_timeout_ms = 2000\nforce_timeout_ms = 2000\n"
-            "image_timeout_ms = 2000\nclock_tolerance_ms = 3600000\n"
+            "image_timeout_ms = 5000\nclock_tolerance_ms = 3600000\n"
         )
         lab.write_text(text)
-        log = tmp_path / "a.h5"
-        code = main(["align", "--config", str(lab), "--protocol", "fast", "--json",
-                     "--out", str(log)])
+        argv = ["sweep", "--config", str(lab), "--protocol", "fast", "--length", "4",
+                "--speed", "4", "--start", "contact", "--json", "--quiet"]
+        code = main(argv)
         assert code == 0, capsys.readouterr().err
         out = json.loads(capsys.readouterr().out)
-        n = np.asarray(out["normal_base"])
-        true = np.array([0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])
-        assert np.degrees(np.arccos(abs(n @ true))) < 2.0 and log.is_file()
     finally:
         proc.kill()
         proc.wait(10)
+    kinds = [r.command.kind for r in read_alignment_log(out["alignment"]["log"]).rotations]
+    assert kinds.count("free_air") == 2 and "out_of_plane" in kinds and "in_plane" in kinds
+    path = Path(out["sequence"])
+    assert out["frames"] >= 5 and out["ground_truth"] is None
+    assert not ground_truth_path(path).exists()
+    seq = read_sequence(path)
+    f0 = seq.frames[0].fields
+    assert f0["TiltSetpoint"][0] == pytest.approx(math.radians(10.0))
+    # the verdict as the alignment gave it ("repeat" when a loaded machine spoilt a fit)
+    assert f0["TiltAxis"] == "x" and f0["AlignmentVerdict"] in ("ok", "repeat")
+    normal = np.asarray(f0["AlignmentNormal"], dtype=float)
+    assert np.linalg.norm(normal) == pytest.approx(1.0)
+    # the sweep starts where the alignment ended: the skin's true normal under the TCP
+    true = load_scene("forearm").true_normal(seq.frames[0].transforms["ProbeToReference"][:3, 3])
+    assert math.degrees(math.acos(min(1.0, abs(float(normal @ true))))) < 3.0
+    report = tmp_path / "evaluation"  # never the working directory's default bone_eval_out
+    res = tilt_study([path], "classical", out_dir=report, progress=False, confidence=False)
+    (sw,) = res.sweeps
+    assert sw.tilt_deg == pytest.approx(10.0) and sw.tilt_source == "field TiltSetpoint"
+    assert sw.ground_truth_source == "none" and sw.annotated == 0 and sw.with_bone == 0
+    assert sw.alignment_verdict == f0["AlignmentVerdict"] and sw.tilt_axis == "x"
+    # the probe sat 10 deg off the normal the alignment estimated
+    assert sw.estimated_tilt_deg == pytest.approx(10.0, abs=1.0)
+    assert res.tilts[0].evaluated == len(seq) and res.tilts[0].detection_rate > 0.5
+    assert "not lambda_c" in (report / "tilt_study.md").read_text()
     # an existing file is never overwritten without --overwrite
     assert main(["sim", "serve", "--write-config", str(lab)]) == 2
     assert "exists (--overwrite replaces it)" in capsys.readouterr().err

@@ -203,3 +203,34 @@ def test_align_says_why_it_is_not_ok_and_a_calibrated_sensor_vouches(capsys):
     assert calibrated["e_normal"] < 1.0
     assert main(["align", "--config", "lab.toml", "--sensor-calibration"]) == 2
     assert "--sensor-calibration is for --sim" in capsys.readouterr().err
+
+
+def test_align_with_a_config_prints_the_normal_and_copies_its_log(tmp_path, capsys):
+    # 'usacq align --config' on the configured devices: here lab.toml's backend is the
+    # in-process simulator (over the network peers: tests/test_acquisition_network.py)
+    import math
+
+    import numpy as np
+
+    lab = tmp_path / "lab.toml"
+    lab.write_text(
+        f'[session]\noutput_dir = "{tmp_path / "rec"}"\n'
+        '[sim]\nscene = "phantom_5"\n[plugins]\nenabled = ["normal_align"]\n'
+    )
+    log = tmp_path / "a.h5"
+    argv = ["align", "--config", str(lab), "--protocol", "fast", "--tilt", "5", "--json",
+            "--quiet", "--out", str(log)]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    n = np.asarray(out["normal_base"])
+    true = np.array([0.0, math.sin(math.radians(5.0)), math.cos(math.radians(5.0))])
+    assert math.degrees(math.acos(min(1.0, abs(float(n @ true))))) < 2.0
+    assert out["config"] == str(lab) and out["protocol"] == "fast"
+    assert out["verdict"] in ("ok", "repeat") and out["error_deg"] < 2.0
+    assert out["log"] == str(log) and log.is_file()
+    assert out["tilt_requested_deg"] == 5.0
+    assert out["tilt_from_estimate_deg"] == pytest.approx(5.0, abs=0.5)
+    # the plugin not enabled: said before any motion
+    lab.write_text('[sim]\nscene = "phantom_5"\n[plugins]\nenabled = []\n')
+    assert main(["align", "--config", str(lab), "--quiet"]) == 2
+    assert "the normal_align plugin is not enabled" in capsys.readouterr().err

@@ -45,7 +45,9 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 ARTEFACTS = Path(os.environ.get("USACQ_TEST_ARTEFACTS", "test-artefacts")) / "gui"
-SWEEP_MM, SPEED_MM_S = 40.0, 2.5  # 16 s of sweep: STOP comes well before its end
+# 30 s of sweep after 15 s of moving back to its start: STOP comes well before its end even
+# when the screenshot before it takes 15 s on a loaded host (a 16 s sweep once ended first)
+SWEEP_MM, SPEED_MM_S = 60.0, 2.0
 
 
 def _missing() -> str | None:
@@ -263,8 +265,9 @@ def test_align_sweep_and_stop_in_the_browser(gui):
 
             page.get_by_label("length mm").fill(f"{SWEEP_MM:g}")
             page.get_by_label("speed mm/s").fill(f"{SPEED_MM_S:g}")
-            _press_until(page, "Sweep", re.compile(r"moving back|sweep 40 mm along"))
-            page.get_by_text(re.compile(r"sweep 40 mm along")).first.wait_for(timeout=60_000)
+            along = re.compile(rf"sweep {SWEEP_MM:.0f} mm along")
+            _press_until(page, "Sweep", re.compile(rf"moving back|{along.pattern}"))
+            page.get_by_text(along).first.wait_for(timeout=60_000)
             _step("sweep started")
             page.wait_for_timeout(1500)
             page.screenshot(path=str(ARTEFACTS / "3_sweeping.png"))  # as it is: no scrolling
