@@ -234,3 +234,18 @@ def test_align_with_a_config_prints_the_normal_and_copies_its_log(tmp_path, caps
     lab.write_text('[sim]\nscene = "phantom_5"\n[plugins]\nenabled = []\n')
     assert main(["align", "--config", str(lab), "--quiet"]) == 2
     assert "the normal_align plugin is not enabled" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["sim", "serve", "--frame-rate", "0"], "usacq sim serve: --frame-rate: expected 1-100 Hz"),
+        (
+            ["gui", "--sim", "forearm", "--frame-rate", "500"],
+            "usacq gui: --frame-rate: expected 1-100 Hz, got 500",
+        ),
+    ],
+)
+def test_a_frame_rate_out_of_range_is_refused_before_anything_starts(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err

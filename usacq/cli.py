@@ -489,7 +489,7 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
 
 def _cmd_sim_serve(args: argparse.Namespace) -> int:
     from usacq.sim.scenes import SceneError, check_scenes
-    from usacq.sim.serve import SimServer
+    from usacq.sim.serve import FRAME_RATE_RANGE, SimServer
 
     try:
         check_scenes(args.scene)
@@ -499,6 +499,13 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     if args.write_config and Path(args.write_config).exists() and not args.overwrite:
         print(
             f"usacq sim serve: --write-config {args.write_config} exists (--overwrite replaces it)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    if not FRAME_RATE_RANGE[0] <= args.frame_rate <= FRAME_RATE_RANGE[1]:
+        print(
+            f"usacq sim serve: --frame-rate: expected {FRAME_RATE_RANGE[0]:g}-"
+            f"{FRAME_RATE_RANGE[1]:g} Hz, got {args.frame_rate:g}",
             file=sys.stderr,
         )
         return EXIT_USAGE
@@ -517,6 +524,7 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
             args.host,
             ports,
             speed=args.speed,
+            frame_rate=args.frame_rate,
             stream_delay=args.stream_delay / 1000.0,
             niceness=None if args.nice is None else args.nice,
             realtime_priority=args.rt_priority or None,
@@ -924,6 +932,14 @@ def _build_parser() -> argparse.ArgumentParser:
         "--image-port", type=int, default=18946, help="ultrasound images, OpenIGTLink TCP port"
     )
     sv.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
+    sv.add_argument(
+        "--frame-rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="B-mode frames per second the simulated ultrasound machine streams (1-100, "
+        "default 20)",
+    )
     sv.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sv.add_argument(
         "--stream-delay",

@@ -142,6 +142,9 @@ def _page(url: str, tmp: Path) -> Iterator[Any]:
 def gui(tmp_path: Path, browser_ready: None) -> Iterator[tuple[str, Path]]:
     port = _free_port()
     argv = ["gui", "--sim", "forearm", "--port", str(port), "--out", str(tmp_path / "rec")]
+    # 10 frames/s, not 20: the served simulator's renderer, the page and chromium share the
+    # host's two cores with the evaluation worker (what is checked does not need 20)
+    argv += ["--frame-rate", "10"]
     with _program([*argv, "--connect"], tmp_path, "gui"):
         yield f"http://127.0.0.1:{port}/", tmp_path
 

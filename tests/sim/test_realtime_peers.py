@@ -348,3 +348,23 @@ def test_closing_the_server_gives_the_objects_back_to_the_collector() -> None:
     assert gc.get_freeze_count() > 0
     server.close()
     assert gc.get_freeze_count() == 0
+
+
+def test_the_served_ultrasound_streams_at_the_frame_rate_asked_for() -> None:
+    # 'usacq sim serve --frame-rate': a machine's rate (and less CPU beside the page);
+    # the B-mode timestamps are the simulated machine's, the rate counted from them
+    from usacq.devices.igtl_images import IGTLImageSource
+
+    with pytest.raises(ValueError, match=r"frame_rate must be 1-100 Hz, got 0"):
+        SimServer("phantom_5", frame_rate=0)
+    server = SimServer("phantom_5", frame_rate=8.0)
+    server.start()
+    try:
+        with IGTLImageSource("127.0.0.1", server.ports.images) as images:
+            time.sleep(3.0)
+            frames = images.drain()
+    finally:
+        server.close()
+    stamps = np.array([f.timestamp for f in frames])
+    assert len(stamps) >= 10
+    assert np.median(np.diff(stamps)) == pytest.approx(1.0 / 8.0, rel=0.05)

@@ -26,6 +26,7 @@ def serve(
     *,
     probe: str = "linear",
     seed: int = 0,
+    frame_rate: float = 20.0,
     output_dir: str | os.PathLike[str] = "recordings",
     host: str = "127.0.0.1",
     port: int = 8080,
@@ -40,6 +41,8 @@ def serve(
     config_or_scene : path or str
         A ``lab.toml`` (a path that exists or ends in ``.toml``) or a simulated scene name.
     probe, seed : simulated probe and seed (scenes only)
+    frame_rate : float, Hz
+        B-mode frames per second of the simulated ultrasound machine (scenes only).
     output_dir : path
         Recordings of a simulated scene (a configuration names its own).
     host, port : where the page is served (loopback by default)
@@ -60,7 +63,9 @@ def serve(
     if text.endswith(".toml") or Path(text).exists():
         source = SessionSource(config=text)
     else:
-        source = SessionSource(scene=text, probe=probe, seed=seed, output_dir=str(output_dir))
+        source = SessionSource(
+            scene=text, probe=probe, seed=seed, output_dir=str(output_dir), frame_rate=frame_rate
+        )
     acq = Acquisition(source)
     build_page(acq)
 

@@ -52,6 +52,8 @@ class SessionSource:
     probe, seed : the simulated probe and seed
     output_dir : path
         Where recordings go (``--sim``; a configuration names its own).
+    frame_rate : float, Hz
+        B-mode frames per second of the simulated ultrasound machine (``--sim``).
     """
 
     config: str | None = None
@@ -59,6 +61,7 @@ class SessionSource:
     probe: str = "linear"
     seed: int = 0
     output_dir: str = "recordings"
+    frame_rate: float = 20.0
 
     def __post_init__(self) -> None:
         if (self.config is None) == (self.scene is None):
@@ -284,7 +287,9 @@ class Acquisition:
 
             progress(f"starting the simulated {src.scene} (usacq sim serve)")
             self.truth = scene_truth(src.scene)
-            self.served = ServedSimulator(src.scene, src.probe, src.seed, src.output_dir)
+            self.served = ServedSimulator(
+                src.scene, src.probe, src.seed, src.output_dir, frame_rate=src.frame_rate
+            )
             config = str(self.served.start())
             self.state.set_file("simulator configuration", config)
         assert config is not None

@@ -32,6 +32,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     g.add_argument("--probe", choices=["linear", "convex"], default="linear", help="--sim only")
     g.add_argument("--seed", type=int, default=0, help="--sim only")
     g.add_argument(
+        "--frame-rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="--sim only: B-mode frames per second of the simulated ultrasound machine "
+        "(1-100, default 20)",
+    )
+    g.add_argument(
         "--out", default="recordings", help="recordings folder with --sim (default recordings)"
     )
     g.add_argument("--host", default="127.0.0.1", help="interface served (default loopback)")
@@ -47,11 +55,19 @@ def _cmd_gui(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if args.sim:
         from usacq.sim.scenes import SceneError, check_scenes
+        from usacq.sim.serve import FRAME_RATE_RANGE
 
         try:
             check_scenes(args.sim)
         except SceneError as exc:
             print(f"usacq gui: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        lo, hi = FRAME_RATE_RANGE
+        if not lo <= args.frame_rate <= hi:
+            print(
+                f"usacq gui: --frame-rate: expected {lo:g}-{hi:g} Hz, got {args.frame_rate:g}",
+                file=sys.stderr,
+            )
             return EXIT_USAGE
     if not 0 < args.port < 65536:
         print(f"usacq gui: --port: expected 1..65535, got {args.port}", file=sys.stderr)
@@ -70,6 +86,7 @@ def _cmd_gui(args: argparse.Namespace) -> int:
         args.config or args.sim,
         probe=args.probe,
         seed=args.seed,
+        frame_rate=args.frame_rate,
         output_dir=args.out,
         host=args.host,
         port=args.port,

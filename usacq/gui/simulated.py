@@ -44,6 +44,8 @@ class ServedSimulator:
         The session's output folder (written into the configuration).
     plugin_settings : dict, optional
         ``[plugins.normal_align]`` settings.
+    frame_rate : float, Hz
+        B-mode frames per second (``usacq sim serve --frame-rate``).
     """
 
     def __init__(
@@ -53,8 +55,10 @@ class ServedSimulator:
         seed: int = 0,
         output_dir: str | os.PathLike[str] = "recordings",
         plugin_settings: dict[str, Any] | None = None,
+        frame_rate: float = 20.0,
     ) -> None:
         self.scene, self.probe, self.seed = scene, probe, seed
+        self.frame_rate = float(frame_rate)
         self.output_dir = Path(output_dir)
         self.plugin_settings = dict(plugin_settings or {})
         self.proc: subprocess.Popen[str] | None = None
@@ -68,6 +72,7 @@ class ServedSimulator:
         check_scenes(self.scene)
         args = [sys.executable, "-m", "usacq.cli", "sim", "serve", "--scene", self.scene]
         args += ["--probe", self.probe, "--seed", str(self.seed)]
+        args += ["--frame-rate", f"{self.frame_rate:g}"]
         for opt in ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"):
             args += [opt, "0"]
         # The served robot moves only for clients that present its motion token

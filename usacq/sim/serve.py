@@ -46,7 +46,12 @@ from usacq.sim.world import SimWorld
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SimServer", "SimServerPorts"]
+__all__ = ["FRAME_RATE_RANGE", "SimServer", "SimServerPorts"]
+
+#: The B-mode frame rates (Hz) the served ultrasound machine streams at: clinical machines
+#: stream 10-60 frames/s depending on depth and beams; a lower rate leaves the host's CPU to
+#: the other programs beside the simulator (the GUI's page, its computations).
+FRAME_RATE_RANGE = (1.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -154,6 +159,7 @@ class SimServer:
     speed : float
         Simulated seconds per wall second (1 = real time, like hardware).
     frame_rate : float, Hz
+        B-mode frames streamed per simulated second, within :data:`FRAME_RATE_RANGE`.
     clearance : float, m
         Start of the probe above the skin.
     render_workers : int
@@ -199,6 +205,9 @@ class SimServer:
         niceness: int | None = None,
         realtime_priority: int | None = None,
     ) -> None:
+        lo, hi = FRAME_RATE_RANGE
+        if not (isinstance(frame_rate, int | float) and lo <= frame_rate <= hi):
+            raise ValueError(f"SimServer: frame_rate must be {lo:g}-{hi:g} Hz, got {frame_rate!r}")
         if realtime_priority is not None and not 1 <= int(realtime_priority) <= 99:
             raise ValueError(
                 f"SimServer: realtime_priority must be 1-99 (FIFO priority), got "
