@@ -47,3 +47,33 @@ def test_the_volume_is_compounded_over_there_with_its_progress_here(tmp_path):
 def test_unknown_work_is_refused():
     with pytest.raises(ValueError, match="unknown task 'reconstruct'"):
         run_in_process("reconstruct", (), _Seen())
+
+
+def test_evaluation_renders_the_missing_bone_and_scores_it_in_one_process(tmp_path):
+    # a simulated sweep recorded over the network has no .gt.npz: the worker renders the
+    # scene's bone at the recorded poses, then lambda_c, without a second process
+    import numpy as np
+
+    from usacq.acquisition import Session, SweepConfig
+    from usacq.io.ground_truth import ground_truth_path, read_ground_truth
+
+    with Session.simulated("forearm", plugins=None, output_dir=str(tmp_path)) as s:
+        s.plugins.enabled = []  # no alignment: the frames are what matters here
+        result = s.sweep(SweepConfig(length=0.003, speed=0.003, force=5.0), align=False)
+    gt = ground_truth_path(result.path)
+    recorded = read_ground_truth(gt)  # what the in-process simulator wrote beside it
+    gt.unlink()
+    seen = _Seen()
+    truth = ("forearm", "linear", 0)
+    res = run_in_process("evaluate", (str(result.path), str(tmp_path / "ev"), 0.0, truth), seen)
+    rendered = read_ground_truth(gt)
+    # the same scene, frame by frame: rendered at the recorded (measured) pose where the
+    # simulator drew it at the true one, so within the pose's noise (a fraction of a row)
+    assert np.mean(rendered.bone_mask != recorded.bone_mask) < 0.01
+    both = np.isfinite(rendered.bone_rows) & np.isfinite(recorded.bone_rows)
+    assert both.sum() > 0.9 * np.isfinite(recorded.bone_rows).sum()
+    assert np.max(np.abs(rendered.bone_rows - recorded.bone_rows)[both]) < 1.0
+    assert len(res["lambda_c"]) == result.frames and res["with_bone"] > 0
+    assert (tmp_path / "ev" / "tilt_study.md").exists()
+    said = " ".join(seen.lines)
+    assert said.index("rendering the bone annotation") < said.index("lambda_c of every frame")

@@ -673,22 +673,20 @@ class Acquisition:
 
         assert self.last_sweep is not None
         gt = ground_truth_path(self.last_sweep)
+        truth = None
         if not gt.exists():
             if self.source.scene is None:
                 raise FileNotFoundError(
                     f"{gt}: no ground truth beside the sweep (lambda_c needs the true bone)"
                 )
-            src = self.source
-            run_in_process(
-                "ground_truth", (str(self.last_sweep), src.scene, src.probe, src.seed), progress
-            )
-            self.state.set_file("ground truth", str(gt.resolve()))
+            truth = (self.source.scene, self.source.probe, self.source.seed)
         out_dir = self.last_sweep.with_name(self.last_sweep.name.replace(".igs.mha", "") + "_eval")
         if out_dir.exists():
             raise FileExistsError(f"{out_dir} exists (nothing is overwritten)")
-        progress("lambda_c of every frame (classical detector)")
         res = run_in_process(
-            "evaluate", (str(self.last_sweep), str(out_dir), float(self.tilt[0])), progress
+            "evaluate", (str(self.last_sweep), str(out_dir), float(self.tilt[0]), truth), progress
         )
+        if truth is not None:
+            self.state.set_file("ground truth", str(gt.resolve()))
         self.state.set_value("lambda", res)
         self.state.set_file("evaluation", str(out_dir.resolve()))

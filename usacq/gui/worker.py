@@ -18,7 +18,7 @@ from usacq.progress import Progress
 __all__ = ["TASKS", "run_in_process"]
 
 #: What :func:`run_in_process` can run (names of :mod:`usacq.gui.evaluation` work).
-TASKS = ("compound", "ground_truth", "evaluate")
+TASKS = ("compound", "evaluate")
 
 
 class _QueueProgress(Progress):
@@ -46,11 +46,13 @@ def _work(task: str, args: tuple[Any, ...], out: Any) -> None:
         if task == "compound":
             vol = evaluation.compound_sweep(args[0], args[1], progress)
             result = evaluation.slice_images(vol.values)
-        elif task == "ground_truth":
-            sweep, scene, probe, seed = args
-            evaluation.write_scene_ground_truth(sweep, scene, probe, seed, progress)
         elif task == "evaluate":
-            sweep, out_dir, tilt = args
+            # one process for both: a second spawn costs its interpreter and imports again
+            sweep, out_dir, tilt, truth = args
+            if truth is not None:  # (scene, probe, seed): the bone from the simulated scene
+                scene, probe, seed = truth
+                evaluation.write_scene_ground_truth(sweep, scene, probe, seed, progress)
+            progress.say("lambda_c of every frame (classical detector)")
             result = evaluation.evaluate_sweep(sweep, out_dir, tilt, progress)
         else:
             raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
