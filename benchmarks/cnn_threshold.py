@@ -125,15 +125,23 @@ def run(frames: int, poses: int, seed: int, cache: Path) -> dict[str, Any]:
             "f1_change": d,
             "replaces": all(x >= 0 for x in d.values()) and any(x > 0 for x in d.values()),
         }
-    return {"sources": out, "shipped": shipped, "verdicts": verdicts}
+    return {
+        "environment": bone_cnn.environment(),
+        "sources": out,
+        "shipped": shipped,
+        "verdicts": verdicts,
+    }
 
 
 def markdown(res: dict[str, Any], argv: list[str]) -> str:
+    env = res["environment"]
     lines = [
         "# Bone CNN: the surface extraction's threshold",
         "",
-        f"Run with `python benchmarks/cnn_threshold.py {' '.join(argv)}` (the frames and scoring "
-        "of `benchmarks/bone_cnn.py`, shipped weights). Micro precision / recall / F1 at 1 mm "
+        f"Run on {env['date']} with `python benchmarks/cnn_threshold.py {' '.join(argv)}` "
+        f"({env['machine']}, {env['cpu']}, {env['cpus']} CPUs, Python {env['python']}, torch "
+        f"{env['torch']}; the frames and scoring of `benchmarks/bone_cnn.py`, shipped weights). "
+        "Micro precision / recall / F1 at 1 mm "
         "against the visible bone band; `0 deg >= 0.75`: share of the untilted frames with "
         "lambda_c >= 0.75; `shadow`: columns detected more than 2 mm below the bone.",
         "",
