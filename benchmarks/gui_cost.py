@@ -104,6 +104,43 @@ def _counters(acq: Any) -> dict[str, int]:
     }
 
 
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_seconds(root: int) -> float:
+    """CPU seconds (user + system) of process ``root`` and every live descendant."""
+    parent: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            # after the command's closing parenthesis: state, ppid, ..., utime (14), stime (15)
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        pid = int(d.name)
+        parent[pid] = int(fields[1])
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / _TICK
+    total, todo = 0.0, [root]
+    children: dict[int, list[int]] = {}
+    for pid, pp in parent.items():
+        children.setdefault(pp, []).append(pid)
+    while todo:
+        pid = todo.pop()
+        total += cpu.get(pid, 0.0)
+        todo.extend(children.get(pid, []))
+    return total
+
+
+def _cpu_groups(acq: Any, browser: Any) -> dict[str, float]:
+    """CPU seconds so far: the served simulator, the browser, and the GUI (this process
+    and its other children: the worker)."""
+    sim = _cpu_seconds(acq.served.proc.pid) if acq.served and acq.served.proc else 0.0
+    web = _cpu_seconds(browser.pid) if browser is not None else 0.0
+    return {"simulator": sim, "browser": web, "gui": _cpu_seconds(os.getpid()) - sim - web}
+
+
 def _longest_gap(t: np.ndarray) -> float:
     return float(np.max(np.diff(t))) if len(t) > 1 else float("nan")
 
@@ -129,7 +166,9 @@ def _sweep_numbers(path: Path, before: dict[str, int], after: dict[str, int]) ->
     return out
 
 
-def _phase(acq: Any, label: str, n: int, plan: dict[str, float], log: Any) -> list[dict]:
+def _phase(
+    acq: Any, label: str, n: int, plan: dict[str, float], log: Any, browser: Any = None
+) -> list[dict]:
     rows = []
     for k in range(n):
         stopped_before = acq.safety_stop()
@@ -137,6 +176,7 @@ def _phase(acq: Any, label: str, n: int, plan: dict[str, float], log: Any) -> li
             log(f"safety stop before sweep {k + 1}: {stopped_before}")
             acq.reset_safety()
         before = _counters(acq)
+        cpu0, t0 = _cpu_groups(acq, browser), time.monotonic()
         acq.state.set_value("error", None)
         why = acq.submit("sweep", **plan)
         if why is not None:
@@ -145,7 +185,10 @@ def _phase(acq: Any, label: str, n: int, plan: dict[str, float], log: Any) -> li
         if acq.last_sweep is None:
             raise RuntimeError(f"sweep failed: {acq.state.snapshot()['values'].get('error')}")
         after = _counters(acq)
+        cpu1, wall = _cpu_groups(acq, browser), time.monotonic() - t0
         row = {"phase": label, "sweep": k + 1, **_sweep_numbers(acq.last_sweep, before, after)}
+        for group in cpu1:  # per cent of one core over the sweep
+            row[f"cpu_{group}_percent"] = 100.0 * (cpu1[group] - cpu0[group]) / wall
         row["safety_stop_before"] = stopped_before
         row["stopped"] = acq.state.snapshot()["values"].get("error")
         log(json.dumps(row))
@@ -202,6 +245,12 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=5.0, help="sweep speed, mm/s (default 5)")
     ap.add_argument("--no-write", action="store_true", help="JSON only, no docs/results/gui.md")
     ap.add_argument(
+        "--scene-fps",
+        type=int,
+        default=None,
+        help="frames per second of the page's 3D view (default usacq.gui.page.SCENE_FPS)",
+    )
+    ap.add_argument(
         "--out", default=str(ROOT / "docs" / "results" / "gui.md"), help="markdown table path"
     )
     args = ap.parse_args()
@@ -211,7 +260,12 @@ def main() -> int:
 
     from nicegui import app
 
-    from usacq.gui import serve
+    from usacq.gui import page, serve
+
+    if args.scene_fps is not None:
+        if not 1 <= args.scene_fps <= 60:
+            ap.error(f"--scene-fps: expected 1-60, got {args.scene_fps}")
+        page.SCENE_FPS = args.scene_fps
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}/"
@@ -254,7 +308,7 @@ def main() -> int:
                 raise RuntimeError("the browser did not open the page")
             log("browser attached")
             time.sleep(2.0)
-            rows.extend(_phase(acq, "browser attached", args.sweeps, plan, log))
+            rows.extend(_phase(acq, "browser attached", args.sweeps, plan, log, browser))
             starvation.update(_starvation(acq, log))
         except Exception as exc:  # noqa: BLE001 - reported, the server still shuts down
             failure.append(f"{type(exc).__name__}: {exc}")
@@ -289,6 +343,10 @@ def main() -> int:
             "longest_frame_gap_ms": float(max(r["longest_frame_gap_ms"] for r in sel)),
             "sweeps_stopped": int(sum(r["stopped"] is not None for r in sel)),
             "stops_while_idle": int(sum(r["safety_stop_before"] is not None for r in sel)),
+            **{
+                f"cpu_{g}_percent": float(np.mean([r[f"cpu_{g}_percent"] for r in sel]))
+                for g in ("gui", "simulator", "browser")
+            },
         }
     a, b = summary["no browser"], summary["browser attached"]
     result = {
@@ -297,7 +355,9 @@ def main() -> int:
         "load_before": [round(v, 2) for v in load0],
         "load_after": [round(v, 2) for v in load1],
         "command": "python benchmarks/gui_cost.py"
-        + (f" --sweeps {args.sweeps}" if args.sweeps != 2 else ""),
+        + (f" --sweeps {args.sweeps}" if args.sweeps != 2 else "")
+        + (f" --scene-fps {args.scene_fps}" if args.scene_fps is not None else ""),
+        "scene_fps": page.SCENE_FPS,
         "scene": args.scene,
         "sweep": plan,
         "sweeps": rows,
@@ -324,7 +384,9 @@ def _markdown(r: dict) -> str:
         f"over the network), aligned once, then the same sweep "
         f"({r['sweep']['length_mm']:g} mm at {r['sweep']['speed_mm_s']:g} mm/s, "
         f"{r['sweep']['force']:g} N) recorded with no page open and with a page open in "
-        "headless chromium (polling the live image, forces, 3D view and charts).",
+        "headless chromium (polling the live image, forces, 3D view and charts; the 3D view "
+        f"drawn at {r['scene_fps']} frames/s, `usacq.gui.page.SCENE_FPS`). CPU: user and "
+        "system time of each process tree over the sweeps, from /proc.",
         "",
         "| | no browser | browser attached |",
         "|---|---|---|",
@@ -339,6 +401,10 @@ def _markdown(r: dict) -> str:
         ("longest gap between recorded frames, ms", "longest_frame_gap_ms", "{:.0f}"),
         ("sweeps ended by a safety stop", "sweeps_stopped", "{}"),
         ("safety stops while idle before a sweep", "stops_while_idle", "{}"),
+        ("CPU of the GUI process and its worker, % of a core", "cpu_gui_percent", "{:.0f}"),
+        ("CPU of the served simulator and its renderer, % of a core", "cpu_simulator_percent",
+         "{:.0f}"),
+        ("CPU of the browser, % of a core", "cpu_browser_percent", "{:.0f}"),
     ]
     for title, key, fmt in rows:
         lines.append(

@@ -18,7 +18,14 @@ import numpy as np
 
 from usacq.gui.actions import Acquisition
 
-__all__ = ["build_page"]
+__all__ = ["SCENE_FPS", "build_page"]
+
+#: Frames per second the 3D view is drawn at (NiceGUI's scene draws continuously, 20 by
+#: default). The probe's pose reaches it at 4 Hz; drawing the same scene 20 times a second
+#: cost a browser without a GPU (headless chromium: software WebGL) most of a core, which
+#: the host's other work (the served simulator's renderer, the GUI's worker) then lacked.
+#: 10 keeps the view smooth enough to turn with the mouse (docs/results/gui.md).
+SCENE_FPS = 10
 
 _ROLES = {"robot": "robot", "force_sensor": "F/T sensor", "image_source": "ultrasound"}
 _BARS = ("sensor", "calibrate", "align", "sweep", "compound", "evaluate")
@@ -127,6 +134,7 @@ def build_page(acq: Acquisition) -> None:
                 scene = ui.scene(
                     width=350,
                     height=270,
+                    fps=SCENE_FPS,
                     grid=False,
                     background_color="#f4f4f4",
                     camera=ui.scene.perspective_camera(fov=45, near=0.005, far=20),
