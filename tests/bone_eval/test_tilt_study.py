@@ -1,4 +1,8 @@
-"""The tilt study and its report on two tiny simulated sweeps; the command line."""
+"""The tilt study and its report on two tiny simulated sweeps; the command line.
+
+(A sweep recorded over the network peers, evaluated from its recorded fields alone:
+tests/test_acquisition_network.py.)
+"""
 
 from __future__ import annotations
 
