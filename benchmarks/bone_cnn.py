@@ -753,15 +753,23 @@ def build_sources(frames: int, poses: int, seed: int, cache: Path | None
                  for f in fr], held) for k, (fr, held) in cached.items()}
 
 
+def add_source_arguments(ap: argparse.ArgumentParser, poses: int = 8) -> None:
+    """``--frames``, ``--poses`` and ``--cache``: which sources' frames (:func:`build_sources`),
+    for this benchmark and the others that score on its frames."""
+    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
+    ap.add_argument(
+        "--poses", type=int, default=poses, help="contacts / phantoms per tilt series"
+    )
+    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None, help="markdown report")
-    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
-    ap.add_argument("--poses", type=int, default=8, help="contacts / phantoms per tilt series")
+    add_source_arguments(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
     ap.add_argument("--no-speed", action="store_true", help="skip the speed runs")
     ap.add_argument("--no-active", action="store_true", help="skip the ACTIVE wait-policy run")
     ap.add_argument("--speed-only", action="store_true", help=argparse.SUPPRESS)

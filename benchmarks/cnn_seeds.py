@@ -323,11 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help=f"training variants (default {','.join(VARIANTS)})")
-    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
-    ap.add_argument("--poses", type=int, default=8, help="contacts / phantoms per tilt series")
+    bone_cnn.add_source_arguments(ap)
     ap.add_argument("--folder", type=Path, default=Path("build/cnn_seeds"),
                     help="where the trained networks are kept (reused when present)")
-    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
     ap.add_argument("--ensembles", action="store_true",
                     help="also score every pair of seeds and all seeds as one ensemble")
     a = ap.parse_args(args)

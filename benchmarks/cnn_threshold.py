@@ -191,10 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None, help="markdown report")
-    ap.add_argument("--frames", type=int, default=96, help="random frames per usacq.sim source")
-    ap.add_argument("--poses", type=int, default=32, help="contacts / phantoms per tilt series")
+    bone_cnn.add_source_arguments(ap, poses=32)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", type=Path, default=Path("build/bone_cnn"))
     a = ap.parse_args(args)
     if a.frames < 0 or a.poses < 1:
         ap.error("--frames: expected >= 0 and --poses >= 1")

@@ -107,9 +107,9 @@ def _counters(acq: Any) -> dict[str, int]:
 _TICK = os.sysconf("SC_CLK_TCK")
 
 
-def _cpu_seconds(root: int) -> float:
-    """CPU seconds (user + system) of process ``root`` and every live descendant."""
-    parent: dict[int, int] = {}
+def _process_table() -> tuple[dict[int, list[int]], dict[int, float]]:
+    """Every live process's children and CPU seconds (user + system), from /proc."""
+    children: dict[int, list[int]] = {}
     cpu: dict[int, float] = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -120,12 +120,14 @@ def _cpu_seconds(root: int) -> float:
         except OSError:  # ended meanwhile
             continue
         pid = int(d.name)
-        parent[pid] = int(fields[1])
+        children.setdefault(int(fields[1]), []).append(pid)
         cpu[pid] = (int(fields[11]) + int(fields[12])) / _TICK
+    return children, cpu
+
+
+def _tree_cpu(root: int, children: dict[int, list[int]], cpu: dict[int, float]) -> float:
+    """CPU seconds of process ``root`` and every live descendant."""
     total, todo = 0.0, [root]
-    children: dict[int, list[int]] = {}
-    for pid, pp in parent.items():
-        children.setdefault(pp, []).append(pid)
     while todo:
         pid = todo.pop()
         total += cpu.get(pid, 0.0)
@@ -136,9 +138,11 @@ def _cpu_seconds(root: int) -> float:
 def _cpu_groups(acq: Any, browser: Any) -> dict[str, float]:
     """CPU seconds so far: the served simulator, the browser, and the GUI (this process
     and its other children: the worker)."""
-    sim = _cpu_seconds(acq.served.proc.pid) if acq.served and acq.served.proc else 0.0
-    web = _cpu_seconds(browser.pid) if browser is not None else 0.0
-    return {"simulator": sim, "browser": web, "gui": _cpu_seconds(os.getpid()) - sim - web}
+    table = _process_table()
+    proc = acq.served.proc if acq.served else None
+    sim = _tree_cpu(proc.pid, *table) if proc is not None else 0.0
+    web = _tree_cpu(browser.pid, *table) if browser is not None else 0.0
+    return {"simulator": sim, "browser": web, "gui": _tree_cpu(os.getpid(), *table) - sim - web}
 
 
 def _longest_gap(t: np.ndarray) -> float:

@@ -489,7 +489,7 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
 
 def _cmd_sim_serve(args: argparse.Namespace) -> int:
     from usacq.sim.scenes import SceneError, check_scenes
-    from usacq.sim.serve import FRAME_RATE_RANGE, SimServer
+    from usacq.sim.serve import SimServer, frame_rate_problem
 
     try:
         check_scenes(args.scene)
@@ -502,12 +502,8 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
-    if not FRAME_RATE_RANGE[0] <= args.frame_rate <= FRAME_RATE_RANGE[1]:
-        print(
-            f"usacq sim serve: --frame-rate: expected {FRAME_RATE_RANGE[0]:g}-"
-            f"{FRAME_RATE_RANGE[1]:g} Hz, got {args.frame_rate:g}",
-            file=sys.stderr,
-        )
+    if (problem := frame_rate_problem(args.frame_rate)) is not None:
+        print(f"usacq sim serve: {problem}", file=sys.stderr)
         return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
     for flag, port in zip(

@@ -55,19 +55,15 @@ def _cmd_gui(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if args.sim:
         from usacq.sim.scenes import SceneError, check_scenes
-        from usacq.sim.serve import FRAME_RATE_RANGE
+        from usacq.sim.serve import frame_rate_problem
 
         try:
             check_scenes(args.sim)
         except SceneError as exc:
             print(f"usacq gui: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        lo, hi = FRAME_RATE_RANGE
-        if not lo <= args.frame_rate <= hi:
-            print(
-                f"usacq gui: --frame-rate: expected {lo:g}-{hi:g} Hz, got {args.frame_rate:g}",
-                file=sys.stderr,
-            )
+        if (problem := frame_rate_problem(args.frame_rate)) is not None:
+            print(f"usacq gui: {problem}", file=sys.stderr)
             return EXIT_USAGE
     if not 0 < args.port < 65536:
         print(f"usacq gui: --port: expected 1..65535, got {args.port}", file=sys.stderr)

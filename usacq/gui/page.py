@@ -22,9 +22,10 @@ __all__ = ["SCENE_FPS", "build_page"]
 
 #: Frames per second the 3D view is drawn at (NiceGUI's scene draws continuously, 20 by
 #: default). The probe's pose reaches it at 4 Hz; drawing the same scene 20 times a second
-#: cost a browser without a GPU (headless chromium: software WebGL) most of a core, which
-#: the host's other work (the served simulator's renderer, the GUI's worker) then lacked.
-#: 10 keeps the view smooth enough to turn with the mouse (docs/results/gui.md).
+#: cost a browser without a GPU (headless chromium: software WebGL) 66 % of a core, 49 % at
+#: 10, which the host's other work (the served simulator's renderer, the GUI's worker) then
+#: lacked; 10 keeps the view smooth enough to turn with the mouse (docs/gui.md,
+#: docs/results/gui.md).
 SCENE_FPS = 10
 
 _ROLES = {"robot": "robot", "force_sensor": "F/T sensor", "image_source": "ultrasound"}

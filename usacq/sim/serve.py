@@ -46,12 +46,20 @@ from usacq.sim.world import SimWorld
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FRAME_RATE_RANGE", "SimServer", "SimServerPorts"]
+__all__ = ["FRAME_RATE_RANGE", "SimServer", "SimServerPorts", "frame_rate_problem"]
 
 #: The B-mode frame rates (Hz) the served ultrasound machine streams at: clinical machines
 #: stream 10-60 frames/s depending on depth and beams; a lower rate leaves the host's CPU to
 #: the other programs beside the simulator (the GUI's page, its computations).
 FRAME_RATE_RANGE = (1.0, 100.0)
+
+
+def frame_rate_problem(frame_rate: float) -> str | None:
+    """What is wrong with a ``--frame-rate`` (the command lines' one-line error), or None."""
+    lo, hi = FRAME_RATE_RANGE
+    if lo <= frame_rate <= hi:  # nan fails both
+        return None
+    return f"--frame-rate: expected {lo:g}-{hi:g} Hz, got {frame_rate:g}"
 
 
 @dataclass(frozen=True)
