@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 from dask_runner import add_cluster_arguments, run_header, run_timed, write_results
+from starts import random_starts
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,21 +70,11 @@ GROUPS = ("phantoms", "forearm", "upper_arm")
 
 
 def _specs(starts: int) -> list[dict[str, Any]]:
-    rng = np.random.default_rng(2412)
-    out: list[dict[str, Any]] = []
-    seed = 5000
-    for group in GROUPS:
-        for k in range(starts):
-            seed += 1
-            ti, to = rng.uniform(-8, 8, 2)
-            if group == "phantoms":
-                scene, probe = f"phantom_{(0, 5, 10, 15)[k % 4]}", ("linear", "convex")[k // 4 % 2]
-            else:
-                scene, probe = group, "linear"
-            for name, _, _ in VARIANTS:
-                out.append({"group": group, "scene": scene, "probe": probe, "seed": seed,
-                            "tilt_in": float(ti), "tilt_out": float(to), "protocol": name})
-    return out
+    return [
+        {**start, "protocol": name}
+        for start in random_starts([(g, starts) for g in GROUPS], 2412, 5000)
+        for name, _, _ in VARIANTS
+    ]
 
 
 def _signed(estimate: Any, truth: np.ndarray, n: np.ndarray | None = None) -> float:

@@ -48,6 +48,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # its siblings, run from anywhere
 from dask_runner import add_cluster_arguments, run_header, run_timed, write_results  # noqa: E402
+from starts import random_starts  # noqa: E402
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,20 +61,8 @@ MIN_SPREAD = 1.0 * DEG
 
 
 def _specs(starts: int, per_region: int, cases: int) -> list[dict[str, Any]]:
-    rng = np.random.default_rng(1812)
-    out: list[dict[str, Any]] = []
-    seed = 9000
     groups = [("phantoms", starts)] + [(r, per_region) for r in REGIONS]
-    for group, n in groups:
-        for k in range(n):
-            seed += 1
-            ti, to = rng.uniform(-8, 8, 2)
-            if group == "phantoms":
-                scene, probe = f"phantom_{(0, 5, 10, 15)[k % 4]}", ("linear", "convex")[k // 4 % 2]
-            else:
-                scene, probe = group, "linear"
-            out.append({"source": "usacq.sim", "group": group, "scene": scene, "probe": probe,
-                        "seed": seed, "tilt_in": float(ti), "tilt_out": float(to)})
+    out = [{"source": "usacq.sim", **start} for start in random_starts(groups, 1812, 9000)]
     for case_type in CASE_TYPES:
         for s in range(cases):
             out.append({"source": "independent", "group": case_type, "seed": 300 + s})
