@@ -57,3 +57,14 @@ def test_no_import_cycles():
     # live in bone_eval.results now
     graph = grimp.build_graph("usacq", "normal_align", "bone_eval")
     assert _cycles(graph) == []
+
+
+def test_every_benchmark_is_named_in_the_architecture():
+    """docs/architecture.md says where each benchmark lives and what it measures; a new
+    one left out of it is found only by reading the folder."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "architecture.md").read_text()
+    missing = sorted(p.name for p in (root / "benchmarks").glob("*.py") if p.name not in text)
+    assert not missing, f"benchmarks not named in docs/architecture.md: {missing}"
