@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import grimp
 
@@ -62,8 +63,6 @@ def test_no_import_cycles():
 def test_every_benchmark_is_named_in_the_architecture():
     """docs/architecture.md says where each benchmark lives and what it measures; a new
     one left out of it is found only by reading the folder."""
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     text = (root / "docs" / "architecture.md").read_text()
     missing = sorted(p.name for p in (root / "benchmarks").glob("*.py") if p.name not in text)
