@@ -146,3 +146,57 @@ def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untype
     )
     assert rc == 0 and json.loads(capsys.readouterr().out)["incidence_bias_mm"] is None
     assert main(["register", str(path), "--mesh", "none.stl", "-o", "r.h5"]) == 2
+
+
+@pytest.mark.parametrize("link", ["same", "symlink", "hardlink", "dotted", "alpha"])
+def test_compound_never_replaces_its_input(
+    link: str, sweep_file: Path, tmp_path: Path, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    size = sweep_file.stat().st_size
+    out = {
+        "same": sweep_file,
+        "symlink": tmp_path / "l.igs.mha",
+        "hardlink": tmp_path / "h.igs.mha",
+        "dotted": tmp_path / "." / ".." / tmp_path.name / sweep_file.name,
+        "alpha": tmp_path / "s.mha",
+    }[link]
+    src = sweep_file
+    if link == "symlink":
+        out.symlink_to(sweep_file.name)
+    elif link == "hardlink":
+        out.hardlink_to(sweep_file)
+    elif link == "alpha":
+        src = sweep_file.rename(tmp_path / "s.alpha.mha")
+    argv = ["compound", str(src), "-o", str(out), "--overwrite", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is the input sweep" in err and len(err.splitlines()) == 1
+    assert src.stat().st_size == size
+
+
+@pytest.mark.parametrize("which", ["-o", "--points"])
+def test_register_never_replaces_its_inputs(which: str, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    seq = ph.sweep(lambda p: 0 * p[..., 0], n=4)
+    sweep = write_sequence(tmp_path / "s.igs.mha", seq.frames, seq.header)
+    mesh = tmp_path / "bone.stl"
+    trimesh.creation.box(extents=(40.0, 40.0, 10.0)).export(mesh)
+    sizes = {p: p.stat().st_size for p in (sweep, mesh)}
+    for target in (sweep, mesh):
+        outs = {"-o": str(tmp_path / "r.h5"), "--points": str(tmp_path / "p.csv")}
+        if which == "-o":
+            link = tmp_path / "r.txt"
+            link.unlink(missing_ok=True)
+            link.symlink_to(target)
+            outs["-o"] = str(link)
+        else:
+            outs["--points"] = str(target)
+        argv = ["register", str(sweep), "--mesh", str(mesh), "--overwrite"]
+        argv += ["-o", outs["-o"], "--points", outs["--points"]]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "is the input" in err and len(err.splitlines()) == 1
+    assert {p: p.stat().st_size for p in (sweep, mesh)} == sizes
+    assert (
+        main(["register", str(sweep), "--mesh", str(mesh), "-o", "r.txt", "--points", "r.txt"]) == 2
+    )
+    assert "both -o and --points" in capsys.readouterr().err

@@ -134,6 +134,7 @@ def _fail(msg: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run ``usacq compound``; 0 on success, 2 on bad input (one line on stderr)."""
     from usacq.compound import ClipRect, alpha_path, compound, write_volume
+    from usacq.compound.volume_io import same_file
     from usacq.io.sequence import SequenceError
 
     src = Path(args.sweep)
@@ -144,6 +145,15 @@ def run(args: argparse.Namespace) -> int:
         a_path = None if args.no_alpha else alpha_path(out)
     except ValueError as exc:
         return _fail(str(exc))
+    if same_file(out, src):
+        return _fail(
+            f"{out}: is the input sweep; give another output (--overwrite never replaces the input)"
+        )
+    if a_path is not None and same_file(a_path, src):
+        return _fail(
+            f"{a_path} (the alpha volume of {out}): is the input sweep; "
+            "give another output or --no-alpha"
+        )
     for p in (out, a_path):
         if p is not None and p.exists() and not args.overwrite:
             return _fail(f"{p}: exists (use --overwrite)")

@@ -25,6 +25,7 @@ __all__ = [
     "LPS_FROM_REFERENCE",
     "alpha_path",
     "read_volume",
+    "same_file",
     "write_volume",
 ]
 
@@ -51,6 +52,17 @@ def alpha_path(path: str | os.PathLike[str]) -> Path:
         if name.lower().endswith(ext):
             return p.with_name(name[: -len(ext)] + ".alpha" + name[-len(ext) :])
     raise ValueError(f"{path}: unknown volume format")
+
+
+def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """Whether ``a`` and ``b`` name the same file (also through a hard or symbolic link).
+
+    Paths that do not both exist are compared once resolved.
+    """
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return Path(a).resolve() == Path(b).resolve()
 
 
 def write_volume(

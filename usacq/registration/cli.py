@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     import trimesh
 
     from bone_eval.detectors import DetectorUnavailableError
+    from usacq.compound.volume_io import same_file
     from usacq.io.sequence import SequenceError
     from usacq.registration import (
         bone_points_from_sweep,
@@ -92,7 +93,15 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in (".h5", ".hdf5", ".tfm", ".txt", ".mat"):
         return _fail(f"{out}: expected a .h5, .tfm or .txt transform file")
     outputs = [out, *([Path(args.points)] if args.points else [])]
+    if len(outputs) == 2 and same_file(*outputs):
+        return _fail(f"{out}: given as both -o and --points")
     for q in outputs:
+        for given, what in ((sweep, "sweep"), (mesh_path, "mesh")):
+            if same_file(q, given):
+                return _fail(
+                    f"{q}: is the input {what}; give another output "
+                    "(--overwrite never replaces an input)"
+                )
         if q.exists() and not args.overwrite:
             return _fail(f"{q}: exists (use --overwrite)")
     if args.column_step < 1 or not args.inlier_distance > 0:
