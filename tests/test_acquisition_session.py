@@ -1,5 +1,6 @@
 """Aligned sweeps on the in-process simulator, recorded to PLUS sequence files."""
 
+import os
 import time
 
 import numpy as np
@@ -216,6 +217,45 @@ def test_sweeps_never_overwrite_and_refuse_a_leftover_partial_before_motion(tmp_
         with pytest.raises(FileExistsError, match="partial recording of an interrupted sweep"):
             s.sweep(SweepConfig(length=0.003, speed=0.003), output=tmp_path / "x.igs.mha")
         assert s.robot.now() == t0  # refused before any motion
+
+
+class LogWriter:
+    """Writes its log where the session says, as an aligning plugin does."""
+
+    name = "logwriter"
+
+    def before_sweep(self, ctx):
+        path = ctx.extras["alignment_log"]
+        assert not os.path.exists(path)
+        with open(path, "w") as f:
+            f.write("log")
+        ctx.results[self.name] = {"log_path": path}
+
+
+def test_each_sweep_s_alignment_log_is_paired_by_number_and_none_overwritten(tmp_path):
+    # a second 'usacq sweep' into the same folder wrote sweep_002 but alignment_001.h5
+    # again, over the first sweep's log
+    (tmp_path / "alignment_001.h5").write_text("an earlier usacq align")
+    plan = SweepConfig(length=0.003, speed=0.003)
+    paths = []
+    for _ in range(2):  # two sessions: two processes writing into one folder
+        with Session.simulated(
+            "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost([LogWriter()])
+        ) as s:
+            r = s.sweep(plan)
+        paths.append((r.path.name, os.path.basename(r.plugin_results["logwriter"]["log_path"])))
+    assert paths == [
+        ("sweep_002.igs.mha", "alignment_002.h5"), ("sweep_003.igs.mha", "alignment_003.h5")
+    ]
+    assert (tmp_path / "alignment_001.h5").read_text() == "an earlier usacq align"
+    with Session.simulated(
+        "phantom_0", seed=0, output_dir=str(tmp_path), plugins=PluginHost([LogWriter()])
+    ) as s:
+        assert s.align()["logwriter"]["log_path"].endswith("alignment_004.h5")
+        (tmp_path / "alignment_005.h5").write_text("x")
+        # a sweep that does not align writes no log: its number is the first one free
+        assert s.sweep(plan, align=False).path.name == "sweep_001.igs.mha"
+    assert (tmp_path / "alignment_005.h5").read_text() == "x"
 
 
 def test_frames_carry_the_requested_tilt_and_the_alignment(recorded):

@@ -392,7 +392,9 @@ class Session:
         """Run the plugins' ``before_sweep`` hooks without sweeping (normal_align aligns
         the probe and applies the requested tilt) and return what they reported.
 
-        ``force`` (N) defaults to the configured sweep's, the one setpoint.
+        ``force`` (N) defaults to the configured sweep's, the one setpoint.  The hooks
+        get ``extras["alignment_log"]``: the first ``alignment_NNN.h5`` in the output
+        folder not there yet, so that no earlier log is overwritten.
         """
         if self._closed:
             raise DeviceError("session is closed")
@@ -409,7 +411,13 @@ class Session:
             sensor=self.sensor,
             settings=self.config.plugin_settings,
             output_dir=str(out_dir),
-            extras={"rig": self.rig, "force_setpoint": force, "progress": say, **self.extras},
+            extras={
+                "rig": self.rig,
+                "force_setpoint": force,
+                "progress": say,
+                "alignment_log": str(_free_alignment_log(out_dir)),
+                **self.extras,
+            },
         )
         try:
             self._guarded(ctx, "alignment", lambda: self.plugins.call("before_sweep", ctx))
@@ -433,10 +441,13 @@ class Session:
         still run).
 
         Without ``output`` the sweep is ``sweep_NNN.igs.mha`` in the output folder, the
-        first number whose file (and partial recording) is not there yet: nothing
-        recorded is overwritten.  An ``output`` that exists is refused unless
-        ``overwrite``; a partial recording left at it (a crash) is always refused, before
-        any motion, so that it can be recovered (``usacq.io.recover_sequence``).
+        first number whose file (and partial recording, and when aligning its alignment
+        log ``alignment_NNN.h5``) is not there yet: nothing recorded is overwritten.  The
+        hooks get the alignment log's path in ``extras["alignment_log"]`` (with an
+        ``output``: the first ``alignment_NNN.h5`` not there yet).  An ``output`` that
+        exists is refused unless ``overwrite``; a partial recording left at it (a crash)
+        is always refused, before any motion, so that it can be recovered
+        (``usacq.io.recover_sequence``).
         """
         if self._closed:
             raise DeviceError("session is closed")
@@ -450,11 +461,14 @@ class Session:
                 raise FileExistsError(
                     f"{path} exists: pass overwrite=True to replace it (nothing was moved)"
                 )
+            log = _free_alignment_log(out_dir)
         else:
             while True:
                 self._sweeps += 1
                 path = out_dir / f"sweep_{self._sweeps:03d}.igs.mha"
-                if not path.exists() and not partial_recording_dir(path).exists():
+                log = _alignment_log(out_dir, self._sweeps)
+                taken = path.exists() or partial_recording_dir(path).exists()
+                if not taken and not (align and log.exists()):
                     break
         leftover = partial_recording_dir(path)
         if leftover.exists():
@@ -471,6 +485,7 @@ class Session:
                 "rig": self.rig,
                 "force_setpoint": plan.force,  # one setpoint for the alignment and the sweep
                 "progress": say,
+                "alignment_log": str(log),  # paired with the sweep by its number
                 **self.extras,
             },
         )
@@ -802,6 +817,19 @@ def _drain_images(images: ImageSource, say: Callable[[str], None]) -> list[Image
             out.append(render(r))
             bar.update()
     return out
+
+
+def _alignment_log(out_dir: Path, number: int) -> Path:
+    """The alignment log paired with ``sweep_NNN.igs.mha`` by its number."""
+    return out_dir / f"alignment_{number:03d}.h5"
+
+
+def _free_alignment_log(out_dir: Path) -> Path:
+    """The first ``alignment_NNN.h5`` in ``out_dir`` not there yet."""
+    number = 1
+    while _alignment_log(out_dir, number).exists():
+        number += 1
+    return _alignment_log(out_dir, number)
 
 
 def _replace(cfg: SessionConfig, **changes: Any) -> SessionConfig:
