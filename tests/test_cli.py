@@ -122,6 +122,9 @@ def test_identify_mounting_recovers_the_simulated_mounting_error(tmp_path, capsy
     verdict = r"^verdict +(ok|repeat|fail) \((no rotation|\d+ rotation\(s\)) swept again"
     assert re.search(verdict, out, re.M), out
     assert re.search(r"^tilt +[\d.]+ deg reached .*requested 0 deg\)$", out, re.M)
+    # a log is never overwritten unless asked (it was, silently)
+    assert main(["align", "--sim", "phantom_0", "--out", str(log)]) == 2
+    assert "exists (--overwrite replaces it)" in capsys.readouterr().err
     assert main(["identify-mounting", str(log)]) == 0
     text = capsys.readouterr().out
     table = "\n".join(line for line in text.splitlines() if not line.startswith("#"))
@@ -218,8 +221,9 @@ def test_align_with_a_config_prints_the_normal_and_copies_its_log(tmp_path, caps
         '[sim]\nscene = "phantom_5"\n[plugins]\nenabled = ["normal_align"]\n'
     )
     log = tmp_path / "a.h5"
+    log.write_text("an earlier log")
     argv = ["align", "--config", str(lab), "--protocol", "fast", "--tilt", "5", "--json",
-            "--quiet", "--out", str(log)]
+            "--quiet", "--out", str(log), "--overwrite"]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     n = np.asarray(out["normal_base"])

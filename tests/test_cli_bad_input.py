@@ -37,6 +37,14 @@ CASES = [
     (["sim", "serve", "--write-config", "{d}/exists.toml"], "exists (--overwrite replaces it)"),
     (["datasets", "make", "nosuch"], "unknown data set 'nosuch'"),
     (["sweep", "--sim", "forearm", "--out", "{d}/exists.toml"], "--out {d}/exists.toml: exists"),
+    (["sweep", "--sim", "forearm", "--out", "{d}/exists.toml/rec"], "exists.toml is not a folder"),
+    # outputs written after the motion are checked before it (the log was lost after it)
+    (["align", "--sim", "forearm", "--out", "{d}"], "--out {d}: is a folder"),
+    (["align", "--sim", "forearm", "--out", "{d}/no/a.h5"], "the folder {d}/no does not exist"),
+    (["align", "--sim", "forearm", "--out", "{d}/exists.toml"], "exists (--overwrite replaces"),
+    (["align", "--config", "{d}/port.toml", "--out", "{d}"], "--out {d}: is a folder"),
+    (["sim", "serve", "--write-config", "{d}"], "--write-config {d}: is a folder"),
+    (["sim", "serve", "--write-config", "{d}/no/lab.toml"], "the folder {d}/no does not"),
 ]
 # Each opens the simulated session (seconds): refused before any motion, not before the world.
 SLOW = [

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,6 +17,37 @@ import numpy as np
 __all__ = ["main"]
 
 EXIT_USAGE = 2
+
+
+def _out_file_problem(flag: str, path: str | os.PathLike[str], overwrite: bool) -> str | None:
+    """Why a file cannot be written at ``path`` once the work is done (checked before it:
+    before any motion), or None."""
+    p = Path(path)
+    if p.is_dir():
+        return f"{flag} {path}: is a folder, expected a file name"
+    folder = p.parent
+    if not folder.is_dir():
+        return f"{flag} {path}: the folder {folder} does not exist"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"{flag} {path}: the folder {folder} is not writable"
+    if p.exists() and not overwrite:
+        return f"{flag} {path}: exists (--overwrite replaces it)"
+    return None
+
+
+def _out_dir_problem(flag: str, path: str | os.PathLike[str]) -> str | None:
+    """Why the folder ``path`` cannot take the outputs (it is made where missing), or None."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        return f"{flag} {path}: exists and is not a folder"
+    there = p
+    while not there.exists() and there != there.parent:
+        there = there.parent
+    if not there.is_dir():
+        return f"{flag} {path}: {there} is not a folder"
+    if not os.access(there, os.W_OK | os.X_OK):
+        return f"{flag} {path}: {there} is not writable"
+    return None
 
 
 def _deg(x: float | None) -> float | None:
@@ -304,6 +336,9 @@ def _cmd_align(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
+    if args.out and (problem := _out_file_problem("--out", args.out, args.overwrite)):
+        print(f"usacq align: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     progress = Progress(enabled=not args.quiet)
     progress(
         "usacq align: loading normal_align and "
@@ -496,11 +531,10 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     except SceneError as exc:
         print(f"usacq sim serve: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    if args.write_config and Path(args.write_config).exists() and not args.overwrite:
-        print(
-            f"usacq sim serve: --write-config {args.write_config} exists (--overwrite replaces it)",
-            file=sys.stderr,
-        )
+    if args.write_config and (
+        problem := _out_file_problem("--write-config", args.write_config, args.overwrite)
+    ):
+        print(f"usacq sim serve: {problem}", file=sys.stderr)
         return EXIT_USAGE
     if (problem := frame_rate_problem(args.frame_rate)) is not None:
         print(f"usacq sim serve: {problem}", file=sys.stderr)
@@ -617,8 +651,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from usacq.progress import Progress
 
     say = Progress(enabled=not args.quiet)
-    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
-        print(f"usacq sweep: --out {args.out}: exists and is not a folder", file=sys.stderr)
+    if args.out is not None and (problem := _out_dir_problem("--out", args.out)):
+        print(f"usacq sweep: {problem}", file=sys.stderr)
         return EXIT_USAGE
     say("usacq sweep: opening " + (args.config if args.config else f"the simulated {args.sim}"))
     try:
@@ -800,6 +834,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "[mounting] table)",
     )
     s.add_argument("--out", metavar="LOG", help="write the alignment log (.h5)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     s.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
     s.set_defaults(func=_cmd_align)
