@@ -94,10 +94,40 @@ def test_compound_bad_input(
     assert message in err and len(err.splitlines()) == 1
 
 
-def test_compound_bad_spacing_exits_2(sweep_file: Path) -> None:
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--spacing", "0"], "> 0 mm"),
+        (["--spacing", "1000"], "from 0.01 to 10 mm"),
+        (["--spacing", "1e9"], "from 0.01 to 10 mm"),
+        (["--spacing", "0.001"], "from 0.01 to 10 mm"),
+        (["--threads", "-2"], "at least 1 thread"),
+        (["--threads", "0"], "at least 1 thread"),
+    ],
+)
+def test_compound_bad_option_exits_2(option, message, sweep_file: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(SystemExit) as exc:
-        main(["compound", str(sweep_file), "-o", "v.nrrd", "--spacing", "0"])
+        main(["compound", str(sweep_file), "-o", "v.nrrd", *option])
     assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--extent", *["1e6"] * 6], "does not overlap the sweep's"),
+        (["--image-to-probe", *["0"] * 16], "--image-to-probe: the bottom row"),
+        (["--image-to-probe", *"0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 1".split()], "singular"),
+    ],
+)
+def test_compound_useless_volume_is_refused(  # type: ignore[no-untyped-def]
+    option, message, sweep_file: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "v.nrrd"
+    assert main(["compound", str(sweep_file), "-o", str(out), "--no-progress", *option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists() and not (tmp_path / "v.alpha.nrrd").exists()
 
 
 def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -17,6 +17,7 @@ from usacq.compound import (
     ClipRect,
     Fan,
     HoleFilling,
+    VolumeGrid,
     compound,
     fan_from_images,
     read_volume,
@@ -355,6 +356,34 @@ def test_bad_options() -> None:
         compound(seq, spacing=-1.0)
     with pytest.raises(ValueError, match="too large"):
         compound(seq, spacing=1e-7)
+    with pytest.raises(ValueError, match="threads"):
+        compound(seq, threads=-2)
+
+
+def test_a_volume_with_nothing_measured_is_refused() -> None:
+    seq = ph.sweep(lambda p: 0 * p[..., 0] + 50, n=3)
+    with pytest.raises(ValueError, match="does not overlap the sweep"):
+        compound(seq, bounds=((1e3, 1e3, 1e3), (1e3, 1e3, 1e3)))
+    far = VolumeGrid((10.0, 10.0, 10.0), S, (4, 4, 4))
+    with pytest.raises(ValueError, match="no pixel .* falls inside the grid"):
+        compound(seq, grid=far)
+
+
+@pytest.mark.parametrize(
+    ("matrix", "message"),
+    [
+        (np.zeros((4, 4)), "bottom row"),
+        (np.diag([1.0, 1.0, 1.0, 0.0]), "bottom row"),
+        (np.diag([0.0, 0.0, 0.0, 1.0]), "singular"),
+        (np.full((3, 3), np.nan), "finite"),
+    ],
+)
+def test_calibration_must_be_an_invertible_homogeneous_transform(matrix, message) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ChainError, match=message):
+        resolve_chain(["ProbeToReference"], constants={"ImageToProbe": matrix})
+    # A scaling calibration (PLUS keeps mm/pixel there) is a transform all the same.
+    scaled = np.diag([1e-4, 1e-4, 1e-4, 1.0])
+    assert resolve_chain(["ProbeToReference"], constants={"ImageToProbe": scaled}).steps
 
 
 def test_numpy_path_does_not_import_torch(tmp_path: Path) -> None:

@@ -27,6 +27,30 @@ def _positive_mm(text: str) -> float:
     return v
 
 
+#: The voxel sizes ``--spacing`` takes, mm: beyond them a typo (m for mm), not a volume.
+SPACING_RANGE_MM = (0.01, 10.0)
+
+
+def _spacing_mm(text: str) -> float:
+    v = _positive_mm(text)
+    lo, hi = SPACING_RANGE_MM
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(
+            f"expected a voxel size from {lo:g} to {hi:g} mm, got {text!r} mm"
+        )
+    return v
+
+
+def _threads(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of threads, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1 thread, got {text!r}")
+    return v
+
+
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``compound`` to the ``usacq`` subcommands."""
     c = sub.add_parser(
@@ -49,7 +73,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="output volume (.nrrd, .mha, .mhd, .nii.gz); its alpha (coverage) volume "
         "goes beside it as NAME.alpha.EXT",
     )
-    c.add_argument("--spacing", type=_positive_mm, default=0.3, help="voxel size, mm (default 0.3)")
+    c.add_argument(
+        "--spacing",
+        type=_spacing_mm,
+        default=0.3,
+        help="voxel size, mm, 0.01 to 10 (default 0.3)",
+    )
     c.add_argument(
         "--method",
         choices=["pnn", "linear"],
@@ -75,7 +104,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--threads",
-        type=int,
+        type=_threads,
         default=1,
         help="numpy engine threads for mean/max (default 1; each adds an accumulator set)",
     )
@@ -134,6 +163,7 @@ def _fail(msg: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run ``usacq compound``; 0 on success, 2 on bad input (one line on stderr)."""
     from usacq.compound import ClipRect, alpha_path, compound, write_volume
+    from usacq.compound.poses import check_transform
     from usacq.compound.volume_io import same_file
     from usacq.io.sequence import SequenceError
 
@@ -159,7 +189,10 @@ def run(args: argparse.Namespace) -> int:
             return _fail(f"{p}: exists (use --overwrite)")
     calibration = None
     if args.image_to_probe:
-        m = np.array(args.image_to_probe, dtype=np.float64).reshape(4, 4)
+        try:
+            m = check_transform(np.reshape(args.image_to_probe, (4, 4)), "--image-to-probe")
+        except ValueError as exc:
+            return _fail(str(exc))
         m[:3, 3] /= 1000.0
         calibration = {f"{args.image_frame}ToProbe": m}
     bounds = None
@@ -178,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
             fill=bool(args.fill_holes),
             engine=args.engine,
             device=args.device,
-            threads=max(1, args.threads),
+            threads=args.threads,
             bounds=bounds,
             clip=ClipRect(*args.clip) if args.clip else None,
             fan="auto" if args.fan == "auto" else None,

@@ -28,6 +28,7 @@ from usacq.io.sequence import TrackedFrame
 
 __all__ = [
     "ChainError",
+    "check_transform",
     "ChainStep",
     "FramePose",
     "TransformChain",
@@ -86,6 +87,23 @@ def _split(name: str) -> tuple[str, str] | None:
     return None if m is None else (m.group(1), m.group(2))
 
 
+def check_transform(m: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``m`` as a (4, 4) float64 homogeneous transform, or :class:`ChainError` naming ``name``.
+
+    The linear part may scale (PLUS keeps the mm/pixel scale of an image in
+    ``ImageToProbe``) but must be invertible; the bottom row must be ``0 0 0 1``.
+    """
+    v = np.asarray(m, dtype=np.float64)
+    if v.shape != (4, 4) or not np.all(np.isfinite(v)):
+        raise ChainError(f"{name}: expected a finite (4, 4) transform")
+    if not np.allclose(v[3], (0.0, 0.0, 0.0, 1.0), rtol=0.0, atol=1e-9):
+        raise ChainError(f"{name}: the bottom row is {v[3].tolist()}, not [0, 0, 0, 1]")
+    sv = np.linalg.svd(v[:3, :3], compute_uv=False)
+    if not sv[-1] > 1e-9 * sv[0]:
+        raise ChainError(f"{name}: the rotation/scale part (upper 3 x 3) is singular")
+    return v
+
+
 def resolve_chain(
     names: Iterable[str],
     source: str = "Image",
@@ -114,10 +132,7 @@ def resolve_chain(
     ChainError
         When no chain exists, naming the transforms available.
     """
-    consts = {k: np.asarray(v, dtype=np.float64) for k, v in (constants or {}).items()}
-    for k, v in consts.items():
-        if v.shape != (4, 4) or not np.all(np.isfinite(v)):
-            raise ChainError(f"{k}: expected a finite (4, 4) transform")
+    consts = {k: check_transform(v, k) for k, v in (constants or {}).items()}
     available = list(dict.fromkeys([*names, *consts]))
     if explicit is not None:
         steps: list[ChainStep] = []

@@ -233,6 +233,18 @@ def _bounds(
     return pts.min(axis=0), pts.max(axis=0)
 
 
+def _apart(a: tuple[ArrayLike, ArrayLike], b: tuple[ArrayLike, ArrayLike]) -> bool:
+    """Whether two boxes ``(lo, hi)`` have no point in common."""
+    return bool(np.any(np.asarray(a[1]) < b[0]) or np.any(np.asarray(a[0]) > b[1]))
+
+
+def _mm_box(lo: ArrayLike, hi: ArrayLike) -> str:
+    a, b = np.asarray(lo, dtype=np.float64) * 1e3, np.asarray(hi, dtype=np.float64) * 1e3
+    return "x {:.1f}..{:.1f}, y {:.1f}..{:.1f}, z {:.1f}..{:.1f} mm".format(
+        *(v for pair in zip(a, b, strict=True) for v in pair)
+    )
+
+
 def compound(
     source: Source,
     *,
@@ -310,7 +322,8 @@ def compound(
     ------
     ValueError
         Bad options, no frame that can be placed, no transform chain
-        (:class:`~usacq.compound.poses.ChainError`).
+        (:class:`~usacq.compound.poses.ChainError`), ``bounds`` that miss the sweep,
+        or no pixel inside the grid (nothing measured: no volume to return).
     """
     t_start = time.perf_counter()
     if method not in ("pnn", "linear"):
@@ -323,6 +336,8 @@ def compound(
         raise ValueError(f"spacing: expected a size > 0 m, got {spacing!r}")
     if batch_frames < 1:
         raise ValueError(f"batch_frames: expected >= 1, got {batch_frames}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads: expected >= 1, got {threads}")
     filling = HoleFilling() if fill is True else (fill or None)
 
     frames, sp, names = _frames(source)
@@ -352,7 +367,13 @@ def compound(
     if mask is not None and not mask.any():
         raise ValueError("compound: the clip rectangle and fan mask leave no pixel")
     if grid is None:
-        lo, hi = bounds if bounds is not None else _bounds(p1.placed, mask, shape, sp)
+        swept = _bounds(p1.placed, mask, shape, sp)
+        lo, hi = swept if bounds is None else bounds
+        if bounds is not None and _apart((lo, hi), swept):
+            raise ValueError(
+                f"compound: the box {_mm_box(lo, hi)} does not overlap the sweep's "
+                f"{_mm_box(*swept)}"
+            )
         grid = grid_from_bounds(lo, hi, spacing)
 
     changes: list[tuple[int, tuple[float, float]]] = []
@@ -472,6 +493,11 @@ def compound(
         bar.close()
 
     known = wgt > 0
+    if not known.any():
+        raise ValueError(
+            f"compound: no pixel of the {len(pmaps)} placed frames falls inside the grid "
+            f"{_mm_box(grid.origin, grid.to_reference(np.subtract(grid.shape, 1)))}"
+        )
     if mode == 0 or (mode == 2 and method == "linear"):
         out = np.zeros(grid.shape)
         np.divide(val, wgt, out=out, where=known)
