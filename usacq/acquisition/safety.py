@@ -706,8 +706,8 @@ def stop_on_signals(
     """While the block runs, SIGINT (Ctrl-C) and SIGTERM call ``trip(reason, source)``
     (e.g. ``session.emergency_stop``) instead of raising in the middle of a motion; the
     motion then ends with :class:`SafetyStop`.  A second signal of the same kind restores
-    Python's default (Ctrl-C twice: ``KeyboardInterrupt``).  Yields the list of signals
-    received.  Outside the main thread it installs nothing.
+    the handler from before and calls it (Ctrl-C twice: ``KeyboardInterrupt``).  Yields
+    the list of signals received.  Outside the main thread it installs nothing.
     """
     received: list[int] = []
     if threading.current_thread() is not threading.main_thread():
@@ -715,12 +715,15 @@ def stop_on_signals(
         return
     previous = {s: signal.getsignal(s) for s in signals}
 
-    def handler(signum: int, _frame: object) -> None:
+    def handler(signum: int, frame: Any) -> None:
         received.append(signum)
         name = signal.Signals(signum).name
         trip(f"{name} received", name)
         if received.count(signum) > 1:
-            signal.signal(signum, previous[signum])
+            before = previous[signum]
+            signal.signal(signum, before)
+            if callable(before):  # Ctrl-C twice: KeyboardInterrupt, now
+                before(signum, frame)
 
     for s in signals:
         signal.signal(s, handler)

@@ -32,6 +32,7 @@ it is written (``SequenceWriter``), so a crash loses at most the frame in flight
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -549,9 +550,10 @@ class Session:
                     robot.wait(0.2)
                 finally:
                     # Also after a fault mid-sweep: the frames before it are kept.
-                    recorder.feed(
-                        robot.drain_poses(), sensor.drain(), _drain_images(images, say), final=True
-                    )
+                    frames = _drain_images(images, say, lambda: self.safety.tripped)
+                    recorder.feed(robot.drain_poses(), sensor.drain(), frames, final=True)
+                # a stop while the frames were rendered (Ctrl-C): those before it are kept
+                self.safety.check()
             else:
                 self._record_while_moving(recorder, displacement, plan.speed)
         except BaseException as exc:
@@ -755,6 +757,13 @@ class _Recorder:
                 f"stay in {partial_recording_dir(self.path)}, recover them with "
                 "usacq.io.recover_sequence"
             )
+        try:
+            self._write_truth()  # the kept frames keep their ground truth
+        except OSError as exc:
+            return (
+                f"{self.count} frame(s) kept in {self.path}, their ground truth not written "
+                f"({exc.strerror or exc})"
+            )
         return None
 
     def close(self) -> tuple[int, int, Path | None]:
@@ -764,21 +773,24 @@ class _Recorder:
                 "stream's time span (check temporal_calibration and the image source)"
             )
         self.writer.close()
-        gt_path = None
-        if self.has_truth:
-            g = self.truth
-            gt_path = write_ground_truth(
-                ground_truth_path(self.path),
-                GroundTruthFrames(
-                    np.stack(g["bone_mask"]),
-                    np.stack(g["full_bone_mask"]),
-                    np.stack(g["bone_rows"]),
-                    np.array([-1 if v is None else v for v in g["g_left"]]),
-                    np.array([-1 if v is None else v for v in g["g_right"]]),
-                    np.array(g["timestamp"]),
-                ),
-            )
-        return self.count, self.skipped, gt_path
+        return self.count, self.skipped, self._write_truth()
+
+    def _write_truth(self) -> Path | None:
+        """The simulator's ground truth of the frames written (``.gt.npz`` beside them)."""
+        if not self.has_truth:
+            return None
+        g = self.truth
+        return write_ground_truth(
+            ground_truth_path(self.path),
+            GroundTruthFrames(
+                np.stack(g["bone_mask"]),
+                np.stack(g["full_bone_mask"]),
+                np.stack(g["bone_rows"]),
+                np.array([-1 if v is None else v for v in g["g_left"]]),
+                np.array([-1 if v is None else v for v in g["g_right"]]),
+                np.array(g["timestamp"]),
+            ),
+        )
 
 
 #: The per-frame fields the recorder writes itself (a plugin may not give them).
@@ -799,10 +811,13 @@ def _recording_fields(plugins: PluginHost, ctx: SweepContext) -> dict[str, Any]:
     return fields
 
 
-def _drain_images(images: ImageSource, say: Callable[[str], None]) -> list[ImageFrame]:
+def _drain_images(
+    images: ImageSource, say: Callable[[str], None], stopped: Callable[[], bool]
+) -> list[ImageFrame]:
     """The frames since the last drain; a source that renders them lazily (the simulator's:
     ``due()`` then ``render(request)``) is rendered one by one, shown on a progress bar
-    when ``say`` can draw one (:class:`usacq.progress.Progress`)."""
+    when ``say`` can draw one (:class:`usacq.progress.Progress`), until ``stopped()``
+    (an e-stop: the frames rendered before it are returned)."""
     due, render = getattr(images, "due", None), getattr(images, "render", None)
     if due is None or render is None:
         return images.drain()
@@ -810,12 +825,15 @@ def _drain_images(images: ImageSource, say: Callable[[str], None]) -> list[Image
     make_bar = getattr(say, "bar", None)
     if make_bar is None:
         say(f"rendering {len(requests)} frames")
-        return [render(r) for r in requests]
     out = []
-    with make_bar(len(requests), "render", "frame") as bar:
+    shown = make_bar(len(requests), "render", "frame") if make_bar else None
+    with shown if shown is not None else contextlib.nullcontext() as bar:
         for r in requests:
+            if stopped():
+                break
             out.append(render(r))
-            bar.update()
+            if bar is not None:
+                bar.update()
     return out
 
 
