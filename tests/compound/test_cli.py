@@ -230,3 +230,26 @@ def test_register_never_replaces_its_inputs(which: str, tmp_path: Path, capsys) 
         main(["register", str(sweep), "--mesh", str(mesh), "-o", "r.txt", "--points", "r.txt"]) == 2
     )
     assert "both -o and --points" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("device", "message"),
+    [
+        ("cuda:7", "CUDA is not available"),
+        ("cuda", "CUDA is not available"),
+        ("banana", "not a torch device"),
+        ("meta", "runs on cpu or cuda"),
+    ],
+)
+def test_compound_bad_device_is_one_line(  # type: ignore[no-untyped-def]
+    device, message, sweep_file: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "v.nrrd"
+    argv = ["compound", str(sweep_file), "-o", str(out), "--no-progress"]
+    assert main([*argv, "--engine", "torch", "--device", device]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"usacq compound: --device {device!r}: ")
+    assert message in err and len(err.splitlines()) == 1 and not out.exists()

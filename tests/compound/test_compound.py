@@ -358,6 +358,8 @@ def test_bad_options() -> None:
         compound(seq, spacing=1e-7)
     with pytest.raises(ValueError, match="threads"):
         compound(seq, threads=-2)
+    with pytest.raises(ValueError, match="device 'banana'"):
+        compound(seq, engine="torch", device="banana")
 
 
 def test_a_volume_with_nothing_measured_is_refused() -> None:

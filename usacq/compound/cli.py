@@ -201,6 +201,15 @@ def run(args: argparse.Namespace) -> int:
         bounds = (e[[0, 2, 4]], e[[1, 3, 5]])
         if np.any(bounds[1] < bounds[0]):
             return _fail("--extent: each max must be >= its min")
+    if args.engine == "torch":
+        try:
+            from usacq.compound.engine_torch import torch_device
+
+            torch_device(args.device)
+        except ImportError as exc:
+            return _fail(f"engine 'torch' unavailable: {exc}")
+        except ValueError as exc:
+            return _fail(f"--{exc}")
     logging.basicConfig(level=logging.WARNING, format="usacq compound: %(message)s")
     try:
         vol = compound(

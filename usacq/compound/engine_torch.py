@@ -19,7 +19,43 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["TorchAccumulator"]
+__all__ = ["TorchAccumulator", "torch_device"]
+
+
+def torch_device(device: str | None = None) -> Any:
+    """``device`` as a usable ``torch.device`` (default: ``cuda`` when present, else ``cpu``).
+
+    Raises
+    ------
+    ValueError
+        Not a device name, not a CPU or CUDA device (the engine's float64 arithmetic
+        needs one), CUDA asked for but absent, no such CUDA device, or a device torch
+        cannot allocate on; one line naming the device.
+    """
+    import torch
+
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        d = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(
+            f"device {device!r}: not a torch device (e.g. cpu, cuda, cuda:0)"
+        ) from None
+    if d.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r}: the torch engine runs on cpu or cuda")
+    if d.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available to this torch")
+        n = torch.cuda.device_count()
+        if d.index is not None and d.index >= n:
+            raise ValueError(f"device {device!r}: there are {n} CUDA device(s), 0 to {n - 1}")
+    try:
+        torch.zeros(1, device=d)
+    except (RuntimeError, AssertionError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"device {device!r}: not usable ({first})") from None
+    return d
 
 
 class TorchAccumulator:
@@ -50,7 +86,7 @@ class TorchAccumulator:
         import torch
 
         self.torch = torch
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = torch_device(device)
         self.shape = tuple(int(v) for v in shape)
         self.n = int(np.prod(self.shape))
         self.method = method

@@ -339,6 +339,10 @@ def compound(
     if threads is not None and threads < 1:
         raise ValueError(f"threads: expected >= 1, got {threads}")
     filling = HoleFilling() if fill is True else (fill or None)
+    if engine == "torch":
+        from usacq.compound.engine_torch import torch_device
+
+        device = str(torch_device(device))  # checked before any frame is read
 
     frames, sp, names = _frames(source)
     if element_spacing is not None:
