@@ -161,7 +161,8 @@ def test_bad_pose_rejected(path):
 def test_bad_command_attribute(path):
     with h5py.File(path, "r+") as f:
         f["rotations/001"].attrs["axis"] = "w"
-    with pytest.raises(AlignmentLogError, match=r"rotations/001: command.axis: expected one of"):
+    # The file's name of the field, not the reader's (command.axis).
+    with pytest.raises(AlignmentLogError, match=r"rotations/001\.axis: expected one of"):
         read_alignment_log(path)
 
 

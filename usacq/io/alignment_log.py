@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -445,15 +446,81 @@ def _dataset(group: Any, name: str, data: NDArray[np.float64], unit: str) -> Non
     ds.attrs["unit"] = unit
 
 
-def _attr(group: Any, key: str, where: str) -> Any:
+_MISSING: Any = object()
+
+
+def _raw_attr(group: Any, key: str, where: str, default: Any = _MISSING) -> Any:
+    """An attribute as stored, with bytes decoded and numpy scalars (and 0-d or
+    one-element arrays, as MATLAB writes scalars) turned into Python values."""
     if key not in group.attrs:
-        raise _fail(where, f"missing attribute {key!r}")
-    v = group.attrs[key]
-    if isinstance(v, bytes):
-        v = v.decode()
+        if default is _MISSING:
+            raise _fail(where, f"missing attribute {key!r}")
+        return default
+    try:
+        v = group.attrs[key]
+    except (OSError, TypeError, ValueError) as exc:
+        raise _fail(where, f"unreadable ({exc})") from None
+    if isinstance(v, np.ndarray) and v.size == 1 and v.ndim <= 1:
+        v = v.reshape(())[()]
     if isinstance(v, np.generic):
         v = v.item()
+    if isinstance(v, bytes):
+        try:
+            v = v.decode()
+        except UnicodeDecodeError:
+            raise _fail(where, "not valid UTF-8 text") from None
     return v
+
+
+def _describe(v: Any) -> str:
+    if isinstance(v, np.ndarray):
+        return f"an array of shape {v.shape}"
+    return f"{type(v).__name__} {v!r}"
+
+
+def _float_attr(group: Any, key: str, where: str, default: Any = _MISSING) -> float:
+    """A real number (int or float, not bool nor text); ``inf`` and ``nan`` pass (the
+    caller decides)."""
+    v = _raw_attr(group, key, where, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _fail(where, f"expected a number, got {_describe(v)}")
+    return float(v)
+
+
+def _int_attr(group: Any, key: str, where: str) -> int:
+    """An integer (a float with an integral value passes: MATLAB writes doubles)."""
+    v = _raw_attr(group, key, where)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _fail(where, f"expected an integer, got {_describe(v)}")
+    return v
+
+
+def _str_attr(
+    group: Any,
+    key: str,
+    where: str,
+    choices: tuple[str, ...] | None = None,
+    default: Any = _MISSING,
+) -> str:
+    v = _raw_attr(group, key, where, default)
+    if not isinstance(v, str):
+        raise _fail(where, f"expected text, got {_describe(v)}")
+    if choices is not None and v not in choices:
+        raise _fail(where, f"expected one of {choices}, got {v!r}")
+    return v
+
+
+def _bool_attr(group: Any, key: str, where: str, default: Any = _MISSING) -> bool:
+    """A boolean as the writer stores it (HDF5 enum FALSE/TRUE); the integers 0 and 1
+    pass too."""
+    v = _raw_attr(group, key, where, default)
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, int) and v in (0, 1):
+        return bool(v)
+    raise _fail(where, f"expected a boolean (true/false, or 0/1), got {_describe(v)}")
 
 
 def _array(group: Any, key: str, where: str) -> NDArray[np.float64]:
@@ -496,47 +563,89 @@ def read_alignment_log(path: str | os.PathLike[str]) -> AlignmentLog:
         raise AlignmentLogError(f"{p}: file is damaged ({exc})") from None
 
 
+_GROUP_NAME = re.compile(r"\d{3,}")
+#: Values of the ``sensor_calibrated`` attribute (``/attributes``) the writer writes.
+_SENSOR_CALIBRATED = ("true", "false")
+
+
+def _rotation_groups(f: Any) -> list[tuple[str, Any]]:
+    """The ``rotations/NNN`` groups in numeric order; any other name is refused."""
+    import h5py
+
+    if "rotations" not in f or not isinstance(f["rotations"], h5py.Group):
+        raise _fail("rotations", "missing (expected a group)")
+    rg = f["rotations"]
+    if len(rg) == 0:
+        raise _fail("rotations", "empty: a log needs at least one rotation")
+    out = []
+    for key in rg.keys():
+        where = f"rotations/{key}"
+        if not (_GROUP_NAME.fullmatch(key) and key == f"{int(key):03d}"):
+            raise _fail(where, "expected a group named NNN (000, 001, ... in order)")
+        if not isinstance(rg[key], h5py.Group):
+            raise _fail(where, "expected a group")
+        out.append((key, rg[key]))
+    return sorted(out, key=lambda kv: int(kv[0]))
+
+
+def _read_probe(g: Any) -> ProbeGeometry:
+    kw: dict[str, Any] = {}
+    for k in _PROBE_FIELDS:
+        if k in ("name", "kind"):
+            kw[k] = _str_attr(g, k, f"probe.{k}")
+        else:
+            kw[k] = _float_attr(g, k, f"probe.{k}")
+    try:
+        return ProbeGeometry(**kw)
+    except RigError as exc:
+        raise AlignmentLogError(str(exc)) from None
+
+
+def _read_command(g: Any, where: str, poses: NDArray[np.float64]) -> RotationCommand:
+    kind = _str_attr(g, "kind", f"{where}.kind", _KINDS)
+    axis = _str_attr(g, "axis", f"{where}.axis", _AXES)
+    # start_angle, end_angle and back_and_forth are optional (no estimator reads
+    # them): the range defaults to the one the poses show.
+    start = _float_attr(g, "start_angle", f"{where}.start_angle", 0.0)
+    if "end_angle" in g.attrs:
+        end = _float_attr(g, "end_angle", f"{where}.end_angle")
+    else:
+        try:
+            phi = rotation_angle(as_transforms(poses, f"{where}/tcp2base"), axis)
+        except ValueError as exc:
+            raise _fail(where, str(exc)) from None
+        end = float(phi[int(np.argmax(np.abs(phi)))])
+    speed = _float_attr(g, "angular_velocity", f"{where}.angular_velocity")
+    force = _float_attr(g, "force_setpoint", f"{where}.force_setpoint")
+    back = _bool_attr(g, "back_and_forth", f"{where}.back_and_forth", False)
+    try:
+        return RotationCommand(kind, axis, start, end, speed, force, back)
+    except AlignmentLogError as exc:
+        # RotationCommand names its fields command.<attr>; the file's name is
+        # rotations/NNN.<attr>.
+        msg = str(exc)
+        if msg.startswith("command."):
+            raise AlignmentLogError(f"{where}.{msg[len('command.'):]}") from None
+        raise _fail(where, msg) from None
+
+
 def _read(f: Any, name: str) -> AlignmentLog:
-    fmt = f.attrs.get("format")
-    if isinstance(fmt, bytes):
-        fmt = fmt.decode()
-    if fmt != FORMAT_NAME:
-        raise _fail("format", f"not a usacq alignment log (format attribute is {fmt!r})")
-    ver = int(_attr(f, "format_version", "format_version"))
+    fmt = _raw_attr(f, "format", "format", None)
+    if not (isinstance(fmt, str) and fmt == FORMAT_NAME):
+        shown = fmt if isinstance(fmt, (str, type(None))) else _describe(fmt)
+        raise _fail("format", f"not a usacq alignment log (format attribute is {shown!r})")
+    ver = _int_attr(f, "format_version", "format_version")
     if ver > FORMAT_VERSION or ver < 1:
         raise _fail(
             "format_version", f"unsupported version {ver} (this reader knows 1..{FORMAT_VERSION})"
         )
-    probe = None  # optional: no estimator reads it
-    if "probe" in f:
-        try:
-            probe = ProbeGeometry(**{k: _attr(f["probe"], k, f"probe.{k}") for k in _PROBE_FIELDS})
-        except RigError as exc:
-            raise AlignmentLogError(str(exc)) from None
-    if "rotations" not in f or len(f["rotations"]) == 0:
-        raise _fail("rotations", "missing or empty")
+    probe = _read_probe(f["probe"]) if "probe" in f else None  # optional: no estimator reads it
+    offset = _float_attr(f, "sensor_clock_offset", "sensor_clock_offset")
     rotations = []
-    for key in sorted(f["rotations"].keys()):
-        g = f["rotations"][key]
+    for key, g in _rotation_groups(f):
         where = f"rotations/{key}"
-        # start_angle, end_angle and back_and_forth are optional (no estimator reads
-        # them): the range defaults to the one the poses show.
-        cmd_kw = {k: _attr(g, k, f"{where}.{k}") for k in _CMD_FIELDS if k not in _OPTIONAL}
-        cmd_kw["back_and_forth"] = bool(g.attrs.get("back_and_forth", False))
         poses = _array(g, "tcp2base", where)
-        far = 0.0
-        if "end_angle" not in g.attrs and cmd_kw["axis"] in _AXES:
-            try:
-                phi = rotation_angle(as_transforms(poses, f"{where}/tcp2base"), cmd_kw["axis"])
-            except ValueError as exc:
-                raise _fail(where, str(exc)) from None
-            far = float(phi[int(np.argmax(np.abs(phi)))])
-        cmd_kw["start_angle"] = float(g.attrs.get("start_angle", 0.0))
-        cmd_kw["end_angle"] = float(g.attrs.get("end_angle", far))
-        try:
-            cmd = RotationCommand(**cmd_kw)
-        except AlignmentLogError as exc:
-            raise _fail(where, str(exc)) from None
+        cmd = _read_command(g, where, poses)
         rotations.append(
             RotationRecord(
                 command=cmd,
@@ -562,18 +671,31 @@ def _read(f: Any, name: str) -> AlignmentLog:
     if "attributes" in f:
         for k, v in f["attributes"].attrs.items():
             attrs[str(k)] = v.decode() if isinstance(v, bytes) else str(v)
+        if "sensor_calibrated" in attrs:
+            _str_attr(
+                f["attributes"],
+                "sensor_calibrated",
+                "attributes.sensor_calibrated",
+                _SENSOR_CALIBRATED,
+            )
     log = AlignmentLog(
         probe=probe,
         sensor2tcp=_array(f, "sensor2tcp", ""),
         tcp2flange=_array(f, "tcp2flange", "") if "tcp2flange" in f else None,
         rotations=tuple(rotations),
-        sensor_clock_offset=float(_attr(f, "sensor_clock_offset", "sensor_clock_offset")),
+        sensor_clock_offset=offset,
         true_normal_base=normal,
         contact_point_base=contact,
-        source=str(f.attrs.get("source", "unknown")),
-        software_version=str(f.attrs.get("software_version", "unknown")),
-        created=str(f.attrs.get("created", "")),
+        source=_text(f, "source", "unknown"),
+        software_version=_text(f, "software_version", "unknown"),
+        created=_text(f, "created", ""),
         attributes=attrs,
     )
     _check_axial_reaction(log)
     return log
+
+
+def _text(f: Any, key: str, default: str) -> str:
+    """A free-form root attribute (no estimator reads it): any value, as text."""
+    v = _raw_attr(f, key, key, default)
+    return v if isinstance(v, str) else str(v)
