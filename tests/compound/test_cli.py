@@ -253,3 +253,53 @@ def test_compound_bad_device_is_one_line(  # type: ignore[no-untyped-def]
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"usacq compound: --device {device!r}: ")
     assert message in err and len(err.splitlines()) == 1 and not out.exists()
+
+
+def test_compound_errors_name_the_users_paths_once(  # type: ignore[no-untyped-def]
+    sweep_file: Path, tmp_path: Path, capsys
+) -> None:
+    def err_of(*argv: str) -> str:
+        assert main(["compound", *argv, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1
+        return err
+
+    missing = tmp_path / "no" / "such" / "t.nrrd"
+    err = err_of(str(sweep_file), "-o", str(missing))
+    assert str(missing) in err and "no such folder" in err and ".tmp" not in err
+    assert err_of(str(tmp_path), "-o", "v.nrrd").endswith(": is a directory, not a file")
+    bad = tmp_path / "x.igs.mha"
+    bad.write_text("hello\n")
+    err = err_of(str(bad), "-o", str(tmp_path / "v.nrrd"))
+    assert err.count(str(bad)) == 1 and err.startswith(f"usacq compound: {bad}: ")
+    err = err_of(str(sweep_file), "-o", str(tmp_path / "v.nrrd"), "--extent", *["1"] * 6)
+    assert "compound: compound:" not in err and err.count(str(sweep_file)) == 1
+
+
+def test_register_checks_its_paths_before_working(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    seq = ph.sweep(lambda p: 0 * p[..., 0], n=4)
+    sweep = write_sequence(tmp_path / "s.igs.mha", seq.frames, seq.header)
+    mesh = tmp_path / "bone.stl"
+    trimesh.creation.box(extents=(40.0, 40.0, 10.0)).export(mesh)
+    for argv, message in [
+        ([str(tmp_path), "--mesh", str(mesh), "-o", "r.h5"], "is a directory"),
+        ([str(sweep), "--mesh", str(tmp_path), "-o", "r.h5"], "is a directory"),
+        ([str(sweep), "--mesh", str(mesh), "-o", str(tmp_path / "no" / "r.h5")], "no such folder"),
+    ]:
+        assert main(["register", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+
+
+def test_write_errors_name_the_output_not_the_temporary_file(tmp_path: Path) -> None:
+    from usacq.compound.files import write_atomically
+
+    out = tmp_path / "v.nrrd"
+
+    def fail(tmp: Path) -> None:
+        tmp.write_text("partial")
+        raise RuntimeError(f"cannot write {tmp}: disk full")
+
+    with pytest.raises(OSError, match="v.nrrd: cannot write") as exc:
+        write_atomically(out, fail)
+    assert ".tmp" not in str(exc.value) and list(tmp_path.iterdir()) == []

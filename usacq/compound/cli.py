@@ -163,14 +163,14 @@ def _fail(msg: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run ``usacq compound``; 0 on success, 2 on bad input (one line on stderr)."""
     from usacq.compound import ClipRect, alpha_path, compound, write_volume
+    from usacq.compound.files import about, input_problem, output_problem, same_file
     from usacq.compound.poses import check_transform
-    from usacq.compound.volume_io import same_file
     from usacq.io.sequence import SequenceError
 
     src = Path(args.sweep)
     out = Path(args.output)
-    if not src.is_file():
-        return _fail(f"{src}: no such file")
+    if (problem := input_problem(src)) is not None:
+        return _fail(problem)
     try:
         a_path = None if args.no_alpha else alpha_path(out)
     except ValueError as exc:
@@ -185,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
             "give another output or --no-alpha"
         )
     for p in (out, a_path):
+        if p is not None and (problem := output_problem(p)) is not None:
+            return _fail(problem)
         if p is not None and p.exists() and not args.overwrite:
             return _fail(f"{p}: exists (use --overwrite)")
     calibration = None
@@ -231,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except (SequenceError, ValueError, KeyError, OSError) as exc:
-        return _fail(f"{src}: {exc}".replace("\n", " "))
+        return _fail(about(src, exc))
     except ImportError as exc:
         return _fail(f"engine {args.engine!r} unavailable: {exc}")
     try:

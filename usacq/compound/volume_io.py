@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from usacq.compound.files import write_atomically
 from usacq.compound.grid import VolumeGrid
 
 __all__ = [
     "LPS_FROM_REFERENCE",
     "alpha_path",
     "read_volume",
-    "same_file",
     "write_volume",
 ]
 
@@ -54,17 +54,6 @@ def alpha_path(path: str | os.PathLike[str]) -> Path:
     raise ValueError(f"{path}: unknown volume format")
 
 
-def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
-    """Whether ``a`` and ``b`` name the same file (also through a hard or symbolic link).
-
-    Paths that do not both exist are compared once resolved.
-    """
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return Path(a).resolve() == Path(b).resolve()
-
-
 def write_volume(
     path: str | os.PathLike[str],
     values: NDArray[np.generic],
@@ -83,6 +72,8 @@ def write_volume(
         ``path`` exists and ``overwrite`` is False.
     ValueError
         Unknown extension, or ``values`` not of ``grid.shape``.
+    OSError
+        The folder is missing or the write failed (the message names ``path``).
     """
     p = Path(path)
     kind = _kind(p)
@@ -94,8 +85,8 @@ def write_volume(
     s_mm = grid.spacing * 1000.0
     origin = LPS_FROM_REFERENCE @ np.asarray(grid.origin)
     direction = np.diag([-1.0, -1.0, 1.0])
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp{p.name[p.name.index('.') :]}")
-    try:
+
+    def write(tmp: Path) -> None:
         if kind == "nrrd":
             import nrrd
 
@@ -115,10 +106,8 @@ def write_volume(
             img.SetOrigin(tuple(float(v) for v in origin))
             img.SetDirection(tuple(float(v) for v in direction.ravel()))
             sitk.WriteImage(img, str(tmp), useCompression=compress)
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+    write_atomically(p, write)
     return p
 
 

@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     import trimesh
 
     from bone_eval.detectors import DetectorUnavailableError
-    from usacq.compound.volume_io import same_file
+    from usacq.compound.files import about, input_problem, output_problem, same_file
     from usacq.io.sequence import SequenceError
     from usacq.registration import (
         bone_points_from_sweep,
@@ -88,14 +88,16 @@ def run(args: argparse.Namespace) -> int:
 
     sweep, mesh_path, out = Path(args.sweep), Path(args.mesh), Path(args.output)
     for p in (sweep, mesh_path):
-        if not p.is_file():
-            return _fail(f"{p}: no such file")
+        if (problem := input_problem(p)) is not None:
+            return _fail(problem)
     if out.suffix.lower() not in (".h5", ".hdf5", ".tfm", ".txt", ".mat"):
         return _fail(f"{out}: expected a .h5, .tfm or .txt transform file")
     outputs = [out, *([Path(args.points)] if args.points else [])]
     if len(outputs) == 2 and same_file(*outputs):
         return _fail(f"{out}: given as both -o and --points")
     for q in outputs:
+        if (problem := output_problem(q)) is not None:
+            return _fail(problem)
         for given, what in ((sweep, "sweep"), (mesh_path, "mesh")):
             if same_file(q, given):
                 return _fail(
@@ -119,11 +121,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             initial = read_transform(args.initial)
         except (RuntimeError, OSError, ValueError) as exc:
-            return _fail(f"{args.initial}: {exc}".replace("\n", " "))
+            return _fail(about(args.initial, exc))
     try:
         bp = bone_points_from_sweep(sweep, args.detector, column_step=args.column_step)
     except (SequenceError, ValueError, KeyError, OSError, DetectorUnavailableError) as exc:
-        return _fail(f"{sweep}: {exc}".replace("\n", " "))
+        return _fail(about(sweep, exc))
     if bp.points.shape[0] < 12:
         return _fail(f"{sweep}: only {bp.points.shape[0]} bone points detected")
     reg = register(
@@ -133,9 +135,12 @@ def run(args: argparse.Namespace) -> int:
         beams=None if args.exact_points else bp.beams,
         inlier_distance=args.inlier_distance / 1000.0,
     )
-    write_transform(out, reg.model2reference, overwrite=args.overwrite)
-    if args.points:
-        write_points(args.points, bp.points, overwrite=args.overwrite)
+    try:
+        write_transform(out, reg.model2reference, overwrite=args.overwrite)
+        if args.points:
+            write_points(args.points, bp.points, overwrite=args.overwrite)
+    except (OSError, ValueError) as exc:
+        return _fail(str(exc))
     d = {
         "sweep": str(sweep),
         "mesh": str(mesh_path),

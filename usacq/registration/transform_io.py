@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from usacq.compound.files import write_atomically
+
 __all__ = ["read_transform", "write_points", "write_transform"]
 
 _F = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -45,14 +47,7 @@ def write_transform(
     t = sitk.AffineTransform(3)
     t.SetMatrix(tuple(float(v) for v in m[:3, :3].ravel()))
     t.SetTranslation(tuple(float(v) for v in m[:3, 3]))
-    tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp{p.suffix}")
-    try:
-        sitk.WriteTransform(t, str(tmp))
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return p
+    return write_atomically(p, lambda tmp: sitk.WriteTransform(t, str(tmp)))
 
 
 def read_transform(path: str | os.PathLike[str]) -> NDArray[np.float64]:
@@ -91,7 +86,8 @@ def write_points(
         text = "\n".join(lines) + "\n"
     else:
         text = "x_mm,y_mm,z_mm\n" + "".join(f"{x:.4f},{y:.4f},{z:.4f}\n" for x, y, z in mm)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, p)
-    return p
+
+    def write(tmp: Path) -> None:
+        tmp.write_text(text)
+
+    return write_atomically(p, write)
