@@ -66,6 +66,7 @@ def test_plugins_section():
         ({"sweep": {"length": 50}}, r"sweep: unknown key\(s\) \['length'\]"),
         ({"sweep": {"length_mm": "fifty"}}, r"sweep.length_mm: expected a number, got 'fifty'"),
         ({"sweep": {"speed_mm_s": 0}}, r"sweep.speed_mm_s: expected > 0.0, got 0"),
+        ({"sweep": {"length_mm": 0.05}}, r"sweep.length_mm: expected >= 1.0, got 0.05"),
         ({"sweep": {"force_n": 50}}, r"sweep.force_n: expected <= 20.0, got 50"),
         ({"sweep": {"direction": "z"}}, r"sweep.direction: expected one of \['x', 'y'\]"),
         ({"robot": {"backend": "ros"}}, r"robot.backend: expected one of"),

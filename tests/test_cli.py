@@ -88,7 +88,9 @@ def test_datasets_list_and_make_errors(capsys):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--length", "-10"], "--length: expected 0 < length <= 300 mm, got -10"),
+        (["--length", "-10"], "--length: expected 1 <= length <= 300 mm, got -10"),
+        # metres where the command line takes mm: a 0.05 mm sweep was recorded silently
+        (["--length", "0.05"], "got 0.05 (the unit is mm)"),
         (["--speed", "1000"], "--speed: expected 0 < speed <= 50 mm/s, got 1000"),
         (["--force", "0"], "--force"),
         (["--force-control", "spring", "--normal-tracking"], "--normal-tracking needs"),

@@ -43,6 +43,13 @@ CASES = [
     (["align", "--sim", "forearm", "--out", "{d}/no/a.h5"], "the folder {d}/no does not exist"),
     (["align", "--sim", "forearm", "--out", "{d}/exists.toml"], "exists (--overwrite replaces"),
     (["align", "--config", "{d}/port.toml", "--out", "{d}"], "--out {d}: is a folder"),
+    # the simulator's own checks raised from inside it (a traceback), or let NaN through
+    (["align", "--sim", "forearm", "--tilt-in", "90"], "--tilt-in: expected a finite angle"),
+    (["align", "--sim", "forearm", "--tilt-out", "nan"], "within +-60 deg, got nan"),
+    (["align", "--sim", "forearm", "--seed", "-1"], "--seed: expected an integer >= 0, got -1"),
+    (["calibrate-sensor", "--sim", "forearm", "--dwell", "nan"], "--dwell: expected 0-60 s"),
+    (["sim", "serve", "--duration", "-1"], "--duration: expected > 0 s, got -1"),
+    (["sim", "serve", "--duration", "nan"], "--duration: expected > 0 s, got nan"),
     (["sim", "serve", "--write-config", "{d}"], "--write-config {d}: is a folder"),
     (["sim", "serve", "--write-config", "{d}/no/lab.toml"], "the folder {d}/no does not"),
 ]

@@ -50,6 +50,18 @@ def _out_dir_problem(flag: str, path: str | os.PathLike[str]) -> str | None:
     return None
 
 
+def _sim_start_problem(args: argparse.Namespace) -> str | None:
+    """``--seed``, ``--tilt-in`` and ``--tilt-out`` of a simulated alignment in the command
+    line's words, before the world is built (the simulator checks the same:
+    ``SimWorld.create``, ``rng_streams``), or None."""
+    if args.seed < 0:
+        return f"--seed: expected an integer >= 0, got {args.seed}"
+    for flag, v in (("--tilt-in", args.tilt_in), ("--tilt-out", args.tilt_out)):
+        if not (math.isfinite(v) and abs(v) < 60):
+            return f"{flag}: expected a finite angle within +-60 deg, got {v:g}"
+    return None
+
+
 def _deg(x: float | None) -> float | None:
     return None if x is None else math.degrees(x)
 
@@ -252,7 +264,7 @@ def _cmd_calibrate_sensor(args: argparse.Namespace) -> int:
 
     say = Progress(enabled=not args.quiet)
     where = args.config or f"sim:{args.sim} probe={args.probe} seed={args.seed}"
-    if args.dwell <= 0 or args.dwell > 60:
+    if not (math.isfinite(args.dwell) and 0 < args.dwell <= 60):
         print(f"usacq calibrate-sensor: --dwell: expected 0-60 s, got {args.dwell}",
               file=sys.stderr)
         return EXIT_USAGE
@@ -447,6 +459,9 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     except SceneError as exc:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if (problem := _sim_start_problem(args)) is not None:
+        print(f"usacq align: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         proto = PROTOCOLS[args.protocol](
             **({"method": args.method} if args.method else {}),
@@ -539,6 +554,10 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
     if (problem := frame_rate_problem(args.frame_rate)) is not None:
         print(f"usacq sim serve: {problem}", file=sys.stderr)
         return EXIT_USAGE
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"usacq sim serve: --duration: expected > 0 s, got {args.duration:g}",
+              file=sys.stderr)
+        return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
     for flag, port in zip(
         ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"), ports, strict=True
@@ -618,19 +637,20 @@ def _write_lab_toml(path: Path, tables: dict[str, dict[str, Any]], args: Any) ->
 
 def _sweep_option_error(exc: ValueError) -> str:
     """A SweepConfig error in the command line's words (mm, mm/s, option names)."""
+    from usacq.acquisition.config import MIN_SWEEP_LENGTH
+
     text = str(exc)
-    for field, option, scale, unit in (
-        ("length", "--length", 1e3, "mm"),
-        ("speed", "--speed", 1e3, "mm/s"),
+    for field, option, unit, expected in (
+        ("length", "--length", "mm", f"{MIN_SWEEP_LENGTH * 1e3:g} <= length <= 300 mm"),
+        ("speed", "--speed", "mm/s", "0 < speed <= 50 mm/s"),
     ):
         if text.startswith(f"SweepConfig.{field}:"):
-            lo, hi = (0.0, 300.0) if field == "length" else (0.0, 50.0)
             got = text.rsplit("got ", 1)[-1]
             try:
-                got = f"{float(got) * scale:g}"
+                got = f"{float(got) * 1e3:g}"
             except ValueError:
                 pass
-            return f"{option}: expected {lo:g} < {option[2:]} <= {hi:g} {unit}, got {got}"
+            return f"{option}: expected {expected}, got {got} (the unit is {unit})"
     return (
         text.replace("SweepConfig.force_control", "--force-control")
         .replace("SweepConfig.normal_tracking", "--normal-tracking")

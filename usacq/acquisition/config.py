@@ -312,6 +312,10 @@ class SimConfig:
     tilt_out: float = math.radians(4.0)
 
 
+#: The shortest sweep, m (1 mm).
+MIN_SWEEP_LENGTH = 0.001
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """A linear sweep under compliant force control (SI units).
@@ -348,14 +352,16 @@ class SweepConfig:
     start: str = "centered"
 
     def __post_init__(self) -> None:
+        # a sweep shorter than MIN_SWEEP_LENGTH is a length given in m where mm was asked
         checks = (
-            ("length", self.length, 0.0, 0.3, "m"),
-            ("speed", self.speed, 0.0, 0.05, "m/s"),
+            ("length", self.length, MIN_SWEEP_LENGTH, 0.3, "m", "<="),
+            ("speed", self.speed, 0.0, 0.05, "m/s", "<"),
         )
-        for name, v, lo, hi, unit in checks:
-            if not (isinstance(v, int | float) and math.isfinite(v) and lo < v <= hi):
+        for name, v, lo, hi, unit, op in checks:
+            above = lo <= v if op == "<=" else lo < v
+            if not (isinstance(v, int | float) and math.isfinite(v) and above and v <= hi):
                 raise ValueError(
-                    f"SweepConfig.{name}: expected {lo} < {name} <= {hi} {unit}, got {v!r}"
+                    f"SweepConfig.{name}: expected {lo} {op} {name} <= {hi} {unit}, got {v!r}"
                 )
         try:
             check_force_setpoint(self.force, "SweepConfig.force")
@@ -516,7 +522,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     w = table("sweep")
     try:
         sweep = SweepConfig(
-            w.number("length_mm", 50.0, 0.0, 300.0, strict_lo=True) / 1000.0,
+            w.number("length_mm", 50.0, MIN_SWEEP_LENGTH * 1e3, 300.0) / 1000.0,
             w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
             w.number("force_n", 5.0, 0.0, FORCE_SETPOINT_MAX, strict_lo=True),
             w.string("direction", "y", ("x", "y")),
