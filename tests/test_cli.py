@@ -45,6 +45,30 @@ def test_align_offline_plot_writes_png(tmp_path, capsys):
     png = tmp_path / "fit.png"
     assert main(["align-offline", str(FIG5), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a name without a suffix: matplotlib adds .png, and the report says so (it named
+    # the path given)
+    capsys.readouterr()
+    assert main(["align-offline", str(FIG5), "--plot", str(tmp_path / "fit2"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["plot"] == str(tmp_path / "fit2.png")
+    assert (tmp_path / "fit2.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("plot", "message"),
+    [
+        ("{d}", "--plot {d}: is a folder"),
+        ("{d}/no/fit.png", "the folder {d}/no does not exist"),
+        ("{d}/fit.txt", "'.txt' is not an image format matplotlib writes"),
+    ],
+)
+def test_align_offline_plot_path_is_checked_before_the_estimate(tmp_path, capsys, plot, message):
+    # a traceback (or a plot written elsewhere) after the whole estimate
+    d = str(tmp_path)
+    assert main(["align-offline", str(FIG5), "--plot", plot.format(d=d)]) == 2
+    captured = capsys.readouterr()
+    err = _error_lines(captured.err)
+    assert len(err) == 1 and message.format(d=d) in err[0], err
+    assert captured.out == "" and list(tmp_path.iterdir()) == []
 
 
 def test_tilt_is_applied_to_the_target(capsys):

@@ -62,6 +62,25 @@ def _sim_start_problem(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _plot_path(flag: str, path: str) -> tuple[Path, str | None]:
+    """The file a plot at ``path`` goes to (``.png`` added to a name without a suffix, as
+    matplotlib does) and why it cannot be written there, or None."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    p = Path(path)
+    if p.is_dir():
+        return p, f"{flag} {path}: is a folder, expected a file name (e.g. fit.png)"
+    if not p.suffix:
+        p = p.with_name(p.name + ".png")
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if p.suffix[1:].lower() not in formats:
+        return p, (
+            f"{flag} {path}: {p.suffix!r} is not an image format matplotlib writes "
+            f"(one of {', '.join(sorted(formats))})"
+        )
+    return p, _out_file_problem(flag, p, overwrite=True)
+
+
 def _deg(x: float | None) -> float | None:
     return None if x is None else math.degrees(x)
 
@@ -140,6 +159,11 @@ def _print_human(d: dict[str, Any], truth: np.ndarray | None, log: Any) -> None:
 def _cmd_align_offline(args: argparse.Namespace) -> int:
     from usacq.progress import Progress
 
+    if args.plot:  # checked before the estimate, which takes a while
+        args.plot, problem = _plot_path("--plot", args.plot)
+        if problem is not None:
+            print(f"usacq align-offline: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     progress = Progress(enabled=not args.quiet)
     progress("usacq align-offline: loading normal_align")
     from normal_align.estimate import calibrate, estimate_normal, partial_normal_error
