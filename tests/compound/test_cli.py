@@ -303,3 +303,20 @@ def test_write_errors_name_the_output_not_the_temporary_file(tmp_path: Path) -> 
     with pytest.raises(OSError, match="v.nrrd: cannot write") as exc:
         write_atomically(out, fail)
     assert ".tmp" not in str(exc.value) and list(tmp_path.iterdir()) == []
+
+
+def test_register_bad_initial_is_one_line_without_hdf5_diagnostics(  # type: ignore[no-untyped-def]
+    tmp_path: Path, capfd
+) -> None:
+    seq = ph.sweep(lambda p: 0 * p[..., 0], n=4)
+    sweep = write_sequence(tmp_path / "s.igs.mha", seq.frames, seq.header)
+    mesh = tmp_path / "bone.stl"
+    trimesh.creation.box(extents=(40.0, 40.0, 10.0)).export(mesh)
+    (tmp_path / "log.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)  # a broken HDF5
+    out = tmp_path / "r.h5"
+    for initial, message in [("nonexist.h5", "no such file"), ("log.h5", "not an ITK")]:
+        argv = ["register", str(sweep), "--mesh", str(mesh), "-o", str(out)]
+        assert main([*argv, "--initial", str(tmp_path / initial)]) == 2
+        err = capfd.readouterr().err.strip()  # C-level stderr too: HDF5 prints there
+        assert message in err and len(err.splitlines()) == 1, err
+    assert not out.exists()

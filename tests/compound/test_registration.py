@@ -167,6 +167,36 @@ def test_transform_file_round_trip_and_slicer_convention(tmp_path: Path) -> None
     assert "CoordinateSystem = RAS" in fcsv.read_text()
 
 
+def test_reading_what_is_no_transform_file_says_so_in_one_line(tmp_path: Path) -> None:
+    import h5py
+
+    with h5py.File(tmp_path / "log.h5", "w") as f:  # an HDF5 file, but no ITK transform
+        f["forces"] = np.zeros((3, 6))
+    (tmp_path / "empty.h5").write_bytes(b"")
+    (tmp_path / "junk.tfm").write_text("hello\n")
+    cases = [
+        ("missing.h5", FileNotFoundError, "missing.h5: no such file"),
+        ("log.h5", ValueError, "without ITK's TransformGroup"),
+        ("empty.h5", ValueError, "not a readable HDF5 file"),
+        ("junk.tfm", ValueError, "not an ITK transform file"),
+    ]
+    for name, kind, message in cases:
+        with pytest.raises(kind, match=message) as exc:
+            read_transform(tmp_path / name)
+        assert len(str(exc.value).splitlines()) == 1 and len(str(exc.value)) < 300
+    # A rigid (Euler) transform file reads as its matrix, as an affine one does.
+    e = sitk.Euler3DTransform((1.0, 2.0, 3.0), 0.1, 0.2, 0.3, (4.0, 5.0, 6.0))
+    sitk.WriteTransform(e, str(tmp_path / "e.h5"))
+    a = sitk.AffineTransform(3)
+    a.SetMatrix(e.GetMatrix())
+    a.SetTranslation(e.GetTranslation())
+    a.SetCenter(e.GetCenter())
+    sitk.WriteTransform(a, str(tmp_path / "a.h5"))
+    np.testing.assert_allclose(
+        read_transform(tmp_path / "e.h5"), read_transform(tmp_path / "a.h5"), atol=1e-12
+    )
+
+
 class _FixedRows:
     """A detector that finds the bone at a known row in every column."""
 

@@ -14,12 +14,13 @@ Slicer markups fiducial file.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from usacq.compound.files import write_atomically
+from usacq.compound.files import input_problem, write_atomically
 
 __all__ = ["read_transform", "write_points", "write_transform"]
 
@@ -50,18 +51,60 @@ def write_transform(
     return write_atomically(p, lambda tmp: sitk.WriteTransform(t, str(tmp)))
 
 
+def _itk_reason(exc: Exception) -> str:
+    """The gist of a SimpleITK exception (its text after ``ITK ERROR: Class(0x...):``)."""
+    text = " ".join(str(exc).split())
+    m = re.search(r"ITK ERROR: \S+?\(0x[0-9a-fA-F]+\): (.*)", text)
+    gist = (m.group(1) if m else text).split(" Tried to create")[0]
+    return gist if len(gist) <= 160 else gist[:157] + "..."
+
+
+def _check_itk_hdf5(p: Path) -> None:
+    """Refuse an HDF5 file that holds no ITK transform before ITK reads it (and prints)."""
+    import h5py
+
+    try:
+        with h5py.File(p, "r") as f:
+            has_group = "TransformGroup" in f
+    except OSError:
+        raise ValueError(f"{p}: not an ITK transform file (not a readable HDF5 file)") from None
+    if not has_group:
+        raise ValueError(
+            f"{p}: not an ITK transform file (an HDF5 file without ITK's TransformGroup)"
+        )
+
+
 def read_transform(path: str | os.PathLike[str]) -> NDArray[np.float64]:
-    """``model2reference`` (4x4, m) from a file written by :func:`write_transform`."""
+    """``model2reference`` (4x4, m) from a file written by :func:`write_transform`.
+
+    Any ITK file of one 3D affine-like transform (affine, rigid, similarity...) is read.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file (or a directory): checked first, so HDF5 prints no diagnostics.
+    ValueError
+        Not an ITK transform file, or not one 3D transform with a matrix; one line naming
+        the file.
+    """
     import SimpleITK as sitk
 
-    t = sitk.ReadTransform(str(path))
-    params = np.array(t.GetParameters())
-    fixed = np.array(t.GetFixedParameters())
+    p = Path(path)
+    if (problem := input_problem(p)) is not None:
+        raise FileNotFoundError(problem)
+    if p.suffix.lower() in (".h5", ".hdf5"):
+        _check_itk_hdf5(p)
+    try:
+        t = sitk.ReadTransform(str(p)).Downcast()
+    except RuntimeError as exc:
+        raise ValueError(f"{p}: not an ITK transform file ({_itk_reason(exc)})") from None
+    if t.GetDimension() != 3 or not hasattr(t, "GetMatrix"):
+        raise ValueError(f"{p}: holds a {t.GetName()}, not one 3D affine transform")
     m = np.eye(4)
-    m[:3, :3] = params[:9].reshape(3, 3)
+    m[:3, :3] = np.reshape(t.GetMatrix(), (3, 3))
     # ITK: y = A (x - c) + c + t
-    c = fixed[:3] if fixed.size >= 3 else np.zeros(3)
-    m[:3, 3] = params[9:12] + c - m[:3, :3] @ c
+    c = np.asarray(t.GetCenter(), dtype=np.float64)
+    m[:3, 3] = np.asarray(t.GetTranslation()) + c - m[:3, :3] @ c
     lps = np.linalg.inv(m)
     return np.asarray(np.linalg.inv(_S) @ _F @ lps @ _F @ _S, dtype=np.float64)
 
