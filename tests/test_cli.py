@@ -128,6 +128,30 @@ def test_sweep_options_are_checked_before_motion(tmp_path, capsys, args, message
     assert not list(out.glob("*")) if out.exists() else True
 
 
+def test_identify_mounting_refuses_a_log_whose_rotations_cannot_identify_it(tmp_path, capsys):
+    # from one free-air rotation the fit keeps the log's own mounting: it was printed as
+    # "identified ... turned 0.00 deg" with a [mounting] table to paste
+    from dataclasses import replace
+
+    from usacq.io.alignment_log import read_alignment_log, write_alignment_log
+
+    log = read_alignment_log(FIG5)
+    kept = tuple(r for r in log.rotations if r.command.axis != "x" or r.command.kind != "free_air")
+    one = write_alignment_log(tmp_path / "one.h5", replace(log, rotations=kept))
+    assert main(["identify-mounting", str(one)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    err = _error_lines(captured.err)
+    assert len(err) == 1 and err[0].startswith(f"usacq identify-mounting: {one}: "), err
+    assert "cannot be identified" in err[0] and "none about x_tcp" in err[0]
+    # a bad file is named once (it was twice: 'empty.h5: empty.h5: ...')
+    bad = tmp_path / "empty.h5"
+    bad.write_bytes(b"")
+    assert main(["identify-mounting", str(bad)]) == 2
+    err = _error_lines(capsys.readouterr().err)
+    assert len(err) == 1 and err[0].count(str(bad)) == 1, err
+
+
 def test_identify_mounting_recovers_the_simulated_mounting_error(tmp_path, capsys):
     # the simulated sensor sits turned from its nominal mounting (SimEffects.ft_mount_error);
     # the free-air rotations of an alignment log identify it, and the command prints the

@@ -240,11 +240,33 @@ def _cmd_identify_mounting(args: argparse.Namespace) -> int:
 
     try:
         log = read_alignment_log(args.log)
-        cal = calibrate(log, "improved")
-    except (OSError, AlignmentLogError, ValueError) as exc:
+    except AlignmentLogError as exc:  # it names the file
+        print(f"usacq identify-mounting: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (OSError, ValueError) as exc:
         print(f"usacq identify-mounting: {args.log}: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    s2t = cal.sensor2tcp if cal.sensor2tcp is not None else log.sensor2tcp
+    # the mounting's rotation shows in the gravity directions of rotations about two
+    # axes; from fewer the fit keeps the log's own mounting, which is no identification
+    axes = {r.command.axis for r in log.rotations if r.command.kind == "free_air"}
+    if missing := sorted({"x", "y"} - axes):
+        print(
+            f"usacq identify-mounting: {args.log}: the mounting cannot be identified from "
+            f"these free-air rotations (none about {' or '.join(m + '_tcp' for m in missing)}):"
+            " it needs rotations about x_tcp and y_tcp, as usacq align records them",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    try:
+        cal = calibrate(log, "improved")
+    except ValueError as exc:
+        print(f"usacq identify-mounting: {args.log}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if cal.sensor2tcp is None:  # the log's own mounting is no identification
+        print(f"usacq identify-mounting: {args.log}: the fit identified no mounting",
+              file=sys.stderr)
+        return EXIT_USAGE
+    s2t = cal.sensor2tcp
     r0, r1 = np.asarray(log.sensor2tcp)[:3, :3], np.asarray(s2t)[:3, :3]
     turn = max(float(angle_between(r0[:, k], r1[:, k])) for k in range(3))
     out = {
