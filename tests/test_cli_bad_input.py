@@ -16,6 +16,7 @@ def files(tmp_path):
     (tmp_path / "port.toml").write_text('[robot]\nbackend = "igtl"\nport = "x"\n')
     (tmp_path / "section.toml").write_text("[robt]\n")
     (tmp_path / "exists.toml").write_text("")
+    (tmp_path / "binary.toml").write_bytes(b"\x89HDF\r\n\x1a\n")
     return tmp_path
 
 
@@ -28,6 +29,9 @@ CASES = [
     (["align", "--config", "{d}/missing.toml"], "{d}/missing.toml: cannot read"),
     (["align", "--config", "{d}/port.toml"], "{d}/port.toml: robot.port: expected an integer"),
     (["align", "--config", "{d}/section.toml"], "unknown section(s) ['robt']"),
+    # a binary file gave the codec's message, naming no file
+    (["align", "--config", "{d}/binary.toml"], "{d}/binary.toml: not a TOML text file"),
+    (["sweep", "--config", "{d}/binary.toml"], "{d}/binary.toml: not a TOML text file"),
     (["sweep", "--sim", "forearm", "--speed", "-5", "--out", "{d}/new"], "--speed: expected"),
     (["sweep", "--sim", "forearm", "--length", "500", "--out", "{d}/new"], "--length: expected"),
     (["sweep", "--config", "{d}/port.toml"], "{d}/port.toml: robot.port"),

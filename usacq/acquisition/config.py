@@ -628,6 +628,8 @@ def load_config(path: str | Path) -> SessionConfig:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:  # a binary file (an .h5 log given for lab.toml)
+        raise ConfigError(f"{p}: not a TOML text file (not UTF-8 at byte {exc.start})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
