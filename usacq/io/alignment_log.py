@@ -60,6 +60,8 @@ _AXES = ("x", "y", "z")
 MAX_ANGULAR_VELOCITY = 2.0
 #: Commanded and measured rotation speeds must agree within this factor.
 _SPEED_FACTOR = 4.0
+#: Least part of a rotation's pose time span its force samples must cover (robot clock).
+MIN_STREAM_OVERLAP = 0.5
 
 
 class AlignmentLogError(ValueError):
@@ -354,7 +356,7 @@ def _check_axial_reaction(log: AlignmentLog) -> None:
         dz = float(np.median(r.forces @ r_s2t[2])) - ref
         if dz > 0.3 * fc:
             raise _fail(
-                f"rotations/{i:03d}",
+                r.where if r.where.startswith("rotations/") else f"rotations/{i:03d}",
                 f"the axial reaction pushes along +z_tcp ({dz:+.2f} N against the free-air "
                 f"reading, expected about {-fc:.2f} N): z_tcp must point into the tissue "
                 "(docs/frames.md)",
@@ -629,6 +631,28 @@ def _read_command(g: Any, where: str, poses: NDArray[np.float64]) -> RotationCom
         raise _fail(where, msg) from None
 
 
+def _check_overlap(rec: RotationRecord, sensor_clock_offset: float) -> None:
+    """A rotation's force samples must cover its pose time span (on the robot clock,
+    ``wrench_time + sensor_clock_offset``), at least :data:`MIN_STREAM_OVERLAP` of it:
+    the estimators interpolate the poses at the force times and drop the samples
+    outside.  Static readings (averaged, not interpolated) are not checked."""
+    if rec.command.kind in _STATIC_KINDS:
+        return
+    t = rec.wrench_time + sensor_clock_offset
+    t0, t1 = float(rec.pose_time[0]), float(rec.pose_time[-1])
+    n = int(np.count_nonzero((t >= t0) & (t <= t1)))
+    cover = max(0.0, min(t1, float(t[-1])) - max(t0, float(t[0]))) / (t1 - t0)
+    if n < 2 or cover < MIN_STREAM_OVERLAP:
+        raise _fail(
+            f"{rec.where}/wrench_time",
+            f"the force samples cover {cover:.0%} of the pose time span "
+            f"[{t0:.3f}, {t1:.3f}] s ({n} inside; at least {MIN_STREAM_OVERLAP:.0%} "
+            f"expected): on the robot clock they span [{t[0]:.3f}, {t[-1]:.3f}] s with "
+            f"sensor_clock_offset = {sensor_clock_offset:g} s "
+            "(robot_time = sensor_time + offset)",
+        )
+
+
 def _read(f: Any, name: str) -> AlignmentLog:
     fmt = _raw_attr(f, "format", "format", None)
     if not (isinstance(fmt, str) and fmt == FORMAT_NAME):
@@ -646,16 +670,16 @@ def _read(f: Any, name: str) -> AlignmentLog:
         where = f"rotations/{key}"
         poses = _array(g, "tcp2base", where)
         cmd = _read_command(g, where, poses)
-        rotations.append(
-            RotationRecord(
-                command=cmd,
-                pose_time=_array(g, "pose_time", where),
-                tcp2base=poses,
-                wrench_time=_array(g, "wrench_time", where),
-                wrench=_array(g, "wrench", where),
-                where=where,
-            )
+        rec = RotationRecord(
+            command=cmd,
+            pose_time=_array(g, "pose_time", where),
+            tcp2base=poses,
+            wrench_time=_array(g, "wrench_time", where),
+            wrench=_array(g, "wrench", where),
+            where=where,
         )
+        _check_overlap(rec, offset)
+        rotations.append(rec)
     gt = f.get("ground_truth")
     normal = (
         _array(gt, "normal_base", "ground_truth")

@@ -1,0 +1,86 @@
+"""Alignment logs that read but cannot be what was recorded: streams that do not
+overlap, rotations that do not rotate or not about their axis, values in the wrong
+unit.  Each is one AlignmentLogError naming the rotation or field as the file names it."""
+
+import h5py
+import numpy as np
+import pytest
+
+from usacq.cli import main
+from usacq.io.alignment_log import AlignmentLogError, read_alignment_log, write_alignment_log
+from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory):
+    p = tmp_path_factory.mktemp("log") / "log.h5"
+    write_alignment_log(p, synthesize_log(SyntheticLogConfig(), seed=3))
+    return p
+
+
+@pytest.fixture
+def path(tmp_path, original):
+    p = tmp_path / "edited.h5"
+    p.write_bytes(original.read_bytes())
+    return p
+
+
+def _edit(path, fn):
+    with h5py.File(path, "r+") as f:
+        fn(f)
+
+
+def _shift_clock(path, delta):
+    """Move the sensor clock by ``delta`` s against the robot's."""
+    with h5py.File(path, "r+") as f:
+        f.attrs["sensor_clock_offset"] = float(f.attrs["sensor_clock_offset"]) + delta
+
+
+def _one_line_exit_2(argv, capsys) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and "records[" not in err
+    return err.splitlines()[-1]
+
+
+@pytest.mark.parametrize("offset", [1000.0, -1000.0])
+def test_a_clock_offset_that_puts_the_forces_outside_the_poses_names_the_rotation(
+    path, capsys, offset
+):
+    _shift_clock(path, offset)
+    with pytest.raises(AlignmentLogError, match=r"rotations/000/wrench_time: the force samples "
+                       r"cover 0% of the pose time span"):
+        read_alignment_log(path)
+    line = _one_line_exit_2(["align-offline", str(path)], capsys)
+    assert "rotations/000/wrench_time" in line and "sensor_clock_offset" in line
+
+
+def test_streams_that_overlap_on_less_than_half_the_rotation_are_refused(path):
+    with h5py.File(path, "r") as f:
+        t = f["rotations/000/pose_time"][()]
+    shift = 0.6 * (t[-1] - t[0])
+    _shift_clock(path, shift)
+    with pytest.raises(AlignmentLogError, match=r"rotations/000/wrench_time: .*cover 4\d%"):
+        read_alignment_log(path)
+
+
+def test_a_small_clock_offset_still_reads(path):
+    before = read_alignment_log(path).sensor_clock_offset
+    _shift_clock(path, 0.05)
+    assert read_alignment_log(path).sensor_clock_offset == pytest.approx(before + 0.05)
+
+
+def test_a_refused_rotation_is_named_by_its_group_when_the_numbers_have_a_gap(tmp_path):
+    """A log with rotations/001 deleted: the contact rotation is rotations/002 in the
+    file, though it is the second rotation read."""
+    from dataclasses import replace
+
+    log = synthesize_log(SyntheticLogConfig(), seed=3)
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])  # z_tcp out of the tissue
+    s2t = flip @ log.sensor2tcp
+    s2t[:3, 3] = 0.0
+    recs = tuple(replace(r, tcp2base=r.tcp2base @ flip) for r in log.rotations)
+    p = write_alignment_log(tmp_path / "gap.h5", replace(log, sensor2tcp=s2t, rotations=recs))
+    _edit(p, lambda f: f.__delitem__("rotations/001"))
+    with pytest.raises(AlignmentLogError, match=r"gap\.h5: rotations/002: the axial reaction"):
+        read_alignment_log(p)
