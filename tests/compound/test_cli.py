@@ -130,10 +130,11 @@ def test_compound_useless_volume_is_refused(  # type: ignore[no-untyped-def]
     assert not out.exists() and not (tmp_path / "v.alpha.nrrd").exists()
 
 
-def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def _flat_bone(tmp_path: Path, mesh_scale: float = 1.0) -> tuple[Path, Path]:
+    """A sweep over a flat bone 2 mm below the top of every frame, found exactly by the
+    stub detector ``flat-test``, and the bone's mesh (a box, mm times ``mesh_scale``)."""
     from bone_eval.detectors import register_detector
 
-    # A flat bone 2 mm below the top of every frame, found exactly by a stub detector.
     class Flat:
         name = "flat-test"
 
@@ -147,8 +148,14 @@ def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untype
     m = ph.image2reference(ph.probe_poses(1)[0])
     top = (m @ np.array([0.0032, 0.002, 0.0, 1.0]))[:3] * 1000.0
     box.apply_translation(top - np.array([0.0, 0.0, 5.0]))
+    box.apply_scale(mesh_scale)
     mesh = tmp_path / "bone.stl"
     box.export(mesh)
+    return path, mesh
+
+
+def test_register_cli(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    path, mesh = _flat_bone(tmp_path)
     rc = main(
         [
             "register",
@@ -320,3 +327,19 @@ def test_register_bad_initial_is_one_line_without_hdf5_diagnostics(  # type: ign
         err = capfd.readouterr().err.strip()  # C-level stderr too: HDF5 prints there
         assert message in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("scale", "units", "hint"),
+    [(1e-3, "mm", "--mesh-units m"), (1.0, "m", "--mesh-units mm")],
+)
+def test_register_failure_writes_nothing_and_hints_at_units(  # type: ignore[no-untyped-def]
+    scale, units, hint, tmp_path: Path, capsys
+) -> None:
+    path, mesh = _flat_bone(tmp_path, mesh_scale=scale)
+    out = tmp_path / "r.h5"
+    argv = ["register", str(path), "--mesh", str(mesh), "-o", str(out), "--mesh-units", units]
+    assert main([*argv, "--detector", "flat-test", "--points", str(tmp_path / "p.csv")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "registration failed" in err and hint in err and len(err.splitlines()) == 1
+    assert not out.exists() and not (tmp_path / "p.csv").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ import numpy as np
 __all__ = ["add_parser", "run"]
 
 EXIT_USAGE = 2
+EXIT_FAILED = 1
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -71,8 +73,25 @@ def _fail(msg: str) -> int:
     return EXIT_USAGE
 
 
+def _units_hint(mesh_size: float, points_size: float, units: str) -> str:
+    """A hint when the mesh is about 1000 times off the points' size (mm taken for m)."""
+    r = mesh_size / points_size if points_size > 0 else math.nan
+    if units == "mm" and r < 0.03:
+        return (
+            f"; the mesh is {1 / r:.0f} times smaller than the bone points: "
+            "if its file is in metres, give --mesh-units m"
+        )
+    if units == "m" and r > 300:
+        return (
+            f"; the mesh is {r:.0f} times larger than the bone points: "
+            "if its file is in mm, give --mesh-units mm"
+        )
+    return "; do the mesh and the sweep overlap? (an --initial guess brings them together)"
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run ``usacq register``; 0 on success, 2 on bad input (one line on stderr)."""
+    """Run ``usacq register``; 0 on success, 2 on bad input, 1 when the registration
+    fails (no point near the mesh: nothing written); one line on stderr."""
     import trimesh
 
     from bone_eval.detectors import DetectorUnavailableError
@@ -135,6 +154,16 @@ def run(args: argparse.Namespace) -> int:
         beams=None if args.exact_points else bp.beams,
         inlier_distance=args.inlier_distance / 1000.0,
     )
+    if not (math.isfinite(reg.fitness) and reg.inlier_ratio > 0):
+        size = float(np.linalg.norm(np.ptp(bp.points, axis=0)))
+        hint = _units_hint(float(np.linalg.norm(mesh.extents)), size, args.mesh_units)
+        print(
+            f"usacq register: registration failed: none of the {bp.points.shape[0]} bone "
+            f"points lies within {args.inlier_distance:g} mm of the mesh{hint}; "
+            "nothing written",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     try:
         write_transform(out, reg.model2reference, overwrite=args.overwrite)
         if args.points:
