@@ -17,6 +17,10 @@ def files(tmp_path):
     (tmp_path / "section.toml").write_text("[robt]\n")
     (tmp_path / "exists.toml").write_text("")
     (tmp_path / "binary.toml").write_bytes(b"\x89HDF\r\n\x1a\n")
+    (tmp_path / "outdir.toml").write_text(
+        f'[session]\noutput_dir = "{tmp_path}/exists.toml/rec"\n[sim]\nscene = "phantom_0"\n'
+        '[plugins]\nenabled = ["normal_align"]\n'
+    )
     return tmp_path
 
 
@@ -62,6 +66,9 @@ SLOW = [
     (["sweep", "--sim", "forearm", "--speed", "1000", "--out", "{d}/new"], "--speed: expected"),
     (["sweep", "--sim", "forearm", "--length", "-10", "--out", "{d}/new"], "--length: expected"),
     (["sweep", "--sim", "forearm", "--force", "100", "--out", "{d}/new"], "--force: expected"),
+    # the configuration's output folder, where the log and the sweep go after the motion
+    (["align", "--config", "{d}/outdir.toml"], "session.output_dir {d}/exists.toml/rec: {d}/"),
+    (["sweep", "--config", "{d}/outdir.toml"], "exists.toml is not a folder"),
 ]
 
 

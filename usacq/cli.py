@@ -81,6 +81,12 @@ def _plot_path(flag: str, path: str) -> tuple[Path, str | None]:
     return p, _out_file_problem(flag, p, overwrite=True)
 
 
+def _session_dir_problem(config: str, output_dir: str) -> str | None:
+    """Why the configuration's output folder cannot take the recordings, or None."""
+    problem = _out_dir_problem("session.output_dir", output_dir)
+    return None if problem is None else f"{config}: {problem}"
+
+
 def _deg(x: float | None) -> float | None:
     return None if x is None else math.degrees(x)
 
@@ -429,6 +435,9 @@ def _cmd_align_config(args: argparse.Namespace, progress: Any) -> int:
         print(f"usacq align: {exc}", file=sys.stderr)
         return EXIT_USAGE
     with session, stop_on_signals(session.emergency_stop) as signals:
+        if problem := _session_dir_problem(args.config, session.config.output_dir):
+            print(f"usacq align: {problem}", file=sys.stderr)  # the log goes there
+            return EXIT_USAGE
         if "normal_align" not in session.plugins.names:
             print(
                 f"usacq align: {args.config}: the normal_align plugin is not enabled "
@@ -734,6 +743,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"usacq sweep: {exc}", file=sys.stderr)
         return EXIT_USAGE
     with session, stop_on_signals(session.emergency_stop) as signals:
+        if args.config and args.out is None and (
+            problem := _session_dir_problem(args.config, session.config.output_dir)
+        ):
+            print(f"usacq sweep: {problem}", file=sys.stderr)
+            return EXIT_USAGE
         if args.protocol:
             na = session.config.plugin_settings.setdefault("normal_align", {})
             na["protocol"] = args.protocol
