@@ -47,7 +47,7 @@ from normal_align.paper import PaperConfig, estimate_rotation_paper
 from normal_align.result import NormalEstimate, RotationEstimate
 from normal_align.threads import single_blas_thread
 from usacq.geometry import angle_between, as_transform, as_unit_vector, make_transform
-from usacq.io.alignment_log import AlignmentLog, RotationRecord
+from usacq.io.alignment_log import AlignmentLog, RotationRecord, check_rotation_motion
 
 __all__ = [
     "LOAD_IDENTIFICATIONS",
@@ -449,6 +449,7 @@ def estimate_normal(
         if kind in last:
             say(f"estimating {kind} rotation")
             rec, rec_cal = last[kind]
+            check_rotation_motion(rec)
             check_axial_reaction(rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset)
             estimates[kind] = estimate_rotation(
                 rec, rec_cal, log.sensor2tcp, log.sensor_clock_offset, method, calibrated

@@ -84,3 +84,35 @@ def test_a_refused_rotation_is_named_by_its_group_when_the_numbers_have_a_gap(tm
     _edit(p, lambda f: f.__delitem__("rotations/001"))
     with pytest.raises(AlignmentLogError, match=r"gap\.h5: rotations/002: the axial reaction"):
         read_alignment_log(p)
+
+
+def _hold_still(f, key):
+    g = f[f"{key}/tcp2base"]
+    g[...] = np.repeat(g[:1], g.shape[0], axis=0)
+
+
+@pytest.mark.parametrize("key", ["rotations/002", "rotations/003"])
+def test_a_contact_rotation_with_static_poses_is_refused_naming_it(path, capfd, key):
+    """Static poses gave LAPACK's own DLASCL line and 'SVD did not converge' naming no
+    field; the log is refused at read time."""
+    _edit(path, lambda f: _hold_still(f, key))
+    with pytest.raises(AlignmentLogError, match=rf"{key}: the \w+ rotation sweeps 0 deg"):
+        read_alignment_log(path)
+    assert main(["align-offline", str(path)]) == 2
+    out, err = capfd.readouterr()
+    assert "DLASCL" not in out + err and "SVD" not in out + err and "Traceback" not in err
+    assert f"{key}: " in err.strip().splitlines()[-1]
+
+
+def test_a_contact_rotation_that_hardly_turns_is_refused_in_memory_too(original):
+    """estimate_normal checks the same on a log built in memory, naming the record."""
+    from dataclasses import replace
+
+    from normal_align.estimate import estimate_normal
+
+    log = read_alignment_log(original)
+    rec = log.rotation("in_plane")
+    still = replace(rec, tcp2base=np.repeat(rec.tcp2base[:1], rec.tcp2base.shape[0], axis=0))
+    rots = tuple(still if r is rec else r for r in log.rotations)
+    with pytest.raises(ValueError, match=r"rotations/003: the in_plane rotation sweeps 0 deg"):
+        estimate_normal(replace(log, rotations=rots), "reaction-force")

@@ -41,6 +41,7 @@ __all__ = [
     "AlignmentLogError",
     "RotationCommand",
     "RotationRecord",
+    "check_rotation_motion",
     "read_alignment_log",
     "write_alignment_log",
 ]
@@ -62,6 +63,10 @@ MAX_ANGULAR_VELOCITY = 2.0
 _SPEED_FACTOR = 4.0
 #: Least part of a rotation's pose time span its force samples must cover (robot clock).
 MIN_STREAM_OVERLAP = 0.5
+#: Least angle a contact rotation sweeps about its axis, rad (the protocols sweep 6 deg
+#: and more): less leaves the estimators' fits without a lever (static poses).
+MIN_CONTACT_SWEEP = math.radians(1.0)
+_CONTACT_ROTATIONS = ("out_of_plane", "in_plane")
 
 
 class AlignmentLogError(ValueError):
@@ -177,6 +182,27 @@ def _check_speed(
             f"{where}.angular_velocity",
             f"commanded {cmd.angular_velocity:.4g} rad/s but the poses rotate at "
             f"{measured:.4g} rad/s about {cmd.axis}_tcp{hint}",
+        )
+
+
+def check_rotation_motion(record: RotationRecord) -> None:
+    """Refuse a contact rotation that does not rotate about its axis.
+
+    An ``out_of_plane`` or ``in_plane`` record must sweep at least
+    :data:`MIN_CONTACT_SWEEP` about its axis (``rotation_angle``): static poses leave
+    every estimator's fit against the angle singular.  Raises AlignmentLogError naming
+    the record (``record.where``).
+    """
+    cmd = record.command
+    if cmd.kind not in _CONTACT_ROTATIONS:
+        return
+    sweep = float(np.ptp(rotation_angle(record.tcp2base, cmd.axis)))
+    if sweep < MIN_CONTACT_SWEEP:
+        raise _fail(
+            record.where,
+            f"the {cmd.kind} rotation sweeps {math.degrees(sweep):.3g} deg about "
+            f"{cmd.axis}_tcp; a contact rotation must turn at least "
+            f"{math.degrees(MIN_CONTACT_SWEEP):g} deg (static poses?)",
         )
 
 
@@ -679,6 +705,7 @@ def _read(f: Any, name: str) -> AlignmentLog:
             where=where,
         )
         _check_overlap(rec, offset)
+        check_rotation_motion(rec)
         rotations.append(rec)
     gt = f.get("ground_truth")
     normal = (
