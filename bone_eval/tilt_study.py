@@ -25,7 +25,8 @@ Tilt of a sweep, first that applies:
 4. the file name: ``tilt`` followed by a number, e.g. ``forearm_tilt05.igs.mha`` -> 5 deg,
    ``tilt7.5`` or ``tilt7p5`` -> 7.5 deg.
 
-Otherwise :class:`TiltStudyError`. When a lower-priority source disagrees with the one
+Otherwise :class:`TiltStudyError`, as for a tilt beyond :data:`MAX_TILT_DEG` (60 deg
+either way). When a lower-priority source disagrees with the one
 used by more than 0.5 deg, a :class:`TiltMismatchWarning` says so. As checks of the
 recording, each sweep's summary also carries
 
@@ -75,6 +76,7 @@ from usacq.io.sequence import read_sequence
 from usacq.io.tracked_frame import TrackedSequence, frames_transform
 
 __all__ = [
+    "MAX_TILT_DEG",
     "NO_CONTACT_LEVEL",
     "PAPER_FRACTION_AT_LEAST_050",
     "PAPER_FRACTION_AT_LEAST_075",
@@ -94,6 +96,10 @@ __all__ = [
     "tilt_from_name",
     "tilt_study",
 ]
+
+#: Largest tilt (deg, either way) a sweep may have: beyond it a number is a typo or in
+#: another unit (rad for deg), not a tilt the study could image a bone surface at.
+MAX_TILT_DEG = 60.0
 
 #: Jiang et al. 2021, Sec. II-B (Fig. 3): fraction of frames with lambda_c < 0.25 per tilt (deg).
 PAPER_FRACTION_BELOW_025: dict[float, float] = {0: 0.06, 5: 0.03, 10: 0.18, 15: 0.34, 20: 0.29}
@@ -195,7 +201,7 @@ def resolve_tilt(
     Raises
     ------
     TiltStudyError
-        When no source gives a tilt.
+        When no source gives a tilt, or the tilt is beyond :data:`MAX_TILT_DEG`.
     """
     found: list[tuple[str, float]] = []
     if explicit is not None:
@@ -218,6 +224,10 @@ def resolve_tilt(
             "name; pass the tilts explicitly (--tilts 0,5,10,15,20)"
         )
     source, value = found[0]
+    if abs(value) > MAX_TILT_DEG:
+        raise TiltStudyError(
+            f"{path}: tilt {value:g} deg ({source}) is beyond +-{MAX_TILT_DEG:g} deg"
+        )
     for other, v in found[1:]:
         if abs(v - value) > _MISMATCH_DEG:
             warnings.warn(
@@ -425,6 +435,10 @@ def _parse_tilts(tilts: Sequence[float] | str | None, n: int) -> list[float | No
         raise TiltStudyError(f"tilts: {len(values)} angle(s) given for {n} sweep(s)")
     if not all(math.isfinite(v) for v in values):
         raise TiltStudyError(f"tilts: expected finite angles in deg, got {values}")
+    if any(abs(v) > MAX_TILT_DEG for v in values):
+        raise TiltStudyError(
+            f"tilts: expected angles within +-{MAX_TILT_DEG:g} deg, got {values} deg"
+        )
     return list(values)
 
 

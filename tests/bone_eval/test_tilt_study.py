@@ -76,6 +76,29 @@ def test_ground_truth_errors(tmp_path: Path) -> None:
         load_ground_truth(bad)
 
 
+def test_damaged_sidecars_are_named_in_one_line(
+    sample_sweeps: list[Path], tmp_path: Path, capsys
+) -> None:  # type: ignore[no-untyped-def]
+    whole = ground_truth_path(sample_sweeps[0]).read_bytes()
+    damaged = bytearray(whole)
+    damaged[200:-200] = b"U" * (len(whole) - 400)  # the zip directory survives
+    cases = {
+        "empty": (b"", "empty file"),
+        "truncated": (whole[: len(whole) // 2], "truncated npz archive"),
+        "text": (b"not an archive\n", "not an npz archive"),
+        "damaged": (bytes(damaged), "damaged npz archive"),
+    }
+    for name, (content, message) in cases.items():
+        p = copy_sweep(sample_sweeps[0], tmp_path / f"{name}_tilt00.igs.mha", gt=False)
+        ground_truth_path(p).write_bytes(content)
+        with pytest.raises(GroundTruthError, match=message):
+            load_ground_truth(ground_truth_path(p))
+        assert main(["tilt-study", str(p), "--quiet", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"bone-eval: error: {ground_truth_path(p)}: {message}")
+        assert len(err.splitlines()) == 1 and len(err) < 300 and "pickle" not in err
+
+
 def test_select_middle_by_position_and_index(sample_sweeps: list[Path]) -> None:
     seq = read_sequence(sample_sweeps[0])  # 6 frames, evenly spaced along y_tcp
     idx, how = select_middle(seq, 0.5)
@@ -256,6 +279,11 @@ def test_cli_unknown_tilt_detector_and_usage(
     assert "unknown detector" in capsys.readouterr().err
     assert main(["tilt-study", str(sample_sweeps[0]), "--middle", "2", "--quiet"]) == 2
     assert "middle" in capsys.readouterr().err
+    for tilts in ("1000", "-61"):
+        assert main(["tilt-study", str(sample_sweeps[0]), "--tilts", tilts, "--quiet"]) == 2
+        assert "within +-60 deg" in capsys.readouterr().err
+    with pytest.raises(TiltStudyError, match="beyond"):
+        resolve_tilt(tmp_path / "x_tilt75.igs.mha")
     assert main([]) == 2
     assert main(["--help"]) == 0
 
