@@ -197,6 +197,12 @@ def test_study_rejects_foreign_ground_truth(sample_sweeps: list[Path], tmp_path:
         tilt_study([p], progress=False)
 
 
+def _rot_x(a: float) -> np.ndarray:
+    m = np.eye(4)
+    m[1:3, 1:3] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    return m
+
+
 def test_measured_tilt_from_the_alignment_log(sample_sweeps: list[Path], tmp_path: Path) -> None:
     from usacq.io.alignment_log import (
         AlignmentLog,
@@ -213,7 +219,7 @@ def test_measured_tilt_from_the_alignment_log(sample_sweeps: list[Path], tmp_pat
     rec = RotationRecord(
         RotationCommand("out_of_plane", "x", -0.1, 0.1, 0.1, 5.0),
         np.array([0.0, 1.0]),
-        np.stack([np.eye(4)] * 2),
+        np.stack([_rot_x(-0.1), _rot_x(0.1)]),  # a contact rotation must turn
         np.array([0.0, 1.0]),
         np.zeros((2, 6)),
     )
