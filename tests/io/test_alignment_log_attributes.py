@@ -84,7 +84,7 @@ def test_values_as_other_writers_store_them_still_read(path, original):
     boolean, a NumPy bool and bytes for text read as their values."""
     with h5py.File(path, "r+") as f:
         f.attrs["format_version"] = 3.0
-        f.attrs["sensor_clock_offset"] = np.array([0.0])
+        f.attrs["sensor_clock_offset"] = np.array([float(f.attrs["sensor_clock_offset"])])
         g = f["rotations/001"]
         speed = float(g.attrs["angular_velocity"])
         g.attrs["angular_velocity"] = np.array([speed])
