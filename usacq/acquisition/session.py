@@ -549,10 +549,13 @@ class Session:
                     robot.move_linear(displacement, plan.speed)
                     robot.wait(0.2)
                 finally:
-                    # Also after a fault mid-sweep: the frames before it are kept.
-                    frames = _drain_images(images, say, lambda: self.safety.tripped)
+                    # Also after a fault mid-sweep: the frames before it are kept.  A stop
+                    # while they are rendered (Ctrl-C) ends the rendering, and the sweep.
+                    before = self.safety.tripped
+                    frames = _drain_images(
+                        images, say, lambda: not before and self.safety.tripped
+                    )
                     recorder.feed(robot.drain_poses(), sensor.drain(), frames, final=True)
-                # a stop while the frames were rendered (Ctrl-C): those before it are kept
                 self.safety.check()
             else:
                 self._record_while_moving(recorder, displacement, plan.speed)
