@@ -116,3 +116,80 @@ def test_a_contact_rotation_that_hardly_turns_is_refused_in_memory_too(original)
     rots = tuple(still if r is rec else r for r in log.rotations)
     with pytest.raises(ValueError, match=r"rotations/003: the in_plane rotation sweeps 0 deg"):
         estimate_normal(replace(log, rotations=rots), "reaction-force")
+
+
+def _scale(f, key, factor, rows=slice(None), cols=slice(None)):
+    d = f[key]
+    d[rows, cols] = d[rows, cols] * factor
+
+
+def _all_rotations(f, fn):
+    for g in f["rotations"].values():
+        fn(g)
+
+
+UNITS = [
+    (
+        "forces in mN",
+        lambda f: _all_rotations(f, lambda g: _scale(g.file, g.name + "/wrench", 1000.0)),
+        r"rotations/000/wrench: median force .* N in free air .*at most 200 N; mN given as N\?",
+    ),
+    (
+        "contact forces in mN",
+        lambda f: _scale(f, "rotations/002/wrench", 1000.0, cols=slice(0, 3)),
+        r"rotations/002/wrench: median force .* N in contact .*at most 1000 N; mN given as N\?",
+    ),
+    (
+        "torques in N mm",
+        lambda f: _scale(f, "rotations/002/wrench", 1000.0, cols=slice(3, 6)),
+        r"rotations/002/wrench: median torque .* N m .*N mm given as N m\?",
+    ),
+    (
+        "sensor2tcp in mm",
+        lambda f: _scale(f, "sensor2tcp", 1000.0, rows=slice(0, 3), cols=3),
+        r"sensor2tcp: translation 200 m long; translations are in metres",
+    ),
+    (
+        "tcp2flange in mm",
+        lambda f: _scale(f, "tcp2flange", 1000.0, rows=slice(0, 3), cols=3),
+        r"tcp2flange: translation .* m long; translations are in metres",
+    ),
+    (
+        "poses in mm",
+        lambda f: _all_rotations(f, lambda g: _scale_poses(g.file, g.name + "/tcp2base", 1000.0)),
+        r"rotations/000/tcp2base: the TCP lies up to .* m from the base origin; translations "
+        r"are in metres",
+    ),
+    (
+        "setpoint in mN",
+        lambda f: f["rotations/002"].attrs.__setitem__("force_setpoint", 5000.0),
+        r"rotations/002\.force_setpoint: 5000 N, but a contact rotation \(out_of_plane\) holds "
+        r"a force > 0 and at most 100 N \(mN given as N\?\)",
+    ),
+    (
+        "no setpoint in contact",
+        lambda f: f["rotations/003"].attrs.__setitem__("force_setpoint", 0.0),
+        r"rotations/003\.force_setpoint: 0 N, but a contact rotation \(in_plane\) holds",
+    ),
+    (
+        "a setpoint in free air",
+        lambda f: f["rotations/000"].attrs.__setitem__("force_setpoint", 5.0),
+        r"rotations/000\.force_setpoint: expected 0 N for a free_air rotation",
+    ),
+]
+
+
+def _scale_poses(f, key, factor):
+    d = f[key][()]
+    d[:, :3, 3] *= factor
+    f[key][...] = d
+
+
+@pytest.mark.parametrize(("edit", "match"), [u[1:] for u in UNITS], ids=[u[0] for u in UNITS])
+def test_a_value_in_the_wrong_unit_is_refused(path, capsys, edit, match):
+    _edit(path, edit)
+    with pytest.raises(AlignmentLogError, match=match):
+        read_alignment_log(path)
+    assert match.split(":")[0].replace("\\", "") in _one_line_exit_2(
+        ["align-offline", str(path)], capsys
+    )

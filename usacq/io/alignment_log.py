@@ -67,6 +67,22 @@ MIN_STREAM_OVERLAP = 0.5
 #: and more): less leaves the estimators' fits without a lever (static poses).
 MIN_CONTACT_SWEEP = math.radians(1.0)
 _CONTACT_ROTATIONS = ("out_of_plane", "in_plane")
+_FREE_AIR_KINDS = ("free_air", "static_free_air")
+# Plausibility bounds, generous against what a fan rotation with an ultrasound probe on
+# an F/T sensor sees (a few N of weight, 2-20 N of contact, a probe 0.2 m long): a value
+# beyond them is almost surely in another unit (mN, N mm, mm).
+#: Largest contact force setpoint, N.
+MAX_FORCE_SETPOINT = 100.0
+#: Largest median force magnitude of a free-air record (weight + sensor offset), N.
+MAX_FREE_AIR_FORCE = 200.0
+#: Largest median force magnitude of a contact record, N.
+MAX_CONTACT_FORCE = 1000.0
+#: Largest median torque magnitude of any record, N m.
+MAX_TORQUE = 30.0
+#: Largest translation of ``sensor2tcp`` and ``tcp2flange``, m.
+MAX_MOUNTING_OFFSET = 1.0
+#: Largest TCP distance from the base origin, m.
+MAX_TCP_POSITION = 10.0
 
 
 class AlignmentLogError(ValueError):
@@ -182,6 +198,50 @@ def _check_speed(
             f"{where}.angular_velocity",
             f"commanded {cmd.angular_velocity:.4g} rad/s but the poses rotate at "
             f"{measured:.4g} rad/s about {cmd.axis}_tcp{hint}",
+        )
+
+
+def _check_units(rec: RotationRecord) -> None:
+    """Setpoint, wrench and positions in SI units (the bounds above)."""
+    w, cmd = rec.where, rec.command
+    fc = cmd.force_setpoint
+    if cmd.kind in _FREE_AIR_KINDS:
+        if fc != 0.0:
+            raise _fail(
+                f"{w}.force_setpoint",
+                f"expected 0 N for a {cmd.kind} rotation (no contact), got {fc:g} N",
+            )
+    elif not 0.0 < fc <= MAX_FORCE_SETPOINT:
+        hint = " (mN given as N?)" if fc > MAX_FORCE_SETPOINT else ""
+        raise _fail(
+            f"{w}.force_setpoint",
+            f"{fc:g} N, but a contact rotation ({cmd.kind}) holds a force > 0 and at most "
+            f"{MAX_FORCE_SETPOINT:g} N{hint}",
+        )
+    force = float(np.median(np.linalg.norm(rec.wrench[:, :3], axis=1)))
+    if cmd.kind in _FREE_AIR_KINDS:
+        limit, what = MAX_FREE_AIR_FORCE, "in free air (weight and sensor offset)"
+    else:
+        limit, what = MAX_CONTACT_FORCE, "in contact"
+    if force > limit:
+        raise _fail(
+            f"{w}/wrench",
+            f"median force {force:.4g} N {what} is implausible for an F/T sensor on an "
+            f"ultrasound probe (at most {limit:g} N; mN given as N?)",
+        )
+    torque = float(np.median(np.linalg.norm(rec.wrench[:, 3:], axis=1)))
+    if torque > MAX_TORQUE:
+        raise _fail(
+            f"{w}/wrench",
+            f"median torque {torque:.4g} N m is implausible for an F/T sensor on an "
+            f"ultrasound probe (at most {MAX_TORQUE:g} N m; N mm given as N m?)",
+        )
+    far = float(np.max(np.linalg.norm(rec.tcp2base[:, :3, 3], axis=1)))
+    if far > MAX_TCP_POSITION:
+        raise _fail(
+            f"{w}/tcp2base",
+            f"the TCP lies up to {far:.4g} m from the base origin; translations are in "
+            f"metres (at most {MAX_TCP_POSITION:g} m expected; mm given as m?)",
         )
 
 
@@ -312,6 +372,15 @@ class AlignmentLog:
                 object.__setattr__(self, key, _readonly(as_transform(getattr(self, key), key)))
             except ValueError as exc:
                 raise AlignmentLogError(str(exc)) from None
+        for key in ("sensor2tcp", "tcp2flange"):
+            t = getattr(self, key)
+            d = 0.0 if t is None else float(np.linalg.norm(t[:3, 3]))
+            if d > MAX_MOUNTING_OFFSET:
+                raise _fail(
+                    key,
+                    f"translation {d:.4g} m long; translations are in metres (at most "
+                    f"{MAX_MOUNTING_OFFSET:g} m expected for a probe mounting; mm given as m?)",
+                )
         z = float(self.sensor2tcp[2, 3])
         if z > 0.0:
             raise _fail(
@@ -704,6 +773,7 @@ def _read(f: Any, name: str) -> AlignmentLog:
             wrench=_array(g, "wrench", where),
             where=where,
         )
+        _check_units(rec)
         _check_overlap(rec, offset)
         check_rotation_motion(rec)
         rotations.append(rec)
