@@ -42,7 +42,7 @@ settled first contact.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,7 +52,7 @@ from usacq.geometry import SENSOR2TCP_ROTATION_PAPER, make_transform
 from usacq.io.alignment_log import AlignmentLog, RotationCommand, RotationRecord
 from usacq.rig import ProbeGeometry
 
-__all__ = ["CASE_TYPES", "ContactCase", "ContactSim", "random_case", "simulate_log"]
+__all__ = ["CASE_TYPES", "ContactCase", "ContactSim", "random_case", "recontact", "simulate_log"]
 
 DEG = math.pi / 180
 #: Case types of the benchmark: surface x face.
@@ -569,4 +569,19 @@ def simulate_log(
             "calibration_method": "lstsq",
             "sensor_calibrated": "true" if calibrated else "false",
         },
+    )
+
+
+def recontact(case: ContactCase, normal: NDArray[np.float64], residual_out: float) -> ContactCase:
+    """The case touched again on ``normal`` (in {base}; a pass's estimate): the tilts that
+    put ``-z_tcp`` on it from the pose aligned with the true normal below the TCP, and
+    ``residual_out`` (rad) for the in-plane rotation's start (the out-of-plane estimate's
+    error in that pass)."""
+    truth = _Tissue(case).normal_below(np.zeros(3))
+    w = _aligned(truth, np.array([1.0, 0.0, 0.0])).T @ (-np.asarray(normal, dtype=np.float64))
+    return replace(
+        case,
+        tilt_in=float(math.atan2(w[0], w[2])),
+        tilt_out=float(-math.asin(np.clip(w[1], -1.0, 1.0))),
+        residual_out=float(residual_out),
     )

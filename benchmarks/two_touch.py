@@ -40,7 +40,7 @@ import argparse
 import math
 import os
 import sys
-from dataclasses import replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # its siblings, run from anywhere
 from dask_runner import add_cluster_arguments, run_header, run_timed, write_results  # noqa: E402
+from independent_contact import random_case, recontact, simulate_log  # noqa: E402
 from starts import random_starts  # noqa: E402
 
 DEG = math.pi / 180
@@ -131,31 +132,41 @@ def _run_sim(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_independent(d: dict[str, Any]) -> dict[str, Any]:
-    from independent_contact import _aligned, random_case, simulate_log
+    first, truth, normal = first_pass_independent(d["group"], d["seed"])
+    near = recontact_independent(first, normal, d["seed"])
+    second = simulate_log(near, omega=0.1, out_range=(-3 * DEG, 3 * DEG),
+                          in_range=(-3 * DEG, 3 * DEG), back_and_forth=True, calibrated=True)
+    return {**d, "passes": [_passes(log, truth)[-1] for log in (first.log, second)]}
 
+
+@dataclass(frozen=True)
+class FirstPass:
+    """The independent case and its first pass's log (+-6 deg forth and back at
+    0.15 rad/s from the case's start, the sensor calibrated)."""
+
+    case: Any
+    log: Any
+
+
+def first_pass_independent(case_type: str, seed: int) -> tuple[FirstPass, np.ndarray, np.ndarray]:
+    """The first pass on the independent contact, its truth and its composed normal."""
     from normal_align.estimate import compose_normal, estimate_normal
 
-    case = random_case(d["group"], d["seed"])
-    wide, narrow = (-6 * DEG, 6 * DEG), (-3 * DEG, 3 * DEG)
-    first = simulate_log(case, omega=0.15, out_range=wide, in_range=wide,
-                         back_and_forth=True, calibrated=True)
-    truth = np.asarray(first.true_normal_base)
-    est = estimate_normal(first, "improved")
+    case = random_case(case_type, seed)
+    wide = (-6 * DEG, 6 * DEG)
+    log = simulate_log(case, omega=0.15, out_range=wide, in_range=wide, back_and_forth=True,
+                       calibrated=True)
+    est = estimate_normal(log, "improved")
     by_kind = {r.kind: r for r in est.rotations}
     normal = compose_normal(by_kind.get("out_of_plane"), by_kind.get("in_plane"), "improved")
-    # Re-contact on that normal: the tilts that put -z_tcp on it from the aligned pose.
-    w = _aligned(truth, np.array([1.0, 0.0, 0.0])).T @ (-normal)
-    rng = np.random.default_rng([d["seed"], 29])
-    near = replace(case, tilt_in=float(math.atan2(w[0], w[2])),
-                   tilt_out=float(-math.asin(np.clip(w[1], -1.0, 1.0))),
-                   residual_out=float(rng.uniform(-0.5, 0.5)) * DEG)
-    second = simulate_log(near, omega=0.1, out_range=narrow, in_range=narrow,
-                          back_and_forth=True, calibrated=True)
-    passes = []
-    for log in (first, second):
-        p = _passes(log, truth)
-        passes.append(p[-1])
-    return {**d, "passes": passes}
+    return FirstPass(case, log), np.asarray(log.true_normal_base), normal
+
+
+def recontact_independent(first: FirstPass, normal: np.ndarray, seed: int) -> Any:
+    """The case touched again on the first pass's normal; the in-plane rotation starts
+    up to 0.5 deg off the out-of-plane crossing (that pass's own error)."""
+    rng = np.random.default_rng([seed, 29])
+    return recontact(first.case, normal, float(rng.uniform(-0.5, 0.5)) * DEG)
 
 
 def run_one(d: dict[str, Any]) -> dict[str, Any]:
