@@ -193,3 +193,52 @@ def test_a_value_in_the_wrong_unit_is_refused(path, capsys, edit, match):
     assert match.split(":")[0].replace("\\", "") in _one_line_exit_2(
         ["align-offline", str(path)], capsys
     )
+
+
+@pytest.mark.parametrize(
+    ("key", "axis", "main"),
+    [("rotations/002", "y", "x"), ("rotations/003", "x", "y"), ("rotations/000", "z", "x")],
+)
+def test_an_axis_the_poses_do_not_rotate_about_is_refused(path, capsys, key, axis, main):
+    """A contact rotation about x_tcp declared about y_tcp was read, and estimated with
+    R^2 -0.007 (exit 0)."""
+    _edit(path, lambda f: f[key].attrs.__setitem__("axis", axis))
+    with pytest.raises(
+        AlignmentLogError,
+        match=rf"{key}\.axis: the poses rotate mainly about {main}_tcp, not the declared "
+        rf"{axis}_tcp",
+    ):
+        read_alignment_log(path)
+    assert f"{key}.axis" in _one_line_exit_2(["align-offline", str(path)], capsys)
+
+
+def test_a_rotation_with_some_wobble_about_another_axis_still_reads(path):
+    """30 % of the angle about y_tcp on top of the rotation about x_tcp (far more than a
+    robot's error) is still a rotation about x_tcp."""
+    from scipy.spatial.transform import Rotation
+
+    def wobble(f):
+        d = f["rotations/002/tcp2base"]
+        poses = d[()]
+        r0 = poses[0, :3, :3]
+        rel = Rotation.from_matrix(np.einsum("ji,njk->nik", r0, poses[:, :3, :3]))
+        phi = rel.as_rotvec()[:, 0]
+        extra = Rotation.from_rotvec(np.outer(0.3 * phi, [0.0, 1.0, 0.0]))
+        poses[:, :3, :3] = np.einsum("ij,njk->nik", r0, (rel * extra).as_matrix())
+        d[...] = poses
+
+    _edit(path, wobble)
+    assert read_alignment_log(path).rotations[2].command.axis == "x"
+
+
+def test_a_wrong_axis_is_refused_in_memory_too(original):
+    from dataclasses import replace
+
+    from normal_align.estimate import estimate_normal
+
+    log = read_alignment_log(original)
+    rec = log.rotation("out_of_plane")
+    wrong = replace(rec, command=replace(rec.command, axis="y"))
+    rots = tuple(wrong if r is rec else r for r in log.rotations)
+    with pytest.raises(ValueError, match=r"rotations/002\.axis: the poses rotate mainly about x"):
+        estimate_normal(replace(log, rotations=rots), "reaction-force")

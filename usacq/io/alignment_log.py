@@ -66,6 +66,8 @@ MIN_STREAM_OVERLAP = 0.5
 #: Least angle a contact rotation sweeps about its axis, rad (the protocols sweep 6 deg
 #: and more): less leaves the estimators' fits without a lever (static poses).
 MIN_CONTACT_SWEEP = math.radians(1.0)
+#: Least share of a rotation about its declared axis (squared rotation vectors).
+MIN_AXIS_SHARE = 0.5
 _CONTACT_ROTATIONS = ("out_of_plane", "in_plane")
 _FREE_AIR_KINDS = ("free_air", "static_free_air")
 # Plausibility bounds, generous against what a fan rotation with an ultrasound probe on
@@ -246,17 +248,39 @@ def _check_units(rec: RotationRecord) -> None:
 
 
 def check_rotation_motion(record: RotationRecord) -> None:
-    """Refuse a contact rotation that does not rotate about its axis.
+    """Refuse a rotation that does not rotate about its declared axis.
 
-    An ``out_of_plane`` or ``in_plane`` record must sweep at least
-    :data:`MIN_CONTACT_SWEEP` about its axis (``rotation_angle``): static poses leave
-    every estimator's fit against the angle singular.  Raises AlignmentLogError naming
-    the record (``record.where``).
+    For ``free_air``, ``out_of_plane`` and ``in_plane`` records that turn by more than
+    :data:`MIN_CONTACT_SWEEP`, at least :data:`MIN_AXIS_SHARE` of the rotation (the
+    squared rotation vectors of ``R_0^T R`` summed over the poses) must be about the
+    declared axis: a wrong ``axis`` makes every estimator read the wrong lateral force.
+    An ``out_of_plane`` or ``in_plane`` record must moreover sweep at least
+    :data:`MIN_CONTACT_SWEEP` about its axis: static poses leave every estimator's fit
+    against the angle singular.  Raises AlignmentLogError naming the record
+    (``record.where``).
     """
+    from scipy.spatial.transform import Rotation
+
     cmd = record.command
+    if cmd.kind in _STATIC_KINDS:
+        return
+    r = record.tcp2base[:, :3, :3]
+    rv = Rotation.from_matrix(np.einsum("ji,njk->nik", r[0], r)).as_rotvec()
+    a = _AXES.index(cmd.axis)
+    if float(np.max(np.linalg.norm(rv, axis=1))) >= MIN_CONTACT_SWEEP:
+        share = np.sum(rv**2, axis=0) / float(np.sum(rv**2))
+        if share[a] < MIN_AXIS_SHARE:
+            main = _AXES[int(np.argmax(share))]
+            parts = "/".join(f"{100 * v:.0f}%" for v in share)
+            raise _fail(
+                f"{record.where}.axis",
+                f"the poses rotate mainly about {main}_tcp, not the declared {cmd.axis}_tcp "
+                f"(share of the rotation about x/y/z_tcp: {parts}; at least "
+                f"{MIN_AXIS_SHARE:.0%} expected about the axis)",
+            )
     if cmd.kind not in _CONTACT_ROTATIONS:
         return
-    sweep = float(np.ptp(rotation_angle(record.tcp2base, cmd.axis)))
+    sweep = float(np.ptp(rv[:, a]))
     if sweep < MIN_CONTACT_SWEEP:
         raise _fail(
             record.where,
