@@ -242,7 +242,11 @@ class NormalAlignPlugin:
         self.last_outcome = outcome
         result: dict[str, Any] = {"outcome": outcome}
         if context.output_dir:
-            path = os.path.join(context.output_dir, f"alignment_{self.alignments:03d}.h5")
+            # The session names the log after its sweep (alignment_NNN.h5 beside
+            # sweep_NNN); a host without that name gets the plugin's own count.
+            path = ex.get("alignment_log") or os.path.join(
+                context.output_dir, f"alignment_{self.alignments:03d}.h5"
+            )
             write_alignment_log(path, outcome.log)
             result["log_path"] = path
         context.results[self.name] = result

@@ -239,6 +239,14 @@ def test_plugin_aligns_before_the_sweep(tmp_path):
     res = ctx.results["normal_align"]
     assert res["outcome"].estimate.error < 2 * DEG
     assert (tmp_path / "alignment_001.h5").is_file()
+    # a session names the log after its sweep: the plugin writes it there, not over
+    # alignment_001.h5 again (a second sweep into the folder overwrote the first's log)
+    first = (tmp_path / "alignment_001.h5").read_bytes()
+    ctx.extras["alignment_log"] = str(tmp_path / "alignment_007.h5")
+    host.call("before_sweep", ctx)
+    assert ctx.results["normal_align"]["log_path"] == str(tmp_path / "alignment_007.h5")
+    assert (tmp_path / "alignment_007.h5").is_file()
+    assert (tmp_path / "alignment_001.h5").read_bytes() == first
     # the sweep's setpoint is the alignment's: one source
     contact = [
         r for r in res["outcome"].log.rotations if r.command.kind in ("out_of_plane", "in_plane")
