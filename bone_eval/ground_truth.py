@@ -7,8 +7,6 @@ writer: :mod:`usacq.io.ground_truth`) or from annotations made by hand
 from __future__ import annotations
 
 import os
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -98,24 +96,6 @@ def _kind(kind: str) -> GroundTruthKind:
     return kind  # type: ignore[return-value]
 
 
-def _check_npz(p: Path) -> None:
-    """Refuse what is no whole ``.npz`` (zip) archive, saying which it is.
-
-    numpy would raise ``EOFError`` for an empty file, ``BadZipFile`` for a truncated
-    one and, for any other file, take it for pickled data.
-    """
-    if not p.is_file():
-        return  # read_ground_truth says so
-    if p.stat().st_size == 0:
-        raise GroundTruthError(f"{p}: empty file, not an npz archive")
-    with p.open("rb") as f:
-        magic = f.read(4)
-    if not zipfile.is_zipfile(p):
-        if magic == b"PK\x03\x04":
-            raise GroundTruthError(f"{p}: truncated npz archive (it ends before the zip directory)")
-        raise GroundTruthError(f"{p}: not an npz archive (no zip signature)")
-
-
 def load_ground_truth(
     path: str | os.PathLike[str], expected_shape: tuple[int, int, int] | None = None
 ) -> GroundTruth:
@@ -135,13 +115,7 @@ def load_ground_truth(
         Empty, truncated or no npz archive, missing keys, inconsistent shapes, a shape
         other than ``expected_shape``.
     """
-    _check_npz(Path(path))
-    try:
-        t = read_ground_truth(path, expected_shape)
-    except (EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        why = " ".join(str(exc).split()) or type(exc).__name__
-        why = why if len(why) <= 80 else why[:77] + "..."
-        raise GroundTruthError(f"{path}: damaged npz archive ({why})") from None
+    t = read_ground_truth(path, expected_shape)
     return GroundTruth(
         path=Path(path),
         bone_mask=t.bone_mask,

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,6 +144,22 @@ def select_ground_truth(truth: GroundTruthFrames, indices: ArrayLike) -> GroundT
     )
 
 
+def _check_npz(p: Path) -> None:
+    """Refuse what is no whole ``.npz`` (zip) archive, saying which it is.
+
+    numpy would raise ``EOFError`` for an empty file, ``BadZipFile`` for a truncated
+    one and, for any other file, take it for pickled data.
+    """
+    if p.stat().st_size == 0:
+        raise GroundTruthError(f"{p}: empty file, not an npz archive")
+    if not zipfile.is_zipfile(p):
+        with p.open("rb") as f:
+            magic = f.read(4)
+        if magic == b"PK\x03\x04":
+            raise GroundTruthError(f"{p}: truncated npz archive (it ends before the zip directory)")
+        raise GroundTruthError(f"{p}: not an npz archive (no zip signature)")
+
+
 def read_ground_truth(
     path: str | os.PathLike[str], expected_shape: tuple[int, int, int] | None = None
 ) -> GroundTruthFrames:
@@ -152,14 +170,20 @@ def read_ground_truth(
     FileNotFoundError
         No such file.
     GroundTruthError
-        Missing keys, inconsistent shapes, a shape other than ``expected_shape`` (N, H, W).
+        Empty, truncated, damaged or no npz archive; missing keys, inconsistent shapes, a
+        shape other than ``expected_shape`` (N, H, W).
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no ground-truth sidecar (expected a .gt.npz file)")
+    _check_npz(p)
     try:
         with np.load(p, allow_pickle=False) as z:
             data = {k: np.asarray(z[k]) for k in z.files}
+    except (EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        why = why if len(why) <= 80 else why[:77] + "..."
+        raise GroundTruthError(f"{p}: damaged npz archive ({why})") from None
     except (OSError, ValueError) as exc:
         raise GroundTruthError(f"{p}: not a readable .npz file ({exc})") from None
     missing = [k for k in GROUND_TRUTH_KEYS if k not in data]
