@@ -82,7 +82,9 @@ def test_a_failed_step_is_reported_and_the_rest_skipped(tmp_path):
     "argv, message",
     [
         (["--scene", "moon"], "--scene: unknown scene 'moon'"),
-        (["--length", "400"], "--length: expected 0 < length <= 300 mm, got 400"),
+        (["--length", "400"], "--length: expected 1 <= length <= 300 mm, got 400"),
+        # metres given where mm are asked: SweepConfig's message was in metres
+        (["--length", "0.05"], "got 0.05 (the unit is mm)"),
         (["--speed", "-1"], "--speed: expected a positive number"),
         (["--gui", "--port", "0"], "--port: expected 1..65535, got 0"),
     ],
