@@ -181,6 +181,16 @@ def test_volume_files_reload_with_geometry(tmp_path: Path) -> None:
     assert header["space"] == "left-posterior-superior"
 
 
+def test_a_detached_header_names_its_data_file_by_the_output_s_name(tmp_path: Path) -> None:
+    """A .mhd output's data file kept the temporary header's name (.v.mhd.<pid>.tmp.zraw)."""
+    vol = compound(ph.sweep(ph.point_grid(ph.sweep_centre()[None])), spacing=S)
+    path = write_volume(tmp_path / "v.mhd", vol.values, vol.grid)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["v.mhd", "v.zraw"]
+    assert "ElementDataFile = v.zraw" in path.read_text()
+    back, _ = read_volume(path)
+    np.testing.assert_array_equal(back, vol.values)
+
+
 def _with_status(seq: TrackedSequence, bad: set[int], image_bad: set[int]) -> list[TrackedFrame]:
     out = []
     for i, f in enumerate(seq.frames):

@@ -14,6 +14,7 @@ are read back by SimpleITK, ITK, pynrrd and Slicer with the same geometry.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -105,7 +106,18 @@ def write_volume(
             img.SetSpacing((s_mm, s_mm, s_mm))
             img.SetOrigin(tuple(float(v) for v in origin))
             img.SetDirection(tuple(float(v) for v in direction.ravel()))
-            sitk.WriteImage(img, str(tmp), useCompression=compress)
+            if p.suffix.lower() != ".mhd":
+                sitk.WriteImage(img, str(tmp), useCompression=compress)
+                return
+            # A detached header names its data file after itself: write both under the
+            # output's own name in a folder beside it, move the data into place, and the
+            # header to ``tmp`` (renamed into place last, so it never names missing data).
+            with tempfile.TemporaryDirectory(dir=p.parent, prefix=f".{p.name}.") as d:
+                sitk.WriteImage(img, str(Path(d) / p.name), useCompression=compress)
+                for f in Path(d).iterdir():
+                    if f.name != p.name:
+                        os.replace(f, p.parent / f.name)
+                os.replace(Path(d) / p.name, tmp)
 
     write_atomically(p, write)
     return p
