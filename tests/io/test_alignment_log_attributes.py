@@ -7,22 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from usacq.io.alignment_log import AlignmentLogError, read_alignment_log, write_alignment_log
-from usacq.sim.analytic import SyntheticLogConfig, synthesize_log
-
-
-@pytest.fixture(scope="module")
-def original(tmp_path_factory):
-    p = tmp_path_factory.mktemp("log") / "log.h5"
-    write_alignment_log(p, synthesize_log(SyntheticLogConfig(), seed=3))
-    return p
-
-
-@pytest.fixture
-def path(tmp_path, original):
-    p = tmp_path / "edited.h5"
-    p.write_bytes(original.read_bytes())
-    return p
+from usacq.io.alignment_log import AlignmentLogError, read_alignment_log
 
 
 def _set(path, group, key, value):
