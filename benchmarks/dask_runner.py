@@ -19,7 +19,14 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_cluster_arguments", "run_header", "run_on_dask", "run_timed", "write_results"]
+__all__ = [
+    "add_cluster_arguments",
+    "run_header",
+    "run_on_dask",
+    "run_sentence",
+    "run_timed",
+    "write_results",
+]
 
 
 def run_on_dask(
@@ -81,6 +88,15 @@ def run_header(
         "workers": workers if not scheduler else scheduler,
         "wall_time_s": wall,
     }
+
+
+def run_sentence(res: dict[str, Any], what: str) -> str:
+    """The report's first sentence from :func:`run_header`'s fields: when, what command,
+    on what, ``what`` ran (e.g. ``"40 trials, 0 failed"``), and how long."""
+    return (
+        f"Run on {res['date']} with `{res['command']}` ({res['machine']}; {what}, "
+        f"{res['wall_time_s']:.0f} s wall time on {res['workers']} workers)."
+    )
 
 
 def write_results(

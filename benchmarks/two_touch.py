@@ -47,7 +47,13 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # its siblings, run from anywhere
-from dask_runner import add_cluster_arguments, run_header, run_timed, write_results  # noqa: E402
+from dask_runner import (  # noqa: E402
+    add_cluster_arguments,
+    run_header,
+    run_sentence,
+    run_timed,
+    write_results,
+)
 from independent_contact import random_case, recontact, simulate_log  # noqa: E402
 from starts import random_starts  # noqa: E402
 
@@ -231,9 +237,8 @@ def markdown(res: dict[str, Any]) -> str:
     lines = [
         "# Two touches: how much of the touch's offset a pass keeps",
         "",
-        f"Run on {res['date']} with `{res['command']}` ({res['machine']}; "
-        f"{res['trials']} trials and cases, {res['failed']} failed, "
-        f"{res['wall_time_s']:.0f} s wall time on {res['workers']} workers). "
+        run_sentence(res, f"{res['trials']} trials and cases, {res['failed']} failed")
+        + " "
         "A probe, not a method: nothing shipped uses it (`benchmarks/two_touch.py`, "
         "module docstring). Angles about each rotation's axis from the truth: `A` where "
         "the pass touched, `c` its estimate; `k0`, `k1`: median `c / A` of the first pass "
