@@ -1,5 +1,6 @@
 """Plugin discovery through entry points, failure isolation, hook calls."""
 
+import math
 import re
 
 import pytest
@@ -126,6 +127,10 @@ def test_plugin_settings_are_validated_at_load():
         ({"tilt_axis": "z"}, r"tilt_axis: expected 'x' or 'y'"),
         ({"force": 5}, r"the contact force has one source"),
         ({"centre_on_pressure": "yes"}, r"centre_on_pressure: expected true or false"),
+        ({"refine_range_deg": 0}, r"refine_range_deg: expected 0 < refine_range_deg <= 20 deg"),
+        ({"refine_range_deg": float("nan")}, r"refine_range_deg: expected 0 <"),
+        ({"refine_velocity": 6}, r"refine_velocity: .*<= 0.5 rad/s.*deg/s given as rad/s"),
+        ({"refine_velocity": "fast"}, r"refine_velocity: expected a number"),
     ]:
         with pytest.raises(PluginError, match=match):
             host.validate_settings({"normal_align": settings}, "lab.toml")
@@ -138,6 +143,11 @@ def test_plugin_settings_are_validated_at_load():
     assert NormalAlignPlugin.protocol_from_settings({}).centre_on_pressure
     on = NormalAlignPlugin.protocol_from_settings({"protocol": "fast", "centre_on_pressure": True})
     assert on == AlignmentProtocol.fast(centre_on_pressure=True)
+    # the refinement's sweep, for a lab whose tissue wants a wider one (docs/normal_align.md)
+    wide = NormalAlignPlugin.protocol_from_settings(
+        {"refine_range_deg": 12.0, "refine_velocity": 0.2}
+    )
+    assert wide == AlignmentProtocol.precise(refine_range=math.radians(12.0), refine_velocity=0.2)
     off = {"protocol": "thorough", "centre_on_pressure": False}
     assert NormalAlignPlugin.protocol_from_settings(off) == AlignmentProtocol.thorough(
         centre_on_pressure=False

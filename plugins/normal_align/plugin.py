@@ -8,6 +8,16 @@ Settings (``[plugins.normal_align]`` in the session configuration)::
     tilt_deg = 0.0            # requested tilt theta_t from the normal
     tilt_axis = "x"           # "x": out of the image plane, "y": in it
     lift = 0.03               # m, lift for the free-air calibration when none is stored
+    max_repeats = 1           # how often a "repeat" rotation is performed again
+    centre_on_pressure = true # precise/thorough, calibrated sensor: TCP onto the pressure
+    refine_range_deg = 3.0    # precise/thorough: half-range of each refinement's sweep
+    refine_velocity = 0.1     # rad/s, the refinement's speed
+
+A wider, faster refinement (e.g. 12 deg at 0.2 rad/s, the same 4.2 s per rotation as
+15 deg at 0.25) measured better on an independent contact simulator's limbs and on our
+phantoms, worse on three of our simulator's limb regions (``docs/normal_align.md``,
+"The refinement's range"); the protocols keep 3 deg at 0.1 rad/s until the whole
+benchmark says otherwise.
 
 The contact force is the sweep's (``[sweep] force_n``): one setpoint for the alignment
 and the sweep, handed over as ``context.extras["force_setpoint"]``; a ``force`` setting
@@ -42,7 +52,11 @@ __all__ = ["NormalAlignPlugin"]
 
 _SETTINGS = {
     "method", "protocol", "tilt_deg", "tilt_axis", "lift", "max_repeats", "centre_on_pressure",
+    "refine_range_deg", "refine_velocity",
 }
+#: Bounds of the refinement's settings: half-range (deg) and speed (rad/s).
+REFINE_RANGE_DEG_MAX = 20.0
+REFINE_VELOCITY_MAX = 0.5
 
 
 class NormalAlignPlugin:
@@ -97,12 +111,22 @@ class NormalAlignPlugin:
             changes["max_repeats"] = int(settings["max_repeats"])
         if "centre_on_pressure" in settings:
             changes["centre_on_pressure"] = bool(settings["centre_on_pressure"])
+        if "refine_range_deg" in settings:
+            changes["refine_range"] = math.radians(float(settings["refine_range_deg"]))
+        if "refine_velocity" in settings:
+            changes["refine_velocity"] = float(settings["refine_velocity"])
         return makers[kind](**changes)
 
     def validate_settings(self, settings: dict[str, Any]) -> None:
         """Hook: check ``[plugins.normal_align]`` at load, before any motion."""
         where = "plugins.normal_align"
-        for key, kind in (("tilt_deg", "number"), ("lift", "number"), ("max_repeats", "int")):
+        for key, kind in (
+            ("tilt_deg", "number"),
+            ("lift", "number"),
+            ("max_repeats", "int"),
+            ("refine_range_deg", "number"),
+            ("refine_velocity", "number"),
+        ):
             if key in settings:
                 v = settings[key]
                 ok = isinstance(v, int) if kind == "int" else isinstance(v, int | float)
@@ -120,6 +144,16 @@ class NormalAlignPlugin:
             raise ValueError(f"{where}.tilt_axis: expected 'x' or 'y', got {axis!r}")
         if "lift" in settings and not 0 < settings["lift"] <= 0.1:
             raise ValueError(f"{where}.lift: expected 0 < lift <= 0.1 m, got {settings['lift']!r}")
+        for key, top, unit in (
+            ("refine_range_deg", REFINE_RANGE_DEG_MAX, "deg"),
+            ("refine_velocity", REFINE_VELOCITY_MAX, "rad/s"),
+        ):
+            if key in settings and not 0 < settings[key] <= top:  # also refuses nan
+                hint = " (deg/s given as rad/s?)" if unit == "rad/s" and settings[key] > 1 else ""
+                raise ValueError(
+                    f"{where}.{key}: expected 0 < {key} <= {top:g} {unit}, "
+                    f"got {settings[key]!r}{hint}"
+                )
         try:
             self.protocol_from_settings(settings)
         except ValueError as exc:
