@@ -65,7 +65,9 @@ def test_plugins_section():
         ({"robt": {}}, r"unknown section\(s\) \['robt'\]"),
         ({"sweep": {"length": 50}}, r"sweep: unknown key\(s\) \['length'\]"),
         ({"sweep": {"length_mm": "fifty"}}, r"sweep.length_mm: expected a number, got 'fifty'"),
-        ({"sweep": {"speed_mm_s": 0}}, r"sweep.speed_mm_s: expected > 0.0, got 0"),
+        ({"sweep": {"speed_mm_s": 0}}, r"sweep.speed_mm_s: expected >= 0.1, got 0"),
+        # m/s typed where mm/s are asked: a 10,000 s sweep was accepted
+        ({"sweep": {"speed_mm_s": 0.005}}, r"sweep.speed_mm_s: expected >= 0.1, got 0.005"),
         ({"sweep": {"length_mm": 0.05}}, r"sweep.length_mm: expected >= 1.0, got 0.05"),
         ({"sweep": {"force_n": 50}}, r"sweep.force_n: expected <= 20.0, got 50"),
         ({"sweep": {"direction": "z"}}, r"sweep.direction: expected one of \['x', 'y'\]"),

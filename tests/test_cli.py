@@ -115,7 +115,9 @@ def test_datasets_list_and_make_errors(capsys):
         (["--length", "-10"], "--length: expected 1 <= length <= 300 mm, got -10"),
         # metres where the command line takes mm: a 0.05 mm sweep was recorded silently
         (["--length", "0.05"], "got 0.05 (the unit is mm)"),
-        (["--speed", "1000"], "--speed: expected 0 < speed <= 50 mm/s, got 1000"),
+        (["--speed", "1000"], "--speed: expected 0.1 <= speed <= 50 mm/s, got 1000"),
+        # m/s where the command line takes mm/s
+        (["--speed", "0.005"], "got 0.005 (the unit is mm/s)"),
         (["--force", "0"], "--force"),
         (["--force-control", "spring", "--normal-tracking"], "--normal-tracking needs"),
     ],

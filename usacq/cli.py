@@ -692,12 +692,12 @@ def _write_lab_toml(path: Path, tables: dict[str, dict[str, Any]], args: Any) ->
 
 def _sweep_option_error(exc: ValueError) -> str:
     """A SweepConfig error in the command line's words (mm, mm/s, option names)."""
-    from usacq.acquisition.config import MIN_SWEEP_LENGTH
+    from usacq.acquisition.config import MIN_SWEEP_LENGTH, MIN_SWEEP_SPEED
 
     text = str(exc)
     for field, option, unit, expected in (
         ("length", "--length", "mm", f"{MIN_SWEEP_LENGTH * 1e3:g} <= length <= 300 mm"),
-        ("speed", "--speed", "mm/s", "0 < speed <= 50 mm/s"),
+        ("speed", "--speed", "mm/s", f"{MIN_SWEEP_SPEED * 1e3:g} <= speed <= 50 mm/s"),
     ):
         if text.startswith(f"SweepConfig.{field}:"):
             got = text.rsplit("got ", 1)[-1]

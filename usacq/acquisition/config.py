@@ -314,6 +314,9 @@ class SimConfig:
 
 #: The shortest sweep, m (1 mm).
 MIN_SWEEP_LENGTH = 0.001
+#: The slowest sweep, m/s (0.1 mm/s: 300 mm take 50 min); slower is a speed given in m/s
+#: where mm/s was asked.
+MIN_SWEEP_SPEED = 1e-4
 
 
 @dataclass(frozen=True)
@@ -352,10 +355,11 @@ class SweepConfig:
     start: str = "centered"
 
     def __post_init__(self) -> None:
-        # a sweep shorter than MIN_SWEEP_LENGTH is a length given in m where mm was asked
+        # a sweep shorter than MIN_SWEEP_LENGTH (slower than MIN_SWEEP_SPEED) is a length
+        # (speed) given in m (m/s) where mm (mm/s) was asked
         checks = (
             ("length", self.length, MIN_SWEEP_LENGTH, 0.3, "m", "<="),
-            ("speed", self.speed, 0.0, 0.05, "m/s", "<"),
+            ("speed", self.speed, MIN_SWEEP_SPEED, 0.05, "m/s", "<="),
         )
         for name, v, lo, hi, unit, op in checks:
             above = lo <= v if op == "<=" else lo < v
@@ -523,7 +527,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> SessionConfi
     try:
         sweep = SweepConfig(
             w.number("length_mm", 50.0, MIN_SWEEP_LENGTH * 1e3, 300.0) / 1000.0,
-            w.number("speed_mm_s", 5.0, 0.0, 50.0, strict_lo=True) / 1000.0,
+            w.number("speed_mm_s", 5.0, MIN_SWEEP_SPEED * 1e3, 50.0) / 1000.0,
             w.number("force_n", 5.0, 0.0, FORCE_SETPOINT_MAX, strict_lo=True),
             w.string("direction", "y", ("x", "y")),
             w.string("force_control", "tracking", FORCE_CONTROLS),

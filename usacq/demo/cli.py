@@ -115,15 +115,18 @@ def _options(args: argparse.Namespace) -> Any:
             changes[name] = v * scale
     opts = DemoOptions.quick_variant(**changes) if args.quick else DemoOptions(**changes)
     # checked now, before a folder is made or anything moves
-    from usacq.acquisition.config import MIN_SWEEP_LENGTH
+    from usacq.acquisition.config import MIN_SWEEP_LENGTH, MIN_SWEEP_SPEED
 
     if not MIN_SWEEP_LENGTH <= opts.length <= 0.3:
         raise ValueError(
             f"--length: expected {MIN_SWEEP_LENGTH * 1e3:g} <= length <= 300 mm, got "
             f"{opts.length * 1e3:g} (the unit is mm)"
         )
-    if not opts.speed <= 0.05:
-        raise ValueError(f"--speed: expected 0 < speed <= 50 mm/s, got {opts.speed * 1e3:g}")
+    if not MIN_SWEEP_SPEED <= opts.speed <= 0.05:
+        raise ValueError(
+            f"--speed: expected {MIN_SWEEP_SPEED * 1e3:g} <= speed <= 50 mm/s, got "
+            f"{opts.speed * 1e3:g} (the unit is mm/s)"
+        )
     from usacq.acquisition import SweepConfig
 
     try:
