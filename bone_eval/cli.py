@@ -12,7 +12,8 @@ none: detected length, echo along the surface, the detector's confidence, printe
 reported apart from lambda_c.
 
 Exit status: 0 on success, 2 for a usage error or an input that cannot be evaluated
-(missing sweep or annotation file, malformed file, unknown tilt, unavailable detector),
+(missing sweep or annotation file, malformed file, unknown tilt, unavailable detector, a
+sweep given twice, an ``--out`` that is a file: checked before computing),
 with one ``bone-eval: error: ...`` line on stderr.
 """
 
@@ -22,6 +23,7 @@ import argparse
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["build_parser", "main"]
 
@@ -104,6 +106,16 @@ def _tilt_study(args: argparse.Namespace) -> int:
     from bone_eval.tilt_study import TiltStudyError, tilt_study
     from usacq.io.sequence import SequenceError
 
+    seen: dict[Path, str] = {}
+    for sweep in args.sweeps:
+        key = Path(sweep).resolve()
+        if key in seen:
+            return _error(f"{sweep}: given twice (as {seen[key]}): each sweep is pooled once")
+        seen[key] = sweep
+    out = Path(args.out)
+    blocked = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        return _error(f"{args.out}: --out: {blocked} exists and is not a folder")
     notes = None
     if args.annotations is not None:
         notes = [None if a.strip() in ("", "-") else a.strip() for a in args.annotations.split(",")]

@@ -326,3 +326,25 @@ def test_what_needs_no_annotation_falls_with_the_tilt(study) -> None:  # type: i
     assert [s.ground_truth_source for s in res.sweeps] == ["sidecar .gt.npz"] * 2
     md = (out / "tilt_study.md").read_text()
     assert "not lambda_c" in md
+
+
+def test_cli_checks_out_and_duplicates_before_computing(
+    sample_sweeps: list[Path], tmp_path: Path, capsys, monkeypatch
+) -> None:  # type: ignore[no-untyped-def]
+    def never(*a, **k):  # type: ignore[no-untyped-def]
+        raise AssertionError("the study ran")
+
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("bone_eval.tilt_study"), "tilt_study", never)
+    taken = tmp_path / "report.txt"
+    taken.write_text("x")
+    for out in (taken, taken / "sub"):
+        code = main(["tilt-study", str(sample_sweeps[0]), "--quiet", "--out", str(out)])
+        err = capsys.readouterr().err
+        assert code == 2 and "exists and is not a folder" in err and len(err.splitlines()) == 1
+    again = tmp_path / ".." / tmp_path.name / "x.igs.mha"
+    shutil.copy(sample_sweeps[0], tmp_path / "x.igs.mha")
+    code = main(["tilt-study", str(tmp_path / "x.igs.mha"), str(again), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "given twice" in err and len(err.splitlines()) == 1
