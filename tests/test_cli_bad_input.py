@@ -40,7 +40,11 @@ CASES = [
     (["sweep", "--sim", "forearm", "--length", "500", "--out", "{d}/new"], "--length: expected"),
     (["sweep", "--config", "{d}/port.toml"], "{d}/port.toml: robot.port"),
     (["sim", "serve", "--robot-port", "70000"], "--robot-port: expected 0..65535, got 70000"),
-    (["sim", "serve", "--host", "0.0.0.0"], "'0.0.0.0' is not a loopback address"),
+    (["sim", "serve", "--host", "0.0.0.0"],
+     "--host: '0.0.0.0' is not a loopback address (the simulator serves this machine only)"),
+    # two peers on one port: the error named neither
+    (["sim", "serve", "--robot-port", "18990", "--image-port", "18990"],
+     "--image-port and --robot-port are both 18990"),
     (["sim", "serve", "--scene", "nosuch"], "unknown scene 'nosuch'"),
     (["sim", "serve", "--write-config", "{d}/exists.toml"], "exists (--overwrite replaces it)"),
     (["datasets", "make", "nosuch"], "unknown data set 'nosuch'"),
@@ -88,3 +92,19 @@ def test_bad_input_is_one_line_and_exit_2(files, capsys, argv, expected):
     assert last.startswith("usacq ") and expected.format(d=d) in last
     assert sorted(p.name for p in files.iterdir()) == before  # nothing written
     assert (files / "exists.toml").read_text() == ""  # nothing overwritten
+
+
+def test_sim_serve_names_the_port_in_use(capsys):
+    """A port already taken: the error said 'cannot listen on 127.0.0.1' and not which of
+    the four ports."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code = main(["sim", "serve", "--robot-port", str(port), "--netft-port", "0",
+                     "--netft-http-port", "0", "--image-port", "0", "--duration", "1"])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2
+    assert f"(--robot-port {port} in use)" in last

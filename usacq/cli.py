@@ -592,6 +592,18 @@ def _cmd_align_sim(args: argparse.Namespace, progress: Any) -> int:
     return 0
 
 
+def _port_free(host: str, port: int) -> bool:
+    """Whether a TCP port can be bound on ``host`` now (to name the one in use)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def _cmd_sim_serve(args: argparse.Namespace) -> int:
     from usacq.sim.scenes import SceneError, check_scenes
     from usacq.sim.serve import SimServer, frame_rate_problem
@@ -614,12 +626,18 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_USAGE
     ports = (args.robot_port, args.netft_port, args.netft_http_port, args.image_port)
-    for flag, port in zip(
-        ("--robot-port", "--netft-port", "--netft-http-port", "--image-port"), ports, strict=True
-    ):
+    flags = ("--robot-port", "--netft-port", "--netft-http-port", "--image-port")
+    for flag, port in zip(flags, ports, strict=True):
         if not 0 <= port <= 65535:
             print(f"usacq sim serve: {flag}: expected 0..65535, got {port}", file=sys.stderr)
             return EXIT_USAGE
+    taken: dict[int, str] = {}
+    for flag, port in zip(flags, ports, strict=True):
+        if port and port in taken:  # 0: any free port
+            print(f"usacq sim serve: {flag} and {taken[port]} are both {port}: each peer needs "
+                  "its own port", file=sys.stderr)
+            return EXIT_USAGE
+        taken[port] = flag
     try:
         server = SimServer(
             args.scene,
@@ -634,13 +652,20 @@ def _cmd_sim_serve(args: argparse.Namespace) -> int:
             realtime_priority=args.rt_priority or None,
         )
     except ValueError as exc:  # a remote --host (the simulator serves loopback only), ...
-        print(f"usacq sim serve: {exc}", file=sys.stderr)
+        text = str(exc).replace("host:", "--host:", 1).replace(
+            "(pass allow_remote=True to serve it)", "(the simulator serves this machine only)"
+        )
+        print(f"usacq sim serve: {text}", file=sys.stderr)
         return EXIT_USAGE
     try:
         try:
             server.start()
         except OSError as exc:  # a port in use
-            print(f"usacq sim serve: cannot listen on {args.host}: {exc}", file=sys.stderr)
+            busy = [f"{flag} {port}" for flag, port in zip(flags, ports, strict=True)
+                    if port and not _port_free(args.host, port)]
+            which = f" ({', '.join(busy)} in use)" if busy else ""
+            print(f"usacq sim serve: cannot listen on {args.host}{which}: {exc}",
+                  file=sys.stderr)
             return EXIT_USAGE
         p = server.ports
         if args.write_config:
@@ -1031,7 +1056,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "--probe", choices=["linear", "convex"], default="linear", help="probe (default linear)"
     )
     sv.add_argument("--seed", type=int, default=0, help="simulator seed")
-    sv.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    sv.add_argument(
+        "--host", default="127.0.0.1", help="loopback address to listen on (this machine only)"
+    )
     sv.add_argument(
         "--robot-port", type=int, default=18945, help="robot bridge, OpenIGTLink TCP port"
     )
@@ -1097,8 +1124,10 @@ def _build_parser() -> argparse.ArgumentParser:
     mk = dsub.add_parser(
         "make",
         help="generate a data set into OUT/NAME/ (docs/datasets.md)",
-        description="Generate a data set into OUT/NAME/ with its manifest (docs/datasets.md); "
-        "an existing one is refused.",
+        description="Generate a data set into OUT/NAME/ with its manifest (docs/datasets.md). "
+        "An existing OUT/NAME/ is replaced only if it is an earlier generation of NAME holding "
+        "nothing but the files its manifest lists; anything else (other files, no manifest or "
+        "another tool's) is refused, and nothing is deleted.",
     )
     mk.add_argument("name", help="data set name (usacq datasets list)")
     mk.add_argument("--out", default="data", help="parent folder (default %(default)s)")
