@@ -242,3 +242,72 @@ def test_tilt_study_quick(tmp_path: Path) -> None:
     b = datasets.make(name, tmp_path / "b", quick=True, progress=False, tilts_deg=[10.0])
     sha_a, sha_b = _shas(a), _shas(b)
     assert sha_b and all(sha_a[k] == v for k, v in sha_b.items())
+
+
+# --------------------------------------------------------------------------- replacing
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_regenerating_keeps_what_the_manifest_does_not_list(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from usacq.cli import main
+
+    dest = datasets.make("bone_heldout", tmp_path, quick=True, progress=False)
+    first = _tree(dest)
+    assert datasets.make("bone_heldout", tmp_path, quick=True, progress=False) == dest
+    assert _tree(dest) == first  # an earlier generation alone is replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bone_heldout"]  # nothing left over
+    (dest / "frames.bone.csv").write_text("frame,column,row\n")
+    (dest / "notes.txt").write_text("notes\n")
+    (dest / "mine").mkdir()
+    with pytest.raises(FileExistsError, match=r"frames\.bone\.csv, mine/, notes\.txt"):
+        datasets.make("bone_heldout", tmp_path, quick=True, progress=False)
+    argv = ["datasets", "make", "bone_heldout", "--quick", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usacq datasets make: ") and err.count("\n") == 1
+    assert "notes.txt" in err
+    assert (dest / "notes.txt").read_text() == "notes\n"
+    assert (dest / "frames.bone.csv").read_text() == "frame,column,row\n"
+    assert (dest / "mine").is_dir()
+    assert {k: v for k, v in _tree(dest).items() if k in first} == first
+
+
+@pytest.mark.parametrize(
+    "manifest",
+    [
+        '{"some": "other tool"}',
+        '{"manifest_version": 1, "name": "bone_training", "files": []}',
+        "{not json",
+    ],
+)
+def test_a_manifest_not_ours_is_refused(tmp_path: Path, manifest: str) -> None:
+    dest = tmp_path / "bone_heldout"
+    dest.mkdir()
+    (dest / "manifest.json").write_text(manifest)
+    (dest / "recording.igs.mha").write_text("precious")
+    with pytest.raises(FileExistsError, match="manifest.json is not one of ours"):
+        datasets.make("bone_heldout", tmp_path, quick=True, progress=False)
+    assert _tree(dest) == {"manifest.json": manifest.encode(), "recording.igs.mha": b"precious"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bone_heldout"]
+
+
+def test_out_that_cannot_be_a_folder(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from usacq.cli import main
+
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(ValueError, match="a_file is not a folder"):
+        datasets.make("bone_heldout", tmp_path / "a_file" / "x", progress=False)
+    outs = [str(tmp_path / "a_file" / "x")]
+    if Path("/proc/self").is_dir():
+        outs.append("/proc/x")  # exists as a folder, but nothing can be created in it
+    for out in outs:
+        assert main(["datasets", "make", "bone_heldout", "--out", out, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"usacq datasets make: output folder {out}: ")
+        assert err.count("\n") == 1
+    assert (tmp_path / "a_file").read_text() == "x"

@@ -1064,7 +1064,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     sv.add_argument("--netft-port", type=int, default=49152, help="Net F/T RDT UDP port")
     sv.add_argument(
-        "--netft-http-port", type=int, default=8080, help="Net F/T HTTP port (netftapi2.xml)"
+        "--netft-http-port", type=int, default=18080,
+        help="Net F/T HTTP port (netftapi2.xml; not 8080, the GUI's page)",
     )
     sv.add_argument(
         "--image-port", type=int, default=18946, help="ultrasound images, OpenIGTLink TCP port"

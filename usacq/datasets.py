@@ -33,9 +33,10 @@ Every generator is deterministic under its seed (files carry no wall-clock time:
 alignment logs' ``created`` and the ``.npz`` entries are stamped ``SOURCE_DATE_EPOCH`` or
 1980-01-01, so a seed gives byte-identical files) and writes ``out_dir/<name>/`` with a
 ``manifest.json`` (parameters, seed, software versions, per-file size and sha256).  A
-folder is built beside the destination (``.<name>.partial``) and moved into place when
-complete; an existing destination is replaced only if it holds a ``manifest.json`` (a
-previous generation), never a folder of other files.
+folder is built beside the destination (``.<name>.<random>.partial``) and moved into place
+when complete; an existing destination is replaced only if it is an earlier generation of
+the same data set (our ``manifest.json``, for that name) holding nothing that manifest does
+not list; anything else is refused before any work and nothing is deleted.
 
 Decisions (the paper leaves them open; each is a parameter, recorded in the manifest):
 
@@ -84,6 +85,7 @@ import os
 import platform
 import shutil
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -415,34 +417,120 @@ def make(
     ValueError
         Unknown name (the message lists the names) or parameter.
     FileExistsError
-        If ``out_dir/<name>`` exists, is not empty and holds no ``manifest.json``.
+        If ``out_dir/<name>`` exists and is not an earlier generation of this data set: it
+        is not a folder, its ``manifest.json`` is missing or not ours (unreadable, another
+        name or layout), or it holds anything that manifest does not list.  Nothing is
+        deleted then.
+    ValueError
+        If ``out_dir`` is not a folder and cannot be created.
     """
     info = get_dataset(name)
     params = info.resolved(quick, **overrides)
     s = info.seed if seed is None else _check_seed(seed)
     parent = Path(out_dir)
     dest = parent / info.name
-    if dest.exists() and any(dest.iterdir()) and not (dest / "manifest.json").is_file():
+    _check_replaceable(dest, info.name)
+    _make_parent(parent)
+    try:
+        work = Path(tempfile.mkdtemp(prefix=f".{info.name}.", suffix=".partial", dir=parent))
+    except OSError as exc:
+        raise ValueError(f"output folder {parent}: cannot write in it ({exc.strerror})") from None
+    old: Path | None = None
+    try:
+        summary = _generate(info, work, params, s, quick, progress)
+        _check_replaceable(dest, info.name)  # again: files may have appeared meanwhile
+        if dest.is_dir():
+            old = Path(tempfile.mkdtemp(prefix=f".{info.name}.", suffix=".old", dir=parent))
+            os.replace(dest, old / info.name)
+        os.replace(work, dest)
+    except BaseException:
+        if old is not None and not dest.exists():
+            os.replace(old / info.name, dest)  # put the earlier generation back
+            old.rmdir()
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old)  # only the files the earlier manifest listed (checked above)
+    if progress:
+        print(f"{summary} -> {dest}", file=sys.stderr)
+    return dest
+
+
+def _make_parent(parent: Path) -> None:
+    """Create ``out_dir`` or say in one line why it cannot be (before any work)."""
+    existing = parent
+    while not (existing.exists() or existing.is_symlink()) and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise ValueError(f"output folder {parent}: {existing} is not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"output folder {parent}: cannot create it ({exc.strerror})") from None
+    if not parent.is_dir():
+        raise ValueError(f"output folder {parent}: not a folder")
+
+
+def _check_replaceable(dest: Path, name: str) -> None:
+    """Refuse ``dest`` unless it is absent, empty or an earlier generation of ``name``.
+
+    An earlier generation has our ``manifest.json`` (readable, this ``manifest_version`` and
+    ``name``) and nothing besides the files that manifest lists.
+    """
+    if not (dest.exists() or dest.is_symlink()):
+        return
+    hint = "choose another --out or move them away"
+    if dest.is_symlink() or not dest.is_dir():
+        raise FileExistsError(f"{dest} exists and is not a folder; choose another --out")
+    entries = sorted(dest.iterdir())
+    if not entries:
+        return
+    mf = dest / "manifest.json"
+    if not mf.is_file() or mf.is_symlink():
         raise FileExistsError(
             f"{dest} exists and is not a generated data set (no manifest.json); "
             "choose another --out or remove it"
         )
-    parent.mkdir(parents=True, exist_ok=True)
-    work = parent / f".{info.name}.partial"
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir()
     try:
-        summary = _generate(info, work, params, s, quick, progress)
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.replace(work, dest)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
-    if progress:
-        print(f"{summary} -> {dest}", file=sys.stderr)
-    return dest
+        manifest = json.loads(mf.read_text(encoding="utf-8"))
+        ok = (
+            isinstance(manifest, dict)
+            and manifest.get("manifest_version") == MANIFEST_VERSION
+            and manifest.get("name") == name
+            and isinstance(manifest.get("files"), list)
+        )
+        listed = {e["path"] for e in manifest["files"]} if ok else set()
+        ok = ok and all(isinstance(p, str) for p in listed)
+    except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError):
+        ok = False
+    if not ok:
+        raise FileExistsError(
+            f"{dest}: its manifest.json is not one of ours for {name!r}; "
+            "choose another --out or remove it"
+        )
+    folders = {p.rsplit("/", i)[0] for p in listed for i in range(1, p.count("/") + 1)}
+    unlisted = []
+    for root, dirs, files in os.walk(dest):
+        here = Path(root)
+        keep = []
+        for n in sorted(dirs) + sorted(files):
+            full = here / n
+            rel = full.relative_to(dest).as_posix()
+            if full.is_dir() and not full.is_symlink():
+                if rel in folders:
+                    keep.append(n)
+                    continue
+            elif rel == "manifest.json" or rel in listed:
+                continue
+            unlisted.append(rel + ("/" if full.is_dir() else ""))
+        dirs[:] = [d for d in dirs if d in keep]
+    if unlisted:
+        more = f" and {len(unlisted) - 5} more" if len(unlisted) > 5 else ""
+        shown = ", ".join(sorted(unlisted)[:5]) + more
+        raise FileExistsError(
+            f"{dest} holds files its manifest.json does not list ({shown}); "
+            f"regenerating would delete them: {hint}"
+        )
 
 
 def make_training_set(
