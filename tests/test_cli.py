@@ -305,3 +305,15 @@ def test_align_with_a_config_prints_the_normal_and_copies_its_log(tmp_path, caps
 def test_a_frame_rate_out_of_range_is_refused_before_anything_starts(argv, message, capsys):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_served_simulator_leaves_the_gui_s_port_free():
+    """`usacq sim serve --write-config lab.toml` then `usacq gui --config lab.toml` (the
+    documented workflow): both took port 8080 (the Net F/T web page and the GUI's)."""
+    from usacq.cli import _build_parser
+
+    parser = _build_parser()
+    served = parser.parse_args(["sim", "serve"])
+    gui = parser.parse_args(["gui", "--config", "lab.toml"])
+    ports = {served.robot_port, served.netft_port, served.netft_http_port, served.image_port}
+    assert gui.port not in ports
