@@ -21,9 +21,12 @@ Geometry. Loaded in Slicer as a plain volume (Add data, "Volume" rather than
 L, row ``j`` along P, frame ``k`` along S, at ``(i dx, j dy, k dz)`` mm with ``dx, dy``
 the sweep's ``ElementSpacing`` and ``dz`` its third value, 1 mm as usacq and PLUS write
 it (``frame_spacing_mm``). A segmentation must lie on that grid (its space directions
-the sweep's spacing, its origin a whole voxel away, as Slicer saves a segmentation made
-on that volume, cropped to the painted extent); markups points are mapped through the
-same geometry, and all points of one markup must lie on one frame.
+the sweep's spacing in plane and ``frame_spacing_mm`` between slices, its origin a whole
+voxel away, every painted voxel on one of the sweep's frames and pixels, as Slicer saves
+a segmentation made on that volume, cropped to the painted extent); markups points are
+mapped through the same geometry, and all points of one markup must lie on one frame.
+Points (markups, CSV, JSON) must be finite and inside the frame's image; a file that
+annotates no frame is an error.
 
 Lines become areas as the simulator's annotator makes them: a band ``band_mm`` (1.5 mm)
 thick centred on the line in each column; between its points the line is linear in the
@@ -305,11 +308,14 @@ def read_segmentation(
         raise FileNotFoundError(f"{p}: no such annotation file")
     try:
         data, header = nrrd.read(str(p))
-    except (nrrd.NRRDError, OSError, ValueError) as exc:
-        raise AnnotationError(f"{where}: not a readable NRRD file ({exc})") from None
+    except (nrrd.NRRDError, OSError, ValueError, StopIteration, KeyError, IndexError) as exc:
+        raise AnnotationError(f"{where}: not a readable NRRD file ({exc or 'empty'})") from None
     space = str(header.get("space", "left-posterior-superior"))
-    dirs = np.asarray(header.get("space directions"), dtype=np.float64)
-    origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
+    try:
+        dirs = np.asarray(header.get("space directions"), dtype=np.float64)
+        origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
+    except (TypeError, ValueError):
+        dirs = origin = np.zeros(0)
     if dirs.ndim != 2 or dirs.shape[1] != 3 or origin.shape != (3,):
         raise AnnotationError(
             f"{where}: needs 'space directions' and 'space origin' (3-D geometry), got "
@@ -345,15 +351,24 @@ def read_segmentation(
     origin = _to_lps(origin, space, where)
     dirs = _to_lps(dirs, space, where)
     step = _stack_spacing(sequence, frame_spacing_mm)
-    if not np.allclose(dirs, np.diag(step[:2].tolist() + [dirs[2, 2]]), rtol=1e-3, atol=1e-6) or (
-        dirs[2, 2] <= 0
+    hint = (
+        "(paint it on the sweep loaded as a volume, with that volume as the segmentation's "
+        "geometry)"
+    )
+    if not np.allclose(dirs, np.diag(np.diag(dirs)), rtol=0, atol=1e-6) or not np.allclose(
+        np.diag(dirs)[:2], step[:2], rtol=1e-3, atol=1e-6
     ):
         raise AnnotationError(
-            f"{where}: not on the sweep's pixel grid: space directions {dirs.tolist()} mm, "
-            f"the sweep's pixels {step[0]:g} x {step[1]:g} mm along L and P (paint it on the "
-            "sweep loaded as a volume, with that volume as the segmentation's geometry)"
+            f"{where}: not on the sweep's grid: in-plane spacing (space directions "
+            f"{dirs.tolist()} mm), the sweep's pixels {step[0]:g} x {step[1]:g} mm along L "
+            f"and P {hint}"
         )
-    start = origin / np.array([step[0], step[1], dirs[2, 2]])
+    if not np.isclose(dirs[2, 2], step[2], rtol=1e-3, atol=1e-6):
+        raise AnnotationError(
+            f"{where}: not on the sweep's grid: slice spacing {dirs[2, 2]:g} mm, the sweep's "
+            f"frames {step[2]:g} mm apart (frame_spacing_mm) {hint}"
+        )
+    start = origin / step
     offset = np.round(start).astype(np.int64)
     if np.any(np.abs(start - offset) > 0.01):
         raise AnnotationError(
@@ -370,7 +385,15 @@ def read_segmentation(
             f"{where}: every painted voxel lies outside the sweep's {n} frames of {h} x {w} "
             "pixels: it belongs to another recording"
         )
-    out[fk[inside], rj[inside], ci[inside]] = True
+    if not inside.all():
+        size = [int(v.max()) + 1 for v in (fk, rj, ci)]
+        raise AnnotationError(
+            f"{where}: not on the sweep's grid: size: painted voxels reach {size[0]} frames of "
+            f"{size[1]} x {size[2]} pixels (from a first voxel at frame {int(fk.min())}, row "
+            f"{int(rj.min())}, column {int(ci.min())}), the sweep has {n} frames of {h} x {w} "
+            "pixels"
+        )
+    out[fk, rj, ci] = True
     return out
 
 
@@ -406,19 +429,33 @@ def read_markups(
     n = len(sequence)
     out: dict[int, list[NDArray[np.float64]]] = {}
     for m, mk in enumerate(markups):
+        if not isinstance(mk, dict):
+            raise AnnotationError(f"{where}: markup {m}: expected an object, got {mk!r:.40}")
         label = f"{where}: markup {m} ({mk.get('name', mk.get('type', '?'))!s})"
         if str(mk.get("coordinateUnits", "mm")) != "mm":
             raise AnnotationError(
                 f"{label}: coordinateUnits {mk.get('coordinateUnits')!r}, expected mm"
             )
         pts = []
-        for cp in mk.get("controlPoints") or []:
+        cps = mk.get("controlPoints")
+        if cps is None:
+            cps = []
+        if not isinstance(cps, list):
+            raise AnnotationError(f"{label}: controlPoints: expected a list, got {cps!r:.40}")
+        for c, cp in enumerate(cps):
+            if not isinstance(cp, dict):
+                raise AnnotationError(
+                    f"{label}: control point {c}: expected an object, got {cp!r:.40}"
+                )
             if cp.get("positionStatus", "defined") != "defined":
                 continue
-            pos = np.asarray(cp.get("position"), dtype=np.float64)
-            if pos.shape != (3,) or not np.all(np.isfinite(pos)):
-                raise AnnotationError(f"{label}: control point {cp.get('id')!r}: position {pos}")
-            pts.append(pos)
+            raw = cp.get("position")
+            if not (isinstance(raw, list) and len(raw) == 3 and all(_finite(v) for v in raw)):
+                raise AnnotationError(
+                    f"{label}: control point {cp.get('id', c)!r}: position {raw!r:.60}: "
+                    "expected 3 finite numbers (mm)"
+                )
+            pts.append(np.array(raw, dtype=np.float64))
         if not pts:
             continue
         lps = _to_lps(np.array(pts), str(mk.get("coordinateSystem", "LPS")), label)
@@ -450,7 +487,9 @@ def _join(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
 # --------------------------------------------------------------------------- points
 
 
-def read_surface_points(path: str | os.PathLike[str]) -> dict[int, NDArray[np.float64]]:
+def read_surface_points(
+    path: str | os.PathLike[str], sweep: str | os.PathLike[str] | None = None
+) -> dict[int, NDArray[np.float64]]:
     """Per-frame surface points from a CSV (``frame,column,row``) or JSON file.
 
     CSV: a header line naming ``frame``, ``column`` and ``row`` (pixels, pixel-centre
@@ -458,6 +497,9 @@ def read_surface_points(path: str | os.PathLike[str]) -> dict[int, NDArray[np.fl
     frame annotated without bone. JSON: ``{"format": "usacq-bone-surface", "version": 1,
     "frames": [{"frame": k, "points": [[column, row], ...]}, ...]}``; several lines in
     one frame: ``"lines": [[[c, r], ...], ...]`` instead of ``"points"``.
+
+    JSON ``"units"`` must be ``"pixel"`` (or absent); a non-empty ``"sweep"`` must name
+    the file name of ``sweep`` when that is given. Every number must be finite.
 
     Returns
     -------
@@ -469,12 +511,12 @@ def read_surface_points(path: str | os.PathLike[str]) -> dict[int, NDArray[np.fl
         raise FileNotFoundError(f"{p}: no such annotation file")
     if p.suffix.lower() == ".csv":
         return _read_csv(p)
-    return _read_json(p)
+    return _read_json(p, sweep)
 
 
 def _read_csv(p: Path) -> dict[int, NDArray[np.float64]]:
     out: dict[int, list[tuple[float, float]]] = {}
-    with open(p, newline="", encoding="utf-8") as f:
+    with open(p, newline="", encoding="utf-8-sig") as f:
         reader = csv.DictReader(f)
         need = {"frame", "column", "row"}
         if reader.fieldnames is None or not need <= {c.strip() for c in reader.fieldnames}:
@@ -486,10 +528,13 @@ def _read_csv(p: Path) -> dict[int, NDArray[np.float64]]:
                 pts = out.setdefault(k, [])
                 if rec["column"] == "" and rec["row"] == "":
                     continue
-                pts.append((float(rec["column"]), float(rec["row"])))
+                c, r = float(rec["column"]), float(rec["row"])
+                if not (math.isfinite(c) and math.isfinite(r)):
+                    raise ValueError("not finite")
+                pts.append((c, r))
             except ValueError:
                 raise AnnotationError(
-                    f"{p}:{line}: expected an integer frame and numbers column,row, got "
+                    f"{p}:{line}: expected an integer frame and finite numbers column,row, got "
                     f"{rec['frame']!r},{rec['column']!r},{rec['row']!r}"
                 ) from None
             if k < 0:
@@ -497,7 +542,16 @@ def _read_csv(p: Path) -> dict[int, NDArray[np.float64]]:
     return {k: np.array(v, dtype=np.float64).reshape(-1, 2) for k, v in out.items()}
 
 
-def _read_json(p: Path) -> dict[int, NDArray[np.float64]]:
+def _point(v: object) -> bool:
+    """A ``[column, row]`` of two finite numbers."""
+    return isinstance(v, list) and len(v) == 2 and all(_finite(x) for x in v)
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _read_json(p: Path, sweep: str | os.PathLike[str] | None) -> dict[int, NDArray[np.float64]]:
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -506,16 +560,35 @@ def _read_json(p: Path) -> dict[int, NDArray[np.float64]]:
         raise AnnotationError(f"{p}: expected 'format': {SURFACE_FORMAT!r}")
     if doc.get("version") != _SURFACE_VERSION:
         raise AnnotationError(f"{p}: version {doc.get('version')!r}: expected {_SURFACE_VERSION}")
+    units = doc.get("units", "pixel")
+    if units not in ("pixel", "pixels", "px"):
+        raise AnnotationError(f"{p}: units {units!r}: expected 'pixel' (column, row)")
+    named = doc.get("sweep") or ""
+    if not isinstance(named, str):
+        raise AnnotationError(f"{p}: sweep {named!r}: expected the sweep's file name")
+    if named and sweep is not None and Path(named).name != Path(sweep).name:
+        raise AnnotationError(
+            f"{p}: sweep {named!r}: made on another sweep than {Path(sweep).name}"
+        )
+    frames = doc.get("frames", [])
+    if not isinstance(frames, list):
+        raise AnnotationError(f"{p}: frames: expected a list, got {frames!r:.40}")
     out: dict[int, NDArray[np.float64]] = {}
-    for e, entry in enumerate(doc.get("frames") or []):
-        try:
-            k = int(entry["frame"])
-            lines = entry["lines"] if "lines" in entry else [entry.get("points") or []]
-            parts = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for line in lines]
-        except (KeyError, TypeError, ValueError):
-            raise AnnotationError(
-                f"{p}: frames[{e}]: expected {{'frame': k, 'points': [[column, row], ...]}}"
-            ) from None
+    shape = "expected {'frame': k, 'points': [[column, row], ...]} with finite numbers"
+    for e, entry in enumerate(frames):
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("frame"), int)
+            or (isinstance(entry.get("frame"), bool))
+        ):
+            raise AnnotationError(f"{p}: frames[{e}]: {shape} (an integer frame)")
+        k = int(entry["frame"])
+        lines = entry["lines"] if "lines" in entry else [entry.get("points") or []]
+        if not isinstance(lines, list) or not all(
+            isinstance(line, list) and all(_point(v) for v in line) for line in lines
+        ):
+            raise AnnotationError(f"{p}: frames[{e}]: frame {k}: {shape}")
+        parts = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for line in lines]
         if k < 0 or k in out:
             raise AnnotationError(f"{p}: frames[{e}]: frame {k} negative or given twice")
         parts = [a for a in parts if a.size]
@@ -630,7 +703,7 @@ def load_annotations(
     """
     p = Path(path)
     name = p.name.lower()
-    n, _, w = sequence.images.shape
+    n, h, w = sequence.images.shape
     if frames not in ("all", "nonempty"):
         raise ValueError(f"frames: expected 'all' or 'nonempty', got {frames!r}")
     if name.endswith((".nrrd", ".nhdr")):
@@ -638,21 +711,37 @@ def load_annotations(
             p, sequence, segment=segment, label=label, frame_spacing_mm=frame_spacing_mm
         )
         annotated = masks.any(axis=(1, 2)) if frames == "nonempty" else np.ones(n, dtype=bool)
+        if not annotated.any():
+            raise AnnotationError(f"{p}: no annotated frame (nothing painted)")
         kind = "segmentation" if name.endswith(".seg.nrrd") else "labelmap"
         return ground_truth_from_masks(masks, sequence, annotated, source=kind, path=p)
     if name.endswith(".mrk.json"):
         per_frame = read_markups(p, sequence, frame_spacing_mm=frame_spacing_mm)
         kind = "markups"
     elif name.endswith((".csv", ".json")):
-        per_frame = read_surface_points(p)
+        per_frame = read_surface_points(p, sequence.path)
         kind = "surface points"
     else:
         raise AnnotationError(
             f"{p}: unknown annotation format (expected .seg.nrrd, .nrrd, .mrk.json, .csv, .json)"
         )
+    if not per_frame:
+        raise AnnotationError(f"{p}: no annotated frame")
     beyond = sorted(k for k in per_frame if k >= n)
     if beyond:
         raise AnnotationError(f"{p}: frame(s) {beyond[:5]} beyond the sweep's {n} frames")
+    for k in sorted(per_frame):
+        pts = per_frame[k]
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        off = (
+            (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
+        )
+        if off.any():
+            c, r = pts[np.argmax(off)]
+            raise AnnotationError(
+                f"{p}: frame {k}: point (column {c:g}, row {r:g}) outside the sweep's image "
+                f"of {w} columns x {h} rows"
+            )
     rows = np.full((n, w), np.nan)
     annotated = np.zeros(n, dtype=bool)
     for k, pts in per_frame.items():

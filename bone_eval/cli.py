@@ -108,10 +108,10 @@ def _tilt_study(args: argparse.Namespace) -> int:
 
     seen: dict[Path, str] = {}
     for sweep in args.sweeps:
-        key = Path(sweep).resolve()
-        if key in seen:
-            return _error(f"{sweep}: given twice (as {seen[key]}): each sweep is pooled once")
-        seen[key] = sweep
+        resolved = Path(sweep).resolve()
+        if resolved in seen:
+            return _error(f"{sweep}: given twice (as {seen[resolved]}): each sweep is pooled once")
+        seen[resolved] = sweep
     out = Path(args.out)
     blocked = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
     if blocked is not None:

@@ -181,7 +181,7 @@ def test_labelmap_and_grid_checks(sweep: Any, tmp_path: Path) -> None:
     assert not load_annotations(path, sweep, label=1).bone_mask.any()
     # painted on a resampled volume: refused, not silently misplaced
     nrrd.write(str(path), label, {**header, "space directions": np.diag([0.1, 0.1, 1.0])})
-    with pytest.raises(AnnotationError, match="not on the sweep's pixel grid"):
+    with pytest.raises(AnnotationError, match="not on the sweep's grid: in-plane spacing"):
         load_annotations(path, sweep)
     nrrd.write(str(path), label, {**header, "space origin": np.array([0.05, 0.0, 0.0])})
     with pytest.raises(AnnotationError, match="not a whole voxel"):
@@ -338,3 +338,150 @@ def test_study_on_annotations_matches_the_simulators_truth(
     assert res.sweeps[0].annotated == 2 and res.sweeps[0].with_bone == 2
     assert res.sweeps[0].no_bone == 0 and res.tilt(0.0).evaluated == 6
     assert sum(1 for f in res.frames if math.isnan(f.lambda_c)) == 4
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+def test_segmentation_on_another_frame_grid_is_refused(sweep: Any, tmp_path: Path) -> None:
+    def write(name: str, vol: np.ndarray, spacing: tuple[float, float, float]) -> Path:
+        header = {
+            "type": "unsigned char",
+            "dimension": 3,
+            "space": "left-posterior-superior",
+            "space directions": np.diag(spacing),
+            "space origin": np.zeros(3),
+            "kinds": ["domain"] * 3,
+            "Segment0_Name": "bone",
+            "Segment0_ID": "Segment_1",
+            "Segment0_LabelValue": "1",
+            "Segment0_Layer": "0",
+        }
+        nrrd.write(str(tmp_path / name), np.ascontiguousarray(vol, dtype=np.uint8), header)
+        return tmp_path / name
+
+    fine = np.zeros((W, H, 2 * N), np.uint8)
+    fine[:, 10, :] = 1  # 0.5 mm slices: 8 slices over the 4 frames
+    with pytest.raises(AnnotationError, match=r"fine.seg.nrrd: not on the sweep's grid: slice"):
+        load_annotations(write("fine.seg.nrrd", fine, (DX * 1e3, DY * 1e3, 0.5)), sweep)
+    coarse = np.ones((W, H, 2), np.uint8)
+    with pytest.raises(AnnotationError, match="slice spacing 2 mm, the sweep's frames 1 mm"):
+        load_annotations(write("coarse.seg.nrrd", coarse, (DX * 1e3, DY * 1e3, 2.0)), sweep)
+    # on the sweep's spacing but painted beyond its extent: refused, not cropped silently
+    big = np.zeros((W + 5, H, N + 3), np.uint8)
+    big[:, 10, :] = 1
+    with pytest.raises(AnnotationError, match=r"size: .* the sweep has 4 frames of 40 x 30"):
+        load_annotations(write("big.seg.nrrd", big, (DX * 1e3, DY * 1e3, 1.0)), sweep)
+    ok = np.zeros((W, H, N), np.uint8)
+    ok[:, 10, :] = 1
+    gt = load_annotations(write("ok.seg.nrrd", ok, (DX * 1e3, DY * 1e3, 1.0)), sweep)
+    assert gt.bone_mask[:, 10, :].all()
+    with pytest.raises(AnnotationError, match="ok.seg.nrrd: no annotated frame"):
+        load_annotations(
+            write("ok.seg.nrrd", 0 * ok, (DX * 1e3, DY * 1e3, 1.0)), sweep, frames="nonempty"
+        )
+    empty = tmp_path / "empty.seg.nrrd"
+    empty.write_bytes(b"")
+    with pytest.raises(AnnotationError, match="empty.seg.nrrd: not a readable NRRD"):
+        load_annotations(empty, sweep)
+
+
+@pytest.mark.parametrize(
+    ("body", "match"),
+    [
+        ("0,4,10\n0,900,10\n", r"frame 0: point \(column 900, row 10\) outside"),
+        ("0,4,9000\n0,5,10\n", "row 9000"),
+        ("0,4,-50\n0,5,10\n", "row -50"),
+        ("0,4,inf\n0,5,10\n", r"points.csv:2: .*finite"),
+        ("0,4,nan\n0,5,10\n", r"points.csv:2: .*'nan'"),
+        ("0,1.5,2\n1.5,1,1\n", r"points.csv:3: .*'1.5'"),
+        ("", "points.csv: no annotated frame"),
+    ],
+)
+def test_surface_points_csv_refusals(sweep: Any, tmp_path: Path, body: str, match: str) -> None:
+    path = tmp_path / "points.csv"
+    path.write_text("frame,column,row\n" + body)
+    with pytest.raises(AnnotationError, match=match) as err:
+        load_annotations(path, sweep)
+    assert "\n" not in str(err.value)
+
+
+def test_surface_points_csv_with_a_bom(sweep: Any, tmp_path: Path) -> None:
+    path = tmp_path / "points.csv"
+    path.write_bytes("frame,column,row\r\n0,4,10\r\n0,14,20\r\n".encode("utf-8-sig"))
+    gt = load_annotations(path, sweep)
+    assert gt.annotated.tolist() == [True, False, False, False]
+    assert gt.bone_rows[0, 9] == pytest.approx(15)
+
+
+def _surface_doc(frames: Any, **extra: Any) -> dict[str, Any]:
+    doc: dict[str, Any] = {"format": "usacq-bone-surface", "version": 1}
+    if frames is not None:
+        doc["frames"] = frames
+    return {**doc, **extra}
+
+
+@pytest.mark.parametrize(
+    ("doc", "match"),
+    [
+        (_surface_doc([{"frame": 0, "points": [[900, 2], [4, 5]]}]), "column 900"),
+        (_surface_doc([{"frame": 0, "points": [[1, 900], [2, 900]]}]), "row 900"),
+        (_surface_doc([{"frame": 0, "points": [[1, -50], [2, 3]]}]), "row -50"),
+        (_surface_doc([{"frame": 0, "points": [[float("nan"), 2], [4, 5]]}]), "finite"),
+        (_surface_doc([{"frame": 0, "points": [[None, 2], [4, 5]]}]), r"frames\[0\]: frame 0"),
+        (_surface_doc([{"frame": 0, "points": [[1, 2, 3], [4, 5, 6]]}]), "finite"),
+        (_surface_doc([{"frame": 0, "lines": [[[1, 2]], [[1, 2, 3]]]}]), "finite"),
+        (_surface_doc([{"frame": 1.7, "points": [[1, 2]]}]), "an integer frame"),
+        (_surface_doc([{"frame": True, "points": [[1, 2]]}]), "an integer frame"),
+        (_surface_doc([{"frame": 0, "points": [[1, 2]]}], units="mm"), "units 'mm'"),
+        (
+            _surface_doc([{"frame": 0, "points": [[1, 2]]}], sweep="other.igs.mha"),
+            "made on another sweep than sweep_001.igs.mha",
+        ),
+        (_surface_doc(None), "p.bone.json: no annotated frame"),
+        (_surface_doc([]), "no annotated frame"),
+        (_surface_doc("abc"), "frames: expected a list"),
+    ],
+)
+def test_surface_points_json_refusals(sweep: Any, tmp_path: Path, doc: Any, match: str) -> None:
+    path = tmp_path / "p.bone.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(AnnotationError, match=match) as err:
+        load_annotations(path, sweep)
+    assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
+
+
+def test_surface_points_json_naming_its_sweep(sweep: Any, tmp_path: Path) -> None:
+    lines = {0: [[[1, 2], [5, 2]]]}
+    js = write_surface_points(tmp_path / "a.bone.json", lines, "sweep_001.igs.mha")
+    assert load_annotations(js, sweep).annotated.tolist() == [True, False, False, False]
+    js = write_surface_points(tmp_path / "b.bone.json", lines, "/elsewhere/sweep_001.igs.mha")
+    assert load_annotations(js, sweep).annotated[0]
+
+
+@pytest.mark.parametrize(
+    ("markups", "match"),
+    [
+        (["abc"], r"markup 0: expected an object"),
+        ([{"type": "Curve", "controlPoints": 5}], "controlPoints: expected a list"),
+        ([{"type": "Curve", "controlPoints": ["x"]}], "control point 0: expected an object"),
+        (
+            [{"type": "Curve", "controlPoints": [{"id": "1", "position": "1,2,3"}]}],
+            "control point '1': position '1,2,3'",
+        ),
+        (
+            [{"type": "Curve", "controlPoints": [{"id": "1", "position": [1, None, 3]}]}],
+            "expected 3 finite numbers",
+        ),
+        ([{"type": "Curve", "controlPoints": []}], "m.mrk.json: no annotated frame"),
+        (
+            [{"type": "Curve", "controlPoints": [{"position": [0.2, 900 * DY * 1e3, 1.0]}]}],
+            r"frame 1: point \(column 1, row 900\) outside",
+        ),
+    ],
+)
+def test_markups_refusals(sweep: Any, tmp_path: Path, markups: Any, match: str) -> None:
+    path = write_mrk(tmp_path / "m.mrk.json", markups)
+    with pytest.raises(AnnotationError, match=match) as err:
+        load_annotations(path, sweep)
+    assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
