@@ -309,7 +309,9 @@ def read_segmentation(
     try:
         data, header = nrrd.read(str(p))
     except (nrrd.NRRDError, OSError, ValueError, StopIteration, KeyError, IndexError) as exc:
-        raise AnnotationError(f"{where}: not a readable NRRD file ({exc or 'empty'})") from None
+        raise AnnotationError(
+            f"{where}: not a readable NRRD file ({str(exc) or 'empty'})"
+        ) from None
     space = str(header.get("space", "left-posterior-superior"))
     try:
         dirs = np.asarray(header.get("space directions"), dtype=np.float64)

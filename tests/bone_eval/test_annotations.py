@@ -382,7 +382,9 @@ def test_segmentation_on_another_frame_grid_is_refused(sweep: Any, tmp_path: Pat
         )
     empty = tmp_path / "empty.seg.nrrd"
     empty.write_bytes(b"")
-    with pytest.raises(AnnotationError, match="empty.seg.nrrd: not a readable NRRD"):
+    with pytest.raises(
+        AnnotationError, match=r"empty.seg.nrrd: not a readable NRRD file \(empty\)"
+    ):
         load_annotations(empty, sweep)
 
 
