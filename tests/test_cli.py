@@ -317,3 +317,13 @@ def test_the_served_simulator_leaves_the_gui_s_port_free():
     gui = parser.parse_args(["gui", "--config", "lab.toml"])
     ports = {served.robot_port, served.netft_port, served.netft_http_port, served.image_port}
     assert gui.port not in ports
+
+
+def test_gui_checks_its_config_before_serving(tmp_path, capsys):
+    """A typo in lab.toml was found only after the page was served (`usacq sweep` refuses
+    the same file at once)."""
+    lab = tmp_path / "lab.toml"
+    lab.write_text('[robot]\nbackend = "igtl"\nprot = 18945\n')
+    assert main(["gui", "--config", str(lab)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("usacq gui: ") and "robot: unknown key(s) ['prot']" in err[-1]

@@ -53,6 +53,14 @@ def _cmd_gui(args: argparse.Namespace) -> int:
     if args.config and not Path(args.config).is_file():
         print(f"usacq gui: --config {args.config}: no such file", file=sys.stderr)
         return EXIT_USAGE
+    if args.config:
+        from usacq.acquisition.config import ConfigError, load_config
+
+        try:  # a typo or a wrong type is found now, not after the page is served
+            load_config(args.config)
+        except ConfigError as exc:
+            print(f"usacq gui: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     if args.sim:
         from usacq.sim.scenes import SceneError, check_scenes
         from usacq.sim.serve import frame_rate_problem
