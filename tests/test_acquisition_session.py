@@ -81,8 +81,11 @@ def test_sweep_is_centred_on_the_aligned_point_under_force_tracking(tmp_path, st
 
 
 def test_sweep_config_is_checked_before_any_motion():
-    with pytest.raises(ValueError, match=r"SweepConfig.speed: expected 0.0 < speed <= 0.05"):
+    with pytest.raises(ValueError, match=r"SweepConfig.speed: expected 0.0001 <= speed <= 0.05"):
         SweepConfig(speed=-0.005)
+    # slower than 0.1 mm/s: a speed in m/s where mm/s were asked
+    with pytest.raises(ValueError, match=r"SweepConfig.speed: .* got 5e-06"):
+        SweepConfig(speed=5e-6)
     with pytest.raises(ValueError, match="SweepConfig.length"):
         SweepConfig(length=1.0)
     with pytest.raises(ValueError, match="normal_tracking needs force_control"):
