@@ -44,7 +44,15 @@ from dask_runner import (  # noqa: E402
 )
 from independent_contact import CASE_TYPES, simulate_log  # noqa: E402
 from starts import random_starts  # noqa: E402
-from two_touch import REGIONS, first_pass_independent, recontact_independent  # noqa: E402
+from two_touch import (  # noqa: E402
+    REGIONS,
+    add_start_arguments,
+    check_start_arguments,
+    first_pass_independent,
+    fmt,
+    recontact_independent,
+    source_groups,
+)
 
 DEG = math.pi / 180
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,9 +133,7 @@ def run_one(d: dict[str, Any]) -> list[dict[str, Any]]:
 
 def summarise(rows: list[dict[str, Any]], variants: list[str]) -> list[dict[str, Any]]:
     out = []
-    keys = sorted({(r["source"], r["group"]) for r in rows},
-                  key=lambda k: (k[0] != "usacq.sim", k[1] != "phantoms", k[1]))
-    for source, group in keys:
+    for source, group in source_groups(rows):
         for variant in variants:
             sel = [r for r in rows if (r["source"], r["group"]) == (source, group)
                    and r.get("variant") == variant]
@@ -145,10 +151,6 @@ def summarise(rows: list[dict[str, Any]], variants: list[str]) -> list[dict[str,
                 "time_s": float(np.mean(times)) if times else None,
             })
     return out
-
-
-def _f(v: Any, nd: int = 2) -> str:
-    return "-" if v is None else f"{v:.{nd}f}"
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -169,8 +171,8 @@ def markdown(res: dict[str, Any]) -> str:
     for r in res["summary"]:
         lines.append(
             f"| {r['source']} | {r['group']} | {r['variant']} | {r['trials']} | "
-            f"{_f(r['mean_deg'])} | {_f(r['max_deg'])} | {r['ok']} ({r['false_ok']}) | "
-            f"{_f(r['time_s'], 1)} |"
+            f"{fmt(r['mean_deg'])} | {fmt(r['max_deg'])} | {r['ok']} ({r['false_ok']}) | "
+            f"{fmt(r['time_s'], 1)} |"
         )
     lines.append("")
     return "\n".join(lines)
@@ -178,9 +180,7 @@ def markdown(res: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--starts", type=int, default=16, help="phantom starts (usacq.sim)")
-    p.add_argument("--per-region", type=int, default=4, help="starts per limb region")
-    p.add_argument("--cases", type=int, default=10, help="independent cases per case type")
+    add_start_arguments(p, cases=10)
     p.add_argument("--variants", default=DEFAULT_VARIANTS,
                    help="comma-separated RANGE_DEG@RAD_PER_S (default %(default)s)")
     add_cluster_arguments(p)
@@ -192,9 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             parse_variant(v)
     except ValueError as exc:
         p.error(f"--variants: {exc}")
-    for name in ("starts", "per_region", "cases"):
-        if getattr(args, name) < 0:
-            p.error(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(args, name)}")
+    check_start_arguments(p, args)
     specs = _specs(args.starts, args.per_region, args.cases, variants)
     batches, wall = run_timed(run_one, specs, args)
     rows = [r for batch in batches for r in batch]

@@ -195,9 +195,7 @@ def extrapolate(a0: float, c0: float, a1: float, c1: float) -> float:
 
 def summarise(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
-    keys = sorted({(t["source"], t["group"]) for t in trials},
-                  key=lambda k: (k[0] != "usacq.sim", k[1] != "phantoms", k[1]))
-    for source, group in keys:
+    for source, group in source_groups(trials):
         ok = [t for t in trials if (t["source"], t["group"]) == (source, group)
               and "error" not in t and len(t["passes"]) >= 2]
         k0, k1, shipped, two = [], [], [], []
@@ -229,8 +227,30 @@ def summarise(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def _f(v: Any, nd: int = 2) -> str:
+def fmt(v: Any, nd: int = 2) -> str:
+    """A table cell: ``v`` to ``nd`` decimals, ``-`` for None."""
     return "-" if v is None else f"{v:.{nd}f}"
+
+
+def source_groups(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The (source, group) pairs of ``rows`` in table order: usacq.sim first, its
+    phantoms first, then by name."""
+    return sorted({(r["source"], r["group"]) for r in rows},
+                  key=lambda k: (k[0] != "usacq.sim", k[1] != "phantoms", k[1]))
+
+
+def add_start_arguments(p: argparse.ArgumentParser, cases: int) -> None:
+    """``--starts``, ``--per-region`` and ``--cases`` (``cases`` their default)."""
+    p.add_argument("--starts", type=int, default=16, help="phantom starts (usacq.sim)")
+    p.add_argument("--per-region", type=int, default=4, help="starts per limb region")
+    p.add_argument("--cases", type=int, default=cases, help="independent cases per case type")
+
+
+def check_start_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse a negative count (``p.error``: usage and exit 2)."""
+    for name in ("starts", "per_region", "cases"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(args, name)}")
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -254,8 +274,8 @@ def markdown(res: dict[str, Any]) -> str:
     for r in res["summary"]:
         lines.append(
             f"| {r['source']} | {r['group']} | {r['trials']} | {r['rotations']} | "
-            f"{_f(r['k0_median'])} ({r['k0_n']}) | {_f(r['k1_median'])} ({r['k1_n']}) | "
-            f"{_f(r['refinement_mean_abs_deg'])} | {_f(r['two_touch_mean_abs_deg'])} | "
+            f"{fmt(r['k0_median'])} ({r['k0_n']}) | {fmt(r['k1_median'])} ({r['k1_n']}) | "
+            f"{fmt(r['refinement_mean_abs_deg'])} | {fmt(r['two_touch_mean_abs_deg'])} | "
             f"{r['two_touch_worse']} |"
         )
     lines += ["", res["reading"], ""]
@@ -294,15 +314,11 @@ def reading(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--starts", type=int, default=16, help="phantom starts (usacq.sim)")
-    p.add_argument("--per-region", type=int, default=4, help="starts per limb region")
-    p.add_argument("--cases", type=int, default=8, help="independent cases per case type")
+    add_start_arguments(p, cases=8)
     add_cluster_arguments(p)
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "two_touch.md"))
     args = p.parse_args(argv)
-    for name in ("starts", "per_region", "cases"):
-        if getattr(args, name) < 0:
-            p.error(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(args, name)}")
+    check_start_arguments(p, args)
     trials, wall = run_timed(run_one, _specs(args.starts, args.per_region, args.cases), args)
     rows = summarise(trials)
     res = {
